@@ -1,0 +1,233 @@
+"""Task-frame products and Gaussian mixture regression (GMR), the paper's eqs. (2)-(7).
+
+A TP-GMM reproduces in two steps:
+
+1. :func:`global_mixture`: every component's local Gaussians are mapped into the world by the current frames and
+   multiplied (ICRA 2017 eqs. (8)-(9)), giving a plain mixture on the state space.
+2. :func:`gmr`: that mixture is conditioned on the input parts (eqs. (3)-(6)) and, if wanted, collapsed into one
+   Gaussian (eq. (7)) by moment matching, *including* the spread of the component means:
+
+   .. math::
+       \\hat\\Sigma^O = \\sum_i h_i \\big(\\hat\\Sigma_i^O + d_i d_i^T\\big), \\quad
+       d_i = \\log_{\\hat\\mu^O}\\big(\\hat\\mu_i^O\\big), \\quad \\sum_i h_i d_i = 0
+
+   where the mean :math:`\\hat\\mu^O` is the responsibility-weighted Karcher mean of the conditional means.
+
+On manifolds the conditional mean of component ``i`` is ``exp(mu_i^O, Sigma_i^OI Sigma_i^I^-1 log(mu_i^I, x))``
+and its covariance is carried to the tangent space there with the right Jacobian (:meth:`StateSpace.transport_out`).
+On Euclidean spaces every step is the textbook formula.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.special import logsumexp
+
+from teleassist.gaussian import log_density_from_residuals, precision_cholesky, product
+from teleassist.spaces import StateSpace
+
+Array = NDArray[np.float64]
+
+
+def global_mixture(
+    space: StateSpace,
+    means: ArrayLike,
+    covariances: ArrayLike,
+    frame_poses: ArrayLike,
+) -> tuple[Array, Array]:
+    """Map local components into the world and multiply them across frames.
+
+    .. math::
+        \\mu_i^{(j)\\prime} = A_j \\mu_i^{(j)} + b_j, \\quad
+        \\Sigma_i^{(j)\\prime} = T_j \\Sigma_i^{(j)} T_j^T, \\quad
+        \\mathcal N(\\mu_i, \\Sigma_i) \\propto \\prod_j \\mathcal N(\\mu_i^{(j)\\prime}, \\Sigma_i^{(j)\\prime})
+
+    with ``T_j`` the frame's action on tangent vectors (:meth:`StateSpace.tangent_frame_matrix`).
+
+    Parameters
+    ----------
+    means : array-like of shape (n_frames, n_components, n_ambient)
+    covariances : array-like of shape (n_frames, n_components, n_tangent, n_tangent)
+    frame_poses : array-like of shape (n_frames, n_ambient)
+
+    Returns
+    -------
+    means : array of shape (n_components, n_ambient)
+    covariances : array of shape (n_components, n_tangent, n_tangent)
+    """
+    means = np.asarray(means, dtype=float)
+    covariances = np.asarray(covariances, dtype=float)
+    A, b = space.frame_from_pose(np.asarray(frame_poses, dtype=float))  # (P, n, n), (P, n)
+    T = space.tangent_frame_matrix(A)  # (P, d, d)
+    mu = space.from_local(means, A[:, None], b[:, None])  # (P, K, n)
+    cov = T[:, None] @ covariances @ np.swapaxes(T, -1, -2)[:, None]  # (P, K, d, d)
+    if means.shape[0] == 1:
+        return mu[0], cov[0]
+    out_mu = np.empty(means.shape[1:])
+    out_cov = np.empty(covariances.shape[1:])
+    for i in range(means.shape[1]):
+        out_mu[i], out_cov[i] = product(space, mu[:, i], cov[:, i])
+    return out_mu, out_cov
+
+
+@dataclass(frozen=True)
+class Regression:
+    """The parts of a mixture's components that GMR needs for one input/output split (precomputed once).
+
+    Attributes
+    ----------
+    in_space, out_space : StateSpace
+    log_weights : array of shape (n_components,)
+    mean_in : array of shape (n_components, n_ambient_in)
+    mean_out : array of shape (n_components, n_ambient_out)
+    prec_chol_in : array of shape (n_components, n_tangent_in, n_tangent_in)
+        Factors of the input precisions, for the responsibilities (6).
+    coef : array of shape (n_components, n_tangent_out, n_tangent_in)
+        ``Sigma^OI Sigma^I^-1`` (4).
+    cov_out : array of shape (n_components, n_tangent_out, n_tangent_out)
+        ``Sigma^O - Sigma^OI Sigma^I^-1 Sigma^IO`` (5), at ``mean_out``.
+    """
+
+    in_space: StateSpace
+    out_space: StateSpace
+    log_weights: Array
+    mean_in: Array
+    mean_out: Array
+    prec_chol_in: Array
+    coef: Array
+    cov_out: Array
+
+
+def regression(
+    space: StateSpace,
+    weights: ArrayLike,
+    means: ArrayLike,
+    covariances: ArrayLike,
+    in_parts: tuple[str, ...] | list[str],
+    out_parts: tuple[str, ...] | list[str],
+) -> Regression:
+    """Split a mixture into input and output blocks (2) and precompute eqs. (4)-(6)'s fixed factors.
+
+    Parameters
+    ----------
+    weights : array-like of shape (n_components,)
+    means : array-like of shape (n_components, n_ambient)
+    covariances : array-like of shape (n_components, n_tangent, n_tangent)
+    in_parts, out_parts : sequences of part names of ``space``, disjoint
+    """
+    if set(in_parts) & set(out_parts):
+        raise ValueError(f"input and output parts overlap: {sorted(set(in_parts) & set(out_parts))}")
+    means = np.asarray(means, dtype=float)
+    cov = np.asarray(covariances, dtype=float)
+    ai, ao = space.ambient_indices(in_parts), space.ambient_indices(out_parts)
+    ti, to = space.tangent_indices(in_parts), space.tangent_indices(out_parts)
+    s_ii = cov[:, ti[:, None], ti]
+    s_oi = cov[:, to[:, None], ti]
+    s_oo = cov[:, to[:, None], to]
+    coef = np.swapaxes(np.linalg.solve(s_ii, np.swapaxes(s_oi, -1, -2)), -1, -2)  # S_OI S_II^-1, S_II symmetric
+    cov_out = s_oo - coef @ np.swapaxes(s_oi, -1, -2)
+    return Regression(
+        in_space=space.subspace(in_parts),
+        out_space=space.subspace(out_parts),
+        log_weights=np.log(np.asarray(weights, dtype=float)),
+        mean_in=means[:, ai],
+        mean_out=means[:, ao],
+        prec_chol_in=precision_cholesky(s_ii, "input block of a component covariance"),
+        coef=coef,
+        cov_out=0.5 * (cov_out + np.swapaxes(cov_out, -1, -2)),
+    )
+
+
+@dataclass(frozen=True)
+class GMRResult:
+    """Eq. (3): the conditional mixture; and eq. (7): its single-Gaussian approximation.
+
+    Attributes
+    ----------
+    resp : array of shape (n_queries, n_components)
+        ``h_i(x)``, eq. (6).
+    means : array of shape (n_queries, n_components, n_ambient_out)
+        Conditional component means, eq. (4).
+    covariances : array of shape (n_queries, n_components, n_tangent_out, n_tangent_out)
+        Conditional component covariances, eq. (5), each in the tangent space at its own mean.
+    mean : array of shape (n_queries, n_ambient_out)
+    covariance : array of shape (n_queries, n_tangent_out, n_tangent_out)
+        In the tangent space at ``mean``; includes the spread-of-means term.
+    """
+
+    resp: Array
+    means: Array
+    covariances: Array
+    mean: Array
+    covariance: Array
+
+
+def condition(reg: Regression, x_in: ArrayLike, *, n_mean_iter: int = 5) -> GMRResult:
+    """GMR for a batch of inputs, eqs. (3)-(7).
+
+    Parameters
+    ----------
+    reg : Regression
+        From :func:`regression`.
+    x_in : array-like of shape (n_queries, n_ambient_in)
+    n_mean_iter : int
+        Gauss-Newton iterations of the Karcher mean in (7) (one is exact on Euclidean outputs).
+    """
+    x_in = np.asarray(x_in, dtype=float)
+    r = reg.in_space.log(reg.mean_in[None, :, :], x_in[:, None, :])  # (n, K, d_in)
+    log_prob = log_density_from_residuals(np.swapaxes(r, 0, 1), reg.prec_chol_in).T  # (n, K)
+    weighted = log_prob + reg.log_weights
+    resp = np.exp(weighted - logsumexp(weighted, axis=1, keepdims=True))
+    v = np.einsum("koi,nki->nko", reg.coef, r)  # (n, K, d_out), eq. (4) in the tangent space at mean_out
+    means = reg.out_space.exp(reg.mean_out[None], v)
+    J = reg.out_space.transport_out(v)
+    covs = J @ reg.cov_out[None] @ np.swapaxes(J, -1, -2)
+    mean, covariance = collapse(reg.out_space, resp, means, covs, n_mean_iter=n_mean_iter)
+    return GMRResult(resp, means, covs, mean, covariance)
+
+
+def collapse(
+    space: StateSpace, resp: Array, means: Array, covariances: Array, *, n_mean_iter: int = 5
+) -> tuple[Array, Array]:
+    """Moment-match a batch of mixtures by one Gaussian each, eq. (7), with the spread-of-means term.
+
+    Parameters
+    ----------
+    resp : array of shape (n_queries, n_components)
+    means : array of shape (n_queries, n_components, n_ambient)
+    covariances : array of shape (n_queries, n_components, n_tangent, n_tangent)
+    """
+    n = resp.shape[0]
+    mean = means[np.arange(n), np.argmax(resp, axis=1)]
+    n_iter = 1 if space.is_euclidean else n_mean_iter
+    for _ in range(n_iter):
+        d = space.log(mean[:, None, :], means)  # (n, K, d)
+        step = np.einsum("nk,nkd->nd", resp, d)
+        mean = space.exp(mean, step)
+    d = space.log(mean[:, None, :], means)
+    dbar = np.einsum("nk,nkd->nd", resp, d)
+    J = space.transport(d)
+    moved = J @ covariances @ np.swapaxes(J, -1, -2)
+    cov = np.einsum("nk,nkij->nij", resp, moved + d[..., :, None] * d[..., None, :])
+    cov -= dbar[:, :, None] * dbar[:, None, :]
+    return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
+
+
+def gmr(
+    space: StateSpace,
+    weights: ArrayLike,
+    means: ArrayLike,
+    covariances: ArrayLike,
+    in_parts: tuple[str, ...] | list[str],
+    out_parts: tuple[str, ...] | list[str],
+    x_in: ArrayLike,
+) -> GMRResult:
+    """One-call GMR (eqs. (2)-(7)) on a mixture; see :func:`regression` and :func:`condition`.
+
+    ``x_in`` may be a single input of shape ``(n_ambient_in,)``; the result then keeps a leading query axis of 1.
+    """
+    x_in = np.atleast_2d(np.asarray(x_in, dtype=float))
+    return condition(regression(space, weights, means, covariances, in_parts, out_parts), x_in)

@@ -1,0 +1,200 @@
+"""Simulated robots stepped by the arm-simulation service (pure computation, no transport).
+
+Two robots share one small interface, :class:`Robot`:
+
+- :class:`~teleassist.robots.planar_probe.PlanarProbe`, the paper's planar NDT example (SSRR 2016, Sec. IV): a rigid
+  body ``(x1, x2, angle)`` in the ``planar`` space, and a line ``surface`` task frame;
+- :class:`~teleassist.robots.baxter.Baxter`, the paper's mock-up (Sec. V): the right arm holds the probe in the
+  ``pose`` space under an impedance controller, the left arm's gripper is the ``surface`` task frame.
+
+Each tick the service calls ``step(dt, reference_pose, stiffness, damping, mode)`` with the newest reference from
+the assistance fusion (``docs/conventions.md``: unit-mass LQR gains in 1/s^2 and 1/s, world frame, acting on the
+world-frame tangent error); the robot scales them by its own task-space inertia:
+
+.. math:: a = K e - D v, \\qquad f = \\Lambda a.
+
+Modes
+-----
+``"track"``
+    Follow ``reference_pose`` with the given gains. Without a reference (``None``) the robot holds instead and the
+    report says ``mode="hold"``: a stale or missing command means hold still.
+``"hold"``
+    Track the latched pose (:meth:`Robot.hold`, or the pose on entering the mode) with fixed, critically damped
+    gains chosen by the robot: it decelerates to rest and stays there.
+``"free"``
+    Gravity compensation only; an external wrench (:meth:`Robot.apply_external_wrench`) moves the tool, as a hand
+    does in kinesthetic demonstration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = [
+    "MODES",
+    "ROBOT_NAMES",
+    "FrameTargetResult",
+    "Robot",
+    "StepReport",
+    "make_robot",
+]
+
+#: The control modes accepted by :meth:`Robot.step`.
+MODES = ("track", "hold", "free")
+
+#: The names accepted by :func:`make_robot`.
+ROBOT_NAMES = ("planar", "baxter")
+
+
+@dataclass(frozen=True, slots=True)
+class StepReport:
+    """What happened during one simulation tick, for MoveIt-Servo-like status codes.
+
+    Attributes
+    ----------
+    mode : str
+        The mode actually applied (``"hold"`` when ``"track"`` was asked without a reference).
+    effort_limited : bool
+        A commanded force, torque or joint torque was clipped to its limit.
+    joint_limited : bool
+        A joint reached a position limit (clamped there, its velocity into the limit zeroed).
+    velocity_limited : bool
+        A velocity was clipped to its limit.
+    near_singular : bool
+        The tool Jacobian's condition number exceeds the robot's threshold.
+    condition_number : float
+        Condition number of the tool Jacobian at the start of the tick (1.0 for the planar probe).
+    """
+
+    mode: str
+    effort_limited: bool = False
+    joint_limited: bool = False
+    velocity_limited: bool = False
+    near_singular: bool = False
+    condition_number: float = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class FrameTargetResult:
+    """Outcome of :meth:`Robot.set_frame_target`.
+
+    Attributes
+    ----------
+    success : bool
+        The target was accepted (and, for an arm, inverse kinematics converged). On failure the frame keeps its
+        previous target.
+    position_error : float
+        Remaining position error of the solution, in m.
+    orientation_error : float
+        Remaining orientation error of the solution, in rad.
+    n_iter : int
+        Inverse-kinematics iterations used (0 when the frame is set directly).
+    message : str
+        Empty on success, otherwise why and what to do.
+    """
+
+    success: bool
+    position_error: float = 0.0
+    orientation_error: float = 0.0
+    n_iter: int = 0
+    message: str = ""
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """The interface the arm-simulation service steps at 1 kHz.
+
+    Attributes
+    ----------
+    space : str
+        ``"planar"`` or ``"pose"`` (``docs/conventions.md``, state spaces).
+    n_amb : int
+        Ambient size of a tool pose (3 or 7).
+    n_tan : int
+        Tangent size (3 or 6): the shape of velocities, wrenches, stiffness and damping.
+    """
+
+    space: str
+    n_amb: int
+    n_tan: int
+
+    def tool_pose(self) -> np.ndarray:
+        """Tool pose in the world, shape (n_amb,): ``(x1, x2, angle)`` or ``(p, q)`` with q as (w, x, y, z)."""
+        ...
+
+    def tool_velocity(self) -> np.ndarray:
+        """World-frame tool velocity, shape (n_tan,); pose: linear (m/s) then angular (rad/s)."""
+        ...
+
+    def joint_positions(self) -> np.ndarray:
+        """Generalised coordinates, shape (n_q,) (planar: the 3 coordinates of the body)."""
+        ...
+
+    def step(
+        self,
+        dt: float,
+        reference_pose: np.ndarray | None = None,
+        stiffness: np.ndarray | None = None,
+        damping: np.ndarray | None = None,
+        mode: str = "track",
+    ) -> StepReport:
+        """Advance the simulation by ``dt`` seconds under the given reference and mode."""
+        ...
+
+    def hold(self) -> None:
+        """Latch the current tool pose as the target of ``"hold"`` mode."""
+        ...
+
+    def frame_poses(self) -> dict[str, np.ndarray]:
+        """Current poses of the task frames the robot carries, each of shape (n_amb,)."""
+        ...
+
+    def set_frame_target(self, name: str, pose: np.ndarray) -> FrameTargetResult:
+        """Move a carried task frame towards ``pose`` (shape (n_amb,))."""
+        ...
+
+    def random_reachable_surface_pose(self, rng: np.random.Generator) -> np.ndarray:
+        """A random reachable pose of the ``surface`` frame, shape (n_amb,)."""
+        ...
+
+    def apply_external_wrench(self, wrench: np.ndarray) -> None:
+        """Set the world-frame external wrench on the tool, shape (n_tan,), kept until changed."""
+        ...
+
+    def reset(self) -> None:
+        """Return to the home state: at rest, no external wrench, frames at their defaults."""
+        ...
+
+
+def make_robot(name: str, **kwargs: Any) -> Robot:
+    """Build a simulated robot by name.
+
+    Parameters
+    ----------
+    name : {"planar", "baxter"}
+        Which robot.
+    **kwargs
+        Passed to the robot's constructor.
+
+    Returns
+    -------
+    robot : Robot
+        A :class:`~teleassist.robots.planar_probe.PlanarProbe` or a :class:`~teleassist.robots.baxter.Baxter`.
+
+    Raises
+    ------
+    ValueError
+        If ``name`` is not one of :data:`ROBOT_NAMES`.
+    """
+    if name == "planar":
+        from teleassist.robots.planar_probe import PlanarProbe
+
+        return PlanarProbe(**kwargs)
+    if name == "baxter":
+        from teleassist.robots.baxter import Baxter  # imports Pinocchio only when asked for
+
+        return Baxter(**kwargs)
+    raise ValueError(f"unknown robot {name!r}: expected one of {', '.join(map(repr, ROBOT_NAMES))}")

@@ -1,0 +1,391 @@
+"""Task-parameterized Gaussian mixture model (TP-GMM) learned by expectation-maximisation.
+
+Every sample is observed from ``n_frames`` task frames (eq. 1); component ``i`` has one Gaussian per frame,
+``N(mu_i^(j), Sigma_i^(j))``, and shares its responsibility across frames (AURO 2019, Appendix I):
+
+.. math::
+    h_{n,i} = \\frac{\\pi_i \\prod_j N(X_n^{(j)} | \\mu_i^{(j)}, \\Sigma_i^{(j)})}
+                   {\\sum_k \\pi_k \\prod_j N(X_n^{(j)} | \\mu_k^{(j)}, \\Sigma_k^{(j)})}
+
+    \\pi_i = \\frac{1}{N} \\sum_n h_{n,i}, \\quad
+    \\Sigma_i^{(j)} = \\frac{\\sum_n h_{n,i} r_{n,i}^{(j)} r_{n,i}^{(j)T}}{\\sum_n h_{n,i}} + \\lambda I
+
+with ``r = log_mu(X)`` the tangent residual at the component mean (:mod:`teleassist.spaces`), and the mean the
+responsibility-weighted Karcher mean found by Gauss-Newton (exact in one step on Euclidean parts).
+
+The E-step runs in the log domain with log-sum-exp: densities of 14-dimensional data initialised far from the
+samples underflow to zero otherwise, and the responsibilities become 0/0.
+
+References
+----------
+Calinon, S. "A tutorial on task-parameterized movement learning and retrieval", Intelligent Service Robotics 9(1),
+2016, doi:10.1007/s11370-015-0187-9.
+Havoutis, I. and Calinon, S. "Learning from demonstration for semi-autonomous teleoperation", Autonomous Robots
+43(3), 2019, doi:10.1007/s10514-018-9745-2.
+Zeestraten, M. J. A. et al. "An approach for imitation learning on Riemannian manifolds", RA-L 2(3), 2017.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.cluster.vq import kmeans2
+from scipy.special import logsumexp
+
+from teleassist.gaussian import log_density_from_residuals_t, precision_cholesky
+from teleassist.spaces import StateSpace
+
+Array = NDArray[np.float64]
+logger = logging.getLogger(__name__)
+
+
+class ConvergenceWarning(UserWarning):
+    """EM stopped at ``max_iter`` before the log-likelihood gain fell below ``tol``."""
+
+
+def n_parameters(n_components: int, n_frames: int, n_tangent: int) -> int:
+    """Free parameters of a full-covariance TP-GMM: ``(K - 1) + K P (D + D (D + 1) / 2)``."""
+    return (n_components - 1) + n_components * n_frames * (n_tangent + n_tangent * (n_tangent + 1) // 2)
+
+
+@dataclass(frozen=True)
+class FitReport:
+    """What a fit did: iterations, the average log-likelihood per sample, and whether it converged."""
+
+    n_iter: int
+    log_likelihood: float
+    converged: bool
+    history: tuple[float, ...]
+
+
+class TPGMM:
+    """TP-GMM estimated by EM on a state space.
+
+    Parameters
+    ----------
+    space : StateSpace
+        The space of the samples (the same in every frame).
+    n_components : int, default=2
+        Number of Gaussian components K.
+    reg_covar : float, default=1e-6
+        Variance added to the diagonal of every covariance after each M-step, in squared tangent units (m^2, rad^2).
+    min_eigenvalue : float, default=1e-9
+        Floor of every covariance eigenvalue after regularisation (same units); guards against components that
+        collapse onto fewer samples than dimensions.
+    max_iter, min_iter : int, default=100, 5
+        Bounds on EM iterations.
+    tol : float, default=1e-5
+        Stop when the gain of the average log-likelihood per sample is below this.
+    init_params : {"kmeans++", "time"}, default="kmeans++"
+        k-means++ on the frame-stacked tangent data (one labelling shared by all frames, so components correspond
+        across frames), or an equal split of each demonstration's phase.
+    n_mean_iter : int, default=1
+        Gauss-Newton iterations of the Karcher mean in each M-step. One is exact on Euclidean parts; on
+        manifolds one step per M-step makes a generalised EM whose means keep converging across iterations.
+    weights_init, means_init, covariances_init : arrays, optional
+        Start from these parameters instead (shapes as the fitted attributes); used to compare with other EM codes.
+    random_state : int or numpy.random.Generator, optional
+
+    Attributes
+    ----------
+    weights_ : array of shape (n_components,)
+    means_ : array of shape (n_frames, n_components, n_ambient)
+        Component means in each frame, on the manifold.
+    covariances_ : array of shape (n_frames, n_components, n_tangent, n_tangent)
+        Covariances in the tangent space at each mean (in frame ``j``).
+    precisions_cholesky_ : array like ``covariances_``
+    converged_ : bool
+    n_iter_ : int
+    lower_bound_ : float
+        Average log-likelihood per sample at the last E-step.
+    report_ : FitReport
+    """
+
+    def __init__(
+        self,
+        space: StateSpace,
+        n_components: int = 2,
+        *,
+        reg_covar: float = 1e-6,
+        min_eigenvalue: float = 1e-9,
+        max_iter: int = 100,
+        min_iter: int = 5,
+        tol: float = 1e-5,
+        init_params: str = "kmeans++",
+        n_mean_iter: int = 1,
+        weights_init: ArrayLike | None = None,
+        means_init: ArrayLike | None = None,
+        covariances_init: ArrayLike | None = None,
+        random_state: int | np.random.Generator | None = None,
+    ) -> None:
+        self.space = space
+        self.n_components = n_components
+        self.reg_covar = reg_covar
+        self.min_eigenvalue = min_eigenvalue
+        self.max_iter = max_iter
+        self.min_iter = min_iter
+        self.tol = tol
+        self.init_params = init_params
+        self.n_mean_iter = n_mean_iter
+        self.weights_init = weights_init
+        self.means_init = means_init
+        self.covariances_init = covariances_init
+        self.random_state = random_state
+
+    # ---- validation ---------------------------------------------------------------------------------------
+    def _check_params(self, n_samples: int) -> None:
+        if not isinstance(self.n_components, int | np.integer) or self.n_components < 1:
+            raise ValueError(f"n_components must be a positive integer, got {self.n_components!r}")
+        if self.n_components > n_samples:
+            raise ValueError(
+                f"n_components={self.n_components} exceeds n_samples={n_samples}; record more samples or "
+                "decrease n_components"
+            )
+        if not (np.isfinite(self.reg_covar) and self.reg_covar >= 0):
+            raise ValueError(f"reg_covar must be a finite non-negative variance, got {self.reg_covar!r}")
+        if not (np.isfinite(self.min_eigenvalue) and self.min_eigenvalue > 0):
+            raise ValueError(f"min_eigenvalue must be positive, got {self.min_eigenvalue!r}")
+        if self.max_iter < 1 or self.min_iter < 0 or self.min_iter > self.max_iter:
+            raise ValueError(
+                f"need 0 <= min_iter <= max_iter and max_iter >= 1, got min_iter={self.min_iter}, "
+                f"max_iter={self.max_iter}"
+            )
+        if self.tol < 0:
+            raise ValueError(f"tol must be non-negative, got {self.tol}")
+        if self.init_params not in ("kmeans++", "time"):
+            raise ValueError(f"init_params must be 'kmeans++' or 'time', got {self.init_params!r}")
+
+    def _check_data(self, X: ArrayLike) -> Array:
+        X = np.asarray(X, dtype=float)
+        if X.ndim != 3 or X.shape[2] != self.space.n_ambient:
+            raise ValueError(
+                f"X: expected shape (n_frames, n_samples, {self.space.n_ambient}) for state space "
+                f"{self.space.name!r}, got {X.shape}"
+            )
+        if X.shape[0] < 1 or X.shape[1] < 2:
+            raise ValueError(f"X: need at least one frame and two samples, got shape {X.shape}")
+        return np.stack([self.space.check_states(Xj, what=f"X[frame {j}]") for j, Xj in enumerate(X)])
+
+    # ---- EM -----------------------------------------------------------------------------------------------
+    def fit(self, X: ArrayLike, phase: ArrayLike | None = None) -> TPGMM:
+        """Estimate the model from local data.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_frames, n_samples, n_ambient)
+            Every sample seen from every frame, eq. (1) (see :func:`teleassist.demonstrations.local_data`).
+        phase : array-like of shape (n_samples,), optional
+            Phase in ``[0, 1]`` of each sample within its demonstration; required by ``init_params="time"``.
+
+        Returns
+        -------
+        self
+        """
+        X = self._check_data(X)
+        n_frames, n_samples, _ = X.shape
+        self._check_params(n_samples)
+        self.n_frames_ = n_frames
+        self._initialize(X, phase)
+        history: list[float] = []
+        self.converged_ = False
+        r = self._residuals(X)
+        for n_iter in range(1, self.max_iter + 1):
+            log_prob_norm, log_resp = self._e_step(X, r)
+            history.append(log_prob_norm)
+            r = self._m_step(X, np.exp(log_resp), r)
+            if n_iter >= max(self.min_iter, 2) and abs(history[-1] - history[-2]) < self.tol:
+                self.converged_ = True
+                break
+        self.n_iter_ = n_iter
+        self.lower_bound_ = history[-1]
+        self.report_ = FitReport(n_iter, history[-1], self.converged_, tuple(history))
+        if not self.converged_:
+            warnings.warn(
+                f"EM did not converge in {self.max_iter} iterations (last gain "
+                f"{history[-1] - history[-2] if len(history) > 1 else float('nan'):.3g}); try increasing max_iter "
+                "or tol, decreasing n_components, or increasing reg_covar",
+                ConvergenceWarning,
+                stacklevel=2,
+            )
+        return self
+
+    def _initialize(self, X: Array, phase: ArrayLike | None) -> None:
+        P, N, _ = X.shape
+        K = self.n_components
+        if self.means_init is not None:
+            self.weights_ = np.asarray(self.weights_init, dtype=float).copy()
+            self.means_ = np.asarray(self.means_init, dtype=float).copy()
+            self.covariances_ = np.asarray(self.covariances_init, dtype=float).copy()
+            expected = ((K,), (P, K, self.space.n_ambient), (P, K, self.space.n_tangent, self.space.n_tangent))
+            got = (self.weights_.shape, self.means_.shape, self.covariances_.shape)
+            if got != expected:
+                raise ValueError(f"initial parameters: expected shapes {expected}, got {got}")
+            self.precisions_cholesky_ = precision_cholesky(self.covariances_, "covariances_init")
+            return
+        if self.init_params == "time":
+            if phase is None:
+                raise ValueError("init_params='time' needs the phase of every sample (fit(X, phase=...))")
+            phase = np.asarray(phase, dtype=float)
+            if phase.shape != (N,):
+                raise ValueError(f"phase: expected shape ({N},), got {phase.shape}")
+            labels = np.minimum((np.clip(phase, 0.0, 1.0) * K).astype(int), K - 1)
+        else:
+            labels = self._kmeans_labels(X)
+        resp = np.zeros((N, K))
+        resp[np.arange(N), labels] = 1.0
+        # Empty clusters get a sliver of every sample, so the first M-step stays defined.
+        resp += 1e-10
+        resp /= resp.sum(axis=1, keepdims=True)
+        self.means_ = np.stack([self.space.mean(X[j]) for j in range(P)])[:, None, :].repeat(K, axis=1)
+        self._m_step(X, resp)
+
+    def _kmeans_labels(self, X: Array) -> Array:
+        """k-means++ on the frame-stacked tangent data at each frame's mean, whitened per coordinate."""
+        rng = np.random.default_rng(self.random_state)
+        Z = np.concatenate([self.space.log(self.space.mean(Xj), Xj) for Xj in X], axis=1)
+        scale = Z.std(axis=0)
+        Z = Z / np.where(scale > 1e-12, scale, 1.0)
+        _, labels = kmeans2(Z, self.n_components, minit="++", seed=rng)
+        return labels
+
+    def _residuals(self, X: Array) -> Array:
+        """Tangent residuals ``log_{mu_i^(j)}(X^(j))``, tangent-major: (n_frames, n_components, n_tangent, n_samples)."""
+        return self.space.log_many(self.means_, X)
+
+    def _estimate_weighted_log_prob(self, X: Array, r: Array | None = None) -> Array:
+        """``log pi_i + sum_j log N(X^(j) | mu_i^(j), Sigma_i^(j))``, shape (n_samples, n_components).
+
+        ``r`` are the residuals at the current means if already known (the M-step leaves them behind).
+        """
+        r = self._residuals(X) if r is None else r
+        log_prob = log_density_from_residuals_t(r, self.precisions_cholesky_).sum(axis=0)
+        return log_prob.T + np.log(self.weights_)
+
+    def _e_step(self, X: Array, r: Array | None = None) -> tuple[float, Array]:
+        weighted = self._estimate_weighted_log_prob(X, r)
+        log_norm = logsumexp(weighted, axis=1)
+        return float(np.mean(log_norm)), weighted - log_norm[:, None]
+
+    def _m_step(self, X: Array, resp: Array, r: Array | None = None) -> Array:
+        """Update weights, means and covariances; return the residuals at the new means (for the next E-step).
+
+        ``r`` are the residuals at the current means, shape (n_frames, n_components, n_tangent, n_samples).
+        The first Gauss-Newton step of the Karcher mean reuses them; on Euclidean parts the updated residuals
+        are exactly ``r - step``.
+        """
+        N = X.shape[1]
+        d = self.space.n_tangent
+        nk = resp.sum(axis=0) + 10 * np.finfo(float).eps  # (K,)
+        self.weights_ = nk / N
+        w = (resp / nk).T  # (K, N), each row sums to one
+        n_mean_iter = 1 if self.space.is_euclidean else self.n_mean_iter
+        for _ in range(n_mean_iter):
+            r = self._residuals(X) if r is None else r  # (P, K, d, N)
+            step = np.einsum("kn,pkdn->pkd", w, r)
+            self.means_ = self.space.exp(self.means_, step)
+            r = r - step[..., None] if self.space.is_euclidean else None
+        r = self._residuals(X) if r is None else r
+        cov = (r * w[None, :, None, :]) @ np.swapaxes(r, -1, -2)  # (P, K, d, d)
+        cov += self.reg_covar * np.eye(d)
+        self.covariances_ = self._floor_eigenvalues(0.5 * (cov + np.swapaxes(cov, -1, -2)))
+        self.precisions_cholesky_ = precision_cholesky(self.covariances_)
+        return r
+
+    def _floor_eigenvalues(self, cov: Array) -> Array:
+        vals, vecs = np.linalg.eigh(cov)
+        if np.all(vals >= self.min_eigenvalue):
+            return cov
+        vals = np.maximum(vals, self.min_eigenvalue)
+        return (vecs * vals[..., None, :]) @ np.swapaxes(vecs, -1, -2)
+
+    # ---- scoring ------------------------------------------------------------------------------------------
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "weights_"):
+            raise RuntimeError("this TPGMM is not fitted yet; call fit(X) first")
+
+    def score_samples(self, X: ArrayLike) -> Array:
+        """Log-likelihood of each sample, shape (n_samples,)."""
+        self._check_fitted()
+        X = self._check_data(X)
+        return logsumexp(self._estimate_weighted_log_prob(X), axis=1)
+
+    def score(self, X: ArrayLike) -> float:
+        """Average log-likelihood per sample."""
+        return float(np.mean(self.score_samples(X)))
+
+    def predict_proba(self, X: ArrayLike) -> Array:
+        """Responsibilities ``h_{n,i}``, shape (n_samples, n_components)."""
+        self._check_fitted()
+        X = self._check_data(X)
+        _, log_resp = self._e_step(X)
+        return np.exp(log_resp)
+
+    def n_parameters(self) -> int:
+        self._check_fitted()
+        return n_parameters(self.n_components, self.n_frames_, self.space.n_tangent)
+
+    def bic(self, X: ArrayLike) -> float:
+        """Bayesian information criterion ``-2 log L + n_parameters log N`` (lower is better).
+
+        Consecutive teleoperation samples are strongly correlated, so BIC over-counts the evidence and tends to
+        pick the largest K offered; :func:`select_n_components` also offers cross-validation by demonstration.
+        """
+        X = np.asarray(X, dtype=float)
+        n = X.shape[1]
+        return float(-2.0 * self.score(X) * n + self.n_parameters() * np.log(n))
+
+
+def select_n_components(
+    space: StateSpace,
+    X: ArrayLike,
+    candidates: list[int] | range,
+    *,
+    criterion: str = "bic",
+    groups: ArrayLike | None = None,
+    phase: ArrayLike | None = None,
+    **params,
+) -> tuple[int, dict[int, float]]:
+    """Choose K among ``candidates``.
+
+    Parameters
+    ----------
+    criterion : {"bic", "heldout"}
+        ``"bic"``: lowest BIC on all data. ``"heldout"``: highest average log-likelihood of held-out
+        demonstrations, leaving one demonstration (``groups``) out at a time; robust to correlated samples.
+    groups : array-like of shape (n_samples,), optional
+        Demonstration index of each sample (required by ``"heldout"``).
+
+    Returns
+    -------
+    best : int
+    scores : dict
+        Criterion value per candidate (BIC: lower is better; heldout: higher is better).
+    """
+    X = np.asarray(X, dtype=float)
+    scores: dict[int, float] = {}
+    if criterion == "bic":
+        for k in candidates:
+            model = TPGMM(space, int(k), **params).fit(X, phase)
+            scores[int(k)] = model.bic(X)
+        return min(scores, key=scores.__getitem__), scores
+    if criterion != "heldout":
+        raise ValueError(f"criterion must be 'bic' or 'heldout', got {criterion!r}")
+    if groups is None:
+        raise ValueError("criterion='heldout' needs the demonstration index of each sample (groups=...)")
+    groups = np.asarray(groups)
+    ids = np.unique(groups)
+    if len(ids) < 2:
+        raise ValueError("criterion='heldout' needs at least two demonstrations")
+    for k in candidates:
+        total, count = 0.0, 0
+        for g in ids:
+            train, test = groups != g, groups == g
+            model = TPGMM(space, int(k), **params).fit(X[:, train], None if phase is None else phase[train])
+            total += model.score_samples(X[:, test]).sum()
+            count += int(test.sum())
+        scores[int(k)] = total / count
+    return max(scores, key=scores.__getitem__), scores
