@@ -63,8 +63,8 @@ def product(
     means: ArrayLike,
     covariances: ArrayLike,
     *,
-    n_iter: int = 5,
-    tol: float = 1e-12,
+    n_iter: int = 20,
+    tol: float = 1e-24,
 ) -> tuple[Array, Array]:
     """Product of ``M`` Gaussians on ``space``, in precision form.
 

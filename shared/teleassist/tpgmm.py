@@ -253,7 +253,7 @@ class TPGMM:
         return labels
 
     def _residuals(self, X: Array) -> Array:
-        """Tangent residuals ``log_{mu_i^(j)}(X^(j))``, tangent-major: (n_frames, n_components, n_tangent, n_samples)."""
+        """Residuals ``log_{mu_i^(j)}(X^(j))``, tangent-major: (n_frames, n_components, n_tangent, n_samples)."""
         return self.space.log_many(self.means_, X)
 
     def _estimate_weighted_log_prob(self, X: Array, r: Array | None = None) -> Array:

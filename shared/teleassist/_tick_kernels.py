@@ -1,0 +1,312 @@
+"""Compiled twins of the per-tick math in :mod:`teleassist.assist` (numba, ``cache=True``).
+
+Each function here computes the same numbers as a readable numpy function elsewhere in the library, which is its
+reference (the tests hold the two together to ~1e-10):
+
+- :func:`predict_kernel` - :func:`teleassist.gmr.condition` for one query, Euclidean inputs, one output part
+  (paper eqs. (3)-(7), spread-of-means term included);
+- :func:`fuse_kernel` - :func:`teleassist.fusion.fuse` (eqs. (8)-(9));
+- :func:`gains_kernel` - :func:`teleassist.lqr.tracking_gains` with a :class:`~teleassist.lqr.GainTable`.
+
+A tick of small matrices costs numpy a few microseconds per call in overhead alone; compiled, the whole tick is a
+few microseconds. Nothing here validates its inputs: :mod:`teleassist.assist` checks them once at model load and
+message decoding. Output part kinds: ``0`` = R^n, ``1`` = S^1, ``2`` = S^3 (quaternion ``(w, x, y, z)``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+KIND_R, KIND_S1, KIND_S3 = 0, 1, 2
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True)
+def _wrap(a: float) -> float:
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+@njit(cache=True)
+def _qmul(a, b, out) -> None:
+    w1, x1, y1, z1 = a[0], a[1], a[2], a[3]
+    w2, x2, y2, z2 = b[0], b[1], b[2], b[3]
+    out[0] = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+    out[1] = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+    out[2] = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+    out[3] = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+
+
+@njit(cache=True)
+def _log_rel(base, q, out) -> None:
+    """Rotation vector of conj(base) * q, sign-aware (as quaternion.to_rotvec)."""
+    bw, bx, by, bz = base[0], -base[1], -base[2], -base[3]
+    w = bw * q[0] - bx * q[1] - by * q[2] - bz * q[3]
+    x = bw * q[1] + bx * q[0] + by * q[3] - bz * q[2]
+    y = bw * q[2] - bx * q[3] + by * q[0] + bz * q[1]
+    z = bw * q[3] + bx * q[2] - by * q[1] + bz * q[0]
+    s = math.sqrt(x * x + y * y + z * z)
+    aw = abs(w)
+    if s < 1e-8:
+        scale = 2.0 / aw if aw != 0.0 else 2.0
+    else:
+        scale = 2.0 * math.atan2(s, aw) / s
+    if w < 0.0:
+        scale = -scale
+    out[0] = scale * x
+    out[1] = scale * y
+    out[2] = scale * z
+
+
+@njit(cache=True)
+def _exp(v, out) -> None:
+    theta = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if theta < 1e-8:
+        scale = 0.5 - theta * theta / 48.0
+    else:
+        scale = math.sin(0.5 * theta) / theta
+    out[0] = math.cos(0.5 * theta)
+    out[1] = scale * v[0]
+    out[2] = scale * v[1]
+    out[3] = scale * v[2]
+
+
+@njit(cache=True)
+def _jr(v, inverse: bool, out) -> None:
+    """Right Jacobian of SO(3) (or its inverse), as quaternion.right_jacobian(_inverse)."""
+    theta2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    theta = math.sqrt(theta2)
+    K = np.zeros((3, 3))
+    K[0, 1], K[0, 2], K[1, 0], K[1, 2], K[2, 0], K[2, 1] = -v[2], v[1], v[2], -v[0], -v[1], v[0]
+    K2 = K @ K
+    if inverse:
+        a = -0.5
+        if theta < 1e-4:
+            b = 1.0 / 12.0 + theta2 / 720.0
+        else:
+            b = 1.0 / theta2 - (1.0 + math.cos(theta)) / (2.0 * theta * math.sin(theta))
+        # J^-1 = I + K/2 + b K^2; written as I - a K + b K^2 with a = -1/2
+    else:
+        if theta < 1e-4:
+            a = 0.5 - theta2 / 24.0
+            b = 1.0 / 6.0 - theta2 / 120.0
+        else:
+            a = (1.0 - math.cos(theta)) / theta2
+            b = (theta - math.sin(theta)) / (theta2 * theta)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = (1.0 if i == j else 0.0) - a * K[i, j] + b * K2[i, j]
+
+
+@njit(cache=True)
+def predict_kernel(
+    kind: int,
+    x_in,
+    mean_in,
+    prec_chol_in,
+    log_norm,
+    coef,
+    mean_out,
+    cov_out,
+    n_mean_iter: int,
+    out_mean,
+    out_cov,
+) -> None:
+    """GMR for one query (eqs. (3)-(7)) into ``out_mean`` (n_ambient_out,) and ``out_cov`` (d_out, d_out)."""
+    K, d_in = mean_in.shape
+    d_out = coef.shape[1]
+    n_amb = mean_out.shape[1]
+    h = np.empty(K)
+    r = np.empty((K, d_in))
+    for k in range(K):
+        for i in range(d_in):
+            r[k, i] = x_in[i] - mean_in[k, i]
+        q = 0.0
+        for j in range(d_in):
+            y = 0.0
+            for i in range(d_in):
+                y += r[k, i] * prec_chol_in[k, i, j]
+            q += y * y
+        h[k] = log_norm[k] - 0.5 * q
+    hmax = h.max()
+    total = 0.0
+    for k in range(K):
+        h[k] = math.exp(h[k] - hmax)
+        total += h[k]
+    best = 0
+    for k in range(K):
+        h[k] /= total
+        if h[k] > h[best]:
+            best = k
+    v = np.zeros((K, d_out))
+    for k in range(K):
+        for o in range(d_out):
+            acc = 0.0
+            for i in range(d_in):
+                acc += coef[k, o, i] * r[k, i]
+            v[k, o] = acc
+    covs = np.empty((K, d_out, d_out))
+    d = np.empty((K, d_out))
+    if kind == KIND_S3:
+        means = np.empty((K, 4))
+        e = np.empty(4)
+        J = np.empty((3, 3))
+        for k in range(K):
+            _exp(v[k], e)
+            _qmul(mean_out[k], e, means[k])
+            _jr(v[k], False, J)
+            covs[k] = J @ cov_out[k] @ J.T
+        m = means[best].copy()
+        tmp = np.empty(4)
+        step = np.empty(3)
+        for _ in range(n_mean_iter):
+            step[:] = 0.0
+            for k in range(K):
+                _log_rel(m, means[k], d[k])
+                step += h[k] * d[k]
+            _exp(step, e)
+            _qmul(m, e, tmp)
+            m[:] = tmp
+        for k in range(K):
+            _log_rel(m, means[k], d[k])
+            _jr(d[k], True, J)
+            covs[k] = J @ covs[k] @ J.T
+        if m[0] < 0.0:
+            m = -m
+        out_mean[:] = m
+    else:
+        for k in range(K):
+            covs[k] = cov_out[k]
+            for o in range(d_out):
+                d[k, o] = mean_out[k, o] + v[k, o] - (mean_out[best, o] + v[best, o])
+                if kind == KIND_S1:
+                    d[k, o] = _wrap(d[k, o])
+        for o in range(n_amb):
+            acc = mean_out[best, o] + v[best, o]
+            for k in range(K):
+                acc += h[k] * d[k, o]
+            out_mean[o] = _wrap(acc) if kind == KIND_S1 else acc
+    dbar = np.zeros(d_out)
+    for k in range(K):
+        dbar += h[k] * d[k]
+    out_cov[:] = 0.0
+    for k in range(K):
+        for i in range(d_out):
+            di = d[k, i] - dbar[i]
+            for j in range(d_out):
+                out_cov[i, j] += h[k] * (covs[k, i, j] + di * (d[k, j] - dbar[j]))
+    for i in range(d_out):
+        for j in range(i + 1, d_out):
+            s = 0.5 * (out_cov[i, j] + out_cov[j, i])
+            out_cov[i, j] = s
+            out_cov[j, i] = s
+
+
+@njit(cache=True)
+def fuse_kernel(
+    kind: int, mean, cov, op_mean, op_prec, n_iter: int, tol: float, out_mean, out_prec, out_authority
+) -> None:
+    """Product of the model's and the operator's Gaussians (eqs. (8)-(9)) and the model's authority."""
+    lam_m = np.linalg.inv(cov)
+    if kind == KIND_S3:
+        base = mean.copy()
+        d_o = np.empty(3)
+        d_m = np.empty(3)
+        J_o = np.empty((3, 3))
+        J_m = np.empty((3, 3))
+        e = np.empty(4)
+        tmp = np.empty(4)
+        lm = lam_m
+        lam = lam_m + op_prec
+        for it in range(n_iter + 1):
+            _log_rel(base, op_mean, d_o)
+            _log_rel(base, mean, d_m)
+            _jr(d_o, False, J_o)
+            _jr(d_m, False, J_m)
+            lm = J_m.T @ lam_m @ J_m
+            lo = J_o.T @ op_prec @ J_o
+            lam = lm + lo
+            if it == n_iter:
+                break  # precisions at the final base
+            step = np.linalg.solve(lam, lm @ d_m + lo @ d_o)
+            _exp(step, e)
+            _qmul(base, e, tmp)
+            base[:] = tmp
+            if step[0] * step[0] + step[1] * step[1] + step[2] * step[2] < tol:
+                n_iter = it + 1
+        if base[0] < 0.0:
+            base = -base
+        out_mean[:] = base
+    else:
+        lm = lam_m
+        lam = lam_m + op_prec
+        diff = op_mean - mean
+        if kind == KIND_S1:
+            for i in range(diff.shape[0]):
+                diff[i] = _wrap(diff[i])
+        step = np.linalg.solve(lam, op_prec @ diff)
+        for i in range(mean.shape[0]):
+            out_mean[i] = _wrap(mean[i] + step[i]) if kind == KIND_S1 else mean[i] + step[i]
+    share = np.linalg.solve(lam, lm)
+    for i in range(lam.shape[0]):
+        out_authority[i] = min(1.0, max(0.0, share[i, i]))
+        for j in range(lam.shape[0]):
+            out_prec[i, j] = 0.5 * (lam[i, j] + lam[j, i])
+
+
+@njit(cache=True)
+def gains_kernel(
+    precision, r: float, coef, s_min: float, s_max: float, inv_step: float, offset: float, dt: float,
+    out_kp, out_kd,
+) -> None:
+    """Discrete LQR stiffness and damping from a precision (eigenbasis + GainTable lookup, as lqr._lookup)."""
+    lam, V = np.linalg.eigh(precision)
+    n = lam.shape[0]
+    kp = np.empty(n)
+    kd = np.empty(n)
+    n_int = coef.shape[0]
+    half_dt2 = 0.5 * dt * dt
+    for i in range(n):
+        s = max(lam[i], 0.0) / r
+        if s < s_min:
+            sqrt_s = math.sqrt(s)
+            rt = math.sqrt(sqrt_s * half_dt2)
+            kp[i] = sqrt_s * (1.0 - rt + 0.5 * rt * rt)
+            kd[i] = (2.0 / dt) * rt * (1.0 - 0.5 * rt + 0.125 * rt * rt)
+            continue
+        z = math.log(min(s, s_max)) * inv_step - offset
+        j = min(int(z), n_int - 1)
+        u = z - j
+        for c in range(2):
+            y = ((coef[j, 3, c] * u + coef[j, 2, c]) * u + coef[j, 1, c]) * u + coef[j, 0, c]
+            if c == 0:
+                kp[i] = math.exp(y)
+            else:
+                kd[i] = math.exp(y)
+    for a in range(n):
+        for b in range(a, n):
+            sp = 0.0
+            sd = 0.0
+            for i in range(n):
+                sp += V[a, i] * kp[i] * V[b, i]
+                sd += V[a, i] * kd[i] * V[b, i]
+            out_kp[a, b] = sp
+            out_kp[b, a] = sp
+            out_kd[a, b] = sd
+            out_kd[b, a] = sd
+
+
+@njit(cache=True)
+def rotate_block_kernel(q, start: int, stiffness, damping) -> None:
+    """``M <- Rb M Rb^T`` with ``Rb`` the identity but for ``R(q)`` at rows/columns ``start:start+3``."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    n = stiffness.shape[0]
+    Rb = np.eye(n)
+    s = start
+    Rb[s, s], Rb[s, s + 1], Rb[s, s + 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    Rb[s + 1, s], Rb[s + 1, s + 1], Rb[s + 1, s + 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    Rb[s + 2, s], Rb[s + 2, s + 1], Rb[s + 2, s + 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    stiffness[:] = Rb @ stiffness @ Rb.T
+    damping[:] = Rb @ damping @ Rb.T
