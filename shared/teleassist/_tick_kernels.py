@@ -223,10 +223,11 @@ def fuse_kernel(
         for it in range(n_iter + 1):
             _log_rel(base, op_mean, d_o)
             _log_rel(base, mean, d_m)
-            _jr(d_o, False, J_o)
-            _jr(d_m, False, J_m)
-            lm = J_m.T @ lam_m @ J_m
-            lo = J_o.T @ op_prec @ J_o
+            # Gauss-Newton as gaussian.product: H_m = T Lambda_m T^T with T = J_r(d_m)^-1
+            _jr(d_o, True, J_o)
+            _jr(d_m, True, J_m)
+            lm = J_m @ lam_m @ J_m.T
+            lo = J_o @ op_prec @ J_o.T
             lam = lm + lo
             if it == n_iter:
                 break  # precisions at the final base
@@ -310,3 +311,33 @@ def rotate_block_kernel(q, start: int, stiffness, damping) -> None:
     Rb[s + 2, s], Rb[s + 2, s + 1], Rb[s + 2, s + 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
     stiffness[:] = Rb @ stiffness @ Rb.T
     damping[:] = Rb @ damping @ Rb.T
+
+
+@njit(cache=True)
+def s3_log_many_kernel(bases, X, out, offset: int) -> None:
+    """``out[b, m, offset:offset+3, n] = rotvec(conj(bases[b, m]) * X[b, n])`` (as ``StateSpace.log_many``).
+
+    ``bases`` (B, M, 4), ``X`` (B, N, 4), ``out`` (B, M, n_tangent, N): one pass over the samples, no temporaries.
+    """
+    B, M, _ = bases.shape
+    N = X.shape[1]
+    for b in range(B):
+        for m in range(M):
+            bw, bx, by, bz = bases[b, m, 0], -bases[b, m, 1], -bases[b, m, 2], -bases[b, m, 3]
+            for n in range(N):
+                qw, qx, qy, qz = X[b, n, 0], X[b, n, 1], X[b, n, 2], X[b, n, 3]
+                w = bw * qw - bx * qx - by * qy - bz * qz
+                x = bw * qx + bx * qw + by * qz - bz * qy
+                y = bw * qy - bx * qz + by * qw + bz * qx
+                z = bw * qz + bx * qy - by * qx + bz * qw
+                s = math.sqrt(x * x + y * y + z * z)
+                aw = abs(w)
+                if s < 1e-8:
+                    scale = 2.0 / aw if aw != 0.0 else 2.0
+                else:
+                    scale = 2.0 * math.atan2(s, aw) / s
+                if w < 0.0:
+                    scale = -scale
+                out[b, m, offset, n] = scale * x
+                out[b, m, offset + 1, n] = scale * y
+                out[b, m, offset + 2, n] = scale * z

@@ -61,7 +61,7 @@ def fuse(
     means = np.stack([np.asarray(model_mean, dtype=float), np.asarray(operator_mean, dtype=float)])
     covs = np.stack([np.asarray(model_covariance, dtype=float), np.asarray(operator_covariance, dtype=float)])
     mean, cov = product(space, means, covs)
-    J = space.transport(space.log(mean, means[0]))
-    model_precision = np.linalg.inv(J @ covs[0] @ J.T)
+    T = space.transport(space.log(mean, means[0]))
+    model_precision = T @ np.linalg.inv(covs[0]) @ T.T  # the model's precision at the fused mean
     authority = np.clip(np.diag(cov @ model_precision), 0.0, 1.0)
     return Fused(mean, cov, authority)

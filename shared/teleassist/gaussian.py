@@ -72,35 +72,43 @@ def product(
         \\hat\\Sigma = \\Big(\\sum_m \\Sigma_m^{-1}\\Big)^{-1}, \\quad
         \\hat\\mu = \\hat\\Sigma \\sum_m \\Sigma_m^{-1} \\mu_m
 
-    (the paper's eqs. (8)-(9); ICRA 2017 eqs. (8)-(9) across frames). On a manifold the means live in different
-    tangent spaces: the product is found by Gauss-Newton at a base point ``m`` (first the first mean), with each
-    Gaussian carried to the tangent space at ``m`` (offset ``log_m(mu_m)``, covariance ``J S J^T`` with ``J`` from
-    :meth:`StateSpace.transport`), until the step is below ``tol``. Euclidean spaces converge in one step.
+    (the paper's eqs. (8)-(9); ICRA 2017 eqs. (8)-(9) across frames). On a manifold each Gaussian's residual
+    ``e_m(x) = log_{mu_m}(x)`` lives in the tangent space at its own mean, and the product is the maximiser of
+    ``-sum_m e_m^T Sigma_m^{-1} e_m / 2``, found by Gauss-Newton at a base point ``b`` (first the first mean): with
+    ``d_m = log_b(mu_m)`` and ``x = exp(b, delta)``, ``e_m ~ -d_m + G_m delta`` where ``G_m = T_m^T`` and
+    ``T_m`` is :meth:`StateSpace.transport` of ``d_m`` (``J_r(d_m)^{-1}`` on S^3), so that
+
+    .. math::
+        H = \sum_m T_m \Sigma_m^{-1} T_m^T, \quad \delta = H^{-1} \sum_m T_m \Sigma_m^{-1} T_m^T d_m
+
+    (``T_m^T d_m = d_m``). The step repeats until its squared norm is below ``tol``; ``H^{-1}`` at the optimum
+    is the covariance (Laplace). Euclidean spaces converge in one step.
 
     Parameters
     ----------
-    means : array of shape (n_gaussians, n_ambient)
-    covariances : array of shape (n_gaussians, n_tangent, n_tangent)
+    means : array of shape (n_gaussians, ..., n_ambient)
+        Leading axis: the Gaussians to multiply; further axes: independent products computed together.
+    covariances : array of shape (n_gaussians, ..., n_tangent, n_tangent)
         Symmetric positive definite; singular ones are not allowed (use a small variance instead of zero).
 
     Returns
     -------
-    mean : array of shape (n_ambient,)
-    covariance : array of shape (n_tangent, n_tangent)
+    mean : array of shape (..., n_ambient)
+    covariance : array of shape (..., n_tangent, n_tangent)
     """
     means = np.asarray(means, dtype=float)
-    covariances = np.asarray(covariances, dtype=float)
+    own_precisions = np.linalg.inv(np.asarray(covariances, dtype=float))
     base = means[0]
     n_rounds = 1 if space.is_euclidean else n_iter
     for _ in range(n_rounds):
-        offsets = space.log(base, means)  # (M, d)
-        J = space.transport(offsets)  # (M, d, d)
-        precisions = np.linalg.inv(J @ covariances @ np.swapaxes(J, -1, -2))
+        offsets = space.log(base[None], means)  # d_m, (M, ..., d)
+        T = space.transport(offsets)  # (M, ..., d, d)
+        precisions = T @ own_precisions @ np.swapaxes(T, -1, -2)  # G^T Lambda G with G = T^T
         lam = precisions.sum(axis=0)
-        eta = np.einsum("mij,mj->i", precisions, offsets)
+        eta = np.einsum("m...ij,m...j->...i", precisions, offsets)
         cov = np.linalg.inv(lam)
-        step = cov @ eta
+        step = np.einsum("...ij,...j->...i", cov, eta)
         base = space.exp(base, step)
-        if step @ step < tol:
+        if np.max(np.sum(step * step, axis=-1)) < tol:
             break
-    return base, 0.5 * (cov + cov.T)
+    return base, 0.5 * (cov + np.swapaxes(cov, -1, -2))

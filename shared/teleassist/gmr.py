@@ -66,11 +66,7 @@ def global_mixture(
     cov = T[:, None] @ covariances @ np.swapaxes(T, -1, -2)[:, None]  # (P, K, d, d)
     if means.shape[0] == 1:
         return mu[0], cov[0]
-    out_mu = np.empty(means.shape[1:])
-    out_cov = np.empty(covariances.shape[1:])
-    for i in range(means.shape[1]):
-        out_mu[i], out_cov[i] = product(space, mu[:, i], cov[:, i])
-    return out_mu, out_cov
+    return product(space, mu, cov)
 
 
 @dataclass(frozen=True)

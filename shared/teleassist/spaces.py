@@ -30,6 +30,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from teleassist import _tick_kernels as _k
 from teleassist import quaternion as quat
 
 Array = NDArray[np.float64]
@@ -161,9 +162,10 @@ class StateSpace:
         XT = np.swapaxes(X, -1, -2)[..., None, :, :]  # (..., 1, n_ambient, N)
         for part, (sa, st) in zip(self.parts, self._slices, strict=True):
             if part.kind == "S3":
-                E = quat.left_matrix(quat.conjugate(bases[..., sa]))  # (..., M, 4, 4)
-                rel = E @ XT[..., sa, :]  # (..., M, 4, N)
-                out[..., st, :] = quat.rotvec_rows(rel[..., 0, :], rel[..., 1:, :])
+                flat_out = out.reshape(-1, M, self.n_tangent, N)
+                b = np.ascontiguousarray(np.broadcast_to(bases[..., sa], (*lead, M, 4)).reshape(-1, M, 4))
+                x = np.ascontiguousarray(np.broadcast_to(X[..., sa], (*lead, N, 4)).reshape(-1, N, 4))
+                _k.s3_log_many_kernel(b, x, flat_out, st.start)
             else:
                 diff = XT[..., sa, :] - bases[..., sa, None]
                 out[..., st, :] = wrap_angle(diff) if part.kind == "S1" else diff

@@ -233,20 +233,27 @@ class TPGMM:
             if phase.shape != (N,):
                 raise ValueError(f"phase: expected shape ({N},), got {phase.shape}")
             labels = np.minimum((np.clip(phase, 0.0, 1.0) * K).astype(int), K - 1)
-        else:
-            labels = self._kmeans_labels(X)
+        frame_means = np.stack([self.space.mean(Xj, n_iter=3) for Xj in X])  # (P, n_ambient)
+        if self.init_params != "time":
+            labels = self._kmeans_labels(X, frame_means)
         resp = np.zeros((N, K))
         resp[np.arange(N), labels] = 1.0
         # Empty clusters get a sliver of every sample, so the first M-step stays defined.
         resp += 1e-10
         resp /= resp.sum(axis=1, keepdims=True)
-        self.means_ = np.stack([self.space.mean(X[j]) for j in range(P)])[:, None, :].repeat(K, axis=1)
+        self.means_ = frame_means[:, None, :].repeat(K, axis=1)
         self._m_step(X, resp)
 
-    def _kmeans_labels(self, X: Array) -> Array:
-        """k-means++ on the frame-stacked tangent data at each frame's mean, whitened per coordinate."""
+    def _kmeans_labels(self, X: Array, frame_means: Array) -> Array:
+        """k-means++ on the frame-stacked tangent data at each frame's mean, whitened per coordinate.
+
+        One labelling of the stacked data initialises every frame, so that component ``i`` is the same group
+        of samples in every frame.
+        """
         rng = np.random.default_rng(self.random_state)
-        Z = np.concatenate([self.space.log(self.space.mean(Xj), Xj) for Xj in X], axis=1)
+        Z = np.concatenate(
+            [self.space.log_many(m[None], Xj)[0].T for m, Xj in zip(frame_means, X, strict=True)], axis=1
+        )
         scale = Z.std(axis=0)
         Z = Z / np.where(scale > 1e-12, scale, 1.0)
         _, labels = kmeans2(Z, self.n_components, minit="++", seed=rng)
