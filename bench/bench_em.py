@@ -14,11 +14,10 @@ import warnings
 
 import numpy as np
 from sklearn.mixture import GaussianMixture
-from threadpoolctl import threadpool_limits
-
 from teleassist import quaternion as quat
 from teleassist.spaces import POSE
 from teleassist.tpgmm import TPGMM
+from threadpoolctl import threadpool_limits
 
 N_ITER = 10
 

@@ -79,7 +79,7 @@ def product(
     ``T_m`` is :meth:`StateSpace.transport` of ``d_m`` (``J_r(d_m)^{-1}`` on S^3), so that
 
     .. math::
-        H = \sum_m T_m \Sigma_m^{-1} T_m^T, \quad \delta = H^{-1} \sum_m T_m \Sigma_m^{-1} T_m^T d_m
+        H = \\sum_m T_m \\Sigma_m^{-1} T_m^T, \\quad \\delta = H^{-1} \\sum_m T_m \\Sigma_m^{-1} T_m^T d_m
 
     (``T_m^T d_m = d_m``). The step repeats until its squared norm is below ``tol``; ``H^{-1}`` at the optimum
     is the covariance (Laplace). Euclidean spaces converge in one step.
