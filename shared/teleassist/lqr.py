@@ -15,8 +15,9 @@ Appendix III), with ``[Kp, Kd] = (R + B^T X B)^{-1} B^T X A`` and ``X`` the stab
 algebraic Riccati equation (DARE).
 
 The discrete equation matters: continuous-time gains (:func:`continuous_gains`) applied at ``dt`` destabilise the
-loop once a variance gets small (~1e-8 with ``r = 1e-2`` at ``dt = 1e-2``), while the discrete gains are
-stabilising for every precision.
+sampled loop once a variance drops below ``dt^4 / (4 r)`` (2.5e-7 at ``dt = 1e-2``, 2.5e-11 at ``dt = 1e-3``, with
+``r = 1e-2``; spectral radius 7.26 at a variance of 1e-8 and ``dt = 1e-2``), while the discrete gains are
+stabilising for every precision (0.38 there).
 
 Decoupling. ``A`` and ``B`` act identically on every degree of freedom and ``R = r I``, so in the eigenbasis of the
 precision, ``Lambda = V diag(lam) V^T``, the problem splits into scalar problems with
@@ -26,7 +27,7 @@ precision, ``Lambda = V diag(lam) V^T``, the problem splits into scalar problems
 
     K_p = V \\operatorname{diag}(k_p(\\lambda / r)) V^T, \\qquad K_d = V \\operatorname{diag}(k_d(\\lambda / r)) V^T.
 
-Scalar closed form (derived here, checked against scipy and a 60-digit Riccati solver in the tests). The LQ
+Scalar closed form (derived here, checked against scipy and a 50-digit Riccati solver in the tests). The LQ
 closed-loop poles are the stable roots of the return-difference equation ``a(z) a(1/z) + s b(z) b(1/z) = 0``
 with ``b(z) / a(z) = dt^2/2 (z + 1) / (z - 1)^2`` the position transfer function. Writing the closed-loop
 characteristic polynomial ``z^2 + a1 z + a0`` and ``g = sqrt(a0)``, evaluating the spectral factorisation at
@@ -42,11 +43,13 @@ and the closed-loop poles are the roots of ``z^2 - (4 g - 1 - g^2) z + g^2``. Ev
 numbers, so the formula is accurate to a few ulps for all ``s >= 0`` (no cancellation). Limits:
 
 - ``s -> 0`` (``t -> 0``): ``g = 1 - sqrt(t) + t/2 - O(t^{3/2})``, so ``kp -> sqrt(s)`` and
-  ``kd -> sqrt(2 sqrt(s))``: the continuous-time gains, with a relative correction ``-s^{1/4} dt / sqrt(2)``.
+  ``kd -> sqrt(2 sqrt(s))``: the continuous-time gains, with relative corrections ``-s^{1/4} dt / sqrt(2)``
+  (``kp``) and half of it (``kd``).
 - ``s -> inf`` (``t -> inf``): ``g ~ 1 / (t + 2)``, so ``kp -> 2 / dt^2`` and ``kd -> 2 / dt``: the discrete
   deadbeat limit for the position (the next position is the target), with closed-loop poles ``{0, -1}``: the velocity
   then rings at the Nyquist frequency. The spectral radius is smallest, ``3 - 2 sqrt(2) = 0.172`` (critical
-  damping), at ``t = 4`` and tends to 1 from below as ``t`` grows.
+  damping), at ``t = 4`` (a variance of ``dt^4 / (64 r)``, 1.6e-8 at ``dt = 1e-2``, ``r = 1e-2``) and tends to 1
+  from below as ``t`` grows (0.92 at a variance of 1e-10 there): very small variances make a ringing loop.
 
 Notation: ``n_dofs`` is the number of tangent degrees of freedom. Gains are in 1/s^2 (``Kp``) and 1/s (``Kd``), an
 acceleration per unit of error (``docs/conventions.md``), expressed in the frame of ``precision``.
@@ -56,8 +59,8 @@ References
 Havoutis, I. and Calinon, S. "Learning assistive teleoperation behaviors from demonstration", SSRR 2016, Sec. IV.
 Havoutis, I. and Calinon, S. "Learning from demonstration for semi-autonomous teleoperation", Autonomous Robots
 43(3), 2019, doi:10.1007/s10514-018-9745-2, eqs. (6)-(7) and Appendix III.
-Åström, K. J. and Wittenmark, B. "Computer-Controlled Systems", 3rd ed., Prentice Hall, 1997, Ch. 11 (LQ control
-and spectral factorisation).
+Åström, K. J. and Wittenmark, B. "Computer-Controlled Systems", 3rd ed., Prentice Hall, 1997 (sampled double
+integrator, LQ control and spectral factorisation).
 """
 
 from __future__ import annotations
@@ -74,6 +77,7 @@ SYMMETRY_RTOL = 1e-6  # largest accepted max|P - P^T| / max|P| for a precision
 NEGATIVE_EIGENVALUE_RTOL = 1e-8  # largest accepted -min(eig) / max|eig| (round-off), clipped to 0 afterwards
 SMALL_S_MAX_T = 1e-4  # largest t = sqrt(s_min) dt^2 / 2 at which the table's small-s series is used
 SATURATION_T = 1e8  # default top of the table: t at which kp, kd are within 2 / t of their limits
+_POWERS = np.arange(4.0)
 
 
 # ---- validation (public entry points only) -------------------------------------------------------------------
@@ -255,10 +259,11 @@ class GainTable:
     n_knots_ : int
         Number of knots.
     coef_ : ndarray of shape (n_knots_ - 1, 4, 2)
-        Per-interval polynomial coefficients (constant to cubic) in the local coordinate ``u in [0, 1]``, for
-        ``ln kp`` (last index 0) and ``ln kd`` (last index 1).
+        Per-interval polynomial coefficients (constant to cubic, middle index) in the local coordinate
+        ``u = z - floor(z) in [0, 1]``, ``z = (ln s - log_s_min_) / step``, for ``ln kp`` (last index 0) and
+        ``ln kd`` (last index 1); read-only.
     kp_max_, kd_max_ : float
-        The gains at ``s_max`` (the clamp value), in 1/s^2 and 1/s.
+        The interpolated gains at ``s_max``, returned for every larger ``s`` (in 1/s^2 and 1/s).
     """
 
     def __init__(
@@ -312,9 +317,12 @@ class GainTable:
         coef = np.stack([y0, m0, 3.0 * (y1 - y0) - 2.0 * m0 - m1, 2.0 * (y0 - y1) + m0 + m1], axis=1)
         coef.setflags(write=False)
         self.coef_ = coef  # (n_knots - 1, 4, 2)
-        self.kp_max_ = float(kp[-1])
-        self.kd_max_ = float(kd[-1])
+        self._coef_by_gain = np.ascontiguousarray(coef.transpose(0, 2, 1))  # (n_knots - 1, 2, 4), for matmul
+        self._coef_by_gain.setflags(write=False)
         self._half_dt2 = 0.5 * dt * dt
+        kp_max, kd_max = self._lookup(np.array([self._s_max]))  # what every s >= s_max returns
+        self.kp_max_ = float(kp_max[0])
+        self.kd_max_ = float(kd_max[0])
 
     def __repr__(self) -> str:
         return (
@@ -336,28 +344,26 @@ class GainTable:
             In 1/s^2 and 1/s; relative error vs :func:`scalar_gains` below 1e-6 up to ``s_max``.
         """
         s = _check_s(s)
+        if s.size == 0:
+            return np.empty(s.shape), np.empty(s.shape)
         kp, kd = self._lookup(np.atleast_1d(s).ravel())
         return kp.reshape(s.shape), kd.reshape(s.shape)
 
     def _lookup(self, s: Array) -> tuple[Array, Array]:
         """Unchecked :meth:`lookup` of a 1-D ``s`` (finite, ``>= 0``)."""
-        z = np.clip(s, self._s_min, self._s_max)
+        # few, in-place ufunc calls: on arrays of n_dofs elements the call overhead (~1 us each) dominates
+        z = np.maximum(s, self._s_min)
+        np.minimum(z, self._s_max, out=z)
         np.log(z, out=z)
         z *= self._inv_step
         z -= self._offset  # z = (ln s - ln s_min) / step, the knot coordinate
         i = z.astype(np.intp)
         np.minimum(i, self.n_knots_ - 2, out=i)
         z -= i  # local coordinate u in [0, 1]
-        u = z[:, None]
-        c = self.coef_[i]  # (n, 4, 2)
-        y = c[:, 3] * u
-        y += c[:, 2]
-        y *= u
-        y += c[:, 1]
-        y *= u
-        y += c[:, 0]
+        powers = z[:, None] ** _POWERS  # (n, 4): 1, u, u^2, u^3
+        y = np.matmul(self._coef_by_gain.take(i, axis=0), powers[:, :, None])  # (n, 2, 1)
         np.exp(y, out=y)
-        kp, kd = y[:, 0], y[:, 1]
+        kp, kd = y[:, 0, 0], y[:, 1, 0]
         if s.min() < self._s_min:
             low = s < self._s_min
             sl = s[low]
@@ -372,10 +378,19 @@ class GainTable:
 def _tracking_gains(
     precision: Array, r: float, table: GainTable, out_kp: Array, out_kd: Array
 ) -> tuple[Array, Array]:
-    """Unchecked :func:`tracking_gains`: ``precision`` finite and symmetric (its lower triangle is read),
-    ``r > 0``, ``out_kp`` and ``out_kd`` distinct float64 ``(n_dofs, n_dofs)`` arrays. Negative eigenvalues are
-    clipped to 0 silently."""
+    """Unchecked :func:`tracking_gains` for the per-tick path.
+
+    ``precision`` finite and symmetric (only its lower triangle is read), ``r > 0``, ``out_kp`` and ``out_kd``
+    distinct float64 ``(n_dofs, n_dofs)`` arrays. Negative eigenvalues are clipped to 0 without a check.
+    """
     lam, V = np.linalg.eigh(precision)
+    return _gains_from_eigh(lam, V, r, table, out_kp, out_kd)
+
+
+def _gains_from_eigh(
+    lam: Array, V: Array, r: float, table: GainTable, out_kp: Array, out_kd: Array
+) -> tuple[Array, Array]:
+    """Gains from ``precision = V diag(lam) V^T``; ``lam`` and ``V`` are overwritten."""
     np.maximum(lam, 0.0, out=lam)
     lam *= 1.0 / r
     kp, kd = table._lookup(lam)
@@ -384,8 +399,8 @@ def _tracking_gains(
     np.sqrt(kd, out=kd)
     W = V * kp
     np.matmul(W, W.T, out=out_kp)
-    np.multiply(V, kd, out=W)
-    np.matmul(W, W.T, out=out_kd)
+    np.multiply(V, kd, out=V)
+    np.matmul(V, V.T, out=out_kd)
     return out_kp, out_kd
 
 
@@ -408,12 +423,17 @@ def tracking_gains(
     equal to the gains of the DARE of the full ``2 n_dofs``-state system (:func:`tracking_gains_exact`). The
     control is ``u = Kp (mu - x) - Kd xdot``, an acceleration.
 
+    Accuracy: the table adds a relative error of about 5e-9. A backward-stable ``eigh`` perturbs every eigenvalue
+    by up to ``eps ||P||``; as ``kd ~ lam^{1/4}`` for small ``lam``, the norm-wise error of ``Kd`` grows like
+    ``eps cond(P)^{3/4}``: about 1e-7 at ``cond(P) = 1e12`` (variances 1e-10 to 1e2), 4e-6 at 1e14.
+
     Parameters
     ----------
     precision : array-like of shape (n_dofs, n_dofs)
         Symmetric positive semidefinite precision (inverse fused covariance, paper eq. (8)), in the units of the
-        tangent coordinates to the power -2. Eigenvalues that are negative by round-off (down to
-        ``-NEGATIVE_EIGENVALUE_RTOL`` times the largest) are clipped to 0.
+        tangent coordinates to the power -2. An asymmetry within ``SYMMETRY_RTOL`` is accepted and the lower
+        triangle is used. Eigenvalues that are negative by round-off (down to ``-NEGATIVE_EIGENVALUE_RTOL``
+        times the largest) are clipped to 0.
     r : float
         Control cost weight, ``R = r I`` (the reference demonstration uses 1e-2).
     table : GainTable
@@ -448,8 +468,9 @@ def tracking_gains(
     out_kd = _check_out(out_kd, n, "out_kd")
     if np.shares_memory(out_kp, out_kd):
         raise ValueError("out_kp and out_kd must not share memory.")
-    _check_psd(np.linalg.eigvalsh(P))
-    return _tracking_gains(P, r, table, out_kp, out_kd)
+    lam, V = np.linalg.eigh(P)
+    _check_psd(lam)
+    return _gains_from_eigh(lam, V, r, table, out_kp, out_kd)
 
 
 def double_integrator(n_dofs: int, dt: float) -> tuple[Array, Array]:
@@ -477,14 +498,16 @@ def tracking_gains_exact(precision: ArrayLike, r: float, dt: float) -> tuple[Arr
         X = A^T X A - A^T X B (R + B^T X B)^{-1} B^T X A + Q, \\qquad
         [K_p, K_d] = (R + B^T X B)^{-1} B^T X A,
 
-    with ``A, B`` from :func:`double_integrator`, ``Q = blkdiag(precision, 0)``, ``R = r I``. About 0.5 ms per
-    call: a reference for tests and benchmarks, not for the control loop.
+    with ``A, B`` from :func:`double_integrator`, ``Q = blkdiag(precision, 0)``, ``R = r I``. About 1-2 ms per
+    call for ``n_dofs`` of 3 to 6 (``bench/bench_lqr.py``): a reference for tests and benchmarks, not for the
+    control loop.
 
     Parameters
     ----------
     precision : array-like of shape (n_dofs, n_dofs)
-        Symmetric positive definite: with a zero eigenvalue the undamped double integrator along it is not
-        detectable and the stabilising Riccati solution does not exist (use :func:`tracking_gains`).
+        Symmetric (the lower triangle is used, as in :func:`tracking_gains`) and positive definite: with a zero
+        eigenvalue the undamped double integrator along it is not detectable and the stabilising Riccati solution
+        does not exist (use :func:`tracking_gains`).
     r : float
         Control cost weight, ``R = r I``.
     dt : float
@@ -512,7 +535,8 @@ def tracking_gains_exact(precision: ArrayLike, r: float, dt: float) -> tuple[Arr
         )
     n = P.shape[0]
     A, B = double_integrator(n, dt)
-    Q = scipy.linalg.block_diag(0.5 * (P + P.T), np.zeros((n, n)))
+    P = np.tril(P) + np.tril(P, -1).T  # the lower triangle, as np.linalg.eigh reads it
+    Q = scipy.linalg.block_diag(P, np.zeros((n, n)))
     R = r * np.eye(n)
     X = scipy.linalg.solve_discrete_are(A, B, Q, R)
     K = np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A)

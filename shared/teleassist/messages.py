@@ -24,7 +24,6 @@ trust its input.
 
 Examples
 --------
->>> import numpy as np
 >>> msg = ArmModeCommand("hold", seq=3)
 >>> ArmModeCommand.decode(msg.encode()).mode
 'hold'
@@ -191,8 +190,8 @@ def _describe(value: Any) -> str:
     if isinstance(value, dict):
         return f"map of {len(value)} entries"
     text = repr(value)
-    if len(text) > 60:
-        text = text[:57] + "..."
+    if len(text) > 100:
+        text = text[:97] + "..."
     return f"{type(value).__name__} {text}"
 
 

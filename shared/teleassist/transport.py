@@ -1,0 +1,642 @@
+"""The thin Zenoh shell shared by every service: options, sessions, hand-over slots, QoS, health.
+
+Services follow the same pattern (see ``docs/protocol.md``)::
+
+    parser = argparse.ArgumentParser()
+    add_zenoh_arguments(parser)
+    options = zenoh_options_from_args(parser.parse_args())
+    keys = Keys()
+    with zenoh.open(zenoh_config(options)) as session:
+        commands = LatestSlot(OperatorCommand)
+        subscriber = subscribe_latest(session, keys.operator_command, OperatorCommand, commands)
+        publisher = publisher_latest(session, keys.reference)
+        with declare_health(session, keys, "assistance-fusion", health):
+            ...  # the loop: commands.take(), compute, publisher.put(reference.encode())
+
+Zenoh runs subscriber and queryable callbacks on its own threads, and prints and swallows what they raise. The
+callbacks here therefore only decode, validate and hand the newest message over under a lock; every reject is
+counted in :class:`Counters`, never raised.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from teleassist.keys import Keys
+from teleassist.messages import Health, Message, MessageError, SequenceGate
+
+__all__ = [
+    "ENV_CONFIG",
+    "ENV_CONNECT",
+    "ENV_LISTEN",
+    "ENV_MODE",
+    "MODES",
+    "Counters",
+    "HealthHandle",
+    "LatestSlot",
+    "ZenohOptions",
+    "add_zenoh_arguments",
+    "declare_health",
+    "publisher_latest",
+    "publisher_reliable",
+    "query_all",
+    "query_latest",
+    "serve_message",
+    "subscribe_latest",
+    "wait_for_subscribers",
+    "zenoh_config",
+    "zenoh_options_from_args",
+    "zenoh_settings",
+]
+
+logger = logging.getLogger(__name__)
+
+MODES: tuple[str, ...] = ("peer", "client", "router")
+
+#: Environment variables read by :func:`zenoh_options_from_args` when the flag is not given.
+ENV_CONNECT = "TELEASSIST_ZENOH_CONNECT"  # comma-separated endpoints
+ENV_LISTEN = "TELEASSIST_ZENOH_LISTEN"  # comma-separated endpoints
+ENV_MODE = "TELEASSIST_ZENOH_MODE"  # peer | client | router
+ENV_CONFIG = "ZENOH_CONFIG"  # a Zenoh json5 configuration file
+
+M = TypeVar("M", bound=Message)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Options and configuration
+# ---------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a service joins the Zenoh network.
+
+    Parameters
+    ----------
+    mode : {"peer", "client", "router"} or None, default="peer"
+        Zenoh mode; None leaves it to the configuration file (or Zenoh's default, peer).
+    connect : sequence of str, default=()
+        Endpoints to connect to, e.g. ``"tcp/127.0.0.1:7447"``.
+    listen : sequence of str, default=()
+        Endpoints to listen on.
+    multicast_scouting : bool or None, default=True
+        Whether to discover peers by UDP multicast; None leaves it to the configuration file.
+    config_file : str or None, default=None
+        A Zenoh json5 configuration file, applied first; the settings above override it.
+    """
+
+    mode: str | None = "peer"
+    connect: Sequence[str] = ()
+    listen: Sequence[str] = ()
+    multicast_scouting: bool | None = True
+    config_file: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode is not None and self.mode not in MODES:
+            raise ValueError(f"Zenoh mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        for name in ("connect", "listen"):
+            value = getattr(self, name)
+            if isinstance(value, str):
+                raise ValueError(f"{name} must be a sequence of endpoints, got the string {value!r}")
+            endpoints = tuple(value)
+            for endpoint in endpoints:
+                if not isinstance(endpoint, str) or "/" not in endpoint:
+                    raise ValueError(f"{name}: each endpoint must look like 'tcp/127.0.0.1:7447', got {endpoint!r}")
+            object.__setattr__(self, name, endpoints)
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the Zenoh flags shared by all services to ``parser``.
+
+    ``--mode``, ``--connect ENDPOINT`` (repeatable), ``--listen ENDPOINT`` (repeatable), ``--config FILE`` and
+    ``--no-multicast-scouting``. Their destinations are prefixed ``zenoh_`` so they never collide with a
+    service's own flags. Unset flags fall back to the environment (see :func:`zenoh_options_from_args`).
+
+    Returns
+    -------
+    parser : argparse.ArgumentParser
+        The same parser.
+    """
+    group = parser.add_argument_group("zenoh")
+    group.add_argument(
+        "--mode", dest="zenoh_mode", choices=MODES, default=None, help=f"Zenoh mode (env {ENV_MODE}; peer)"
+    )
+    group.add_argument(
+        "--connect",
+        dest="zenoh_connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to, e.g. tcp/127.0.0.1:7447; repeatable (env {ENV_CONNECT}, comma-separated)",
+    )
+    group.add_argument(
+        "--listen",
+        dest="zenoh_listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on; repeatable (env {ENV_LISTEN}, comma-separated)",
+    )
+    group.add_argument(
+        "--config",
+        dest="zenoh_config",
+        default=None,
+        metavar="FILE",
+        help=f"Zenoh json5 configuration file, applied before the flags above (env {ENV_CONFIG})",
+    )
+    group.add_argument(
+        "--no-multicast-scouting",
+        dest="zenoh_multicast_scouting",
+        action="store_false",
+        default=None,
+        help="do not discover peers by UDP multicast (use explicit --connect/--listen endpoints)",
+    )
+    return parser
+
+
+def _split_endpoints(text: str) -> tuple[str, ...]:
+    return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+def zenoh_options_from_args(namespace: argparse.Namespace, environ: Mapping[str, str] | None = None) -> ZenohOptions:
+    """Options from parsed :func:`add_zenoh_arguments` flags, falling back to the environment.
+
+    Flags win over ``TELEASSIST_ZENOH_MODE``, ``TELEASSIST_ZENOH_CONNECT``, ``TELEASSIST_ZENOH_LISTEN``
+    (comma-separated) and ``ZENOH_CONFIG``. Without a configuration file the mode defaults to peer with
+    multicast scouting on; with one, what the flags and environment leave unset is left to the file.
+
+    Parameters
+    ----------
+    namespace : argparse.Namespace
+        Parsed arguments.
+    environ : mapping, optional
+        The environment (default ``os.environ``).
+
+    Returns
+    -------
+    options : ZenohOptions
+    """
+    env = os.environ if environ is None else environ
+    config_file = getattr(namespace, "zenoh_config", None) or env.get(ENV_CONFIG) or None
+    mode = getattr(namespace, "zenoh_mode", None) or env.get(ENV_MODE) or None
+    if mode is None and config_file is None:
+        mode = "peer"
+    connect = getattr(namespace, "zenoh_connect", None) or _split_endpoints(env.get(ENV_CONNECT, ""))
+    listen = getattr(namespace, "zenoh_listen", None) or _split_endpoints(env.get(ENV_LISTEN, ""))
+    multicast = getattr(namespace, "zenoh_multicast_scouting", None)
+    if multicast is None and config_file is None:
+        multicast = True
+    return ZenohOptions(
+        mode=mode,
+        connect=tuple(connect),
+        listen=tuple(listen),
+        multicast_scouting=multicast,
+        config_file=config_file,
+    )
+
+
+def zenoh_settings(options: ZenohOptions) -> dict[str, Any]:
+    """The explicit settings of ``options`` as Zenoh configuration paths and values.
+
+    Returns
+    -------
+    settings : dict
+        E.g. ``{"mode": "peer", "connect/endpoints": [...], "scouting/multicast/enabled": False}``; unset
+        options are absent.
+    """
+    settings: dict[str, Any] = {}
+    if options.mode is not None:
+        settings["mode"] = options.mode
+    if options.connect:
+        settings["connect/endpoints"] = list(options.connect)
+    if options.listen:
+        settings["listen/endpoints"] = list(options.listen)
+    if options.multicast_scouting is not None:
+        settings["scouting/multicast/enabled"] = bool(options.multicast_scouting)
+    return settings
+
+
+def zenoh_config(options: ZenohOptions) -> zenoh.Config:
+    """Build the ``zenoh.Config``: the configuration file first (if any), then the explicit settings.
+
+    Parameters
+    ----------
+    options : ZenohOptions
+
+    Returns
+    -------
+    config : zenoh.Config
+
+    Raises
+    ------
+    ValueError
+        If the file cannot be read or Zenoh refuses a setting (e.g. a malformed endpoint).
+    """
+    settings = zenoh_settings(options)
+    if options.config_file is None:
+        nested: dict[str, Any] = {}
+        for path, value in settings.items():
+            *parents, leaf = path.split("/")
+            node = nested
+            for parent in parents:
+                node = node.setdefault(parent, {})
+            node[leaf] = value
+        try:
+            return zenoh.Config.from_json5(json.dumps(nested))
+        except zenoh.ZError as exc:
+            raise ValueError(f"Zenoh refused the settings {settings}: {exc}") from exc
+    try:
+        config = zenoh.Config.from_file(options.config_file)
+    except zenoh.ZError as exc:
+        raise ValueError(f"cannot load the Zenoh configuration file {options.config_file!r}: {exc}") from exc
+    for path, value in settings.items():
+        try:
+            config.insert_json5(path, json.dumps(value))
+        except zenoh.ZError as exc:
+            raise ValueError(f"Zenoh refused the setting {path} = {value!r}: {exc}") from exc
+    return config
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Counters and the one-slot hand-over
+# ---------------------------------------------------------------------------------------------------------
+
+
+class Counters:
+    """Thread-safe named integer counters.
+
+    Parameters
+    ----------
+    names : sequence of str, optional
+        Counters to create at 0, so that they appear in :meth:`snapshot` before their first increment.
+    """
+
+    def __init__(self, names: Sequence[str] = ()) -> None:
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = dict.fromkeys(names, 0)
+
+    def increment(self, name: str, n: int = 1) -> None:
+        """Add ``n`` to counter ``name`` (created at 0 if new)."""
+        with self._lock:
+            self._counts[name] = self._counts.get(name, 0) + n
+
+    def get(self, name: str) -> int:
+        """Current value of counter ``name`` (0 if never incremented)."""
+        with self._lock:
+            return self._counts.get(name, 0)
+
+    def __getitem__(self, name: str) -> int:
+        return self.get(name)
+
+    def snapshot(self) -> dict[str, int]:
+        """A consistent copy of all counters."""
+        with self._lock:
+            return dict(self._counts)
+
+
+class LatestSlot(Generic[M]):
+    """One-slot, thread-safe hand-over of the newest valid message from a Zenoh callback to the loop.
+
+    The callback (:meth:`on_sample`) decodes and validates the payload, drops out-of-order and duplicate
+    messages (a :class:`~teleassist.messages.SequenceGate` per key expression, unless ``ordered=False``), and
+    keeps only the newest one with its receive time on the receiver's monotonic clock. Rejects are logged and
+    counted, never raised.
+
+    Parameters
+    ----------
+    message_cls : type of Message
+        What the payloads must decode to.
+    validate : callable, optional
+        Extra check ``validate(message)`` raising ``ValueError`` (e.g. the wrong state space) to reject it.
+    ordered : bool, default=True
+        Drop messages whose ``seq`` is not newer than the last one kept from the same key expression.
+    counters : Counters, optional
+        Where to count; a new one by default. Names: ``received``, ``accepted``, ``rejected``, ``duplicates``,
+        ``out_of_order``, ``restarts``, ``ignored`` (delete samples), ``callback_errors``.
+    clock : callable, default=time.monotonic
+        Receive-time clock, in s.
+    """
+
+    COUNTER_NAMES = (
+        "received",
+        "accepted",
+        "rejected",
+        "duplicates",
+        "out_of_order",
+        "restarts",
+        "ignored",
+        "callback_errors",
+    )
+
+    def __init__(
+        self,
+        message_cls: type[M],
+        *,
+        validate: Callable[[M], None] | None = None,
+        ordered: bool = True,
+        counters: Counters | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.message_cls = message_cls
+        self.validate = validate
+        self.ordered = ordered
+        self.counters = counters if counters is not None else Counters(self.COUNTER_NAMES)
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._gate = SequenceGate()
+        self._item: tuple[M, float] | None = None
+
+    def offer(self, payload: bytes, stream: str = "") -> bool:
+        """Decode ``payload`` and keep it if valid and new; what the subscriber callback does.
+
+        Parameters
+        ----------
+        payload : bytes
+            The msgpack payload.
+        stream : str, default=""
+            Sender stream for ordering, the sample's key expression.
+
+        Returns
+        -------
+        kept : bool
+        """
+        recv_time = self.clock()
+        self.counters.increment("received")
+        try:
+            message = self.message_cls.decode(payload)
+            if self.validate is not None:
+                self.validate(message)
+        except ValueError as exc:  # MessageError, or the validate hook's ValueError
+            self.counters.increment("rejected")
+            level = logging.WARNING if self.counters["rejected"] == 1 else logging.DEBUG
+            logger.log(level, "rejected a %s on %r: %s", self.message_cls.__name__, stream, exc)
+            return False
+        with self._lock:
+            if self.ordered:
+                before = self._gate.n_restarts_
+                if not self._gate.accept(message.seq, stream):
+                    last = self._gate.last_seq_[stream]
+                    self.counters.increment("duplicates" if message.seq == last else "out_of_order")
+                    return False
+                if self._gate.n_restarts_ != before:
+                    self.counters.increment("restarts")
+                    logger.info("%s sender on %r restarted (seq %d)", self.message_cls.__name__, stream, message.seq)
+            self._item = (message, recv_time)
+        self.counters.increment("accepted")
+        return True
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh subscriber callback: :meth:`offer` the sample's payload. Never raises."""
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                self.counters.increment("ignored")
+                return
+            self.offer(sample.payload.to_bytes(), str(sample.key_expr))
+        except Exception:  # Zenoh would print and swallow it: count it instead
+            self.counters.increment("callback_errors")
+            logger.exception("unexpected error in the %s subscriber callback", self.message_cls.__name__)
+
+    def take(self) -> tuple[M, float] | None:
+        """The newest message and its receive time (``clock()``, s), emptying the slot; None if empty."""
+        with self._lock:
+            item, self._item = self._item, None
+        return item
+
+    def peek(self) -> tuple[M, float] | None:
+        """The newest message and its receive time, leaving it in the slot; None if empty."""
+        with self._lock:
+            return self._item
+
+    def clear(self) -> None:
+        """Empty the slot and forget the sequence numbers seen (e.g. after a mode change)."""
+        with self._lock:
+            self._item = None
+            self._gate.reset()
+
+
+def subscribe_latest(session: zenoh.Session, key: str, message_cls: type[M], slot: LatestSlot[M]) -> zenoh.Subscriber:
+    """Declare a subscriber on ``key`` whose callback hands messages over to ``slot``.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    key : str
+        Key expression, from :class:`~teleassist.keys.Keys`.
+    message_cls : type of Message
+        Must be ``slot.message_cls`` (a guard against wiring the wrong slot).
+    slot : LatestSlot
+
+    Returns
+    -------
+    subscriber : zenoh.Subscriber
+        A callback subscriber runs until it is undeclared or the session closes, whether or not the handle is
+        kept; keep it to undeclare it.
+    """
+    if slot.message_cls is not message_cls:
+        raise ValueError(
+            f"slot holds {slot.message_cls.__name__} messages, not {message_cls.__name__}: "
+            f"create it as LatestSlot({message_cls.__name__})"
+        )
+    return session.declare_subscriber(key, slot.on_sample)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Publishers and queries
+# ---------------------------------------------------------------------------------------------------------
+
+
+def publisher_latest(
+    session: zenoh.Session, key: str, priority: zenoh.Priority = zenoh.Priority.REAL_TIME
+) -> zenoh.Publisher:
+    """Publisher for a stream where only the newest value matters (commands, states, references).
+
+    Congestion control DROP (a full queue drops the message rather than delaying the next one), express off
+    (express with DROP lost bursts at 1 kHz here), priority REAL_TIME by default.
+    """
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.DROP, priority=priority, express=False
+    )
+
+
+def publisher_reliable(
+    session: zenoh.Session, key: str, priority: zenoh.Priority = zenoh.Priority.DATA
+) -> zenoh.Publisher:
+    """Publisher for messages that must all arrive (models, demonstrations, mode switches, statuses).
+
+    Congestion control BLOCK (a full queue makes ``put`` wait), express off.
+    """
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.BLOCK, priority=priority, express=False
+    )
+
+
+def wait_for_subscribers(publisher: zenoh.Publisher, timeout_s: float = 2.0, poll_s: float = 0.002) -> bool:
+    """Wait until a subscriber matches ``publisher`` (a put before that may be lost).
+
+    Returns
+    -------
+    matched : bool
+        False if none matched within ``timeout_s``.
+    """
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status.matching:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
+    return True
+
+
+def query_all(session: zenoh.Session, key: str, message_cls: type[M], timeout_s: float = 1.0) -> list[tuple[str, M]]:
+    """Query ``key`` (may hold wildcards) and decode every reply.
+
+    Error replies and replies that fail to decode are logged and skipped.
+
+    Returns
+    -------
+    replies : list of (str, Message)
+        Each reply's key expression and message, in arrival order.
+    """
+    results: list[tuple[str, M]] = []
+    # No consolidation: every queryable's reply comes through (Zenoh's default keeps one per key).
+    for reply in session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
+        sample = reply.ok
+        if sample is None:
+            error = reply.err
+            text = error.payload.to_bytes().decode("utf-8", "replace") if error is not None else "?"
+            logger.warning("error reply to a %s query on %r: %s", message_cls.__name__, key, text)
+            continue
+        try:
+            message = message_cls.decode(sample.payload.to_bytes())
+        except MessageError as exc:
+            logger.warning("undecodable reply to a %s query on %r: %s", message_cls.__name__, key, exc)
+            continue
+        results.append((str(sample.key_expr), message))
+    return results
+
+
+def query_latest(session: zenoh.Session, key: str, message_cls: type[M], timeout_s: float = 1.0) -> M | None:
+    """Query ``key`` and return the decodable reply with the latest ``stamp_ns``, or None.
+
+    No reply (nobody serves ``key``), only error replies and only undecodable replies all mean "absent".
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    key : str
+    message_cls : type of Message
+    timeout_s : float, default=1.0
+        Query timeout, in s.
+
+    Returns
+    -------
+    message : Message or None
+    """
+    replies = query_all(session, key, message_cls, timeout_s)
+    if not replies:
+        return None
+    return max((message for _, message in replies), key=lambda message: message.stamp_ns)
+
+
+def serve_message(session: zenoh.Session, key: str, message_fn: Callable[[], Message | None]) -> zenoh.Queryable:
+    """Declare a queryable on ``key`` replying with ``message_fn().encode()``.
+
+    ``message_fn`` runs on a Zenoh thread for every query: keep it quick (return a prepared message). Returning
+    None sends no reply ("absent"); an exception is logged and sent as an error reply.
+
+    Returns
+    -------
+    queryable : zenoh.Queryable
+    """
+
+    def on_query(query: zenoh.Query) -> None:
+        # Leaving the `with` block finalises the query even if something (a logged traceback) still refers to
+        # it; otherwise the querier would wait for its timeout.
+        with query:
+            try:
+                message = message_fn()
+                if message is not None:
+                    query.reply(key, message.encode())
+            except Exception as exc:  # Zenoh would swallow it: log it and tell the querier
+                logger.exception("queryable %r failed", key)
+                try:
+                    query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+                except zenoh.ZError:
+                    logger.debug("could not send the error reply on %r", key)
+
+    return session.declare_queryable(key, on_query)
+
+
+class HealthHandle:
+    """The liveliness token and health queryable of one service; a context manager.
+
+    Attributes
+    ----------
+    token : zenoh.LivelinessToken
+        At ``keys.alive(service)``.
+    queryable : zenoh.Queryable
+        At ``keys.health(service)``.
+    """
+
+    def __init__(self, token: zenoh.LivelinessToken, queryable: zenoh.Queryable) -> None:
+        self.token = token
+        self.queryable = queryable
+        self._undeclared = False
+
+    def undeclare(self) -> None:
+        """Withdraw the token and the queryable (idempotent)."""
+        if self._undeclared:
+            return
+        self._undeclared = True
+        self.queryable.undeclare()
+        self.token.undeclare()
+
+    def __enter__(self) -> HealthHandle:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.undeclare()
+
+
+def declare_health(session: zenoh.Session, keys: Keys, service: str, health_fn: Callable[[], Health]) -> HealthHandle:
+    """Declare ``service``'s liveliness token and its health queryable.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    keys : Keys
+    service : str
+        Service name (one of :data:`teleassist.keys.SERVICES`).
+    health_fn : callable
+        ``health_fn() -> Health``, called on a Zenoh thread for every query (keep it quick). Its ``seq`` and
+        ``stamp_ns`` are set here: 0, 1, 2, ... per reply, and the current wall clock.
+
+    Returns
+    -------
+    handle : HealthHandle
+        Undeclare it, or use it as a context manager.
+    """
+    replies = itertools.count()
+    lock = threading.Lock()
+
+    def health() -> Health:
+        message = health_fn()
+        with lock:
+            message.seq = next(replies)
+        message.stamp_ns = time.time_ns()
+        return message
+
+    # The queryable first: a peer that sees the token can then already query it (declarations travel in order).
+    queryable = serve_message(session, keys.health(service), health)
+    token = session.liveliness().declare_token(keys.alive(service))
+    return HealthHandle(token, queryable)

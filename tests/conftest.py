@@ -1,0 +1,116 @@
+"""Shared fixtures.
+
+- ``rng``: ``np.random.default_rng(0)``.
+- ``free_port``: a free TCP port on 127.0.0.1; ``free_port_factory()`` gives as many distinct ones as needed.
+- ``zenoh_config_factory(listen=(port, ...), connect=(port, ...), mode="peer")``: an isolated ``zenoh.Config``
+  (multicast scouting off, no scouting delay, explicit ``tcp/127.0.0.1:<port>`` endpoints only).
+- ``zenoh_session_factory(...)``: same arguments, opens the session and closes it at teardown.
+- ``zenoh_pair``: two connected peer sessions ``(listener, connector)`` on a fresh port.
+
+The configurations are built here with plain dictionaries, independently of ``teleassist.transport``, which
+has its own tests.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from collections.abc import Callable, Iterator, Sequence
+
+import numpy as np
+import pytest
+import zenoh
+
+CONNECT_TIMEOUT_S = 5.0
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(0)
+
+
+_handed_out: set[int] = set()
+
+
+def _free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now and that this run has not handed out before."""
+    for _ in range(100):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        if port not in _handed_out:
+            _handed_out.add(port)
+            return port
+    raise RuntimeError("could not find a free TCP port on 127.0.0.1 in 100 tries")
+
+
+@pytest.fixture
+def free_port_factory() -> Callable[[], int]:
+    return _free_port
+
+
+@pytest.fixture
+def free_port() -> int:
+    return _free_port()
+
+
+def _endpoints(ports: Sequence[int]) -> list[str]:
+    return [f"tcp/127.0.0.1:{int(port)}" for port in ports]
+
+
+def make_zenoh_config(listen: Sequence[int] = (), connect: Sequence[int] = (), mode: str = "peer") -> zenoh.Config:
+    """An isolated Zenoh configuration: explicit loopback endpoints, no multicast scouting."""
+    settings = {
+        "mode": mode,
+        "listen": {"endpoints": _endpoints(listen)},
+        "connect": {"endpoints": _endpoints(connect)},
+        # No multicast; and no scouting delay: with explicit endpoints there is nothing to wait for, and
+        # zenoh.open would otherwise often wait the full 500 ms default.
+        "scouting": {"multicast": {"enabled": False}, "delay": 0},
+    }
+    return zenoh.Config.from_json5(json.dumps(settings))
+
+
+@pytest.fixture
+def zenoh_config_factory() -> Callable[..., zenoh.Config]:
+    return make_zenoh_config
+
+
+def wait_connected(session: zenoh.Session, n_remote: int = 1, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Wait until ``session`` has at least ``n_remote`` peers or routers; fail the test otherwise."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        n = len(session.info.peers_zid()) + len(session.info.routers_zid())
+        if n >= n_remote:
+            return
+        if time.monotonic() > deadline:
+            pytest.fail(f"Zenoh session connected to {n} remote(s) after {timeout_s} s, expected {n_remote}")
+        time.sleep(0.005)
+
+
+@pytest.fixture
+def zenoh_session_factory() -> Iterator[Callable[..., zenoh.Session]]:
+    sessions: list[zenoh.Session] = []
+
+    def open_session(listen: Sequence[int] = (), connect: Sequence[int] = (), mode: str = "peer") -> zenoh.Session:
+        session = zenoh.open(make_zenoh_config(listen, connect, mode))
+        sessions.append(session)
+        if connect:
+            wait_connected(session)
+        return session
+
+    yield open_session
+    for session in reversed(sessions):
+        session.close()
+
+
+@pytest.fixture
+def zenoh_pair(
+    zenoh_session_factory: Callable[..., zenoh.Session], free_port: int
+) -> tuple[zenoh.Session, zenoh.Session]:
+    """``(listener, connector)``: the first listens on a free port, the second connects to it."""
+    listener = zenoh_session_factory(listen=[free_port])
+    connector = zenoh_session_factory(connect=[free_port])
+    wait_connected(listener)
+    return listener, connector

@@ -1,0 +1,446 @@
+"""The Zenoh shell against real Zenoh sessions: two peers on loopback, multicast scouting off."""
+
+import argparse
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from teleassist.keys import Keys
+from teleassist.messages import ArmModeCommand, Health, OperatorCommand, Reference, StatusCode
+from teleassist.transport import (
+    ENV_CONFIG,
+    ENV_CONNECT,
+    ENV_LISTEN,
+    ENV_MODE,
+    Counters,
+    LatestSlot,
+    ZenohOptions,
+    add_zenoh_arguments,
+    declare_health,
+    publisher_latest,
+    publisher_reliable,
+    query_all,
+    query_latest,
+    serve_message,
+    subscribe_latest,
+    wait_for_subscribers,
+    zenoh_config,
+    zenoh_options_from_args,
+    zenoh_settings,
+)
+
+WAIT_S = 5.0  # bound of every wait for the network; reached only when something is broken
+
+
+def wait_until(condition, what, timeout_s=WAIT_S):
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.002)
+
+
+def command(seq, x=0.0):
+    return OperatorCommand("planar", np.array([x, 0.0, 0.0]), np.eye(3), seq=seq)
+
+
+@pytest.fixture
+def keys(free_port):
+    # A namespace per test keeps any stray traffic of one test out of the next.
+    return Keys(namespace=f"test-{free_port}")
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Options, flags, environment, configuration
+# ------------------------------------------------------------------------------------------------------------
+
+
+def parse(argv, environ=None):
+    parser = add_zenoh_arguments(argparse.ArgumentParser())
+    return zenoh_options_from_args(parser.parse_args(argv), environ={} if environ is None else environ)
+
+
+def test_flags():
+    options = parse(
+        [
+            "--mode",
+            "client",
+            "--connect",
+            "tcp/127.0.0.1:7447",
+            "--connect",
+            "tcp/127.0.0.1:7448",
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--no-multicast-scouting",
+        ]
+    )
+    assert options == ZenohOptions(
+        mode="client",
+        connect=("tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"),
+        listen=("tcp/127.0.0.1:0",),
+        multicast_scouting=False,
+    )
+
+
+def test_defaults_without_flags_or_environment():
+    assert parse([]) == ZenohOptions(mode="peer", connect=(), listen=(), multicast_scouting=True)
+
+
+def test_environment_fallback_and_flags_win():
+    environ = {
+        ENV_MODE: "client",
+        ENV_CONNECT: "tcp/router:7447, tcp/other:7447",
+        ENV_LISTEN: "tcp/0.0.0.0:7448",
+    }
+    options = parse([], environ)
+    assert options.mode == "client"
+    assert options.connect == ("tcp/router:7447", "tcp/other:7447")
+    assert options.listen == ("tcp/0.0.0.0:7448",)
+    options = parse(["--mode", "peer", "--connect", "tcp/127.0.0.1:1"], environ)
+    assert (options.mode, options.connect, options.listen) == ("peer", ("tcp/127.0.0.1:1",), ("tcp/0.0.0.0:7448",))
+
+
+def test_config_file_leaves_unset_settings_to_the_file(tmp_path):
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] } }')
+    options = parse([], {ENV_CONFIG: str(path)})
+    assert options == ZenohOptions(mode=None, multicast_scouting=None, config_file=str(path))
+    config = zenoh_config(options)
+    assert json.loads(config.get_json("mode")) == "client"
+    assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    # Explicit flags override the file.
+    config = zenoh_config(parse(["--config", str(path), "--mode", "peer", "--no-multicast-scouting"]))
+    assert json.loads(config.get_json("mode")) == "peer"
+    assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+
+
+def test_zenoh_config_applies_every_setting():
+    options = ZenohOptions(
+        mode="peer", connect=["tcp/127.0.0.1:7001"], listen=["tcp/127.0.0.1:7002"], multicast_scouting=False
+    )
+    assert zenoh_settings(options) == {
+        "mode": "peer",
+        "connect/endpoints": ["tcp/127.0.0.1:7001"],
+        "listen/endpoints": ["tcp/127.0.0.1:7002"],
+        "scouting/multicast/enabled": False,
+    }
+    config = zenoh_config(options)
+    assert json.loads(config.get_json("mode")) == "peer"
+    assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7001"]
+    assert json.loads(config.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7002"]
+    assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"mode": "server"}, r"Zenoh mode must be one of peer, client, router, got 'server'"),  # unknown mode
+        ({"connect": "tcp/127.0.0.1:7447"}, r"connect must be a sequence of endpoints, got the string"),  # bare str
+        ({"listen": ["7447"]}, r"listen: each endpoint must look like 'tcp/127.0.0.1:7447', got '7447'"),  # no proto
+    ],
+)
+def test_options_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ZenohOptions(**kwargs)
+
+
+def test_zenoh_refusals_become_value_errors(tmp_path):
+    with pytest.raises(ValueError, match=r"Zenoh refused the settings .*Endpoints must be of the form"):
+        zenoh_config(ZenohOptions(connect=["tcp/"]))
+    with pytest.raises(ValueError, match=r"cannot load the Zenoh configuration file '.*missing\.json5'"):
+        zenoh_config(ZenohOptions(config_file=str(tmp_path / "missing.json5")))
+
+
+def test_config_opens_an_isolated_session(free_port_factory):
+    port_a, port_b = free_port_factory(), free_port_factory()
+    a = ZenohOptions(listen=[f"tcp/127.0.0.1:{port_a}"], multicast_scouting=False)
+    b = ZenohOptions(connect=[f"tcp/127.0.0.1:{port_a}"], listen=[f"tcp/127.0.0.1:{port_b}"], multicast_scouting=False)
+    with zenoh.open(zenoh_config(a)) as session_a, zenoh.open(zenoh_config(b)) as session_b:
+        wait_until(lambda: session_a.info.peers_zid() and session_b.info.peers_zid(), "the two peers to connect")
+        assert str(session_b.info.peers_zid()[0]) == str(session_a.info.zid())
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Counters and LatestSlot without the network
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_counters_are_thread_safe():
+    counters = Counters(["ticks"])
+    assert counters.snapshot() == {"ticks": 0}
+
+    def work():
+        for _ in range(10_000):
+            counters.increment("ticks")
+            counters.increment("other", 2)
+
+    threads = [threading.Thread(target=work) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert counters.snapshot() == {"ticks": 40_000, "other": 80_000}
+    assert counters["missing"] == 0
+
+
+def test_latest_slot_keeps_the_newest_and_counts():
+    clock = iter(range(100)).__next__
+    slot = LatestSlot(OperatorCommand, clock=clock)
+    assert slot.take() is None and slot.peek() is None
+    assert slot.offer(command(5).encode())
+    assert slot.offer(command(6, x=1.0).encode())
+    assert not slot.offer(command(6).encode())  # duplicate
+    assert not slot.offer(command(5).encode())  # late
+    assert not slot.offer(b"\x00garbage")
+    assert not slot.offer(ArmModeCommand("hold").encode())  # another message type
+    message, recv_time = slot.peek()
+    assert (message.seq, message.pose[0], recv_time) == (6, 1.0, 1)
+    assert slot.take() == (message, recv_time)
+    assert slot.take() is None
+    assert slot.counters.snapshot() == {
+        "received": 6,
+        "accepted": 2,
+        "rejected": 2,
+        "duplicates": 1,
+        "out_of_order": 1,
+        "restarts": 0,
+        "ignored": 0,
+        "callback_errors": 0,
+    }
+    # A sender restart (seq back to 0) is accepted and counted.
+    assert slot.offer(command(0).encode())
+    assert slot.counters["restarts"] == 1
+
+
+def test_latest_slot_validate_hook_and_unordered_mode():
+    def planar_only(message):
+        if message.space != "planar":
+            raise ValueError(f"expected the planar space, got {message.space!r}")
+
+    slot = LatestSlot(OperatorCommand, validate=planar_only, ordered=False)
+    pose = OperatorCommand("pose", np.r_[0.0, 0, 0, 1, 0, 0, 0], np.eye(6), seq=9)
+    assert not slot.offer(pose.encode())
+    assert slot.offer(command(5).encode()) and slot.offer(command(3).encode())  # order not enforced
+    assert slot.take()[0].seq == 3
+    assert slot.counters["rejected"] == 1
+
+
+def test_subscribe_latest_checks_the_slot(zenoh_pair):
+    with pytest.raises(ValueError, match=r"slot holds OperatorCommand messages, not Reference"):
+        subscribe_latest(zenoh_pair[0], "a/b", Reference, LatestSlot(OperatorCommand))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Real Zenoh traffic
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_qos_of_the_publishers(zenoh_pair, keys):
+    session = zenoh_pair[0]
+    latest = publisher_latest(session, keys.reference)
+    reliable = publisher_reliable(session, keys.active_model)
+    assert latest.congestion_control == zenoh.CongestionControl.DROP
+    assert latest.priority == zenoh.Priority.REAL_TIME
+    assert reliable.congestion_control == zenoh.CongestionControl.BLOCK
+    assert reliable.priority == zenoh.Priority.DATA
+    assert publisher_latest(session, keys.arm_state, zenoh.Priority.INTERACTIVE_HIGH).priority == (
+        zenoh.Priority.INTERACTIVE_HIGH
+    )
+    assert str(latest.key_expr) == keys.reference
+
+
+def test_reliable_publisher_delivers_exactly_n(zenoh_pair, keys):
+    listener, connector = zenoh_pair
+    n = 200
+    received = []
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        message = ArmModeCommand.decode(sample.payload.to_bytes())
+        with lock:
+            received.append(message.seq)
+
+    subscriber = listener.declare_subscriber(keys.arm_mode, on_sample)
+    publisher = publisher_reliable(connector, keys.arm_mode)
+    assert wait_for_subscribers(publisher, WAIT_S), "the subscriber never matched the publisher"
+    for seq in range(n):
+        publisher.put(ArmModeCommand(("track", "free", "hold")[seq % 3], seq=seq).encode())
+    wait_until(lambda: len(received) >= n, f"{n} messages (got {len(received)})")
+    time.sleep(0.1)  # a grace period in which duplicates would show up
+    assert received == list(range(n))
+    subscriber.undeclare()
+
+
+def test_latest_slot_over_zenoh(zenoh_pair, keys):
+    listener, connector = zenoh_pair
+    slot = LatestSlot(OperatorCommand)
+    subscriber = subscribe_latest(listener, keys.operator_command, OperatorCommand, slot)
+    publisher = publisher_reliable(connector, keys.operator_command)  # reliable here, so the counts are exact
+    assert wait_for_subscribers(publisher, WAIT_S)
+    n = 50
+    for seq in range(n):
+        publisher.put(command(seq, x=float(seq)).encode())
+        if seq % 10 == 0:
+            publisher.put(b"\x93garbage")  # a msgpack array head, then junk
+    publisher.put(Reference("euclidean-1", [0.0], [[1.0]], [[1.0]], [0.5]).encode())  # wrong message type
+    publisher.put(command(3).encode())  # late
+    publisher.delete()  # a delete sample is ignored
+    expected = {"received": n + 5 + 1 + 1, "ignored": 1}
+    wait_until(
+        lambda: slot.counters["received"] == expected["received"] and slot.counters["ignored"] == 1,
+        f"{expected} samples (got {slot.counters.snapshot()})",
+    )
+    counts = slot.counters.snapshot()
+    assert counts == {
+        "received": n + 7,
+        "accepted": n,
+        "rejected": 6,
+        "duplicates": 0,
+        "out_of_order": 1,
+        "restarts": 0,
+        "ignored": 1,
+        "callback_errors": 0,
+    }
+    message, recv_time = slot.take()
+    assert message.seq == n - 1 and message.pose[0] == n - 1
+    assert recv_time <= time.monotonic()
+    assert slot.take() is None
+    subscriber.undeclare()
+
+
+def test_health_queryable_and_liveliness(zenoh_pair, keys):
+    listener, connector = zenoh_pair
+    started = time.monotonic()
+    events = []
+    lock = threading.Lock()
+
+    def on_liveliness(sample):
+        with lock:
+            events.append((str(sample.key_expr), sample.kind))
+
+    def health():
+        return Health("arm-simulation", "ok", "tracking", time.monotonic() - started, {"ticks": 7})
+
+    watcher = connector.liveliness().declare_subscriber(keys.alive_any, on_liveliness, history=True)
+    handle = declare_health(listener, keys, "arm-simulation", health)
+    alive = keys.alive("arm-simulation")
+    wait_until(lambda: (alive, zenoh.SampleKind.PUT) in events, "the liveliness token")
+
+    first = query_latest(connector, keys.health("arm-simulation"), Health, timeout_s=WAIT_S)
+    second = query_latest(connector, keys.health("arm-simulation"), Health, timeout_s=WAIT_S)
+    assert first is not None and second is not None
+    assert (first.service, first.status, first.detail, first.counters) == (
+        "arm-simulation",
+        "ok",
+        "tracking",
+        {"ticks": 7},
+    )
+    assert 0.0 <= first.uptime_s <= second.uptime_s
+    assert (first.seq, second.seq) == (0, 1)
+    replies = query_all(connector, keys.health_any, Health, timeout_s=WAIT_S)
+    assert [key for key, _ in replies] == [keys.health("arm-simulation")]
+
+    # A late liveliness subscriber with history sees the token already declared.
+    late = []
+    late_watcher = connector.liveliness().declare_subscriber(
+        keys.alive_any, lambda s: late.append(str(s.key_expr)), history=True
+    )
+    wait_until(lambda: late == [alive], "the token in a late subscriber's history")
+
+    handle.undeclare()
+    handle.undeclare()  # idempotent
+    wait_until(lambda: (alive, zenoh.SampleKind.DELETE) in events, "the token to vanish after undeclare")
+    assert query_latest(connector, keys.health("arm-simulation"), Health, timeout_s=WAIT_S) is None
+    late_watcher.undeclare()
+    watcher.undeclare()
+
+
+def test_liveliness_token_vanishes_when_its_session_closes(zenoh_pair, zenoh_session_factory, free_port, keys):
+    listener, _ = zenoh_pair
+    events = []
+    watcher = listener.liveliness().declare_subscriber(
+        keys.alive_any, lambda s: events.append((str(s.key_expr), s.kind)), history=True
+    )
+    third = zenoh_session_factory(connect=[free_port])
+    with declare_health(third, keys, "operator-console", lambda: Health("operator-console")):
+        alive = keys.alive("operator-console")
+        wait_until(lambda: (alive, zenoh.SampleKind.PUT) in events, "the liveliness token")
+        third.close()  # the process goes away without undeclaring
+        wait_until(lambda: (alive, zenoh.SampleKind.DELETE) in events, "the token to vanish after close")
+    watcher.undeclare()
+
+
+def test_query_latest_without_a_server_returns_none_at_once(zenoh_pair, keys):
+    _, connector = zenoh_pair
+    assert query_latest(connector, keys.active_model, ArmModeCommand, timeout_s=WAIT_S) is None
+    assert query_all(connector, keys.health_any, Health, timeout_s=WAIT_S) == []
+
+
+def test_query_latest_skips_bad_replies_and_picks_the_latest(zenoh_pair, keys, caplog):
+    listener, connector = zenoh_pair
+    key = keys.active_model
+    good_old = ArmModeCommand("free", seq=1, stamp_ns=100)
+    good_new = ArmModeCommand("hold", seq=2, stamp_ns=200)
+
+    class Garbage:
+        def encode(self):
+            return b"\xc1"
+
+    def failing():
+        raise RuntimeError("model store unavailable")
+
+    queryables = [
+        serve_message(listener, key, lambda: good_old),
+        serve_message(connector, key, lambda: good_new),  # the querier's own queryable answers too
+        serve_message(listener, key, Garbage),
+        serve_message(listener, key, failing),
+        serve_message(listener, key, lambda: None),  # no reply at all
+    ]
+    with caplog.at_level("WARNING", logger="teleassist.transport"):
+        latest = query_latest(connector, key, ArmModeCommand, timeout_s=WAIT_S)
+        replies = query_all(connector, key, ArmModeCommand, timeout_s=WAIT_S)
+    assert latest == good_new
+    assert sorted(message.seq for _, message in replies) == [1, 2]
+    logged = caplog.text
+    assert "undecodable reply to a ArmModeCommand query" in logged
+    assert "RuntimeError: model store unavailable" in logged
+    for queryable in queryables:
+        queryable.undeclare()
+
+
+def test_latest_slot_hands_over_across_threads(zenoh_pair, keys):
+    # The loop thread takes while the Zenoh thread offers: every taken message is newer than the previous one.
+    listener, connector = zenoh_pair
+    slot = LatestSlot(Reference)
+    subscriber = subscribe_latest(listener, keys.reference, Reference, slot)
+    publisher = publisher_reliable(connector, keys.reference)  # so that the last one surely arrives
+    assert wait_for_subscribers(publisher, WAIT_S)
+    n = 300
+    taken = []
+    done = threading.Event()
+
+    def loop():
+        while not done.is_set():
+            item = slot.take()
+            if item is not None:
+                taken.append(item[0].seq)
+            time.sleep(0.0005)
+
+    thread = threading.Thread(target=loop)
+    thread.start()
+    for seq in range(n):
+        publisher.put(
+            Reference(
+                "planar", [0.0, 0.0, 0.0], np.eye(3), np.eye(3), [1.0, 1.0, 1.0], status=StatusCode.NO_MODEL, seq=seq
+            ).encode()
+        )
+    wait_until(lambda: taken and taken[-1] == n - 1, "the loop to take the last reference")
+    done.set()
+    thread.join()
+    assert taken == sorted(set(taken))
+    assert slot.counters["rejected"] == 0 and slot.counters["callback_errors"] == 0
+    subscriber.undeclare()
