@@ -58,11 +58,11 @@ class StepReport:
     mode : str
         The mode actually applied (``"hold"`` when ``"track"`` was asked without a reference).
     effort_limited : bool
-        A commanded force, torque or joint torque was clipped to its limit.
+        A commanded force, torque or joint torque of the tool (for Baxter: the right arm) was clipped to its limit.
     joint_limited : bool
-        A joint reached a position limit (clamped there, its velocity into the limit zeroed).
+        A joint of the tool arm reached a position limit (stopped there, its velocity into the limit zeroed).
     velocity_limited : bool
-        A velocity was clipped to its limit.
+        A velocity of the tool (arm) was clipped to its limit.
     near_singular : bool
         The tool Jacobian's condition number exceeds the robot's threshold.
     condition_number : float

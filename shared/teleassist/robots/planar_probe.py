@@ -139,7 +139,7 @@ class PlanarProbe:
         self._hold_latched = False
         self._error = np.empty(3)
         self._accel = np.empty(3)
-        self._effort = np.empty(3)
+        self._effort = np.zeros(3)
         self.reset()
 
     # -- state -----------------------------------------------------------------------------------------------
@@ -176,6 +176,10 @@ class PlanarProbe:
     def joint_positions(self) -> np.ndarray:
         """The body's coordinates ``(x1, x2, angle)``, shape (3,)."""
         return self._pose.copy()
+
+    def commanded_effort(self) -> np.ndarray:
+        """Force and torque commanded at the last tick, after clipping, shape (3,), in (N, N, N m)."""
+        return self._effort.copy()
 
     def apply_external_wrench(self, wrench: np.ndarray) -> None:
         """Set the external force and torque on the body, kept until changed.
