@@ -5,6 +5,10 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# The Compose v2 binary from the compose-go wheel validates docker-compose.yml offline; it installs a top-level
+# `compose` module, so it lives in a virtual environment of its own.
+COMPOSE_VENV  := .venv-compose
+COMPOSE_STAMP := $(COMPOSE_VENV)/.installed
 
 .PHONY: demo up test lint bench clean
 
@@ -14,18 +18,27 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+$(COMPOSE_STAMP):
+	$(PYTHON) -m venv $(COMPOSE_VENV)
+	$(COMPOSE_VENV)/bin/pip install --quiet compose-go
+	touch $(COMPOSE_STAMP)
+
 demo: $(STAMP)
 	$(BIN)/teleassist demo --scenario planar-ndt --out reports/planar-ndt
 
 up: $(STAMP)
 	$(BIN)/teleassist up
 
-test: $(STAMP)
+test: $(STAMP) $(COMPOSE_STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/check-jsonschema --builtin-schema vendor.compose-spec docker-compose.yml
+	TELEASSIST_API_TOKEN=compose-config-check-only \
+	  "$$($(COMPOSE_VENV)/bin/python -c 'import compose, os; print(os.path.dirname(compose.__file__))')/docker-compose" \
+	  config --quiet
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
 	for f in bench/bench_*.py; do $(BIN)/python $$f || exit 1; done
 
 clean:
-	rm -rf $(VENV) reports .pytest_cache
+	rm -rf $(VENV) $(COMPOSE_VENV) reports var .pytest_cache

@@ -1,0 +1,120 @@
+"""The ``teleassist`` command: run one service, the whole stack, or the end-to-end demonstration.
+
+    teleassist serve <service> [flags]   one service in the foreground (flags: teleassist serve <service> -h)
+    teleassist up [--scenario S]         every service as a local process, until Ctrl-C
+    teleassist demo [--scenario S] [--out DIR]
+                                         record demonstrations by teleoperation, train, assist; write a report
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import secrets
+import sys
+import time
+from pathlib import Path
+
+from services.stack import MODULES, SCENARIOS, StackSettings, service_commands
+
+logger = logging.getLogger("teleassist")
+
+
+def _serve(name: str, argv: list[str]) -> int:
+    if name not in MODULES:
+        sys.stderr.write(f"unknown service {name!r}; expected one of {sorted(MODULES)}\n")
+        return 2
+    return importlib.import_module(f"{MODULES[name]}.__main__").run(argv)
+
+
+def api_token(workdir: Path) -> str:
+    """The REST token from TELEASSIST_API_TOKEN, else a new random one saved (mode 600) in ``workdir``."""
+    token = os.environ.get("TELEASSIST_API_TOKEN")
+    if token:
+        return token
+    token = secrets.token_urlsafe(24)
+    workdir.mkdir(parents=True, exist_ok=True)
+    path = workdir / "api-token"
+    path.write_text(token)
+    path.chmod(0o600)
+    return token
+
+
+def _up(args: argparse.Namespace) -> int:
+    from services.launcher import ProcessGroup, wait_ready
+    from teleassist.keys import Keys
+
+    workdir = Path(args.workdir)
+    settings = StackSettings(
+        scenario=args.scenario, namespace=args.namespace,
+        router_endpoint=f"tcp/127.0.0.1:{args.router_port}", api_port=args.api_port,
+        models_dir=args.models_dir, data_dir=str(workdir / "demonstrations"),
+        console_script=None if args.no_console else "paper",
+    )
+    token = api_token(workdir)
+    commands = service_commands(settings)
+    api_url = f"http://127.0.0.1:{args.api_port}"
+    with ProcessGroup(workdir / "logs", env={"TELEASSIST_API_TOKEN": token, "TELEASSIST_API_URL": api_url}) as group:
+        for name, argv in commands.items():
+            group.start(name, MODULES[name], argv)
+        try:
+            wait_ready(group, settings.router_endpoint, Keys(args.namespace),
+                       [n for n in commands if n != "zenoh-router"], api_url)
+        except RuntimeError as exc:
+            logger.error("%s", exc)
+            return 1
+        logger.info(
+            "teleassist is up (%s): REST %s/docs (token in %s or $TELEASSIST_API_TOKEN), Zenoh router %s, "
+            "logs in %s. Ctrl-C stops everything.",
+            args.scenario, api_url, workdir / "api-token", settings.router_endpoint, workdir / "logs",
+        )
+        try:
+            while True:
+                dead = group.dead()
+                if dead:
+                    p = dead[0]
+                    logger.error("%s exited with code %s:\n%s", p.name, p.popen.returncode, group.tail(p))
+                    return 1
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            logger.info("stopping")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if argv[:1] == ["serve"]:
+        if len(argv) < 2:
+            sys.stderr.write(f"usage: teleassist serve <service> [flags]; services: {sorted(MODULES)}\n")
+            return 2
+        return _serve(argv[1], argv[2:])
+    parser = argparse.ArgumentParser(prog="teleassist", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("serve", help="run one service (teleassist serve <service> -h)")
+    up = sub.add_parser("up", help="start every service locally until Ctrl-C")
+    up.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
+    up.add_argument("--namespace", default="default")
+    up.add_argument("--router-port", type=int, default=7447)
+    up.add_argument("--api-port", type=int, default=8000)
+    up.add_argument("--models-dir", default="models")
+    up.add_argument("--workdir", default="var/up")
+    up.add_argument("--no-console", action="store_true", help="do not start the scripted operator")
+    demo = sub.add_parser("demo", help="the end-to-end demonstration: record, train, assist, report")
+    demo.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
+    demo.add_argument("--out", default=None, help="report folder (default reports/<scenario>)")
+    demo.add_argument("--n-demos", type=int, default=6)
+    demo.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.command == "up":
+        return _up(args)
+    from services.demo.run import run_demo
+
+    return run_demo(args.scenario, Path(args.out or f"reports/{args.scenario}"), n_demos=args.n_demos, seed=args.seed)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

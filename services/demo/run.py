@@ -1,0 +1,334 @@
+"""``teleassist demo``: the paper's experiment end to end, through the real services.
+
+1. start the Zenoh router and the four services as separate local processes;
+2. collect demonstrations as the paper did, by teleoperation: for each, move the surface frame to a random pose and
+   let a scripted expert operator (operator-console ``--script expert --record``) drive the arm; the console
+   records what the arm did and uploads it to model-training over REST;
+3. train a TP-GMM from the demonstrations over REST and make it the active model;
+4. move the surface to a pose not seen in training and run the paper's scripted operator twice, with the model
+   switched off and on, recording the operator's commands, the fused references and the arm's states over Zenoh;
+5. write the report (figures, ``metrics.json``) and print a summary.
+
+Every stage that fails stops the demo with a non-zero exit code and the reason. The demo is a client of the
+services like any user tool: it talks to them over Zenoh and REST only.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import secrets
+import shutil
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+import zenoh
+
+from services.launcher import ProcessGroup, wait_ready
+from services.stack import MODULES, SCENARIOS, StackSettings, service_commands
+from teleassist.keys import Keys
+from teleassist.messages import (
+    ArmState,
+    FrameCommand,
+    FusionStatus,
+    MessageError,
+    OperatorCommand,
+    Reference,
+    TaskFrames,
+)
+from teleassist.robots import make_robot
+from teleassist.transport import (
+    LatestSlot,
+    ZenohOptions,
+    publisher_reliable,
+    subscribe_latest,
+    wait_for_subscribers,
+    zenoh_config,
+)
+
+logger = logging.getLogger("teleassist.demo")
+
+TASK = {
+    # scenario: (space, output part)
+    "planar-ndt": ("planar", "angle"),
+    "baxter-ndt": ("pose", "orientation"),
+}
+
+
+class DemoError(RuntimeError):
+    """A stage of the demo failed; the message says which and why."""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _decode(message_cls, sample: zenoh.Sample):
+    try:
+        return message_cls.decode(sample.payload.to_bytes())
+    except MessageError as exc:
+        logger.warning("dropped a malformed %s: %s", message_cls.__name__, exc)
+        return None
+
+
+@dataclass
+class StreamRecorder:
+    """Every state, command and reference of a run, in arrival order, timed by this process's monotonic clock."""
+
+    t0: float = field(default_factory=time.monotonic)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    states: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    commands: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    references: list[tuple[float, np.ndarray, np.ndarray, int]] = field(default_factory=list)
+    active: bool = False
+
+    def on_state(self, sample: zenoh.Sample) -> None:
+        if self.active:
+            msg = _decode(ArmState, sample)
+            if msg is None:
+                return
+            with self.lock:
+                self.states.append((time.monotonic() - self.t0, np.array(msg.pose)))
+
+    def on_command(self, sample: zenoh.Sample) -> None:
+        if self.active:
+            msg = _decode(OperatorCommand, sample)
+            if msg is not None and msg.enabled:
+                with self.lock:
+                    self.commands.append((time.monotonic() - self.t0, np.array(msg.pose)))
+
+    def on_reference(self, sample: zenoh.Sample) -> None:
+        if self.active:
+            msg = _decode(Reference, sample)
+            if msg is None:
+                return
+            with self.lock:
+                self.references.append((time.monotonic() - self.t0, np.array(msg.pose), np.array(msg.authority),
+                                        int(msg.status)))
+
+    def start(self) -> None:
+        with self.lock:
+            self.states.clear()
+            self.commands.clear()
+            self.references.clear()
+            self.t0 = time.monotonic()
+            self.active = True
+
+    def save(self, path: Path, space: str, surface: np.ndarray) -> None:
+        self.active = False
+        with self.lock:
+            if not (self.states and self.commands and self.references):
+                raise DemoError(
+                    f"the run recorded {len(self.states)} states, {len(self.commands)} commands and "
+                    f"{len(self.references)} references: a service is not publishing"
+                )
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(
+                path, space=np.array(space), surface=surface,
+                t_state=np.array([s[0] for s in self.states]), state=np.stack([s[1] for s in self.states]),
+                t_command=np.array([c[0] for c in self.commands]), command=np.stack([c[1] for c in self.commands]),
+                t_reference=np.array([r[0] for r in self.references]),
+                reference=np.stack([r[1] for r in self.references]),
+                authority=np.stack([r[2] for r in self.references]),
+                reference_status=np.array([r[3] for r in self.references]),
+            )
+
+
+class Demo:
+    """The running stack and the client side of the demo."""
+
+    def __init__(self, scenario: str, out: Path, n_demos: int, seed: int) -> None:
+        self.scenario = scenario
+        self.out = out
+        self.work = out / "work"
+        self.n_demos = n_demos
+        self.rng = np.random.default_rng(seed)
+        self.seed = seed
+        self.space, self.output_part = TASK[scenario]
+        self.token = secrets.token_urlsafe(24)
+        api_port = free_port()
+        self.settings = StackSettings(
+            scenario=scenario, router_endpoint=f"tcp/127.0.0.1:{free_port()}", api_port=api_port,
+            models_dir=str(self.work / "models"), data_dir=str(self.work / "demonstrations"),
+            default_model=False, console_script=None, seed=seed,
+        )
+        self.api = f"http://127.0.0.1:{api_port}"
+        self.keys = Keys(self.settings.namespace)
+        self.headers = {"Authorization": f"Bearer {self.token}"}
+        self.robot = make_robot(SCENARIOS[scenario][0])  # only to draw reachable surface poses
+
+    # ---- stages ---------------------------------------------------------------------------------------------
+    def run(self) -> int:
+        if self.work.exists():
+            shutil.rmtree(self.work)
+        env = {"TELEASSIST_API_TOKEN": self.token, "TELEASSIST_API_URL": self.api}
+        commands = service_commands(self.settings)
+        with ProcessGroup(self.work / "logs", env=env) as group:
+            self.group = group
+            self._stage("start the services", lambda: self._start(group, commands))
+            options = ZenohOptions(mode="client", connect=(self.settings.router_endpoint,), multicast_scouting=False)
+            with zenoh.open(zenoh_config(options)) as session:
+                self._session(session)
+                self._stage(f"record {self.n_demos} demonstrations by teleoperation", self._collect)
+                model_id = self._stage("train the task model", self._train)
+                test_surface = self.robot.random_reachable_surface_pose(self.rng)
+                self._stage("run the operator without assistance",
+                            lambda: self._reproduce("unassisted", test_surface, None))
+                self._stage("run the operator with assistance",
+                            lambda: self._reproduce("assisted", test_surface, model_id))
+        from services.demo.report import build_report
+
+        metrics, summary = self._stage("write the report", lambda: build_report(self.out, self.scenario))
+        (self.out / "summary.txt").write_text(summary + "\n")
+        logger.info("report in %s\n%s", self.out, summary)
+        comparison = metrics["comparison"]
+        if not (comparison["assistance_helps_near"] and comparison["operator_followed_far"]):
+            logger.error("the assisted run did not behave as learned (see %s/metrics.json): %s", self.out, comparison)
+            return 1
+        return 0
+
+    def _stage(self, what: str, fn):
+        logger.info("== %s", what)
+        t0 = time.monotonic()
+        result = fn()
+        logger.info("   done in %.1f s", time.monotonic() - t0)
+        return result
+
+    def _start(self, group: ProcessGroup, commands: dict[str, list[str]]) -> None:
+        for name, argv in commands.items():
+            group.start(name, MODULES[name], argv)
+        wait_ready(group, self.settings.router_endpoint, self.keys, [n for n in commands if n != "zenoh-router"],
+                   self.api, timeout_s=90.0)
+
+    def _session(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.frames: LatestSlot[TaskFrames] = LatestSlot(TaskFrames)
+        self.fusion: LatestSlot[FusionStatus] = LatestSlot(FusionStatus)
+        self.recorder = StreamRecorder()
+        self.subscribers = [
+            subscribe_latest(session, self.keys.task_frames, TaskFrames, self.frames),
+            subscribe_latest(session, self.keys.fusion_status, FusionStatus, self.fusion),
+            session.declare_subscriber(self.keys.arm_state, self.recorder.on_state),
+            session.declare_subscriber(self.keys.operator_command, self.recorder.on_command),
+            session.declare_subscriber(self.keys.reference, self.recorder.on_reference),
+        ]
+        self.frame_publisher = publisher_reliable(session, self.keys.frame_command)
+        wait_for_subscribers(self.frame_publisher, timeout_s=5.0)
+
+    def _move_surface(self, pose: np.ndarray, timeout_s: float = 15.0) -> np.ndarray:
+        """Command the surface frame to ``pose`` and wait until the arm shows it there (and still)."""
+        deadline = time.monotonic() + timeout_s
+        command = FrameCommand(space=self.space, name="surface", pose=pose)
+        last_put = 0.0
+        previous = None
+        while time.monotonic() < deadline:
+            if time.monotonic() - last_put > 1.0:  # a put may be lost before the subscriber is known
+                self.frame_publisher.put(command.encode())
+                last_put = time.monotonic()
+            time.sleep(0.1)
+            got = self.frames.peek()
+            if got is None:
+                continue
+            msg = got[0]
+            if "surface" not in msg.names:
+                raise DemoError(f"the arm publishes no 'surface' frame (frames: {msg.names})")
+            current = np.array(msg.poses[msg.names.index("surface")])
+            close = np.max(np.abs(current[:3] - pose[:3])) < 5e-3
+            still = previous is not None and np.max(np.abs(current - previous)) < 1e-5
+            previous = current
+            if close and still:
+                return current
+        raise DemoError(f"the surface frame did not reach {np.round(pose, 3).tolist()} within {timeout_s:.0f} s")
+
+    def _console(self, name: str, argv: list[str], timeout_s: float = 120.0) -> None:
+        common = ["--namespace", self.settings.namespace, "--connect", self.settings.router_endpoint,
+                  "--no-multicast-scouting"]
+        rc = self.group.run(name, MODULES["operator-console"], [*common, *argv], timeout_s)
+        if rc != 0:
+            log = (self.work / "logs" / f"{name}.log").read_text(errors="replace").splitlines()[-15:]
+            raise DemoError(f"{name} exited with code {rc}:\n" + "\n".join(log))
+
+    def _collect(self) -> None:
+        self._set_active_model(None)
+        (self.out / "demonstrations").mkdir(parents=True, exist_ok=True)
+        for i in range(self.n_demos):
+            surface = self._move_surface(self.robot.random_reachable_surface_pose(self.rng))
+            out = self.out / "demonstrations" / f"demo-{i:02d}.json"
+            self._console(f"operator-console-demo-{i:02d}", [
+                "--script", "expert", "--seed", str(self.seed * 1000 + i), "--record", f"demo-{i:02d}",
+                "--upload-url", self.api, "--output", str(out),
+            ])
+            logger.info("   demonstration %d/%d recorded with the surface at %s", i + 1, self.n_demos,
+                        np.round(surface, 3).tolist())
+
+    def _request(self, method: str, path: str, **kwargs) -> httpx.Response:
+        response = httpx.request(method, f"{self.api}/api/v1{path}", headers=self.headers, timeout=60.0, **kwargs)
+        if response.status_code >= 400:
+            raise DemoError(f"{method} {path} failed: HTTP {response.status_code} {response.text[:500]}")
+        return response
+
+    def _train(self) -> str:
+        demos = self._request("GET", "/demonstrations").json()
+        ids = [d["id"] for d in (demos["items"] if isinstance(demos, dict) else demos)]
+        if len(ids) != self.n_demos:
+            raise DemoError(f"model-training holds {len(ids)} demonstrations, expected {self.n_demos}")
+        model_id = f"{self.scenario}-demo"
+        job = self._request("POST", "/training-jobs", json={
+            "model_id": model_id, "demonstrations": ids, "frames": ["surface"], "input_parts": ["position"],
+            "output_parts": [self.output_part], "n_components": 2, "random_state": self.seed,
+        }).json()
+        deadline = time.monotonic() + 300.0
+        while True:
+            status = self._request("GET", f"/training-jobs/{job['id']}").json()
+            if status["status"] == "succeeded":
+                break
+            if status["status"] == "failed" or time.monotonic() > deadline:
+                raise DemoError(f"training did not succeed: {status}")
+            time.sleep(0.5)
+        document = self._request("GET", f"/models/{model_id}").content
+        (self.out / "model.json").write_bytes(document)
+        logger.info("   trained %s: %s", model_id, json.dumps(status.get("result", {})))
+        return model_id
+
+    def _set_active_model(self, model_id: str | None) -> None:
+        path = f"/robots/{self.settings.namespace}/active-model"
+        if model_id is None:
+            self._request("DELETE", path)
+        else:
+            self._request("PUT", path, json={"model_id": model_id, "version": None})
+        deadline = time.monotonic() + 15.0
+        while time.monotonic() < deadline:  # wait until the fusion uses it
+            got = self.fusion.peek()
+            if got is not None and (got[0].model_id or None) == model_id:
+                return
+            time.sleep(0.1)
+        raise DemoError(f"assistance-fusion did not switch to model {model_id!r} within 15 s")
+
+    def _reproduce(self, name: str, surface: np.ndarray, model_id: str | None) -> None:
+        self._set_active_model(model_id)
+        surface = self._move_surface(surface)
+        self.recorder.start()
+        self._console(f"operator-console-{name}", ["--script", "paper", "--transition-s", "1.5"])
+        self.recorder.save(self.out / "runs" / f"{name}.npz", self.space, surface)
+
+
+def run_demo(scenario: str, out: Path, *, n_demos: int = 6, seed: int = 0) -> int:
+    """Run the demo; 0 on success, 1 with the reason logged if a stage failed."""
+    if scenario not in TASK:
+        logger.error("unknown scenario %r; expected one of %s", scenario, sorted(TASK))
+        return 2
+    try:
+        return Demo(scenario, out, n_demos, seed).run()
+    except DemoError as exc:
+        logger.error("demo failed: %s", exc)
+        return 1
+    except RuntimeError as exc:  # the launcher's readiness errors
+        logger.error("demo failed: %s", exc)
+        return 1

@@ -1,0 +1,306 @@
+"""operator-console: publishes the operator's command at a fixed rate and records teleoperation sessions.
+
+The command comes from a source: a scripted operator (:mod:`teleassist.operator_scripts`: ``expert`` or
+``paper``) or a trajectory file. The console waits for the arm's state and task frames, moves smoothly from the
+arm's pose to the script's start, plays the script, and releases the dead-man switch (``enabled=False``) at the
+end so that the fusion holds the arm. With ``record`` it records what the arm did (tool states and frame poses) as
+a demonstration and uploads it to model-training over REST.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+import zenoh
+
+from teleassist import operator_scripts
+from teleassist.demonstration_io import demonstration_from_json, demonstration_to_json
+from teleassist.demonstrations import make_demonstration
+from teleassist.keys import Keys
+from teleassist.messages import ArmState, FusionStatus, Health, OperatorCommand, Reference, TaskFrames
+from teleassist.spaces import StateSpace, space_from_name
+from teleassist.transport import (
+    Counters,
+    LatestSlot,
+    ZenohOptions,
+    declare_health,
+    publisher_latest,
+    subscribe_latest,
+    zenoh_config,
+)
+
+logger = logging.getLogger("teleassist.operator_console")
+SERVICE = "operator-console"
+
+
+@dataclass(frozen=True)
+class Config:
+    """Settings of the operator console (see ``python -m services.operator_console --help``)."""
+
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    namespace: str = "default"
+    script: str = "paper"  # expert | paper | file
+    trajectory: str | None = None  # JSON file {"t": [...], "commands": [[...]...]} for script "file"
+    frame: str = "surface"  # the task frame the scripts are relative to
+    rate_hz: float = 100.0  # command rate
+    position_variance: float = 1e-2  # m^2; the operator's Gaussian (the inverse weight of the operator's input)
+    orientation_variance: float = 1e-2  # rad^2
+    script_duration_s: float = 8.0  # for the paper script
+    transition_s: float = 1.5  # smooth move from the arm's pose to the script's start
+    settle_s: float = 0.5  # the last command is held this long before the dead-man is released
+    seed: int = 0
+    record: str | None = None  # name of the demonstration to record
+    record_rate_hz: float = 100.0
+    upload_url: str | None = None  # model-training base URL, e.g. http://127.0.0.1:8000
+    api_token: str | None = None
+    output: str | None = None  # also write the recorded demonstration (JSON) here
+    wait_s: float = 10.0  # how long to wait for the arm's state and frames
+    repeat: bool = False  # play the script again and again (interactive stacks)
+    status_period_s: float = 1.0
+
+
+def operator_covariance(space: StateSpace, config: Config) -> np.ndarray:
+    """Diagonal covariance of the operator's Gaussian in tangent coordinates."""
+    variances = []
+    for part in space.parts:
+        v = config.position_variance if part.kind == "R" else config.orientation_variance
+        variances += [v] * part.n_tangent
+    return np.diag(variances)
+
+
+class Console:
+    """The imperative shell: Zenoh in and out, the script's clock, recording and upload."""
+
+    def __init__(self, config: Config, stop: threading.Event) -> None:
+        self.config = config
+        self.stop = stop
+        self.keys = Keys(config.namespace)
+        self.counters = Counters(["commands", "states_rejected", "frames_rejected"])
+        self.states: LatestSlot[ArmState] = LatestSlot(ArmState)
+        self.frames: LatestSlot[TaskFrames] = LatestSlot(TaskFrames)
+        self.fusion: LatestSlot[FusionStatus] = LatestSlot(FusionStatus)
+        self.references: LatestSlot[Reference] = LatestSlot(Reference)
+        self.started = time.monotonic()
+        self.phase = "waiting"
+
+    def health(self) -> Health:
+        return Health(
+            service=SERVICE, status="ok", detail=self.phase, uptime_s=time.monotonic() - self.started,
+            counters=self.counters.snapshot(),
+        )
+
+    def run(self, session: zenoh.Session) -> int:
+        subs = [
+            subscribe_latest(session, self.keys.arm_state, ArmState, self.states),
+            subscribe_latest(session, self.keys.task_frames, TaskFrames, self.frames),
+            subscribe_latest(session, self.keys.fusion_status, FusionStatus, self.fusion),
+            subscribe_latest(session, self.keys.reference, Reference, self.references),
+        ]
+        publisher = publisher_latest(session, self.keys.operator_command)
+        try:
+            with declare_health(session, self.keys, SERVICE, self.health):
+                while True:
+                    rc = self._play(publisher)
+                    if not self.config.repeat or self.stop.is_set():
+                        return rc
+                    self.stop.wait(1.0)
+        finally:
+            for s in subs:
+                s.undeclare()
+            publisher.undeclare()
+
+    def _wait_inputs(self) -> tuple[ArmState, TaskFrames] | None:
+        deadline = time.monotonic() + self.config.wait_s
+        while time.monotonic() < deadline and not self.stop.is_set():
+            state, frames = self.states.peek(), self.frames.peek()
+            if state is not None and frames is not None:
+                return state[0], frames[0]
+            time.sleep(0.01)
+        return None
+
+    def _play(self, publisher: zenoh.Publisher) -> int:
+        cfg = self.config
+        got = self._wait_inputs()
+        if got is None:
+            logger.error("no arm state and task frames on %s / %s within %.1f s: is arm-simulation running?",
+                         self.keys.arm_state, self.keys.task_frames, cfg.wait_s)
+            return 2
+        state, frames = got
+        space = space_from_name(state.space)
+        if cfg.frame not in frames.names:
+            logger.error("task frame %r is not published (frames: %s)", cfg.frame, frames.names)
+            return 2
+        surface = np.asarray(frames.poses[frames.names.index(cfg.frame)])
+        try:
+            t_script, commands = self._script(space, surface)
+        except (ValueError, OSError) as exc:
+            logger.error("cannot build the %r script: %s", cfg.script, exc)
+            return 2
+        covariance = operator_covariance(space, cfg)
+        start = np.asarray(state.pose)
+        logger.info("playing the %r script (%.1f s) on %s, %s space, frame %r at %s",
+                    cfg.script, t_script[-1], self.keys.operator_command, space.name, cfg.frame,
+                    np.round(surface, 3).tolist())
+        recorder = _Recorder(space, cfg.record_rate_hz) if cfg.record else None
+        dt = 1.0 / cfg.rate_hz
+        total = cfg.transition_s + t_script[-1] + cfg.settle_s
+        seq = 0
+        t0 = time.monotonic()
+        next_t = t0
+        next_status = t0
+        while not self.stop.is_set():
+            now = time.monotonic()
+            elapsed = now - t0
+            if elapsed > total:
+                break
+            if elapsed < cfg.transition_s:
+                self.phase = "transition"
+                alpha = 0.5 - 0.5 * np.cos(np.pi * elapsed / cfg.transition_s)
+                command = space.exp(start, alpha * space.log(start, commands[0]))
+            else:
+                self.phase = "script"
+                script_t = elapsed - cfg.transition_s
+                command = operator_scripts.sample(t_script, commands, space, script_t)
+                if recorder is not None and script_t <= t_script[-1]:
+                    recorder.offer(script_t, self.states.peek(), self.frames.peek())
+            publisher.put(OperatorCommand(
+                seq=seq, space=space.name, pose=command, covariance=covariance, enabled=True, source=cfg.script,
+            ).encode())
+            seq += 1
+            self.counters.increment("commands")
+            if now >= next_status:
+                self._log_status(elapsed, command)
+                next_status += cfg.status_period_s
+            next_t += dt
+            if next_t < time.monotonic() - 5 * dt:
+                next_t = time.monotonic()
+            time.sleep(max(0.0, next_t - time.monotonic()))
+        # Release the dead-man switch: the fusion holds the arm where it is.
+        for _ in range(5):
+            publisher.put(OperatorCommand(
+                seq=seq, space=space.name, pose=command, covariance=covariance, enabled=False, source=cfg.script,
+            ).encode())
+            seq += 1
+            time.sleep(dt)
+        self.phase = "done"
+        if self.stop.is_set():
+            logger.info("stopped")
+            return 0
+        if recorder is not None:
+            return self._finish_recording(recorder, space)
+        return 0
+
+    def _script(self, space: StateSpace, surface: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.config
+        if cfg.script == "file":
+            if not cfg.trajectory:
+                raise ValueError("script 'file' needs --trajectory FILE")
+            doc = json.loads(Path(cfg.trajectory).read_text())
+            return operator_scripts.load_trajectory(doc["t"], doc["commands"], space)
+        rng = np.random.default_rng(cfg.seed)
+        kwargs = {"duration_s": cfg.script_duration_s} if cfg.script == "paper" else {}
+        return operator_scripts.script(cfg.script, space, surface, rng, **kwargs)
+
+    def _log_status(self, elapsed: float, command: np.ndarray) -> None:
+        state, fusion, ref = self.states.peek(), self.fusion.peek(), self.references.peek()
+        arm = np.round(state[0].pose, 3).tolist() if state else None
+        status = f"{fusion[0].status_text or fusion[0].status}" if fusion else "no fusion status"
+        authority = np.round(ref[0].authority, 2).tolist() if ref else None
+        model = f"{ref[0].model_id}@{ref[0].model_version}" if ref and ref[0].model_id else "none"
+        logger.info("t=%5.1fs %-10s command=%s arm=%s model=%s authority=%s fusion=%s", elapsed, self.phase,
+                    np.round(command, 3).tolist(), arm, model, authority, status)
+
+    def _finish_recording(self, recorder: _Recorder, space: StateSpace) -> int:
+        cfg = self.config
+        try:
+            demo = recorder.demonstration(cfg.record or "recording", cfg.frame, cfg.script)
+        except ValueError as exc:
+            logger.error("the recording is not a valid demonstration: %s", exc)
+            return 3
+        document = demonstration_to_json(demo)
+        if cfg.output:
+            Path(cfg.output).parent.mkdir(parents=True, exist_ok=True)
+            Path(cfg.output).write_bytes(document)
+            logger.info("wrote the demonstration %r (%d samples) to %s", demo.name, demo.n_samples, cfg.output)
+        if cfg.upload_url:
+            return upload_demonstration(cfg.upload_url, cfg.api_token, document)
+        return 0
+
+
+class _Recorder:
+    """Collects (t, tool state, frame poses) at a fixed rate from the newest messages."""
+
+    def __init__(self, space: StateSpace, rate_hz: float) -> None:
+        self.space = space
+        self.period = 1.0 / rate_hz
+        self.next_t = 0.0
+        self.t: list[float] = []
+        self.X: list[np.ndarray] = []
+        self.frames: list[tuple[list[str], np.ndarray]] = []
+        self.last_state_seq = -1
+
+    def offer(self, t: float, state, frames) -> None:
+        if t < self.next_t or state is None or frames is None:
+            return
+        if state[0].seq == self.last_state_seq:
+            return  # no new state since the last sample
+        self.last_state_seq = state[0].seq
+        self.next_t = t + self.period
+        self.t.append(t)
+        self.X.append(np.array(state[0].pose))
+        self.frames.append((list(frames[0].names), np.array(frames[0].poses)))
+
+    def demonstration(self, name: str, frame: str, script: str):
+        if len(self.t) < 2:
+            raise ValueError(f"only {len(self.t)} samples were recorded: did the arm publish its state?")
+        names = self.frames[0][0]
+        poses = {n: np.stack([p[fn.index(n)] for fn, p in self.frames]) for n in names}
+        return make_demonstration(
+            self.space, np.array(self.t), np.stack(self.X), poses, name,
+            {"recorded_by": SERVICE, "script": script, "task_frame": frame},
+        )
+
+
+def upload_demonstration(url: str, token: str | None, document: bytes) -> int:
+    """POST a demonstration (JSON) to model-training; 0 on success."""
+    headers = {"Content-Type": "application/json"}
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    try:
+        response = httpx.post(f"{url.rstrip('/')}/api/v1/demonstrations", content=document, headers=headers,
+                              timeout=30.0)
+    except httpx.HTTPError as exc:
+        logger.error("upload to %s failed: %s", url, exc)
+        return 4
+    if response.status_code != 201:
+        logger.error("upload to %s refused: HTTP %d %s", url, response.status_code, response.text[:500])
+        return 4
+    logger.info("uploaded the demonstration: %s", response.json())
+    return 0
+
+
+def main(config: Config) -> int:
+    """Run the console until its script ends (or SIGINT/SIGTERM)."""
+    stop = threading.Event()
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    if threading.current_thread() is threading.main_thread():
+        for s in previous:
+            signal.signal(s, lambda *_: stop.set())
+    try:
+        with zenoh.open(zenoh_config(config.zenoh)) as session:
+            return Console(config, stop).run(session)
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+
+__all__ = ["Config", "demonstration_from_json", "main", "operator_covariance", "upload_demonstration"]

@@ -1,0 +1,61 @@
+"""The one definition of how the services are started together, locally and in docker-compose.
+
+:func:`service_commands` gives each service's command line (module and flags). The local launcher
+(:mod:`services.launcher`) runs exactly these as processes; ``docker-compose.yml`` runs the same modules with the
+same flags in containers, and a test holds the two together.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+SCENARIOS = {
+    # scenario: (robot, default shipped model)
+    "planar-ndt": ("planar", "planar-ndt"),
+    "baxter-ndt": ("baxter", "baxter-ndt"),
+}
+
+MODULES = {
+    "zenoh-router": "services.zenoh_router",
+    "arm-simulation": "services.arm_simulation",
+    "assistance-fusion": "services.assistance_fusion",
+    "model-training": "services.model_training",
+    "operator-console": "services.operator_console",
+}
+
+
+@dataclass(frozen=True)
+class StackSettings:
+    """Where the services find each other and their files."""
+
+    scenario: str = "planar-ndt"
+    namespace: str = "default"
+    router_endpoint: str = "tcp/127.0.0.1:7447"  # the router listens here; every service connects to it
+    api_host: str = "127.0.0.1"
+    api_port: int = 8000
+    models_dir: str = "models"
+    data_dir: str = "var/demonstrations"
+    default_model: bool = True  # start with the scenario's shipped model active
+    console_script: str | None = "paper"  # None: no scripted operator in the stack
+    seed: int = 0
+
+
+def service_commands(settings: StackSettings) -> dict[str, list[str]]:
+    """Service name -> argv after ``python -m <module>`` (see :data:`MODULES`), router first."""
+    if settings.scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {settings.scenario!r}; expected one of {sorted(SCENARIOS)}")
+    robot, model = SCENARIOS[settings.scenario]
+    common = ["--namespace", settings.namespace, "--connect", settings.router_endpoint, "--no-multicast-scouting"]
+    training = [*common, "--host", settings.api_host, "--port", str(settings.api_port),
+                "--models-dir", settings.models_dir, "--data-dir", settings.data_dir]
+    if settings.default_model:
+        training += ["--default-active-model", model]
+    commands = {
+        "zenoh-router": ["--listen", settings.router_endpoint],
+        "arm-simulation": [*common, "--robot", robot, "--seed", str(settings.seed)],
+        "assistance-fusion": [*common],
+        "model-training": training,
+    }
+    if settings.console_script is not None:
+        commands["operator-console"] = [*common, "--script", settings.console_script, "--repeat"]
+    return commands
