@@ -2,9 +2,11 @@
 
 Run: python bench/bench_em.py
 
-Pose data (D = 7 ambient, 6 tangent), P = 2 frames, K = 5 components, N = 1e4 and 1e5 samples; both with BLAS
-limited to one thread. scikit-learn fits one full 14-dimensional covariance per component on the stacked data;
-the TP-GMM fits two 6-dimensional ones (the block structure of eq. (1)), on the quaternion manifold.
+P = 2 frames, K = 5 components, N = 1e4 and 1e5 samples, D = 7: pose data (position + unit quaternion, 6 tangent
+dimensions, on the manifold) and plain 7-D Euclidean data; both with BLAS limited to one thread. scikit-learn fits
+one full 14-dimensional covariance per component on the stacked data; the TP-GMM fits two 7- (or 6-) dimensional
+ones (the block structure of eq. (1)). On the pose manifold every residual needs a quaternion logarithm (an atan2
+per sample, component and frame), which the Euclidean case does not pay.
 """
 
 from __future__ import annotations
@@ -14,10 +16,11 @@ import warnings
 
 import numpy as np
 from sklearn.mixture import GaussianMixture
-from teleassist import quaternion as quat
-from teleassist.spaces import POSE
-from teleassist.tpgmm import TPGMM
 from threadpoolctl import threadpool_limits
+
+from teleassist import quaternion as quat
+from teleassist.spaces import POSE, euclidean
+from teleassist.tpgmm import TPGMM
 
 N_ITER = 10
 
@@ -49,19 +52,21 @@ def per_iteration(make) -> tuple[float, float]:
 
 def main() -> None:
     rng = np.random.default_rng(0)
-    for n in (10_000, 100_000):
+    for space, n in ((POSE, 10_000), (POSE, 100_000), (euclidean(7), 10_000), (euclidean(7), 100_000)):
         X = data(n, rng)
+        if space is not POSE:
+            X = X + 0.1 * rng.normal(size=X.shape)  # plain 7-D vectors: no unit-norm constraint
         stacked = np.concatenate([X[0], X[1]], axis=1)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             ours, ours_init = per_iteration(
-                lambda k, X=X: TPGMM(POSE, 5, max_iter=k, min_iter=k, tol=0, random_state=0).fit(X)
+                lambda k, X=X, space=space: TPGMM(space, 5, max_iter=k, min_iter=k, tol=0, random_state=0).fit(X)
             )
             ref, ref_init = per_iteration(
                 lambda k, s=stacked: GaussianMixture(5, max_iter=k, tol=0, random_state=0).fit(s)
             )
         print(
-            f"N={n:>7d}: TP-GMM {ours * 1e3:8.2f} ms/iter | sklearn GaussianMixture (stacked 14-D) "
+            f"{space.name:12s} N={n:>7d}: TP-GMM {ours * 1e3:8.2f} ms/iter | sklearn GaussianMixture (stacked 14-D) "
             f"{ref * 1e3:8.2f} ms/iter | speed-up {ref / ours:4.2f}x per iteration "
             f"(fit of 2 iterations with initialisation: {ours_init:.2f} s vs {ref_init:.2f} s)"
         )

@@ -274,7 +274,9 @@ class TPGMM:
 
     def _e_step(self, X: Array, r: Array | None = None) -> tuple[float, Array]:
         weighted = self._estimate_weighted_log_prob(X, r)
-        log_norm = logsumexp(weighted, axis=1)
+        # log-sum-exp over components: subtract each sample's largest term before exponentiating
+        top = weighted.max(axis=1, keepdims=True)
+        log_norm = np.log(np.exp(weighted - top).sum(axis=1)) + top[:, 0]
         return float(np.mean(log_norm)), weighted - log_norm[:, None]
 
     def _m_step(self, X: Array, resp: Array, r: Array | None = None) -> Array:
@@ -290,12 +292,11 @@ class TPGMM:
         self.weights_ = nk / N
         w = (resp / nk).T  # (K, N), each row sums to one
         n_mean_iter = 1 if self.space.is_euclidean else self.n_mean_iter
+        r = self._residuals(X) if r is None else r  # (P, K, d, N)
         for _ in range(n_mean_iter):
-            r = self._residuals(X) if r is None else r  # (P, K, d, N)
             step = np.einsum("kn,pkdn->pkd", w, r)
             self.means_ = self.space.exp(self.means_, step)
-            r = r - step[..., None] if self.space.is_euclidean else None
-        r = self._residuals(X) if r is None else r
+            r = self.space.shift_log_many(self.means_, X, r, step)
         cov = (r * w[None, :, None, :]) @ np.swapaxes(r, -1, -2)  # (P, K, d, d)
         cov += self.reg_covar * np.eye(d)
         self.covariances_ = self._floor_eigenvalues(0.5 * (cov + np.swapaxes(cov, -1, -2)))
