@@ -169,6 +169,8 @@ def predict_kernel(
             _exp(step, e)
             _qmul(m, e, tmp)
             m[:] = tmp
+            if step[0] * step[0] + step[1] * step[1] + step[2] * step[2] < 1e-24:  # gmr.MEAN_TOL
+                break
         for k in range(K):
             _log_rel(m, means[k], d[k])
             _jr(d[k], True, J)

@@ -89,7 +89,7 @@ class AssistModel:
     kind: int
     out_block: tuple[Array, Array]
     other_block: tuple[Array, Array]
-    n_mean_iter: int = 3
+    n_mean_iter: int = 20
     n_fuse_iter: int = 20
 
     @classmethod
@@ -205,7 +205,7 @@ def predict(model: AssistModel, data: AssistData, x_in: Array) -> tuple[Array, A
     """
     reg = data.reg
     if not model.fast:
-        g = condition(reg, x_in[None, :])
+        g = condition(reg, x_in[None, :], n_mean_iter=model.n_mean_iter)
         return g.mean[0], g.covariance[0]
     mean = np.empty(model.out_space.n_ambient)
     cov = np.empty((model.out_space.n_tangent,) * 2)
@@ -251,7 +251,7 @@ def assist_tick(
             model.n_fuse_iter, FUSE_TOL, data.fused_mean, data.fused_precision, data.fused_authority,
         )
     else:
-        g = condition(reg, state[model.in_ambient][None, :])
+        g = condition(reg, state[model.in_ambient][None, :], n_mean_iter=model.n_mean_iter)
         data.model_mean[:], data.model_covariance[:] = g.mean[0], g.covariance[0]
         fused = fuse(model.out_space, g.mean[0], g.covariance[0], command[oi], command_covariance[model.out_block])
         data.fused_mean[:] = fused.mean

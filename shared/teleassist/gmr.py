@@ -30,6 +30,7 @@ from teleassist.gaussian import log_density_from_residuals, precision_cholesky, 
 from teleassist.spaces import StateSpace
 
 Array = NDArray[np.float64]
+MEAN_TOL = 1e-24  # squared norm of a Karcher-mean step (rad^2) at which eq. (7)'s mean has converged
 
 
 def global_mixture(
@@ -123,6 +124,7 @@ def regression(
     s_ii = cov[:, ti[:, None], ti]
     s_oi = cov[:, to[:, None], ti]
     s_oo = cov[:, to[:, None], to]
+    prec_chol_in = precision_cholesky(s_ii, "input block of a component covariance")
     coef = np.swapaxes(np.linalg.solve(s_ii, np.swapaxes(s_oi, -1, -2)), -1, -2)  # S_OI S_II^-1, S_II symmetric
     cov_out = s_oo - coef @ np.swapaxes(s_oi, -1, -2)
     return Regression(
@@ -131,7 +133,7 @@ def regression(
         log_weights=np.log(np.asarray(weights, dtype=float)),
         mean_in=means[:, ai],
         mean_out=means[:, ao],
-        prec_chol_in=precision_cholesky(s_ii, "input block of a component covariance"),
+        prec_chol_in=prec_chol_in,
         coef=coef,
         cov_out=0.5 * (cov_out + np.swapaxes(cov_out, -1, -2)),
     )
@@ -161,7 +163,7 @@ class GMRResult:
     covariance: Array
 
 
-def condition(reg: Regression, x_in: ArrayLike, *, n_mean_iter: int = 5) -> GMRResult:
+def condition(reg: Regression, x_in: ArrayLike, *, n_mean_iter: int = 20) -> GMRResult:
     """GMR for a batch of inputs, eqs. (3)-(7).
 
     Parameters
@@ -170,7 +172,8 @@ def condition(reg: Regression, x_in: ArrayLike, *, n_mean_iter: int = 5) -> GMRR
         From :func:`regression`.
     x_in : array-like of shape (n_queries, n_ambient_in)
     n_mean_iter : int
-        Gauss-Newton iterations of the Karcher mean in (7) (one is exact on Euclidean outputs).
+        Most Gauss-Newton iterations of the Karcher mean in (7); they stop once every step's squared norm is
+        below ``MEAN_TOL`` (one is exact on Euclidean outputs).
     """
     x_in = np.asarray(x_in, dtype=float)
     r = reg.in_space.log(reg.mean_in[None, :, :], x_in[:, None, :])  # (n, K, d_in)
@@ -186,7 +189,7 @@ def condition(reg: Regression, x_in: ArrayLike, *, n_mean_iter: int = 5) -> GMRR
 
 
 def collapse(
-    space: StateSpace, resp: Array, means: Array, covariances: Array, *, n_mean_iter: int = 5
+    space: StateSpace, resp: Array, means: Array, covariances: Array, *, n_mean_iter: int = 20
 ) -> tuple[Array, Array]:
     """Moment-match a batch of mixtures by one Gaussian each, eq. (7), with the spread-of-means term.
 
@@ -203,6 +206,8 @@ def collapse(
         d = space.log(mean[:, None, :], means)  # (n, K, d)
         step = np.einsum("nk,nkd->nd", resp, d)
         mean = space.exp(mean, step)
+        if np.max(np.sum(step * step, axis=-1)) < MEAN_TOL:
+            break
     d = space.log(mean[:, None, :], means)
     dbar = np.einsum("nk,nkd->nd", resp, d)
     J = space.transport(d)

@@ -269,7 +269,7 @@ class StateSpace:
         for _ in range(n_iter):
             step = w @ self.log(mu, X)
             mu = self.exp(mu, step)
-            if step @ step < tol:
+            if step @ step < tol * tol:
                 break
         return mu
 

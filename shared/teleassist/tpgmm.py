@@ -77,7 +77,7 @@ class TPGMM:
         Floor of every covariance eigenvalue after regularisation (same units); guards against components that
         collapse onto fewer samples than dimensions.
     max_iter, min_iter : int, default=100, 5
-        Bounds on EM iterations.
+        Bounds on EM iterations (``min_iter`` is capped at ``max_iter``).
     tol : float, default=1e-5
         Stop when the gain of the average log-likelihood per sample is below this.
     init_params : {"kmeans++", "time"}, default="kmeans++"
@@ -149,13 +149,14 @@ class TPGMM:
             raise ValueError(f"reg_covar must be a finite non-negative variance, got {self.reg_covar!r}")
         if not (np.isfinite(self.min_eigenvalue) and self.min_eigenvalue > 0):
             raise ValueError(f"min_eigenvalue must be positive, got {self.min_eigenvalue!r}")
-        if self.max_iter < 1 or self.min_iter < 0 or self.min_iter > self.max_iter:
-            raise ValueError(
-                f"need 0 <= min_iter <= max_iter and max_iter >= 1, got min_iter={self.min_iter}, "
-                f"max_iter={self.max_iter}"
-            )
-        if self.tol < 0:
-            raise ValueError(f"tol must be non-negative, got {self.tol}")
+        for name in ("max_iter", "min_iter", "n_mean_iter"):
+            value = getattr(self, name)
+            if not isinstance(value, int | np.integer) or value < (0 if name == "min_iter" else 1):
+                raise ValueError(
+                    f"{name} must be an integer >= {0 if name == 'min_iter' else 1}, got {value!r}"
+                )
+        if not (np.isfinite(self.tol) and self.tol >= 0):
+            raise ValueError(f"tol must be finite and non-negative, got {self.tol}")
         if self.init_params not in ("kmeans++", "time"):
             raise ValueError(f"init_params must be 'kmeans++' or 'time', got {self.init_params!r}")
 
@@ -197,7 +198,7 @@ class TPGMM:
             log_prob_norm, log_resp = self._e_step(X, r)
             history.append(log_prob_norm)
             r = self._m_step(X, np.exp(log_resp), r)
-            if n_iter >= max(self.min_iter, 2) and abs(history[-1] - history[-2]) < self.tol:
+            if n_iter >= max(min(self.min_iter, self.max_iter), 2) and abs(history[-1] - history[-2]) < self.tol:
                 self.converged_ = True
                 break
         self.n_iter_ = n_iter
@@ -374,6 +375,7 @@ def select_n_components(
         Criterion value per candidate (BIC: lower is better; heldout: higher is better).
     """
     X = np.asarray(X, dtype=float)
+    phase = None if phase is None else np.asarray(phase, dtype=float)
     scores: dict[int, float] = {}
     if criterion == "bic":
         for k in candidates:

@@ -1,0 +1,158 @@
+"""The per-tick assistance (assist.py) against its readable twin and against independent compositions."""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+
+import numpy as np
+import pytest
+
+from teleassist import quaternion as quat
+from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
+from teleassist.fusion import fuse
+from teleassist.gmr import condition, global_mixture, regression
+from teleassist.lqr import scalar_gains, tracking_gains_exact
+from teleassist.spaces import PLANAR, POSE, StateSpace
+
+
+def random_pose(space: StateSpace, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+    shape = () if n is None else (n,)
+    if space is POSE:
+        return np.concatenate([rng.normal(size=(*shape, 3)) * 0.3, quat.from_rotvec(rng.normal(size=(*shape, 3)))],
+                              axis=-1)
+    return np.concatenate([rng.normal(size=(*shape, 2)) * 0.3, rng.uniform(-np.pi, np.pi, size=(*shape, 1))],
+                          axis=-1)
+
+
+def random_task(space: StateSpace, n_components: int, n_frames: int, rng: np.random.Generator):
+    d = space.n_tangent
+    means = random_pose(space, rng, n_frames * n_components).reshape(n_frames, n_components, -1)
+    A = rng.normal(size=(n_frames, n_components, d, d)) * 0.3
+    covs = A @ np.swapaxes(A, -1, -2) + 1e-3 * np.eye(d)
+    return types.SimpleNamespace(
+        model_id="m", version=1, space=space, frame_names=tuple(f"f{j}" for j in range(n_frames)),
+        input_parts=("position",), output_parts=(space.parts[1].name,),
+        weights=rng.dirichlet(np.ones(n_components)), means=means, covariances=covs,
+    )
+
+
+CASES = [
+    (PLANAR, 2, 1),  # the paper's planar task
+    (POSE, 2, 1),  # the paper's Baxter task
+    (POSE, 5, 2),  # a two-frame pose task
+]
+
+
+@pytest.mark.parametrize(("space", "n_components", "n_frames"), CASES)
+def test_compiled_tick_equals_the_numpy_twin(space, n_components, n_frames, rng) -> None:
+    task = random_task(space, n_components, n_frames, rng)
+    fast = AssistModel.build(task)
+    slow = dataclasses.replace(fast, fast=False)
+    assert fast.fast
+    d_fast, d_slow = AssistData.for_model(fast), AssistData.for_model(slow)
+    frames = random_pose(space, rng, n_frames)
+    for _ in range(5):
+        state, command = random_pose(space, rng), random_pose(space, rng)
+        cov = np.eye(space.n_tangent) * 10 ** rng.uniform(-3, 0)
+        assist_tick(fast, d_fast, frames, state, command, cov)
+        assist_tick(slow, d_slow, frames, state, command, cov)
+        np.testing.assert_allclose(d_fast.reference, d_slow.reference, atol=1e-9)
+        np.testing.assert_allclose(d_fast.model_covariance, d_slow.model_covariance, atol=1e-9)
+        np.testing.assert_allclose(d_fast.stiffness, d_slow.stiffness, rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(d_fast.damping, d_slow.damping, rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(d_fast.authority, d_slow.authority, atol=1e-8)
+
+
+@pytest.mark.parametrize(("space", "n_components", "n_frames"), CASES)
+def test_tick_equals_an_independent_composition(space, n_components, n_frames, rng) -> None:
+    """frames product -> GMR -> fusion -> scipy's DARE -> world frame, composed here step by step."""
+    task = random_task(space, n_components, n_frames, rng)
+    config = AssistConfig(min_variance=1e-12)  # no saturation: compare with the exact DARE
+    model = AssistModel.build(task, config)
+    data = AssistData.for_model(model)
+    frames = random_pose(space, rng, n_frames)
+    state, command = random_pose(space, rng), random_pose(space, rng)
+    cov = np.diag(rng.uniform(1e-3, 1e-1, space.n_tangent))
+    assist_tick(model, data, frames, state, command, cov)
+
+    means, covs = global_mixture(space, task.means, task.covariances, frames)
+    g = condition(regression(space, task.weights, means, covs, task.input_parts, task.output_parts),
+                  state[None, space.ambient_indices(task.input_parts)])
+    out = space.tangent_indices(task.output_parts)
+    sub = space.subspace(task.output_parts)
+    fused = fuse(sub, g.mean[0], g.covariance[0], command[space.ambient_indices(task.output_parts)],
+                 cov[np.ix_(out, out)])
+    reference = command.copy()
+    reference[space.ambient_indices(task.output_parts)] = fused.mean
+    precision = np.linalg.inv(cov)
+    precision[out, :] = 0.0
+    precision[:, out] = 0.0
+    precision[np.ix_(out, out)] = np.linalg.inv(fused.covariance)
+    kp, kd = tracking_gains_exact(precision, config.control_cost, config.dt_s)
+    if space is POSE:  # body frame of the reference -> world frame
+        rot = np.eye(6)
+        rot[3:, 3:] = quat.matrix_from_quaternion(reference[3:])
+        kp, kd = rot @ kp @ rot.T, rot @ kd @ rot.T
+    np.testing.assert_allclose(data.reference, reference, atol=1e-9)
+    np.testing.assert_allclose(data.stiffness, kp, rtol=1e-6, atol=1e-6 * np.abs(kp).max())
+    np.testing.assert_allclose(data.damping, kd, rtol=1e-6, atol=1e-6 * np.abs(kd).max())
+    np.testing.assert_allclose(data.authority[out], fused.authority, atol=1e-8)
+    assert np.all(data.authority[np.setdiff1d(np.arange(space.n_tangent), out)] == 0.0)
+
+
+def test_passthrough_follows_the_operator_with_its_own_gains(rng) -> None:
+    model = AssistModel.build(random_task(POSE, 2, 1, rng), AssistConfig(min_variance=1e-12))
+    data = AssistData.for_model(model)
+    command = random_pose(POSE, rng)
+    cov = np.eye(6) * 1e-2
+    passthrough_tick(model, data, command, cov)
+    np.testing.assert_array_equal(data.reference, command)
+    kp, kd = tracking_gains_exact(np.linalg.inv(cov), 1e-2, 1e-3)
+    np.testing.assert_allclose(data.stiffness, kp, rtol=1e-8, atol=1e-10)  # isotropic: rotation changes nothing
+    np.testing.assert_allclose(data.damping, kd, rtol=1e-8, atol=1e-10)
+    assert not data.authority.any()
+
+
+def test_the_variance_floor_bounds_the_stiffness(rng) -> None:
+    task = random_task(PLANAR, 2, 1, rng)
+    task.covariances = task.covariances * 1e-9  # a model that is almost certain
+    config = AssistConfig(min_variance=1e-4)
+    model = AssistModel.build(task, config)
+    data = AssistData.for_model(model)
+    assist_tick(model, data, random_pose(PLANAR, rng, 1), random_pose(PLANAR, rng), random_pose(PLANAR, rng),
+                np.eye(3) * 1e-9)
+    kp_max, _ = scalar_gains(np.array([1.0 / (config.min_variance * config.control_cost)]), config.dt_s)
+    assert np.linalg.eigvalsh(data.stiffness).max() <= kp_max[0] * (1 + 1e-6)
+
+
+def test_the_world_mixture_is_recomputed_only_when_a_frame_moves(rng) -> None:
+    model = AssistModel.build(random_task(PLANAR, 2, 1, rng))
+    data = AssistData.for_model(model)
+    frames, state, command, cov = random_pose(PLANAR, rng, 1), random_pose(PLANAR, rng), random_pose(PLANAR, rng), \
+        np.eye(3) * 1e-2
+    for _ in range(3):
+        assist_tick(model, data, frames, state, command, cov)
+    assert data.n_mixture_updates == 1
+    assist_tick(model, data, frames + 1e-9, state, command, cov)  # below frame_tolerance
+    assert data.n_mixture_updates == 1
+    assist_tick(model, data, frames + 1e-3, state, command, cov)
+    assert data.n_mixture_updates == 2
+
+
+def test_rotating_the_whole_scene_rotates_the_reference_and_its_gains(rng) -> None:
+    """Frames, state and command moved by one rigid motion: the reference moves with them (pose task)."""
+    task = random_task(POSE, 2, 1, rng)
+    model = AssistModel.build(task)
+    a, b = AssistData.for_model(model), AssistData.for_model(model)
+    frames, state, command = random_pose(POSE, rng, 1), random_pose(POSE, rng), random_pose(POSE, rng)
+    cov = np.eye(6) * 1e-2
+    motion = random_pose(POSE, rng)
+    A, bb = POSE.frame_from_pose(motion)
+    moved = [POSE.from_local(x, A, bb) for x in (frames, state, command)]
+    assist_tick(model, a, frames, state, command, cov)
+    assist_tick(model, b, *moved, cov)
+    np.testing.assert_allclose(POSE.log(POSE.from_local(a.reference, A, bb), b.reference), 0.0, atol=1e-8)
+    rot = np.kron(np.eye(2), quat.matrix_from_quaternion(motion[3:]))
+    np.testing.assert_allclose(b.stiffness, rot @ a.stiffness @ rot.T, rtol=1e-6, atol=1e-6 * a.stiffness.max())
+    np.testing.assert_allclose(b.authority, a.authority, atol=1e-8)
