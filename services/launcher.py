@@ -104,6 +104,17 @@ class ProcessGroup:
         self.stop_all()
 
 
+def open_when_up(options: ZenohOptions, deadline: float) -> zenoh.Session:
+    """Open a session to a router that may still be starting: retry until ``deadline`` (monotonic)."""
+    while True:
+        try:
+            return zenoh.open(zenoh_config(options))
+        except zenoh.ZError as exc:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"cannot reach the Zenoh router at {options.connect}: {exc}") from exc
+            time.sleep(0.2)
+
+
 def wait_ready(
     group: ProcessGroup, router_endpoint: str, keys: Keys, services: list[str], api_url: str | None,
     timeout_s: float = 60.0,
@@ -112,7 +123,7 @@ def wait_ready(
     options = ZenohOptions(mode="client", connect=(router_endpoint,), multicast_scouting=False)
     deadline = time.monotonic() + timeout_s
     missing = set(services)
-    with zenoh.open(zenoh_config(options)) as session:
+    with open_when_up(options, deadline) as session:
         while True:
             dead = group.dead()
             if dead:

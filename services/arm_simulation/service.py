@@ -1,0 +1,733 @@
+"""arm-simulation: steps a simulated robot at a fixed rate and publishes its state and task frames.
+
+One loop owns the robot. Every tick (``rate_hz``, paced by deadlines, whatever the network does) it
+
+1. takes the newest :class:`~teleassist.messages.ArmModeCommand` (``"track"``, ``"hold"``, ``"free"``) and
+   :class:`~teleassist.messages.FrameCommand` (moves a carried task frame, ``robot.set_frame_target``) from their
+   one-slot hand-overs;
+2. in ``"track"`` mode looks at the newest :class:`~teleassist.messages.Reference` (a
+   :class:`~teleassist.transport.LatestSlot` on ``keys.reference``): fresh while younger than
+   ``reference_timeout_s`` on this process's monotonic clock at arrival. A fresh reference is applied with its
+   gains (unit-mass LQR gains in the world frame, which the robot scales by its own inertia:
+   ``docs/conventions.md``); without one the robot holds: ``robot.hold()`` latches the pose at the transition,
+   then ``step(mode="hold")`` damps it to rest there;
+3. steps the robot by one period (:mod:`teleassist.robots`) and derives the status code from the mode, the
+   reference's freshness and the robot's step report;
+4. publishes :class:`~teleassist.messages.ArmState` (every ``state_every`` ticks) and
+   :class:`~teleassist.messages.TaskFrames` (every ``frames_every`` ticks, and at once after a frame moved).
+
+Status codes (in this order of precedence):
+
+- ``STALE_REFERENCE``: mode ``"track"``, a reference was received once but none is fresh: holding;
+- ``HOLDING``: mode ``"hold"``, or mode ``"track"`` before any valid reference arrived;
+- ``HALT_FOR_SINGULARITY``: the tool Jacobian's condition number reached ``halt_condition`` (the damped
+  least-squares task inertia of the robot then all but removes the weakest direction);
+- ``JOINT_BOUND``: a joint of the tool arm reached a position or velocity limit;
+- ``EFFORT_LIMIT``: a commanded effort was clipped;
+- ``DECELERATE_FOR_APPROACHING_SINGULARITY``: the robot reports ``near_singular``;
+- ``NO_WARNING``.
+
+The published ``mode`` is the commanded one: a ``"track"`` arm holding for want of a reference says
+``mode="track"`` with ``status=STALE_REFERENCE``. Limits met while holding are named in ``status_text``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from teleassist.keys import DEFAULT_NAMESPACE, Keys
+from teleassist.messages import (
+    ARM_MODES,
+    ArmModeCommand,
+    ArmState,
+    FrameCommand,
+    Health,
+    Reference,
+    StatusCode,
+    TaskFrames,
+    status_text,
+)
+from teleassist.robots import ROBOT_NAMES, Robot, StepReport, make_robot
+from teleassist.spaces import space_from_name
+from teleassist.transport import (
+    Counters,
+    LatestSlot,
+    ZenohOptions,
+    declare_health,
+    publisher_latest,
+    subscribe_latest,
+    zenoh_config,
+)
+
+__all__ = [
+    "COUNTER_NAMES",
+    "OVERRUN_PERIODS",
+    "SERVICE",
+    "SURFACE_FRAME",
+    "ArmSimulation",
+    "Config",
+    "arm_status",
+    "build_robot",
+    "main",
+]
+
+logger = logging.getLogger(__name__)
+
+SERVICE = "arm-simulation"
+
+#: The task frame every simulated robot carries (the surface to scan).
+SURFACE_FRAME = "surface"
+
+#: A loop behind its deadline by more than this many periods skips ahead (and counts an overrun).
+OVERRUN_PERIODS = 5
+
+#: Interval of the DEBUG log line with the counters, in s.
+LOG_PERIOD_S = 5.0
+
+#: A health reply says "degraded" for this long after an overrun, in s.
+DEGRADED_AFTER_OVERRUN_S = 5.0
+
+#: Pre-roll at start-up until the carried frames reach their initial targets: tolerance (norm of the tangent
+#: error, m and rad) and budget of simulated time (s).
+SETTLE_TOLERANCE = 1e-4
+SETTLE_MAX_S = 10.0
+
+#: Loop counters, all reported by the health queryable (with the hand-over counters of the three subscriptions,
+#: prefixed ``references_``, ``mode_commands_`` and ``frame_commands_``: ``received``, ``accepted``,
+#: ``rejected``, ``duplicates``, ``out_of_order``, ``restarts``, ``ignored``, ``callback_errors``).
+COUNTER_NAMES = (
+    "ticks",  # robot steps
+    "overruns",  # times the loop fell more than OVERRUN_PERIODS behind and skipped ahead
+    "skipped_ticks",  # periods skipped by those overruns (simulated time lost against the wall clock)
+    "track_ticks",  # steps with a fresh reference
+    "references_applied",  # distinct references applied (at least one step each)
+    "references_wrong_space",  # rejected because their space is not the robot's (also in references_rejected)
+    "stale_ticks",  # steps held in "track" mode because the last reference was stale
+    "no_reference_ticks",  # steps held in "track" mode before any valid reference
+    "hold_ticks",  # steps in commanded "hold" mode
+    "free_ticks",  # steps in "free" mode
+    "effort_limited_ticks",
+    "joint_bound_ticks",
+    "near_singular_ticks",
+    "mode_changes",
+    "frame_commands_applied",
+    "frame_commands_failed",  # accepted but refused by the robot (e.g. out of reach)
+    "frame_commands_unknown_frame",  # also in frame_commands_rejected
+    "frame_commands_wrong_space",  # also in frame_commands_rejected
+    "states_published",
+    "frames_published",
+    "publish_errors",
+)
+
+
+@dataclass(frozen=True)
+class Config:
+    """Settings of the arm simulation (see ``python -m services.arm_simulation --help``).
+
+    Parameters
+    ----------
+    zenoh : ZenohOptions
+        How to join the Zenoh network.
+    namespace : str, default="default"
+        Robot namespace of every key (:class:`~teleassist.keys.Keys`).
+    robot : {"planar", "baxter"}, default="planar"
+        Which simulated robot (:func:`teleassist.robots.make_robot`).
+    rate_hz : float, default=1000.0
+        Simulation rate: one robot step of ``1 / rate_hz`` s per tick.
+    state_rate_hz : float or None, default=None
+        ``ArmState`` rate; None publishes every tick. Published every ``round(rate_hz / state_rate_hz)`` ticks.
+    frames_rate_hz : float, default=100.0
+        ``TaskFrames`` rate (rounded to a whole number of ticks, as above).
+    reference_timeout_s : float, default=0.1
+        A reference older than this (receiver's monotonic clock at arrival) is stale: the arm holds.
+    surface : tuple of float or None, default=None
+        Initial pose of the ``"surface"`` frame: ``(x, y, angle)`` for the planar probe (None: ``(0, 0, 0)``),
+        ``(x, y, z, qw, qx, qy, qz)`` for Baxter (None: where the left arm's home puts it). The robot reaches
+        it before the loop starts.
+    random_surface : bool, default=False
+        Draw the initial surface pose with ``robot.random_reachable_surface_pose`` seeded by ``seed`` instead.
+    seed : int, default=0
+        Seed of the random surface pose.
+    initial_mode : {"track", "hold", "free"}, default="track"
+        Mode before the first ``ArmModeCommand``.
+    halt_condition : float, default=1000.0
+        Tool-Jacobian condition number from which the state reports ``HALT_FOR_SINGULARITY``.
+    duration_s : float or None, default=None
+        Run this long, then exit 0; None runs until SIGINT/SIGTERM (or the ``stop`` event of :func:`main`).
+    """
+
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    namespace: str = DEFAULT_NAMESPACE
+    robot: str = "planar"
+    rate_hz: float = 1000.0  # in Hz
+    state_rate_hz: float | None = None  # in Hz; None: every tick
+    frames_rate_hz: float = 100.0  # in Hz
+    reference_timeout_s: float = 0.1  # in s
+    surface: tuple[float, ...] | None = None  # planar: (m, m, rad); baxter: (m, m, m, w, x, y, z)
+    random_surface: bool = False
+    seed: int = 0
+    initial_mode: str = "track"
+    halt_condition: float = 1000.0
+    duration_s: float | None = None  # in s
+
+    def __post_init__(self) -> None:
+        Keys(self.namespace)  # validates the namespace
+        if self.robot not in ROBOT_NAMES:
+            raise ValueError(f"robot must be one of {', '.join(map(repr, ROBOT_NAMES))}, got {self.robot!r}")
+        for name in ("rate_hz", "frames_rate_hz", "reference_timeout_s", "halt_condition"):
+            _check_positive(name, getattr(self, name))
+        if self.state_rate_hz is not None:
+            _check_positive("state_rate_hz", self.state_rate_hz)
+        for name in ("state_rate_hz", "frames_rate_hz"):
+            value = getattr(self, name)
+            if value is not None and value > self.rate_hz:
+                raise ValueError(
+                    f"{name} must not exceed rate_hz = {self.rate_hz:g} (one message per tick at most), got {value:g}"
+                )
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s >= 0):
+            raise ValueError(f"duration_s must be a non-negative finite number or None, got {self.duration_s!r}")
+        if self.initial_mode not in ARM_MODES:
+            raise ValueError(
+                f"initial_mode must be one of {', '.join(map(repr, ARM_MODES))}, got {self.initial_mode!r}"
+            )
+        if self.surface is not None:
+            if self.random_surface:
+                raise ValueError("give either surface or random_surface, not both")
+            n_values = 3 if self.robot == "planar" else 7
+            values = tuple(float(v) for v in self.surface)
+            if len(values) != n_values or not all(math.isfinite(v) for v in values):
+                what = "x, y, angle" if self.robot == "planar" else "x, y, z, qw, qx, qy, qz"
+                raise ValueError(
+                    f"surface for the {self.robot} robot must be {n_values} finite numbers ({what}), "
+                    f"got {self.surface!r}"
+                )
+            if self.robot == "baxter" and not abs(math.hypot(*values[3:]) - 1.0) <= 1e-3:
+                raise ValueError(
+                    f"surface quaternion (qw, qx, qy, qz) must have unit norm (within 1e-3), got {values[3:]!r}"
+                )
+            object.__setattr__(self, "surface", values)
+
+
+def _check_positive(name: str, value: object) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+
+
+def _every(rate_hz: float, stream_rate_hz: float | None) -> int:
+    """Ticks between two messages of a stream published at ``stream_rate_hz`` by a loop at ``rate_hz``."""
+    if stream_rate_hz is None:
+        return 1
+    return max(1, round(rate_hz / stream_rate_hz))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The robot
+# ---------------------------------------------------------------------------------------------------------
+
+
+def build_robot(config: Config) -> Robot:
+    """The configured robot, its ``"surface"`` frame at the initial pose (pre-rolled there in ``"hold"``).
+
+    Parameters
+    ----------
+    config : Config
+
+    Returns
+    -------
+    robot : Robot
+        At rest, its tool where the robot's home puts it.
+
+    Raises
+    ------
+    ValueError
+        If the robot refuses the initial surface pose (e.g. out of the left arm's reach).
+    """
+    if config.robot == "planar":
+        surface = config.surface if config.surface is not None else (0.0, 0.0, 0.0)
+        robot = make_robot("planar", surface_pose=surface)  # the robot's default: reset() keeps it
+        target = None
+    else:
+        robot = make_robot(config.robot)
+        target = None if config.surface is None else np.array(config.surface)
+    if config.random_surface:
+        target = robot.random_reachable_surface_pose(np.random.default_rng(config.seed))
+    if target is not None:
+        result = robot.set_frame_target(SURFACE_FRAME, target)
+        if not result.success:
+            raise ValueError(
+                f"the {config.robot} robot refused the initial surface pose {target.tolist()}: {result.message}"
+            )
+        _settle_frame(robot, SURFACE_FRAME, target, 1.0 / config.rate_hz)
+    return robot
+
+
+def _settle_frame(robot: Robot, name: str, target: np.ndarray, dt: float) -> None:
+    """Step the robot in ``"hold"`` until the frame ``name`` is at ``target`` (a frame carried by an arm moves
+    there under the arm's controller), within :data:`SETTLE_TOLERANCE` and :data:`SETTLE_MAX_S` of simulation."""
+    space = space_from_name(robot.space)
+    robot.hold()
+    n_steps = 0
+    while True:
+        error = float(np.linalg.norm(space.log(target, robot.frame_poses()[name])))
+        if error <= SETTLE_TOLERANCE:
+            break
+        if n_steps * dt >= SETTLE_MAX_S:
+            logger.warning(
+                "the %r frame is still %.2g (m, rad) from its initial pose after %.0f s of simulation",
+                name,
+                error,
+                SETTLE_MAX_S,
+            )
+            return
+        robot.step(dt, mode="hold")
+        n_steps += 1
+    if n_steps:
+        logger.info("the %r frame reached its initial pose after %.3f s of simulation", name, n_steps * dt)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The service
+# ---------------------------------------------------------------------------------------------------------
+
+
+def arm_status(
+    mode: str, report: StepReport, *, fresh_reference: bool, had_reference: bool, halt_condition: float
+) -> StatusCode:
+    """The status code of one tick, in the order of precedence of the module notes.
+
+    Parameters
+    ----------
+    mode : {"track", "hold", "free"}
+        Commanded mode.
+    report : StepReport
+        What the robot's step reported.
+    fresh_reference : bool
+        A fresh reference was applied (only meaningful in ``"track"`` mode).
+    had_reference : bool
+        A valid reference was ever received.
+    halt_condition : float
+        Condition number from which the tool Jacobian counts as singular (``HALT_FOR_SINGULARITY``).
+
+    Returns
+    -------
+    status : StatusCode
+    """
+    if mode == "track" and not fresh_reference:
+        return StatusCode.STALE_REFERENCE if had_reference else StatusCode.HOLDING
+    if mode == "hold":
+        return StatusCode.HOLDING
+    if report.condition_number >= halt_condition:
+        return StatusCode.HALT_FOR_SINGULARITY
+    if report.joint_limited or report.velocity_limited:
+        return StatusCode.JOINT_BOUND
+    if report.effort_limited:
+        return StatusCode.EFFORT_LIMIT
+    if report.near_singular:
+        return StatusCode.DECELERATE_FOR_APPROACHING_SINGULARITY
+    return StatusCode.NO_WARNING
+
+
+class ArmSimulation:
+    """The loop's state and the wiring: hand-over slots in, robot step, state and frames out.
+
+    Parameters
+    ----------
+    config : Config
+    robot : Robot
+        The simulated robot (:func:`build_robot`); owned by the loop from now on.
+    clock : callable, default=time.monotonic
+        Monotonic clock, in s (the reference watchdog and the pacing).
+
+    Attributes
+    ----------
+    dt : float
+        Tick length, in s.
+    state_every, frames_every : int
+        Ticks between two ``ArmState`` / ``TaskFrames`` messages.
+    frame_names : tuple of str
+        The carried task frames.
+    mode : str
+        Commanded mode.
+    status : StatusCode
+        Status of the last tick.
+    reference_seq : int
+        ``seq`` of the last reference applied, -1 if none.
+    counters : Counters
+        :data:`COUNTER_NAMES`.
+    """
+
+    def __init__(self, config: Config, robot: Robot, clock: Callable[[], float] = time.monotonic) -> None:
+        self.config = config
+        self.robot = robot
+        self.clock = clock
+        self.keys = Keys(config.namespace)
+        self.dt = 1.0 / config.rate_hz
+        self.state_every = _every(config.rate_hz, config.state_rate_hz)
+        self.frames_every = _every(config.rate_hz, config.frames_rate_hz)
+        self.frame_names = tuple(robot.frame_poses())
+        self.counters = Counters(COUNTER_NAMES)
+        self.references: LatestSlot[Reference] = LatestSlot(Reference, validate=self._check_reference, clock=clock)
+        self.mode_commands: LatestSlot[ArmModeCommand] = LatestSlot(ArmModeCommand, clock=clock)
+        self.frame_commands: LatestSlot[FrameCommand] = LatestSlot(
+            FrameCommand, validate=self._check_frame_command, clock=clock
+        )
+        self.mode = config.initial_mode
+        self.status = StatusCode.HOLDING
+        self.reference_seq = -1
+        self._applied_mode: str | None = None  # mode given to robot.step at the last tick
+        self._applied_reference: Reference | None = None
+        self._last_reference: tuple[Reference, float] | None = None  # newest valid one seen, fresh or not
+        self._report: StepReport | None = None
+        self._tick_time = 0.0
+        self._frames_moved = True  # publish the frames at the first tick
+        self._state_seq = 0
+        self._frames_seq = 0
+        self._n_ticks = 0
+        self._last_overrun = -math.inf
+        self._started = clock()
+
+    # -- validation hooks, run by the slots on Zenoh's threads (raise ValueError to reject and count) ---------
+    def _check_reference(self, message: Reference) -> None:
+        if message.space != self.robot.space:
+            self.counters.increment("references_wrong_space")
+            raise ValueError(
+                f"Reference.space: expected {self.robot.space!r} (the {self.config.robot} robot's space), "
+                f"got {message.space!r}"
+            )
+
+    def _check_frame_command(self, message: FrameCommand) -> None:
+        if message.space != self.robot.space:
+            self.counters.increment("frame_commands_wrong_space")
+            raise ValueError(
+                f"FrameCommand.space: expected {self.robot.space!r} (the {self.config.robot} robot's space), "
+                f"got {message.space!r}"
+            )
+        if message.name not in self.frame_names:
+            self.counters.increment("frame_commands_unknown_frame")
+            raise ValueError(
+                f"FrameCommand.name: expected one of {', '.join(map(repr, self.frame_names))}, got {message.name!r}"
+            )
+
+    # -- one tick ----------------------------------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        """Commands, reference watchdog, one robot step and the status; no I/O.
+
+        Parameters
+        ----------
+        now : float
+            ``clock()`` at the start of the tick, in s.
+        """
+        counters, robot = self.counters, self.robot
+        self._tick_time = now
+        item = self.mode_commands.take()
+        if item is not None and item[0].mode != self.mode:
+            logger.info("mode %s -> %s (ArmModeCommand seq %d)", self.mode, item[0].mode, item[0].seq)
+            self.mode = item[0].mode
+            counters.increment("mode_changes")
+        frame_item = self.frame_commands.take()
+        if frame_item is not None:
+            self._move_frame(frame_item[0])
+
+        mode = self.mode
+        reference = None
+        if mode == "track":
+            self._last_reference = self.references.peek()
+            if self._last_reference is not None and now - self._last_reference[1] <= self.config.reference_timeout_s:
+                reference = self._last_reference[0]
+        applied = mode if reference is not None or mode != "track" else "hold"
+        if applied == "hold" and self._applied_mode != "hold":
+            robot.hold()  # latch the pose at the transition
+        self._applied_mode = applied
+
+        if reference is not None:
+            report = robot.step(self.dt, reference.pose, reference.stiffness, reference.damping, mode="track")
+            if reference is not self._applied_reference:
+                self._applied_reference = reference
+                self.reference_seq = reference.seq
+                counters.increment("references_applied")
+            counters.increment("track_ticks")
+        else:
+            report = robot.step(self.dt, mode=applied)
+            if mode == "track":
+                counters.increment("stale_ticks" if self._last_reference is not None else "no_reference_ticks")
+            else:
+                counters.increment("hold_ticks" if mode == "hold" else "free_ticks")
+        self._report = report
+        self._count_limits(report)
+        self.status = arm_status(
+            mode,
+            report,
+            fresh_reference=reference is not None,
+            had_reference=self._last_reference is not None,
+            halt_condition=self.config.halt_condition,
+        )
+        counters.increment("ticks")
+        self._n_ticks += 1
+
+    def _move_frame(self, command: FrameCommand) -> None:
+        result = self.robot.set_frame_target(command.name, command.pose)
+        if result.success:
+            self.counters.increment("frame_commands_applied")
+            self._frames_moved = True
+            logger.info("frame %r -> %s (FrameCommand seq %d)", command.name, command.pose.tolist(), command.seq)
+        else:
+            self.counters.increment("frame_commands_failed")
+            logger.warning("frame %r not moved to %s: %s", command.name, command.pose.tolist(), result.message)
+
+    def _count_limits(self, report: StepReport) -> None:
+        counters = self.counters
+        if report.effort_limited:
+            counters.increment("effort_limited_ticks")
+        if report.joint_limited or report.velocity_limited:
+            counters.increment("joint_bound_ticks")
+        if report.near_singular:
+            counters.increment("near_singular_ticks")
+
+    def status_text(self) -> str:
+        """Human-readable detail of the last tick's status."""
+        status, report = self.status, self._report
+        if status == StatusCode.STALE_REFERENCE and self._last_reference is not None:
+            message, recv_time = self._last_reference
+            text = (
+                f"holding: no fresh reference (seq {message.seq} arrived {self._tick_time - recv_time:.3f} s ago, "
+                f"timeout {self.config.reference_timeout_s:g} s)"
+            )
+        elif status == StatusCode.HOLDING:
+            text = "holding: no reference received yet" if self.mode == "track" else "holding: mode 'hold'"
+        elif status == StatusCode.NO_WARNING:
+            if self.mode == "track":
+                text = f"tracking reference seq {self.reference_seq}"
+            else:
+                text = "free: gravity compensation only"
+        else:
+            text = status_text(status)
+        if report is not None and status in (StatusCode.STALE_REFERENCE, StatusCode.HOLDING):
+            limits = [
+                name
+                for name, flag in (
+                    ("effort limited", report.effort_limited),
+                    ("at a joint bound", report.joint_limited or report.velocity_limited),
+                    ("near a singularity", report.near_singular),
+                )
+                if flag
+            ]
+            if limits:
+                text += "; " + ", ".join(limits)
+        if report is not None and report.near_singular:
+            text += f" (condition number {report.condition_number:.1f})"
+        return text
+
+    # -- messages ------------------------------------------------------------------------------------------------
+    def state_message(self) -> ArmState:
+        """The ``ArmState`` of the last tick, with the next sequence number."""
+        robot = self.robot
+        message = ArmState(
+            robot.space,
+            robot.tool_pose(),
+            robot.tool_velocity(),
+            mode=self.mode,
+            status=self.status,
+            status_text=self.status_text(),
+            reference_seq=self.reference_seq,
+            joint_positions=robot.joint_positions(),
+            seq=self._state_seq,
+        )
+        self._state_seq += 1
+        return message
+
+    def frames_message(self) -> TaskFrames:
+        """The ``TaskFrames`` of the last tick, with the next sequence number."""
+        poses = self.robot.frame_poses()
+        names = list(poses)
+        message = TaskFrames(self.robot.space, names, np.stack([poses[n] for n in names]), seq=self._frames_seq)
+        self._frames_seq += 1
+        return message
+
+    def counter_snapshot(self) -> dict[str, int]:
+        """The loop counters and the three subscriptions' hand-over counters (prefixed)."""
+        counts = self.counters.snapshot()
+        for prefix, slot in (
+            ("references", self.references),
+            ("mode_commands", self.mode_commands),
+            ("frame_commands", self.frame_commands),
+        ):
+            for name, value in slot.counters.snapshot().items():
+                counts[f"{prefix}_{name}"] = value
+        return counts
+
+    def health(self) -> Health:
+        """The reply of the health queryable (runs on a Zenoh thread: reads, never writes, the loop's state)."""
+        now = self.clock()
+        # Read before the counters (the loop counts an overrun before it stamps it): zero overruns means "ok".
+        recent_overrun = now - self._last_overrun < DEGRADED_AFTER_OVERRUN_S
+        status = self.status
+        detail = f"{self.config.robot} robot at {self.config.rate_hz:g} Hz, mode {self.mode}, status {status.name}"
+        if recent_overrun:
+            detail += f"; the loop fell behind less than {DEGRADED_AFTER_OVERRUN_S:g} s ago"
+        return Health(
+            service=SERVICE,
+            status="degraded" if recent_overrun else "ok",
+            detail=detail,
+            uptime_s=max(0.0, now - self._started),
+            counters=self.counter_snapshot(),
+        )
+
+    # -- wiring and the paced loop -----------------------------------------------------------------------------
+    def run(self, session: zenoh.Session, stop: threading.Event, duration_s: float | None = None) -> int:
+        """Declare everything on ``session`` and run the loop until ``stop`` is set or ``duration_s`` elapsed.
+
+        Returns
+        -------
+        exit_code : int
+            0.
+        """
+        keys = self.keys
+        subscribers = [
+            subscribe_latest(session, keys.reference, Reference, self.references),
+            subscribe_latest(session, keys.arm_mode, ArmModeCommand, self.mode_commands),
+            subscribe_latest(session, keys.frame_command, FrameCommand, self.frame_commands),
+        ]
+        state_publisher = publisher_latest(session, keys.arm_state)
+        frames_publisher = publisher_latest(session, keys.task_frames, priority=zenoh.Priority.INTERACTIVE_HIGH)
+        try:
+            with declare_health(session, keys, SERVICE, self.health):
+                self._log_start(session)
+                self._loop(stop, duration_s, state_publisher, frames_publisher)
+        finally:
+            for subscriber in subscribers:
+                subscriber.undeclare()
+            state_publisher.undeclare()
+            frames_publisher.undeclare()
+        logger.info("stopped after %d ticks: %s", self._n_ticks, self.counter_snapshot())
+        return 0
+
+    def _log_start(self, session: zenoh.Session) -> None:
+        options = self.config.zenoh
+        logger.info(
+            "%s: %s robot (space %s, frames %s) at %g Hz; zenoh %s, zid %s, listen %s, connect %s",
+            SERVICE,
+            self.config.robot,
+            self.robot.space,
+            ", ".join(self.frame_names),
+            self.config.rate_hz,
+            options.mode or "(from the configuration file)",
+            session.info.zid(),
+            list(options.listen) or "-",
+            list(options.connect) or "-",
+        )
+        keys = self.keys
+        logger.info(
+            "publishing %s (every %d ticks) and %s (every %d ticks); subscribed to %s, %s, %s; health %s, alive %s",
+            keys.arm_state,
+            self.state_every,
+            keys.task_frames,
+            self.frames_every,
+            keys.reference,
+            keys.arm_mode,
+            keys.frame_command,
+            keys.health(SERVICE),
+            keys.alive(SERVICE),
+        )
+
+    def _loop(
+        self,
+        stop: threading.Event,
+        duration_s: float | None,
+        state_publisher: zenoh.Publisher,
+        frames_publisher: zenoh.Publisher,
+    ) -> None:
+        clock, dt, counters = self.clock, self.dt, self.counters
+        max_lag = OVERRUN_PERIODS * dt
+        start = clock()
+        end = math.inf if duration_s is None else start + duration_s
+        next_t = start  # deadline of the next tick
+        next_log = start + LOG_PERIOD_S
+        index = 0
+        while not stop.is_set():
+            now = clock()
+            if now >= end:
+                break
+            lag = now - next_t
+            if lag > max_lag:
+                skipped = int(lag / dt)
+                next_t += skipped * dt  # skip ahead, keeping the phase of the deadlines
+                counters.increment("skipped_ticks", skipped)  # first: a snapshot never sees the overrun alone
+                counters.increment("overruns")
+                self._last_overrun = now
+                level = logging.WARNING if counters["overruns"] == 1 else logging.DEBUG
+                logger.log(
+                    level,
+                    "loop %.1f ms behind: skipped %d ticks (overrun %d)",
+                    lag * 1e3,
+                    skipped,
+                    counters["overruns"],
+                )
+
+            self.tick(now)
+            if index % self.state_every == 0:
+                self._put(state_publisher, self.state_message(), "states_published")
+            if self._frames_moved or index % self.frames_every == 0:
+                self._frames_moved = False
+                self._put(frames_publisher, self.frames_message(), "frames_published")
+            index += 1
+            if now >= next_log:
+                next_log = now + LOG_PERIOD_S
+                logger.debug("counters: %s", self.counter_snapshot())
+
+            next_t += dt
+            delay = next_t - clock()
+            if delay > 0.0:
+                time.sleep(delay)
+
+    def _put(self, publisher: zenoh.Publisher, message: ArmState | TaskFrames, counter: str) -> None:
+        try:
+            publisher.put(message.encode())
+        except zenoh.ZError as exc:
+            self.counters.increment("publish_errors")
+            level = logging.WARNING if self.counters["publish_errors"] == 1 else logging.DEBUG
+            logger.log(level, "could not publish a %s: %s", type(message).__name__, exc)
+            return
+        self.counters.increment(counter)
+
+
+def main(config: Config, stop: threading.Event | None = None) -> int:
+    """Run the arm simulation until ``stop`` is set, ``config.duration_s`` elapsed, or SIGINT/SIGTERM.
+
+    Parameters
+    ----------
+    config : Config
+    stop : threading.Event, optional
+        Set it to stop the service (for callers that run it in a thread, where no signal handler can be
+        installed).
+
+    Returns
+    -------
+    exit_code : int
+        0 after a clean stop, 1 if the robot refused the initial surface pose.
+    """
+    stop = threading.Event() if stop is None else stop
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    signals: Sequence[signal.Signals] = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.getsignal(s) for s in signals} if in_main_thread else {}
+    for s in previous:
+        signal.signal(s, lambda signum, frame: stop.set())
+    try:
+        try:
+            robot = build_robot(config)
+        except ValueError as exc:
+            logger.error("%s", exc)
+            return 1
+        with zenoh.open(zenoh_config(config.zenoh)) as session:
+            return ArmSimulation(config, robot).run(session, stop, config.duration_s)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)

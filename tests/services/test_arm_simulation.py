@@ -1,0 +1,715 @@
+"""The arm-simulation service, run for real (its ``main`` in a thread, or ``python -m`` in a subprocess), with this
+test as the other peers over real Zenoh: a peer session listening on a free loopback port, multicast scouting off.
+
+Numbers are checked against analytic facts: the fixed point of the impedance is the reference, a hold keeps the
+latched pose, a frame set directly is where it was put, counts of rejected messages are exact.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from services.arm_simulation.__main__ import build_parser, config_from_args, parse_args
+from services.arm_simulation.service import SERVICE, Config, arm_status, build_robot, main
+from teleassist.keys import Keys
+from teleassist.messages import (
+    ArmModeCommand,
+    ArmState,
+    FrameCommand,
+    Health,
+    Reference,
+    StatusCode,
+    TaskFrames,
+)
+from teleassist.robots import StepReport, make_robot
+from teleassist.robots.impedance import wrap_angle
+from teleassist.transport import (
+    ZenohOptions,
+    publisher_latest,
+    publisher_reliable,
+    query_latest,
+    wait_for_subscribers,
+)
+
+WAIT_S = 5.0  # bound of every wait on the network or the loop; reached only when something is broken
+START_S = 15.0  # bound of the wait for the first state (Zenoh session, Baxter model)
+REPO = Path(__file__).resolve().parents[2]
+try:
+    import teleassist.robots.baxter  # noqa: F401
+
+    HAS_BAXTER = True
+except ImportError:  # the Baxter robot (Pinocchio, example-robot-data) is optional for these tests
+    HAS_BAXTER = False
+
+K_TRACK = 100.0 * np.eye(3)  # 1/s^2, critically damped with D_TRACK (omega = 10 rad/s)
+D_TRACK = 20.0 * np.eye(3)  # 1/s
+
+
+def wait_until(condition: Callable[[], object], what: str, timeout_s: float = WAIT_S):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.002)
+
+
+class Collector:
+    """Decodes every message on a key into a list of ``(receive time, message)``."""
+
+    def __init__(self, session: zenoh.Session, key: str, message_cls):
+        self.message_cls = message_cls
+        self.items: list[tuple[float, object]] = []
+        self.errors: list[str] = []
+        self._lock = threading.Lock()
+        self.subscriber = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            message = self.message_cls.decode(sample.payload.to_bytes())
+        except ValueError as exc:
+            self.errors.append(str(exc))
+            return
+        with self._lock:
+            self.items.append((time.monotonic(), message))
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self.items)
+
+    def since(self, index: int) -> list:
+        with self._lock:
+            return [message for _, message in self.items[index:]]
+
+    def latest(self):
+        with self._lock:
+            return self.items[-1][1] if self.items else None
+
+    def wait_for(self, predicate: Callable, what: str, timeout_s: float = WAIT_S, start: int | None = None):
+        """The first message from ``start`` (default: now) on that satisfies ``predicate``."""
+        position = len(self) if start is None else start
+
+        def find():
+            nonlocal position
+            new = self.since(position)
+            for i, message in enumerate(new):
+                if predicate(message):
+                    position += i
+                    return message
+            position += len(new)
+            return None
+
+        return wait_until(find, what, timeout_s)
+
+    def collect(self, duration_s: float) -> list:
+        """The messages received during the next ``duration_s`` of wall time."""
+        start = len(self)
+        time.sleep(duration_s)
+        return self.since(start)
+
+
+class Harness:
+    """One arm-simulation service in a thread and this test as its peers."""
+
+    def __init__(self, session: zenoh.Session, port: int, **overrides):
+        self.session = session
+        self.keys = Keys(f"test-{port}")
+        self.states = Collector(session, self.keys.arm_state, ArmState)
+        self.frames = Collector(session, self.keys.task_frames, TaskFrames)
+        options = ZenohOptions(mode="peer", connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
+        settings = {"duration_s": 60.0, **overrides}  # the duration only bounds a test that forgets to stop
+        self.config = Config(zenoh=options, namespace=self.keys.namespace, **settings)
+        self.stop_event = threading.Event()
+        self.result: list[int] = []
+        self.thread = threading.Thread(
+            target=lambda: self.result.append(main(self.config, self.stop_event)), name="arm-simulation"
+        )
+        self.thread.start()
+        self.first_state = self.states.wait_for(lambda s: True, "the first ArmState", START_S, start=0)
+        self.reference_publisher = publisher_latest(session, self.keys.reference)
+        self.mode_publisher = publisher_reliable(session, self.keys.arm_mode)
+        self.frame_publisher = publisher_reliable(session, self.keys.frame_command)
+        for publisher in (self.reference_publisher, self.mode_publisher, self.frame_publisher):
+            assert wait_for_subscribers(publisher, WAIT_S), "the service's subscribers never matched"
+        self._mode_seq = 0
+        self._frame_seq = 0
+
+    def health(self) -> Health:
+        reply = query_latest(self.session, self.keys.health(SERVICE), Health, timeout_s=WAIT_S)
+        assert reply is not None, "no health reply from the service"
+        return reply
+
+    def wait_counter(self, name: str, value: int) -> dict[str, int]:
+        counters: dict[str, int] = {}
+
+        def reached():
+            nonlocal counters
+            counters = self.health().counters
+            return counters.get(name) == value
+
+        wait_until(reached, f"health counter {name} == {value} (last counters {counters})")
+        return counters
+
+    def send_mode(self, mode: str) -> None:
+        self.mode_publisher.put(ArmModeCommand(mode, seq=self._mode_seq).encode())
+        self._mode_seq += 1
+
+    def send_frame(self, space: str, name: str, pose) -> None:
+        self.frame_publisher.put(FrameCommand(space, name, np.asarray(pose, dtype=float), seq=self._frame_seq).encode())
+        self._frame_seq += 1
+
+    def stop(self) -> int:
+        self.stop_event.set()
+        self.thread.join(WAIT_S)
+        assert not self.thread.is_alive(), "the service did not stop within 5 s of its stop event"
+        assert self.result == [0]
+        return self.result[0]
+
+
+class ReferenceStream:
+    """Publishes the same reference at ``rate_hz`` from a thread, with increasing ``seq``, until stopped."""
+
+    def __init__(self, harness: Harness, pose, stiffness, damping, space: str = "planar", rate_hz: float = 200.0):
+        self.publisher = harness.reference_publisher
+        n_tangent = stiffness.shape[0]
+        self.reference = Reference(space, np.asarray(pose, dtype=float), stiffness, damping, np.ones(n_tangent))
+        self.period = 1.0 / rate_hz
+        self.last_seq = -1
+        self.last_put = math.nan
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="reference-stream")
+        self._thread.start()
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        seq = 0
+        while not self._stop.is_set():
+            self.reference.seq = seq
+            self.reference.stamp_ns = time.time_ns()
+            self.publisher.put(self.reference.encode())
+            self.last_put = time.monotonic()
+            self.last_seq = seq
+            seq += 1
+            next_t += self.period
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(WAIT_S)
+
+
+@pytest.fixture
+def start_arm(zenoh_session_factory, free_port_factory):
+    """``start_arm(**config)``: a running service connected to a fresh listening test session."""
+    harnesses: list[Harness] = []
+
+    def start(**overrides) -> Harness:
+        port = free_port_factory()
+        session = zenoh_session_factory(listen=[port])
+        harness = Harness(session, port, **overrides)
+        harnesses.append(harness)
+        return harness
+
+    yield start
+    for harness in harnesses:
+        harness.stop_event.set()
+        harness.thread.join(WAIT_S)
+
+
+def planar_error(state: ArmState, target) -> tuple[float, float]:
+    """Position error (m) and wrapped angle error (rad) of a planar state against ``target``."""
+    position = float(np.linalg.norm(state.pose[:2] - np.asarray(target[:2])))
+    return position, abs(wrap_angle(float(state.pose[2] - target[2])))
+
+
+def speed(state: ArmState) -> float:
+    return float(np.linalg.norm(state.velocity))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Configuration and command line
+# ------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("settings", "match"),
+    [
+        ({"robot": "ur5"}, r"robot must be one of 'planar', 'baxter', got 'ur5'"),  # unknown robot
+        ({"rate_hz": 0.0}, r"rate_hz must be a positive finite number, got 0.0"),  # no rate
+        ({"state_rate_hz": 2000.0}, r"state_rate_hz must not exceed rate_hz = 1000"),  # faster than the loop
+        ({"reference_timeout_s": -1.0}, r"reference_timeout_s must be a positive finite number"),  # negative timeout
+        ({"duration_s": math.inf}, r"duration_s must be a non-negative finite number or None"),  # endless duration
+        ({"initial_mode": "servo"}, r"initial_mode must be one of 'track', 'free', 'hold', got 'servo'"),  # bad mode
+        ({"surface": (0.1, 0.2)}, r"surface for the planar robot must be 3 finite numbers \(x, y, angle\)"),  # short
+        ({"surface": (0.1, 0.2, math.nan)}, r"surface for the planar robot must be 3 finite numbers"),  # NaN
+        (
+            {"robot": "baxter", "surface": (0.6, 0.3, 0.0, 2.0, 0.0, 0.0, 0.0)},
+            r"surface quaternion \(qw, qx, qy, qz\) must have unit norm",
+        ),  # non-unit quaternion
+        ({"surface": (0.0, 0.0, 0.0), "random_surface": True}, r"either surface or random_surface, not both"),
+        ({"namespace": "a/b"}, r"namespace 'a/b' contains '/'"),  # not a key chunk
+    ],
+)
+def test_config_rejects_invalid_settings(settings, match):
+    with pytest.raises(ValueError, match=match):
+        Config(**settings)
+
+
+def test_command_line_flags_and_environment_fallbacks():
+    config, log_level = parse_args(
+        [
+            "--robot",
+            "planar",
+            "--rate-hz",
+            "500",
+            "--state-rate-hz",
+            "250",
+            "--surface=-0.1,0.2,0.3",
+            "--connect",
+            "tcp/127.0.0.1:7447",
+            "--no-multicast-scouting",
+            "--log-level",
+            "debug",
+        ],
+        environ={},
+    )
+    assert (config.robot, config.rate_hz, config.state_rate_hz, config.frames_rate_hz) == ("planar", 500, 250, 100)
+    assert config.surface == (-0.1, 0.2, 0.3) and not config.random_surface
+    assert config.zenoh.connect == ("tcp/127.0.0.1:7447",) and config.zenoh.multicast_scouting is False
+    assert (config.reference_timeout_s, config.duration_s, config.seed, log_level) == (0.1, None, 0, "DEBUG")
+
+    environ = {
+        "TELEASSIST_NAMESPACE": "left-arm",
+        "TELEASSIST_RATE_HZ": "250",
+        "TELEASSIST_REFERENCE_TIMEOUT_S": "0.05",
+        "TELEASSIST_SURFACE": "random",
+        "TELEASSIST_SEED": "7",
+        "TELEASSIST_DURATION_S": "2.5",
+        "TELEASSIST_ZENOH_MODE": "client",
+    }
+    config, log_level = parse_args([], environ=environ)
+    assert (config.namespace, config.rate_hz, config.reference_timeout_s) == ("left-arm", 250, 0.05)
+    assert (config.surface, config.random_surface, config.seed, config.duration_s) == (None, True, 7, 2.5)
+    assert (config.zenoh.mode, log_level) == ("client", "INFO")
+    # A flag wins over the environment.
+    config, _ = parse_args(["--rate-hz", "100"], environ=environ)
+    assert config.rate_hz == 100
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["--rate-hz", "-5"], r"argument --rate-hz: expected a positive number, got '-5'"),  # negative rate
+        (["--surface", "0,zero,0"], r"expected 'random' or comma-separated numbers"),  # not numbers
+        (["--surface", "1,2"], r"surface for the planar robot must be 3 finite numbers"),  # wrong length
+        (["--robot", "ur5"], r"argument --robot: invalid choice: 'ur5'"),  # unknown robot
+    ],
+)
+def test_command_line_errors_exit_with_a_usage_message(argv, match, capsys):
+    with pytest.raises(SystemExit, match="2"):
+        parse_args(argv, environ={})
+    assert _search(match, capsys.readouterr().err)
+
+
+def _search(pattern: str, text: str) -> bool:
+    import re
+
+    if re.search(pattern, text) is None:
+        pytest.fail(f"{pattern!r} not found in {text!r}")
+    return True
+
+
+def test_config_from_args_matches_the_config_defaults():
+    args = build_parser({}).parse_args([])
+    config = config_from_args(args, {})
+    assert config == Config(zenoh=config.zenoh)
+
+
+def test_random_surface_is_the_robots_seeded_draw():
+    robot = build_robot(Config(random_surface=True, seed=11))
+    expected = make_robot("planar").random_reachable_surface_pose(np.random.default_rng(11))
+    np.testing.assert_array_equal(robot.frame_poses()["surface"], expected)
+
+
+_OK = StepReport(mode="track")
+_ALL = StepReport("track", effort_limited=True, joint_limited=True, near_singular=True, condition_number=5e3)
+
+
+@pytest.mark.parametrize(
+    ("mode", "report", "fresh", "had", "expected"),
+    [
+        ("track", _OK, True, True, StatusCode.NO_WARNING),  # tracking, nothing to say
+        ("track", StepReport("hold"), False, True, StatusCode.STALE_REFERENCE),  # had one, none fresh
+        ("track", StepReport("hold"), False, False, StatusCode.HOLDING),  # never had one
+        ("track", StepReport("hold", effort_limited=True), False, True, StatusCode.STALE_REFERENCE),  # stale first
+        ("hold", StepReport("hold", effort_limited=True), False, True, StatusCode.HOLDING),  # commanded hold first
+        ("track", _ALL, True, True, StatusCode.HALT_FOR_SINGULARITY),  # condition number 5e3 >= 1e3
+        ("track", StepReport("track", joint_limited=True, effort_limited=True), True, True, StatusCode.JOINT_BOUND),
+        ("track", StepReport("track", velocity_limited=True), True, True, StatusCode.JOINT_BOUND),  # speed limit
+        ("track", StepReport("track", effort_limited=True, near_singular=True), True, True, StatusCode.EFFORT_LIMIT),
+        (
+            "track",
+            StepReport("track", near_singular=True, condition_number=50.0),
+            True,
+            True,
+            StatusCode.DECELERATE_FOR_APPROACHING_SINGULARITY,
+        ),  # above the robot's threshold, below halt_condition
+        ("free", StepReport("free", effort_limited=True), False, True, StatusCode.EFFORT_LIMIT),  # free: limits only
+        ("free", StepReport("free"), False, False, StatusCode.NO_WARNING),  # free, no reference needed
+    ],
+)
+def test_status_precedence(mode, report, fresh, had, expected):
+    status = arm_status(mode, report, fresh_reference=fresh, had_reference=had, halt_condition=1e3)
+    assert status == expected
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Planar probe over Zenoh
+# ------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("state_rate_hz", "every"),
+    [
+        (None, 1),  # default: every tick of the 1 kHz loop
+        (250.0, 4),  # one state every 4 ticks
+    ],
+)
+def test_publishes_state_and_frames_at_the_configured_rates(start_arm, state_rate_hz, every):
+    arm = start_arm(state_rate_hz=state_rate_hz, frames_rate_hz=100.0)
+    window_s = 0.5
+    start_frames = len(arm.frames)
+    states = arm.states.collect(window_s)
+    frames = arm.frames.since(start_frames)
+    expected_states = window_s * 1000.0 / every
+    assert len(states) >= 0.3 * expected_states, f"{len(states)} states in {window_s} s, expected ~{expected_states}"
+    assert len(frames) >= 0.3 * window_s * 100.0, f"{len(frames)} frames in {window_s} s, expected ~50"
+    seqs = [s.seq for s in states]
+    assert seqs == sorted(set(seqs)), "state sequence numbers must increase"
+    assert all(f.names == ["surface"] and f.space == "planar" and f.poses.shape == (1, 3) for f in frames)
+
+    counters = arm.health().counters
+    ticks = counters["ticks"]
+    # Published at ticks 0, every, 2 every, ...; the snapshot may fall between a tick and its put.
+    assert 0 <= math.ceil(ticks / every) - counters["states_published"] <= 1, counters
+    assert 0 <= math.ceil(ticks / 10) - counters["frames_published"] <= 1, counters
+    assert counters["publish_errors"] == 0 and not arm.states.errors and not arm.frames.errors
+    assert arm.stop() == 0
+
+
+def test_holds_still_without_a_reference_and_reports_holding(start_arm):
+    arm = start_arm(surface=(0.1, -0.2, 0.3))
+    assert arm.first_state.space == "planar" and arm.first_state.mode == "track"
+    states = arm.states.collect(0.5)
+    assert len(states) >= 100, f"only {len(states)} states in 0.5 s"
+    poses = np.array([s.pose for s in states])
+    drift = float(np.max(np.linalg.norm(poses - poses[0], axis=1)))
+    assert drift < 1e-6, f"drifted {drift} m while holding"
+    assert max(speed(s) for s in states) < 1e-9
+    assert {s.status for s in states} == {StatusCode.HOLDING}
+    assert {s.reference_seq for s in states} == {-1}
+    assert states[-1].status_text == "holding: no reference received yet"
+    np.testing.assert_array_equal(states[-1].joint_positions, states[-1].pose)  # the probe's coordinates
+
+    frames = arm.frames.wait_for(lambda f: True, "a TaskFrames message")
+    np.testing.assert_allclose(frames.poses[0], [0.1, -0.2, 0.3], rtol=0, atol=1e-12)  # set directly (angle wrapped)
+
+    health = arm.health()
+    counters = health.counters
+    assert health.service == SERVICE
+    # "degraded" only after an overrun (a loaded machine may cause one; it is not a failure here).
+    assert health.status == "ok" or (health.status == "degraded" and counters["overruns"] > 0)
+    assert "planar robot at 1000 Hz, mode track, status HOLDING" in health.detail
+    assert abs(counters["no_reference_ticks"] - counters["ticks"]) <= 1, counters
+    assert counters["track_ticks"] == counters["references_applied"] == counters["stale_ticks"] == 0
+    arm.stop()
+
+
+def test_tracks_a_reference_stream_to_its_pose(start_arm):
+    arm = start_arm()
+    target = np.array([0.15, -0.1, 0.5])  # m, m, rad: 20 N, 0.5 N m and 0.7 m/s at most, inside every limit
+    stream = ReferenceStream(arm, target, K_TRACK, D_TRACK)
+    try:
+        converged = arm.states.wait_for(
+            lambda s: s.reference_seq >= 0 and planar_error(s, target)[0] < 1e-3 and planar_error(s, target)[1] < 0.01,
+            "the probe within 1 mm and 0.01 rad of the reference",
+        )
+        # The fixed point of a = K e - D v is the reference itself: keep tracking until almost exact.
+        settled = arm.states.wait_for(lambda s: max(planar_error(s, target)) < 1e-6, "the probe at the reference")
+    finally:
+        stream.stop()
+    assert converged.status == StatusCode.NO_WARNING and converged.mode == "track"
+    assert converged.status_text == f"tracking reference seq {converged.reference_seq}"
+    assert 0 <= converged.reference_seq <= settled.reference_seq <= stream.last_seq
+    counters = arm.health().counters
+    assert counters["references_applied"] >= 1 and counters["references_rejected"] == 0
+    # The applied sequence numbers only go up.
+    applied = [s.reference_seq for s in arm.states.since(0)]
+    assert applied == sorted(applied)
+    assert counters["effort_limited_ticks"] == counters["joint_bound_ticks"] == 0
+    arm.stop()
+
+
+def test_limits_met_while_tracking_are_reported(start_arm):
+    arm = start_arm(state_rate_hz=500.0)
+    # 1e4 1/s^2 on 0.4 m asks for 4 kN against the 50 N bound; then the 1 m/s speed bound is reached.
+    stream = ReferenceStream(arm, [0.4, 0.0, 0.0], 1e4 * np.eye(3), 10.0 * np.eye(3))
+    try:
+        effort = arm.states.wait_for(lambda s: s.status == StatusCode.EFFORT_LIMIT, "status EFFORT_LIMIT")
+        bound = arm.states.wait_for(lambda s: s.status == StatusCode.JOINT_BOUND, "status JOINT_BOUND")
+    finally:
+        stream.stop()
+    assert effort.status_text == "joint efforts saturated" and effort.reference_seq >= 0
+    assert bound.status_text == "a joint is at its position or velocity limit"
+    assert speed(bound) == pytest.approx(1.0, abs=1e-12)  # clipped to max_speed
+    counters = arm.health().counters
+    assert counters["effort_limited_ticks"] > 0 and counters["joint_bound_ticks"] > 0
+    arm.stop()
+
+
+def test_stale_reference_holds_the_pose_latched_at_the_timeout(start_arm):
+    arm = start_arm(state_rate_hz=500.0)
+    target = np.array([0.2, 0.0, 0.0])
+    stiffness, damping = 25.0 * np.eye(3), 10.0 * np.eye(3)  # omega = 5 rad/s: at most 0.37 m/s
+    stream = ReferenceStream(arm, target, stiffness, damping)
+    moving = arm.states.wait_for(lambda s: s.reference_seq >= 0 and speed(s) > 0.1, "the probe moving")
+    stream.stop()
+    stopped_at = stream.last_put
+    stale = arm.states.wait_for(lambda s: s.status == StatusCode.STALE_REFERENCE, "status STALE_REFERENCE")
+    seen_stale_after_s = time.monotonic() - stopped_at  # informative: about the 0.1 s timeout
+    assert stale.mode == "track" and stale.reference_seq == stream.last_seq
+    assert stale.status_text.startswith(f"holding: no fresh reference (seq {stream.last_seq} arrived")
+    assert stale.status_text.endswith("timeout 0.1 s)")
+    assert speed(stale) > 0.01, "the probe should still be moving when the reference goes stale"
+
+    # At rest: below 1e-3 m/s for 50 states in a row (the speed also crosses zero where the hold turns back).
+    slow_run = []
+
+    def at_rest(state: ArmState) -> bool:
+        slow_run.append(speed(state) < 1e-3)
+        return len(slow_run) >= 50 and all(slow_run[-50:])
+
+    rest = arm.states.wait_for(at_rest, "the probe at rest", start=0)
+    after = arm.states.collect(0.2)
+    states = [*arm.states.since(0)]
+    i_stale = next(i for i, s in enumerate(states) if s is stale)
+    excursion = max(float(np.linalg.norm(s.pose[:2] - stale.pose[:2])) for s in states[i_stale:])
+    assert excursion < 0.1, f"ran {excursion} m away from where the reference went stale"
+    # The hold target is the pose latched at the transition, one step before the first stale state.
+    assert np.linalg.norm(rest.pose[:2] - stale.pose[:2]) < 2e-3
+    assert planar_error(rest, target)[0] > 0.01, "a stale reference must not be tracked"
+    assert all(s.status == StatusCode.STALE_REFERENCE for s in states[i_stale:]), "the status must stay stale"
+    poses = np.array([s.pose for s in after])
+    assert float(np.max(np.linalg.norm(poses - poses[0], axis=1))) < 1e-3 * 0.2 + 1e-9  # at rest: v < 1e-3
+    assert moving.status == StatusCode.NO_WARNING
+    counters = arm.health().counters
+    assert counters["stale_ticks"] > 0 and counters["references_rejected"] == 0
+    # Each accepted reference is applied unless a newer one replaced it within the same tick.
+    assert 1 <= counters["references_applied"] <= counters["references_accepted"] <= stream.last_seq + 1
+    print(f"STALE_REFERENCE seen {seen_stale_after_s * 1e3:.0f} ms after the last reference (timeout 100 ms)")
+    arm.stop()
+
+
+def test_frame_commands_move_the_surface_and_bad_ones_are_counted(start_arm):
+    arm = start_arm()
+    arm.send_frame("planar", "surface", [0.2, 0.1, -0.5])
+    moved = arm.frames.wait_for(
+        lambda f: np.allclose(f.poses[0], [0.2, 0.1, -0.5], rtol=0, atol=1e-12), "the surface at the commanded pose"
+    )
+    assert moved.names == ["surface"]
+    arm.send_frame("planar", "start", [0.5, 0.5, 0.0])  # unknown frame
+    arm.send_frame("pose", "surface", [0.3, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # wrong space
+    counters = arm.wait_counter("frame_commands_rejected", 2)
+    assert counters["frame_commands_unknown_frame"] == counters["frame_commands_wrong_space"] == 1
+    assert counters["frame_commands_applied"] == 1 and counters["frame_commands_received"] == 3
+    frames = arm.frames.collect(0.05)
+    assert frames and all(np.allclose(f.poses[0], [0.2, 0.1, -0.5], rtol=0, atol=1e-12) for f in frames)
+    arm.stop()
+
+
+def test_garbage_and_wrong_space_references_are_counted_and_dropped(start_arm):
+    arm = start_arm()
+    garbage = arm.session.declare_publisher(arm.keys.reference, congestion_control=zenoh.CongestionControl.BLOCK)
+    wait_for_subscribers(garbage, WAIT_S)
+    payloads = [
+        b"",  # empty
+        b"\xc1\xc1\xc1",  # not msgpack
+        msgpack.packb([1, 2, 3]),  # not a map
+        msgpack.packb({"type": "Reference", "schema": 1, "seq": 0, "stamp_ns": 0}),  # missing fields
+        ArmModeCommand("hold").encode(),  # another message type
+    ]
+    for payload in payloads:
+        garbage.put(payload)
+    before = arm.wait_counter("references_rejected", len(payloads))
+    arm.states.collect(0.05)
+    counters = arm.health().counters
+    assert counters["ticks"] > before["ticks"], "the loop stopped after garbage"
+    assert counters["references_accepted"] == counters["references_applied"] == 0
+    assert counters["references_wrong_space"] == 0
+
+    pose_reference = Reference(
+        "pose", np.array([0.1, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), np.eye(6), np.eye(6), np.ones(6), seq=0
+    )
+    arm.reference_publisher.put(pose_reference.encode())
+    counters = arm.wait_counter("references_rejected", len(payloads) + 1)
+    assert counters["references_wrong_space"] == 1 and counters["references_applied"] == 0
+    states = arm.states.collect(0.1)
+    assert states and {s.status for s in states} == {StatusCode.HOLDING}
+    assert {s.reference_seq for s in states} == {-1}
+    assert max(float(np.linalg.norm(s.pose - arm.first_state.pose)) for s in states) < 1e-9
+    garbage.undeclare()
+    arm.stop()
+
+
+def test_mode_commands_hold_free_and_track(start_arm):
+    arm = start_arm(state_rate_hz=500.0)
+    target = np.array([0.1, 0.05, 0.0])
+    arm.send_mode("hold")
+    arm.states.wait_for(lambda s: s.mode == "hold", "mode hold")
+    stream = ReferenceStream(arm, target, K_TRACK, D_TRACK)
+    try:
+        held = arm.states.collect(0.3)
+        assert held and {s.status for s in held} == {StatusCode.HOLDING}
+        assert {s.status_text for s in held} == {"holding: mode 'hold'"}
+        assert max(float(np.linalg.norm(s.pose - arm.first_state.pose)) for s in held) < 1e-9, "hold must not track"
+        assert {s.reference_seq for s in held} == {-1}
+
+        arm.send_mode("free")
+        free = arm.states.wait_for(lambda s: s.mode == "free", "mode free")
+        assert free.status == StatusCode.NO_WARNING and free.status_text == "free: gravity compensation only"
+        resting = arm.states.collect(0.1)
+        assert max(float(np.linalg.norm(s.pose - arm.first_state.pose)) for s in resting) < 1e-9  # no force
+
+        arm.send_mode("track")
+        arm.states.wait_for(lambda s: s.mode == "track" and planar_error(s, target)[0] < 1e-3, "tracking again")
+    finally:
+        stream.stop()
+    counters = arm.health().counters
+    assert counters["mode_changes"] == 3 and counters["mode_commands_accepted"] == 3
+    assert counters["hold_ticks"] > 0 and counters["free_ticks"] > 0 and counters["track_ticks"] > 0
+    arm.stop()
+
+
+def test_a_loop_that_cannot_keep_up_skips_ahead_and_counts_overruns(start_arm):
+    # 50 kHz leaves 20 us per tick, less than one step and one ArmState cost here: the loop falls behind every
+    # few ticks, skips ahead by at least OVERRUN_PERIODS, and keeps publishing.
+    arm = start_arm(rate_hz=50_000.0, state_rate_hz=1000.0)
+    counters = wait_until(lambda: (c := arm.health().counters)["overruns"] > 0 and c, "an overrun")
+    assert counters["skipped_ticks"] >= 5 * counters["overruns"], counters
+    health = arm.health()
+    assert health.status == "degraded" and "the loop fell behind less than 5 s ago" in health.detail
+    before = len(arm.states)
+    arm.states.collect(0.1)
+    assert len(arm.states) > before, "the loop stopped publishing"
+    arm.stop()
+
+
+def test_runs_for_its_duration_then_returns_zero(start_arm):
+    arm = start_arm(duration_s=0.5, state_rate_hz=100.0)
+    arm.thread.join(WAIT_S)
+    assert not arm.thread.is_alive() and arm.result == [0]
+    assert len(arm.states) >= 10
+
+
+def test_python_dash_m_serves_until_sigterm(zenoh_session_factory, free_port):
+    keys = Keys(f"test-{free_port}")
+    session = zenoh_session_factory(listen=[free_port])
+    states = Collector(session, keys.arm_state, ArmState)
+    alive: list[zenoh.SampleKind] = []
+    liveliness = session.liveliness().declare_subscriber(
+        keys.alive(SERVICE), lambda sample: alive.append(sample.kind), history=True
+    )
+    command = [
+        sys.executable,
+        "-m",
+        "services.arm_simulation",
+        "--namespace",
+        keys.namespace,
+        "--rate-hz",
+        "500",
+        "--state-rate-hz",
+        "100",
+        "--surface=0.3,0,1.5",
+        "--connect",
+        f"tcp/127.0.0.1:{free_port}",
+        "--no-multicast-scouting",
+    ]
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    process = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        state = states.wait_for(lambda s: True, "a state from the subprocess", START_S, start=0)
+        assert state.space == "planar" and state.status == StatusCode.HOLDING
+        wait_until(lambda: zenoh.SampleKind.PUT in alive, "the service's liveliness token")
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=WAIT_S)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 0, stderr
+    wait_until(lambda: zenoh.SampleKind.DELETE in alive, "the liveliness token to vanish")
+    assert f"publishing {keys.arm_state}" in stderr and "stopped after" in stderr
+    liveliness.undeclare()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Baxter
+# ------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.skipif(not HAS_BAXTER, reason="teleassist.robots.baxter does not import")
+def test_baxter_holds_still_and_tracks_a_pose_reference(start_arm):
+    arm = start_arm(robot="baxter", state_rate_hz=200.0, random_surface=True, seed=3)
+    first = arm.first_state
+    assert first.space == "pose" and first.pose.shape == (7,) and first.joint_positions.shape == (14,)
+    assert abs(np.linalg.norm(first.pose[3:]) - 1.0) < 1e-9
+    states = arm.states.collect(1.0)
+    assert len(states) >= 50, f"only {len(states)} states in 1 s"
+    positions = np.array([s.pose[:3] for s in states])
+    drift = float(np.max(np.linalg.norm(positions - positions[0], axis=1)))
+    assert drift < 1e-3, f"the probe drifted {drift} m in 1 s without a reference"
+    assert {s.status for s in states} == {StatusCode.HOLDING}
+
+    frames = arm.frames.wait_for(lambda f: True, "a TaskFrames message")
+    assert frames.space == "pose" and frames.names == ["surface"] and frames.poses.shape == (1, 7)
+    from teleassist.robots.baxter import Baxter
+
+    expected = Baxter().random_reachable_surface_pose(np.random.default_rng(3))  # reached before the loop starts
+    assert np.linalg.norm(frames.poses[0, :3] - expected[:3]) < 1e-3
+    assert abs(abs(float(frames.poses[0, 3:] @ expected[3:])) - 1.0) < 1e-6
+
+    target = states[-1].pose.copy()
+    target[:3] += [0.0, 0.0, 0.02]  # 2 cm up, same orientation
+    stream = ReferenceStream(arm, target, 100.0 * np.eye(6), 20.0 * np.eye(6), space="pose")
+    try:
+        reached = arm.states.wait_for(
+            lambda s: s.reference_seq >= 0 and np.linalg.norm(s.pose[:3] - target[:3]) < 1e-3, "the probe 2 cm up"
+        )
+    finally:
+        stream.stop()
+    assert abs(abs(float(reached.pose[3:] @ target[3:])) - 1.0) < 1e-4  # orientation kept
+    assert arm.health().counters["references_wrong_space"] == 0
+    arm.stop()
+
+
+@pytest.mark.skipif(not HAS_BAXTER, reason="teleassist.robots.baxter does not import")
+def test_baxter_refuses_an_unreachable_surface():
+    config = Config(robot="baxter", surface=(3.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match=r"the baxter robot refused the initial surface pose .*out of the left arm"):
+        build_robot(config)
+    assert main(config) == 1
