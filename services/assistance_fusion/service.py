@@ -1,0 +1,827 @@
+"""The assistance-fusion service: operator command + arm state + task frames + task model -> reference.
+
+One tick, every ``1 / rate_hz`` s (:class:`FusionLoop`):
+
+1. take the newest ``OperatorCommand``, ``ArmState`` and ``TaskFrames`` from their one-slot subscribers (decoded,
+   validated and put in order by :class:`~teleassist.transport.LatestSlot` on Zenoh's threads), and swap in a
+   model the loader thread has made ready;
+2. decide what the arm may do, with the receiver's monotonic clock:
+
+   - no arm state, or one older than ``state_timeout_s``: publish nothing (``STALE_STATE``; the arm holds by its
+     own watchdog);
+   - no operator command, one older than ``command_timeout_s``, or the dead-man switch released: hold the arm
+     pose latched when the command went stale, with the LQR gains of a fixed hold covariance and authority 0
+     (``STALE_COMMAND`` / ``OPERATOR_PAUSED``);
+   - no model, or a model that cannot be used now (state space, missing or stale task frame): the operator's
+     command with the gains of its own covariance (``NO_MODEL`` / ``MODEL_ERROR``);
+   - otherwise :func:`teleassist.assist.assist_tick`: the frames' product, GMR on the measured position (paper
+     eqs. (3)-(7)), the product with the operator's Gaussian (eqs. (8)-(9), the minimiser of eq. (10)) and the
+     discrete LQR gains of the result (``NO_WARNING``);
+3. publish the ``Reference`` (``keys.reference``), and a ``FusionStatus`` (``keys.fusion_status``) at
+   ``status_rate_hz``.
+
+Model announcements (``ActiveModel`` on ``keys.active_model``) are validated and built by :class:`ModelLoader` on
+its own thread, which also queries the active model at start-up until it has an answer, so that a restarted
+fusion recovers the model from model-training.
+
+References
+----------
+Havoutis, I. and Calinon, S. "Learning assistive teleoperation behaviors from demonstration", SSRR 2016,
+doi:10.1109/SSRR.2016.7784298, eqs. (8)-(10).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from services.assistance_fusion.state import (
+    LoadedModel,
+    ModelHandover,
+    ModelUpdate,
+    PassthroughPair,
+    RejectLog,
+    load_model,
+    passthrough_pair,
+    warm_kernels,
+)
+from teleassist.assist import AssistConfig, AssistData, assist_tick, passthrough_tick
+from teleassist.keys import Keys
+from teleassist.messages import (
+    ActiveModel,
+    ArmState,
+    FusionStatus,
+    Health,
+    MessageError,
+    OperatorCommand,
+    Reference,
+    StatusCode,
+    TaskFrames,
+    space_dims,
+    status_text,
+)
+from teleassist.model_file import MAX_DIMENSION
+from teleassist.spaces import space_from_name
+from teleassist.transport import (
+    Counters,
+    LatestSlot,
+    ZenohOptions,
+    declare_health,
+    publisher_latest,
+    query_latest,
+    subscribe_latest,
+    zenoh_config,
+)
+
+__all__ = ["SERVICE", "Config", "FusionLoop", "ModelLoader", "main"]
+
+logger = logging.getLogger(__name__)
+
+SERVICE = "assistance-fusion"
+MAX_LAG_PERIODS = 5  # a loop further behind than this many periods skips ahead and counts an overrun
+TICK_ERROR_LOG_PERIOD_S = 1.0  # at most one log line per this period about failing ticks
+LOOP_STALL_S = 1.0  # health says "error" when the loop has not ticked for this long
+PREWARMED_SPACES = ("planar", "pose")  # passthrough pairs built before the loop starts
+
+# Statuses under which the health is "ok"; every other one is "degraded" with its text.
+_HEALTHY = (StatusCode.NO_WARNING, StatusCode.NO_MODEL, StatusCode.OPERATOR_PAUSED)
+
+# Counter of the ticks that hold, per status.
+_HOLD_COUNTERS = {
+    StatusCode.STALE_COMMAND: "stale_command_ticks",
+    StatusCode.OPERATOR_PAUSED: "paused_ticks",
+    StatusCode.HOLDING: "error_hold_ticks",
+}
+
+LOOP_COUNTERS = (
+    "ticks",
+    "references",
+    "overruns",
+    "stale_state_ticks",
+    "stale_command_ticks",
+    "paused_ticks",
+    "passthrough_ticks",
+    "model_error_ticks",
+    "assist_ticks",
+    "tick_errors",
+    "error_hold_ticks",
+    "models_received",
+    "models_loaded",
+    "models_cleared",
+    "models_rejected",
+    "models_unchanged",
+    "model_queries",
+    "model_query_answers",
+    "model_callback_errors",
+    "status_messages",
+)
+
+
+@dataclass(frozen=True)
+class Config:
+    """Settings of the assistance-fusion service.
+
+    Attributes
+    ----------
+    namespace : str
+        Robot namespace of the keys (:class:`teleassist.keys.Keys`).
+    zenoh : ZenohOptions
+        How to join the Zenoh network.
+    rate_hz : float
+        Tick rate, in Hz.
+    state_timeout_s, command_timeout_s, frames_timeout_s : float
+        Age (receiver's clock, in s) beyond which the arm state, the operator command and the task frames are
+        stale.
+    hold_variance : float
+        Variance of the hold covariance ``hold_variance * I`` whose LQR gains hold the arm, in m^2 / rad^2.
+    control_dt_s : float
+        Period of the arm's controller that applies the gains, in s.
+    control_cost : float
+        ``r`` of the LQR's ``R = r I`` (:class:`teleassist.assist.AssistConfig`).
+    min_variance : float
+        Floor of the reference covariance's eigenvalues, in m^2 / rad^2.
+    model_query_period_s : float
+        Period of the active-model query while no answer has come, in s.
+    model_query_timeout_s : float
+        Timeout of one such query, in s.
+    model_error_display_s : float
+        How long a rejected model shows as ``MODEL_ERROR`` in the status, in s.
+    status_rate_hz : float
+        Rate of ``FusionStatus`` messages, in Hz.
+    duration_s : float or None
+        Run for this long, then stop; None runs until stopped.
+    """
+
+    namespace: str = "default"
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    rate_hz: float = 1000.0
+    state_timeout_s: float = 0.1
+    command_timeout_s: float = 0.1
+    frames_timeout_s: float = 0.5
+    hold_variance: float = 1e-3
+    control_dt_s: float = 1e-3
+    control_cost: float = 1e-2
+    min_variance: float = 1e-5
+    model_query_period_s: float = 1.0
+    model_query_timeout_s: float = 0.5
+    model_error_display_s: float = 2.0
+    status_rate_hz: float = 10.0
+    duration_s: float | None = None
+
+    def __post_init__(self) -> None:
+        Keys(self.namespace)  # raises ValueError for a namespace that is not a key chunk
+        if not isinstance(self.zenoh, ZenohOptions):
+            raise ValueError(f"zenoh must be a ZenohOptions, got {type(self.zenoh).__name__}")
+        for name in (
+            "rate_hz", "state_timeout_s", "command_timeout_s", "frames_timeout_s", "hold_variance", "control_dt_s",
+            "control_cost", "min_variance", "model_query_period_s", "model_query_timeout_s", "status_rate_hz",
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
+                    or value <= 0:
+                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        if not math.isfinite(self.model_error_display_s) or self.model_error_display_s < 0:
+            raise ValueError(f"model_error_display_s must be >= 0, got {self.model_error_display_s!r}")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s >= 0):
+            raise ValueError(f"duration_s must be None or a finite number >= 0, got {self.duration_s!r}")
+        if self.hold_variance < self.min_variance:
+            raise ValueError(
+                f"hold_variance ({self.hold_variance}) is below min_variance ({self.min_variance}): the hold would "
+                "ask for more stiffness than any reference; raise hold_variance or lower min_variance"
+            )
+
+    @property
+    def assist_config(self) -> AssistConfig:
+        """The controller settings handed to :meth:`teleassist.assist.AssistModel.build`."""
+        return AssistConfig(dt_s=self.control_dt_s, control_cost=self.control_cost, min_variance=self.min_variance)
+
+
+def _check_space_size(message: OperatorCommand | ArmState | TaskFrames) -> None:
+    """LatestSlot hook: refuse state spaces no task model can have (they would make a tick arbitrarily slow)."""
+    n_ambient, _ = space_dims(message.space)
+    if n_ambient > MAX_DIMENSION:
+        raise ValueError(
+            f"{type(message).__name__}.space: {message.space!r} has {n_ambient} dimensions, more than the "
+            f"{MAX_DIMENSION} a task model may have"
+        )
+
+
+@dataclass
+class _Latch:
+    """The hold reference: the arm pose latched when the command went stale, and its hold gains."""
+
+    space: str
+    data: AssistData
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The model loader
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class ModelLoader:
+    """Validates and builds announced task models on its own thread, and hands them to the loop.
+
+    The ``ActiveModel`` subscriber callback (:meth:`on_sample`) only decodes the announcement and puts it in a
+    one-slot inbox (the newest wins). The thread validates the document (:func:`load_model`), builds and warms
+    the model and puts the result in ``handover``. While no announcement has come (by put or query), it queries
+    ``keys.active_model`` every ``config.model_query_period_s``.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    keys : Keys
+    config : Config
+    handover : ModelHandover
+        Where ready models go.
+    rejects : RejectLog
+        Where rejected announcements are recorded.
+    counters : Counters
+        ``models_received``, ``models_rejected``, ``models_unchanged``, ``model_queries``,
+        ``model_query_answers``, ``model_callback_errors``.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        config: Config,
+        handover: ModelHandover,
+        rejects: RejectLog,
+        counters: Counters,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.config = config
+        self.handover = handover
+        self.rejects = rejects
+        self.counters = counters
+        self._assist_config = config.assist_config
+        self._cond = threading.Condition()
+        self._inbox: tuple[ActiveModel, str] | None = None
+        self._answered = False
+        self._n_puts = 0
+        self._stopping = False
+        self._active_sha: str | None = None  # document handed over last ("" = no model, None = nothing yet)
+        self._thread = threading.Thread(target=self._run, name="fusion-model-loader", daemon=True)
+
+    # ---- Zenoh thread ---------------------------------------------------------------------------------------
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """Subscriber callback: decode the announcement and hand it to the loader thread. Never raises."""
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            self.offer(sample.payload.to_bytes(), "put")
+        except Exception:  # Zenoh would print and swallow it: count it instead
+            self.counters.increment("model_callback_errors")
+            logger.exception("unexpected error in the ActiveModel subscriber callback")
+
+    def offer(self, payload: bytes, origin: str = "put") -> bool:
+        """Decode ``payload`` and put it in the inbox; a bad payload is counted and recorded as a reject."""
+        self.counters.increment("models_received")
+        try:
+            message = ActiveModel.decode(payload)
+        except MessageError as exc:
+            self._reject(f"rejected an ActiveModel announcement: {exc}")
+            return False
+        with self._cond:
+            self._inbox = (message, origin)
+            self._answered = True
+            self._n_puts += 1
+            self._cond.notify()
+        return True
+
+    # ---- life cycle -----------------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float | None = None) -> None:
+        """Stop the thread (waits for a query or a model build in progress)."""
+        with self._cond:
+            self._stopping = True
+            self._cond.notify()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+
+    # ---- loader thread --------------------------------------------------------------------------------------
+    def _run(self) -> None:
+        next_query = time.monotonic()
+        while True:
+            with self._cond:
+                while not self._stopping and self._inbox is None:
+                    if self._answered:
+                        self._cond.wait()
+                        continue
+                    wait_s = next_query - time.monotonic()
+                    if wait_s <= 0.0:
+                        break
+                    self._cond.wait(wait_s)
+                if self._stopping:
+                    return
+                item, self._inbox = self._inbox, None
+                n_puts = self._n_puts
+            if item is not None:
+                self._load(*item)
+                continue
+            next_query = time.monotonic() + self.config.model_query_period_s
+            reply = self._query()
+            if reply is None:
+                continue
+            with self._cond:
+                if self._n_puts != n_puts:
+                    continue  # a put arrived during the query: it is newer than the answer
+                self._answered = True
+            self.counters.increment("model_query_answers")
+            self.counters.increment("models_received")
+            self._load(reply, "query")
+
+    def _query(self) -> ActiveModel | None:
+        self.counters.increment("model_queries")
+        try:
+            return query_latest(self.session, self.keys.active_model, ActiveModel, self.config.model_query_timeout_s)
+        except Exception as exc:  # a closing session, a Zenoh error: try again at the next period
+            logger.warning("active-model query on %r failed: %s", self.keys.active_model, exc)
+            return None
+
+    def _load(self, message: ActiveModel, origin: str) -> None:
+        if not message.document:
+            if self._active_sha == "":
+                self.counters.increment("models_unchanged")
+                return
+            self._active_sha = ""
+            self.handover.put(ModelUpdate(None, origin))
+            logger.info("no active task model (%s)", origin)
+            return
+        sha = hashlib.sha256(message.document).hexdigest()
+        if sha == self._active_sha:
+            self.counters.increment("models_unchanged")
+            logger.debug("task model %s v%d unchanged (%s)", message.model_id, message.model_version, origin)
+            return
+        t0 = time.perf_counter()
+        try:
+            loaded = load_model(message, self._assist_config, origin)
+        except Exception as exc:  # ModelFormatError, or anything the build or the warm-up tick raised
+            self._reject(
+                f"rejected task model {message.model_id!r} v{message.model_version} ({origin}): "
+                f"{type(exc).__name__}: {exc}"
+            )
+            return
+        self._active_sha = sha
+        self.handover.put(ModelUpdate(loaded, origin))
+        logger.info(
+            "task model %s v%d (%s, %s, frames %s, %d components) ready in %.1f ms",
+            loaded.model_id, loaded.version, sha[:12], origin, list(loaded.task.frame_names),
+            loaded.task.n_components, 1e3 * (time.perf_counter() - t0),
+        )
+
+    def _reject(self, text: str) -> None:
+        self.counters.increment("models_rejected")
+        self.rejects.record(text, time.monotonic())
+        logger.warning("%s; the previous model stays active", text)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The loop
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class FusionLoop:
+    """The tick state and the per-tick decision; owned by one thread.
+
+    Parameters
+    ----------
+    config : Config
+    commands, states, frames : LatestSlot
+        The one-slot inputs.
+    handover : ModelHandover
+        Ready models from the loader thread.
+    rejects : RejectLog
+        Rejected models (shown as ``MODEL_ERROR`` for ``config.model_error_display_s``).
+    counters : Counters
+        The loop's counters (:data:`LOOP_COUNTERS`).
+    put_reference, put_status : callable
+        ``put(payload: bytes)`` of the reference and status publishers.
+    clock : callable, default=time.monotonic
+    """
+
+    def __init__(
+        self,
+        config: Config,
+        commands: LatestSlot[OperatorCommand],
+        states: LatestSlot[ArmState],
+        frames: LatestSlot[TaskFrames],
+        handover: ModelHandover,
+        rejects: RejectLog,
+        counters: Counters,
+        put_reference: Callable[[bytes], Any],
+        put_status: Callable[[bytes], Any],
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.config = config
+        self.commands = commands
+        self.states = states
+        self.frames = frames
+        self.handover = handover
+        self.rejects = rejects
+        self.counters = counters
+        self.put_reference = put_reference
+        self.put_status = put_status
+        self.clock = clock
+        self._assist_config = config.assist_config
+        self._passthrough: dict[str, PassthroughPair] = {}
+        self._hold_covariance: dict[str, np.ndarray] = {}
+        self._command: tuple[OperatorCommand, float] | None = None
+        self._state: tuple[ArmState, float] | None = None
+        self._frames: tuple[TaskFrames, float] | None = None
+        self._loaded: LoadedModel | None = None
+        self._rows_for: tuple[TaskFrames, LoadedModel] | None = None  # inputs of the last frame reordering
+        self._rows_problem: str | None = None
+        self._latch: _Latch | None = None
+        self._reference_seq = 0
+        self._status_seq = 0
+        self._status: tuple[int, str] = (StatusCode.STALE_STATE, "starting: no arm state received yet")
+        self._last_tick_t: float | None = None
+        self._started_t = clock()
+        self._next_error_log_t = -math.inf
+        self._suppressed_errors = 0
+        self._tick_us_max = 0
+
+    # ---- set-up ---------------------------------------------------------------------------------------------
+    def prewarm(self, spaces: tuple[str, ...] = PREWARMED_SPACES) -> None:
+        """Build the passthrough pairs of ``spaces`` and run one assistance tick in each, before the first tick.
+
+        The first call of each compiled kernel in a process loads it from numba's disk cache (or compiles it
+        after a library change): done here, it delays the start-up instead of a tick or the first model switch.
+        """
+        t0 = time.perf_counter()
+        for name in spaces:
+            self._passthrough_pair(name)
+            warm_kernels(space_from_name(name), self._assist_config)
+        logger.debug("kernels warmed for %s in %.2f s", list(spaces), time.perf_counter() - t0)
+
+    def _passthrough_pair(self, space: str) -> PassthroughPair:
+        pair = self._passthrough.get(space)
+        if pair is None:
+            pair = passthrough_pair(space_from_name(space), self._assist_config)
+            self._passthrough[space] = pair
+            self._hold_covariance[space] = np.eye(pair.model.task.space.n_tangent) * self.config.hold_variance
+        return pair
+
+    # ---- the tick -------------------------------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        """One tick at ``now`` (receiver's monotonic clock, s). Never raises."""
+        t0 = time.perf_counter()
+        self.counters.increment("ticks")
+        self._last_tick_t = now
+        try:
+            self._take_inputs()
+            self._swap_model()
+            self._decide(now)
+        except Exception as exc:  # a bug or a numerical failure: hold, count, log (rate-limited)
+            self._tick_failed(exc, now)
+        tick_us = int(1e6 * (time.perf_counter() - t0))
+        if tick_us > self._tick_us_max:
+            self._tick_us_max = tick_us
+
+    def _take_inputs(self) -> None:
+        item = self.commands.take()
+        if item is not None:
+            self._command = item
+        item = self.states.take()
+        if item is not None:
+            self._state = item
+        item = self.frames.take()
+        if item is not None:
+            self._frames = item
+
+    def _swap_model(self) -> None:
+        update = self.handover.take()
+        if update is None:
+            return
+        self._loaded = update.loaded
+        self._rows_for = None
+        if update.loaded is None:
+            self.counters.increment("models_cleared")
+            logger.info("task model cleared (%s): operator input passed through", update.origin)
+        else:
+            self.counters.increment("models_loaded")
+            logger.info("task model %s v%d active (%s)", update.loaded.model_id, update.loaded.version, update.origin)
+
+    def _decide(self, now: float) -> None:
+        cfg = self.config
+        if self._state is None:
+            self._no_reference("no arm state received yet")
+            return
+        state, state_t = self._state
+        age = now - state_t
+        if age > cfg.state_timeout_s:
+            self._no_reference(f"arm state is {age:.3f} s old (timeout {cfg.state_timeout_s} s)")
+            return
+        if self._command is None:
+            self._hold(state, StatusCode.STALE_COMMAND, "no operator command received yet", -1)
+            return
+        command, command_t = self._command
+        age = now - command_t
+        if age > cfg.command_timeout_s:
+            self._hold(state, StatusCode.STALE_COMMAND,
+                       f"operator command is {age:.3f} s old (timeout {cfg.command_timeout_s} s)", command.seq)
+            return
+        if not command.enabled:
+            self._hold(state, StatusCode.OPERATOR_PAUSED, status_text(StatusCode.OPERATOR_PAUSED), command.seq)
+            return
+        self._latch = None
+        loaded = self._loaded
+        if command.space != state.space:
+            code = StatusCode.NO_MODEL if loaded is None else StatusCode.MODEL_ERROR
+            self._pass(command, state, code,
+                       f"operator command space {command.space!r} differs from the arm state space {state.space!r}: "
+                       "operator input passed through")
+            return
+        if loaded is None:
+            self._pass(command, state, StatusCode.NO_MODEL, status_text(StatusCode.NO_MODEL))
+            return
+        problem = self._model_problem(loaded, command, now)
+        if problem is not None:
+            self._pass(command, state, StatusCode.MODEL_ERROR, problem + ": operator input passed through")
+            return
+        data = loaded.data
+        assist_tick(loaded.model, data, loaded.frame_poses, state.pose, command.pose, command.covariance)
+        if not (np.isfinite(data.reference).all() and np.isfinite(data.stiffness).all()
+                and np.isfinite(data.damping).all()):
+            raise FloatingPointError(f"task model {loaded.model_id!r} gave a non-finite reference or gains")
+        self.counters.increment("assist_ticks")
+        self._set_status(StatusCode.NO_WARNING, f"assisting with {loaded.model_id} v{loaded.version}")
+        self._publish(command.space, data, loaded.model_id, loaded.version, StatusCode.NO_WARNING, command.seq,
+                      state.seq)
+
+    def _model_problem(self, loaded: LoadedModel, command: OperatorCommand, now: float) -> str | None:
+        """Why the model cannot be used this tick, or None; fills ``loaded.frame_poses`` in the model's order."""
+        name = f"task model {loaded.model_id} v{loaded.version}"
+        if loaded.space_name != command.space:
+            return f"{name} is for state space {loaded.space_name!r}, the operator commands {command.space!r}"
+        if self._frames is None:
+            return f"no TaskFrames received yet ({name} needs {list(loaded.task.frame_names)})"
+        frames, frames_t = self._frames
+        age = now - frames_t
+        if age > self.config.frames_timeout_s:
+            return f"TaskFrames are {age:.3f} s old (timeout {self.config.frames_timeout_s} s)"
+        rows_for = self._rows_for
+        if rows_for is None or rows_for[0] is not frames or rows_for[1] is not loaded:
+            self._rows_for = (frames, loaded)
+            self._rows_problem = self._reorder_frames(frames, loaded, name)
+        return self._rows_problem
+
+    @staticmethod
+    def _reorder_frames(frames: TaskFrames, loaded: LoadedModel, name: str) -> str | None:
+        if frames.space != loaded.space_name:
+            return f"TaskFrames are in state space {frames.space!r}, {name} in {loaded.space_name!r}"
+        index = {frame: i for i, frame in enumerate(frames.names)}
+        missing = [frame for frame in loaded.task.frame_names if frame not in index]
+        if missing:
+            return f"task frame {missing[0]!r} of {name} is missing from TaskFrames (it has {list(frames.names)})"
+        rows = [index[frame] for frame in loaded.task.frame_names]
+        np.take(frames.poses, rows, axis=0, out=loaded.frame_poses)
+        return None
+
+    def _pass(self, command: OperatorCommand, state: ArmState, code: StatusCode, text: str) -> None:
+        pair = self._passthrough_pair(command.space)
+        passthrough_tick(pair.model, pair.data, command.pose, command.covariance)
+        self.counters.increment("passthrough_ticks")
+        if code == StatusCode.MODEL_ERROR:
+            self.counters.increment("model_error_ticks")
+        self._set_status(code, text)
+        self._publish(command.space, pair.data, "", 0, code, command.seq, state.seq)
+
+    def _hold(self, state: ArmState, code: StatusCode, text: str, command_seq: int) -> None:
+        latch = self._latch
+        if latch is None or latch.space != state.space:
+            pair = self._passthrough_pair(state.space)
+            data = AssistData.for_model(pair.model)
+            passthrough_tick(pair.model, data, state.pose, self._hold_covariance[state.space])
+            latch = self._latch = _Latch(state.space, data)
+            logger.info("holding at %s (%s)", np.array2string(state.pose, precision=4), text)
+        self.counters.increment(_HOLD_COUNTERS[code])
+        self._set_status(code, text)
+        self._publish(state.space, latch.data, "", 0, code, command_seq, state.seq)
+
+    def _no_reference(self, text: str) -> None:
+        self._latch = None  # the arm holds by its own watchdog; hold again where it is once the state is back
+        self.counters.increment("stale_state_ticks")
+        self._set_status(StatusCode.STALE_STATE, text)
+
+    def _tick_failed(self, exc: Exception, now: float) -> None:
+        self.counters.increment("tick_errors")
+        if now >= self._next_error_log_t:
+            suppressed = f" ({self._suppressed_errors} more since the last report)" if self._suppressed_errors else ""
+            logger.error("tick failed, holding%s: %s: %s", suppressed, type(exc).__name__, exc, exc_info=exc)
+            self._next_error_log_t = now + TICK_ERROR_LOG_PERIOD_S
+            self._suppressed_errors = 0
+        else:
+            self._suppressed_errors += 1
+        text = f"tick failed ({type(exc).__name__}: {exc}): holding"
+        try:
+            if self._state is None or now - self._state[1] > self.config.state_timeout_s:
+                self._no_reference(text)
+                return
+            state = self._state[0]
+            command_seq = self._command[0].seq if self._command is not None else -1
+            self._hold(state, StatusCode.HOLDING, text, command_seq)
+        except Exception:  # the hold itself failed: publish nothing, the arm's watchdog holds
+            logger.debug("hold after a failed tick failed too", exc_info=True)
+            self._set_status(StatusCode.HOLDING, text)
+
+    def _set_status(self, code: StatusCode, text: str) -> None:
+        if self._status[0] != code:
+            logger.info("status %s: %s", code.name, text)
+        self._status = (code, text)
+
+    def _publish(
+        self, space: str, data: AssistData, model_id: str, model_version: int, code: StatusCode, command_seq: int,
+        state_seq: int,
+    ) -> None:
+        reference = Reference(
+            space, data.reference, data.stiffness, data.damping, data.authority, model_id=model_id,
+            model_version=model_version, status=code, command_seq=command_seq, state_seq=state_seq,
+            seq=self._reference_seq, stamp_ns=time.time_ns(),
+        )
+        self.put_reference(reference.encode())
+        self._reference_seq += 1
+        self.counters.increment("references")
+
+    # ---- status and health ----------------------------------------------------------------------------------
+    def counter_snapshot(self) -> dict[str, int]:
+        """The loop's counters and the inputs' (prefixed ``commands_``, ``states_``, ``frames_``)."""
+        counts = self.counters.snapshot()
+        for prefix, slot in (("commands", self.commands), ("states", self.states), ("frames", self.frames)):
+            for name, value in slot.counters.snapshot().items():
+                counts[f"{prefix}_{name}"] = value
+        counts["tick_us_max"] = self._tick_us_max
+        counts["models_replaced_before_use"] = self.handover.n_replaced_
+        return counts
+
+    def display_status(self, now: float) -> tuple[int, str]:
+        """The status to show: the tick's, or ``MODEL_ERROR`` for a recent model reject if the tick is fine."""
+        code, text = self._status
+        if code in (StatusCode.NO_WARNING, StatusCode.NO_MODEL):
+            reject = self.rejects.recent(now, self.config.model_error_display_s)
+            if reject is not None:
+                return StatusCode.MODEL_ERROR, reject
+        return code, text
+
+    def publish_status(self, now: float) -> None:
+        """Publish a ``FusionStatus``; its ``tick_us_max`` counter is the longest tick since the previous one, in us."""
+        code, text = self.display_status(now)
+        loaded = self._loaded
+        message = FusionStatus(
+            code, status_text=text, model_id=loaded.model_id if loaded else "",
+            model_version=loaded.version if loaded else 0, counters=self.counter_snapshot(),
+            seq=self._status_seq, stamp_ns=time.time_ns(),
+        )
+        self.put_status(message.encode())
+        self._status_seq += 1
+        self.counters.increment("status_messages")
+        self._tick_us_max = 0
+
+    def health(self) -> Health:
+        """The service's ``Health`` (called on a Zenoh thread; reads the status the last tick set)."""
+        now = self.clock()
+        code, text = self.display_status(now)
+        last = self._last_tick_t
+        if last is None or now - last > LOOP_STALL_S:
+            status, detail = "error", "the fusion loop is not ticking"
+        elif code in _HEALTHY:
+            status, detail = "ok", text
+        else:
+            status, detail = "degraded", f"{StatusCode(code).name}: {text}"
+        return Health(SERVICE, status=status, detail=detail, uptime_s=max(0.0, now - self._started_t),
+                      counters=self.counter_snapshot())
+
+    # ---- pacing ---------------------------------------------------------------------------------------------
+    def run(self, stop: threading.Event, deadline: float | None = None) -> None:
+        """Tick at ``config.rate_hz`` until ``stop`` is set or ``deadline`` (monotonic, s) passes.
+
+        Paced by deadlines (``next_t += period``); a loop more than :data:`MAX_LAG_PERIODS` periods late skips
+        ahead and counts an overrun.
+        """
+        period = 1.0 / self.config.rate_hz
+        status_period = 1.0 / self.config.status_rate_hz
+        debug_period = 10.0
+        next_t = self.clock()
+        next_status = next_t
+        next_debug = next_t + debug_period
+        while not stop.is_set():
+            now = self.clock()
+            if deadline is not None and now >= deadline:
+                break
+            if now < next_t:
+                time.sleep(next_t - now)
+                now = self.clock()
+            self.tick(now)
+            if now >= next_status:
+                try:
+                    self.publish_status(now)
+                except Exception:  # e.g. a Zenoh error while the session closes: the loop goes on
+                    logger.warning("could not publish the FusionStatus", exc_info=True)
+                next_status += status_period
+                if next_status < now:
+                    next_status = now + status_period
+            if now >= next_debug:
+                logger.debug("counters: %s", self.counter_snapshot())
+                next_debug = now + debug_period
+            next_t += period
+            if self.clock() - next_t > MAX_LAG_PERIODS * period:
+                self.counters.increment("overruns")
+                next_t = self.clock()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Wiring
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def main(config: Config, stop: threading.Event | None = None) -> int:
+    """Run the service until ``stop`` is set, ``config.duration_s`` passes, or SIGINT/SIGTERM (main thread).
+
+    Parameters
+    ----------
+    config : Config
+    stop : threading.Event, optional
+        Set it to stop the service (e.g. from a test running ``main`` in a thread).
+
+    Returns
+    -------
+    exit_code : int
+        0 after a clean stop.
+    """
+    stop = stop if stop is not None else threading.Event()
+    keys = Keys(config.namespace)
+    previous_handlers = _install_signal_handlers(stop)
+    try:
+        with zenoh.open(zenoh_config(config.zenoh)) as session:
+            _serve(session, keys, config, stop)
+    finally:
+        for signum, handler in previous_handlers.items():
+            signal.signal(signum, handler)
+    logger.info("%s stopped", SERVICE)
+    return 0
+
+
+def _install_signal_handlers(stop: threading.Event) -> dict[int, Any]:
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def on_signal(signum: int, _frame: object) -> None:
+        logger.info("received %s, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    return {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _serve(session: zenoh.Session, keys: Keys, config: Config, stop: threading.Event) -> None:
+    counters = Counters(LOOP_COUNTERS)
+    commands = LatestSlot(OperatorCommand, validate=_check_space_size)
+    states = LatestSlot(ArmState, validate=_check_space_size)
+    frames = LatestSlot(TaskFrames, validate=_check_space_size)
+    handover = ModelHandover()
+    rejects = RejectLog()
+    reference_pub = publisher_latest(session, keys.reference)
+    status_pub = publisher_latest(session, keys.fusion_status, priority=zenoh.Priority.INTERACTIVE_HIGH)
+    loop = FusionLoop(config, commands, states, frames, handover, rejects, counters, reference_pub.put,
+                      status_pub.put)
+    loop.prewarm()
+    loader = ModelLoader(session, keys, config, handover, rejects, counters)
+    subscribers = [
+        subscribe_latest(session, keys.operator_command, OperatorCommand, commands),
+        subscribe_latest(session, keys.arm_state, ArmState, states),
+        subscribe_latest(session, keys.task_frames, TaskFrames, frames),
+        session.declare_subscriber(keys.active_model, loader.on_sample),
+    ]
+    logger.info(
+        "%s: zenoh mode %s, listen %s, connect %s; subscribes %s, %s, %s, %s; publishes %s, %s; %.0f Hz, "
+        "timeouts state %.3f s, command %.3f s, frames %.3f s",
+        SERVICE, config.zenoh.mode, list(config.zenoh.listen), list(config.zenoh.connect), keys.operator_command,
+        keys.arm_state, keys.task_frames, keys.active_model, keys.reference, keys.fusion_status, config.rate_hz,
+        config.state_timeout_s, config.command_timeout_s, config.frames_timeout_s,
+    )
+    loader.start()
+    deadline = None if config.duration_s is None else time.monotonic() + config.duration_s
+    try:
+        with declare_health(session, keys, SERVICE, loop.health):
+            loop.run(stop, deadline)
+    finally:
+        loader.stop(timeout_s=config.model_query_timeout_s + 5.0)
+        for subscriber in subscribers:
+            subscriber.undeclare()
+        reference_pub.undeclare()
+        status_pub.undeclare()
+        logger.info("%s: final counters %s", SERVICE, loop.counter_snapshot())

@@ -1,0 +1,285 @@
+"""What the fusion loop holds between ticks, and the model hand-over from the loader thread.
+
+- :class:`LoadedModel`: a validated task model with its :class:`~teleassist.assist.AssistModel` /
+  :class:`~teleassist.assist.AssistData` pair, built and warmed off the tick thread by :func:`load_model`.
+- :class:`ModelHandover`: the one-slot channel that carries a :class:`ModelUpdate` from the loader thread to the
+  loop, which swaps it in between two ticks (a tick sees the old model or the new one, never a part).
+- :class:`PassthroughTask` / :func:`passthrough_pair`: the smallest task description
+  :meth:`AssistModel.build <teleassist.assist.AssistModel.build>` accepts for a state space, so that
+  :func:`~teleassist.assist.passthrough_tick` (no learned model: the operator's command with the LQR gains of its
+  own covariance, paper eq. (10) with the operator's Gaussian alone) has its gain table and buffers.
+- :class:`RejectLog`: the last rejected model, shown as ``MODEL_ERROR`` for a while.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
+from teleassist.messages import ActiveModel
+from teleassist.model_file import ModelFormatError, TaskModel, task_model_from_json
+from teleassist.spaces import StateSpace
+
+__all__ = [
+    "WARM_UP_VARIANCE",
+    "LoadedModel",
+    "ModelHandover",
+    "ModelUpdate",
+    "PassthroughPair",
+    "PassthroughTask",
+    "RejectLog",
+    "identity_state",
+    "load_model",
+    "passthrough_pair",
+    "warm_kernels",
+]
+
+Array = NDArray[np.float64]
+
+WARM_UP_VARIANCE = 1e-2  # operator variance of the warm-up tick, in m^2 / rad^2 (its result is discarded)
+
+
+def identity_state(space: StateSpace) -> Array:
+    """The identity element of ``space``: zeros, with ``(1, 0, 0, 0)`` for every quaternion part.
+
+    Returns
+    -------
+    x : ndarray of shape (n_ambient,)
+    """
+    x = np.zeros(space.n_ambient)
+    for part in space.parts:
+        if part.kind == "S3":
+            x[space.ambient_slice(part.name).start] = 1.0
+    return x
+
+
+@dataclass(frozen=True)
+class PassthroughTask:
+    """A task description without components, for :func:`~teleassist.assist.passthrough_tick` only.
+
+    :meth:`AssistModel.build <teleassist.assist.AssistModel.build>` needs an input/output split to lay out its
+    buffers; passthrough uses none of it (only the gain table and the rotation of the orientation blocks), so the
+    first part stands for both. Never given to :func:`~teleassist.assist.assist_tick`.
+    """
+
+    space: StateSpace
+    model_id: str = ""
+    version: int = 0
+    frame_names: tuple[str, ...] = ()
+    weights: Array = field(default_factory=lambda: np.zeros(0))
+    means: Array = field(default_factory=lambda: np.zeros((0, 0, 0)))
+    covariances: Array = field(default_factory=lambda: np.zeros((0, 0, 0, 0)))
+
+    @property
+    def input_parts(self) -> tuple[str, ...]:
+        return self.space.part_names[:1]
+
+    @property
+    def output_parts(self) -> tuple[str, ...]:
+        return self.space.part_names[:1]
+
+
+@dataclass(frozen=True)
+class PassthroughPair:
+    """The model/data pair of :func:`~teleassist.assist.passthrough_tick` for one state space."""
+
+    model: AssistModel
+    data: AssistData
+
+
+def passthrough_pair(space: StateSpace, config: AssistConfig) -> PassthroughPair:
+    """Build the passthrough model/data pair of ``space`` and run one tick to load the compiled kernels."""
+    model = AssistModel.build(PassthroughTask(space), config)
+    data = AssistData.for_model(model)
+    passthrough_tick(model, data, identity_state(space), np.eye(space.n_tangent) * WARM_UP_VARIANCE)
+    return PassthroughPair(model, data)
+
+
+@dataclass(frozen=True)
+class _WarmUpTask:
+    """One component at the identity, one frame: a task model that exercises every compiled kernel of a tick."""
+
+    space: StateSpace
+    model_id: str = "warm-up"
+    version: int = 1
+    frame_names: tuple[str, ...] = ("warm-up",)
+
+    @property
+    def input_parts(self) -> tuple[str, ...]:
+        return self.space.part_names[:1]
+
+    @property
+    def output_parts(self) -> tuple[str, ...]:
+        return self.space.part_names[1:2]
+
+    @property
+    def weights(self) -> Array:
+        return np.ones(1)
+
+    @property
+    def means(self) -> Array:
+        return identity_state(self.space)[None, None, :]
+
+    @property
+    def covariances(self) -> Array:
+        return np.eye(self.space.n_tangent)[None, None, :, :] * WARM_UP_VARIANCE
+
+
+def warm_kernels(space: StateSpace, config: AssistConfig) -> None:
+    """Run one assistance tick on a one-component model of ``space`` (two parts or more).
+
+    The compiled kernels are compiled (or loaded from numba's disk cache) on their first call in a process; doing
+    it at start-up keeps that out of the first model switch.
+    """
+    task = _WarmUpTask(space)
+    model = AssistModel.build(task, config)
+    x = identity_state(space)
+    assist_tick(model, AssistData.for_model(model), x[None, :], x, x, np.eye(space.n_tangent) * WARM_UP_VARIANCE)
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A task model ready for the tick.
+
+    Attributes
+    ----------
+    task : TaskModel
+        The validated model.
+    model : AssistModel
+        Built once from ``task``, never modified.
+    data : AssistData
+        The loop's own tick buffers.
+    frame_poses : ndarray of shape (n_frames, n_ambient)
+        The loop's buffer for the task frames' poses in ``task.frame_names`` order.
+    sha256 : str
+        SHA-256 of the model document (hex).
+    origin : str
+        How it arrived: ``"put"`` or ``"query"``.
+    """
+
+    task: TaskModel
+    model: AssistModel
+    data: AssistData
+    frame_poses: Array
+    sha256: str
+    origin: str
+
+    @property
+    def model_id(self) -> str:
+        return self.task.model_id
+
+    @property
+    def version(self) -> int:
+        return int(self.task.version)
+
+    @property
+    def space_name(self) -> str:
+        return self.task.space.name
+
+
+def load_model(message: ActiveModel, config: AssistConfig, origin: str = "put") -> LoadedModel:
+    """Validate an announced model document, build its tick pair and warm the compiled kernels.
+
+    The expensive part of a model switch (validation, the model part of the Model/Data split, the first call of
+    each compiled kernel) happens here, on the loader thread. The warm-up tick runs on a throw-away
+    :class:`~teleassist.assist.AssistData` at the identity frames, with the first component's mean as the state
+    and the command.
+
+    Parameters
+    ----------
+    message : ActiveModel
+        A decoded announcement with a non-empty ``document``.
+    config : AssistConfig
+        The controller settings of the assistance.
+    origin : str, default="put"
+
+    Returns
+    -------
+    loaded : LoadedModel
+
+    Raises
+    ------
+    ModelFormatError
+        If the document is not a valid model file, or does not match the announcement's ``model_id`` /
+        ``model_version``.
+    """
+    task = task_model_from_json(message.document)
+    if message.model_id and message.model_id != task.model_id:
+        raise ModelFormatError(
+            f"ActiveModel.model_id {message.model_id!r} does not match the document's model_id {task.model_id!r}"
+        )
+    if message.model_version and message.model_version != task.version:
+        raise ModelFormatError(
+            f"ActiveModel.model_version {message.model_version} does not match the document's version "
+            f"{task.version}"
+        )
+    model = AssistModel.build(task, config)
+    space = task.space
+    frames = np.tile(identity_state(space), (task.n_frames, 1))
+    state = np.array(task.means[0, 0], dtype=float)
+    assist_tick(
+        model, AssistData.for_model(model), frames, state, state, np.eye(space.n_tangent) * WARM_UP_VARIANCE
+    )
+    return LoadedModel(
+        task=task,
+        model=model,
+        data=AssistData.for_model(model),
+        frame_poses=np.zeros((task.n_frames, space.n_ambient)),
+        sha256=hashlib.sha256(message.document).hexdigest(),
+        origin=origin,
+    )
+
+
+@dataclass(frozen=True)
+class ModelUpdate:
+    """What the loader hands over: a ready model, or ``loaded=None`` for "no active model"."""
+
+    loaded: LoadedModel | None
+    origin: str
+
+
+class ModelHandover:
+    """One-slot, thread-safe channel from the loader thread to the loop; the newest update wins."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._item: ModelUpdate | None = None
+        self.n_replaced_ = 0
+
+    def put(self, update: ModelUpdate) -> None:
+        """Offer ``update``, replacing one the loop has not taken yet."""
+        with self._lock:
+            if self._item is not None:
+                self.n_replaced_ += 1
+            self._item = update
+
+    def take(self) -> ModelUpdate | None:
+        """The pending update, emptying the slot; None if there is none."""
+        with self._lock:
+            item, self._item = self._item, None
+        return item
+
+
+class RejectLog:
+    """The last rejected model announcement, with the receiver's monotonic time of the rejection."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._last: tuple[str, float] | None = None
+
+    def record(self, text: str, now: float) -> None:
+        with self._lock:
+            self._last = (text, now)
+
+    def recent(self, now: float, window_s: float) -> str | None:
+        """The text of a rejection less than ``window_s`` old, else None."""
+        with self._lock:
+            last = self._last
+        if last is None or now - last[1] > window_s:
+            return None
+        return last[0]

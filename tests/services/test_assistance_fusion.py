@@ -1,0 +1,575 @@
+"""assistance-fusion, run for real (``main`` in a thread, or ``python -m`` in a subprocess) over real Zenoh.
+
+The test plays the other peers: it publishes operator commands, arm states, task frames and model announcements
+from a feeder thread, and subscribes to the references and statuses the service publishes. Expected gains come
+from scipy's discrete Riccati solver; the assisted references are checked against the paper's behaviour
+(perpendicular to the line near it, the operator's angle far from it) and against a direct in-test
+``assist_tick`` on the same inputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import scipy.linalg
+import zenoh
+
+from services.assistance_fusion import SERVICE, Config, main
+from services.assistance_fusion.__main__ import build_parser, config_from_args
+from services.assistance_fusion.service import MAX_LAG_PERIODS
+from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick
+from teleassist.keys import Keys
+from teleassist.messages import (
+    ActiveModel,
+    ArmState,
+    FusionStatus,
+    Health,
+    Message,
+    MessageError,
+    OperatorCommand,
+    Reference,
+    StatusCode,
+    TaskFrames,
+)
+from teleassist.model_file import TaskModel, task_model_from_json, task_model_to_json
+from teleassist.spaces import PLANAR, wrap_angle
+from teleassist.tpgmm import TPGMM
+from teleassist.transport import (
+    ZenohOptions,
+    publisher_latest,
+    publisher_reliable,
+    query_latest,
+    serve_message,
+    wait_for_subscribers,
+)
+
+WAIT_S = 30.0  # bound of every wait; a healthy run needs a fraction of it
+# Bound of the wait for the service's start-up, which loads the compiled kernels from numba's disk cache; after a
+# change of the library the cache is stale and they compile again, which takes tens of seconds on a busy machine.
+START_WAIT_S = 180.0
+RATE_HZ = 500.0  # service tick rate in these tests
+FEED_PERIOD_S = 0.01  # period of the test's command / state / frames streams
+DT_S, CONTROL_COST, MIN_VARIANCE = 1e-3, 1e-2, 1e-5
+LINE_POSE = np.array([0.2, -0.1, 0.4])  # the "line" task frame in the world: x, y (m), angle (rad)
+REPO = Path(__file__).resolve().parents[2]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Independent references
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def dlqr_gains(variance: float) -> tuple[float, float]:
+    """kp, kd of the unit-mass double integrator at DT_S with Q = diag(1 / variance, 0), R = CONTROL_COST (scipy)."""
+    A = np.array([[1.0, DT_S], [0.0, 1.0]])
+    B = np.array([[0.5 * DT_S**2], [DT_S]])
+    Q = np.diag([1.0 / variance, 0.0])
+    R = np.array([[CONTROL_COST]])
+    X = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K = np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A)
+    return float(K[0, 0]), float(K[0, 1])
+
+
+def diagonal_gains(variances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    gains = [dlqr_gains(v) for v in variances]
+    return np.diag([g[0] for g in gains]), np.diag([g[1] for g in gains])
+
+
+def to_world(local: tuple[float, float, float]) -> np.ndarray:
+    """A planar state given in the line frame, in the world frame (eq. 1 inverted)."""
+    c, s = math.cos(LINE_POSE[2]), math.sin(LINE_POSE[2])
+    x, y, a = local
+    return np.array([LINE_POSE[0] + c * x - s * y, LINE_POSE[1] + s * x + c * y, wrap_angle(LINE_POSE[2] + a)])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# A task model: fitted on synthetic planar data, serialised as a model file
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def line_model() -> tuple[TaskModel, bytes]:
+    """Near the line (y in [0, 0.1]) the angle is -pi/2 +- 0.02 rad; far from it (y in [0.4, 0.8]) it is anything."""
+    rng = np.random.default_rng(0)
+    n = 300
+    near = np.column_stack([rng.uniform(-0.3, 0.3, n), rng.uniform(0.0, 0.1, n), -np.pi / 2 + rng.normal(0, 0.02, n)])
+    far = np.column_stack([rng.uniform(-0.3, 0.3, n), rng.uniform(0.4, 0.8, n), -np.pi / 2 + rng.uniform(-1, 1, n)])
+    X = np.concatenate([near, far])[None]  # (n_frames=1, n_samples, 3), in the line frame
+    gmm = TPGMM(PLANAR, n_components=2, random_state=0).fit(X)
+    near_component = int(np.argmin(gmm.means_[0, :, 1]))
+    assert gmm.covariances_[0, near_component, 2, 2] < 1e-3, "EM should find the near-line component"
+    task = TaskModel(
+        model_id="line-scan", version=3, space=PLANAR, frame_names=("line",), input_parts=("position",),
+        output_parts=("angle",), weights=gmm.weights_, means=gmm.means_, covariances=gmm.covariances_,
+        training={"n_samples": 2 * n, "source": "synthetic"},
+    )
+    return task, task_model_to_json(task)
+
+
+def announcement(task: TaskModel, document: bytes) -> ActiveModel:
+    return ActiveModel.from_document(task.model_id, task.version, document)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The test's peers
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def wait_until(predicate: Callable[[], Any], what: str, timeout_s: float = WAIT_S) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.002)
+
+
+class Collector:
+    """Decodes every message on a key into a list (Zenoh callback thread)."""
+
+    def __init__(self, session: zenoh.Session, key: str, message_cls: type[Message]) -> None:
+        self.message_cls = message_cls
+        self._lock = threading.Lock()
+        self.items: list[Any] = []
+        self.n_bad = 0
+        self._subscriber = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            message = self.message_cls.decode(sample.payload.to_bytes())
+        except MessageError:
+            self.n_bad += 1
+            return
+        with self._lock:
+            self.items.append(message)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self.items)
+
+    def since(self, start: int) -> list[Any]:
+        with self._lock:
+            return self.items[start:]
+
+    def wait_for(self, predicate: Callable[[Any], bool], what: str, start: int = 0, timeout_s: float = WAIT_S) -> Any:
+        """The first message from index ``start`` on that satisfies ``predicate``."""
+        checked = [start]
+
+        def find() -> Any:
+            items = self.since(checked[0])
+            for item in items:
+                if predicate(item):
+                    return item
+            checked[0] += len(items)
+            return None
+
+        return wait_until(find, what, timeout_s)
+
+
+class Feeder:
+    """Publishes the current operator command, arm state and task frames every FEED_PERIOD_S, like the peers."""
+
+    STREAMS = ("command", "state", "frames")
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self._publishers = {
+            "command": publisher_latest(session, keys.operator_command),
+            "state": publisher_latest(session, keys.arm_state),
+            "frames": publisher_latest(session, keys.task_frames),
+        }
+        self._lock = threading.Lock()
+        self._current: dict[str, Message | None] = dict.fromkeys(self.STREAMS)
+        self._next_seq = dict.fromkeys(self.STREAMS, 0)
+        self.sent: dict[str, dict[int, Message]] = {name: {} for name in self.STREAMS}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="test-feeder", daemon=True)
+        self._thread.start()
+
+    def set(self, stream: str, template: Message | None) -> int:
+        """Publish ``template`` (None: stop the stream) from now on; returns the seq of its first message."""
+        with self._lock:
+            self._current[stream] = template
+            return self._next_seq[stream]
+
+    def last_seq(self, stream: str) -> int:
+        with self._lock:
+            return self._next_seq[stream] - 1
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            with self._lock:
+                for stream, template in self._current.items():
+                    if template is None:
+                        continue
+                    seq = self._next_seq[stream]
+                    message = dataclasses.replace(template, seq=seq, stamp_ns=time.time_ns())
+                    self._publishers[stream].put(message.encode())
+                    self.sent[stream][seq] = message
+                    self._next_seq[stream] = seq + 1
+            next_t += FEED_PERIOD_S
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+
+@dataclasses.dataclass
+class Harness:
+    session: zenoh.Session
+    keys: Keys
+    config: Config
+    feeder: Feeder
+    references: Collector
+    statuses: Collector
+
+    def status(self, predicate: Callable[[FusionStatus], bool], what: str) -> FusionStatus:
+        return self.statuses.wait_for(predicate, what, start=max(0, len(self.statuses) - 1))
+
+    def reference(self, predicate: Callable[[Reference], bool], what: str) -> Reference:
+        return self.references.wait_for(predicate, what, start=len(self.references))
+
+    def health(self) -> Health:
+        health = query_latest(self.session, self.keys.health(SERVICE), Health, timeout_s=2.0)
+        assert health is not None, "the service's health queryable did not answer"
+        return health
+
+
+@pytest.fixture
+def fusion(zenoh_session_factory, free_port_factory) -> Iterator[Callable[..., Harness]]:
+    """``start(before=None, **config)``: a listening test session and the service connected to it."""
+    running: list[tuple[threading.Event, threading.Thread, Feeder, dict]] = []
+
+    def start(before: Callable[[zenoh.Session, Keys], None] | None = None, **overrides: Any) -> Harness:
+        port = free_port_factory()
+        session = zenoh_session_factory(listen=[port])
+        keys = Keys(f"fusion-{port}")
+        if before is not None:
+            before(session, keys)
+        settings = dict(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE)
+        settings.update(overrides)
+        config = Config(
+            namespace=keys.namespace,
+            zenoh=ZenohOptions(mode="peer", connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False),
+            **settings,
+        )
+        references = Collector(session, keys.reference, Reference)
+        statuses = Collector(session, keys.fusion_status, FusionStatus)
+        stop, result = threading.Event(), {}
+        thread = threading.Thread(target=lambda: result.setdefault("exit_code", main(config, stop)), daemon=True)
+        thread.start()
+        feeder = Feeder(session, keys)
+        running.append((stop, thread, feeder, result))
+        statuses.wait_for(lambda s: True, "the service's first FusionStatus", timeout_s=START_WAIT_S)
+        return Harness(session, keys, config, feeder, references, statuses)
+
+    yield start
+    for stop, thread, feeder, result in running:
+        feeder.close()
+        stop.set()
+        thread.join(10.0)
+        assert not thread.is_alive(), "the service did not stop within 10 s"
+        assert result.get("exit_code") == 0
+
+
+def command(pose, variances=(1e-2, 1e-2, 1e-2), enabled: bool = True) -> OperatorCommand:
+    return OperatorCommand("planar", np.array(pose, dtype=float), np.diag(variances), enabled=enabled, source="test")
+
+
+def arm_state(pose) -> ArmState:
+    return ArmState("planar", np.array(pose, dtype=float), np.zeros(3))
+
+
+def line_frames(names=("start", "line")) -> TaskFrames:
+    poses = {"start": np.array([-0.5, 0.3, 0.0]), "line": LINE_POSE}
+    return TaskFrames("planar", list(names), np.stack([poses[n] for n in names]))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Tests
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_without_a_model_the_command_goes_through_with_its_own_gains(fusion):
+    h = fusion()
+    variances = np.array([1e-2, 4e-2, 2.5e-3])
+    h.feeder.set("state", arm_state([0.1, 0.2, 0.0]))
+    first = h.feeder.set("command", command([0.3, -0.2, 1.0], variances))
+    ref = h.reference(lambda r: r.command_seq >= first and r.state_seq >= 0, "a reference from the commands")
+
+    sent = h.feeder.sent["command"][ref.command_seq]
+    assert ref.status == StatusCode.NO_MODEL
+    assert ref.space == "planar"
+    np.testing.assert_array_equal(ref.pose, sent.pose)
+    np.testing.assert_array_equal(ref.authority, np.zeros(3))
+    kp, kd = diagonal_gains(variances)
+    np.testing.assert_allclose(ref.stiffness, kp, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(ref.damping, kd, rtol=1e-6, atol=1e-9)
+    assert (ref.model_id, ref.model_version) == ("", 0)
+    assert ref.state_seq in h.feeder.sent["state"]
+    status = h.status(lambda s: s.status == StatusCode.NO_MODEL, "status NO_MODEL")
+    assert status.model_id == ""
+    health = h.health()
+    assert health.service == SERVICE and health.status == "ok", health
+
+    # An arm in another state space: the command still passes through, and the status says why.
+    h.feeder.set("state", ArmState("pose", np.array([0, 0, 0, 1.0, 0, 0, 0]), np.zeros(6)))
+    status = h.status(lambda s: "differs from the arm state space" in s.status_text, "the space mismatch status")
+    assert status.status == StatusCode.NO_MODEL
+    assert "'planar'" in status.status_text and "'pose'" in status.status_text
+
+
+def test_stale_or_paused_command_holds_the_latched_pose(fusion):
+    h = fusion()
+    p0, p1, pc = [0.1, 0.2, 0.3], [0.15, 0.25, 0.35], [0.5, -0.5, -1.0]
+    hold_kp, hold_kd = diagonal_gains(np.full(3, h.config.hold_variance))
+    h.feeder.set("state", arm_state(p0))
+    h.feeder.set("command", command(pc))
+    h.reference(lambda r: r.status == StatusCode.NO_MODEL, "the passthrough reference")
+
+    # The dead-man switch released: hold where the arm is, authority 0.
+    h.feeder.set("command", command(pc, enabled=False))
+    ref = h.reference(lambda r: r.status == StatusCode.OPERATOR_PAUSED, "an OPERATOR_PAUSED reference")
+    np.testing.assert_array_equal(ref.pose, p0)
+    np.testing.assert_allclose(ref.stiffness, hold_kp, rtol=1e-6)
+    np.testing.assert_allclose(ref.damping, hold_kd, rtol=1e-6)
+    np.testing.assert_array_equal(ref.authority, np.zeros(3))
+    assert h.health().status == "ok"  # a pause is normal operation
+
+    # Pressed again: the operator's command resumes.
+    first = h.feeder.set("command", command(pc))
+    ref = h.reference(lambda r: r.status == StatusCode.NO_MODEL and r.command_seq >= first, "resumed passthrough")
+    np.testing.assert_array_equal(ref.pose, pc)
+
+    # The commands stop: within the timeout (plus the ticks of a catch-up) the references switch to the hold.
+    start = len(h.references)
+    h.feeder.set("command", None)
+    last = h.feeder.last_seq("command")
+    held = h.reference(lambda r: r.status == StatusCode.STALE_COMMAND, "a STALE_COMMAND reference")
+    np.testing.assert_array_equal(held.pose, p0)
+    np.testing.assert_allclose(held.stiffness, hold_kp, rtol=1e-6)
+    np.testing.assert_array_equal(held.authority, np.zeros(3))
+    assert held.command_seq == last
+    after_last = [r for r in h.references.since(start) if r.command_seq == last and r.status == StatusCode.NO_MODEL]
+    assert len(after_last) <= math.ceil(h.config.command_timeout_s * RATE_HZ) + MAX_LAG_PERIODS + 2
+
+    # The arm moves while the command is stale: the reference stays at the latched pose.
+    first_state = h.feeder.set("state", arm_state(p1))
+    ref = h.reference(lambda r: r.state_seq >= first_state, "a hold reference from the moved arm state")
+    assert ref.status == StatusCode.STALE_COMMAND
+    np.testing.assert_array_equal(ref.pose, p0)
+    health = h.health()
+    assert health.status == "degraded" and "STALE_COMMAND" in health.detail, health
+
+    # No arm state either: no reference at all, and the status says why.
+    h.feeder.set("state", None)
+    first = h.status(lambda s: s.status == StatusCode.STALE_STATE, "status STALE_STATE")
+    n = len(h.statuses)
+    later = h.statuses.wait_for(lambda s: s.status == StatusCode.STALE_STATE, "a second STALE_STATE status", n)
+    assert later.counters["references"] == first.counters["references"]
+    assert later.counters["stale_state_ticks"] > first.counters["stale_state_ticks"]
+
+    # Everything back: the operator's command goes through again.
+    h.feeder.set("state", arm_state(p1))
+    first = h.feeder.set("command", command(pc))
+    ref = h.reference(lambda r: r.status == StatusCode.NO_MODEL and r.command_seq >= first, "passthrough again")
+    np.testing.assert_array_equal(ref.pose, pc)
+
+
+def test_a_model_assists_near_the_line_and_the_operator_leads_far_from_it(fusion, line_model):
+    task, document = line_model
+    h = fusion()
+    models = publisher_reliable(h.session, h.keys.active_model)
+    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
+    models.put(announcement(task, document).encode())
+    h.status(lambda s: s.model_id == task.model_id, "the model to become active")
+
+    reference_model = AssistModel.build(
+        task_model_from_json(document), AssistConfig(dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE)
+    )
+    perpendicular = wrap_angle(-np.pi / 2 + LINE_POSE[2])
+    h.feeder.set("frames", line_frames(("start", "line")))  # the model's frame is second: it must be picked by name
+    h.feeder.set("state", arm_state(to_world((0.0, 0.05, 0.0))))
+    h.feeder.set("command", command(to_world((0.0, 0.05, 0.0))))
+    h.reference(lambda r: r.status == StatusCode.NO_WARNING, "a first assisted reference")
+    for name, local_y in (("near", 0.05), ("far", 0.6)):
+        state_pose = to_world((0.05, local_y, 0.0))
+        operator_pose = state_pose.copy()
+        operator_pose[2] = wrap_angle(perpendicular + 0.8)  # the operator points 0.8 rad off the perpendicular
+        first_state = h.feeder.set("state", arm_state(state_pose))
+        first = h.feeder.set("command", command(operator_pose))
+        ref = h.reference(
+            lambda r, c=first, s=first_state: r.command_seq >= c and r.state_seq >= s,
+            f"a reference {name} the line",
+        )
+        assert ref.status == StatusCode.NO_WARNING, name
+        assert (ref.model_id, ref.model_version) == (task.model_id, task.version)
+        np.testing.assert_array_equal(ref.pose[:2], operator_pose[:2])  # the position follows the operator
+        np.testing.assert_array_equal(ref.authority[:2], [0.0, 0.0])
+        if name == "near":
+            assert abs(wrap_angle(ref.pose[2] - perpendicular)) < 0.1, ref.pose
+            assert ref.authority[2] > 0.9, ref.authority
+        else:
+            assert abs(wrap_angle(ref.pose[2] - operator_pose[2])) < 0.1, ref.pose
+            assert ref.authority[2] < 0.1, ref.authority
+
+        # The same numbers as a direct tick on the inputs the reference names.
+        sent_command = h.feeder.sent["command"][ref.command_seq]
+        sent_state = h.feeder.sent["state"][ref.state_seq]
+        data = AssistData.for_model(reference_model)
+        assist_tick(reference_model, data, LINE_POSE[None, :], sent_state.pose, sent_command.pose,
+                    sent_command.covariance)
+        np.testing.assert_allclose(ref.pose, data.reference, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(ref.stiffness, data.stiffness, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ref.damping, data.damping, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ref.authority, data.authority, rtol=0, atol=1e-9)
+
+    # The model's frame disappears from TaskFrames: passthrough, and the status names the frame.
+    h.feeder.set("frames", line_frames(("start",)))
+    status = h.status(lambda s: s.status == StatusCode.MODEL_ERROR, "status MODEL_ERROR for the missing frame")
+    assert "'line'" in status.status_text and "missing" in status.status_text
+    ref = h.reference(lambda r: r.status == StatusCode.MODEL_ERROR, "a MODEL_ERROR reference")
+    np.testing.assert_array_equal(ref.pose, h.feeder.sent["command"][ref.command_seq].pose)
+    np.testing.assert_array_equal(ref.authority, np.zeros(3))
+    assert ref.model_id == ""
+
+    # An empty document: no active model any more.
+    models.put(ActiveModel().encode())
+    status = h.status(lambda s: s.model_id == "" and s.status == StatusCode.NO_MODEL, "the model to be cleared")
+    assert status.counters["models_cleared"] == 1
+    assert status.counters["models_loaded"] == 1
+
+
+def test_bad_models_and_bad_commands_are_counted_and_the_previous_model_stays(fusion, line_model):
+    task, document = line_model
+    h = fusion(model_error_display_s=60.0)
+    models = publisher_reliable(h.session, h.keys.active_model)
+    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
+    models.put(announcement(task, document).encode())
+    h.status(lambda s: s.model_id == task.model_id, "the model to become active")
+    h.feeder.set("frames", line_frames())
+    h.feeder.set("state", arm_state(to_world((0.0, 0.05, 0.0))))
+    h.feeder.set("command", command(to_world((0.0, 0.05, 0.0))))
+    h.reference(lambda r: r.status == StatusCode.NO_WARNING, "an assisted reference")
+
+    damaged = document.replace(b'"version":3', b'"version":4')  # the file's sha256 no longer matches
+    assert damaged != document
+    # One at a time: the loader keeps only the newest announcement it has not started on.
+    models.put(ActiveModel.from_document("line-scan", 3, b"{not json").encode())
+    h.status(lambda s: s.counters["models_rejected"] == 1, "the invalid JSON document to be rejected")
+    models.put(b"\x00 not msgpack")
+    h.status(lambda s: s.counters["models_rejected"] == 2, "the undecodable announcement to be rejected")
+    models.put(ActiveModel.from_document("line-scan", 4, damaged).encode())
+    status = h.status(lambda s: s.counters["models_rejected"] == 3, "the damaged document to be rejected")
+    assert status.status == StatusCode.MODEL_ERROR
+    assert "sha256" in status.status_text and "line-scan" in status.status_text, status.status_text
+    assert (status.model_id, status.model_version) == (task.model_id, task.version)
+    assert status.counters["models_loaded"] == 1
+    ref = h.reference(lambda r: True, "a reference after the rejects")
+    assert (ref.status, ref.model_id) == (StatusCode.NO_WARNING, task.model_id)
+
+    garbage = publisher_reliable(h.session, h.keys.operator_command)
+    garbage.put(b"\xc1")  # never valid msgpack
+    garbage.put(Reference("planar", np.zeros(3), np.eye(3), np.eye(3), np.zeros(3)).encode())  # the wrong message
+    big = 100  # a state space larger than any task model's
+    garbage.put(OperatorCommand(f"euclidean-{big}", np.zeros(big), np.eye(big)).encode())
+    late = dataclasses.replace(command([0.9, 0.9, 0.0]), seq=h.feeder.last_seq("command") - 3)  # out of order
+    garbage.put(late.encode())
+    h.status(lambda s: s.counters["commands_rejected"] == 3, "three rejected commands")
+    h.status(lambda s: s.counters["commands_out_of_order"] == 1, "one out-of-order command")
+    before = h.status(lambda s: True, "a status").counters["ticks"]
+    ref = h.reference(lambda r: r.status == StatusCode.NO_WARNING, "an assisted reference after the garbage")
+    assert ref.model_id == task.model_id
+    assert not any(r.pose[0] == 0.9 for r in h.references.since(0)), "the out-of-order command was used"
+    health = h.health()
+    assert health.counters["commands_rejected"] == 3 and health.counters["models_rejected"] == 3, health.counters
+    assert health.counters["ticks"] > before and health.counters["tick_errors"] == 0
+    assert health.status == "degraded" and "MODEL_ERROR" in health.detail, health
+
+
+def test_recovers_the_active_model_by_query_at_start_up(fusion, line_model):
+    task, document = line_model
+    queries = []
+
+    def serve(session: zenoh.Session, keys: Keys) -> None:
+        message = announcement(task, document)
+        serve_message(session, keys.active_model, lambda: queries.append(1) or message)
+
+    h = fusion(before=serve, model_query_period_s=0.05)
+    status = h.status(lambda s: s.model_id == task.model_id, "the model recovered from the queryable")
+    assert status.model_version == task.version
+    assert status.counters["model_query_answers"] == 1
+    assert status.counters["models_loaded"] == 1
+    n = len(h.statuses)
+    later = h.statuses.wait_for(lambda s: True, "five more statuses", n + 4)  # 10 query periods later
+    assert later.counters["model_queries"] == status.counters["model_queries"]  # answered: no more queries
+    assert 1 <= len(queries) <= later.counters["model_queries"]  # a query before the queryable was seen: no reply
+    h.feeder.set("frames", line_frames())
+    h.feeder.set("state", arm_state(to_world((0.0, 0.05, 0.0))))
+    h.feeder.set("command", command(to_world((0.0, 0.05, 0.0))))
+    ref = h.reference(lambda r: r.status == StatusCode.NO_WARNING, "an assisted reference")
+    assert ref.model_id == task.model_id
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["--rate-hz", "0"], "rate_hz must be a positive finite number"),  # no rate
+        (["--hold-variance", "1e-7"], "hold_variance .* is below min_variance"),  # a hold stiffer than any reference
+        (["--namespace", "a/b"], "namespace 'a/b' contains '/'"),  # not a key chunk
+    ],
+)
+def test_invalid_settings_are_refused(argv, match):
+    args = build_parser(environ={}).parse_args(argv)
+    with pytest.raises(ValueError, match=match):
+        config_from_args(args, environ={})
+
+
+def test_environment_fallbacks():
+    env = {"TELEASSIST_RATE_HZ": "250", "TELEASSIST_NAMESPACE": "left-arm", "TELEASSIST_ZENOH_MODE": "client"}
+    config = config_from_args(build_parser(environ=env).parse_args(["--command-timeout-s", "0.05"]), environ=env)
+    assert (config.rate_hz, config.namespace, config.command_timeout_s, config.zenoh.mode) == (
+        250.0, "left-arm", 0.05, "client",
+    )
+    assert config.duration_s is None and config.state_timeout_s == 0.1
+
+
+def test_runs_as_a_module_and_stops_cleanly_on_sigterm(zenoh_session_factory, free_port):
+    session = zenoh_session_factory(listen=[free_port])
+    keys = Keys(f"fusion-cli-{free_port}")
+    statuses = Collector(session, keys.fusion_status, FusionStatus)
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    process = subprocess.Popen(
+        [sys.executable, "-m", "services.assistance_fusion", "--namespace", keys.namespace, "--rate-hz", "200",
+         "--no-multicast-scouting", "--connect", f"tcp/127.0.0.1:{free_port}", "--log-level", "WARNING"],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )
+    try:
+        wait_until(lambda: len(statuses) or process.poll() is not None, "the subprocess's first FusionStatus",
+                   START_WAIT_S)
+        assert process.poll() is None, process.communicate()[1].decode(errors="replace")
+        assert statuses.since(0)[0].status == StatusCode.STALE_STATE
+        health = query_latest(session, keys.health(SERVICE), Health, timeout_s=2.0)
+        assert health is not None and health.status == "degraded" and "no arm state" in health.detail, health
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=10.0)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 0, stderr.decode(errors="replace")
