@@ -122,8 +122,13 @@ class StreamRecorder:
             self.active = True
 
     def save(self, path: Path, space: str, surface: np.ndarray) -> None:
+        """Write the run from the operator's first command on (the console's start-up is not part of it)."""
         self.active = False
         with self.lock:
+            if self.commands:
+                start = self.commands[0][0]
+                self.states = [s for s in self.states if s[0] >= start]
+                self.references = [r for r in self.references if r[0] >= start]
             if not (self.states and self.commands and self.references):
                 raise DemoError(
                     f"the run recorded {len(self.states)} states, {len(self.commands)} commands and "
@@ -220,12 +225,14 @@ class Demo:
             session.declare_subscriber(self.keys.reference, self.recorder.on_reference),
         ]
         self.frame_publisher = publisher_reliable(session, self.keys.frame_command)
+        self.frame_seq = 0
         wait_for_subscribers(self.frame_publisher, timeout_s=5.0)
 
     def _move_surface(self, pose: np.ndarray, timeout_s: float = 15.0) -> np.ndarray:
         """Command the surface frame to ``pose`` and wait until the arm shows it there (and still)."""
         deadline = time.monotonic() + timeout_s
-        command = FrameCommand(space=self.space, name="surface", pose=pose)
+        self.frame_seq += 1  # receivers drop repeated sequence numbers
+        command = FrameCommand(seq=self.frame_seq, space=self.space, name="surface", pose=pose)
         last_put = 0.0
         previous = None
         while time.monotonic() < deadline:
@@ -276,7 +283,7 @@ class Demo:
 
     def _train(self) -> str:
         demos = self._request("GET", "/demonstrations").json()
-        ids = [d["id"] for d in (demos["items"] if isinstance(demos, dict) else demos)]
+        ids = [d["id"] for d in demos["data"]]
         if len(ids) != self.n_demos:
             raise DemoError(f"model-training holds {len(ids)} demonstrations, expected {self.n_demos}")
         model_id = f"{self.scenario}-demo"
