@@ -1,10 +1,15 @@
 """operator-console: publishes the operator's command at a fixed rate and records teleoperation sessions.
 
-The command comes from a source: a scripted operator (:mod:`teleassist.operator_scripts`: ``expert`` or
-``paper``) or a trajectory file. The console waits for the arm's state and task frames, moves smoothly from the
-arm's pose to the script's start, plays the script, and releases the dead-man switch (``enabled=False``) at the
-end so that the fusion holds the arm. With ``record`` it records what the arm did (tool states and frame poses) as
-a demonstration and uploads it to model-training over REST.
+Two modes:
+
+- scripted (the default): the command comes from a scripted operator (:mod:`teleassist.operator_scripts`:
+  ``expert`` or ``paper``) or a trajectory file. The console waits for the arm's state and task frames, moves
+  smoothly from the arm's pose to the script's start, plays the script, and releases the dead-man switch
+  (``enabled=False``) at the end so that the fusion holds the arm. With ``record`` it records what the arm did
+  (tool states and frame poses) as a demonstration and uploads it to model-training over REST.
+- web (``web=True``): a person teleoperates from a web page (:mod:`services.operator_console.web`): a live 3D view,
+  keyboard / gamepad / on-screen jogging with a dead-man switch, the assistance made visible, and models and
+  demonstrations managed through model-training's REST API.
 """
 
 from __future__ import annotations
@@ -65,6 +70,17 @@ class Config:
     wait_s: float = 10.0  # how long to wait for the arm's state and frames
     repeat: bool = False  # play the script again and again (interactive stacks)
     status_period_s: float = 1.0
+    duration_s: float | None = None  # run this long, then exit 0; None: until the script ends (web: until SIGTERM)
+    # -- web mode ---------------------------------------------------------------------------------------------------
+    web: bool = False  # serve the operator's page instead of playing a script
+    web_host: str = "127.0.0.1"
+    web_port: int = 8080
+    robot: str = "auto"  # 3D view: auto | planar | baxter
+    linear_speed: float = 0.1  # in m/s, jog speed at full deflection
+    angular_speed: float = 0.5  # in rad/s
+    max_lead: float | None = 0.25  # in m; the command's position stays this close to the arm's
+    state_timeout_s: float = 0.5  # an older arm state: the operator cannot be engaged
+    input_timeout_s: float = 0.5  # a browser's input older than this counts as a released dead-man
 
 
 def operator_covariance(space: StateSpace, config: Config) -> np.ndarray:
@@ -149,7 +165,7 @@ class Console:
         logger.info("playing the %r script (%.1f s) on %s, %s space, frame %r at %s",
                     cfg.script, t_script[-1], self.keys.operator_command, space.name, cfg.frame,
                     np.round(surface, 3).tolist())
-        recorder = _Recorder(space, cfg.record_rate_hz) if cfg.record else None
+        recorder = Recorder(space, cfg.record_rate_hz) if cfg.record else None
         dt = 1.0 / cfg.rate_hz
         total = cfg.transition_s + t_script[-1] + cfg.settle_s
         seq = 0
@@ -218,7 +234,7 @@ class Console:
         logger.info("t=%5.1fs %-10s command=%s arm=%s model=%s authority=%s fusion=%s", elapsed, self.phase,
                     np.round(command, 3).tolist(), arm, model, authority, status)
 
-    def _finish_recording(self, recorder: _Recorder, space: StateSpace) -> int:
+    def _finish_recording(self, recorder: Recorder, space: StateSpace) -> int:
         cfg = self.config
         try:
             demo = recorder.demonstration(cfg.record or "recording", cfg.frame, cfg.script)
@@ -235,8 +251,8 @@ class Console:
         return 0
 
 
-class _Recorder:
-    """Collects (t, tool state, frame poses) at a fixed rate from the newest messages."""
+class Recorder:
+    """Collects (t, tool state, frame poses) at a fixed rate from the newest messages (scripted mode)."""
 
     def __init__(self, space: StateSpace, rate_hz: float) -> None:
         self.space = space
@@ -248,12 +264,13 @@ class _Recorder:
         self.last_state_seq = -1
 
     def offer(self, t: float, state, frames) -> None:
-        if t < self.next_t or state is None or frames is None:
+        # Sample on a fixed grid; a tick that comes a little early (loop jitter) still takes its slot.
+        if t + 0.5 * self.period < self.next_t or state is None or frames is None:
             return
         if state[0].seq == self.last_state_seq:
             return  # no new state since the last sample
         self.last_state_seq = state[0].seq
-        self.next_t = t + self.period
+        self.next_t = max(self.next_t + self.period, t - 0.5 * self.period)
         self.t.append(t)
         self.X.append(np.array(state[0].pose))
         self.frames.append((list(frames[0].names), np.array(frames[0].poses)))
@@ -287,20 +304,44 @@ def upload_demonstration(url: str, token: str | None, document: bytes) -> int:
     return 0
 
 
-def main(config: Config) -> int:
-    """Run the console until its script ends (or SIGINT/SIGTERM)."""
-    stop = threading.Event()
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    if threading.current_thread() is threading.main_thread():
-        for s in previous:
-            signal.signal(s, lambda *_: stop.set())
+def main(config: Config, *, stop: threading.Event | None = None) -> int:
+    """Run the console until its script ends (web mode: until stopped), SIGINT/SIGTERM or ``config.duration_s``.
+
+    Parameters
+    ----------
+    config : Config
+    stop : threading.Event, optional
+        Set it to stop the console (for embedding, e.g. in a thread).
+
+    Returns
+    -------
+    exit_code : int
+        0 on success; 2 no arm state or frames / bad script, 3 invalid recording, 4 upload refused (scripted);
+        1 the web server could not start (web).
+    """
+    stop = stop if stop is not None else threading.Event()
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
+    for s in previous:
+        signal.signal(s, lambda *_: stop.set())
+    timer = None
+    if config.duration_s is not None and not config.web:
+        timer = threading.Timer(config.duration_s, stop.set)
+        timer.daemon = True
+        timer.start()
     try:
+        if config.web:
+            from services.operator_console.web import run_web  # viser, uvicorn: only for the web mode
+
+            return run_web(config, stop)
         with zenoh.open(zenoh_config(config.zenoh)) as session:
             return Console(config, stop).run(session)
     finally:
-        if threading.current_thread() is threading.main_thread():
-            for s, handler in previous.items():
-                signal.signal(s, handler)
+        if timer is not None:
+            timer.cancel()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
-__all__ = ["Config", "demonstration_from_json", "main", "operator_covariance", "upload_demonstration"]
+__all__ = ["SERVICE", "Config", "Recorder", "demonstration_from_json", "main", "operator_covariance",
+           "upload_demonstration"]
