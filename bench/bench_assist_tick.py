@@ -13,10 +13,11 @@ import types
 
 import numpy as np
 from gmr import GMM
+from threadpoolctl import threadpool_limits
+
 from teleassist import quaternion as quat
 from teleassist.assist import AssistData, AssistModel, assist_tick
 from teleassist.spaces import PLANAR, POSE, StateSpace
-from threadpoolctl import threadpool_limits
 
 
 def median_us(fn, n: int = 3000) -> float:

@@ -16,9 +16,10 @@ from collections.abc import Callable
 
 import numpy as np
 import scipy.linalg
+from threadpoolctl import threadpool_limits
+
 from teleassist import lqr
 from teleassist.lqr import GainTable, double_integrator, tracking_gains, tracking_gains_exact
-from threadpoolctl import threadpool_limits
 
 DT = 1e-3  # controller period, in s
 R = 1e-2  # control cost weight of the reference demonstration

@@ -15,9 +15,10 @@ from collections.abc import Callable
 
 import numpy as np
 import pinocchio as pin
+from threadpoolctl import threadpool_limits
+
 from teleassist.robots.baxter import Baxter, build_baxter_model
 from teleassist.robots.planar_probe import PlanarProbe
-from threadpoolctl import threadpool_limits
 
 BUDGET_US = 1000.0  # one tick at 1 kHz
 DT = 1e-3  # in s

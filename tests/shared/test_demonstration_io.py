@@ -7,6 +7,7 @@ import json
 import msgpack
 import numpy as np
 import pytest
+
 from teleassist.demonstration_io import (
     DemonstrationFormatError,
     Limits,

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+
 from teleassist import quaternion as quat
 from teleassist.demonstrations import (
     Demonstration,

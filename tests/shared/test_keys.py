@@ -4,6 +4,7 @@ import dataclasses
 
 import pytest
 import zenoh
+
 from teleassist.keys import SERVICES, Keys
 
 

@@ -7,6 +7,7 @@ from decimal import Decimal, localcontext
 import numpy as np
 import pytest
 import scipy.linalg
+
 from teleassist import lqr
 from teleassist.lqr import (
     GainTable,

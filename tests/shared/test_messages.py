@@ -7,6 +7,7 @@ import struct
 import msgpack
 import numpy as np
 import pytest
+
 from teleassist.messages import (
     MESSAGE_TYPES,
     SCHEMA_VERSION,

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from teleassist import model_file
 from teleassist.model_file import (
     ModelFormatError,

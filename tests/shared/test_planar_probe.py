@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
+
 from teleassist.robots import FrameTargetResult, Robot, StepReport, make_robot
 from teleassist.robots.impedance import wrap_angle
 from teleassist.robots.planar_probe import PlanarProbe

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 from sklearn.mixture import GaussianMixture
+
 from teleassist import quaternion as quat
 from teleassist.demonstrations import local_data
 from teleassist.spaces import PLANAR, POSE

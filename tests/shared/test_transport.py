@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
+
 from teleassist.keys import Keys
 from teleassist.messages import ArmModeCommand, Health, OperatorCommand, Reference, StatusCode
 from teleassist.transport import (
