@@ -196,3 +196,24 @@ class Keys:
                 if rest and "/" not in rest:
                     return rest
         return None
+
+
+def active_model_any(prefix: str = DEFAULT_PREFIX) -> str:
+    """Wildcard matching the active-model key of every namespace, ``<prefix>/*/model/active``.
+
+    model-training serves its queryable here, so one process answers for every robot.
+    """
+    return Keys(DEFAULT_NAMESPACE, prefix).active_model.replace(f"/{DEFAULT_NAMESPACE}/", "/*/", 1)
+
+
+def namespace_from_active_model_key(key: str, prefix: str = DEFAULT_PREFIX) -> str | None:
+    """The namespace of a concrete active-model key, or None if ``key`` is not one (e.g. a wildcard)."""
+    head, tail = f"{prefix}/", "/model/active"
+    key = str(key)
+    if not (key.startswith(head) and key.endswith(tail)):
+        return None
+    namespace = key[len(head) : len(key) - len(tail)]
+    try:
+        return namespace if Keys(namespace, prefix).active_model == key else None
+    except ValueError:
+        return None

@@ -135,3 +135,16 @@ def test_wildcards_match_exactly_their_services():
 )
 def test_service_from_key(key, service):
     assert Keys().service_from_key(key) == service
+
+
+def test_active_model_of_any_namespace() -> None:
+    from teleassist.keys import active_model_any, namespace_from_active_model_key
+
+    wildcard = active_model_any()
+    assert wildcard == "teleassist/*/model/active"
+    assert zenoh.KeyExpr(wildcard).intersects(zenoh.KeyExpr(Keys("left-arm").active_model))
+    assert active_model_any("lab3/teleassist") == "lab3/teleassist/*/model/active"
+    assert namespace_from_active_model_key(Keys("left-arm").active_model) == "left-arm"
+    assert namespace_from_active_model_key(wildcard) is None  # a wildcard names no namespace
+    assert namespace_from_active_model_key(Keys("left-arm").arm_state) is None
+    assert namespace_from_active_model_key("teleassist/a/b/model/active") is None  # two chunks

@@ -1,0 +1,1 @@
+"""One router per resource: demonstrations, training jobs, models, robots (active models), health."""

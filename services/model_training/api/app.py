@@ -1,0 +1,69 @@
+"""The FastAPI application of the model-training service (OpenAPI at ``/openapi.json``, docs at ``/docs``)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, FastAPI, Request, status
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from ..config import Settings
+from ..jobs import JobRunner, library_version
+from ..store import Store
+from .deps import ServiceState
+from .routes import demonstrations, health, jobs, models, robots
+
+__all__ = ["API_PREFIX", "create_app"]
+
+API_PREFIX = "/api/v1"
+
+DESCRIPTION = """
+Demonstrations in, task models out: upload demonstrations (JSON, msgpack or CSV), train TP-GMM task models from
+them in the background, and choose which model assists which robot namespace. Every change of an active model is
+announced on Zenoh (`ActiveModel` on `teleassist/<namespace>/model/active`).
+
+Mutating endpoints (POST, PUT, DELETE) need `Authorization: Bearer <API token>`. Units: s, m, rad; quaternions
+`(w, x, y, z)`.
+"""
+
+
+async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    """422 with ``loc``, ``msg`` and ``type`` of each error, as FastAPI's own handler, without ``input``.
+
+    FastAPI's handler echoes the offending input: a NaN in it cannot be written as JSON (a 500 instead of a
+    422), and a rejected body of megabytes would be sent back whole.
+    """
+    errors = [{"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
+              for e in exc.errors()]
+    return JSONResponse(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, content={"detail": jsonable_encoder(errors)})
+
+
+def create_app(settings: Settings, store: Store, jobs_runner: JobRunner) -> FastAPI:
+    """Build the application around a loaded store and a (started) job runner.
+
+    Parameters
+    ----------
+    settings : Settings
+        ``max_body_size`` (413 beyond it) and the API token are taken from here.
+    store : Store
+    jobs_runner : JobRunner
+
+    Returns
+    -------
+    app : FastAPI
+    """
+    app = FastAPI(
+        title="teleassist model-training",
+        version=library_version(),
+        description=DESCRIPTION,
+        max_body_size=settings.max_body_size,
+    )
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.state.service = ServiceState(settings=settings, store=store, jobs=jobs_runner)
+    api = APIRouter(prefix=API_PREFIX)
+    for module in (demonstrations, jobs, models, robots, health):
+        api.include_router(module.router)
+    app.include_router(api)
+    # The usual root path for container health checks; the same handler, not in the schema twice.
+    app.add_api_route("/healthz", health.healthz, methods=["GET"], include_in_schema=False)
+    return app

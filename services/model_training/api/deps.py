@@ -1,0 +1,126 @@
+"""Dependencies of the routes: the service state, and the one bearer-token check of every mutating endpoint."""
+
+from __future__ import annotations
+
+import secrets
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, Security, status
+from fastapi.exceptions import RequestValidationError
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from ..config import Settings
+from ..jobs import JobRunner
+from ..schemas import ErrorMessage
+from ..store import Store
+
+__all__ = [
+    "AUTH_RESPONSES",
+    "Authorized",
+    "JobsDep",
+    "ServiceState",
+    "SettingsDep",
+    "StateDep",
+    "StoreDep",
+    "error_responses",
+    "require_token",
+    "unprocessable",
+]
+
+
+@dataclass(frozen=True)
+class ServiceState:
+    """What the routes share: settings, store and job runner (``app.state.service``)."""
+
+    settings: Settings
+    store: Store
+    jobs: JobRunner
+    started_monotonic: float = field(default_factory=time.monotonic)
+
+
+def get_state(request: Request) -> ServiceState:
+    return request.app.state.service
+
+
+StateDep = Annotated[ServiceState, Depends(get_state)]
+
+
+def get_settings(state: StateDep) -> Settings:
+    return state.settings
+
+
+def get_store(state: StateDep) -> Store:
+    return state.store
+
+
+def get_jobs(state: StateDep) -> JobRunner:
+    return state.jobs
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+StoreDep = Annotated[Store, Depends(get_store)]
+JobsDep = Annotated[JobRunner, Depends(get_jobs)]
+
+# auto_error=False: a missing or non-Bearer header comes through as None and is answered here, with one message.
+_bearer = HTTPBearer(
+    auto_error=False,
+    scheme_name="APIToken",
+    description="The service's API token (TELEASSIST_API_TOKEN), as 'Authorization: Bearer <token>'.",
+)
+
+
+def require_token(
+    settings: SettingsDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)]
+) -> None:
+    """Let the request through only with ``Authorization: Bearer <the API token>``.
+
+    Raises
+    ------
+    HTTPException
+        401 when the header is missing or malformed, 403 when the token is wrong. The comparison takes the
+        same time whatever the token (:func:`secrets.compare_digest`).
+    """
+    if credentials is None or not credentials.credentials or " " in credentials.credentials:
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            "missing or malformed Authorization header; send 'Authorization: Bearer <API token>'",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    # Header values arrive decoded as latin-1; encoding back gives the bytes that were sent.
+    given = credentials.credentials.encode("latin-1", errors="replace")
+    if not secrets.compare_digest(given, settings.token_bytes):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong API token")
+
+
+Authorized = Depends(require_token)
+
+
+def unprocessable(loc: Sequence[str | int], message: str, kind: str = "value_error") -> RequestValidationError:
+    """A 422 in FastAPI's own shape, ``{"detail": [{"loc": [...], "msg": ..., "type": ...}]}``."""
+    return RequestValidationError([{"loc": tuple(loc), "msg": message, "type": kind}])
+
+
+def error_responses(*codes: int) -> dict[int | str, dict]:
+    """OpenAPI ``responses`` entries for the given non-validation error codes."""
+    text = {
+        401: "missing or malformed Authorization header",
+        403: "wrong API token",
+        404: "not found",
+        409: "conflict with the current state",
+        413: "request body larger than the limit",
+        415: "unsupported Content-Type",
+        503: "training queue full or service stopping",
+    }
+    out: dict[int | str, dict] = {}
+    for code in codes:
+        if code == 413:
+            out[code] = {"description": text[code], "content": {"text/plain": {"schema": {"type": "string"}}}}
+        else:
+            out[code] = {"description": text[code], "model": ErrorMessage}
+    return out
+
+
+AUTH_RESPONSES = error_responses(401, 403, 413)

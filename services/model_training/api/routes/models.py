@@ -1,0 +1,92 @@
+"""``/api/v1/models``: the stored task models and their versions."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path, Response, status
+
+from ...schemas import MAX_VERSION, MODEL_ID_REGEX, ModelPublic, ModelsPublic, TaskModelDocument
+from ...store import ConflictError, ModelRecord, NotFoundError
+from ..deps import AUTH_RESPONSES, Authorized, StoreDep, error_responses
+
+router = APIRouter(prefix="/models", tags=["models"])
+
+ModelIdPath = Annotated[str, Path(pattern=MODEL_ID_REGEX, description="model id")]
+VersionPath = Annotated[int, Path(ge=1, le=MAX_VERSION, description="version, from 1")]
+
+_DOCUMENT = {200: {"description": "the model file (docs/model-format.md)", "model": TaskModelDocument}}
+
+
+def _public(record: ModelRecord, versions: list[int]) -> ModelPublic:
+    model = record.model
+    return ModelPublic(
+        model_id=model.model_id,
+        version=model.version,
+        versions=versions,
+        sha256=record.sha256,
+        space=model.space.name,
+        frames=list(model.frame_names),
+        input_parts=list(model.input_parts),
+        output_parts=list(model.output_parts),
+        n_components=model.n_components,
+        created_at=record.created_at,
+    )
+
+
+def _document(record: ModelRecord) -> Response:
+    return Response(content=record.document, media_type="application/json")
+
+
+@router.get("", summary="List the stored models (latest versions)")
+def list_models(store: StoreDep) -> ModelsPublic:
+    data = []
+    for model_id in store.model_ids():
+        try:
+            data.append(_public(store.model(model_id), store.versions(model_id)))
+        except NotFoundError:  # deleted meanwhile
+            continue
+    return ModelsPublic(data=data, count=len(data))
+
+
+@router.get(
+    "/{model_id}",
+    response_class=Response,
+    responses={**_DOCUMENT, **error_responses(404)},
+    summary="The latest version of a model, as its file",
+)
+def get_model(model_id: ModelIdPath, store: StoreDep) -> Response:
+    try:
+        return _document(store.model(model_id))
+    except NotFoundError as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+
+
+@router.get(
+    "/{model_id}/versions/{version}",
+    response_class=Response,
+    responses={**_DOCUMENT, **error_responses(404)},
+    summary="One version of a model, as its file",
+)
+def get_model_version(model_id: ModelIdPath, version: VersionPath, store: StoreDep) -> Response:
+    try:
+        return _document(store.model(model_id, version))
+    except NotFoundError as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+
+
+@router.delete(
+    "/{model_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    dependencies=[Authorized],
+    responses={**AUTH_RESPONSES, **error_responses(404, 409)},
+    summary="Delete every version of a model (refused while it is active)",
+)
+def delete_model(model_id: ModelIdPath, store: StoreDep) -> Response:
+    try:
+        store.delete_model(model_id)
+    except NotFoundError as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+    except ConflictError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,0 +1,229 @@
+"""Settings of the model-training service: one pydantic-settings class, validated at start-up.
+
+Every setting has an environment fallback ``TELEASSIST_<NAME>`` (``TELEASSIST_PORT``, ``TELEASSIST_MODELS_DIR``,
+...); values given explicitly (the command line) win over the environment. The API token comes from
+``TELEASSIST_API_TOKEN`` or from the file named by ``TELEASSIST_API_TOKEN_FILE`` (a Docker or Kubernetes secret),
+never from the command line (it would show in the process list). The service refuses to start without a token,
+with a token shorter than :data:`MIN_TOKEN_LENGTH` characters, or with a well-known placeholder.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from teleassist.keys import DEFAULT_NAMESPACE, DEFAULT_PREFIX, Keys
+from teleassist.model_file import MODEL_ID_PATTERN
+from teleassist.transport import ZenohOptions
+
+__all__ = [
+    "DEFAULT_MAX_BODY_SIZE",
+    "KNOWN_DEFAULT_TOKENS",
+    "LOG_LEVELS",
+    "MIN_TOKEN_LENGTH",
+    "SERVICE",
+    "Config",
+    "Settings",
+    "check_api_token",
+]
+
+#: Service name, as in its liveliness and health keys.
+SERVICE = "model-training"
+
+#: Largest accepted HTTP request body, in bytes (32 MiB: a demonstration of ~100 000 pose samples as JSON).
+DEFAULT_MAX_BODY_SIZE = 32 * 2**20
+
+MIN_TOKEN_LENGTH = 16
+
+#: Placeholders refused as API tokens (compared on lower-case letters and digits only, also when repeated:
+#: "changeme-changeme" is refused like "changeme").
+KNOWN_DEFAULT_TOKENS: frozenset[str] = frozenset(
+    {
+        "changeme", "changethis", "changeit", "secret", "password", "passwd", "token", "apitoken", "admin",
+        "default", "test", "testing", "example", "teleassist", "letmein", "qwerty", "replaceme", "yoursecret",
+        "yourtoken", "mysecret", "mytoken", "supersecret", "secrettoken", "insecure", "dev", "development",
+        "0123456789", "1234567890", "12345678", "123456", "abcdef", "abc123",
+    }
+)
+
+LOG_LEVELS: tuple[str, ...] = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+logger = logging.getLogger(__name__)
+
+_TOKEN_CHARS = re.compile(r"[\x21-\x7e]+")  # visible ASCII: what an HTTP header carries unchanged
+
+
+def check_api_token(token: str) -> str:
+    """Return ``token`` if it is fit to guard the API, else raise ``ValueError`` saying why.
+
+    Parameters
+    ----------
+    token : str
+        The bearer token, surrounding whitespace already removed.
+
+    Raises
+    ------
+    ValueError
+        If it is shorter than :data:`MIN_TOKEN_LENGTH`, holds characters other than visible ASCII, is one
+        character repeated, or is (a repetition of) a :data:`KNOWN_DEFAULT_TOKENS` placeholder.
+    """
+    advice = "generate one with: python -c 'import secrets; print(secrets.token_urlsafe(32))'"
+    if len(token) < MIN_TOKEN_LENGTH:
+        raise ValueError(f"the API token has {len(token)} characters, fewer than {MIN_TOKEN_LENGTH}; {advice}")
+    if not _TOKEN_CHARS.fullmatch(token):
+        raise ValueError(f"the API token must be visible ASCII characters without spaces; {advice}")
+    if len(set(token)) == 1:
+        raise ValueError(f"the API token is one character repeated; {advice}")
+    letters = re.sub(r"[^a-z0-9]", "", token.lower())
+    for word in KNOWN_DEFAULT_TOKENS:
+        if letters and len(letters) % len(word) == 0 and letters == word * (len(letters) // len(word)):
+            raise ValueError(f"the API token is a well-known placeholder ({word!r}); {advice}")
+    return token
+
+
+class Settings(BaseSettings):
+    """Validated settings of the model-training service (environment prefix ``TELEASSIST_``).
+
+    Attributes
+    ----------
+    namespace : str
+        Robot namespace of this service's health keys and of ``default_active_model``.
+    prefix : str
+        Root of every key expression.
+    host : str
+        Address the HTTP server binds (127.0.0.1: this machine only).
+    port : int
+        HTTP port (0: any free port).
+    models_dir : Path
+        Task models, ``<models_dir>/<model_id>/v<version>.json``, and the active mapping ``active.json``.
+    data_dir : Path
+        Uploaded demonstrations, ``<data_dir>/<id>.json``.
+    default_active_model : str or None
+        Model made active in ``namespace`` at start-up (latest version) when none is recorded there.
+    api_token : SecretStr
+        Bearer token of the mutating endpoints (from ``TELEASSIST_API_TOKEN`` or ``api_token_file``).
+    api_token_file : Path or None
+        File holding the token (surrounding whitespace is ignored).
+    max_body_size : int
+        Largest accepted request body, in bytes; larger ones get 413.
+    max_queued_jobs : int
+        Training jobs waiting at most; more get 503.
+    max_training_samples : int
+        Largest total number of samples of the demonstrations of one training job.
+    log_level : str
+    duration_s : float or None
+        Run for this long, in s, then exit; None: until SIGINT or SIGTERM.
+    """
+
+    # hide_input_in_errors: a validation error must never print the token.
+    model_config = SettingsConfigDict(
+        env_prefix="TELEASSIST_", extra="forbid", frozen=True, hide_input_in_errors=True
+    )
+
+    namespace: str = DEFAULT_NAMESPACE
+    prefix: str = DEFAULT_PREFIX
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 8000
+    models_dir: Path = Path("models")
+    data_dir: Path = Path("var/demonstrations")
+    default_active_model: str | None = None
+    api_token: SecretStr | None = None
+    api_token_file: Path | None = None
+    max_body_size: Annotated[int, Field(ge=1024, le=2**31)] = DEFAULT_MAX_BODY_SIZE
+    max_queued_jobs: Annotated[int, Field(ge=1, le=1024)] = 16
+    max_training_samples: Annotated[int, Field(ge=2, le=10_000_000)] = 1_000_000
+    log_level: str = "INFO"
+    duration_s: Annotated[float, Field(gt=0.0, allow_inf_nan=False)] | None = None
+
+    @field_validator("namespace")
+    @classmethod
+    def _namespace(cls, value: str) -> str:
+        Keys(value)  # raises ValueError naming the problem
+        return value
+
+    @field_validator("prefix")
+    @classmethod
+    def _prefix(cls, value: str) -> str:
+        Keys(prefix=value)
+        return value
+
+    @field_validator("default_active_model")
+    @classmethod
+    def _default_active_model(cls, value: str | None) -> str | None:
+        if value in (None, ""):
+            return None
+        if not MODEL_ID_PATTERN.fullmatch(value) or value.startswith("."):
+            raise ValueError(
+                f"{value!r} is not a model id: use 1 to 64 letters, digits, '_', '.' or '-', not starting with '.'"
+            )
+        return value
+
+    @field_validator("log_level")
+    @classmethod
+    def _log_level(cls, value: str) -> str:
+        level = value.upper()
+        if level not in LOG_LEVELS:
+            raise ValueError(f"expected one of {', '.join(LOG_LEVELS)}, got {value!r}")
+        return level
+
+    @model_validator(mode="after")
+    def _token(self) -> Settings:
+        if self.api_token is not None and self.api_token_file is not None:
+            raise ValueError(
+                "api_token: set TELEASSIST_API_TOKEN or TELEASSIST_API_TOKEN_FILE (--api-token-file), not both"
+            )
+        if self.api_token_file is not None:
+            try:
+                text = self.api_token_file.read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError) as exc:
+                raise ValueError(f"api_token_file: cannot read {str(self.api_token_file)!r}: {exc}") from None
+            token = text.strip()
+            source = f"the file {str(self.api_token_file)!r}"
+        elif self.api_token is not None:
+            token = self.api_token.get_secret_value().strip()
+            source = "TELEASSIST_API_TOKEN"
+        else:
+            raise ValueError(
+                "api_token: no API token; set TELEASSIST_API_TOKEN or name a file holding it with "
+                "TELEASSIST_API_TOKEN_FILE (--api-token-file); the mutating endpoints need one"
+            )
+        try:
+            check_api_token(token)
+        except ValueError as exc:
+            raise ValueError(f"api_token from {source}: {exc}") from None
+        # frozen model: set the resolved token through the object's dict
+        object.__setattr__(self, "api_token", SecretStr(token))
+        return self
+
+    @property
+    def token_bytes(self) -> bytes:
+        """The API token as bytes, for :func:`secrets.compare_digest`."""
+        if self.api_token is None:  # cannot happen: the validator sets it or fails
+            raise RuntimeError("Settings.api_token is unset")
+        return self.api_token.get_secret_value().encode("ascii")
+
+    @property
+    def keys(self) -> Keys:
+        return Keys(self.namespace, self.prefix)
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything :func:`services.model_training.service.main` needs.
+
+    Attributes
+    ----------
+    settings : Settings
+        REST, storage and auth settings.
+    zenoh : ZenohOptions
+        How to join the Zenoh network.
+    """
+
+    settings: Settings
+    zenoh: ZenohOptions

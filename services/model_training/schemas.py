@@ -1,0 +1,296 @@
+"""REST schemas of the model-training service: what the API accepts, what it returns, and what it stores.
+
+Every schema is strict and closed (``ConfigDict(extra="forbid", strict=True)``): an unknown field, ``true``
+where a number is expected or ``"2"`` where an integer is expected is a 422 naming the field. The names follow
+the FastAPI template: ``...Create`` / ``...Update`` are accepted, ``...Public`` are returned, ``...Record`` are
+stored. The demonstration and task-model documents themselves are the library's file formats
+(``teleassist.demonstration_io``, ``docs/model-format.md``); their schemas here describe them for OpenAPI.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from teleassist.model_file import MAX_COMPONENTS, MAX_FRAMES
+
+__all__ = [
+    "DEMONSTRATION_ID_PATTERN",
+    "JOB_ID_PATTERN",
+    "MAX_JOB_DEMONSTRATIONS",
+    "MODEL_ID_REGEX",
+    "NAMESPACE_REGEX",
+    "ActiveModelPublic",
+    "ActiveModelRecord",
+    "ActiveModelUpdate",
+    "DemonstrationDocument",
+    "DemonstrationPublic",
+    "DemonstrationsPublic",
+    "ErrorMessage",
+    "HealthPublic",
+    "ModelPublic",
+    "ModelsPublic",
+    "TaskModelDocument",
+    "TrainingJobAccepted",
+    "TrainingJobCreate",
+    "TrainingJobPublic",
+    "TrainingResultPublic",
+]
+
+#: Identifiers the service gives demonstrations and training jobs: 32 lower-case hex digits (a UUID4).
+DEMONSTRATION_ID_PATTERN = r"^[0-9a-f]{32}$"
+JOB_ID_PATTERN = r"^[0-9a-f]{32}$"
+#: Model ids as in ``teleassist.model_file.MODEL_ID_PATTERN``, not starting with ``.``.
+MODEL_ID_REGEX = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}$"
+#: Robot namespaces accepted in URLs (a subset of what ``teleassist.keys.Keys`` allows).
+NAMESPACE_REGEX = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}$"
+FRAME_NAME_REGEX = r"^[A-Za-z0-9_-]{1,64}$"
+PART_NAME_REGEX = r"^[A-Za-z0-9_]{1,32}$"
+SHA256_REGEX = r"^[0-9a-f]{64}$"
+MAX_JOB_DEMONSTRATIONS = 256
+MAX_VERSION = 2**31 - 1  # as in docs/model-format.md
+
+ModelId = Annotated[str, Field(pattern=MODEL_ID_REGEX, examples=["planar-ndt"])]
+DemonstrationId = Annotated[str, Field(pattern=DEMONSTRATION_ID_PATTERN)]
+FrameName = Annotated[str, Field(pattern=FRAME_NAME_REGEX, examples=["surface"])]
+PartName = Annotated[str, Field(pattern=PART_NAME_REGEX, examples=["position"])]
+Version = Annotated[int, Field(ge=1, le=MAX_VERSION)]
+NComponents = Annotated[int, Field(ge=1, le=MAX_COMPONENTS)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class Schema(BaseModel):
+    """Base of every schema: strict types, no unknown fields."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+def _unique(values: list, what: str) -> list:
+    duplicates = sorted({v for v in values if values.count(v) > 1})
+    if duplicates:
+        raise ValueError(f"{what} must be unique; {duplicates[0]!r} appears more than once")
+    return values
+
+
+# ---- accepted -------------------------------------------------------------------------------------------------------
+class TrainingJobCreate(Schema):
+    """A request to train a new version of a task model from stored demonstrations."""
+
+    model_id: ModelId = Field(description="the model to train a new version of (version = latest + 1)")
+    demonstrations: Annotated[list[DemonstrationId], Field(min_length=1, max_length=MAX_JOB_DEMONSTRATIONS)] = Field(
+        description="ids of stored demonstrations, all in one state space"
+    )
+    frames: Annotated[list[FrameName], Field(min_length=1, max_length=MAX_FRAMES)] = Field(
+        description="task frames to learn in, each present in every demonstration"
+    )
+    input_parts: Annotated[list[PartName], Field(min_length=1, max_length=32)] = Field(
+        description="parts of the state space GMR conditions on, e.g. ['position']"
+    )
+    output_parts: Annotated[list[PartName], Field(min_length=1, max_length=32)] = Field(
+        description="parts GMR predicts, e.g. ['angle'] or ['orientation']; disjoint from input_parts"
+    )
+    n_components: NComponents | None = Field(
+        default=None, description="number of Gaussian components K; null: choose among n_components_candidates"
+    )
+    n_components_candidates: Annotated[list[NComponents], Field(min_length=1, max_length=16)] = Field(
+        default=[1, 2, 3, 4, 5], description="candidate K when n_components is null"
+    )
+    criterion: Literal["bic", "heldout"] = Field(
+        default="bic",
+        description="how to choose K: lowest BIC, or best log-likelihood of held-out demonstrations (leave one out)",
+    )
+    reg_covar: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = Field(
+        default=1e-6, description="variance added to every covariance diagonal, in m^2 and rad^2"
+    )
+    init_params: Literal["kmeans++", "time"] = Field(default="kmeans++", description="EM initialisation")
+    random_state: Annotated[int, Field(ge=0, le=2**32 - 1)] = Field(default=0, description="seed of the fit")
+
+    @field_validator("demonstrations")
+    @classmethod
+    def _unique_demonstrations(cls, value: list[str]) -> list[str]:
+        return _unique(value, "demonstration ids")
+
+    @field_validator("frames")
+    @classmethod
+    def _unique_frames(cls, value: list[str]) -> list[str]:
+        return _unique(value, "frame names")
+
+    @field_validator("input_parts", "output_parts")
+    @classmethod
+    def _unique_parts(cls, value: list[str]) -> list[str]:
+        return _unique(value, "part names")
+
+    @field_validator("n_components_candidates")
+    @classmethod
+    def _unique_candidates(cls, value: list[int]) -> list[int]:
+        return _unique(value, "candidates")
+
+    @model_validator(mode="after")
+    def _disjoint_parts(self) -> TrainingJobCreate:
+        common = sorted(set(self.input_parts) & set(self.output_parts))
+        if common:
+            raise ValueError(
+                f"output_parts: {common[0]!r} is also in input_parts; GMR predicts the output parts from "
+                "the input parts, so the two must be disjoint"
+            )
+        return self
+
+
+class ActiveModelUpdate(Schema):
+    """Make a stored model the active one of a robot namespace."""
+
+    model_id: ModelId
+    version: Version | None = Field(default=None, description="null: the latest version at the time of the request")
+
+
+# ---- returned -------------------------------------------------------------------------------------------------------
+class ErrorMessage(Schema):
+    """An error other than a validation error (401, 403, 404, 409, 413, 415, 503)."""
+
+    detail: str
+
+
+class DemonstrationPublic(Schema):
+    """A stored demonstration."""
+
+    id: DemonstrationId
+    name: str
+    space: str
+    n_samples: int
+    frames: list[str]
+    duration_s: float = Field(description="t[-1] - t[0], in s")
+
+
+class DemonstrationsPublic(Schema):
+    data: list[DemonstrationPublic]
+    count: int
+
+
+class DemonstrationDocument(Schema):
+    """A demonstration document (``teleassist-demonstration``, format_version 1) as JSON.
+
+    Units: time in s, positions in m, angles in rad, quaternions ``(w, x, y, z)``; tool states and frame poses
+    in the world frame. Uploaded as JSON or msgpack (same map), or as CSV (see ``teleassist.demonstration_io``).
+    """
+
+    format: Literal["teleassist-demonstration"]
+    format_version: Annotated[int, Field(ge=1, le=1)]
+    name: str = ""
+    space: Annotated[str, Field(pattern=r"^(planar|pose|euclidean-[1-9][0-9]?)$")]
+    t: list[FiniteFloat] = Field(description="time stamps in s, strictly increasing, shape (n_samples,)")
+    X: list[list[FiniteFloat]] = Field(description="tool states, shape (n_samples, n_ambient)")
+    frames: dict[str, list[list[FiniteFloat]]] = Field(description="frame poses, each (n_samples, n_ambient)")
+    metadata: dict[str, Any] = Field(default_factory=dict)
+
+
+class TrainingJobAccepted(Schema):
+    id: str
+    status: Literal["queued", "running", "succeeded", "failed"]
+
+
+class TrainingResultPublic(Schema):
+    """What a successful training produced."""
+
+    n_components: int
+    criterion: Literal["fixed", "bic", "heldout"] = Field(description="'fixed': n_components was given")
+    log_likelihood: float = Field(description="average log-likelihood per sample of the final fit")
+    bic: float = Field(description="BIC of the final fit on all samples (lower is better)")
+    n_iter: int
+    converged: bool
+    n_samples: int
+    scores: dict[str, float] | None = Field(
+        default=None, description="criterion value per candidate K (BIC: lower is better; heldout: higher)"
+    )
+
+
+class TrainingJobPublic(Schema):
+    id: str
+    status: Literal["queued", "running", "succeeded", "failed"]
+    progress: Annotated[float, Field(ge=0.0, le=1.0)]
+    message: str
+    model_id: str
+    model_version: int | None = Field(description="the version written, once succeeded")
+    result: TrainingResultPublic | None
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+
+
+class ModelPublic(Schema):
+    """The latest version of a stored task model."""
+
+    model_id: str
+    version: int = Field(description="latest version")
+    versions: list[int]
+    sha256: str
+    space: str
+    frames: list[str]
+    input_parts: list[str]
+    output_parts: list[str]
+    n_components: int
+    created_at: str | None
+
+
+class ModelsPublic(Schema):
+    data: list[ModelPublic]
+    count: int
+
+
+class SpacePart(Schema):
+    kind: Literal["R", "S1", "S3"]
+    name: str
+    size: int
+
+
+class SpaceDocument(Schema):
+    name: str
+    parts: list[SpacePart]
+
+
+class TaskModelDocument(Schema):
+    """A task-model file (``teleassist-task-model``, format_version 1; see ``docs/model-format.md``)."""
+
+    covariances: list[list[list[list[float]]]]
+    format: Literal["teleassist-task-model"]
+    format_version: int
+    frame_names: list[str]
+    input_parts: list[str]
+    means: list[list[list[float]]]
+    model_id: str
+    n_ambient: int
+    n_components: int
+    n_frames: int
+    n_tangent: int
+    output_parts: list[str]
+    sha256: Annotated[str, Field(pattern=SHA256_REGEX)]
+    space: SpaceDocument
+    training: dict[str, Any]
+    version: int
+    weights: list[float]
+
+
+class ActiveModelPublic(Schema):
+    """The active model of a robot namespace (all null when none: the fusion passes the operator through)."""
+
+    namespace: str
+    model_id: str | None
+    version: int | None
+    sha256: str | None
+
+
+class HealthPublic(Schema):
+    status: Literal["ok"]
+    service: str
+    uptime_s: float
+    n_models: int
+    n_demonstrations: int
+    jobs: dict[str, int]
+
+
+# ---- stored ---------------------------------------------------------------------------------------------------------
+class ActiveModelRecord(Schema):
+    """One entry of ``<models_dir>/active.json``: ``{namespace: {"model_id": ..., "version": ...}}``."""
+
+    model_id: ModelId
+    version: Version

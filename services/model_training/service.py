@@ -1,0 +1,314 @@
+"""The model-training service: the REST API on uvicorn, and the Zenoh side of the active models.
+
+Wiring, in order:
+
+1. :func:`open_store` reads and validates every stored file, then applies ``--default-active-model``;
+2. a Zenoh session; :class:`ActiveModelChannel` registers with the store, so that every change of an active
+   model is put as an ``ActiveModel`` on ``Keys(namespace).active_model`` (a reliable, BLOCK publisher per
+   namespace), and it answers queries on the active-model key of any namespace with that namespace's current
+   ``ActiveModel`` (an empty document when none);
+3. the liveliness token and health queryable (``declare_health``);
+4. the training worker (:class:`~services.model_training.jobs.JobRunner`) and uvicorn, in their own threads.
+
+The main thread waits for SIGINT/SIGTERM (or ``--duration-s``, or the server dying), then stops uvicorn, the
+worker and the Zenoh declarations, closes the session and returns 0.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+import uvicorn
+import zenoh
+
+from teleassist.keys import Keys, active_model_any, namespace_from_active_model_key
+from teleassist.messages import ActiveModel, Health
+from teleassist.transport import Counters, declare_health, publisher_reliable, zenoh_config
+
+from .api.app import create_app
+from .config import SERVICE, Config, Settings
+from .jobs import JobRunner
+from .store import ModelRecord, NotFoundError, Store
+
+__all__ = ["ActiveModelChannel", "main", "open_store"]
+
+logger = logging.getLogger(__name__)
+
+SERVER_START_TIMEOUT_S = 10.0
+SHUTDOWN_TIMEOUT_S = 10.0
+COUNTERS_PERIOD_S = 10.0  # period of the DEBUG counter lines
+
+
+# ---- key expressions ----------------------------------------------------------------------------------------------
+# Keys has no wildcard over namespaces for the active-model key; both helpers below derive everything from
+# Keys(...).active_model, so the key layout stays defined in teleassist.keys alone.
+
+
+# ---- the active models on Zenoh -----------------------------------------------------------------------------------
+class ActiveModelChannel:
+    """Announces active-model changes on Zenoh and answers queries for the current ones.
+
+    Each namespace is one stream: its ``ActiveModel`` at start-up has ``seq`` 0 (an empty document where
+    nothing is active) and every change adds 1. A query gets exactly the message last announced for the
+    namespace in its key (the same bytes, so a receiver sees a duplicate, not a new message); a query with a
+    wildcard gets one reply per namespace that has an active model.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    prefix : str
+        Key prefix (``Keys.prefix``).
+    counters : Counters, optional
+        Counts ``announced``, ``queries``, ``replies``, ``query_errors``.
+    """
+
+    def __init__(self, session: zenoh.Session, prefix: str, counters: Counters | None = None) -> None:
+        self.session = session
+        self.prefix = prefix
+        self.counters = counters if counters is not None else Counters(("announced", "queries", "replies"))
+        self._lock = threading.Lock()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._current: dict[str, tuple[ActiveModel, bytes]] = {}
+        self._started_ns = time.time_ns()
+        self._empty = ActiveModel(seq=0, stamp_ns=self._started_ns).encode()
+        self._queryable: zenoh.Queryable | None = None
+        self.wildcard = active_model_any(prefix)
+
+    def start(self, active: dict[str, ModelRecord]) -> None:
+        """Declare the queryable and put the start-up state (``seq`` 0) of every namespace in ``active``."""
+        with self._lock:
+            for namespace, record in active.items():
+                self._current[namespace] = self._message(record, seq=0)
+        self._queryable = self.session.declare_queryable(self.wildcard, self._on_query)
+        for namespace in sorted(active):
+            self._put(namespace)
+
+    def close(self) -> None:
+        """Undeclare the queryable and the publishers (idempotent)."""
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
+        with self._lock:
+            publishers, self._publishers = self._publishers, {}
+        for publisher in publishers.values():
+            publisher.undeclare()
+
+    def _message(self, record: ModelRecord | None, seq: int) -> tuple[ActiveModel, bytes]:
+        stamp_ns = time.time_ns()
+        if record is None:
+            message = ActiveModel(seq=seq, stamp_ns=stamp_ns)
+        else:
+            message = ActiveModel.from_document(record.model_id, record.version, record.document, seq=seq,
+                                                stamp_ns=stamp_ns)
+        return message, message.encode()
+
+    def on_change(self, namespace: str, record: ModelRecord | None) -> None:
+        """Store listener: build the namespace's next message and put it (reliable, BLOCK)."""
+        with self._lock:
+            previous = self._current.get(namespace)
+            seq = 1 if previous is None else previous[0].seq + 1
+            self._current[namespace] = self._message(record, seq)
+        self._put(namespace)
+
+    def _put(self, namespace: str) -> None:
+        # Changes arrive one at a time (the store calls its listeners under its lock); the put itself runs
+        # outside this lock, so that a put blocked by congestion never holds up the query callback.
+        with self._lock:
+            message, payload = self._current[namespace]
+            publisher = self._publishers.get(namespace)
+            if publisher is None:
+                publisher = publisher_reliable(self.session, Keys(namespace, self.prefix).active_model)
+                self._publishers[namespace] = publisher
+        publisher.put(payload)
+        self.counters.increment("announced")
+        logger.info("announced the active model of %r: %s (seq %d, %d bytes)", namespace,
+                    f"{message.model_id} v{message.model_version}" if message.document else "none", message.seq,
+                    len(payload))
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        # A Zenoh thread: look up prepared payloads and reply, nothing else. The `with` finalises the query.
+        with query:
+            self.counters.increment("queries")
+            try:
+                key = str(query.key_expr)
+                namespace = namespace_from_active_model_key(key, self.prefix)
+                if namespace is not None:
+                    with self._lock:
+                        item = self._current.get(namespace)
+                    query.reply(key, item[1] if item is not None else self._empty)
+                    self.counters.increment("replies")
+                    return
+                with self._lock:
+                    items = sorted(self._current.items())
+                asked = zenoh.KeyExpr(key)
+                for ns, (message, payload) in items:
+                    ns_key = Keys(ns, self.prefix).active_model
+                    if message.document and asked.intersects(zenoh.KeyExpr(ns_key)):
+                        query.reply(ns_key, payload)
+                        self.counters.increment("replies")
+            except Exception:  # Zenoh would print and swallow it: count and log instead
+                self.counters.increment("query_errors")
+                logger.exception("active-model query on %r failed", str(query.key_expr))
+
+
+# ---- wiring -------------------------------------------------------------------------------------------------------
+def open_store(settings: Settings) -> Store:
+    """Load the store (damaged files are logged and skipped) and apply ``settings.default_active_model``.
+
+    The default model (its latest version) becomes the active model of ``settings.namespace`` only if that
+    namespace has none recorded; a default that is not stored is logged as an error and ignored.
+    """
+    store = Store(settings.models_dir, settings.data_dir)
+    report = store.load()
+    logger.info(
+        "store: %d model versions in %s, %d demonstrations in %s, %d active, %d files skipped",
+        report.n_models, settings.models_dir, report.n_demonstrations, settings.data_dir, report.n_active,
+        len(report.skipped),
+    )
+    default = settings.default_active_model
+    if default is not None and store.active(settings.namespace) is None:
+        try:
+            record = store.set_active(settings.namespace, default)
+        except NotFoundError:
+            logger.error("--default-active-model %r: no such model in %s; no model is active in %r", default,
+                         settings.models_dir, settings.namespace)
+        else:
+            logger.info("default active model of %r: %s v%d", settings.namespace, record.model_id, record.version)
+    return store
+
+
+@contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """SIGINT and SIGTERM set ``stop`` (only possible in the main thread; elsewhere nothing is installed)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        logger.info("received %s, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def main(config: Config, *, stop: threading.Event | None = None) -> int:
+    """Run the service until SIGINT/SIGTERM, ``settings.duration_s`` or ``stop`` is set.
+
+    Parameters
+    ----------
+    config : Config
+    stop : threading.Event, optional
+        Set it to stop the service (for embedding, e.g. in a thread).
+
+    Returns
+    -------
+    exit_code : int
+        0 after a clean stop; 1 if the Zenoh session could not be opened or the HTTP server failed (e.g. the
+        port is taken).
+    """
+    stop = stop if stop is not None else threading.Event()
+    with _stop_on_signals(stop):
+        return _run(config, stop)
+
+
+def _run(config: Config, stop: threading.Event) -> int:
+    settings = config.settings
+    keys = settings.keys
+    started = time.monotonic()
+    store = open_store(settings)
+    jobs = JobRunner(store, max_queued=settings.max_queued_jobs)
+    counters = Counters(("announced", "queries", "replies", "query_errors"))
+    try:
+        session = zenoh.open(zenoh_config(config.zenoh))
+    except (ValueError, zenoh.ZError) as exc:
+        logger.error("cannot open the Zenoh session (%s): %s", _endpoints(config), exc)
+        return 1
+    exit_code = 0
+    with session:
+        channel = ActiveModelChannel(session, settings.prefix, counters)
+        store.add_active_listener(channel.on_change)
+        channel.start(store.active_all())
+
+        def health() -> Health:
+            counts = {**store.counts(), **{f"jobs_{k}": v for k, v in jobs.counts().items()}, **counters.snapshot()}
+            worker_ok = jobs.alive
+            return Health(
+                SERVICE,
+                status="ok" if worker_ok else "degraded",
+                detail=f"REST on http://{settings.host}:{settings.port}"
+                + ("" if worker_ok else "; the training worker is not running"),
+                uptime_s=time.monotonic() - started,
+                counters=counts,
+            )
+
+        with declare_health(session, keys, SERVICE, health):
+            jobs.start()
+            server = uvicorn.Server(
+                uvicorn.Config(
+                    create_app(settings, store, jobs),
+                    host=settings.host,
+                    port=settings.port,
+                    log_config=None,  # keep the process's logging configuration
+                    access_log=settings.log_level == "DEBUG",
+                    timeout_graceful_shutdown=5,
+                    lifespan="off",
+                )
+            )
+            # uvicorn in its own thread: it installs no signal handlers there, the main thread keeps them.
+            thread = threading.Thread(target=server.run, name="model-training-http", daemon=True)
+            thread.start()
+            deadline = time.monotonic() + SERVER_START_TIMEOUT_S
+            while not server.started and thread.is_alive() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if not server.started:
+                logger.error("the HTTP server did not start on %s:%d", settings.host, settings.port)
+                exit_code = 1
+            else:
+                logger.info(
+                    "model-training up: REST http://%s:%d/api/v1 (docs /docs); Zenoh %s; announcing %s; serving "
+                    "queries on %s; health %s", settings.host, settings.port, _endpoints(config),
+                    keys.active_model, channel.wildcard, keys.health(SERVICE),
+                )
+                exit_code = _wait(stop, thread, settings.duration_s, health)
+            server.should_exit = True
+            thread.join(SHUTDOWN_TIMEOUT_S)
+            jobs.stop(SHUTDOWN_TIMEOUT_S)
+            channel.close()
+    logger.info("model-training stopped")
+    return exit_code
+
+
+def _wait(stop: threading.Event, server_thread: threading.Thread, duration_s: float | None,
+          health: Callable[[], Health]) -> int:
+    """Block until ``stop``, the end of ``duration_s`` or the server's death; return the exit code."""
+    end = None if duration_s is None else time.monotonic() + duration_s
+    next_report = time.monotonic() + COUNTERS_PERIOD_S
+    while not stop.is_set():
+        now = time.monotonic()
+        if end is not None and now >= end:
+            logger.info("--duration-s %.3g s elapsed, stopping", duration_s)
+            return 0
+        if not server_thread.is_alive():
+            logger.error("the HTTP server stopped unexpectedly")
+            return 1
+        if now >= next_report:
+            logger.debug("counters: %s", health().counters)
+            next_report += COUNTERS_PERIOD_S
+        stop.wait(0.2 if end is None else max(0.0, min(end - now, 0.2)))
+    return 0
+
+
+def _endpoints(config: Config) -> str:
+    options = config.zenoh
+    return (f"mode {options.mode or '(from file)'}, listen {list(options.listen) or 'default'}, "
+            f"connect {list(options.connect) or 'none'}, multicast scouting {options.multicast_scouting}")

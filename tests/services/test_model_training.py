@@ -1,0 +1,884 @@
+"""Tests of the model-training service.
+
+- Settings: the API token is required, and refused when short or a known placeholder.
+- The REST API in-process (FastAPI TestClient; the real app, store and training worker): uploads in the three
+  formats, training with a fixed K and with BIC over candidates (checked against a closed-form single-Gaussian
+  BIC), the trained model's behaviour (GMR near/far from the line against the generator's known task angle),
+  and a table of bad requests that must each give a 4xx naming the field and store nothing.
+- The store: damaged files are reported and skipped, ``--default-active-model``.
+- The real service as a subprocess (uvicorn over HTTP with httpx, Zenoh peers with exact counts): active-model
+  announcements and queries, SIGTERM, and a restart on the same directories.
+- The shipped models: ``scripts/train_shipped_models.py`` reproduces them, and they show the task's behaviour.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import importlib.util
+import json
+import logging
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import httpx
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from fastapi.testclient import TestClient
+from pydantic import ValidationError
+from scipy.spatial.transform import Rotation
+from scipy.stats import multivariate_normal
+
+from services.model_training.__main__ import run
+from services.model_training.api.app import create_app
+from services.model_training.config import Settings
+from services.model_training.jobs import JobRunner
+from services.model_training.service import open_store
+from services.model_training.store import Store
+from teleassist.demonstration_io import (
+    demonstration_from_dict,
+    demonstration_to_csv,
+    demonstration_to_dict,
+    demonstration_to_json,
+    demonstration_to_msgpack,
+)
+from teleassist.demonstrations import Demonstration, make_demonstration
+from teleassist.gmr import global_mixture, gmr
+from teleassist.keys import Keys, active_model_any, namespace_from_active_model_key
+from teleassist.messages import ActiveModel, Health
+from teleassist.model_file import TaskModel, load_task_model, model_sha256, save_task_model, task_model_from_json
+from teleassist.spaces import PLANAR
+from teleassist.synthetic import planar_ndt_demonstrations, pose_ndt_demonstrations
+from teleassist.transport import query_all, query_latest
+
+REPO = Path(__file__).resolve().parents[2]
+SHIPPED_DIR = REPO / "models"
+TOKEN = "test-token-0123456789abcdef"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+JSON = {"content-type": "application/json"}
+MSGPACK = {"content-type": "application/msgpack"}
+CSV = {"content-type": "text/csv"}
+MAX_BODY = 1 << 20  # the in-process app's limit, small enough to exceed cheaply
+WAIT_S = 20.0  # bound on every wait; a healthy run needs a fraction of it
+
+
+@pytest.fixture(autouse=True)
+def _clean_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Settings read TELEASSIST_* variables: tests start without any."""
+    for name in list(os.environ):
+        if name.startswith("TELEASSIST_"):
+            monkeypatch.delenv(name)
+
+
+def wait_for(predicate: Callable[[], Any], what: str, timeout_s: float = WAIT_S, poll_s: float = 0.01) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(poll_s)
+
+
+def snapshot(*directories: Path) -> dict[str, str]:
+    """Every file under the directories (hidden ones too) with its SHA-256."""
+    out = {}
+    for directory in directories:
+        for path in sorted(directory.rglob("*")):
+            if path.is_file():
+                out[str(path)] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return out
+
+
+def planar_local(demo: Demonstration, frame: str = "surface") -> np.ndarray:
+    """Eq. (1) for the planar space written out here: ``R(theta)^T (p - b)`` and the wrapped angle offset."""
+    pose = demo.frames[frame]
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    d = demo.X[:, :2] - pose[:, :2]
+    x1 = c * d[:, 0] + s * d[:, 1]
+    x2 = -s * d[:, 0] + c * d[:, 1]
+    angle = (demo.X[:, 2] - pose[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    return np.column_stack((x1, x2, angle))
+
+
+def gmr_angle(model: TaskModel, surface_pose: np.ndarray, local_position: np.ndarray) -> tuple[float, float]:
+    """GMR (eqs. 2-7) of the angle at a position given in the surface frame; returns (angle, std) in rad."""
+    c, s = math.cos(surface_pose[2]), math.sin(surface_pose[2])
+    world = surface_pose[:2] + np.array([[c, -s], [s, c]]) @ local_position
+    means, covariances = global_mixture(model.space, model.means, model.covariances, surface_pose[None])
+    result = gmr(model.space, model.weights, means, covariances, model.input_parts, model.output_parts, world)
+    return float(result.mean[0, 0]), float(math.sqrt(result.covariance[0, 0, 0]))
+
+
+def angle_difference(a: float, b: float) -> float:
+    return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
+
+
+# ---- settings -----------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({}, "no API token"),  # nothing set
+        ({"api_token": "changeme"}, "8 characters, fewer than 16"),  # short
+        ({"api_token": "changemechangeme"}, r"well-known placeholder \('changeme'\)"),  # placeholder, repeated
+        ({"api_token": "Secret-Secret-Secret"}, r"well-known placeholder \('secret'\)"),  # case and dashes ignored
+        ({"api_token": "x" * 24}, "one character repeated"),
+        ({"api_token": "has spaces in the token 123"}, "visible ASCII"),
+        ({"api_token": TOKEN, "api_token_file": "token.txt"}, "not both"),  # ambiguous
+        ({"api_token_file": "/nonexistent/token"}, "cannot read"),
+    ],
+)
+def test_settings_refuse_missing_or_weak_tokens(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValidationError, match=match) as info:
+        Settings(**kwargs)
+    secret = kwargs.get("api_token")
+    if secret:
+        assert secret not in str(info.value)  # the error never echoes the token
+
+
+def test_settings_token_from_file_and_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "token"
+    path.write_text(TOKEN + "\n")
+    assert Settings(api_token_file=path).token_bytes == TOKEN.encode()
+    monkeypatch.setenv("TELEASSIST_API_TOKEN", TOKEN)
+    monkeypatch.setenv("TELEASSIST_PORT", "8123")
+    settings = Settings()
+    assert (settings.token_bytes, settings.port) == (TOKEN.encode(), 8123)
+    assert TOKEN not in repr(settings)
+
+
+def test_run_refuses_to_start_without_a_token(caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.ERROR):
+        assert run(["--port", "0", "--duration-s", "0.1"]) == 2
+    assert "invalid settings, not starting: api_token: no API token" in caplog.text
+
+
+def test_active_model_keys_come_from_keys() -> None:
+    keys = Keys("left-arm")
+    wildcard = active_model_any(keys.prefix)
+    assert zenoh.KeyExpr(wildcard).intersects(zenoh.KeyExpr(keys.active_model))
+    assert not zenoh.KeyExpr(wildcard).intersects(zenoh.KeyExpr(keys.arm_state))
+    assert namespace_from_active_model_key(keys.active_model, keys.prefix) == "left-arm"
+    assert namespace_from_active_model_key(wildcard, keys.prefix) is None
+    assert namespace_from_active_model_key(keys.arm_state, keys.prefix) is None
+
+
+# ---- the API in-process -------------------------------------------------------------------------------------------
+class Api:
+    """The real app over temporary directories, with its training worker running."""
+
+    def __init__(self, root: Path, **overrides: Any) -> None:
+        self.settings = Settings(
+            api_token=TOKEN, models_dir=root / "models", data_dir=root / "data", max_body_size=MAX_BODY,
+            **overrides,
+        )
+        self.store = Store(self.settings.models_dir, self.settings.data_dir)
+        self.report = self.store.load()
+        self.jobs = JobRunner(self.store).start()
+        self.client = TestClient(create_app(self.settings, self.store, self.jobs))
+
+    def files(self) -> dict[str, str]:
+        return snapshot(self.settings.models_dir, self.settings.data_dir)
+
+    def upload(self, demo: Demonstration, fmt: str = "json") -> dict:
+        if fmt == "json":
+            response = self.client.post("/api/v1/demonstrations", content=demonstration_to_json(demo),
+                                        headers={**AUTH, **JSON})
+        elif fmt == "msgpack":
+            response = self.client.post("/api/v1/demonstrations", content=demonstration_to_msgpack(demo),
+                                        headers={**AUTH, **MSGPACK})
+        else:
+            response = self.client.post(f"/api/v1/demonstrations?space={demo.space.name}&name={demo.name}",
+                                        content=demonstration_to_csv(demo), headers={**AUTH, **CSV})
+        assert response.status_code == 201, response.text
+        return response.json()
+
+    def train(self, **body: Any) -> dict:
+        response = self.client.post("/api/v1/training-jobs", json=body, headers=AUTH)
+        assert response.status_code == 202, response.text
+        job_id = response.json()["id"]
+        assert response.headers["location"] == f"/api/v1/training-jobs/{job_id}"
+
+        def finished() -> dict | None:
+            job = self.client.get(f"/api/v1/training-jobs/{job_id}").json()
+            return job if job["status"] in ("succeeded", "failed") else None
+
+        return wait_for(finished, f"training job {job_id}")
+
+    def close(self) -> None:
+        self.client.close()
+        self.jobs.stop()
+
+
+@pytest.fixture
+def api(tmp_path: Path) -> Iterator[Api]:
+    api = Api(tmp_path)
+    yield api
+    api.close()
+
+
+@pytest.fixture(scope="module")
+def planar_demos() -> list[Demonstration]:
+    return planar_ndt_demonstrations(np.random.default_rng(0), 8)
+
+
+def test_upload_list_fetch_delete_in_three_formats(api: Api, planar_demos: list[Demonstration]) -> None:
+    uploaded = [api.upload(demo, fmt) for demo, fmt in zip(planar_demos[:3], ("json", "msgpack", "csv"), strict=True)]
+    for demo, summary in zip(planar_demos, uploaded, strict=False):
+        assert summary["name"] == demo.name
+        assert (summary["space"], summary["n_samples"], summary["frames"]) == ("planar", 500, ["surface"])
+        assert summary["duration_s"] == pytest.approx(4.99, abs=1e-12)
+    listing = api.client.get("/api/v1/demonstrations").json()
+    assert listing["count"] == 3
+    assert {d["id"] for d in listing["data"]} == {u["id"] for u in uploaded}
+    for demo, summary in zip(planar_demos, uploaded, strict=False):
+        document = api.client.get(f"/api/v1/demonstrations/{summary['id']}").json()
+        stored = demonstration_from_dict(document)
+        # JSON floats, msgpack float64 and CSV repr() all carry the values exactly
+        np.testing.assert_array_equal(stored.t, demo.t)
+        np.testing.assert_array_equal(stored.X, demo.X)
+        np.testing.assert_array_equal(stored.frames["surface"], demo.frames["surface"])
+    assert len(list(api.settings.data_dir.glob("*.json"))) == 3
+
+    gone = uploaded[1]["id"]
+    assert api.client.delete(f"/api/v1/demonstrations/{gone}", headers=AUTH).status_code == 204
+    assert not (api.settings.data_dir / f"{gone}.json").exists()
+    response = api.client.get(f"/api/v1/demonstrations/{gone}")
+    assert response.status_code == 404
+    assert response.json()["detail"] == f"no demonstration with id {gone!r}"
+    assert api.client.delete(f"/api/v1/demonstrations/{gone}", headers=AUTH).status_code == 404
+    assert api.client.get("/api/v1/demonstrations").json()["count"] == 2
+
+
+def test_train_fixed_k_and_bic_candidates(api: Api, planar_demos: list[Demonstration]) -> None:
+    ids = [api.upload(demo)["id"] for demo in planar_demos]
+    common = {"model_id": "planar-ndt", "demonstrations": ids, "frames": ["surface"], "input_parts": ["position"],
+              "output_parts": ["angle"]}
+
+    job = api.train(**common, n_components=2)
+    assert (job["status"], job["progress"], job["model_version"]) == ("succeeded", 1.0, 1), job
+    assert job["result"]["n_components"] == 2 and job["result"]["criterion"] == "fixed"
+    assert job["result"]["n_samples"] == 4000 and job["result"]["scores"] is None
+
+    job = api.train(**common, n_components_candidates=[1, 2, 3], criterion="bic")
+    assert job["status"] == "succeeded" and job["model_version"] == 2, job
+    scores = {int(k): v for k, v in job["result"]["scores"].items()}
+    assert set(scores) == {1, 2, 3}
+    assert job["result"]["n_components"] == min(scores, key=scores.__getitem__)
+
+    # Independent reference: with K = 1 the TP-GMM is one Gaussian whose maximum-likelihood fit is the sample
+    # mean and the (biased) sample covariance plus reg_covar; BIC = -2 log L + 9 log N (3 mean + 6 covariance).
+    job = api.train(**common, n_components=1, reg_covar=1e-4)
+    assert job["status"] == "succeeded" and job["model_version"] == 3, job
+    X = np.concatenate([planar_local(demo) for demo in planar_demos])
+    covariance = np.cov(X.T, bias=True) + 1e-4 * np.eye(3)
+    log_likelihood = multivariate_normal(X.mean(axis=0), covariance).logpdf(X).sum()
+    bic = -2.0 * log_likelihood + 9 * math.log(len(X))
+    assert job["result"]["bic"] == pytest.approx(bic, rel=1e-9)
+    assert job["result"]["log_likelihood"] == pytest.approx(log_likelihood / len(X), rel=1e-9)
+
+    # The stored files: versions 1..3, each loads and matches what the API serves.
+    listing = api.client.get("/api/v1/models").json()
+    assert listing["count"] == 1
+    entry = listing["data"][0]
+    assert (entry["model_id"], entry["version"], entry["versions"]) == ("planar-ndt", 3, [1, 2, 3])
+    assert (entry["space"], entry["frames"], entry["n_components"]) == ("planar", ["surface"], 1)
+    path = api.settings.models_dir / "planar-ndt" / "v1.json"
+    model = load_task_model(path)
+    assert api.client.get("/api/v1/models/planar-ndt/versions/1").content == path.read_bytes()
+    latest = api.client.get("/api/v1/models/planar-ndt")
+    assert latest.content == (api.settings.models_dir / "planar-ndt" / "v3.json").read_bytes()
+    assert entry["sha256"] == hashlib.sha256(latest.content).hexdigest()
+    assert latest.json()["sha256"] == model_sha256(task_model_from_json(latest.content))
+
+    training = model.training
+    assert [d["id"] for d in training["demonstrations"]] == ids
+    assert [d["name"] for d in training["demonstrations"]] == [d.name for d in planar_demos]
+    assert training["n_components"] == 2 and training["n_components_selection"] == {"criterion": "fixed"}
+    assert training["library_version"] == importlib.metadata.version("teleassist")
+    assert datetime.fromisoformat(training["created_at"]).tzinfo is not None
+    assert task_model_from_json(latest.content).training["n_components_selection"]["criterion"] == "fixed"
+    v2 = load_task_model(api.settings.models_dir / "planar-ndt" / "v2.json").training["n_components_selection"]
+    assert v2["criterion"] == "bic" and v2["candidates"] == [1, 2, 3]
+
+    # The behaviour (Section IV): near the line the probe points at it, angle = frame angle - pi/2 (the task
+    # the demonstrations were generated from); far from it the angle is loose.
+    surface = np.array([0.3, -0.2, 0.4])
+    angle, std = gmr_angle(model, surface, np.array([0.0, 0.05]))
+    assert angle_difference(angle, surface[2] - math.pi / 2) < 0.05
+    assert std < 0.05
+    _, std_far = gmr_angle(model, surface, np.array([0.0, 0.6]))
+    assert std_far > 0.25
+
+
+def test_a_failing_job_reports_why_and_writes_no_model(api: Api, planar_demos: list[Demonstration]) -> None:
+    summary = api.upload(planar_demos[0])
+    path = api.settings.data_dir / f"{summary['id']}.json"
+    path.write_bytes(path.read_bytes().replace(b'"planar-ndt-00"', b'"tampered-ndt"'))
+    job = api.train(model_id="m", demonstrations=[summary["id"]], frames=["surface"], input_parts=["position"],
+                    output_parts=["angle"], n_components=2)
+    assert job["status"] == "failed"
+    assert "changed since it was validated; not trusted" in job["message"]
+    assert job["model_version"] is None and job["result"] is None
+    assert not (api.settings.models_dir / "m").exists()
+    assert api.client.get("/api/v1/models").json()["count"] == 0
+    response = api.client.get(f"/api/v1/demonstrations/{summary['id']}")  # never served either
+    assert response.status_code == 500
+    assert response.json()["detail"].endswith("changed since it was validated; not trusted")
+
+
+def test_active_model_and_delete_conflict(api: Api, planar_demos: list[Demonstration]) -> None:
+    ids = [api.upload(demo)["id"] for demo in planar_demos[:2]]
+    for _ in range(2):
+        api.train(model_id="planar-ndt", demonstrations=ids, frames=["surface"], input_parts=["position"],
+                  output_parts=["angle"], n_components=2)
+    empty = {"namespace": "left-arm", "model_id": None, "version": None, "sha256": None}
+    assert api.client.get("/api/v1/robots/left-arm/active-model").json() == empty
+    response = api.client.put("/api/v1/robots/left-arm/active-model", json={"model_id": "planar-ndt", "version": 1},
+                              headers=AUTH)
+    assert response.status_code == 200
+    v1 = api.settings.models_dir / "planar-ndt" / "v1.json"
+    assert response.json() == {"namespace": "left-arm", "model_id": "planar-ndt", "version": 1,
+                               "sha256": hashlib.sha256(v1.read_bytes()).hexdigest()}
+    # version null: the latest now
+    response = api.client.put("/api/v1/robots/right-arm/active-model", json={"model_id": "planar-ndt"},
+                              headers=AUTH)
+    assert response.json()["version"] == 2
+    assert json.loads((api.settings.models_dir / "active.json").read_text()) == {
+        "left-arm": {"model_id": "planar-ndt", "version": 1},
+        "right-arm": {"model_id": "planar-ndt", "version": 2},
+    }
+    response = api.client.delete("/api/v1/models/planar-ndt", headers=AUTH)
+    assert response.status_code == 409
+    assert "is active in robot namespace(s) left-arm, right-arm" in response.json()["detail"]
+    for namespace in ("left-arm", "right-arm"):
+        assert api.client.delete(f"/api/v1/robots/{namespace}/active-model", headers=AUTH).status_code == 204
+    assert api.client.get("/api/v1/robots/left-arm/active-model").json() == empty
+    assert json.loads((api.settings.models_dir / "active.json").read_text()) == {}
+    assert api.client.delete("/api/v1/models/planar-ndt", headers=AUTH).status_code == 204
+    assert not (api.settings.models_dir / "planar-ndt").exists()
+    assert api.client.get("/api/v1/models/planar-ndt").status_code == 404
+
+
+# ---- bad requests: 4xx naming the problem, nothing stored ---------------------------------------------------------
+def _tiny_demo() -> Demonstration:
+    t = np.arange(3) * 0.01
+    return make_demonstration(PLANAR, t, np.zeros((3, 3)), {"surface": np.zeros(3)}, "tiny")
+
+
+def _doc(demo: Demonstration, **changes: Any) -> bytes:
+    doc = demonstration_to_dict(demo)
+    doc.update(changes)
+    return json.dumps(doc).encode()
+
+
+def _msgpack_with_nan(demo: Demonstration) -> bytes:
+    doc = msgpack.unpackb(demonstration_to_msgpack(demo))
+    X = demo.X.copy()
+    X[3, 1] = np.nan
+    doc["X"] = {"shape": list(X.shape), "dtype": "<f8", "data": X.astype("<f8").tobytes()}
+    return msgpack.packb(doc, use_bin_type=True)
+
+
+def _csv_with_nan(demo: Demonstration) -> bytes:
+    lines = demonstration_to_csv(demo).splitlines()
+    cells = lines[3].split(",")
+    cells[1] = "nan"
+    lines[3] = ",".join(cells)
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _job(ids: dict[str, str], **changes: Any) -> dict:
+    body = {"model_id": "m", "demonstrations": [ids["planar0"], ids["planar1"]], "frames": ["surface"],
+            "input_parts": ["position"], "output_parts": ["angle"], "n_components": 2}
+    body.update(changes)
+    return body
+
+
+def _chunks(n_bytes: int) -> Iterator[bytes]:
+    for _ in range(n_bytes // 65536 + 1):
+        yield b" " * 65536
+
+
+PLANAR_0 = planar_ndt_demonstrations(np.random.default_rng(5), 1)[0]
+UPLOAD = "/api/v1/demonstrations"
+JOBS = "/api/v1/training-jobs"
+ACTIVE = "/api/v1/robots/left-arm/active-model"
+
+def bad(case: str, method: str, url: str, request: Callable[[dict], dict], status: int, match: str) -> Any:
+    """One row: ``request(ids)`` gives the httpx keyword arguments; ``match`` is a regex on the response text."""
+    return pytest.param(method, url, request, status, match, id=case)
+
+
+def _json(content: bytes, headers: dict | None = None) -> Callable[[dict], dict]:
+    return lambda ids: {"content": content, "headers": {**AUTH, **JSON} if headers is None else headers}
+
+
+def _job_request(**changes: Any) -> Callable[[dict], dict]:
+    return lambda ids: {"json": _job(ids, **changes), "headers": AUTH}
+
+
+_X_2_COLUMNS = [r[:2] for r in PLANAR_0.X.tolist()]
+_DOCUMENT = demonstration_to_json(PLANAR_0)
+
+BAD_REQUESTS = [
+    # -- demonstrations: shapes, NaN, types, formats, size
+    bad("x-wrong-shape", "POST", UPLOAD, _json(_doc(PLANAR_0, X=_X_2_COLUMNS)), 422,
+        r'"loc": \["body", "X"\].*X: expected shape \(n_samples, 3\) for state space .planar., got \(500, 2\)'),
+    bad("nan-in-msgpack-binary-array", "POST", UPLOAD,
+        lambda ids: {"content": _msgpack_with_nan(PLANAR_0), "headers": {**AUTH, **MSGPACK}},
+        422, r"X: contains NaN or infinite values"),
+    bad("nan-literal-in-json", "POST", UPLOAD, _json(_doc(PLANAR_0).replace(b'"t": [0.0,', b'"t": [NaN,', 1)),
+        422, r"document: NaN is not allowed; every number must be finite"),
+    bad("nan-in-csv", "POST", UPLOAD + "?space=planar",
+        lambda ids: {"content": _csv_with_nan(PLANAR_0), "headers": {**AUTH, **CSV}},
+        422, r"csv: line 4, column 'x1': 'nan' is not a finite decimal number"),
+    bad("bool-for-a-time-stamp", "POST", UPLOAD, _json(_doc(PLANAR_0, t=[True, *PLANAR_0.t.tolist()[1:]])),
+        422, r"t: expected numbers, found True \(bool\)"),
+    bad("bad-frame-name", "POST", UPLOAD, _json(_doc(PLANAR_0, frames={"bad frame": PLANAR_0.X.tolist()})),
+        422, r"'bad frame' is not a valid frame name"),
+    bad("unknown-document-field", "POST", UPLOAD, _json(_doc(PLANAR_0, colour="red")),
+        422, r"colour: unknown field"),
+    bad("csv-without-space", "POST", UPLOAD, _json(demonstration_to_csv(PLANAR_0).encode(), {**AUTH, **CSV}),
+        422, r'"loc": \["query", "space"\].*a CSV upload needs the query parameter space'),
+    bad("space-query-for-json", "POST", UPLOAD + "?space=planar", _json(_DOCUMENT),
+        422, r"the query parameter space is only for CSV uploads"),
+    bad("unknown-space", "POST", UPLOAD + "?space=sphere", _json(b"t", {**AUTH, **CSV}),
+        422, r'"loc": \["query", "space"\].*String should match pattern'),
+    bad("unsupported-content-type", "POST", UPLOAD, _json(b"hello", {**AUTH, "content-type": "text/plain"}),
+        415, r"Content-Type 'text/plain' is not supported; send application/json, application/msgpack or text/csv"),
+    bad("too-large-with-content-length", "POST", UPLOAD, _json(b"x" * (MAX_BODY + 1)),
+        413, r"Content Too Large"),
+    bad("too-large-chunked", "POST", UPLOAD,
+        lambda ids: {"content": _chunks(MAX_BODY + 1), "headers": {**AUTH, **JSON}},
+        413, r"Content Too Large"),
+    # -- auth
+    bad("no-token", "POST", UPLOAD, _json(_DOCUMENT, JSON),
+        401, r"missing or malformed Authorization header; send 'Authorization: Bearer <API token>'"),
+    bad("not-bearer", "POST", UPLOAD, _json(_DOCUMENT, {"Authorization": f"Token {TOKEN}", **JSON}),
+        401, r"missing or malformed Authorization header"),
+    bad("bearer-without-token", "POST", UPLOAD, _json(_DOCUMENT, {"Authorization": "Bearer", **JSON}),
+        401, r"missing or malformed Authorization header"),
+    bad("wrong-token", "POST", UPLOAD, _json(_DOCUMENT, {"Authorization": f"Bearer {TOKEN}x", **JSON}),
+        403, r"wrong API token"),
+    bad("job-without-token", "POST", JOBS, lambda ids: {"json": _job(ids)},
+        401, r"missing or malformed Authorization header"),
+    bad("active-wrong-token", "PUT", ACTIVE,
+        lambda ids: {"json": {"model_id": "planar-ndt"}, "headers": {"Authorization": "Bearer nope"}},
+        403, r"wrong API token"),
+    bad("delete-model-without-token", "DELETE", "/api/v1/models/planar-ndt", lambda ids: {},
+        401, r"missing or malformed Authorization header"),
+    bad("delete-demonstration-without-token", "DELETE", "/api/v1/demonstrations/{planar0}", lambda ids: {},
+        401, r"missing or malformed Authorization header"),
+    # -- training jobs
+    bad("unknown-frame", "POST", JOBS, _job_request(frames=["table"]),
+        422, r'"loc": \["body", "frames", 0\].*frame .table. is missing from demonstration'),
+    bad("unknown-demonstration", "POST", JOBS,
+        lambda ids: {"json": _job(ids, demonstrations=[ids["planar0"], "0" * 32]), "headers": AUTH},
+        422, r'"loc": \["body", "demonstrations", 1\].*no demonstration with id .0{32}.'),
+    bad("mixed-spaces", "POST", JOBS,
+        lambda ids: {"json": _job(ids, demonstrations=[ids["planar0"], ids["pose0"]]), "headers": AUTH},
+        422, r"is in state space .pose., demonstration \w+ \('planar-ndt-00'\) in .planar."),
+    bad("part-not-in-space", "POST", JOBS, _job_request(input_parts=["orientation"]),
+        422, r'"loc": \["body", "input_parts", 0\].*.orientation. is not a part of state space .planar.'),
+    bad("overlapping-parts", "POST", JOBS, _job_request(output_parts=["position"]),
+        422, r"output_parts: .position. is also in input_parts"),
+    bad("no-output-parts", "POST", JOBS, _job_request(output_parts=[]),
+        422, r'"loc": \["body", "output_parts"\].*at least 1 item'),
+    bad("bool-for-reg-covar", "POST", JOBS, _job_request(reg_covar=False),
+        422, r'"loc": \["body", "reg_covar"\].*Input should be a valid number'),
+    bad("string-for-n-components", "POST", JOBS, _job_request(n_components="2"),
+        422, r'"loc": \["body", "n_components"\].*Input should be a valid integer'),
+    bad("negative-reg-covar", "POST", JOBS, _job_request(reg_covar=-1.0),
+        422, r"Input should be greater than or equal to 0"),
+    bad("nan-literal-reg-covar", "POST", JOBS,
+        lambda ids: {"content": json.dumps(_job(ids)).replace('"n_components": 2', '"reg_covar": NaN'),
+                     "headers": {**AUTH, **JSON}},
+        422, r'"loc": \["body", "reg_covar"\].*Input should be a finite number'),
+    bad("unknown-job-field", "POST", JOBS, _job_request(colour="red"),
+        422, r'"loc": \["body", "colour"\].*Extra inputs are not permitted'),
+    bad("bad-model-id", "POST", JOBS, _job_request(model_id=".hidden"),
+        422, r'"loc": \["body", "model_id"\].*String should match pattern'),
+    bad("repeated-demonstration", "POST", JOBS,
+        lambda ids: {"json": _job(ids, demonstrations=[ids["planar0"], ids["planar0"]]), "headers": AUTH},
+        422, r"demonstration ids must be unique"),
+    bad("more-components-than-samples", "POST", JOBS,
+        lambda ids: {"json": _job(ids, demonstrations=[ids["tiny"]], n_components=8), "headers": AUTH},
+        422, r'"loc": \["body", "n_components"\].*8 components for 3 samples'),
+    bad("heldout-with-one-demonstration", "POST", JOBS,
+        lambda ids: {"json": _job(ids, demonstrations=[ids["planar0"]], n_components=None, criterion="heldout"),
+                     "headers": AUTH},
+        422, r'"loc": \["body", "criterion"\].*needs at least two'),
+    bad("unknown-job", "GET", "/api/v1/training-jobs/" + "0" * 32, lambda ids: {}, 404, r"no training job with id"),
+    bad("malformed-job-id", "GET", "/api/v1/training-jobs/not-an-id", lambda ids: {},
+        422, r"String should match pattern"),
+    # -- models and active models
+    bad("unknown-model", "GET", "/api/v1/models/nope", lambda ids: {}, 404, r"no model with id 'nope'"),
+    bad("unknown-version", "GET", "/api/v1/models/planar-ndt/versions/9", lambda ids: {},
+        404, r"has no version 9; it has \[1\]"),
+    bad("delete-unknown-model", "DELETE", "/api/v1/models/nope", lambda ids: {"headers": AUTH},
+        404, r"no model with id 'nope'"),
+    bad("activate-unknown-model", "PUT", ACTIVE, lambda ids: {"json": {"model_id": "nope"}, "headers": AUTH},
+        422, r'"loc": \["body", "model_id"\].*no model with id .nope.'),
+    bad("activate-unknown-version", "PUT", ACTIVE,
+        lambda ids: {"json": {"model_id": "planar-ndt", "version": 7}, "headers": AUTH},
+        422, r'"loc": \["body", "version"\].*has no version 7'),
+    bad("bool-for-version", "PUT", ACTIVE,
+        lambda ids: {"json": {"model_id": "planar-ndt", "version": True}, "headers": AUTH},
+        422, r"Input should be a valid integer"),
+    bad("wildcard-namespace", "PUT", "/api/v1/robots/a*b/active-model",
+        lambda ids: {"json": {"model_id": "planar-ndt"}, "headers": AUTH},
+        422, r'"loc": \["path", "namespace"\]'),
+    bad("unknown-demonstration-document", "GET", "/api/v1/demonstrations/" + "0" * 32, lambda ids: {},
+        404, r"no demonstration with id"),
+]
+
+
+@pytest.fixture(scope="module")
+def loaded_api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Api, dict[str, str]]]:
+    root = tmp_path_factory.mktemp("bad-requests")
+    (root / "models" / "planar-ndt").mkdir(parents=True)
+    save_task_model(load_task_model(SHIPPED_DIR / "planar-ndt" / "v1.json"),
+                    root / "models" / "planar-ndt" / "v1.json")
+    api = Api(root)
+    demos = planar_ndt_demonstrations(np.random.default_rng(0), 2)
+    ids = {f"planar{i}": api.upload(d)["id"] for i, d in enumerate(demos)}
+    ids["pose0"] = api.upload(pose_ndt_demonstrations(np.random.default_rng(0), 1)[0], "msgpack")["id"]
+    ids["tiny"] = api.upload(_tiny_demo())["id"]
+    yield api, ids
+    api.close()
+
+
+@pytest.mark.parametrize(("method", "url", "request_kwargs", "status", "match"), BAD_REQUESTS)
+def test_bad_requests_get_4xx_and_store_nothing(
+    loaded_api: tuple[Api, dict[str, str]], method: str, url: str, request_kwargs: Callable, status: int,
+    match: str,
+) -> None:
+    api, ids = loaded_api
+    before = api.files()
+    listings = api.client.get("/api/v1/demonstrations").json(), api.client.get("/api/v1/models").json()
+    response = api.client.request(method, url.format(**ids), **request_kwargs(ids))
+    assert response.status_code == status, response.text
+    text = json.dumps(response.json()) if response.headers.get("content-type") == "application/json" else response.text
+    assert re.search(match, text), text
+    if status == 401:
+        assert response.headers["www-authenticate"] == "Bearer"
+    assert api.files() == before
+    assert (api.client.get("/api/v1/demonstrations").json(), api.client.get("/api/v1/models").json()) == listings
+    assert api.jobs.counts()["submitted"] == 0
+
+
+# ---- the store on start-up ----------------------------------------------------------------------------------------
+def test_store_reports_and_skips_damaged_files(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    models, data = tmp_path / "models", tmp_path / "data"
+    (models / "planar-ndt").mkdir(parents=True)
+    good = (SHIPPED_DIR / "planar-ndt" / "v1.json").read_bytes()
+    (models / "planar-ndt" / "v1.json").write_bytes(good)
+    # v2: one flipped digit (the digest no longer matches); a file that is not a model; a temporary file
+    damaged = good.replace(b'"version":1', b'"version":2').replace(b"0.0", b"0.1", 1)
+    (models / "planar-ndt" / "v2.json").write_bytes(damaged)
+    (models / "planar-ndt" / "notes.txt").write_text("hello")
+    (models / "planar-ndt" / ".v3.json.abc.tmp").write_text("{")
+    (models / "baxter-ndt").mkdir()
+    (models / "baxter-ndt" / "v1.json").write_bytes((SHIPPED_DIR / "baxter-ndt" / "v1.json").read_bytes())
+    (models / "active.json").write_text(json.dumps({
+        "left-arm": {"model_id": "planar-ndt", "version": 2},  # the damaged version
+        "right-arm": {"model_id": "baxter-ndt", "version": 1},
+        "bad*ns": {"model_id": "baxter-ndt", "version": 1},
+        "head": {"model_id": "baxter-ndt", "version": "1"},
+    }))
+    data.mkdir()
+    demo = planar_ndt_demonstrations(np.random.default_rng(0), 1)[0]
+    (data / ("a" * 32 + ".json")).write_bytes(demonstration_to_json(demo))
+    (data / ("b" * 32 + ".json")).write_bytes(demonstration_to_json(demo)[:-10])  # truncated
+    (data / "c.json").write_text("{}")
+    with caplog.at_level(logging.ERROR, logger="services.model_training.store"):
+        store = Store(models, data)
+        report = store.load()
+    assert (report.n_models, report.n_demonstrations, report.n_active) == (2, 1, 1)
+    assert len(report.skipped) == 7, report.skipped
+    expected = [
+        r"planar-ndt/notes.txt: not a model file name",
+        r"planar-ndt/v2.json: .*sha256: mismatch.*the file is damaged",
+        r"active.json: entry 'left-arm': model 'planar-ndt' version 2 is not available",
+        r"active.json: entry 'bad\*ns': namespace 'bad\*ns' contains '\*'",
+        r"active.json: entry 'head': 1 validation error for ActiveModelRecord",
+        r"b{32}.json: document: not valid JSON",
+        r"c.json: not a demonstration file name",
+    ]
+    for pattern in expected:
+        assert any(re.search(pattern, line) for line in report.skipped), pattern
+        assert re.search(pattern, caplog.text), pattern
+    assert store.versions("planar-ndt") == [1]
+    assert store.next_version("planar-ndt") == 3  # the damaged v2 keeps its number: it is never overwritten
+    assert store.active("right-arm").model_id == "baxter-ndt" and store.active("left-arm") is None
+
+
+def test_store_skips_an_unreadable_active_file(tmp_path: Path) -> None:
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "active.json").write_text('{"left-arm": ')
+    store = Store(tmp_path / "models", tmp_path / "data")
+    report = store.load()
+    assert report.n_active == 0
+    assert len(report.skipped) == 1 and "active.json: not valid JSON" in report.skipped[0]
+
+
+def test_default_active_model_applies_only_when_none_is_recorded(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    models = tmp_path / "models"
+    for model_id in ("planar-ndt", "baxter-ndt"):
+        (models / model_id).mkdir(parents=True)
+        (models / model_id / "v1.json").write_bytes((SHIPPED_DIR / model_id / "v1.json").read_bytes())
+
+    def settings(**kwargs: Any) -> Settings:
+        return Settings(api_token=TOKEN, models_dir=models, data_dir=tmp_path / "data", namespace="robot", **kwargs)
+
+    store = open_store(settings(default_active_model="planar-ndt"))
+    assert store.active("robot").model_id == "planar-ndt"
+    assert json.loads((models / "active.json").read_text()) == {"robot": {"model_id": "planar-ndt", "version": 1}}
+    store = open_store(settings(default_active_model="baxter-ndt"))  # one is recorded: unchanged
+    assert store.active("robot").model_id == "planar-ndt"
+    (models / "active.json").unlink()
+    with caplog.at_level(logging.ERROR):
+        store = open_store(settings(default_active_model="missing"))
+    assert store.active("robot") is None
+    assert "--default-active-model 'missing': no such model" in caplog.text
+
+
+# ---- the shipped models -------------------------------------------------------------------------------------------
+def _script_module() -> Any:
+    spec = importlib.util.spec_from_file_location("train_shipped_models", REPO / "scripts" / "train_shipped_models.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_shipped_models_are_reproduced_by_the_script(tmp_path: Path) -> None:
+    assert _script_module().main(["--output-dir", str(tmp_path)]) == 0
+    for model_id in ("planar-ndt", "baxter-ndt"):
+        shipped = load_task_model(SHIPPED_DIR / model_id / "v1.json")
+        fresh = load_task_model(tmp_path / model_id / "v1.json")
+        assert (fresh.model_id, fresh.version, fresh.n_components, fresh.frame_names) == (
+            shipped.model_id, shipped.version, 2, ("surface",))
+        assert (fresh.input_parts, fresh.output_parts) == (shipped.input_parts, shipped.output_parts)
+        for name in ("weights", "means", "covariances"):
+            np.testing.assert_allclose(getattr(fresh, name), getattr(shipped, name), rtol=1e-9, atol=1e-12,
+                                       err_msg=f"{model_id}.{name}: rerun scripts/train_shipped_models.py")
+        assert set(fresh.training) == set(shipped.training)
+        for key, value in shipped.training.items():
+            if key in ("created_at", "library_version"):
+                continue
+            if isinstance(value, float):
+                assert fresh.training[key] == pytest.approx(value, rel=1e-9), key
+            else:
+                assert fresh.training[key] == value, key
+
+
+def test_shipped_planar_model_points_at_the_line() -> None:
+    model = load_task_model(SHIPPED_DIR / "planar-ndt" / "v1.json")
+    assert (model.space.name, model.input_parts, model.output_parts) == ("planar", ("position",), ("angle",))
+    for surface in (np.array([0.0, 0.0, 0.0]), np.array([-0.4, 0.7, -2.5])):
+        for along in (-0.2, 0.0, 0.3):
+            angle, std = gmr_angle(model, surface, np.array([along, 0.04]))
+            assert angle_difference(angle, surface[2] - math.pi / 2) < 0.05
+            assert std < 0.05
+        assert gmr_angle(model, surface, np.array([0.0, 0.6]))[1] > 0.25
+
+
+def test_shipped_pose_model_meets_the_surface_at_45_degrees() -> None:
+    model = load_task_model(SHIPPED_DIR / "baxter-ndt" / "v1.json")
+    assert (model.space.name, model.input_parts, model.output_parts) == ("pose", ("position",), ("orientation",))
+    surface_rotation = Rotation.from_rotvec([0.3, -0.2, 0.5])
+    p_surface = np.array([0.7, -0.1, 0.1])
+    surface = np.concatenate((p_surface, surface_rotation.as_quat(scalar_first=True)))
+    # The task (Section V): the probe's z axis 45 degrees from the inward normal, leaning towards +y of the
+    # surface frame: a rotation of pi + pi/4 about the surface x axis, written here with scipy.
+    expected = surface_rotation * Rotation.from_rotvec([math.pi + math.pi / 4, 0.0, 0.0])
+    means, covariances = global_mixture(model.space, model.means, model.covariances, surface[None])
+    for local in ([0.0, 0.0, 0.02], [0.1, -0.05, 0.03]):
+        world = p_surface + surface_rotation.apply(local)
+        result = gmr(model.space, model.weights, means, covariances, model.input_parts, model.output_parts, world)
+        predicted = Rotation.from_quat(result.mean[0], scalar_first=True)
+        error_deg = math.degrees((predicted * expected.inv()).magnitude())
+        assert error_deg < 3.0, error_deg
+
+
+# ---- the real service: uvicorn over HTTP, Zenoh ------------------------------------------------------------------
+class ServiceProcess:
+    """``python -m services.model_training`` with its log in a file; stopped with SIGTERM."""
+
+    def __init__(self, tmp_path: Path, http_port: int, zenoh_port: int, *args: str, name: str = "service") -> None:
+        self.base_url = f"http://127.0.0.1:{http_port}"
+        self.log_path = tmp_path / f"{name}.log"
+        env = {**os.environ, "TELEASSIST_API_TOKEN": TOKEN, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+        command = [
+            sys.executable, "-m", "services.model_training", "--port", str(http_port),
+            "--models-dir", str(tmp_path / "models"), "--data-dir", str(tmp_path / "data"),
+            "--listen", f"tcp/127.0.0.1:{zenoh_port}", "--no-multicast-scouting", *args,
+        ]
+        with open(self.log_path, "wb") as log:
+            self.process = subprocess.Popen(command, cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT)
+        self.client = httpx.Client(base_url=self.base_url, timeout=10.0)
+        wait_for(self._ready, f"the service to answer /healthz (log: {self.log_path})", timeout_s=60.0, poll_s=0.05)
+
+    def _ready(self) -> bool:
+        if self.process.poll() is not None:
+            pytest.fail(f"the service exited with {self.process.returncode}:\n{self.log_path.read_text()}")
+        try:
+            return self.client.get("/healthz").status_code == 200
+        except httpx.TransportError:
+            return False
+
+    def stop(self) -> int:
+        self.client.close()
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(WAIT_S)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+                pytest.fail(f"the service did not stop on SIGTERM:\n{self.log_path.read_text()}")
+        return self.process.returncode
+
+
+@pytest.fixture
+def service_factory(tmp_path: Path) -> Iterator[Callable[..., ServiceProcess]]:
+    started: list[ServiceProcess] = []
+
+    def start(*args: str, **kwargs: Any) -> ServiceProcess:
+        service = ServiceProcess(tmp_path, *args, **kwargs)
+        started.append(service)
+        return service
+
+    yield start
+    for service in started:
+        if service.process.poll() is None:
+            service.process.kill()
+            service.process.wait()
+
+
+class Collector:
+    """Subscriber callback keeping every decoded ActiveModel, in arrival order."""
+
+    def __init__(self) -> None:
+        self.messages: list[ActiveModel] = []
+        self.errors: list[str] = []
+        self._lock = threading.Lock()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        try:
+            message = ActiveModel.decode(sample.payload.to_bytes())
+        except ValueError as exc:
+            with self._lock:
+                self.errors.append(str(exc))
+            return
+        with self._lock:
+            self.messages.append(message)
+
+    def wait(self, n: int) -> list[ActiveModel]:
+        wait_for(lambda: len(self.messages) >= n, f"{n} ActiveModel messages (have {len(self.messages)})")
+        with self._lock:
+            return list(self.messages)
+
+
+def _query(session: zenoh.Session, key: str) -> list[tuple[str, ActiveModel]]:
+    return query_all(session, key, ActiveModel, timeout_s=5.0)
+
+
+@pytest.mark.slow
+def test_service_end_to_end_over_http_and_zenoh(
+    tmp_path: Path, service_factory: Callable[..., ServiceProcess], free_port_factory: Callable[[], int],
+    zenoh_session_factory: Callable[..., zenoh.Session], planar_demos: list[Demonstration],
+) -> None:
+    http_port, zenoh_port = free_port_factory(), free_port_factory()
+    service = service_factory(http_port, zenoh_port, "--namespace", "robot-a")
+    session = zenoh_session_factory(connect=[zenoh_port])
+    robot_a, robot_b = Keys("robot-a"), Keys("robot-b")
+    collector = Collector()
+    session.declare_subscriber(robot_a.active_model, collector)
+    # Barrier: the reply comes back over the same link after the subscriber's declaration reached the service.
+    [(key, message)] = _query(session, robot_a.active_model)
+    assert (key, message.document, message.model_id, message.seq) == (robot_a.active_model, b"", "", 0)
+    health = query_latest(session, robot_a.health("model-training"), Health, timeout_s=5.0)
+    assert health is not None and (health.service, health.status) == ("model-training", "ok")
+    assert len(list(session.liveliness().get(robot_a.alive("model-training"), timeout=5.0))) == 1
+
+    http = service.client
+    ids = []
+    for demo in planar_demos:
+        response = http.post("/api/v1/demonstrations", content=demonstration_to_json(demo), headers={**AUTH, **JSON})
+        assert response.status_code == 201, response.text
+        ids.append(response.json()["id"])
+    response = http.post("/api/v1/training-jobs", headers=AUTH, json={
+        "model_id": "planar-ndt", "demonstrations": ids, "frames": ["surface"], "input_parts": ["position"],
+        "output_parts": ["angle"], "n_components": 2})
+    assert response.status_code == 202, response.text
+    job_url = response.headers["location"]
+    job = wait_for(lambda: (j := http.get(job_url).json())["status"] in ("succeeded", "failed") and j, "training")
+    assert job["status"] == "succeeded", job
+    document = http.get("/api/v1/models/planar-ndt").content
+    assert task_model_from_json(document).version == 1
+    assert http.put(ACTIVE, json={"model_id": "planar-ndt"}, headers={"Authorization": "Bearer wrong"}
+                    ).status_code == 403
+    assert collector.messages == []
+
+    # PUT: one announcement with the model file's bytes
+    response = http.put("/api/v1/robots/robot-a/active-model", json={"model_id": "planar-ndt", "version": None},
+                        headers=AUTH)
+    assert response.status_code == 200, response.text
+    [announced] = collector.wait(1)
+    assert (announced.model_id, announced.model_version, announced.seq) == ("planar-ndt", 1, 1)
+    assert announced.document == document
+    assert announced.sha256 == hashlib.sha256(document).hexdigest() == response.json()["sha256"]
+    # a query returns the same message; another namespace has none; a wildcard finds the one active
+    [(_, queried)] = _query(session, robot_a.active_model)
+    assert (queried.document, queried.seq, queried.stamp_ns) == (document, 1, announced.stamp_ns)
+    [(_, other)] = _query(session, robot_b.active_model)
+    assert (other.document, other.model_id, other.model_version) == (b"", "", 0)
+    assert [key for key, _ in _query(session, active_model_any(robot_a.prefix))] == [robot_a.active_model]
+
+    # DELETE: an empty document (the fusion then passes the operator through)
+    assert http.delete("/api/v1/robots/robot-a/active-model", headers=AUTH).status_code == 204
+    cleared = collector.wait(2)[1]
+    assert (cleared.document, cleared.model_id, cleared.model_version, cleared.seq) == (b"", "", 0, 2)
+    assert _query(session, robot_a.active_model)[0][1].document == b""
+    assert http.put("/api/v1/robots/robot-a/active-model", json={"model_id": "planar-ndt"},
+                    headers=AUTH).status_code == 200
+    assert collector.wait(3)[2].document == document
+    _query(session, robot_a.active_model)  # barrier: anything sent before this reply has arrived
+    assert len(collector.messages) == 3 and collector.errors == []
+
+    assert service.stop() == 0
+    log = service.log_path.read_text()
+    assert "received SIGTERM, stopping" in log and "model-training stopped" in log
+
+    # Restart on the same directories, with a default model for a namespace that has none recorded.
+    service = service_factory(http_port, zenoh_port, "--namespace", "robot-c", "--default-active-model",
+                              "planar-ndt", name="restarted")
+    session = zenoh_session_factory(connect=[zenoh_port])
+    http = service.client
+    assert [m["model_id"] for m in http.get("/api/v1/models").json()["data"]] == ["planar-ndt"]
+    assert http.get("/api/v1/demonstrations").json()["count"] == len(planar_demos)
+    assert http.get("/api/v1/robots/robot-a/active-model").json()["version"] == 1
+    [(_, restored)] = _query(session, robot_a.active_model)
+    assert (restored.document, restored.seq) == (document, 0)  # the start-up state of the stream
+    [(_, default)] = _query(session, Keys("robot-c").active_model)
+    assert default.document == document
+    assert service.stop() == 0
+
