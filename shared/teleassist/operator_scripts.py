@@ -4,7 +4,11 @@ The operator-console service plays one of these at a fixed rate when no person i
 
 - ``expert``: how a skilled operator performs the task, used to record demonstrations by teleoperation, as in
   the paper's data collection. It is one demonstration of :mod:`teleassist.synthetic` drawn for the surface pose
-  the simulation currently shows.
+  the simulation currently shows. In the ``pose`` space (the Baxter mock-up) the expert moves at half the
+  generator's speed and approaches in 1.5 s instead of 0.8 s (:data:`EXPERT_POSE_TIME_SCALE`,
+  :data:`EXPERT_POSE_APPROACH_S`): at the generator's own pace the probe turns at up to 4 rad/s and moves at up to
+  0.9 m/s, beyond what Baxter's shoulder and elbow joints (1.5 rad/s) can follow (about 0.5 m/s and 1 rad/s at
+  the probe); played slower the right arm tracks it within a few centimetres.
 - ``paper``: the reproduction of the paper's Figs. 2 (right) and 3 (planar) and 5 (pose): the operator moves towards
   the surface and away from it while moving along it, and holds a constant orientation that is *not* the task's.
 
@@ -31,18 +35,35 @@ PAPER_DISTANCE_FAR = 0.7  # m from the surface at the ends of the paper run (pla
 PAPER_DISTANCE_NEAR = 0.02  # m at its middle
 PAPER_POSE_HEIGHT_FAR = 0.35  # m above the surface at the ends of the paper run (pose)
 PAPER_POSE_HEIGHT_NEAR = 0.01  # m at its middle
+EXPERT_POSE_TIME_SCALE = 2.0  # the pose expert's demonstration lasts this many times the generator's
+EXPERT_POSE_APPROACH_S = 1.5  # s (generator time) of the pose expert's approach; the generator's default is 0.8 s
 
 
 def expert_script(space: StateSpace, surface_pose: ArrayLike, rng: np.random.Generator) -> tuple[Array, Array]:
-    """An expert's demonstration of the NDT task for this surface pose (planar or pose space)."""
+    """An expert's demonstration of the NDT task for this surface pose (planar or pose space).
+
+    Planar: one :func:`~teleassist.synthetic.planar_ndt_demonstrations` at 100 Hz. Pose: one
+    :func:`~teleassist.synthetic.pose_ndt_demonstrations` with an approach of :data:`EXPERT_POSE_APPROACH_S`,
+    played :data:`EXPERT_POSE_TIME_SCALE` times slower (its 100 samples per second of generator time are then
+    50 per second: :func:`sample` interpolates between them); the path and the orientations are the generator's.
+
+    Returns
+    -------
+    t : ndarray of shape (n_samples,)
+        Times in s from the start.
+    commands : ndarray of shape (n_samples, n_ambient)
+        Tool poses in the world frame.
+    """
     surface_pose = np.asarray(surface_pose, dtype=float)
     if space.name == PLANAR.name:
         demo = planar_ndt_demonstrations(rng, 1, surface_pose=surface_pose)[0]
-    elif space.name == POSE.name:
-        demo = pose_ndt_demonstrations(rng, 1, surface_pose=surface_pose, mix_signs=False)[0]
-    else:
-        raise ValueError(f"no expert script for state space {space.name!r}; expected 'planar' or 'pose'")
-    return np.array(demo.t), np.array(demo.X)
+        return np.array(demo.t), np.array(demo.X)
+    if space.name == POSE.name:
+        demo = pose_ndt_demonstrations(
+            rng, 1, surface_pose=surface_pose, mix_signs=False, approach_duration_s=EXPERT_POSE_APPROACH_S
+        )[0]
+        return EXPERT_POSE_TIME_SCALE * np.array(demo.t), np.array(demo.X)
+    raise ValueError(f"no expert script for state space {space.name!r}; expected 'planar' or 'pose'")
 
 
 def _towards_and_away(n: int) -> Array:

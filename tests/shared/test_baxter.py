@@ -11,6 +11,7 @@ import pinocchio as pin
 import pytest
 from pytransform3d.urdf import UrdfTransformManager
 from scipy.spatial.transform import Rotation
+
 from teleassist.robots import Robot, make_robot
 from teleassist.robots.baxter import Baxter, BaxterModel, baxter_urdf_path, build_baxter_model
 from teleassist.robots.impedance import damped_task_inertia
@@ -105,18 +106,25 @@ def test_home_forward_kinematics_matches_pytransform3d(baxter, baxter_model, urd
         np.testing.assert_allclose(placement.translation, gripper2base[:3, 3], atol=1e-9)
         np.testing.assert_allclose(placement.rotation, gripper2base[:3, :3], atol=1e-9)
 
-    # The probe is 0.10 m along the right gripper's z axis, the surface is the left gripper.
+    # The probe is 0.10 m along the right gripper's z axis, with its x axis along the gripper's -x (Rz(pi)).
     gripper2base = urdf_tree.get_transform("right_gripper", "base")
     probe = baxter.tool_pose()
     np.testing.assert_allclose(probe[:3], gripper2base[:3, 3] + 0.10 * gripper2base[:3, 2], atol=1e-9)
-    expected_q = Rotation.from_matrix(gripper2base[:3, :3]).as_quat(scalar_first=True)
+    probe2base = gripper2base[:3, :3] @ np.diag([-1.0, -1.0, 1.0])
+    expected_q = Rotation.from_matrix(probe2base).as_quat(scalar_first=True)
     assert _quaternion_angle(probe[3:], expected_q) < 1e-8
     assert probe[3] >= 0.0
+    # The surface is the left gripper turned by Ry(pi) (normal = the gripper's -z), 0.30 m along its -y axis.
     surface = baxter.frame_poses()["surface"]
     gripper2base = urdf_tree.get_transform("left_gripper", "base")
-    np.testing.assert_allclose(surface[:3], gripper2base[:3, 3], atol=1e-9)
-    expected_q = Rotation.from_matrix(gripper2base[:3, :3]).as_quat(scalar_first=True)
+    np.testing.assert_allclose(surface[:3], gripper2base[:3, 3] - 0.30 * gripper2base[:3, 1], atol=1e-9)
+    surface2base = gripper2base[:3, :3] @ np.diag([-1.0, 1.0, -1.0])
+    expected_q = Rotation.from_matrix(surface2base).as_quat(scalar_first=True)
     assert _quaternion_angle(surface[3:], expected_q) < 1e-8
+    # At home the probe points down with its x axis forward, and the surface normal points up, 6 degrees at most
+    # from the world's axes (DOWNWARD_ORIENTATION and the world-aligned nominal surface).
+    assert np.degrees(_rotation_angle(probe2base, np.diag([1.0, -1.0, -1.0]))) < 6.0
+    assert np.degrees(_rotation_angle(surface2base, np.eye(3))) < 6.0
 
 
 def test_home_forward_kinematics_matches_hand_composed_joint_placements(baxter, baxter_model):
@@ -138,18 +146,28 @@ def test_home_forward_kinematics_matches_hand_composed_joint_placements(baxter, 
         else:
             motion[1, 3] = angle
         transforms.append(transforms[full.parents[i]] @ placement @ motion)
-    for frame, reduced_frame_id in (("right_gripper", None), ("left_gripper", baxter_model.surface_frame_id)):
+    expected_frames = {}
+    for frame in ("right_gripper", "left_gripper"):
         frame_id = full.getFrameId(frame)
         frame_placement = full.frames[frame_id].placement
         local = np.eye(4)
         local[:3, :3], local[:3, 3] = frame_placement.rotation, frame_placement.translation
         expected = transforms[full.frames[frame_id].parentJoint] @ local
-        if reduced_frame_id is None:
-            actual = baxter._data.oMf[baxter_model.model.getFrameId(frame)]
-        else:
-            actual = baxter._data.oMf[reduced_frame_id]
+        actual = baxter._data.oMf[baxter_model.model.getFrameId(frame)]
         np.testing.assert_allclose(actual.translation, expected[:3, 3], atol=1e-9)
         np.testing.assert_allclose(actual.rotation, expected[:3, :3], atol=1e-9)
+        expected_frames[frame] = expected
+    # The task frames are fixed placements on the grippers, composed by hand.
+    probe2gripper, surface2gripper = np.eye(4), np.eye(4)
+    probe2gripper[:3, :3], probe2gripper[:3, 3] = np.diag([-1.0, -1.0, 1.0]), [0.0, 0.0, 0.10]
+    surface2gripper[:3, :3], surface2gripper[:3, 3] = np.diag([-1.0, 1.0, -1.0]), [0.0, -0.30, 0.0]
+    for frame_id, gripper, placement in (
+        (baxter_model.probe_frame_id, "right_gripper", probe2gripper),
+        (baxter_model.surface_frame_id, "left_gripper", surface2gripper),
+    ):
+        expected = expected_frames[gripper] @ placement
+        np.testing.assert_allclose(baxter._data.oMf[frame_id].translation, expected[:3, 3], atol=1e-9)
+        np.testing.assert_allclose(baxter._data.oMf[frame_id].rotation, expected[:3, :3], atol=1e-9)
 
 
 def test_home_is_well_conditioned_unlike_the_zero_pose(baxter, baxter_model):
@@ -207,8 +225,8 @@ def test_gravity_compensation_alone_keeps_both_arms_still(baxter, baxter_model, 
     q = np.clip(baxter_model.q_home + rng.uniform(-0.4, 0.4, 14), baxter_model.lower, baxter_model.upper)
     baxter.set_state(q)
     probe0, surface0 = baxter.tool_pose(), baxter.frame_poses()["surface"]
-    for _ in range(2000):  # 2 s
-        report = baxter.step_torque(DT, baxter.gravity_torque())
+    for _ in range(2000):  # 2 s; the shoulder springs carry part of the load
+        report = baxter.step_torque(DT, baxter.gravity_torque() - baxter.spring_torque())
         assert not (report.effort_limited or report.joint_limited)
     assert np.linalg.norm(baxter.tool_pose()[:3] - probe0[:3]) < 1e-3
     assert np.linalg.norm(baxter.frame_poses()["surface"][:3] - surface0[:3]) < 1e-3
@@ -292,7 +310,7 @@ def test_joint_limit_stops_the_joint_and_takes_kinetic_energy_out(baxter, baxter
     v[11] = 1.0  # moving into it, in rad/s
     baxter.set_state(q, v)
     kinetic0 = 0.5 * v @ pin.crba(model, data, q) @ v
-    report = baxter.step_torque(DT, baxter.gravity_torque())
+    report = baxter.step_torque(DT, baxter.gravity_torque() - baxter.spring_torque())
     assert report.joint_limited
     assert baxter.joint_positions()[11] == baxter_model.upper[11]
     assert baxter.joint_velocities()[11] == 0.0
@@ -302,7 +320,7 @@ def test_joint_limit_stops_the_joint_and_takes_kinetic_energy_out(baxter, baxter
     # The coupled joints of the right arm feel the reaction of the stop.
     assert np.abs(v1[RIGHT] - v[RIGHT])[[0, 1, 2, 3]].max() > 1e-3
     for _ in range(100):  # stays at the limit while pushed into it
-        report = baxter.step_torque(DT, baxter.gravity_torque() + 5.0 * (np.arange(14) == 11))
+        report = baxter.step_torque(DT, baxter.gravity_torque() - baxter.spring_torque() + 5.0 * (np.arange(14) == 11))
         assert baxter.joint_positions()[11] == baxter_model.upper[11]
     assert report.joint_limited
 
@@ -345,7 +363,7 @@ def test_an_unreachable_target_does_not_run_away(baxter, baxter_model):
 
 def test_left_arm_ik_reaches_a_sampled_reachable_pose(baxter, rng):
     pose = baxter.random_reachable_surface_pose(rng)
-    assert np.all(pose[:3] >= [0.5, -0.2, -0.3]) and np.all(pose[:3] <= [0.75, 0.2, 0.1])
+    assert np.all(pose[:3] >= [0.5, -0.15, -0.3]) and np.all(pose[:3] <= [0.65, 0.1, -0.1])
     assert pose[3] >= 0 and np.linalg.norm(pose[3:]) == pytest.approx(1.0)
     right_before = baxter.joint_positions()[RIGHT]
     result = baxter.set_frame_target("surface", pose)

@@ -1,7 +1,7 @@
-"""The paper's two-armed Baxter mock-up (SSRR 2016, Sec. V), simulated with Pinocchio.
+"""The paper's two-armed Baxter mock-up (SSRR 2016, Sec. V, Fig. 4(a)), simulated with Pinocchio.
 
-The right arm holds the NDT probe and tracks the fused reference under a task-space impedance; the left arm's
-gripper carries the ``"surface"`` task frame and holds a joint target reached by inverse kinematics.
+The right arm holds the NDT probe and tracks the fused reference under a task-space impedance; the left arm holds
+the surface to scan (the ``"surface"`` task frame) and a joint target reached by inverse kinematics.
 
 Model
 -----
@@ -12,8 +12,28 @@ the loader's seconds spent on meshes). The head and the four finger joints are l
 (7-13). ABA on the reduced model costs about 6 us against 8 to 9 us on the full one (measured here). The URDF's joint
 damping (0.7 N m s/rad), position, velocity (1.5 to 4.0 rad/s) and effort (15 to 50 N m) limits are used as they are.
 
-Two frames are added: ``"probe"``, fixed on ``right_gripper`` at ``probe_offset`` along its z axis (the tool), and
-``"surface"``, fixed on ``left_gripper`` (identity placement), the task frame.
+Frames
+------
+Two frames are added, fixed on the grippers (:func:`build_baxter_model`):
+
+- ``"probe"`` (the tool), on ``right_gripper``: its origin ``probe_offset`` (0.10 m) along the gripper's z axis,
+  its z axis the gripper's (the probe points where the gripper points) and its x axis the gripper's -x
+  (:data:`PROBE_ROTATION_IN_GRIPPER`, ``Rz(pi)``). At home it is within 6 degrees of
+  :data:`teleassist.operator_scripts.DOWNWARD_ORIENTATION` (z down, x forward), the paper operator's constant
+  orientation; with the gripper's own axes that orientation is half a turn of wrist roll away, beyond ``w2``'s
+  +-175 degrees.
+- ``"surface"`` (the task frame), on ``left_gripper``: a tray the left hand holds by its edge. Its z axis, the
+  surface normal, is the gripper's -z, its x axis the gripper's -x (:data:`SURFACE_ROTATION_IN_GRIPPER`,
+  ``Ry(pi)``), and its origin lies ``surface_offset`` (0.30 m) along its -y axis, towards the right arm. With the
+  left gripper pointing down, as at home, the normal points up, to the side the probe works from (the synthetic
+  demonstrations put the probe at positive heights, :func:`teleassist.synthetic.pose_ndt_demonstrations`), the
+  frame is within 6 degrees of the world's axes (:data:`NOMINAL_SURFACE_ORIENTATION`, the generator's default) and
+  the scanned patch lies between the arms, clear of the left hand and forearm above its edge. At home the surface
+  origin is at (0.595, 0.003, 0.052) m.
+
+The task orientation of the demonstrations, 45 degrees to the surface (:func:`teleassist.synthetic.
+ndt_probe_orientation`), then shares its x axis with the operator's straight-down orientation: the two differ by a
+45-degree tilt, the probe leaning towards the left arm with the right hand on its own side.
 
 Home
 ----
@@ -23,9 +43,21 @@ here). The home used instead, arms mirrored (s0, e0, w0, w2 change sign),
     right = (0.7, -1.2, 0.0, 2.0, 0.0, 0.8, 0.0),  left = (-0.7, -1.2, 0.0, 2.0, 0.0, 0.8, 0.0)  # in rad
 
 puts the probe about 0.57 m in front of the torso, 0.30 m to the right, pointing down, with condition numbers 9.7
-(probe Jacobian) and 9.0 (gripper Jacobian) for each arm, and the gravity torque at ``s1`` at 28 of its 50 N m
-(Baxter's real ``s1`` has a gravity-assist spring that this URDF does not model; a more stretched pose leaves
-little effort for control).
+(probe Jacobian) and 9.0 (gripper Jacobian) for each arm.
+
+Shoulder springs
+----------------
+Baxter's ``s1`` joints have gravity-assist springs that the URDF does not model. Without them the gravity torque at
+``right_s1`` is 28 of its 50 N m at home and up to 101 % of it over the probe poses of the NDT task (measured over
+ten surfaces of :meth:`Baxter.random_reachable_surface_pose`): the arm cannot even hold itself there. The model adds
+an ideal counterbalance on each ``s1`` (:func:`shoulder_spring_torque`),
+
+.. math:: \\tau_{spring}(q) = a \\cos(q_{s1}) + b \\sin(q_{s1}),
+
+with ``a, b`` such that it holds the arm in its home shape at any ``s1`` angle exactly (``g_{s1}`` of a rigid body
+turning about the horizontal ``s1`` axis is of this form; fitted at build time: ``a = -29.4``, ``b = 19.0`` N m).
+The motors then carry at most 56 % of ``s1``'s limit over the same poses. The plant adds the spring torque to the
+motor torques; the controllers know it and compensate ``g(q) - tau_spring(q)``.
 
 Right-arm controller (``"track"`` and ``"hold"``)
 --------------------------------------------------
@@ -35,35 +67,66 @@ rotation vector of ``R_ref R^T``, i.e. of ``q_ref * conj(q)``) and ``a = K e - D
 
 .. math::
 
-    \\tau = J^T \\Lambda a + C(q, \\dot q) \\dot q + g(q) + B \\dot q + N^T M a_0, \\qquad
+    \\tau = J^T \\Lambda a + C(q, \\dot q) \\dot q + g(q) - \\tau_{spring} + B \\dot q + N^T M a_0, \\qquad
     a_0 = k_{p,0} (q_{home} - q) - k_{d,0} \\dot q, \\qquad
     N^T = I - J^T \\bar J^T, \\quad \\bar J = M^{-1} J^T \\Lambda,
 
 so ``N^T M a_0 = M a_0 - J^T \\Lambda J a_0``: the posture acceleration acts only in the null space of the task
-(dynamically consistent), and ``M^{-1}`` is needed only inside ``Lambda``. ``B qdot`` compensates the joint viscous
-damping ``B`` (known to the controller), so that the probe behaves as the unit-mass double integrator the LQR gains
-were computed for; without it the URDF's 0.7 N m s/rad on wrist inertias of 0.04 kg m^2 adds about 17 1/s of
-damping and the 10 rad/s hold response is several times slower. The Coriolis and centrifugal torques
-``C qdot`` (``pin.nonLinearEffects`` minus gravity) are compensated as well: up to 2.2 N m at half the velocity
-limits (measured at home), against the wrists' 15 N m. ``Lambda`` is the damped least-squares
-task inertia :func:`~teleassist.robots.impedance.damped_task_inertia` of ``J M^{-1} J^T`` with ``inertia_damping``.
-At home the eigenvalues of ``J M^{-1} J^T`` are 0.088 to 0.26 (translation-dominated) and 12.6 to 24.6
-(rotation-dominated), so the default ``lambda = 0.01`` changes the inertia by at most 1.3 % there, and bounds it by
-``1 / (2 lambda) = 50`` where the arm loses a direction. The torques are clipped to the effort limits.
+(dynamically consistent). ``B qdot`` compensates the joint viscous damping ``B`` (known to the controller), so that
+the probe behaves as the unit-mass double integrator the LQR gains were computed for; without it the URDF's 0.7 N m
+s/rad on wrist inertias of 0.04 kg m^2 adds about 17 1/s of damping and the 10 rad/s hold response is several times
+slower. The Coriolis and centrifugal torques ``C qdot`` (``pin.nonLinearEffects`` minus gravity) are compensated as
+well: up to 2.2 N m at half the velocity limits (measured at home), against the wrists' 15 N m. ``Lambda`` is the
+damped least-squares task inertia :func:`~teleassist.robots.impedance.damped_task_inertia` of ``J M^{-1} J^T`` with
+``inertia_damping``. At home the eigenvalues of ``J M^{-1} J^T`` are 0.088 to 0.26 (translation-dominated) and 12.6
+to 24.6 (rotation-dominated), so the default ``lambda = 0.01`` changes the inertia by at most 1.3 % there, and
+bounds it by ``1 / (2 lambda) = 50`` where the arm loses a direction.
 
-``"free"``: ``tau = g(q)`` on the right arm (plus the external wrench at the probe, ``J^T w``, as a hand would).
+The same law written for the joint acceleration, ``tau = M qddot + C qdot + g - tau_spring + B qdot`` with
+
+.. math:: \\ddot q = a_0 + \\bar J (a - J a_0),
+
+is what the controller computes, because it lets the joint limits enter (saturation in the null space, Flacco, De
+Luca and Khatib, ICRA 2012, at the acceleration level; :meth:`Baxter._saturate`): each joint gets the acceleration
+interval that keeps its velocity within ``velocity_margin`` (95 %) of its limit and lets it stop at its position
+limit decelerating at ``joint_braking`` (the elbow ``e1`` at ``elbow_min`` = 0.3 rad: the arm is singular when
+straight); while a joint leaves its interval, it is fixed at its bound and the others solve the task again. Then,
+if a motor torque would exceed its effort limit, the control torque ``M qddot`` is scaled down as a whole (its
+direction kept). A reference the arm cannot follow - out of reach, or faster than its joints - so stops the arm at
+its bounds instead of letting the plant clip the velocities one by one, which sent the wrist joints spinning
+against each other and the arm flailing. Away from every bound the torque is the law above exactly. The report's
+``velocity_limited`` and ``joint_limited`` include these saturations, ``effort_limited`` the scaling.
+
+``"free"``: ``tau = g(q) - tau_spring`` on the right arm (plus the external wrench at the probe, ``J^T w``, as a
+hand would).
 
 Left arm
 --------
-A gravity-compensated joint PD, ``tau = C qdot + g(q) + M (k_p (q_set - q) - k_d qdot)``, with ``q_set`` moving
-toward the joint target at ``left_max_speed``; :meth:`Baxter.set_frame_target` sets the target by damped
-least-squares inverse kinematics from the current configuration.
+A gravity-compensated joint PD, ``tau = C qdot + g(q) - tau_spring + M (k_p (q_set - q) - k_d qdot)``, with
+``q_set`` moving toward the joint target at ``left_max_speed``; :meth:`Baxter.set_frame_target` sets the target by
+damped least-squares inverse kinematics from the current configuration (:meth:`Baxter.place_frame` puts the arm
+there at once).
+
+Surfaces both arms can work with
+--------------------------------
+:meth:`Baxter.random_reachable_surface_pose` draws the surface as the synthetic generator does (origin uniform in a
+box, orientation within ``surface_tilt_max_deg`` = 30 degrees of the nominal one) and keeps a draw only if the left
+arm holds it and :meth:`Baxter.probe_reach` finds every probe pose of :func:`probe_reach_poses` reachable by the
+right arm: the paper script's path (straight down, up to 0.35 m above the surface) and the expert's envelope (the
+45-degree task orientation at the corners of a +-0.15 m patch at heights 0, 0.2 and 0.4 m, and 25-degree tilts of it
+0.32 m above), each solved by inverse kinematics from the previous one, within the controller's joint bounds, with
+a probe Jacobian condition number below ``singular_condition``, the motors holding gravity within
+``gravity_margin`` (80 %) of their limits, and the two forearms and hands ``min_arm_clearance`` (0.12 m) apart
+(:func:`arm_clearance`). Baxter's dexterous workspace for a probe tilted at 45 degrees is small: with the default
+box (x 0.5 to 0.65 m, y -0.15 to 0.1 m, z -0.3 to -0.1 m: in front of the robot, between the arms, below the
+shoulders) about one draw in six is kept, most of them tilted by less than 20 degrees (median 6, measured over 40
+surfaces), in about 0.4 s per surface.
 
 Plant
 -----
-Forward dynamics by ABA, ``qddot = aba(q, qdot, tau - b qdot + tau_ext)``, semi-implicit Euler; the velocity is
-clipped to its limit, and a joint that would cross a position limit lands on it and stops there (a plastic,
-momentum-consistent impulse: the other joints feel the reaction).
+Forward dynamics by ABA, ``qddot = aba(q, qdot, tau - b qdot + tau_spring + tau_ext)``, semi-implicit Euler; the
+velocity is clipped to its limit, and a joint that would cross a position limit lands on it and stops there (a
+plastic, momentum-consistent impulse: the other joints feel the reaction).
 """
 
 from __future__ import annotations
@@ -77,10 +140,27 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg.lapack import dsyevd
 
+from teleassist import quaternion as quat
+from teleassist.operator_scripts import paper_script
 from teleassist.robots import MODES, FrameTargetResult, StepReport
 from teleassist.robots.impedance import critically_damped_gains, damped_task_inertia, impedance_acceleration
+from teleassist.spaces import POSE
+from teleassist.synthetic import ndt_probe_orientation
 
-__all__ = ["ARM_JOINT_SUFFIXES", "Baxter", "BaxterModel", "baxter_urdf_path", "build_baxter_model"]
+__all__ = [
+    "ARM_JOINT_SUFFIXES",
+    "NOMINAL_SURFACE_ORIENTATION",
+    "PROBE_ROTATION_IN_GRIPPER",
+    "SURFACE_ROTATION_IN_GRIPPER",
+    "Baxter",
+    "BaxterModel",
+    "ReachReport",
+    "arm_clearance",
+    "baxter_urdf_path",
+    "build_baxter_model",
+    "probe_reach_poses",
+    "shoulder_spring_torque",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -99,6 +179,165 @@ _MIRROR = np.array([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0])  # right -> left joi
 _LEFT = slice(0, 7)
 _RIGHT = slice(7, 14)
 _FRAME_NAMES = ("surface",)
+_SHOULDER_S1 = (1, 8)  # indices of left_s1 and right_s1
+
+#: ``R_probe2gripper``: the probe's z axis is the gripper's (it points where the gripper points) and its x axis is
+#: the gripper's -x, i.e. ``Rz(pi)``. At home the probe frame is then within 6 degrees of
+#: :data:`teleassist.operator_scripts.DOWNWARD_ORIENTATION` (z down, x forward) instead of 180 degrees of wrist
+#: roll (``w2``, limited to +-175 degrees) away from it.
+PROBE_ROTATION_IN_GRIPPER = np.diag([-1.0, -1.0, 1.0])
+
+#: ``R_surface2gripper``: the surface normal (z) is the gripper's -z, the surface x axis the gripper's -x, i.e.
+#: ``Ry(pi)``. With the left gripper pointing down, as at home, the normal points up, to the side the probe works
+#: from, and the surface frame is within 6 degrees of the world's axes.
+SURFACE_ROTATION_IN_GRIPPER = np.diag([-1.0, 1.0, -1.0])
+
+#: Nominal orientation (w, x, y, z) of the surface: world-aligned, normal up (``pose_ndt_demonstrations``' default).
+NOMINAL_SURFACE_ORIENTATION = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+#: Reach check of :meth:`Baxter.probe_reach`: local positions of the task poses (m), and the far tilts.
+REACH_ALONG = 0.15  # m, half side of the checked square along the surface
+REACH_HEIGHTS = (0.0, 0.2, 0.4)  # m above the surface
+REACH_FAR_HEIGHT = 0.32  # m, where the far tilts are checked
+REACH_FAR_TILT_DEG = 25.0  # deg, about the probe's x and y axes, from the task orientation
+_REACH_MARGIN = 0.05  # rad inside the joint limits
+_REACH_MAX_ITER = 150
+_REACH_POSITION_TOLERANCE = 1e-3  # m
+_REACH_ORIENTATION_TOLERANCE = 5e-3  # rad
+_CLEARANCE_JOINTS = ("e1", "w0", "w1", "w2")  # the chain's points, then the gripper (and the probe on the right)
+
+
+@dataclass(frozen=True, slots=True)
+class ReachReport:
+    """Outcome of :meth:`Baxter.probe_reach`.
+
+    Attributes
+    ----------
+    success : bool
+        Every probe pose was reached, well conditioned and clear of the left arm.
+    failed_pose : str
+        Label of the first pose that failed (:func:`probe_reach_poses`), empty on success.
+    worst_condition : float
+        Largest probe Jacobian condition number over the poses solved.
+    worst_clearance : float
+        Smallest arm clearance over the poses solved, in m.
+    message : str
+        Why it failed, empty on success.
+    """
+
+    success: bool
+    failed_pose: str
+    worst_condition: float
+    worst_clearance: float
+    message: str
+
+
+def probe_reach_poses(surface_pose: np.ndarray) -> tuple[np.ndarray, tuple[str, ...]]:
+    """The probe poses a surface must allow: the paper script's path and the expert demonstrations' envelope.
+
+    In order (so that each is near the previous one):
+
+    - ``"paper t=..."``: every second of :func:`teleassist.operator_scripts.paper_script` (along ``x`` within
+      +-0.12 m, heights 0.35 m to 0.01 m and back, :data:`~teleassist.operator_scripts.DOWNWARD_ORIENTATION`);
+    - ``"task x,y,h"``: the task orientation ``q_s * q*`` (:func:`teleassist.synthetic.ndt_probe_orientation`,
+      45 degrees to the surface) at the corners ``(+-REACH_ALONG, +-REACH_ALONG)`` of the patch, at each height
+      of :data:`REACH_HEIGHTS`;
+    - ``"far tilt ..."``: ``q_s * q* * Exp(+-theta e)`` about the probe's x and y axes, ``theta =
+      REACH_FAR_TILT_DEG``, at :data:`REACH_FAR_HEIGHT` above the surface origin (the expert's orientation
+      spread far from the surface).
+
+    Parameters
+    ----------
+    surface_pose : array-like of shape (7,)
+        Surface frame in the world, position (m) and quaternion (w, x, y, z).
+
+    Returns
+    -------
+    poses : ndarray of shape (n_poses, 7)
+        Probe poses in the world, quaternions (w, x, y, z).
+    labels : tuple of str
+    """
+    surface_pose = np.asarray(surface_pose, dtype=float)
+    position, orientation = surface_pose[:3], quat.normalize(surface_pose[3:])
+    rotation = quat.matrix_from_quaternion(orientation)
+    t, commands = paper_script(POSE, np.concatenate((position, orientation)))
+    rows = [commands[i] for i in range(0, len(t), 100)]
+    labels = [f"paper t={t[i]:.0f} s" for i in range(0, len(t), 100)]
+    task = quat.multiply(orientation, ndt_probe_orientation())
+    corners = ((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0))
+    for height in REACH_HEIGHTS:
+        for sx, sy in corners:
+            local = np.array([sx * REACH_ALONG, sy * REACH_ALONG, height])
+            rows.append(np.concatenate((position + rotation @ local, task)))
+            labels.append(f"task {local[0]:+.2f},{local[1]:+.2f},{height:.2f}")
+    theta = math.radians(REACH_FAR_TILT_DEG)
+    far = position + rotation @ np.array([0.0, 0.0, REACH_FAR_HEIGHT])
+    for axis, name in ((np.array([1.0, 0.0, 0.0]), "x"), (np.array([0.0, 1.0, 0.0]), "y")):
+        for sign in (1.0, -1.0):
+            rows.append(np.concatenate((far, quat.multiply(task, quat.from_rotvec(sign * theta * axis)))))
+            labels.append(f"far tilt {sign * REACH_FAR_TILT_DEG:+.0f} deg about probe {name}")
+    return np.array(rows), tuple(labels)
+
+
+def arm_clearance(model: BaxterModel, data: pin.Data, q: np.ndarray) -> float:
+    """Smallest distance between the centre lines of the two arms' forearms, wrists and hands, in m.
+
+    Each arm is the polyline through its ``e1``, ``w0``, ``w1`` and ``w2`` joint origins and its gripper frame;
+    the right one continues to the probe tip. The distance is the minimum over all segment pairs (closest points
+    of two segments, clamped). Baxter's forearm and hand are about 0.1 m across, so centre lines nearer than
+    0.12 m or so mean the arms touch; it is a coarse check against obvious collisions, not a collision model.
+
+    Parameters
+    ----------
+    model : BaxterModel
+    data : pinocchio.Data
+        Scratch data of ``model.model`` (overwritten by forward kinematics).
+    q : ndarray of shape (14,)
+        Configuration, in rad.
+
+    Returns
+    -------
+    clearance : float
+    """
+    pin.framesForwardKinematics(model.model, data, q)
+    chains = []
+    for side, frame in (("left", "left_gripper"), ("right", "right_gripper")):
+        points = [data.oMi[model.model.getJointId(f"{side}_{joint}")].translation.copy() for joint in _CLEARANCE_JOINTS]
+        points.append(data.oMf[model.model.getFrameId(frame)].translation.copy())
+        if side == "right":
+            points.append(data.oMf[model.probe_frame_id].translation.copy())
+        chains.append(points)
+    left, right = chains
+    return min(
+        _segment_distance(left[i], left[i + 1], right[j], right[j + 1])
+        for i in range(len(left) - 1)
+        for j in range(len(right) - 1)
+    )
+
+
+def _segment_distance(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> float:
+    """Distance between the segments ``[a0, a1]`` and ``[b0, b1]`` (closest points, clamped to the segments)."""
+    u, v, w = a1 - a0, b1 - b0, a0 - b0
+    a, b, c, d, e = u @ u, u @ v, v @ v, u @ w, v @ w
+    denominator = a * c - b * b
+    s = 0.0 if denominator < 1e-12 else min(1.0, max(0.0, (b * e - c * d) / denominator))
+    t = (b * s + e) / c if c > 1e-12 else 0.0
+    if t < 0.0 or t > 1.0:  # clamp t, then recompute s for it
+        t = min(1.0, max(0.0, t))
+        s = min(1.0, max(0.0, (b * t - d) / a)) if a > 1e-12 else 0.0
+    return float(np.linalg.norm(w + s * u - t * v))
+
+
+def shoulder_spring_torque(model: BaxterModel, q: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Torques of the shoulder springs at ``q`` (module notes), into ``out`` of shape (14,), in N m.
+
+    .. math:: \\tau_{s1} = a \\cos(q_{s1}) + b \\sin(q_{s1}), \\quad \\text{zero on the other joints}.
+    """
+    out[:] = 0.0
+    for (a, b), index in zip(model.spring_coefficients, _SHOULDER_S1, strict=True):
+        out[index] = a * math.cos(q[index]) + b * math.sin(q[index])
+    return out
 
 
 def baxter_urdf_path() -> str:
@@ -129,6 +368,8 @@ class BaxterModel:
         Frame indices in ``model``.
     probe_offset : float
         Probe tip along the right gripper's z axis, in m.
+    surface_offset : float
+        Distance of the surface origin from the left gripper, along the surface's -y axis, in m.
     q_home : ndarray of shape (14,)
         Home configuration, in rad.
     lower, upper : ndarray of shape (14,)
@@ -139,6 +380,9 @@ class BaxterModel:
         In N m.
     joint_damping : ndarray of shape (14,)
         Viscous joint damping, in N m s/rad.
+    spring_coefficients : ndarray of shape (2, 2)
+        ``(a, b)`` of the shoulder springs' torque ``a cos(s1) + b sin(s1)`` (N m) on ``left_s1`` and
+        ``right_s1`` (:func:`shoulder_spring_torque`); zeros without springs.
     """
 
     model: pin.Model
@@ -148,21 +392,30 @@ class BaxterModel:
     probe_frame_id: int
     surface_frame_id: int
     probe_offset: float
+    surface_offset: float
     q_home: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
     velocity_limit: np.ndarray
     effort_limit: np.ndarray
     joint_damping: np.ndarray
+    spring_coefficients: np.ndarray
 
 
-def build_baxter_model(probe_offset: float = 0.10) -> BaxterModel:
-    """Build the reduced Baxter model with its probe and surface frames.
+def build_baxter_model(
+    probe_offset: float = 0.10, surface_offset: float = 0.30, shoulder_springs: bool = True
+) -> BaxterModel:
+    """Build the reduced Baxter model with its probe and surface frames (module notes, "Frames").
 
     Parameters
     ----------
     probe_offset : float, default=0.10
         Distance of the probe tip from the right gripper frame along the gripper's z axis, in m.
+    surface_offset : float, default=0.30
+        Distance of the surface origin from the left gripper frame along the surface's ``-y`` axis, in m: the
+        left hand holds the tray by its edge and the scanned patch lies this far towards the right arm.
+    shoulder_springs : bool, default=True
+        Model the gravity-assist springs of the ``s1`` joints (module notes, "Shoulder springs").
 
     Returns
     -------
@@ -170,6 +423,8 @@ def build_baxter_model(probe_offset: float = 0.10) -> BaxterModel:
     """
     if not (math.isfinite(probe_offset) and 0.0 <= probe_offset <= 0.5):
         raise ValueError(f"probe_offset must be in [0, 0.5] m, got {probe_offset!r}")
+    if not (math.isfinite(surface_offset) and 0.0 <= surface_offset <= 0.5):
+        raise ValueError(f"surface_offset must be in [0, 0.5] m, got {surface_offset!r}")
     full_model = pin.buildModelFromUrdf(baxter_urdf_path())
     locked = [full_model.getJointId(name) for name in _LOCKED_JOINTS]
     model = pin.buildReducedModel(full_model, locked, pin.neutral(full_model))
@@ -182,21 +437,34 @@ def build_baxter_model(probe_offset: float = 0.10) -> BaxterModel:
 
     right_gripper = model.getFrameId("right_gripper")
     left_gripper = model.getFrameId("left_gripper")
-    probe_placement = model.frames[right_gripper].placement * pin.SE3(np.eye(3), np.array([0.0, 0.0, probe_offset]))
+    probe2gripper = pin.SE3(PROBE_ROTATION_IN_GRIPPER, np.array([0.0, 0.0, probe_offset]))
+    probe_placement = model.frames[right_gripper].placement * probe2gripper
     probe_frame_id = model.addFrame(
         pin.Frame("probe", model.frames[right_gripper].parentJoint, right_gripper, probe_placement, pin.OP_FRAME)
     )
+    # The offset is along the surface's -y axis: R_sg (0, -d, 0) in the gripper's axes.
+    surface2gripper = pin.SE3(SURFACE_ROTATION_IN_GRIPPER, SURFACE_ROTATION_IN_GRIPPER @ [0.0, -surface_offset, 0.0])
+    surface_placement = model.frames[left_gripper].placement * surface2gripper
     surface_frame_id = model.addFrame(
-        pin.Frame(
-            "surface",
-            model.frames[left_gripper].parentJoint,
-            left_gripper,
-            model.frames[left_gripper].placement,
-            pin.OP_FRAME,
-        )
+        pin.Frame("surface", model.frames[left_gripper].parentJoint, left_gripper, surface_placement, pin.OP_FRAME)
     )
     right_home = np.array(_RIGHT_HOME)
     q_home = np.concatenate([_MIRROR * right_home, right_home])
+    springs = np.zeros((2, 2))
+    if shoulder_springs:
+        data = model.createData()
+        for row, index in enumerate(_SHOULDER_S1):
+            # g_s1 with the rest of the arm at home is exactly a cos(s1) + b sin(s1) (a rigid body turning about
+            # a horizontal axis): the torque that holds the arm, which the spring supplies. Three angles fix it.
+            angles = np.array([-1.0, 0.0, 0.5])  # in rad
+            rows = []
+            for angle in angles:
+                q = q_home.copy()
+                q[index] = angle
+                rows.append(pin.computeGeneralizedGravity(model, data, q)[index])
+            basis = np.column_stack((np.cos(angles), np.sin(angles)))
+            springs[row] = np.linalg.lstsq(basis, np.array(rows), rcond=None)[0]
+
     return BaxterModel(
         model=model,
         full_model=full_model,
@@ -205,12 +473,14 @@ def build_baxter_model(probe_offset: float = 0.10) -> BaxterModel:
         probe_frame_id=probe_frame_id,
         surface_frame_id=surface_frame_id,
         probe_offset=probe_offset,
+        surface_offset=surface_offset,
         q_home=q_home,
         lower=model.lowerPositionLimit.copy(),
         upper=model.upperPositionLimit.copy(),
         velocity_limit=model.velocityLimit.copy(),
         effort_limit=model.effortLimit.copy(),
         joint_damping=model.damping.copy(),
+        spring_coefficients=springs,
     )
 
 
@@ -247,11 +517,26 @@ class Baxter:
         Convergence threshold on the position error, in m.
     ik_orientation_tolerance : float, default=1e-3
         Convergence threshold on the orientation error, in rad.
-    surface_low, surface_high : array-like of shape (3,), default=(0.5, -0.2, -0.3) and (0.75, 0.2, 0.1)
+    velocity_margin : float, default=0.95
+        Fraction of each right-arm joint's velocity limit that the controller keeps to (module notes).
+    velocity_time_constant : float, default=0.02
+        Time in which the controller brings a joint back within its velocity bound, in s (at least one tick).
+    joint_braking : float, default=5.0
+        Deceleration at which a right-arm joint can always stop at its position limit, in rad/s^2.
+    elbow_min : float, default=0.3
+        Smallest angle of the right elbow ``e1`` the controller allows, in rad (the arm is singular straight).
+    gravity_margin : float, default=0.8
+        Largest share of an effort limit that gravity (less the springs) may take at a pose
+        :meth:`probe_reach` accepts.
+    surface_low, surface_high : array-like of shape (3,), default=(0.5, -0.15, -0.3) and (0.65, 0.1, -0.1)
         World box, in m, where :meth:`random_reachable_surface_pose` places the surface origin: in front of the
-        robot, between the arms, where the right arm can also put the probe 10 cm above it with the home
-        orientation (pointing down; 99 of 100 draws, measured by inverse kinematics). The draws around the left
-        arm's home reach down to about z = -0.16 m only.
+        robot, between the arms and below the shoulders, where the right arm can scan the surface (module notes,
+        "Surfaces both arms can work with"; about one draw in six passes the reach check).
+    surface_tilt_max_deg : float, default=30.0
+        Largest angle between a drawn surface orientation and :data:`NOMINAL_SURFACE_ORIENTATION`, in degrees.
+    min_arm_clearance : float, default=0.12
+        Smallest distance between the centre lines of the two arms' forearms and hands (:func:`arm_clearance`) at
+        a pose :meth:`probe_reach` accepts, in m.
     """
 
     space = "pose"
@@ -274,8 +559,15 @@ class Baxter:
         ik_max_iter: int = 300,
         ik_position_tolerance: float = 1e-4,
         ik_orientation_tolerance: float = 1e-3,
-        surface_low: tuple[float, float, float] | np.ndarray = (0.5, -0.2, -0.3),
-        surface_high: tuple[float, float, float] | np.ndarray = (0.75, 0.2, 0.1),
+        surface_low: tuple[float, float, float] | np.ndarray = (0.5, -0.15, -0.3),
+        surface_high: tuple[float, float, float] | np.ndarray = (0.65, 0.1, -0.1),
+        velocity_margin: float = 0.95,
+        velocity_time_constant: float = 0.02,
+        joint_braking: float = 5.0,
+        elbow_min: float = 0.3,
+        gravity_margin: float = 0.8,
+        surface_tilt_max_deg: float = 30.0,
+        min_arm_clearance: float = 0.12,
     ) -> None:
         self.model = build_baxter_model() if model is None else model
         self.inertia_damping = inertia_damping
@@ -292,6 +584,13 @@ class Baxter:
         self.ik_orientation_tolerance = ik_orientation_tolerance
         self.surface_low = surface_low
         self.surface_high = surface_high
+        self.velocity_margin = velocity_margin
+        self.velocity_time_constant = velocity_time_constant
+        self.joint_braking = joint_braking
+        self.elbow_min = elbow_min
+        self.gravity_margin = gravity_margin
+        self.surface_tilt_max_deg = surface_tilt_max_deg
+        self.min_arm_clearance = min_arm_clearance
         for name in (
             "inertia_damping",
             "hold_frequency",
@@ -300,14 +599,23 @@ class Baxter:
             "ik_damping",
             "ik_position_tolerance",
             "ik_orientation_tolerance",
+            "min_arm_clearance",
+            "joint_braking",
+            "velocity_time_constant",
         ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-        for name in ("null_stiffness", "null_damping", "left_stiffness", "left_damping"):
+        for name in ("null_stiffness", "null_damping", "left_stiffness", "left_damping", "elbow_min"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
+        for name in ("velocity_margin", "gravity_margin"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and 0.0 < value <= 1.0):
+                raise ValueError(f"{name} must be in (0, 1], got {value!r}")
+        if not (isinstance(surface_tilt_max_deg, int | float) and 0.0 <= surface_tilt_max_deg <= 90.0):
+            raise ValueError(f"surface_tilt_max_deg must be in [0, 90] degrees, got {surface_tilt_max_deg!r}")
         if not (isinstance(ik_max_iter, int) and ik_max_iter >= 1):
             raise ValueError(f"ik_max_iter must be a positive integer, got {ik_max_iter!r}")
         self._box_low = np.asarray(surface_low, dtype=float).reshape(-1)
@@ -323,6 +631,9 @@ class Baxter:
         self._data = m.model.createData()  # simulation and controller
         self._ik_data = m.model.createData()  # inverse kinematics and sampling, never touches the simulation
         self._hold_stiffness, self._hold_damping = critically_damped_gains(hold_frequency, 6)
+        # The controller's lower joint bounds of the right arm: the URDF's, except that the elbow stays bent.
+        self._control_lower = m.lower[_RIGHT].copy()
+        self._control_lower[3] = max(self._control_lower[3], elbow_min)
         # State.
         self._q = np.empty(14)
         self._v = np.empty(14)
@@ -346,6 +657,10 @@ class Baxter:
         self._inertia = np.empty((6, 6))
         self._jjt = np.empty((6, 6))
         self._posture = np.empty(7)
+        self._qdd = np.empty(7)
+        self._effort_scaled = False  # the last control torque was scaled into the effort limits
+        self._spring = np.zeros(14)  # shoulder spring torques, non-zero at s1 only
+        self._spring_coefficients = tuple(tuple(float(c) for c in row) for row in m.spring_coefficients)
         self._reference_rotation = np.empty((3, 3))
         self.reset()
 
@@ -414,6 +729,10 @@ class Baxter:
         """Joint torques commanded at the last tick, after clipping to the effort limits, shape (14,), in N m."""
         return self._tau.copy()
 
+    def spring_torque(self) -> np.ndarray:
+        """Torques of the shoulder springs at the current configuration, shape (14,), in N m (zero but at ``s1``)."""
+        return shoulder_spring_torque(self.model, self._q, np.empty(14))
+
     def gravity_torque(self) -> np.ndarray:
         """Generalised gravity ``g(q)`` at the current configuration, shape (14,), in N m."""
         return pin.computeGeneralizedGravity(self._pin_model, self._data, self._q).copy()
@@ -432,7 +751,11 @@ class Baxter:
 
     # -- task frames -----------------------------------------------------------------------------------------
     def frame_poses(self) -> dict[str, np.ndarray]:
-        """The carried task frame, ``{"surface": (p, q)}``: the left gripper pose, shape (7,), q as (w, x, y, z)."""
+        """The carried task frame, ``{"surface": (p, q)}``, shape (7,), q as (w, x, y, z).
+
+        The surface the left hand holds (module notes, "Frames"): its z axis the surface normal, pointing to the
+        side the probe works from (up when the left gripper points down), its origin 0.30 m from the hand.
+        """
         placement = self._data.oMf[self.model.surface_frame_id]
         pose = np.empty(7)
         pose[:3] = placement.translation
@@ -489,84 +812,238 @@ class Baxter:
         logger.info("surface target rejected: %s", message)
         return FrameTargetResult(False, position_error, orientation_error, n_iter, message)
 
-    def random_reachable_surface_pose(self, rng: np.random.Generator, max_tries: int = 1000) -> np.ndarray:
-        """A random surface pose that the left arm can reach, in front of the robot.
+    def place_frame(self, name: str, pose: np.ndarray) -> FrameTargetResult:
+        """Put the left arm at once, at rest, where :meth:`set_frame_target` would send it (scripted scenes, tests).
 
-        Draws left-arm configurations uniformly within 0.6 rad of home (clipped 0.05 rad inside the limits) and
-        keeps the first whose surface frame lies in the ``surface_low``/``surface_high`` box with a gripper
-        Jacobian condition number below 20: reachable by construction, and well conditioned for the IK.
+        Parameters
+        ----------
+        name : str
+            ``"surface"``.
+        pose : array-like of shape (7,)
+            Target position (m) and quaternion (w, x, y, z) in the world.
+
+        Returns
+        -------
+        result : FrameTargetResult
+            As :meth:`set_frame_target`; on failure nothing moves.
+        """
+        result = self.set_frame_target(name, pose)
+        if result.success:
+            q, v = self._q.copy(), self._v.copy()
+            q[_LEFT], v[_LEFT] = self._left_goal, 0.0
+            self.set_state(q, v)
+        return result
+
+    def place_probe(self, pose: np.ndarray) -> FrameTargetResult:
+        """Put the right arm at once, at rest, with the probe at ``pose`` (scripted scenes, tests).
+
+        Solves the right arm's damped least-squares inverse kinematics (the solver of :meth:`set_frame_target`)
+        from the current configuration, within the controller's joint bounds; the left arm keeps its state.
+
+        Parameters
+        ----------
+        pose : array-like of shape (7,)
+            Probe position (m) and quaternion (w, x, y, z) in the world.
+
+        Returns
+        -------
+        result : FrameTargetResult
+            On failure nothing moves.
+        """
+        pose = np.asarray(pose, dtype=float)
+        if pose.shape != (7,) or not np.all(np.isfinite(pose)) or np.linalg.norm(pose[3:]) < 1e-9:
+            raise ValueError(f"pose must be a finite (p, q) of shape (7,) with a non-zero quaternion, got {pose!r}")
+        rotation = _matrix_from_quaternion(pose[3:], out=np.empty((3, 3)))
+        q, n_iter, position_error, orientation_error = self._solve_ik(
+            self.model.probe_frame_id, _RIGHT, pose[:3], rotation, self._q.copy()
+        )
+        if position_error > self.ik_position_tolerance or orientation_error > self.ik_orientation_tolerance:
+            message = (
+                f"inverse kinematics did not converge in {n_iter} iterations (remaining error {position_error:.4f} "
+                f"m, {orientation_error:.4f} rad): the pose is probably out of the right arm's reach"
+            )
+            return FrameTargetResult(False, position_error, orientation_error, n_iter, message)
+        v = self._v.copy()
+        v[_RIGHT] = 0.0
+        left_goal = self._left_goal.copy()
+        self.set_state(q, v)
+        self._left_goal[:] = left_goal  # the left arm keeps going where it was sent
+        return FrameTargetResult(True, position_error, orientation_error, n_iter)
+
+    def random_reachable_surface_pose(self, rng: np.random.Generator, max_tries: int = 200) -> np.ndarray:
+        """A random surface pose that both arms can work with: the left arm holds it, the right arm scans it.
+
+        Each draw puts the surface origin uniformly in the ``surface_low``/``surface_high`` box and rotates
+        :data:`NOMINAL_SURFACE_ORIENTATION` about a uniformly random axis by an angle uniform in
+        ``[0, surface_tilt_max_deg]`` (as :func:`teleassist.synthetic.pose_ndt_demonstrations` draws its frames).
+        A draw is kept when
+
+        1. the left arm reaches it (:meth:`set_frame_target`'s inverse kinematics from home, joints 0.05 rad
+           inside their limits, gripper Jacobian condition number below 20), and
+        2. :meth:`probe_reach` accepts it: the right arm reaches every probe pose of :func:`probe_reach_poses`
+           (the paper script's path and the expert's envelope) and keeps clear of the left arm.
 
         Parameters
         ----------
         rng : numpy.random.Generator
-            Seeded generator.
-        max_tries : int, default=1000
+            Seeded generator; the result depends only on it and the constructor's settings.
+        max_tries : int, default=200
             Draw budget.
 
         Returns
         -------
         pose : ndarray of shape (7,)
-            Position (m) and quaternion (w, x, y, z), ``w >= 0``.
+            Position (m) and quaternion (w, x, y, z), ``w >= 0``, of the ``"surface"`` frame in the world.
 
         Raises
         ------
         RuntimeError
-            If no draw falls in the box (a box out of reach).
+            If no draw is accepted (a box or a tilt out of reach).
         """
         m = self.model
         model, data = self._pin_model, self._ik_data
-        q = m.q_home.copy()
-        low = m.lower[_LEFT] + 0.05
-        high = m.upper[_LEFT] - 0.05
+        max_tilt = math.radians(self.surface_tilt_max_deg)
+        rotation = np.empty((3, 3))
         for _ in range(max_tries):
-            q[_LEFT] = np.clip(m.q_home[_LEFT] + rng.uniform(-0.6, 0.6, 7), low, high)
-            pin.computeJointJacobians(model, data, q)
-            pin.updateFramePlacements(model, data)
-            placement = data.oMf[m.surface_frame_id]
-            p = placement.translation
-            if np.any(p < self._box_low) or np.any(p > self._box_high):
+            position = rng.uniform(self._box_low, self._box_high)
+            axis = rng.standard_normal(3)
+            tilt = rng.uniform(0.0, max_tilt)
+            tilt_rotation = pin.exp3(axis / np.linalg.norm(axis) * tilt)
+            rotation[:] = _matrix_from_quaternion(NOMINAL_SURFACE_ORIENTATION, out=np.empty((3, 3))) @ tilt_rotation
+            q, _, position_error, orientation_error = self._solve_ik(
+                m.surface_frame_id, _LEFT, position, rotation, m.q_home.copy(), margin=_REACH_MARGIN
+            )
+            if position_error > self.ik_position_tolerance or orientation_error > self.ik_orientation_tolerance:
                 continue
+            pin.computeJointJacobians(model, data, q)
             J = pin.getFrameJacobian(model, data, m.surface_frame_id, pin.LOCAL_WORLD_ALIGNED)[:, _LEFT]
             if np.linalg.cond(J) > 20.0:
                 continue
             pose = np.empty(7)
-            pose[:3] = p
-            _quaternion_from_matrix(placement.rotation, out=pose[3:])
-            return pose
+            pose[:3] = position
+            _quaternion_from_matrix(rotation, out=pose[3:])
+            if self.probe_reach(pose, q[_LEFT]).success:
+                return pose
         raise RuntimeError(
-            f"no reachable surface pose in the box {self._box_low} .. {self._box_high} after {max_tries} draws: "
-            "move the box nearer the left arm's home"
+            f"no surface pose in the box {self._box_low} .. {self._box_high} tilted up to "
+            f"{self.surface_tilt_max_deg} degrees was reachable by both arms after {max_tries} draws: "
+            "move the box nearer the robot's home or lower surface_tilt_max_deg"
         )
 
+    def probe_reach(self, surface_pose: np.ndarray, left_joints: np.ndarray | None = None) -> ReachReport:
+        """Whether the right arm can put the probe at every pose of :func:`probe_reach_poses` for this surface.
+
+        The poses are solved in order by damped least-squares inverse kinematics of the right arm (the solver of
+        :meth:`set_frame_target`), each from the previous solution, as the impedance controller moves through
+        them (from home when that fails), with joints kept 0.05 rad inside their limits. A pose counts as reached
+        when the solution is within 1 mm and 0.3 degree, its probe Jacobian condition number is below
+        ``singular_condition``, the right arm's motors hold gravity (less the shoulder spring) within
+        ``gravity_margin`` of their effort limits, and the centre lines of the two forearms, wrists and hands (the
+        probe included) stay ``min_arm_clearance`` apart (:func:`arm_clearance`). The right elbow is kept at
+        ``elbow_min`` or more, as the controller keeps it.
+
+        Parameters
+        ----------
+        surface_pose : array-like of shape (7,)
+            Surface frame in the world, position (m) and quaternion (w, x, y, z).
+        left_joints : array-like of shape (7,), optional
+            Left-arm configuration holding the surface (rad), for the clearance; by default solved by inverse
+            kinematics from home.
+
+        Returns
+        -------
+        report : ReachReport
+        """
+        m = self.model
+        surface_pose = np.asarray(surface_pose, dtype=float)
+        q = m.q_home.copy()
+        if left_joints is None:
+            rotation = _matrix_from_quaternion(surface_pose[3:], out=np.empty((3, 3)))
+            q, _, _, _ = self._solve_ik(m.surface_frame_id, _LEFT, surface_pose[:3], rotation, q, margin=_REACH_MARGIN)
+        else:
+            q[_LEFT] = left_joints
+        poses, labels = probe_reach_poses(surface_pose)
+        rotation = np.empty((3, 3))
+        worst_condition, worst_clearance = 0.0, math.inf
+        start = q.copy()
+        for pose, label in zip(poses, labels, strict=True):
+            _matrix_from_quaternion(pose[3:], out=rotation)
+            for q_start in (start, q):  # warm start, then from home (q keeps the home right arm)
+                solution, _, position_error, orientation_error = self._solve_ik(
+                    m.probe_frame_id, _RIGHT, pose[:3], rotation, q_start.copy(), margin=_REACH_MARGIN,
+                    max_iter=_REACH_MAX_ITER,
+                )
+                if position_error <= _REACH_POSITION_TOLERANCE and orientation_error <= _REACH_ORIENTATION_TOLERANCE:
+                    break
+            else:
+                return ReachReport(False, label, worst_condition, worst_clearance, "out of the right arm's reach")
+            model, data = self._pin_model, self._ik_data
+            pin.computeJointJacobians(model, data, solution)
+            J = pin.getFrameJacobian(model, data, m.probe_frame_id, pin.LOCAL_WORLD_ALIGNED)[:, _RIGHT]
+            condition = float(np.linalg.cond(J))
+            clearance = arm_clearance(m, data, solution)
+            gravity = (pin.computeGeneralizedGravity(model, data, solution)
+                       - shoulder_spring_torque(m, solution, np.empty(14)))[_RIGHT]  # what the motors hold
+            worst_condition = max(worst_condition, condition)
+            worst_clearance = min(worst_clearance, clearance)
+            if condition > self.singular_condition:
+                return ReachReport(False, label, worst_condition, worst_clearance, "near a singularity")
+            if np.any(np.abs(gravity) > self.gravity_margin * m.effort_limit[_RIGHT]):
+                return ReachReport(False, label, worst_condition, worst_clearance, "gravity beyond the motors' margin")
+            if clearance < self.min_arm_clearance:
+                return ReachReport(False, label, worst_condition, worst_clearance, "too close to the left arm")
+            start = solution
+        return ReachReport(True, "", worst_condition, worst_clearance, "")
+
     def _solve_left_ik(self, position: np.ndarray, rotation: np.ndarray) -> tuple[np.ndarray, int, float, float]:
+        return self._solve_ik(self.model.surface_frame_id, _LEFT, position, rotation, self._q.copy())
+
+    def _solve_ik(
+        self,
+        frame_id: int,
+        arm: slice,
+        position: np.ndarray,
+        rotation: np.ndarray,
+        q: np.ndarray,
+        *,
+        margin: float = 0.0,
+        max_iter: int | None = None,
+    ) -> tuple[np.ndarray, int, float, float]:
+        """Damped least-squares inverse kinematics of one frame on one arm, from ``q`` (modified and returned).
+
+        Returns the configuration, the iterations used and the remaining position (m) and orientation (rad)
+        errors; the joints of ``arm`` stay ``margin`` (rad) inside their limits. Uses ``self._ik_data`` only.
+        """
         m = self.model
         model, data = self._pin_model, self._ik_data
-        q = self._q.copy()
-        low, high = m.lower[_LEFT], m.upper[_LEFT]
+        lower = self._control_lower if arm == _RIGHT else m.lower[arm]
+        low, high = lower + margin, m.upper[arm] - margin
+        np.clip(q[arm], low, high, out=q[arm])
         error = np.empty(6)
         mu2 = self.ik_damping**2
+        max_iter = self.ik_max_iter if max_iter is None else max_iter
         position_error = orientation_error = math.inf
         n_iter = 0
-        for n_iter in range(self.ik_max_iter + 1):
+        for n_iter in range(max_iter + 1):
             pin.computeJointJacobians(model, data, q)
             pin.updateFramePlacements(model, data)
-            placement = data.oMf[m.surface_frame_id]
+            placement = data.oMf[frame_id]
             error[:3] = position - placement.translation
             error[3:] = pin.log3(rotation @ placement.rotation.T)
             position_error = float(np.linalg.norm(error[:3]))
             orientation_error = float(np.linalg.norm(error[3:]))
             if position_error <= self.ik_position_tolerance and orientation_error <= self.ik_orientation_tolerance:
                 break
-            if n_iter == self.ik_max_iter:
+            if n_iter == max_iter:
                 break
-            J = pin.getFrameJacobian(model, data, m.surface_frame_id, pin.LOCAL_WORLD_ALIGNED)[:, _LEFT]
+            J = pin.getFrameJacobian(model, data, frame_id, pin.LOCAL_WORLD_ALIGNED)[:, arm]
             JJt = J @ J.T
             JJt.flat[::7] += mu2
             dq = J.T @ np.linalg.solve(JJt, error)
             step = float(np.linalg.norm(dq))
             if step > 0.2:  # in rad: keeps the linearisation valid far from the target
                 dq *= 0.2 / step
-            q[_LEFT] = np.clip(q[_LEFT] + dq, low, high)
+            q[arm] = np.clip(q[arm] + dq, low, high)
         return q, n_iter, position_error, orientation_error
 
     # -- control ---------------------------------------------------------------------------------------------
@@ -612,9 +1089,11 @@ class Baxter:
         condition = self.jacobian_condition()
         model, data, tau = self._pin_model, self._data, self._tau
         q = self._q
+        spring = self._update_spring()
         tau[:] = pin.nonLinearEffects(model, data, q, self._v)  # C(q, qdot) qdot + g(q), both arms
+        tau -= spring  # the springs carry part of the gravity load
         if applied == "free":
-            tau[_RIGHT] = pin.computeGeneralizedGravity(model, data, q)[_RIGHT]
+            tau[_RIGHT] = pin.computeGeneralizedGravity(model, data, q)[_RIGHT] - spring[_RIGHT]
         inertia_matrix = pin.crba(model, data, q)  # symmetric (the binding fills both triangles)
         if applied != "free":
             if applied == "hold":
@@ -625,9 +1104,11 @@ class Baxter:
                 target_rotation = _matrix_from_quaternion(reference_pose[3:], out=self._reference_rotation)
                 K = self._hold_stiffness if stiffness is None else stiffness
                 D = self._hold_damping if damping is None else damping
-            self._right_impedance(target_position, target_rotation, K, D, inertia_matrix[_RIGHT, _RIGHT])
+            bounds = self._right_impedance(dt, target_position, target_rotation, K, D, inertia_matrix[_RIGHT, _RIGHT])
+        else:
+            bounds = (False, False)
         self._left_pd(dt, inertia_matrix[_LEFT, _LEFT])
-        return self._integrate(dt, applied, condition)
+        return self._integrate(dt, applied, condition, *bounds)
 
     def step_torque(self, dt: float, tau: np.ndarray) -> StepReport:
         """Advance the plant alone under given joint torques (no controller; for tests and custom controllers).
@@ -645,35 +1126,126 @@ class Baxter:
             With ``mode="torque"``.
         """
         self._tau[:] = tau
+        self._update_spring()
         return self._integrate(dt, "torque", self.jacobian_condition())
 
     def _right_impedance(
         self,
+        dt: float,
         target_position: np.ndarray,
         target_rotation: np.ndarray,
         K: np.ndarray,
         D: np.ndarray,
         inertia_matrix: np.ndarray,
-    ) -> None:
-        """Add ``J^T Lambda (a - J a0) + M a0 + B qdot`` to the right-arm torques (the module's control law)."""
+    ) -> tuple[bool, bool]:
+        """Add ``M qddot + B qdot`` to the right-arm torques, ``qddot`` the module's saturated acceleration.
+
+        Returns whether a velocity bound and whether a position (braking) bound saturated a joint.
+        """
         model, data = self._pin_model, self._data
-        q, v, J = self._q, self._v, self._jacobian
+        q, v, J = self._q[_RIGHT], self._v[_RIGHT], self._jacobian
         error = self._error
         error[:3] = target_position - self._position
         error[3:] = pin.log3(target_rotation @ self._rotation.T)  # world rotation vector of q_ref * conj(q)
-        impedance_acceleration(error, self._tool_velocity, K, D, out=self._accel)
+        accel = impedance_acceleration(error, self._tool_velocity, K, D, out=self._accel)
 
-        minv = pin.computeMinverse(model, data, q)[_RIGHT, _RIGHT]
+        minv = pin.computeMinverse(model, data, self._q)[_RIGHT, _RIGHT]
         damped_task_inertia(J @ minv @ J.T, self.inertia_damping, out=self._inertia)
         posture = self._posture  # a0, in rad/s^2
-        np.subtract(self.model.q_home[_RIGHT], q[_RIGHT], out=posture)
+        np.subtract(self.model.q_home[_RIGHT], q, out=posture)
         posture *= self.null_stiffness
-        posture -= self.null_damping * v[_RIGHT]
+        posture -= self.null_damping * v
 
-        # J^T Lambda (a - J a0) + M a0: the task wrench plus the posture torque projected by N^T.
-        self._accel -= J @ posture
-        np.matmul(self._inertia, self._accel, out=self._force)
-        self._tau[_RIGHT] += J.T @ self._force + inertia_matrix @ posture + self.model.joint_damping[_RIGHT] * v[_RIGHT]
+        # qddot = a0 + M^-1 J^T Lambda (a - J a0): M qddot = J^T Lambda (a - J a0) + M a0, the task wrench plus
+        # the posture torque projected by N^T.
+        np.matmul(self._inertia, accel - J @ posture, out=self._force)
+        qdd = self._qdd
+        np.matmul(minv, J.T @ self._force, out=qdd)
+        qdd += posture
+        velocity_bound, position_bound = self._saturate(dt, qdd, accel, posture, inertia_matrix)
+        # Effort limits: scale the control torque M qddot as a whole, keeping the direction of the joint
+        # acceleration, until no joint exceeds its limit on top of the compensation (C qdot + g - spring + B qdot).
+        # The acceleration bounds contain 0 while the velocities are within theirs, so they still hold. The plant's
+        # joint-by-joint clipping would instead bend the motion through M^-1: a clipped shoulder torque sent the
+        # other joints to their velocity limits.
+        compensation = self._tau[_RIGHT]
+        compensation += self.model.joint_damping[_RIGHT] * v
+        control = inertia_matrix @ qdd
+        self._effort_scaled = _scale_into_limits(control, compensation, self.model.effort_limit[_RIGHT])
+        compensation += control
+        return velocity_bound, position_bound
+
+    def _saturate(
+        self, dt: float, qdd: np.ndarray, accel: np.ndarray, posture: np.ndarray, inertia_matrix: np.ndarray
+    ) -> tuple[bool, bool]:
+        """Saturation in the null space (module notes): keep the right arm's joints within their bounds.
+
+        ``qdd`` (7,) is modified in place. Each joint gets the acceleration interval that keeps its next velocity
+        within ``[v_lo, v_hi]``,
+
+        .. math::
+
+            v_{hi} = \\min(\\rho v_{max}, \\sqrt{2 b (q_{max} - q)}), \\quad
+            v_{lo} = \\max(-\\rho v_{max}, -\\sqrt{2 b (q - q_{min})}), \\quad
+            \\ddot q \\in [(v_{lo} - \\dot q) / T, (v_{hi} - \\dot q) / T],
+
+        (``rho = velocity_margin``, ``b = joint_braking``: a joint can always stop at its position limit by
+        decelerating at ``b``; ``T = max(dt, velocity_time_constant)``: a joint over its bound returns to it in
+        about ``T``, with torques that a one-tick correction would not get within the effort limits). While a
+        joint leaves its interval, the one furthest out is fixed at its bound and the others are solved again for
+        the task with the inertia-weighted damped inverse of their own columns,
+
+        .. math::
+
+            \\ddot q_F = a_{0,F} + M_{FF}^{-1} J_F^T \\Lambda_F (a - J_S \\ddot q_S - J_F a_{0,F}),
+
+        so that a saturated joint is neither pushed through its bound by the task nor by the posture, and the
+        remaining joints do what they can for the task (Flacco, De Luca and Khatib's saturation in the null
+        space, at the acceleration level).
+        """
+        m = self.model
+        q, v = self._q[_RIGHT], self._v[_RIGHT]
+        v_max = self.velocity_margin * m.velocity_limit[_RIGHT]
+        brake = 2.0 * self.joint_braking
+        v_hi = np.minimum(v_max, np.sqrt(brake * np.maximum(m.upper[_RIGHT] - q, 0.0)))
+        v_lo = np.maximum(-v_max, -np.sqrt(brake * np.maximum(q - self._control_lower, 0.0)))
+        rate = 1.0 / max(dt, self.velocity_time_constant)  # in 1/s
+        a_hi = (v_hi - v) * rate
+        a_lo = (v_lo - v) * rate
+        excess = np.maximum(qdd - a_hi, a_lo - qdd)
+        if not np.any(excess > 0.0):
+            return False, False
+        free = np.ones(7, dtype=bool)
+        velocity_bound = position_bound = False
+        J = self._jacobian
+        for _ in range(7):
+            i = int(np.argmax(np.where(free, excess, -np.inf)))
+            if excess[i] <= 0.0:
+                break
+            high = qdd[i] > a_hi[i]
+            qdd[i] = a_hi[i] if high else a_lo[i]
+            if (v_hi[i] < v_max[i]) if high else (v_lo[i] > -v_max[i]):
+                position_bound = True
+            else:
+                velocity_bound = True
+            free[i] = False
+            if not free.any():
+                break
+            fixed = ~free
+            J_free = J[:, free]
+            minv_free = np.linalg.inv(inertia_matrix[np.ix_(free, free)])
+            inertia = damped_task_inertia(J_free @ minv_free @ J_free.T, self.inertia_damping, out=np.empty((6, 6)))
+            residual = accel - J[:, fixed] @ qdd[fixed] - J_free @ posture[free]
+            qdd[free] = posture[free] + minv_free @ (J_free.T @ (inertia @ residual))
+            excess = np.maximum(qdd - a_hi, a_lo - qdd)
+        return velocity_bound, position_bound
+
+    def _update_spring(self) -> np.ndarray:
+        """``self._spring`` at the current configuration (:func:`shoulder_spring_torque`, on Python floats)."""
+        for (a, b), index in zip(self._spring_coefficients, _SHOULDER_S1, strict=True):
+            angle = float(self._q[index])
+            self._spring[index] = a * math.cos(angle) + b * math.sin(angle)
+        return self._spring
 
     def _left_pd(self, dt: float, inertia_matrix: np.ndarray) -> None:
         """Add ``M (k_p (q_set - q) - k_d qdot)`` to the left-arm torques, after slewing ``q_set`` to the goal."""
@@ -683,14 +1255,19 @@ class Baxter:
         accel = self.left_stiffness * (self._left_set - q) - self.left_damping * v
         self._tau[_LEFT] += inertia_matrix @ accel
 
-    def _integrate(self, dt: float, applied: str, condition: float) -> StepReport:
+    def _integrate(
+        self, dt: float, applied: str, condition: float, velocity_bound: bool = False, position_bound: bool = False
+    ) -> StepReport:
         """Effort limits on ``self._tau``, ABA and semi-implicit Euler, the velocity and position limits, then the
-        kinematics at the new state. The report's limit flags are the right (tool) arm's."""
+        kinematics at the new state. The report's limit flags are the right (tool) arm's, including the
+        controller's own saturations (``velocity_bound``, ``position_bound``)."""
         m = self.model
         q, v, tau_plant = self._q, self._v, self._tau_plant
-        effort_limited = _clip_arms(self._tau, m.effort_limit)
+        effort_limited = _clip_arms(self._tau, m.effort_limit) or self._effort_scaled
+        self._effort_scaled = False
         np.multiply(m.joint_damping, v, out=tau_plant)
         np.subtract(self._tau, tau_plant, out=tau_plant)
+        tau_plant += self._spring  # at this tick's configuration (step and step_torque update it)
         if self._wrench.any():
             tau_plant[_RIGHT] += self._jacobian.T @ self._wrench
         ddq = pin.aba(self._pin_model, self._data, q, v, tau_plant)
@@ -705,7 +1282,8 @@ class Baxter:
             minv, active = stopped
             _apply_velocity_impulse(v, minv, active, np.zeros(active.size))  # plastic: they stay there
             velocity_limited |= _clip_arms(v, m.velocity_limit)
-        joint_limited = stopped is not None and bool(np.any(stopped[1] >= _RIGHT.start))
+        joint_limited = position_bound or (stopped is not None and bool(np.any(stopped[1] >= _RIGHT.start)))
+        velocity_limited |= velocity_bound
         self._update_kinematics()
         return StepReport(
             mode=applied,
@@ -782,6 +1360,24 @@ def _apply_velocity_impulse(v: np.ndarray, minv: np.ndarray, active: np.ndarray,
     impulse = np.linalg.solve(minv[np.ix_(active, active)], wanted - v[active])
     v += minv[:, active] @ impulse
     v[active] = wanted  # exact, against round-off
+
+
+def _scale_into_limits(control: np.ndarray, compensation: np.ndarray, limit: np.ndarray) -> bool:
+    """Scale ``control`` in place by the largest ``alpha`` in [0, 1] with ``|compensation + alpha control| <= limit``.
+
+    Joints whose compensation alone is beyond the limit are left out (nothing the control can do helps them; the
+    plant clips them). Returns whether ``control`` was scaled down.
+    """
+    total = compensation + control
+    if not np.any(np.abs(total) > limit):
+        return False
+    alpha = 1.0
+    for c, h, bound in zip(control.tolist(), compensation.tolist(), limit.tolist(), strict=True):
+        if abs(h + c) <= bound or abs(h) > bound:
+            continue
+        alpha = min(alpha, ((bound if c > 0.0 else -bound) - h) / c)  # in [0, 1): |h| <= bound < |h + c|
+    control *= alpha
+    return True
 
 
 def _clip_arms(values: np.ndarray, bound: np.ndarray) -> bool:
