@@ -54,9 +54,10 @@ from teleassist.transport import (
 logger = logging.getLogger("teleassist.demo")
 
 TASK = {
-    # scenario: (space, output part)
-    "planar-ndt": ("planar", "angle"),
-    "baxter-ndt": ("pose", "orientation"),
+    # scenario: (space, output part, EM initialisation). Time-based initialisation separates the demonstrations'
+    # far and near phases; k-means++ on the stacked data may split a few demonstrations along the surface instead.
+    "planar-ndt": ("planar", "angle", "time"),
+    "baxter-ndt": ("pose", "orientation", "time"),
 }
 
 
@@ -156,7 +157,7 @@ class Demo:
         self.n_demos = n_demos
         self.rng = np.random.default_rng(seed)
         self.seed = seed
-        self.space, self.output_part = TASK[scenario]
+        self.space, self.output_part, self.init_params = TASK[scenario]
         self.token = secrets.token_urlsafe(24)
         api_port = free_port()
         self.settings = StackSettings(
@@ -289,7 +290,8 @@ class Demo:
         model_id = f"{self.scenario}-demo"
         job = self._request("POST", "/training-jobs", json={
             "model_id": model_id, "demonstrations": ids, "frames": ["surface"], "input_parts": ["position"],
-            "output_parts": [self.output_part], "n_components": 2, "random_state": self.seed,
+            "output_parts": [self.output_part], "n_components": 2, "init_params": self.init_params,
+            "random_state": self.seed,
         }).json()
         deadline = time.monotonic() + 300.0
         while True:
