@@ -50,7 +50,13 @@ services:
   operator-console:
     <<: *service
     command: ["python", "-m", "services.operator_console", "--namespace", "default", "--connect", "tcp/zenoh:7447",
-              "--no-multicast-scouting", "--script", "paper", "--repeat"]
+              "--no-multicast-scouting", "--web", "--web-host", "0.0.0.0", "--web-port", "8080",
+              "--api-url", "http://model-training:8000"]
+    environment:
+      <<: *environment
+      TELEASSIST_API_TOKEN: ${TELEASSIST_API_TOKEN:?set TELEASSIST_API_TOKEN to a secret of 16 characters or more}
+    ports:
+      - "127.0.0.1:8080:8080"  # the operator's page
 
 volumes:
   teleassist-data:

@@ -51,7 +51,7 @@ def _up(args: argparse.Namespace) -> int:
         scenario=args.scenario, namespace=args.namespace,
         router_endpoint=f"tcp/127.0.0.1:{args.router_port}", api_port=args.api_port,
         models_dir=args.models_dir, data_dir=str(workdir / "demonstrations"),
-        console_script=None if args.no_console else "paper",
+        console=None if args.no_console else "web", web_port=args.web_port,
     )
     token = api_token(workdir)
     commands = service_commands(settings)
@@ -66,9 +66,9 @@ def _up(args: argparse.Namespace) -> int:
             logger.error("%s", exc)
             return 1
         logger.info(
-            "teleassist is up (%s): REST %s/docs (token in %s or $TELEASSIST_API_TOKEN), Zenoh router %s, "
-            "logs in %s. Ctrl-C stops everything.",
-            args.scenario, api_url, workdir / "api-token", settings.router_endpoint, workdir / "logs",
+            "teleassist is up (%s): operator console http://127.0.0.1:%d/ , REST %s/docs (token in %s or "
+            "$TELEASSIST_API_TOKEN), Zenoh router %s, logs in %s. Ctrl-C stops everything.",
+            args.scenario, args.web_port, api_url, workdir / "api-token", settings.router_endpoint, workdir / "logs",
         )
         try:
             while True:
@@ -102,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     up.add_argument("--api-port", type=int, default=8000)
     up.add_argument("--models-dir", default="models")
     up.add_argument("--workdir", default="var/up")
-    up.add_argument("--no-console", action="store_true", help="do not start the scripted operator")
+    up.add_argument("--web-port", type=int, default=8080, help="the operator's page")
+    up.add_argument("--no-console", action="store_true", help="do not start the operator console")
     demo = sub.add_parser("demo", help="the end-to-end demonstration: record, train, assist, report")
     demo.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
     demo.add_argument("--out", default=None, help="report folder (default reports/<scenario>)")

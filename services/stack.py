@@ -36,7 +36,10 @@ class StackSettings:
     models_dir: str = "models"
     data_dir: str = "var/demonstrations"
     default_model: bool = True  # start with the scenario's shipped model active
-    console_script: str | None = "paper"  # None: no scripted operator in the stack
+    console: str | None = "web"  # "web": the operator's page; a script name ("paper"): a scripted operator; None
+    web_host: str = "127.0.0.1"
+    web_port: int = 8080
+    api_url: str | None = None  # how the console reaches model-training (default http://127.0.0.1:<api_port>)
     seed: int = 0
 
 
@@ -56,6 +59,10 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
         "assistance-fusion": [*common],
         "model-training": training,
     }
-    if settings.console_script is not None:
-        commands["operator-console"] = [*common, "--script", settings.console_script, "--repeat"]
+    if settings.console == "web":
+        api_url = settings.api_url or f"http://127.0.0.1:{settings.api_port}"
+        commands["operator-console"] = [*common, "--web", "--web-host", settings.web_host,
+                                        "--web-port", str(settings.web_port), "--api-url", api_url]
+    elif settings.console is not None:
+        commands["operator-console"] = [*common, "--script", settings.console, "--repeat"]
     return commands

@@ -163,7 +163,7 @@ class Demo:
         self.settings = StackSettings(
             scenario=scenario, router_endpoint=f"tcp/127.0.0.1:{free_port()}", api_port=api_port,
             models_dir=str(self.work / "models"), data_dir=str(self.work / "demonstrations"),
-            default_model=False, console_script=None, seed=seed,
+            default_model=False, console=None, seed=seed,
         )
         self.api = f"http://127.0.0.1:{api_port}"
         self.keys = Keys(self.settings.namespace)

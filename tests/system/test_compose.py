@@ -21,7 +21,8 @@ def compose() -> dict:
 def compose_settings() -> StackSettings:
     return StackSettings(
         router_endpoint="tcp/zenoh:7447", api_host="0.0.0.0", models_dir="/data/models",
-        data_dir="/data/demonstrations", console_script="paper",
+        data_dir="/data/demonstrations", console="web", web_host="0.0.0.0",
+        api_url="http://model-training:8000",
     )
 
 

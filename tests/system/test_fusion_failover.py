@@ -42,7 +42,7 @@ def test_killed_fusion_means_the_arm_holds_and_a_restart_recovers_the_model(tmp_
     shutil.copytree(ROOT / "models", models)
     settings = StackSettings(
         router_endpoint=f"tcp/127.0.0.1:{free_port_factory()}", api_port=free_port_factory(),
-        models_dir=str(models), data_dir=str(tmp_path / "demonstrations"), console_script=None,
+        models_dir=str(models), data_dir=str(tmp_path / "demonstrations"), console=None,
     )
     commands = service_commands(settings)
     keys = Keys(settings.namespace)

@@ -1,0 +1,388 @@
+"""The console's 3D view: a viser scene drawn from the newest ``ArmState`` / ``TaskFrames`` / command / reference.
+
+Two scenes, chosen by the arm's state space (or forced with ``robot``):
+
+- :class:`PlanarScene` (``planar``): the plane, the surface line of the ``surface`` frame, and three probes drawn
+  as bodies in the plane with their tips at the state's position and pointing along its angle: the arm's
+  (orange), the operator's command (blue, translucent) and the fused reference (green, translucent);
+- :class:`PoseScene` (``pose``): Baxter's meshes posed from ``ArmState.joint_positions`` through Pinocchio's
+  ``ViserVisualizer`` (when the state carries Baxter's 14 joints; the meshes load in the background, a few
+  seconds), the task frames with a plate for the surface, and the probe, command and reference as axes with a
+  probe body along their z axis.
+
+:class:`SceneUpdater` owns the viser server's scene: one thread redraws it at ``rate_hz`` from
+:meth:`~services.operator_console.teleop.Teleop.scene_view`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import viser
+
+from services.operator_console.teleop import SceneView
+
+__all__ = ["ROBOTS", "PlanarScene", "PoseScene", "SceneUpdater", "baxter_visual_model"]
+
+logger = logging.getLogger("teleassist.operator_console.scene")
+
+#: Values of the console's ``--robot`` option.
+ROBOTS = ("auto", "planar", "baxter")
+
+ARM_COLOR = (255, 140, 0)
+COMMAND_COLOR = (40, 110, 255)
+REFERENCE_COLOR = (30, 170, 70)
+SURFACE_COLOR = (90, 90, 110)
+IDENTITY = (1.0, 0.0, 0.0, 0.0)
+_Y_QUARTER = (math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0)  # rotates z onto x
+
+
+#: A node is moved only when its pose changed by more than this (m, and the quaternion's components), so that a
+#: robot at rest (whose simulated state still jitters by micrometres) sends nothing and costs the page no frames.
+POSITION_STEP = 2e-4  # in m
+ORIENTATION_STEP = 5e-4  # in quaternion components, about 0.06 deg
+JOINT_STEP = 2e-4  # in rad
+
+
+def _about_z(angle: float) -> np.ndarray:
+    return np.array([math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)])
+
+
+def _add_lights(server: viser.ViserServer, prefix: str) -> None:
+    """Soft light from everywhere: the view has no environment map (see ``web._start_viser``)."""
+    server.scene.add_light_hemisphere(f"{prefix}/sky", sky_color=(255, 255, 255), ground_color=(150, 150, 160),
+                                      intensity=1.6)
+    server.scene.add_light_ambient(f"{prefix}/ambient", intensity=0.6)
+
+
+def _place(handle, position: np.ndarray, wxyz: np.ndarray) -> None:
+    """Move ``handle`` to ``(position, wxyz)`` unless it is already there (within the steps above)."""
+    position = np.asarray(position, dtype=float)
+    wxyz = np.asarray(wxyz, dtype=float)
+    if np.dot(wxyz, handle.wxyz) < 0.0:
+        wxyz = -wxyz  # the same rotation; compare like with like
+    if np.max(np.abs(position - handle.position)) > POSITION_STEP:
+        handle.position = position
+    if np.max(np.abs(wxyz - handle.wxyz)) > ORIENTATION_STEP:
+        handle.wxyz = wxyz
+
+
+class PlanarScene:
+    """The planar probe task, in the plane z = 0 (see the module docstring)."""
+
+    kind = "planar"
+    probe_length = 0.16  # in m
+    probe_radius = 0.018  # in m
+
+    def __init__(self, server: viser.ViserServer) -> None:
+        self.server = server
+        scene = server.scene
+        server.initial_camera.position = (0.0, -0.62, 1.05)
+        server.initial_camera.look_at = (0.0, 0.04, 0.0)
+        server.initial_camera.up = (0.0, 0.0, 1.0)
+        _add_lights(server, "/planar/lights")
+        scene.add_grid("/planar/grid", width=1.4, height=1.4, cell_size=0.1, section_size=0.5, plane="xy")
+        scene.add_frame("/planar/world", axes_length=0.08, axes_radius=0.004)
+        self.surface = scene.add_frame("/planar/surface", show_axes=True, axes_length=0.1, axes_radius=0.005,
+                                       visible=False)
+        scene.add_box("/planar/surface/wall", color=SURFACE_COLOR, dimensions=(1.4, 0.012, 0.05),
+                      position=(0.0, -0.006, 0.025))
+        scene.add_label("/planar/surface/label", "surface", position=(0.0, -0.03, 0.06))
+        self.probes = {
+            "arm": self._probe("arm", ARM_COLOR, None, self.probe_radius, 0.0),
+            # The command and the reference: thinner, on top of the arm's body, so that all three stay visible
+            # when they coincide.
+            "command": self._probe("command", COMMAND_COLOR, 0.7, 0.45 * self.probe_radius, 2.2 * self.probe_radius),
+            "reference": self._probe("reference", REFERENCE_COLOR, 0.7, 0.3 * self.probe_radius,
+                                     3.2 * self.probe_radius),
+        }
+
+    def _probe(self, name: str, color: tuple[int, int, int], opacity: float | None, radius: float,
+               lift: float) -> viser.FrameHandle:
+        scene = self.server.scene
+        root = scene.add_frame(f"/planar/{name}", show_axes=False, visible=False)
+        length = self.probe_length
+        height = radius + lift
+        scene.add_cylinder(f"/planar/{name}/body", radius=radius, height=length, color=color, opacity=opacity,
+                           wxyz=_Y_QUARTER, position=(-length / 2 - radius, 0.0, height))
+        scene.add_icosphere(f"/planar/{name}/tip", radius=radius, color=color, opacity=opacity,
+                            position=(-radius, 0.0, height))
+        return root
+
+    def update(self, view: SceneView) -> None:
+        surface = view.frames.get("surface")
+        self.surface.visible = surface is not None
+        if surface is not None:
+            _place(self.surface, np.array([surface[0], surface[1], 0.0]), _about_z(float(surface[2])))
+        for name, pose in (("arm", view.arm_pose), ("command", view.command_pose),
+                           ("reference", view.reference_pose)):
+            handle = self.probes[name]
+            handle.visible = pose is not None and pose.shape == (3,)
+            if handle.visible:
+                _place(handle, np.array([pose[0], pose[1], 0.0]), _about_z(float(pose[2])))
+
+    def status(self) -> dict:
+        return {"scene": self.kind, "meshes": "none"}
+
+    def remove(self) -> None:
+        self.server.scene.reset()
+
+
+class PoseScene:
+    """The pose-space task: Baxter's meshes (when available), frames, probe, command and reference."""
+
+    kind = "pose"
+    probe_length = 0.10  # in m, the probe body behind its tip along -z
+
+    def __init__(self, server: viser.ViserServer, meshes: bool) -> None:
+        self.server = server
+        scene = server.scene
+        server.initial_camera.position = (1.6, -1.15, 0.5)
+        server.initial_camera.look_at = (0.5, -0.05, -0.05)
+        server.initial_camera.up = (0.0, 0.0, 1.0)
+        _add_lights(server, "/pose/lights")
+        scene.add_grid("/pose/grid", width=3.0, height=3.0, cell_size=0.25, section_size=1.0, plane="xy",
+                       position=(0.0, 0.0, -0.93))
+        scene.add_frame("/pose/world", axes_length=0.15, axes_radius=0.006)
+        self.frames: dict[str, viser.FrameHandle] = {}
+        self.probes = {
+            "arm": self._probe("arm", ARM_COLOR, None, 0.08),
+            "command": self._probe("command", COMMAND_COLOR, 0.45, 0.06),
+            "reference": self._probe("reference", REFERENCE_COLOR, 0.35, 0.06),
+        }
+        self._meshes_state = "none"
+        self._q_shown: np.ndarray | None = None
+        self._viz = None
+        self._q_full: Callable[[np.ndarray], np.ndarray] | None = None
+        self._lock = threading.Lock()
+        if meshes:
+            self._meshes_state = "loading"
+            threading.Thread(target=self._load_meshes, name="operator-console-meshes", daemon=True).start()
+
+    def _probe(self, name: str, color, opacity: float | None, axes: float) -> viser.FrameHandle:
+        scene = self.server.scene
+        root = scene.add_frame(f"/pose/{name}", show_axes=True, axes_length=axes, axes_radius=axes / 16,
+                               visible=False)
+        scene.add_cylinder(f"/pose/{name}/body", radius=0.01, height=self.probe_length, color=color,
+                           opacity=opacity, position=(0.0, 0.0, -self.probe_length / 2))
+        scene.add_icosphere(f"/pose/{name}/tip", radius=0.012, color=color, opacity=opacity)
+        return root
+
+    def _frame(self, name: str) -> viser.FrameHandle:
+        handle = self.frames.get(name)
+        if handle is None:
+            scene = self.server.scene
+            handle = scene.add_frame(f"/pose/frames/{name}", axes_length=0.12, axes_radius=0.006)
+            if name == "surface":
+                scene.add_box(f"/pose/frames/{name}/plate", color=SURFACE_COLOR, dimensions=(0.3, 0.3, 0.006),
+                              opacity=0.6, position=(0.0, 0.0, -0.003))
+            scene.add_label(f"/pose/frames/{name}/label", name, position=(0.0, 0.0, 0.03))
+            self.frames[name] = handle
+        return handle
+
+    def _load_meshes(self) -> None:
+        """Build Baxter's full model and visual geometry and load the meshes into the scene (seconds)."""
+        t0 = time.monotonic()
+        try:
+            import pinocchio as pin
+            from pinocchio.visualize import ViserVisualizer
+
+            from teleassist.robots.baxter import build_baxter_model
+
+            model = build_baxter_model()
+            visual = baxter_visual_model(model.full_model)
+            viz = ViserVisualizer(model.full_model, pin.GeometryModel(), visual)
+            viz.initViewer(viewer=self.server)
+            viz.loadViewerModel(rootNodeName="/pose/baxter")
+            q_neutral = pin.neutral(model.full_model)
+
+            def q_full(q: np.ndarray) -> np.ndarray:
+                full = q_neutral.copy()
+                full[model.full_index] = q
+                return full
+
+            with self._lock:
+                self._viz, self._q_full, self._meshes_state = viz, q_full, "ready"
+            logger.info("Baxter's meshes loaded (%d visuals) in %.1f s", visual.ngeoms, time.monotonic() - t0)
+        except Exception:  # the view goes on without meshes; the page says so
+            logger.exception("could not load Baxter's meshes: the 3D view shows frames only")
+            with self._lock:
+                self._meshes_state = "failed"
+
+    def update(self, view: SceneView) -> None:
+        for name, pose in view.frames.items():
+            if pose.shape == (7,):
+                _place(self._frame(name), pose[:3], pose[3:])
+        for name, handle in self.frames.items():
+            handle.visible = name in view.frames
+        for name, pose in (("arm", view.arm_pose), ("command", view.command_pose),
+                           ("reference", view.reference_pose)):
+            handle = self.probes[name]
+            handle.visible = pose is not None and pose.shape == (7,)
+            if handle.visible:
+                _place(handle, pose[:3], pose[3:])
+        with self._lock:
+            viz, q_full = self._viz, self._q_full
+        q = view.joint_positions
+        if viz is not None and q_full is not None and q is not None and q.shape == (14,) and (
+                self._q_shown is None or np.max(np.abs(q - self._q_shown)) > JOINT_STEP):
+            viz.display(q_full(q))
+            self._q_shown = q.copy()
+
+    def status(self) -> dict:
+        with self._lock:
+            return {"scene": "baxter" if self._meshes_state != "none" else self.kind, "meshes": self._meshes_state}
+
+    def remove(self) -> None:
+        self.server.scene.reset()
+
+
+def _floats(text: str | None, default: str) -> np.ndarray:
+    return np.array([float(v) for v in (text or default).split()])
+
+
+def baxter_visual_model(full_model):
+    """Baxter's visual geometry, read from its URDF, with the meshes referenced by path only.
+
+    ``pin.buildGeomFromUrdf`` would also load every mesh into a collision structure (seconds, holding the
+    interpreter lock, so that the command loop would stall meanwhile); the viewer only needs each visual's link,
+    placement, mesh file, scale and colour, and loads the meshes itself (``ViserVisualizer``, through trimesh and
+    pycollada for Baxter's ``.DAE`` files). Boxes, cylinders and spheres become coal shapes.
+
+    Parameters
+    ----------
+    full_model : pinocchio.Model
+        The URDF's 19-DOF model (:attr:`teleassist.robots.baxter.BaxterModel.full_model`).
+
+    Returns
+    -------
+    visual_model : pinocchio.GeometryModel
+    """
+    import xml.etree.ElementTree as ET
+
+    import coal
+    import pinocchio as pin
+    from example_robot_data.robots_loader import BaxterLoader, getModelPath
+
+    from teleassist.robots.baxter import baxter_urdf_path
+
+    subpath = f"{BaxterLoader.path}/{BaxterLoader.urdf_subpath}/{BaxterLoader.urdf_filename}"
+    package_dir = Path(getModelPath(subpath)).parent.parent  # where package:// URIs point, as the loader does
+    root = ET.parse(baxter_urdf_path()).getroot()
+    colours = {m.get("name"): _floats(m.find("color").get("rgba"), "0.9 0.9 0.9 1")
+               for m in root.findall("material") if m.find("color") is not None}
+    geometry = pin.GeometryModel()
+    for link in root.findall("link"):
+        name = link.get("name")
+        if not full_model.existFrame(name):
+            continue
+        frame_id = full_model.getFrameId(name)
+        frame = full_model.frames[frame_id]
+        for i, visual in enumerate(link.findall("visual")):
+            origin = visual.find("origin")
+            xyz = _floats(None if origin is None else origin.get("xyz"), "0 0 0")
+            rpy = _floats(None if origin is None else origin.get("rpy"), "0 0 0")
+            placement = frame.placement * pin.SE3(pin.rpy.rpyToMatrix(*rpy), xyz)
+            shape = visual.find("geometry")[0]
+            path, scale = "", np.ones(3)
+            if shape.tag == "mesh":
+                path = str(package_dir / shape.get("filename").removeprefix("package://"))
+                scale = _floats(shape.get("scale"), "1 1 1")
+                geom = coal.BVHModelOBBRSS()  # empty: the viewer reads the mesh from path
+            elif shape.tag == "box":
+                geom = coal.Box(*_floats(shape.get("size"), "0 0 0"))
+            elif shape.tag == "cylinder":
+                geom = coal.Cylinder(float(shape.get("radius")), float(shape.get("length")))
+            elif shape.tag == "sphere":
+                geom = coal.Sphere(float(shape.get("radius")))
+            else:
+                continue
+            material = visual.find("material")
+            colour = colours.get(None if material is None else material.get("name"), np.array([0.9, 0.9, 0.9, 1.0]))
+            if material is not None and material.find("color") is not None:
+                colour = _floats(material.find("color").get("rgba"), "0.9 0.9 0.9 1")
+            obj = pin.GeometryObject(f"{name}_{i}", frame.parentJoint, frame_id, placement, geom, path, scale)
+            obj.meshColor = colour
+            geometry.addGeometryObject(obj)
+    return geometry
+
+
+class SceneUpdater:
+    """Owns the viser scene: builds the scene for the arm's space and redraws it at ``rate_hz``.
+
+    Parameters
+    ----------
+    server : viser.ViserServer
+    view : callable
+        ``view() -> SceneView`` (:meth:`Teleop.scene_view`).
+    robot : {"auto", "planar", "baxter"}, default="auto"
+        ``auto`` picks the scene from the first arm state (Baxter's meshes when it carries 14 joints);
+        ``planar`` / ``baxter`` build that scene at once (``baxter`` starts loading the meshes at start-up).
+    rate_hz : float, default=30.0
+    """
+
+    def __init__(self, server: viser.ViserServer, view: Callable[[], SceneView], robot: str = "auto",
+                 rate_hz: float = 30.0) -> None:
+        if robot not in ROBOTS:
+            raise ValueError(f"robot must be one of {ROBOTS}, got {robot!r}")
+        self.server = server
+        self.view = view
+        self.robot = robot
+        self.rate_hz = rate_hz
+        self._scene: PlanarScene | PoseScene | None = None
+        self._lock = threading.Lock()
+        self.errors = 0
+        if robot == "planar":
+            self._scene = PlanarScene(server)
+        elif robot == "baxter":
+            self._scene = PoseScene(server, meshes=True)
+
+    def status(self) -> dict:
+        with self._lock:
+            scene = self._scene
+        out = scene.status() if scene is not None else {"scene": "none", "meshes": "none"}
+        out["clients"] = len(self.server.get_clients())
+        return out
+
+    def _scene_for(self, view: SceneView) -> PlanarScene | PoseScene | None:
+        scene = self._scene
+        if view.space is None or (scene is not None and self.robot != "auto"):
+            return scene
+        wanted = {"planar": "planar", "pose": "pose"}.get(view.space)
+        if wanted is None or (scene is not None and scene.kind == wanted):
+            return scene
+        if scene is not None:
+            scene.remove()
+        logger.info("3D view: %s scene", wanted)
+        if wanted == "planar":
+            return PlanarScene(self.server)
+        meshes = view.joint_positions is not None and view.joint_positions.shape == (14,)
+        return PoseScene(self.server, meshes=meshes)
+
+    def run(self, stop: threading.Event) -> None:
+        """Redraw until ``stop`` is set (a thread's target)."""
+        period = 1.0 / self.rate_hz
+        next_t = time.monotonic()
+        while not stop.is_set():
+            try:
+                view = self.view()
+                scene = self._scene_for(view)
+                with self._lock:
+                    self._scene = scene
+                if scene is not None:
+                    with self.server.atomic():
+                        scene.update(view)
+            except Exception:  # keep drawing; a broken frame must not stop the view
+                self.errors += 1
+                if self.errors == 1:
+                    logger.exception("3D view update failed")
+            next_t += period
+            if next_t < time.monotonic() - 5 * period:
+                next_t = time.monotonic()
+            stop.wait(max(0.0, next_t - time.monotonic()))

@@ -1,0 +1,531 @@
+"""The operator console's web mode: the page, its websocket, the 3D view and the calls to model-training.
+
+One HTTP port (``--web-host``, ``--web-port``) serves everything the browser needs, from this machine only (no
+CDN, no outside request):
+
+=================================  ==========================================================================
+``GET /``                          the page (``static/index.html``, ``console.js``, ``console.css``)
+``WS  /ws``                        the page's channel: state out at ``ui_rate_hz``, the operator's input in
+``GET /viewer/``                   viser's client (the 3D view, in an iframe of the page)
+``WS  /viewer/ws``                 relayed to the viser server, which listens on 127.0.0.1 on a port of its own
+``GET /api/status``                the state the page shows, as JSON
+``GET /api/models``                model-training's models and the namespace's active model
+``PUT|DELETE /api/active-model``   switch (``{"model_id", "version"}``) or clear the active model
+``GET /api/demonstrations``        model-training's demonstrations
+``POST /api/recording/start``      start recording a demonstration ``{"name"}``
+``POST /api/recording/stop``       stop it (kept in the console until uploaded)
+``POST /api/recording/upload``     upload the stopped recording to model-training
+``POST /api/training-jobs``        train ``{"model_id", "demonstrations", "n_components"}``
+``GET /api/training-jobs/{id}``    follow a training
+``GET /healthz``                   liveness
+=================================  ==========================================================================
+
+The API token of model-training stays in the console (TELEASSIST_API_TOKEN); the browser never sees it. The
+page's requests are guarded against other web sites: the ``Host`` header must be one of ``allowed_hosts``,
+the page's websocket and mutating requests must come from the page's own origin, and bodies must be JSON (so that
+a cross-site form cannot post them). The 3D view's websocket carries a per-instance token instead, handed to the
+page in its ``hello``: its iframe is loaded from the other loopback name (127.0.0.1 and localhost are two sites to
+the browser, so the view gets a renderer process of its own, and its software-rendered WebGL frames, where there is
+no GPU, cannot stall the page's input; see ``static/console.js``).
+
+Messages on ``/ws`` (JSON):
+
+- server to page: ``{"type": "hello", "client", "instance", "viewer_token"}`` once, then ``{"type": "state", ...}``
+  (:meth:`~services.operator_console.teleop.Teleop.snapshot`), and ``{"type": "error", "text"}``;
+- page to server: ``{"type": "input", "twist": [6 numbers in -1..1], "deadman": bool, "fine": bool, "source"}``
+  (at least every ``input_timeout_s / 2`` while the page is open), ``{"type": "settings", "changes": {...}}``,
+  ``{"type": "pause"}``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import ipaddress
+import json
+import logging
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import uvicorn
+import viser
+import websockets
+import zenoh
+from starlette.applications import Starlette
+from starlette.concurrency import run_in_threadpool
+from starlette.middleware import Middleware
+from starlette.middleware.trustedhost import TrustedHostMiddleware
+from starlette.requests import Request
+from starlette.responses import FileResponse, JSONResponse, Response
+from starlette.routing import Mount, Route, WebSocketRoute
+from starlette.staticfiles import StaticFiles
+from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
+
+from services.operator_console.jog import JogSettings
+from services.operator_console.scene import SceneUpdater
+from services.operator_console.teleop import ConsoleError, OperatorSettings, Teleop
+from services.operator_console.training_client import TrainingApiError, TrainingClient
+from teleassist.keys import Keys
+from teleassist.transport import zenoh_config
+
+__all__ = ["STATIC_DIR", "WebOptions", "allowed_hosts_for", "create_app", "run_web"]
+
+logger = logging.getLogger("teleassist.operator_console.web")
+
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+VISER_CLIENT = Path(viser.__file__).resolve().parent / "client" / "build" / "index.html"
+SERVER_START_TIMEOUT_S = 10.0
+SHUTDOWN_TIMEOUT_S = 5.0
+MAX_MESSAGE_BYTES = 64 * 1024  # largest message accepted from the page on /ws
+
+
+@dataclass(frozen=True)
+class WebOptions:
+    """What :func:`create_app` needs besides the loop.
+
+    Parameters
+    ----------
+    viser_port : int
+        Where the viser server listens on 127.0.0.1.
+    allowed_hosts : tuple of str
+        Accepted ``Host`` header names (``"*"``: any).
+    ui_rate_hz : float
+        Rate of the state messages to each page.
+    frame : str
+        The task frame demonstrations and trainings use.
+    """
+
+    viser_port: int
+    allowed_hosts: tuple[str, ...] = ("127.0.0.1", "localhost", "[::1]")
+    ui_rate_hz: float = 20.0
+    frame: str = "surface"
+
+
+def allowed_hosts_for(web_host: str) -> tuple[str, ...]:
+    """The ``Host`` names to accept: the loopback names when bound to loopback, any otherwise.
+
+    A page bound to 127.0.0.1 can only be reached from this machine, and checking the name defeats DNS
+    rebinding (a foreign site's name resolving to 127.0.0.1). Bound to another address the console is meant to
+    be reached by whatever name the network gives it.
+    """
+    loopback = ("127.0.0.1", "localhost", "[::1]", "::1")
+    if web_host in ("localhost",):
+        return loopback
+    try:
+        if ipaddress.ip_address(web_host).is_loopback:
+            return loopback
+    except ValueError:
+        return (web_host, *loopback)
+    return ("*",)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Guards
+# ------------------------------------------------------------------------------------------------------------------
+
+
+def _same_origin(headers: Any) -> bool:
+    """Whether the request's ``Origin`` (if any) is the page's own: same host and port as ``Host``."""
+    origin = headers.get("origin")
+    if origin is None:
+        return True  # not a browser's cross-origin request (curl, tests, same-origin GET)
+    host = headers.get("host", "")
+    parts = urlsplit(origin)
+    return parts.scheme in ("http", "https") and parts.netloc == host
+
+
+def _error(status: int, detail: str) -> JSONResponse:
+    return JSONResponse({"detail": detail}, status_code=status)
+
+
+async def _json_body(request: Request) -> dict:
+    """The request's JSON object body; raises ``_RefusedError`` for another content type or malformed JSON."""
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if content_type != "application/json":
+        raise _RefusedError(415, "send the body as application/json")
+    raw = await request.body()
+    if len(raw) > MAX_MESSAGE_BYTES:
+        raise _RefusedError(413, f"body larger than {MAX_MESSAGE_BYTES} bytes")
+    try:
+        body = json.loads(raw or b"{}")
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise _RefusedError(422, f"malformed JSON: {exc}") from None
+    if not isinstance(body, dict):
+        raise _RefusedError(422, "the body must be a JSON object")
+    return body
+
+
+class _RefusedError(Exception):
+    def __init__(self, status: int, detail: str) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The application
+# ------------------------------------------------------------------------------------------------------------------
+
+
+def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOptions) -> Starlette:
+    """The console's Starlette application (see the module docstring for the routes).
+
+    Parameters
+    ----------
+    teleop : Teleop
+        The loop whose state the page shows and whose input it feeds.
+    client : TrainingClient or None
+        model-training's REST client; None: the models and training panels say it is not configured.
+    options : WebOptions
+    """
+    instance = secrets.token_hex(8)
+    # The 3D view's iframe may come from another origin than the page (the other loopback name, so that the
+    # browser gives it a process of its own: see console.js); its websocket proves it was opened by this page with
+    # a token that only the page's own (same-origin) /ws hands out.
+    viewer_token = secrets.token_urlsafe(16)
+    viser_html = VISER_CLIENT.read_bytes()
+
+    def upstream() -> TrainingClient:
+        if client is None:
+            raise _RefusedError(503, "model-training is not configured: start the console with --api-url URL "
+                                "(env TELEASSIST_API_URL) and TELEASSIST_API_TOKEN")
+        return client
+
+    def guarded(handler):
+        async def endpoint(request: Request) -> Response:
+            if request.method not in ("GET", "HEAD") and not _same_origin(request.headers):
+                return _error(403, "cross-origin request refused")
+            try:
+                return JSONResponse(await handler(request))
+            except _RefusedError as exc:
+                return _error(exc.status, exc.detail)
+            except ConsoleError as exc:
+                return _error(409, str(exc))
+            except TrainingApiError as exc:
+                status = exc.status if 400 <= exc.status < 600 else 502
+                return _error(status, f"model-training: {exc.detail}")
+        return endpoint
+
+    async def page(request: Request) -> Response:
+        return FileResponse(STATIC_DIR / "index.html", headers={"Cache-Control": "no-store"})
+
+    async def favicon(request: Request) -> Response:
+        return FileResponse(STATIC_DIR / "favicon.svg", media_type="image/svg+xml")
+
+    async def viewer(request: Request) -> Response:
+        return Response(viser_html, media_type="text/html; charset=utf-8")
+
+    async def healthz(request: Request) -> Response:
+        return JSONResponse({"status": "ok", "service": "operator-console", "instance": instance})
+
+    async def status(request: Request) -> dict:
+        return teleop.snapshot()
+
+    async def models(request: Request) -> dict:
+        api = upstream()
+        data = await run_in_threadpool(api.models)
+        active = await run_in_threadpool(api.active_model)
+        return {"models": data, "active": active}
+
+    async def active_model(request: Request) -> dict:
+        api = upstream()
+        if request.method == "DELETE":
+            await run_in_threadpool(api.clear_active_model)
+            return await run_in_threadpool(api.active_model)
+        body = await _json_body(request)
+        model_id, version = body.get("model_id"), body.get("version")
+        if not isinstance(model_id, str) or not model_id:
+            raise _RefusedError(422, "model_id must be a non-empty string")
+        if version is not None and (isinstance(version, bool) or not isinstance(version, int)):
+            raise _RefusedError(422, "version must be an integer or null (the latest)")
+        return await run_in_threadpool(api.set_active_model, model_id, version)
+
+    async def demonstrations(request: Request) -> dict:
+        return {"demonstrations": await run_in_threadpool(upstream().demonstrations)}
+
+    async def recording(request: Request) -> dict:
+        action = request.path_params["action"]
+        body = await _json_body(request)
+        if action == "start":
+            return teleop.start_recording(body.get("name", ""))
+        if action == "stop":
+            return teleop.stop_recording()
+        if action == "upload":
+            api = upstream()
+            demo, document = teleop.pending_upload()
+            public = await run_in_threadpool(api.upload_demonstration, document)
+            teleop.mark_uploaded(public)
+            logger.info("uploaded the demonstration %r (%d samples) as %s", demo.name, demo.n_samples, public["id"])
+            return teleop.recording_status()
+        raise _RefusedError(404, f"unknown recording action {action!r}; use start, stop or upload")
+
+    async def training_jobs(request: Request) -> dict:
+        api = upstream()
+        if request.method == "GET":
+            return await run_in_threadpool(api.job, request.path_params["job_id"])
+        body = await _json_body(request)
+        model_id, demos = body.get("model_id"), body.get("demonstrations")
+        n_components = body.get("n_components")
+        if not isinstance(model_id, str) or not model_id:
+            raise _RefusedError(422, "model_id must be a non-empty string")
+        if not isinstance(demos, list) or not demos or not all(isinstance(d, str) for d in demos):
+            raise _RefusedError(422, "demonstrations must be a non-empty list of demonstration ids")
+        if n_components is not None and (isinstance(n_components, bool) or not isinstance(n_components, int)):
+            raise _RefusedError(422, "n_components must be an integer or null (chosen by BIC)")
+        space = teleop.snapshot()["space"]
+        if space is None:
+            raise _RefusedError(409, "no arm state yet: the console does not know the task's state space")
+        try:
+            return await run_in_threadpool(api.train, model_id, demos, space, [options.frame], n_components)
+        except ValueError as exc:
+            raise _RefusedError(422, str(exc)) from None
+
+    async def ws_page(ws: WebSocket) -> None:
+        if not _same_origin(ws.headers):
+            await ws.close(code=1008, reason="cross-origin websocket refused")
+            return
+        await ws.accept()
+        client_id = secrets.token_hex(6)
+        await ws.send_text(json.dumps({"type": "hello", "client": client_id, "instance": instance,
+                                       "viewer_token": viewer_token}))
+        sender = asyncio.create_task(_send_states(ws, teleop, client_id, options.ui_rate_hz))
+        try:
+            while True:
+                text = await ws.receive_text()
+                reply = _handle_page_message(teleop, client_id, text)
+                if reply is not None:
+                    await ws.send_text(json.dumps(reply))
+        except WebSocketDisconnect:
+            pass
+        finally:
+            teleop.inputs.remove(client_id)
+            sender.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await sender
+
+    async def ws_viewer(ws: WebSocket) -> None:
+        given = ws.query_params.get("token", "")
+        if not secrets.compare_digest(given.encode(), viewer_token.encode()):
+            await ws.close(code=1008, reason="the 3D view needs the token of the console's page")
+            return
+        await _relay(ws, options.viser_port)
+
+    routes = [
+        Route("/", page),
+        Route("/favicon.ico", favicon),
+        Route("/healthz", healthz),
+        Route("/viewer/", viewer),
+        WebSocketRoute("/viewer/ws", ws_viewer),
+        WebSocketRoute("/ws", ws_page),
+        Route("/api/status", guarded(status)),
+        Route("/api/models", guarded(models)),
+        Route("/api/active-model", guarded(active_model), methods=["PUT", "DELETE"]),
+        Route("/api/demonstrations", guarded(demonstrations)),
+        Route("/api/recording/{action}", guarded(recording), methods=["POST"]),
+        Route("/api/training-jobs", guarded(training_jobs), methods=["POST"]),
+        Route("/api/training-jobs/{job_id}", guarded(training_jobs)),
+        Mount("/static", StaticFiles(directory=STATIC_DIR), name="static"),
+    ]
+    middleware = [Middleware(TrustedHostMiddleware, allowed_hosts=list(options.allowed_hosts))]
+    return Starlette(routes=routes, middleware=middleware)
+
+
+def _handle_page_message(teleop: Teleop, client_id: str, text: str) -> dict | None:
+    """Apply one message from the page; an error message to send back, or None."""
+    if len(text) > MAX_MESSAGE_BYTES:
+        return {"type": "error", "text": f"message larger than {MAX_MESSAGE_BYTES} bytes ignored"}
+    try:
+        message = json.loads(text)
+        kind = message.get("type") if isinstance(message, dict) else None
+        if kind == "input":
+            teleop.inputs.update(client_id, message.get("twist"), message.get("deadman"),
+                                 message.get("fine", False), message.get("source", ""))
+        elif kind == "settings":
+            changes = message.get("changes")
+            if not isinstance(changes, dict):
+                raise ConsoleError("settings: 'changes' must be an object")
+            teleop.update_settings(changes)
+        elif kind == "pause":
+            teleop.inputs.release(client_id)
+        else:
+            raise ConsoleError(f"unknown message type {kind!r}; expected input, settings or pause")
+    except json.JSONDecodeError as exc:
+        teleop.counters.increment("input_rejected")
+        return {"type": "error", "text": f"malformed JSON: {exc}"}
+    except ConsoleError as exc:
+        teleop.counters.increment("input_rejected")
+        return {"type": "error", "text": str(exc)}
+    return None
+
+
+async def _send_states(ws: WebSocket, teleop: Teleop, client_id: str, rate_hz: float) -> None:
+    """Send the page its state at ``rate_hz``, paced by deadlines, until the socket closes."""
+    loop = asyncio.get_running_loop()
+    period = 1.0 / rate_hz
+    next_t = loop.time()
+    while ws.client_state == WebSocketState.CONNECTED:
+        snapshot = teleop.snapshot(client_id)
+        snapshot["type"] = "state"
+        await ws.send_text(json.dumps(snapshot))
+        next_t += period
+        if next_t < loop.time() - 5 * period:
+            next_t = loop.time()
+        await asyncio.sleep(max(0.0, next_t - loop.time()))
+
+
+async def _relay(ws: WebSocket, viser_port: int) -> None:
+    """Relay a page's viser websocket to the viser server on 127.0.0.1, both ways, until either side closes."""
+    subprotocols = list(ws.scope.get("subprotocols", []))
+    try:
+        upstream = await websockets.connect(
+            f"ws://127.0.0.1:{viser_port}", subprotocols=subprotocols or None, max_size=None, compression=None,
+            open_timeout=5,
+        )
+    except (TimeoutError, OSError, websockets.WebSocketException) as exc:
+        logger.warning("the 3D view's server did not answer: %s", exc)
+        await ws.close(code=1011)
+        return
+    async with upstream:
+        await ws.accept(subprotocol=upstream.subprotocol)
+
+        async def page_to_viser() -> None:
+            while True:
+                message = await ws.receive()
+                if message["type"] == "websocket.disconnect":
+                    return
+                data = message.get("bytes")
+                await upstream.send(data if data is not None else message.get("text", ""))
+
+        async def viser_to_page() -> None:
+            async for data in upstream:
+                if isinstance(data, bytes):
+                    await ws.send_bytes(data)
+                else:
+                    await ws.send_text(data)
+
+        tasks = {asyncio.create_task(page_to_viser()), asyncio.create_task(viser_to_page())}
+        _, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        for task in pending:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+    if ws.client_state == WebSocketState.CONNECTED:
+        with contextlib.suppress(Exception):
+            await ws.close()
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The service
+# ------------------------------------------------------------------------------------------------------------------
+
+
+def _start_viser() -> viser.ViserServer:
+    """A viser server on 127.0.0.1 (a free port), configured for an embedded view; its banner is not printed."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host="127.0.0.1", port=0, label="teleassist", verbose=False)
+    server.gui.configure_theme(show_logo=False, show_share_button=False, dark_mode=False)
+    server.gui.main_panel.minimize()
+    # No environment map and no shadows: both cost the page seconds of main-thread time where WebGL runs in
+    # software (a machine without a GPU, a headless browser), starving the page's input; the default lights remain.
+    server.scene.configure_environment_map(hdri=None)
+    server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+    return server
+
+
+def run_web(config: Any, stop: threading.Event) -> int:
+    """Run the web console until ``stop`` is set (or ``config.duration_s`` elapses).
+
+    Parameters
+    ----------
+    config : services.operator_console.service.Config
+    stop : threading.Event
+
+    Returns
+    -------
+    exit_code : int
+        0 after a clean stop; 1 if the HTTP server could not start (e.g. the port is taken).
+    """
+    keys = Keys(config.namespace)
+    if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
+        # uvicorn logs every websocket's URL (the 3D view's carries its token) and viser's websockets server every
+        # connection: only with --log-level DEBUG.
+        for name in ("uvicorn.error", "websockets.server"):
+            logging.getLogger(name).setLevel(logging.WARNING)
+    settings = OperatorSettings(
+        jog=JogSettings(linear_speed=config.linear_speed, angular_speed=config.angular_speed,
+                        max_lead=config.max_lead),
+        position_variance=config.position_variance, orientation_variance=config.orientation_variance,
+    )
+    teleop = Teleop(keys, rate_hz=config.rate_hz, settings=settings, state_timeout_s=config.state_timeout_s,
+                    input_timeout_s=config.input_timeout_s, record_rate_hz=config.record_rate_hz, frame=config.frame)
+    client = TrainingClient(config.upload_url, config.api_token, config.namespace) if config.upload_url else None
+    viser_server = _start_viser()
+    updater = SceneUpdater(viser_server, teleop.scene_view, robot=config.robot, rate_hz=20.0)
+    teleop.viewer_status = updater.status
+    options = WebOptions(viser_port=viser_server.get_port(), allowed_hosts=allowed_hosts_for(config.web_host),
+                         frame=config.frame)
+    app = create_app(teleop, client, options)
+    server = uvicorn.Server(uvicorn.Config(
+        app, host=config.web_host, port=config.web_port, log_config=None, access_log=False, lifespan="off",
+        timeout_graceful_shutdown=2, ws_max_size=16 * 1024 * 1024,
+    ))
+    exit_code = 0
+    threads: list[threading.Thread] = []
+    try:
+        with zenoh.open(zenoh_config(config.zenoh)) as session:
+            threads = [
+                threading.Thread(target=teleop.run, args=(session, stop), name="operator-console-loop", daemon=True),
+                threading.Thread(target=updater.run, args=(stop,), name="operator-console-scene", daemon=True),
+                threading.Thread(target=server.run, name="operator-console-http", daemon=True),
+            ]
+            for thread in threads:
+                thread.start()
+            http = threads[2]
+            deadline = time.monotonic() + SERVER_START_TIMEOUT_S
+            while not server.started and http.is_alive() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if not server.started:
+                logger.error("the web console could not listen on %s:%d (is the port taken?)", config.web_host,
+                             config.web_port)
+                exit_code = 1
+                stop.set()
+            else:
+                port = server.servers[0].sockets[0].getsockname()[1] if server.servers else config.web_port
+                logger.info(
+                    "operator console (web) on http://%s:%d/ ; 3D view relayed to viser on 127.0.0.1:%d; publishing "
+                    "%s at %.0f Hz; reading %s, %s, %s, %s; model-training %s", config.web_host, port,
+                    options.viser_port, keys.operator_command, config.rate_hz, keys.arm_state, keys.task_frames,
+                    keys.reference, keys.fusion_status, config.upload_url or "not configured",
+                )
+            end = None if config.duration_s is None else time.monotonic() + config.duration_s
+            while not stop.is_set():
+                if end is not None and time.monotonic() >= end:
+                    logger.info("--duration-s %.3g s elapsed, stopping", config.duration_s)
+                    break
+                stop.wait(0.2)
+                if not http.is_alive() or not threads[0].is_alive():
+                    logger.error("the %s thread stopped unexpectedly",
+                                 "HTTP" if not http.is_alive() else "command loop")
+                    exit_code = 1
+                    break
+                logger.debug("counters: %s", teleop.counters.snapshot())
+            stop.set()
+            server.should_exit = True
+            for thread in threads:
+                thread.join(SHUTDOWN_TIMEOUT_S)
+    finally:
+        stop.set()
+        server.should_exit = True
+        with contextlib.redirect_stdout(io.StringIO()):
+            viser_server.stop()
+        if client is not None:
+            client.close()
+    logger.info("operator console stopped")
+    return exit_code
