@@ -35,7 +35,9 @@ _NUMBERS = (
     ("--model-query-timeout-s", "model_query_timeout_s", "timeout of one active-model query, in s"),
     ("--model-error-display-s", "model_error_display_s", "how long a rejected model shows as MODEL_ERROR, in s"),
     ("--status-rate-hz", "status_rate_hz", "rate of FusionStatus messages, in Hz"),
+    ("--max-rate-factor", "max_rate_factor", "bound of the input-driven tick rate, as a multiple of --rate-hz"),
 )
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
 
 
 def _env_name(flag: str) -> str:
@@ -50,6 +52,17 @@ def _finite_float(text: str) -> float:
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
     return value
+
+
+def _env_bool(environ: Mapping[str, str], name: str, default: bool) -> bool:
+    text = environ.get(name)
+    if text is None:
+        return default
+    if text.strip().lower() in _TRUE:
+        return True
+    if text.strip().lower() in _FALSE:
+        return False
+    raise ValueError(f"{name} must be one of {', '.join(_TRUE + _FALSE)}, got {text!r}")
 
 
 def build_parser(environ: Mapping[str, str] | None = None) -> argparse.ArgumentParser:
@@ -73,6 +86,11 @@ def build_parser(environ: Mapping[str, str] | None = None) -> argparse.ArgumentP
             help=f"{text} (env {env_name}; {default})",
         )
     parser.add_argument(
+        "--no-wake-on-input", dest="wake_on_input", action="store_false", default=None,
+        help="tick only every 1 / --rate-hz s, not as soon as a command or arm state arrives "
+        "(env TELEASSIST_WAKE_ON_INPUT=0)",
+    )
+    parser.add_argument(
         "--duration-s", type=_finite_float, default=env.get("TELEASSIST_DURATION_S"),
         help="run for this long, then exit 0 (env TELEASSIST_DURATION_S; default: until SIGINT/SIGTERM)",
     )
@@ -86,10 +104,15 @@ def build_parser(environ: Mapping[str, str] | None = None) -> argparse.ArgumentP
 
 def config_from_args(args: argparse.Namespace, environ: Mapping[str, str] | None = None) -> Config:
     """The :class:`Config` of parsed arguments (raises ``ValueError`` for an invalid setting)."""
+    env = os.environ if environ is None else environ
+    wake_on_input = args.wake_on_input
+    if wake_on_input is None:
+        wake_on_input = _env_bool(env, "TELEASSIST_WAKE_ON_INPUT", Config.wake_on_input)
     return Config(
         namespace=args.namespace,
         zenoh=zenoh_options_from_args(args, environ),
         duration_s=args.duration_s,
+        wake_on_input=wake_on_input,
         **{attribute: getattr(args, attribute) for _, attribute, _ in _NUMBERS},
     )
 

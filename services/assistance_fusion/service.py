@@ -1,6 +1,7 @@
 """The assistance-fusion service: operator command + arm state + task frames + task model -> reference.
 
-One tick, every ``1 / rate_hz`` s (:class:`FusionLoop`):
+One tick as soon as a new ``OperatorCommand`` or ``ArmState`` has been handed over, and otherwise every
+``1 / rate_hz`` s, so that stale inputs and holds are still detected on time (:class:`FusionLoop`):
 
 1. take the newest ``OperatorCommand``, ``ArmState`` and ``TaskFrames`` from their one-slot subscribers (decoded,
    validated and put in order by :class:`~teleassist.transport.LatestSlot` on Zenoh's threads), and swap in a
@@ -19,6 +20,13 @@ One tick, every ``1 / rate_hz`` s (:class:`FusionLoop`):
      discrete LQR gains of the result (``NO_WARNING``);
 3. publish the ``Reference`` (``keys.reference``), and a ``FusionStatus`` (``keys.fusion_status``) at
    ``status_rate_hz``.
+
+The subscriber callbacks only hand the newest message over and raise a :class:`~.state.Wakeup` that the loop
+waits on, with its next deadline as the timeout: a command is fused within the time it takes to wake a thread,
+not up to a period later. A tick started by an input moves the next deadline one period after it. Input-driven
+ticks are bounded by a token bucket (:class:`~.state.RateBound`, ``max_rate_factor * rate_hz`` on average,
+bursts of :data:`WAKE_BURST`): inputs arriving faster are coalesced (the newest wins), so a flood of commands
+cannot starve the loop or the machine.
 
 Model announcements (``ActiveModel`` on ``keys.active_model``) are validated and built by :class:`ModelLoader` on
 its own thread, which also queries the active model at start-up until it has an answer, so that a restarted
@@ -50,7 +58,10 @@ from services.assistance_fusion.state import (
     ModelHandover,
     ModelUpdate,
     PassthroughPair,
+    RateBound,
     RejectLog,
+    Wakeup,
+    WakingSlot,
     load_model,
     passthrough_pair,
     warm_kernels,
@@ -92,6 +103,8 @@ MAX_LAG_PERIODS = 5  # a loop further behind than this many periods skips ahead 
 TICK_ERROR_LOG_PERIOD_S = 1.0  # at most one log line per this period about failing ticks
 LOOP_STALL_S = 1.0  # health says "error" when the loop has not ticked for this long
 PREWARMED_SPACES = ("planar", "pose")  # passthrough pairs built before the loop starts
+WAKE_BURST = 2  # input-driven ticks allowed back to back (the token bucket's size)
+MAX_WAIT_S = 0.05  # longest single wait of the loop, in s: it looks at its stop event at least this often
 
 # Statuses under which the health is "ok"; every other one is "degraded" with its text.
 _HEALTHY = (StatusCode.NO_WARNING, StatusCode.NO_MODEL, StatusCode.OPERATOR_PAUSED)
@@ -105,6 +118,11 @@ _HOLD_COUNTERS = {
 
 LOOP_COUNTERS = (
     "ticks",
+    "input_ticks",  # ticks started by an arriving command or arm state
+    "deadline_ticks",  # ticks at the period: no input started one within it (or the loop was late)
+    "rate_limited_wakes",  # input-driven ticks delayed by the rate bound (the inputs meanwhile are coalesced)
+    "commands_used",  # distinct operator commands taken by a tick
+    "commands_fused",  # distinct operator commands named by a published reference
     "references",
     "overruns",
     "stale_state_ticks",
@@ -158,6 +176,10 @@ class Config:
         How long a rejected model shows as ``MODEL_ERROR`` in the status, in s.
     status_rate_hz : float
         Rate of ``FusionStatus`` messages, in Hz.
+    wake_on_input : bool
+        Tick as soon as a new operator command or arm state arrives (True), or only every ``1 / rate_hz`` s.
+    max_rate_factor : float
+        Input-driven ticks run at most at ``max_rate_factor * rate_hz`` on average (>= 1).
     duration_s : float or None
         Run for this long, then stop; None runs until stopped.
     """
@@ -176,6 +198,8 @@ class Config:
     model_query_timeout_s: float = 0.5
     model_error_display_s: float = 2.0
     status_rate_hz: float = 10.0
+    wake_on_input: bool = True
+    max_rate_factor: float = 2.0
     duration_s: float | None = None
 
     def __post_init__(self) -> None:
@@ -185,11 +209,18 @@ class Config:
         for name in (
             "rate_hz", "state_timeout_s", "command_timeout_s", "frames_timeout_s", "hold_variance", "control_dt_s",
             "control_cost", "min_variance", "model_query_period_s", "model_query_timeout_s", "status_rate_hz",
+            "max_rate_factor",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
                     or value <= 0:
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        if not isinstance(self.wake_on_input, bool):
+            raise ValueError(f"wake_on_input must be a bool, got {self.wake_on_input!r}")
+        if self.max_rate_factor < 1:
+            raise ValueError(
+                f"max_rate_factor must be >= 1 (the deadline ticks alone run at rate_hz), got {self.max_rate_factor!r}"
+            )
         if not math.isfinite(self.model_error_display_s) or self.model_error_display_s < 0:
             raise ValueError(f"model_error_display_s must be >= 0, got {self.model_error_display_s!r}")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s >= 0):
@@ -412,6 +443,9 @@ class FusionLoop:
     put_reference, put_status : callable
         ``put(payload: bytes)`` of the reference and status publishers.
     clock : callable, default=time.monotonic
+    wakeup : Wakeup, optional
+        Raised by the inputs that should start a tick at once (:class:`~.state.WakingSlot`); None ticks only
+        every ``1 / config.rate_hz`` s.
     """
 
     def __init__(
@@ -426,6 +460,7 @@ class FusionLoop:
         put_reference: Callable[[bytes], Any],
         put_status: Callable[[bytes], Any],
         clock: Callable[[], float] = time.monotonic,
+        wakeup: Wakeup | None = None,
     ) -> None:
         self.config = config
         self.commands = commands
@@ -437,6 +472,7 @@ class FusionLoop:
         self.put_reference = put_reference
         self.put_status = put_status
         self.clock = clock
+        self.wakeup = wakeup
         self._assist_config = config.assist_config
         self._passthrough: dict[str, PassthroughPair] = {}
         self._hold_covariance: dict[str, np.ndarray] = {}
@@ -455,6 +491,9 @@ class FusionLoop:
         self._next_error_log_t = -math.inf
         self._suppressed_errors = 0
         self._tick_us_max = 0
+        self._tick_us_total = 0
+        self._unfused_command_t: float | None = None  # arrival of the newest command no reference named yet
+        self._command_to_reference_us = 0
 
     # ---- set-up ---------------------------------------------------------------------------------------------
     def prewarm(self, spaces: tuple[str, ...] = PREWARMED_SPACES) -> None:
@@ -490,6 +529,7 @@ class FusionLoop:
         except Exception as exc:  # a bug or a numerical failure: hold, count, log (rate-limited)
             self._tick_failed(exc, now)
         tick_us = int(1e6 * (time.perf_counter() - t0))
+        self._tick_us_total += tick_us
         if tick_us > self._tick_us_max:
             self._tick_us_max = tick_us
 
@@ -497,6 +537,8 @@ class FusionLoop:
         item = self.commands.take()
         if item is not None:
             self._command = item
+            self._unfused_command_t = item[1]
+            self.counters.increment("commands_used")
         item = self.states.take()
         if item is not None:
             self._state = item
@@ -655,6 +697,10 @@ class FusionLoop:
             seq=self._reference_seq, stamp_ns=time.time_ns(),
         )
         self.put_reference(reference.encode())
+        if self._unfused_command_t is not None and command_seq >= 0:
+            self._command_to_reference_us += int(1e6 * (self.clock() - self._unfused_command_t))
+            self._unfused_command_t = None
+            self.counters.increment("commands_fused")
         self._reference_seq += 1
         self.counters.increment("references")
 
@@ -666,6 +712,8 @@ class FusionLoop:
             for name, value in slot.counters.snapshot().items():
                 counts[f"{prefix}_{name}"] = value
         counts["tick_us_max"] = self._tick_us_max
+        counts["tick_us_total"] = self._tick_us_total
+        counts["command_to_reference_us_total"] = self._command_to_reference_us
         counts["models_replaced_before_use"] = self.handover.n_replaced_
         return counts
 
@@ -679,7 +727,13 @@ class FusionLoop:
         return code, text
 
     def publish_status(self, now: float) -> None:
-        """Publish a ``FusionStatus``; its ``tick_us_max`` counter is the longest tick since the previous one, in us."""
+        """Publish a ``FusionStatus``.
+
+        Its ``tick_us_max`` counter is the longest tick since the previous status, ``tick_us_total`` the time spent
+        in ticks since the start, ``command_to_reference_us_total`` the sum over the ``commands_fused`` of the
+        time from a command's arrival (its subscriber callback) to the put of the first reference naming it, all
+        in us.
+        """
         code, text = self.display_status(now)
         loaded = self._loaded
         message = FusionStatus(
@@ -708,25 +762,36 @@ class FusionLoop:
 
     # ---- pacing ---------------------------------------------------------------------------------------------
     def run(self, stop: threading.Event, deadline: float | None = None) -> None:
-        """Tick at ``config.rate_hz`` until ``stop`` is set or ``deadline`` (monotonic, s) passes.
+        """Tick when an input arrives or a period passes, until ``stop`` is set or ``deadline`` (monotonic, s).
 
-        Paced by deadlines (``next_t += period``); a loop more than :data:`MAX_LAG_PERIODS` periods late skips
-        ahead and counts an overrun.
+        Without a :attr:`wakeup`, or while nothing arrives, the ticks are paced by deadlines
+        (``next_t += period``). A raised :attr:`wakeup` starts a tick at once if the rate bound
+        (:class:`~.state.RateBound`) has a token, else as soon as it has one; the next deadline is then one
+        period after that tick. A loop more than :data:`MAX_LAG_PERIODS` periods late skips ahead and counts an
+        overrun.
         """
-        period = 1.0 / self.config.rate_hz
-        status_period = 1.0 / self.config.status_rate_hz
+        cfg = self.config
+        period = 1.0 / cfg.rate_hz
+        status_period = 1.0 / cfg.status_rate_hz
         debug_period = 10.0
         next_t = self.clock()
+        bound = RateBound(cfg.max_rate_factor * cfg.rate_hz, WAKE_BURST, now=next_t)
         next_status = next_t
         next_debug = next_t + debug_period
         while not stop.is_set():
             now = self.clock()
             if deadline is not None and now >= deadline:
                 break
+            by_input = False
             if now < next_t:
-                time.sleep(next_t - now)
-                now = self.clock()
+                now, by_input = self._wait(next_t, now, bound, stop)
+                if not by_input and now < next_t:
+                    continue  # a MAX_WAIT_S slice ended: look at stop and the deadline again
+            if self.wakeup is not None:
+                self.wakeup.clear()  # before the tick takes the inputs: a later one raises it again
             self.tick(now)
+            bound.consume(now)
+            self.counters.increment("input_ticks" if by_input else "deadline_ticks")
             if now >= next_status:
                 try:
                     self.publish_status(now)
@@ -738,10 +803,33 @@ class FusionLoop:
             if now >= next_debug:
                 logger.debug("counters: %s", self.counter_snapshot())
                 next_debug = now + debug_period
-            next_t += period
+            next_t = now + period if by_input else next_t + period
             if self.clock() - next_t > MAX_LAG_PERIODS * period:
                 self.counters.increment("overruns")
                 next_t = self.clock()
+
+    def _wait(self, next_t: float, now: float, bound: RateBound, stop: threading.Event) -> tuple[float, bool]:
+        """Wait for an input, at most until ``next_t`` or a :data:`MAX_WAIT_S` slice; ``(now, by_input)``.
+
+        ``by_input`` is True when an input arrived before ``next_t`` and the rate bound lets it tick now (after
+        waiting for a token if need be).
+        """
+        wakeup = self.wakeup
+        if wakeup is None:
+            time.sleep(min(next_t - now, MAX_WAIT_S))
+            return self.clock(), False
+        woken = wakeup.wait(min(next_t - now, MAX_WAIT_S))
+        now = self.clock()
+        if not woken or now >= next_t:
+            return now, False
+        delay = bound.delay_s(now)
+        if delay > 0.0:  # too many input-driven ticks lately: coalesce what arrives until a token is there
+            self.counters.increment("rate_limited_wakes")
+            end = min(now + delay, next_t)
+            while now < end and not stop.is_set():
+                time.sleep(min(end - now, MAX_WAIT_S))
+                now = self.clock()
+        return now, now < next_t
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -789,15 +877,20 @@ def _install_signal_handlers(stop: threading.Event) -> dict[int, Any]:
 
 def _serve(session: zenoh.Session, keys: Keys, config: Config, stop: threading.Event) -> None:
     counters = Counters(LOOP_COUNTERS)
-    commands = LatestSlot(OperatorCommand, validate=_check_space_size)
-    states = LatestSlot(ArmState, validate=_check_space_size)
+    wakeup = Wakeup() if config.wake_on_input else None
+    if wakeup is not None:
+        commands = WakingSlot(OperatorCommand, wakeup, validate=_check_space_size)
+        states = WakingSlot(ArmState, wakeup, validate=_check_space_size)
+    else:
+        commands = LatestSlot(OperatorCommand, validate=_check_space_size)
+        states = LatestSlot(ArmState, validate=_check_space_size)
     frames = LatestSlot(TaskFrames, validate=_check_space_size)
     handover = ModelHandover()
     rejects = RejectLog()
     reference_pub = publisher_latest(session, keys.reference)
     status_pub = publisher_latest(session, keys.fusion_status, priority=zenoh.Priority.INTERACTIVE_HIGH)
     loop = FusionLoop(config, commands, states, frames, handover, rejects, counters, reference_pub.put,
-                      status_pub.put)
+                      status_pub.put, wakeup=wakeup)
     loop.prewarm()
     loader = ModelLoader(session, keys, config, handover, rejects, counters)
     subscribers = [
@@ -807,11 +900,12 @@ def _serve(session: zenoh.Session, keys: Keys, config: Config, stop: threading.E
         session.declare_subscriber(keys.active_model, loader.on_sample),
     ]
     logger.info(
-        "%s: zenoh mode %s, listen %s, connect %s; subscribes %s, %s, %s, %s; publishes %s, %s; %.0f Hz, "
+        "%s: zenoh mode %s, listen %s, connect %s; subscribes %s, %s, %s, %s; publishes %s, %s; %.0f Hz, %s, "
         "timeouts state %.3f s, command %.3f s, frames %.3f s",
         SERVICE, config.zenoh.mode, list(config.zenoh.listen), list(config.zenoh.connect), keys.operator_command,
         keys.arm_state, keys.task_frames, keys.active_model, keys.reference, keys.fusion_status, config.rate_hz,
-        config.state_timeout_s, config.command_timeout_s, config.frames_timeout_s,
+        f"woken by commands and states up to {config.max_rate_factor:g}x" if config.wake_on_input
+        else "not woken by inputs", config.state_timeout_s, config.command_timeout_s, config.frames_timeout_s,
     )
     loader.start()
     deadline = None if config.duration_s is None else time.monotonic() + config.duration_s

@@ -9,21 +9,28 @@
   :func:`~teleassist.assist.passthrough_tick` (no learned model: the operator's command with the LQR gains of its
   own covariance, paper eq. (10) with the operator's Gaussian alone) has its gain table and buffers.
 - :class:`RejectLog`: the last rejected model, shown as ``MODEL_ERROR`` for a while.
+- :class:`Wakeup` / :class:`WakingSlot`: a one-slot input hand-over that also wakes the loop, so that a new
+  operator command or arm state is fused as soon as it arrives instead of at the next tick boundary.
+- :class:`RateBound`: the token bucket that caps how often arriving inputs may wake the loop.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import math
 import threading
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
-from teleassist.messages import ActiveModel
+from teleassist.messages import ActiveModel, Message
 from teleassist.model_file import ModelFormatError, TaskModel, task_model_from_json
 from teleassist.spaces import StateSpace
+from teleassist.transport import LatestSlot
 
 __all__ = [
     "WARM_UP_VARIANCE",
@@ -32,7 +39,10 @@ __all__ = [
     "ModelUpdate",
     "PassthroughPair",
     "PassthroughTask",
+    "RateBound",
     "RejectLog",
+    "Wakeup",
+    "WakingSlot",
     "identity_state",
     "load_model",
     "passthrough_pair",
@@ -40,6 +50,7 @@ __all__ = [
 ]
 
 Array = NDArray[np.float64]
+M = TypeVar("M", bound=Message)
 
 WARM_UP_VARIANCE = 1e-2  # operator variance of the warm-up tick, in m^2 / rad^2 (its result is discarded)
 
@@ -283,3 +294,114 @@ class RejectLog:
         if last is None or now - last[1] > window_s:
             return None
         return last[0]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Waking the loop when an input arrives
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class Wakeup:
+    """A flag the input callbacks raise and the loop waits on, with its next deadline as the timeout.
+
+    A binary semaphore: a lock held while the flag is down, released to raise it. Handing a thread over through
+    one lock is about twice as quick in CPython as through a ``threading.Event`` (whose ``wait`` builds a
+    ``Condition`` waiter each time), and this hand-over is on the path of every command.
+
+    :meth:`wait` lowers the flag, and the loop lowers it again just before it takes its inputs, so no input is
+    missed: one handed over after the take raises the flag after that, and the next wait returns at once. One
+    handed over between the lowering and the take is used by that tick and leaves the flag raised: the next
+    wait returns at once for nothing new, a harmless extra tick.
+    """
+
+    def __init__(self) -> None:
+        self._flag = threading.Lock()
+        self._flag.acquire()  # held: the flag is down
+
+    def notify(self) -> None:
+        """Raise the flag (any thread; never blocks)."""
+        with contextlib.suppress(RuntimeError):  # RuntimeError: it is raised already
+            self._flag.release()
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` (s) for the flag; whether it was raised. Lowers it."""
+        return self._flag.acquire(timeout=max(0.0, timeout_s))
+
+    def clear(self) -> None:
+        """Lower the flag if it is raised (the loop, just before it takes its inputs)."""
+        self._flag.acquire(blocking=False)
+
+
+class WakingSlot(LatestSlot[M]):
+    """A :class:`~teleassist.transport.LatestSlot` that raises ``wakeup`` whenever it keeps a message.
+
+    The callback still only decodes, validates and hands over; rejected, duplicate and out-of-order messages do
+    not wake the loop.
+
+    Parameters
+    ----------
+    message_cls : type of Message
+    wakeup : Wakeup
+    **kwargs
+        Passed to :class:`~teleassist.transport.LatestSlot` (``validate``, ``ordered``, ``counters``, ``clock``).
+    """
+
+    def __init__(self, message_cls: type[M], wakeup: Wakeup, **kwargs: object) -> None:
+        super().__init__(message_cls, **kwargs)  # type: ignore[arg-type]
+        self.wakeup = wakeup
+
+    def offer(self, payload: bytes, stream: str = "") -> bool:
+        """:meth:`LatestSlot.offer <teleassist.transport.LatestSlot.offer>`, then wake the loop if kept."""
+        kept = super().offer(payload, stream)
+        if kept:
+            self.wakeup.notify()
+        return kept
+
+
+class RateBound:
+    """Token bucket bounding the rate of input-driven ticks: ``burst`` at once, ``rate_hz`` on average.
+
+    Every tick takes a token (none below zero); an input-driven tick waits until one is there, and the inputs
+    that arrive meanwhile are coalesced by the one-slot hand-overs (the newest wins). Over any interval of
+    length ``T`` at most ``burst + rate_hz * T`` ticks find a token. Pure bookkeeping on the caller's clock,
+    not thread-safe (the loop's own).
+
+    Parameters
+    ----------
+    rate_hz : float
+        Refill rate, in tokens per s (> 0).
+    burst : int, default=2
+        Bucket size: ticks allowed back to back after a quiet spell (>= 1).
+    now : float, default=0.0
+        Clock reading (s) at which the bucket is full.
+    """
+
+    #: A token count within this of a whole token counts as whole (refills accumulate rounding errors).
+    TOLERANCE = 1e-9
+
+    def __init__(self, rate_hz: float, burst: int = 2, now: float = 0.0) -> None:
+        if isinstance(rate_hz, bool) or not isinstance(rate_hz, int | float) or not math.isfinite(rate_hz) \
+                or rate_hz <= 0:
+            raise ValueError(f"rate_hz must be a positive finite number, got {rate_hz!r}")
+        if type(burst) is not int or burst < 1:
+            raise ValueError(f"burst must be an int >= 1, got {burst!r}")
+        self.rate_hz = rate_hz
+        self.burst = burst
+        self._tokens = float(burst)
+        self._t = now
+
+    def _refill(self, now: float) -> None:
+        if now > self._t:
+            self._tokens = min(float(self.burst), self._tokens + (now - self._t) * self.rate_hz)
+            self._t = now
+
+    def delay_s(self, now: float) -> float:
+        """Time (s) from ``now`` until a token is there; 0.0 if one is there now."""
+        self._refill(now)
+        missing = 1.0 - self._tokens
+        return 0.0 if missing <= self.TOLERANCE else missing / self.rate_hz
+
+    def consume(self, now: float) -> None:
+        """Take a token for a tick at ``now`` (the count stays >= 0)."""
+        self._refill(now)
+        self._tokens = max(0.0, self._tokens - 1.0)

@@ -28,7 +28,8 @@ import zenoh
 
 from services.assistance_fusion import SERVICE, Config, main
 from services.assistance_fusion.__main__ import build_parser, config_from_args
-from services.assistance_fusion.service import MAX_LAG_PERIODS
+from services.assistance_fusion.service import MAX_LAG_PERIODS, WAKE_BURST
+from services.assistance_fusion.state import RateBound, Wakeup, WakingSlot
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick
 from teleassist.keys import Keys
 from teleassist.messages import (
@@ -366,7 +367,9 @@ def test_stale_or_paused_command_holds_the_latched_pose(fusion):
     np.testing.assert_array_equal(held.authority, np.zeros(3))
     assert held.command_seq == last
     after_last = [r for r in h.references.since(start) if r.command_seq == last and r.status == StatusCode.NO_MODEL]
-    assert len(after_last) <= math.ceil(h.config.command_timeout_s * RATE_HZ) + MAX_LAG_PERIODS + 2
+    # The deadline ticks of the timeout, and one tick per arm state arriving meanwhile (each wakes the loop).
+    n_states = math.ceil(h.config.command_timeout_s / FEED_PERIOD_S) + 1
+    assert len(after_last) <= math.ceil(h.config.command_timeout_s * RATE_HZ) + n_states + MAX_LAG_PERIODS + 2
 
     # The arm moves while the command is stale: the reference stays at the latched pose.
     first_state = h.feeder.set("state", arm_state(p1))
@@ -526,18 +529,210 @@ def test_recovers_the_active_model_by_query_at_start_up(fusion, line_model):
     assert ref.model_id == task.model_id
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# Event-driven ticks
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def counts_between(before: Health, after: Health, *names: str) -> dict[str, int]:
+    return {name: after.counters[name] - before.counters[name] for name in names}
+
+
+def send_one_by_one(h: Harness, n_commands: int) -> tuple[list[Reference], Health, Health]:
+    """One arm state, then ``n_commands`` commands, each sent when the reference naming the previous one arrived.
+
+    Returns the references from the first command on, and the service's health before and after.
+    """
+    states = publisher_latest(h.session, h.keys.arm_state)
+    commands = publisher_latest(h.session, h.keys.operator_command)
+    assert wait_for_subscribers(states) and wait_for_subscribers(commands), "the service's subscribers did not match"
+    states.put(arm_state([0.1, 0.2, 0.0]).encode())
+    h.reference(lambda r: r.state_seq == 0, "a hold reference from the arm state")
+    before = h.health()
+    start = len(h.references)
+    for n in range(n_commands):
+        index = len(h.references)
+        commands.put(dataclasses.replace(command([0.3, -0.2, 0.01 * n]), seq=n).encode())
+        h.references.wait_for(lambda r, n=n: r.command_seq == n, f"a reference with command_seq {n}", index)
+    after = h.health()
+    return h.references.since(start), before, after
+
+
+def test_a_command_is_fused_when_it_arrives_not_at_the_next_tick(fusion):
+    # 10 Hz: a loop that fused commands only at its ticks would need a tick per command sent one by one. The rate
+    # bound is lifted so that only the wake-up is under test (the bound has its own tests below).
+    n_commands = 20
+    h = fusion(rate_hz=10.0, max_rate_factor=1000.0, state_timeout_s=60.0, command_timeout_s=60.0)
+    references, before, after = send_one_by_one(h, n_commands)
+
+    counts = counts_between(before, after, "deadline_ticks", "input_ticks", "commands_used", "commands_accepted",
+                            "commands_fused", "command_to_reference_us_total")
+    assert counts["commands_accepted"] == counts["commands_used"] == counts["commands_fused"] == n_commands, counts
+    assert counts["command_to_reference_us_total"] > 0, counts
+    assert counts["deadline_ticks"] < n_commands, counts  # so most were fused by a tick their arrival started
+    assert counts["input_ticks"] >= n_commands - counts["deadline_ticks"], counts
+    assert after.counters["ticks"] == after.counters["input_ticks"] + after.counters["deadline_ticks"]
+    # In order: each command's references follow those of the one before, and every command has one.
+    seqs = [r.seq for r in references]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    command_seqs = [r.command_seq for r in references]  # -1: a hold at a deadline before the first command
+    assert command_seqs == sorted(command_seqs) and set(command_seqs) - {-1} == set(range(n_commands))
+    assert all(r.status == StatusCode.NO_MODEL for r in references if r.command_seq >= 0)
+
+
+def test_without_wake_on_input_commands_wait_for_the_tick(fusion):
+    # The same exchange on the fixed 10 Hz tick: every command needs a tick of its own, and no input starts one.
+    n_commands = 3
+    h = fusion(rate_hz=10.0, wake_on_input=False, state_timeout_s=60.0, command_timeout_s=60.0)
+    _, before, after = send_one_by_one(h, n_commands)
+    counts = counts_between(before, after, "deadline_ticks", "input_ticks", "commands_used")
+    assert counts["commands_used"] == n_commands, counts
+    assert counts["deadline_ticks"] >= n_commands, counts
+    assert after.counters["input_ticks"] == 0, after.counters
+
+
+def test_a_flood_of_commands_is_coalesced_and_the_loop_keeps_going(fusion):
+    n_commands = 3000
+    h = fusion(rate_hz=50.0, state_timeout_s=60.0, command_timeout_s=60.0)
+    states = publisher_latest(h.session, h.keys.arm_state)
+    commands = publisher_latest(h.session, h.keys.operator_command)
+    assert wait_for_subscribers(states) and wait_for_subscribers(commands), "the service's subscribers did not match"
+    states.put(arm_state([0.1, 0.2, 0.0]).encode())
+    h.reference(lambda r: r.state_seq == 0, "a hold reference from the arm state")
+    before = h.health()
+    start = len(h.references)
+    payloads = [dataclasses.replace(command([0.3, -0.2, 0.0]), seq=n).encode() for n in range(n_commands)]
+    for payload in payloads:  # as fast as this process can put them
+        commands.put(payload)
+    last = h.references.wait_for(lambda r: r.command_seq == n_commands - 1, "the last command's reference", start)
+    assert last.status == StatusCode.NO_MODEL
+    n_status = len(h.statuses)
+    h.statuses.wait_for(lambda s: True, "statuses after the flood", n_status + 1)
+    after = h.health()
+
+    counts = counts_between(before, after, "commands_accepted", "commands_used", "rate_limited_wakes", "input_ticks")
+    assert 0 < counts["commands_accepted"] <= n_commands
+    # The bound (100 input ticks per s) coalesced the flood: far fewer commands fused than arrived.
+    assert counts["rate_limited_wakes"] > 0, counts
+    assert counts["commands_used"] < counts["commands_accepted"] / 2, counts
+    fused = {r.command_seq for r in h.references.since(start) if r.command_seq >= 0}
+    assert len(fused) <= after.counters["commands_fused"] - before.counters["commands_fused"] \
+        <= counts["commands_used"], counts
+    assert after.status == "ok" and after.counters["tick_errors"] == 0, after
+
+
+def test_waking_slot_wakes_the_loop_only_for_kept_messages():
+    wakeup = Wakeup()
+    slot = WakingSlot(OperatorCommand, wakeup)
+    assert not wakeup.wait(0.0)
+    assert not slot.offer(b"\xc1")  # not msgpack: rejected
+    assert not wakeup.wait(0.0)
+    assert slot.offer(dataclasses.replace(command([0, 0, 0]), seq=5).encode())
+    assert wakeup.wait(0.0)
+    wakeup.clear()
+    assert not slot.offer(dataclasses.replace(command([0, 0, 0]), seq=5).encode())  # a duplicate
+    assert not slot.offer(dataclasses.replace(command([0, 0, 0]), seq=4).encode())  # out of order
+    assert not wakeup.wait(0.0)
+    assert slot.counters["accepted"] == 1 and slot.counters["rejected"] == 1
+    assert slot.take()[0].seq == 5
+
+
+def test_wakeup_is_a_flag_not_a_count():
+    wakeup = Wakeup()
+    wakeup.notify()
+    wakeup.notify()  # raising a raised flag changes nothing
+    assert wakeup.wait(0.0)  # and a wait lowers it
+    assert not wakeup.wait(0.0)
+    wakeup.notify()
+    wakeup.clear()
+    assert not wakeup.wait(0.001)
+    wakeup.clear()  # lowering a lowered flag changes nothing
+    woken = []
+    waiter = threading.Thread(target=lambda: woken.append(wakeup.wait(WAIT_S)))
+    waiter.start()
+    wakeup.notify()  # from another thread, as a Zenoh callback does
+    waiter.join(WAIT_S)
+    assert woken == [True]
+
+
+def ticks_of_a_flood(bound: RateBound, request_times: np.ndarray) -> np.ndarray:
+    """Times at which a request finds a token (a request without one is dropped, as a coalesced input)."""
+    ticks = []
+    for t in request_times:
+        if bound.delay_s(t) == 0.0:
+            bound.consume(t)
+            ticks.append(t)
+    return np.array(ticks)
+
+
+def test_rate_bound_lets_a_burst_through_then_the_rate():
+    rate_hz, burst = 100.0, 3
+    bound = RateBound(rate_hz, burst, now=0.0)
+    assert len(ticks_of_a_flood(bound, np.zeros(1000))) == burst  # all at one instant: the burst only
+    assert bound.delay_s(0.0) == pytest.approx(1.0 / rate_hz)
+    assert bound.delay_s(0.5 / rate_hz) == pytest.approx(0.5 / rate_hz)
+    assert bound.delay_s(1.0 / rate_hz) == 0.0
+
+    # Waiting exactly the delay each time: ticks one period apart after the burst.
+    bound, t, times = RateBound(rate_hz, burst, now=0.0), 0.0, []
+    for _ in range(50):
+        t += bound.delay_s(t)
+        bound.consume(t)
+        times.append(t)
+    np.testing.assert_allclose(np.diff(times[burst - 1:]), 1.0 / rate_hz, rtol=1e-9)
+    np.testing.assert_array_equal(times[:burst], np.zeros(burst))
+
+
+def test_rate_bound_holds_over_every_window_of_a_flood(rng):
+    rate_hz, burst, duration_s = 200.0, 2, 2.0
+    request_times = np.sort(rng.uniform(0.0, duration_s, 40_000))  # 20 kHz of requests
+    ticks = ticks_of_a_flood(RateBound(rate_hz, burst, now=0.0), request_times)
+    # Brute force over every window [ticks[i], ticks[j]]: at most burst + rate * length ticks.
+    i, j = np.triu_indices(len(ticks))
+    assert np.all(j - i + 1 <= burst + rate_hz * (ticks[j] - ticks[i]) + 1e-6)
+    # And the bucket wastes nothing while requests keep coming (the gaps between requests are ~50 us).
+    assert len(ticks) >= rate_hz * duration_s - 1
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"rate_hz": 0.0}, "rate_hz must be a positive finite number"),  # no rate
+        ({"rate_hz": float("inf")}, "rate_hz must be a positive finite number"),  # no bound
+        ({"rate_hz": 10.0, "burst": 0}, "burst must be an int >= 1"),  # never a tick
+        ({"rate_hz": 10.0, "burst": 1.5}, "burst must be an int >= 1"),  # not a count
+    ],
+)
+def test_rate_bound_refuses_invalid_settings(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        RateBound(**kwargs)
+
+
+def test_default_rate_bound_is_twice_the_rate():
+    config = Config()
+    assert config.wake_on_input and config.max_rate_factor == 2.0 and WAKE_BURST == 2
+
+
 @pytest.mark.parametrize(
     ("argv", "match"),
     [
         (["--rate-hz", "0"], "rate_hz must be a positive finite number"),  # no rate
         (["--hold-variance", "1e-7"], "hold_variance .* is below min_variance"),  # a hold stiffer than any reference
         (["--namespace", "a/b"], "namespace 'a/b' contains '/'"),  # not a key chunk
+        (["--max-rate-factor", "0.5"], r"max_rate_factor must be >= 1 \(the deadline ticks"),  # below the tick rate
     ],
 )
 def test_invalid_settings_are_refused(argv, match):
     args = build_parser(environ={}).parse_args(argv)
     with pytest.raises(ValueError, match=match):
         config_from_args(args, environ={})
+
+
+def test_invalid_wake_on_input_environment_is_refused():
+    env = {"TELEASSIST_WAKE_ON_INPUT": "maybe"}
+    args = build_parser(environ=env).parse_args([])
+    with pytest.raises(ValueError, match=r"TELEASSIST_WAKE_ON_INPUT must be one of 1, true, .* got 'maybe'"):
+        config_from_args(args, environ=env)
 
 
 def test_environment_fallbacks():
@@ -547,6 +742,13 @@ def test_environment_fallbacks():
         250.0, "left-arm", 0.05, "client",
     )
     assert config.duration_s is None and config.state_timeout_s == 0.1
+    assert config.wake_on_input and config.max_rate_factor == 2.0
+
+    env = {"TELEASSIST_WAKE_ON_INPUT": "0", "TELEASSIST_MAX_RATE_FACTOR": "3"}
+    config = config_from_args(build_parser(environ=env).parse_args([]), environ=env)
+    assert (config.wake_on_input, config.max_rate_factor) == (False, 3.0)
+    config = config_from_args(build_parser(environ={}).parse_args(["--no-wake-on-input"]), environ={})
+    assert not config.wake_on_input
 
 
 def test_runs_as_a_module_and_stops_cleanly_on_sigterm(zenoh_session_factory, free_port):

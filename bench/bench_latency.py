@@ -1,0 +1,670 @@
+"""Cross-process latency of the control path against raw Zenoh, on loopback through a Python Zenoh router.
+
+Run: python bench/bench_latency.py          (about a minute; ``--help`` for the knobs)
+
+Every process is ``python -m ...`` with ``OPENBLAS_NUM_THREADS=1`` (``services.launcher.ProcessGroup``; each one
+stopped in ``finally``), and every session, this one included, is configured like the local stack
+(``services.stack``): peer mode, multicast scouting off, connected to a Python Zenoh router
+(``python -m services.zenoh_router``) on a free loopback port. Peers learn about each other from the router and
+then link directly, as in the local stack (the table says how many links this process had); ``--mode client``
+sends everything through the router instead.
+
+Measured, in one run:
+
+1. raw Zenoh, with only the router and an echo process (this file, ``--child echo``) running: payloads the size of a
+   pose-space ``OperatorCommand`` and of a pose-space ``Reference``, published at 1 kHz on the command key and
+   echoed by the echo process's subscriber callback on the reference key, with the same QoS as the services
+   (``publisher_latest``). One-way latency two ways: half the round trip (``perf_counter`` of this process), and
+   ``time.time_ns()`` stamps written by the sender and read by the receiver (one clock, one machine). The
+   round trip "command-sized out, reference-sized back" crosses the same two hops as command -> reference;
+2. the services (assistance-fusion at 1 kHz, woken by each command and arm state, and arm-simulation) with a
+   TP-GMM (K = 2) trained here from ``teleassist.synthetic``: the planar model on ``--robot planar``, the pose
+   model on ``--robot baxter`` (or, if Baxter cannot keep 1 kHz here, still arm states and task frames from a
+   feeder process, this file with ``--child feeder``).
+   Commands at 1 kHz: command -> the first ``Reference`` naming it (``command_seq``), split with the time
+   stamps into command -> fusion publish and fusion publish -> here; reference -> the first ``ArmState``
+   naming it (``reference_seq``), as seen here and by the stamps (fusion publish -> arm state built);
+3. commands fused (distinct ``command_seq`` among the references) against commands sent and accepted, and the
+   fusion's health counters over the run: ticks per second (input-driven and at the deadline), overruns, wakes
+   delayed by the rate bound, time in ticks; the arm's ticks per second and overruns;
+4. optionally (``--fixed-tick``) the planar run again with the fusion on its fixed tick (``--no-wake-on-input``);
+5. the headline: command -> reference minus the raw round trip over the same two hops, at p50 (target: at most
+   100 us added), and their ratio.
+
+The machine is shared and noisy: compare the rows of one run, not runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import os
+import signal
+import socket
+import struct
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from services.launcher import ProcessGroup
+from teleassist.demonstrations import local_data
+from teleassist.keys import Keys
+from teleassist.messages import (
+    ActiveModel,
+    ArmState,
+    FusionStatus,
+    Health,
+    OperatorCommand,
+    Reference,
+    TaskFrames,
+)
+from teleassist.model_file import TaskModel, task_model_to_json
+from teleassist.spaces import PLANAR, POSE, StateSpace
+from teleassist.synthetic import planar_ndt_demonstrations, pose_ndt_demonstrations
+from teleassist.tpgmm import TPGMM
+from teleassist.transport import (
+    ZenohOptions,
+    publisher_latest,
+    publisher_reliable,
+    query_latest,
+    wait_for_subscribers,
+    zenoh_config,
+)
+
+logger = logging.getLogger("bench_latency")
+
+REPO = Path(__file__).resolve().parents[1]  # on the echo child's PYTHONPATH: it runs as `-m bench.bench_latency`
+
+RATE_HZ = 1000.0  # command rate, and the services' rate
+START_TIMEOUT_S = 120.0  # services load numba's compiled kernels at start-up: slow on a busy machine
+WAIT_S = 20.0  # bound of the other waits
+DRAIN_S = 0.2  # after the last message, time for the replies still in flight
+PING = struct.Struct("<qqI")  # seq, sender's time.time_ns(), size of the echo's reply
+PONG = struct.Struct("<qqqq")  # seq, sender's time.time_ns(), echo's time.time_ns() at arrival, and before put
+MIN_ARM_RATE = 0.95  # Baxter keeps up if it steps at least this share of 1 kHz, without an overrun
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Plumbing
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def zenoh_options(endpoint: str, mode: str) -> ZenohOptions:
+    """The options of every session here: those of the local stack's services (``mode`` "peer")."""
+    return ZenohOptions(mode=mode, connect=(endpoint,), multicast_scouting=False)
+
+
+def child_flags(namespace: str, endpoint: str, mode: str) -> list[str]:
+    """The flags of a service (or of this file as a child) joining the router at ``endpoint``."""
+    return ["--namespace", namespace, "--connect", endpoint, "--mode", mode, "--no-multicast-scouting",
+            "--log-level", "WARNING"]
+
+
+class Recorder:
+    """Subscriber callback: the arrival (perf_counter_ns, time_ns) and payload of every sample, nothing else."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[int, int, bytes]] = []
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        self.items.append((time.perf_counter_ns(), time.time_ns(), sample.payload.to_bytes()))
+
+    def take(self) -> list[tuple[int, int, bytes]]:
+        items, self.items = self.items, []
+        return items
+
+
+def stop_child(group: ProcessGroup, name: str) -> None:
+    """Stop the child ``name`` (SIGTERM, then SIGKILL after 20 s: exiting is slow on a busy machine), forget it."""
+    for process in list(group.processes):
+        if process.name == name:
+            group.stop_one(process, timeout_s=20.0)
+            group.processes.remove(process)
+
+
+def wait_until(predicate: Callable[[], object], what: str, timeout_s: float = WAIT_S) -> object:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(0.01)
+
+
+def health(session: zenoh.Session, keys: Keys, service: str) -> Health | None:
+    return query_latest(session, keys.health(service), Health, timeout_s=1.0)
+
+
+def wait_healthy(session: zenoh.Session, keys: Keys, service: str, group: ProcessGroup) -> Health:
+    def answer() -> Health | None:
+        dead = group.dead()
+        if dead:
+            raise RuntimeError(f"{dead[0].name} exited with {dead[0].popen.returncode}:\n{group.tail(dead[0])}")
+        return health(session, keys, service)
+
+    return wait_until(answer, f"{service}'s health reply", START_TIMEOUT_S)  # type: ignore[return-value]
+
+
+def paced_put(publisher: zenoh.Publisher, payloads: Callable[[int], bytes], n: int,
+              rate_hz: float = RATE_HZ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Put ``payloads(i)`` for i < n at ``rate_hz``, paced by deadlines.
+
+    Returns
+    -------
+    sent_perf_ns, sent_wall_ns : ndarray of shape (n,)
+        perf_counter_ns and time_ns just before each put.
+    n_late : int
+        Times the sender fell more than five periods behind and skipped ahead.
+    """
+    period_ns = round(1e9 / rate_hz)
+    sent_perf, sent_wall = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+    n_late = 0
+    next_t = time.perf_counter_ns()
+    for i in range(n):
+        now = time.perf_counter_ns()
+        if now < next_t:
+            time.sleep((next_t - now) * 1e-9)
+        payload = payloads(i)
+        sent_wall[i] = time.time_ns()
+        sent_perf[i] = time.perf_counter_ns()
+        publisher.put(payload)
+        next_t += period_ns
+        if time.perf_counter_ns() - next_t > 5 * period_ns:
+            n_late += 1
+            next_t = time.perf_counter_ns()
+    return sent_perf, sent_wall, n_late
+
+
+def percentiles_us(values_ns: Sequence[float] | np.ndarray) -> tuple[float, float, int]:
+    """p50 and p99 in us, and the number of values."""
+    values = np.asarray(values_ns, dtype=float)
+    if values.size == 0:
+        return math.nan, math.nan, 0
+    p50, p99 = np.percentile(values, [50, 99])
+    return float(p50) * 1e-3, float(p99) * 1e-3, int(values.size)
+
+
+class Table:
+    """Rows of (what, p50 us, p99 us, n) and free-text lines, printed at the end."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+        self.headlines: list[str] = []
+
+    def section(self, title: str) -> None:
+        self.lines.append("")
+        self.lines.append(title)
+
+    def row(self, what: str, values_ns: Sequence[float] | np.ndarray) -> tuple[float, float, int]:
+        p50, p99, n = percentiles_us(values_ns)
+        self.lines.append(f"  {what:66s} {p50:9.1f} {p99:9.1f} {n:7d}")
+        return p50, p99, n
+
+    def text(self, line: str) -> None:
+        self.lines.append(f"  {line}")
+
+    def print(self) -> None:
+        print(f"{'':68s} {'p50 us':>9s} {'p99 us':>9s} {'n':>7s}")
+        for line in self.lines:
+            print(line)
+        print()
+        print("HEADLINE: services minus raw Zenoh over the same two hops, at p50")
+        for line in self.headlines:
+            print(f"  {line}")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The echo process (raw Zenoh)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def echo_main(endpoint: str, namespace: str, mode: str) -> int:
+    """Echo every ping on ``keys.operator_command`` as a pong of the size the ping asks for on ``keys.reference``."""
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    keys = Keys(namespace)
+    with zenoh.open(zenoh_config(zenoh_options(endpoint, mode))) as session:
+        publisher = publisher_latest(session, keys.reference)
+        reply = bytearray(1 << 16)
+
+        def on_ping(sample: zenoh.Sample) -> None:
+            received_ns = time.time_ns()
+            seq, sent_ns, size = PING.unpack_from(sample.payload.to_bytes())
+            PONG.pack_into(reply, 0, seq, sent_ns, received_ns, time.time_ns())
+            publisher.put(bytes(reply[:size]))
+
+        subscriber = session.declare_subscriber(keys.operator_command, on_ping)
+        stop.wait()
+        subscriber.undeclare()
+        publisher.undeclare()
+    return 0
+
+
+def raw_round_trips(
+    session: zenoh.Session, keys: Keys, ping_size: int, pong_size: int, n: int
+) -> dict[str, np.ndarray]:
+    """``n`` pings of ``ping_size`` bytes at 1 kHz, echoed as ``pong_size`` bytes; latencies in ns."""
+    publisher = publisher_latest(session, keys.operator_command)
+    recorder = Recorder()
+    subscriber = session.declare_subscriber(keys.reference, recorder.on_sample)
+    try:
+        buffer = bytearray(max(ping_size, PING.size))
+
+        def ping(i: int) -> bytes:
+            PING.pack_into(buffer, 0, i, time.time_ns(), pong_size)
+            return bytes(buffer)
+
+        wait_until(lambda: publisher.matching_status.matching, "the echo's subscriber")
+        n_warm = 300
+        for _ in range(50):  # until the echo's replies come through
+            paced_put(publisher, ping, n_warm)
+            time.sleep(DRAIN_S)
+            if recorder.take():
+                break
+        else:
+            raise RuntimeError("the echo process never replied")
+        sent_perf, _, _ = paced_put(publisher, ping, n)
+        time.sleep(DRAIN_S)
+        pongs = recorder.take()
+    finally:
+        subscriber.undeclare()
+        publisher.undeclare()
+    round_trip, forward, back = [], [], []
+    for arrived_perf, arrived_ns, payload in pongs:
+        seq, sent_ns, echo_received_ns, echo_sent_ns = PONG.unpack_from(payload)
+        if len(payload) != pong_size or not 0 <= seq < n:
+            continue  # a warm-up ping's late reply
+        round_trip.append(arrived_perf - sent_perf[seq])
+        forward.append(echo_received_ns - sent_ns)
+        back.append(arrived_ns - echo_sent_ns)
+    return {"round_trip": np.array(round_trip), "forward": np.array(forward), "back": np.array(back),
+            "n_sent": np.array(n)}
+
+
+FEED_TOOL = np.array([0.75, 0.0, 0.15, 1.0, 0.0, 0.0, 0.0])  # pose of the fed arm state: x y z (m), w x y z
+FEED_SURFACE = np.array([0.75, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0])  # pose of the fed "surface" task frame
+
+
+def feeder_main(endpoint: str, namespace: str, mode: str) -> int:
+    """Publish a still pose-space ``ArmState`` at 1 kHz and the ``surface`` frame at 100 Hz, paced by deadlines."""
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    keys = Keys(namespace)
+    state = ArmState("pose", FEED_TOOL, np.zeros(6))
+    frames = TaskFrames("pose", ["surface"], FEED_SURFACE[None, :])
+    with zenoh.open(zenoh_config(zenoh_options(endpoint, mode))) as session:
+        states, frame_publisher = publisher_latest(session, keys.arm_state), publisher_latest(session, keys.task_frames)
+        period, next_t, i = 1.0 / RATE_HZ, time.monotonic(), 0
+        while not stop.is_set():
+            states.put(dataclasses.replace(state, seq=i, stamp_ns=time.time_ns()).encode())
+            if i % 10 == 0:
+                frame_publisher.put(dataclasses.replace(frames, seq=i // 10, stamp_ns=time.time_ns()).encode())
+            i += 1
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -5 * period:
+                next_t = time.monotonic()
+        states.undeclare()
+        frame_publisher.undeclare()
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Task models
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def train_model(space: StateSpace) -> TaskModel:
+    """K = 2 TP-GMM on eight seeded synthetic NDT demonstrations, frame ``surface`` (eq. 1 local data)."""
+    if space is PLANAR:
+        demos, output, model_id = planar_ndt_demonstrations(np.random.default_rng(0), 8), "angle", "bench-planar"
+    else:
+        demos, output, model_id = pose_ndt_demonstrations(np.random.default_rng(0), 8), "orientation", "bench-pose"
+    X_local, phase, _ = local_data(demos, ["surface"])
+    gmm = TPGMM(space, n_components=2, random_state=0).fit(X_local, phase)
+    return TaskModel(
+        model_id=model_id, version=1, space=space, frame_names=("surface",), input_parts=("position",),
+        output_parts=(output,), weights=gmm.weights_, means=gmm.means_, covariances=gmm.covariances_,
+        training={"source": "bench/bench_latency.py", "n_samples": int(X_local.shape[1])},
+    )
+
+
+def activate(session: zenoh.Session, keys: Keys, task: TaskModel, statuses: list[FusionStatus]) -> None:
+    """Announce ``task`` on ``keys.active_model`` (reliable) and wait until the fusion says it is active."""
+    publisher = publisher_reliable(session, keys.active_model)
+    try:
+        wait_until(lambda: wait_for_subscribers(publisher, 0.1), "the fusion's ActiveModel subscriber")
+        publisher.put(ActiveModel.from_document(task.model_id, task.version, task_model_to_json(task)).encode())
+        wait_until(lambda: any(s.model_id == task.model_id for s in statuses[-3:]), f"{task.model_id} to be active")
+    finally:
+        publisher.undeclare()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Services runs
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class ServicesRun:
+    """What one services run measured (latencies in ns)."""
+
+    label: str
+    n_sent: int
+    command_to_reference: np.ndarray
+    command_to_publish: np.ndarray
+    publish_to_here: np.ndarray
+    reference_to_state: np.ndarray
+    reference_to_state_stamps: np.ndarray
+    n_fused: int
+    fusion_counts: dict[str, int]
+    arm_counts: dict[str, int] | None
+    duration_s: float
+    n_late: int
+
+
+def command_payloads(space: str, start_pose: np.ndarray, n: int, first_seq: int) -> list[bytes]:
+    """``n`` encoded commands with seq ``first_seq, ...``: a slow 1 cm circle around ``start_pose``."""
+    if space == "planar":
+        covariance = np.diag([1e-3, 1e-3, 1e-2])
+    else:
+        covariance = np.diag([1e-4, 1e-4, 1e-4, 1e-2, 1e-2, 1e-2])
+    payloads = []
+    for i in range(n):
+        phase = 2 * math.pi * 0.5 * i / RATE_HZ
+        pose = np.array(start_pose, dtype=float)
+        pose[0] += 0.01 * math.sin(phase)
+        pose[1] += 0.01 * (1 - math.cos(phase))
+        message = OperatorCommand(space, pose, covariance, source="bench", seq=first_seq + i)
+        payloads.append(message.encode())
+    return payloads
+
+
+def counter_deltas(before: Health | None, after: Health | None) -> dict[str, int]:
+    if before is None or after is None:
+        return {}
+    return {k: after.counters[k] - before.counters.get(k, 0) for k in after.counters if k != "tick_us_max"}
+
+
+def services_run(
+    label: str, session: zenoh.Session, keys: Keys, space: str, n: int, first_seq: int, arm: bool,
+) -> ServicesRun:
+    """Commands at 1 kHz around the arm's current pose; what came back, and the services' counters."""
+    references, states = Recorder(), Recorder()
+    subscribers = [session.declare_subscriber(keys.reference, references.on_sample),
+                   session.declare_subscriber(keys.arm_state, states.on_sample)]
+    publisher = publisher_latest(session, keys.operator_command)
+    try:
+        wait_until(lambda: publisher.matching_status.matching, "the fusion's command subscriber")
+        first = wait_until(lambda: states.items, "an arm state", START_TIMEOUT_S)[-1]  # type: ignore[index]
+        start_pose = ArmState.decode(first[2]).pose
+        n_warm = 500
+        warm = command_payloads(space, start_pose, n_warm, first_seq)
+        paced_put(publisher, warm.__getitem__, n_warm)
+        time.sleep(DRAIN_S)
+        references.take()
+        states.take()
+        payloads = command_payloads(space, start_pose, n, first_seq + n_warm)
+        arm_before = health(session, keys, "arm-simulation") if arm else None
+        fusion_before = health(session, keys, "assistance-fusion")
+        t0 = time.perf_counter()  # the counters' window: from this reply to the next one
+        sent_perf, sent_wall, n_late = paced_put(publisher, payloads.__getitem__, n)
+        time.sleep(DRAIN_S)
+        fusion_after = health(session, keys, "assistance-fusion")
+        duration_s = time.perf_counter() - t0
+        arm_after = health(session, keys, "arm-simulation") if arm else None
+        got_references, got_states = references.take(), states.take()
+    finally:
+        publisher.undeclare()
+        for subscriber in subscribers:
+            subscriber.undeclare()
+
+    first_seq_measured = first_seq + n_warm
+    by_command: dict[int, tuple[int, int, int]] = {}  # command index -> (arrival perf, arrival wall, stamp)
+    reference_arrival: dict[int, tuple[int, int]] = {}  # reference seq -> (arrival perf, stamp)
+    for arrived_perf, arrived_ns, payload in got_references:
+        reference = Reference.decode(payload)
+        reference_arrival.setdefault(reference.seq, (arrived_perf, reference.stamp_ns))
+        index = reference.command_seq - first_seq_measured
+        if 0 <= index < n:
+            by_command.setdefault(index, (arrived_perf, arrived_ns, reference.stamp_ns))
+    indices = np.array(sorted(by_command), dtype=np.int64)
+    arrivals = np.array([by_command[i] for i in indices], dtype=np.int64).reshape(-1, 3)
+    to_state, to_state_stamps, seen = [], [], set()
+    for arrived_perf, _, payload in got_states:
+        state = ArmState.decode(payload)
+        r = state.reference_seq
+        if r in seen or r not in reference_arrival:
+            continue
+        seen.add(r)
+        reference_perf, reference_stamp = reference_arrival[r]
+        to_state.append(arrived_perf - reference_perf)
+        to_state_stamps.append(state.stamp_ns - reference_stamp)
+    return ServicesRun(
+        label=label,
+        n_sent=n,
+        command_to_reference=arrivals[:, 0] - sent_perf[indices],
+        command_to_publish=arrivals[:, 2] - sent_wall[indices],
+        publish_to_here=arrivals[:, 1] - arrivals[:, 2],
+        reference_to_state=np.array(to_state),
+        reference_to_state_stamps=np.array(to_state_stamps),
+        n_fused=len(indices),
+        fusion_counts=counter_deltas(fusion_before, fusion_after),
+        arm_counts=counter_deltas(arm_before, arm_after) if arm else None,
+        duration_s=duration_s,
+        n_late=n_late,
+    )
+
+
+def report_run(table: Table, run: ServicesRun, raw_p50_us: float) -> None:
+    table.section(f"{run.label}: {run.n_sent} commands at 1 kHz")
+    p50, _, _ = table.row("command -> reference (command_seq), here -> here", run.command_to_reference)
+    table.row("  command put -> fusion's Reference stamp (time_ns)", run.command_to_publish)
+    table.row("  fusion's Reference stamp -> arrival here (time_ns)", run.publish_to_here)
+    if run.arm_counts is not None:
+        table.row("reference -> arm state (reference_seq), arrivals here", run.reference_to_state)
+        table.row("  fusion's Reference stamp -> arm's ArmState stamp (time_ns)", run.reference_to_state_stamps)
+    else:
+        table.text("reference -> arm state: n/a (the fed arm states name no reference)")
+    f = run.fusion_counts
+    dt = run.duration_s
+    accepted = f.get("commands_accepted", 0)
+    table.text(
+        f"commands: {run.n_sent} sent ({run.n_late} sender catch-ups), {accepted} accepted by the fusion, "
+        f"{f.get('commands_used', 0)} taken by a tick, {run.n_fused} named by a reference here: "
+        f"{run.n_sent - run.n_fused} lost ({100.0 * (run.n_sent - run.n_fused) / run.n_sent:.2f} %)"
+    )
+    fused = f.get("commands_fused", 0)
+    if fused:
+        table.text(f"in the fusion, command callback -> put of the first reference naming it: mean "
+                   f"{f.get('command_to_reference_us_total', 0) / fused:.0f} us over {fused} commands")
+    table.text(
+        f"fusion: {f.get('ticks', 0) / dt:.0f} ticks/s ({f.get('input_ticks', 0) / dt:.0f} input-driven, "
+        f"{f.get('deadline_ticks', 0) / dt:.0f} at the deadline), {f.get('overruns', 0)} overruns, "
+        f"{f.get('rate_limited_wakes', 0)} wakes delayed by the rate bound, "
+        f"{f.get('assist_ticks', 0)} assisted ticks, {1e-4 * f.get('tick_us_total', 0) / dt:.1f} % of a core in ticks"
+    )
+    if run.arm_counts is not None:
+        a = run.arm_counts
+        table.text(f"arm: {a.get('ticks', 0) / dt:.0f} ticks/s, {a.get('overruns', 0)} overruns, "
+                   f"{a.get('skipped_ticks', 0)} skipped ticks")
+    ticks_per_s = f.get("ticks", 0) / dt
+    keeps_up = ticks_per_s >= MIN_ARM_RATE * RATE_HZ and f.get("overruns", 0) == 0
+    table.text(f"fusion sustains 1 kHz: {'yes' if keeps_up else 'no'} ({ticks_per_s:.0f} ticks/s, "
+               f"{f.get('overruns', 0)} overruns)")
+    table.headlines.append(
+        f"{run.label}: command -> reference p50 {p50:.0f} us against the raw round trip's {raw_p50_us:.0f} us: "
+        f"the services add {p50 - raw_p50_us:+.0f} us (target <= +100 us), ratio {p50 / raw_p50_us:.2f}"
+    )
+
+
+def arm_keeps_up(session: zenoh.Session, keys: Keys, window_s: float = 1.0) -> tuple[bool, str]:
+    before = health(session, keys, "arm-simulation")
+    t0 = time.perf_counter()
+    time.sleep(window_s)
+    after = health(session, keys, "arm-simulation")
+    dt = time.perf_counter() - t0
+    if before is None or after is None:
+        return False, "no health reply"
+    d = counter_deltas(before, after)
+    rate = d["ticks"] / dt
+    ok = rate >= MIN_ARM_RATE * RATE_HZ and d["overruns"] == 0
+    return ok, f"{rate:.0f} steps/s, {d['overruns']} overruns over {dt:.1f} s"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The benchmark
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def main(args: argparse.Namespace) -> int:
+    table = Table()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    namespace = f"bench-{os.getpid()}"
+    keys, raw_keys = Keys(namespace), Keys(f"{namespace}-raw")
+    log_dir = Path(tempfile.mkdtemp(prefix="bench-latency-"))
+    group = ProcessGroup(log_dir, env={"PYTHONPATH": str(REPO)})
+    load = os.getloadavg()
+    command_size = len(command_payloads("pose", np.array([0, 0, 0, 1.0, 0, 0, 0]), 1, 0)[0])
+    reference_size = len(Reference("pose", np.array([0, 0, 0, 1.0, 0, 0, 0]), np.eye(6), np.eye(6), np.zeros(6),
+                                   model_id="bench-pose", model_version=1, command_seq=10**6,
+                                   state_seq=10**6, seq=10**6).encode())
+    t_start = time.perf_counter()
+    try:
+        group.start("zenoh-router", "services.zenoh_router", ["--listen", endpoint, "--log-level", "WARNING"])
+        group.start("echo", "bench.bench_latency",
+                    ["--child", "echo", *child_flags(raw_keys.namespace, endpoint, args.mode)])
+        models = {"planar": train_model(PLANAR), "pose": train_model(POSE)}  # while the children start
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            try:
+                session = zenoh.open(zenoh_config(zenoh_options(endpoint, args.mode)))
+                break
+            except zenoh.ZError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        with session:
+            # ---- 1. raw Zenoh -------------------------------------------------------------------------------
+            table.section(f"raw Zenoh, router + echo process only, {args.n_raw} messages at 1 kHz per row "
+                          f"(OperatorCommand {command_size} B, Reference {reference_size} B)")
+            raw = raw_round_trips(session, raw_keys, command_size, command_size, args.n_raw)
+            half = raw["round_trip"] / 2
+            table.row("one-way OperatorCommand size: half the round trip", half)
+            table.row("one-way OperatorCommand size: time_ns stamps, here -> echo", raw["forward"])
+            raw = raw_round_trips(session, raw_keys, reference_size, reference_size, args.n_raw)
+            table.row("one-way Reference size: half the round trip", raw["round_trip"] / 2)
+            table.row("one-way Reference size: time_ns stamps, echo -> here", raw["back"])
+            raw = raw_round_trips(session, raw_keys, command_size, reference_size, args.n_raw)
+            raw_p50_us, _, n_raw = table.row("round trip, command size out, reference size back (raw twin)",
+                                             raw["round_trip"])
+            table.text(f"{args.n_raw - n_raw} of {args.n_raw} pings lost; Zenoh mode {args.mode}: this session has "
+                       f"{len(session.info.peers_zid())} direct peer link(s) and {len(session.info.routers_zid())} "
+                       "router(s)")
+            stop_child(group, "echo")
+
+            # ---- 2. services ----------------------------------------------------------------------------------
+            statuses: list[FusionStatus] = []
+            status_sub = session.declare_subscriber(
+                keys.fusion_status, lambda s: statuses.append(FusionStatus.decode(s.payload.to_bytes())))
+            flags = child_flags(namespace, endpoint, args.mode)
+            group.start("assistance-fusion", "services.assistance_fusion", flags)
+            group.start("arm-simulation", "services.arm_simulation", [*flags, "--robot", "planar"])
+            wait_healthy(session, keys, "assistance-fusion", group)
+            wait_healthy(session, keys, "arm-simulation", group)
+            activate(session, keys, models["planar"], statuses)
+            seq = 0
+            run = services_run("planar model, arm-simulation --robot planar", session, keys, "planar", args.n,
+                               seq, arm=True)
+            report_run(table, run, raw_p50_us)
+            seq += args.n + 1000
+
+            if args.fixed_tick:
+                stop_child(group, "assistance-fusion")
+                group.start("assistance-fusion-fixed", "services.assistance_fusion", [*flags, "--no-wake-on-input"])
+                wait_healthy(session, keys, "assistance-fusion", group)
+                activate(session, keys, models["planar"], statuses)
+                run = services_run("planar model, fusion on its fixed tick (--no-wake-on-input)", session, keys,
+                                   "planar", args.n, seq, arm=True)
+                report_run(table, run, raw_p50_us)
+                seq += args.n + 1000
+                stop_child(group, "assistance-fusion-fixed")
+                group.start("assistance-fusion", "services.assistance_fusion", flags)
+                wait_healthy(session, keys, "assistance-fusion", group)
+
+            stop_child(group, "arm-simulation")
+            arm_mode = args.pose_arm
+            if arm_mode in ("auto", "baxter"):
+                group.start("arm-simulation-baxter", "services.arm_simulation", [*flags, "--robot", "baxter"])
+                wait_healthy(session, keys, "arm-simulation", group)
+                ok, text = arm_keeps_up(session, keys)
+                table.section(f"Baxter in arm-simulation: {text}")
+                if not ok and arm_mode == "auto":
+                    table.text("not at 1 kHz here: still arm states from a feeder process (this file) instead")
+                    stop_child(group, "arm-simulation-baxter")
+                    arm_mode = "feeder"
+                else:
+                    arm_mode = "baxter"
+            if arm_mode == "feeder":
+                group.start("feeder", "bench.bench_latency",
+                            ["--child", "feeder", *flags])
+            activate(session, keys, models["pose"], statuses)
+            label = "pose model, " + ("arm-simulation --robot baxter" if arm_mode == "baxter"
+                                      else "still arm states from a feeder process")
+            run = services_run(label, session, keys, "pose", args.n, seq, arm=arm_mode == "baxter")
+            report_run(table, run, raw_p50_us)
+            status_sub.undeclare()
+    finally:
+        group.stop_all()
+        print(f"bench_latency: {time.perf_counter() - t_start:.0f} s; 1-minute load average {load[0]:.1f} at the "
+              f"start, {os.getloadavg()[0]:.1f} at the end, on {os.cpu_count()} CPUs; logs in {log_dir}")
+        table.print()
+    return 0
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=5000, help="measured commands per services run (at 1 kHz)")
+    parser.add_argument("--n-raw", type=int, default=2000, help="pings per raw Zenoh row (at 1 kHz)")
+    parser.add_argument("--fixed-tick", action=argparse.BooleanOptionalAction, default=True,
+                        help="also run the planar case with the fusion on its fixed tick")
+    parser.add_argument("--pose-arm", choices=("auto", "baxter", "feeder"), default="auto",
+                        help="who publishes the arm states of the pose run (auto: Baxter if it keeps 1 kHz)")
+    parser.add_argument("--mode", choices=("peer", "client"), default="peer",
+                        help="Zenoh mode of every session: peer (as the local stack: peers may link directly) or "
+                        "client (everything through the router)")
+    parser.add_argument("--child", choices=("echo", "feeder"), help=argparse.SUPPRESS)  # this file as a child
+    parser.add_argument("--connect", help=argparse.SUPPRESS)  # the child's flags (child_flags)
+    parser.add_argument("--namespace", help=argparse.SUPPRESS)
+    parser.add_argument("--no-multicast-scouting", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--log-level", default="WARNING", help=argparse.SUPPRESS)
+    return parser.parse_args(argv)
+
+
+if __name__ == "__main__":
+    arguments = parse_args()
+    if arguments.child is not None:
+        child_main = echo_main if arguments.child == "echo" else feeder_main
+        sys.exit(child_main(arguments.connect, arguments.namespace, arguments.mode))
+    logging.basicConfig(level=logging.WARNING)
+    sys.exit(main(arguments))
