@@ -23,7 +23,6 @@ import json
 import logging
 import os
 import re
-import tempfile
 import threading
 import uuid
 from collections.abc import Callable
@@ -46,9 +45,11 @@ from teleassist.model_file import (
     MODEL_ID_PATTERN,
     ModelFormatError,
     TaskModel,
+    fsync_directory,
     save_task_model,
     task_model_from_json,
     task_model_to_json,
+    write_atomically,
 )
 
 from .schemas import ActiveModelRecord
@@ -142,36 +143,6 @@ class LoadReport:
 
 #: Called with (namespace, record or None) after every change of an active model, under the store's lock.
 ActiveListener = Callable[[str, "ModelRecord | None"], None]
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same directory and an atomic rename."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), 0o644)
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    _fsync_directory(path.parent)
-
-
-def _fsync_directory(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _sha256(data: bytes) -> str:
@@ -329,7 +300,7 @@ class Store:
         with self._lock:
             demo_id = uuid.uuid4().hex
             path = self.data_dir / f"{demo_id}.json"
-            _atomic_write(path, data)
+            write_atomically(path, data)
             record = self._demonstration_record(demo_id, demo, data, path)
             self._demonstrations[demo_id] = record
         logger.info("stored demonstration %s (%r, %s, %d samples)", demo_id, demo.name, demo.space.name, demo.n_samples)
@@ -372,7 +343,7 @@ class Store:
             record = self.demonstration(demo_id)
             with contextlib.suppress(FileNotFoundError):
                 record.path.unlink()
-            _fsync_directory(self.data_dir)
+            fsync_directory(self.data_dir)
             del self._demonstrations[demo_id]
         logger.info("deleted demonstration %s (%r)", demo_id, record.name)
 
@@ -452,7 +423,7 @@ class Store:
                     path.unlink()
                 self._reserved.get(model_id, set()).discard(version)
             directory = self.models_dir / model_id
-            _fsync_directory(directory)
+            fsync_directory(directory)
             with contextlib.suppress(OSError):
                 directory.rmdir()  # left in place if it still holds skipped files
             del self._models[model_id]
@@ -475,7 +446,7 @@ class Store:
 
     def _write_active(self, mapping: dict[str, ModelRecord]) -> None:
         doc = {ns: {"model_id": r.model_id, "version": r.version} for ns, r in sorted(mapping.items())}
-        _atomic_write(self.models_dir / ACTIVE_FILE, (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
+        write_atomically(self.models_dir / ACTIVE_FILE, (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
 
     def set_active(self, namespace: str, model_id: str, version: int | None = None) -> ModelRecord:
         """Make ``model_id`` (``version``, or the latest now) the active model of ``namespace``.

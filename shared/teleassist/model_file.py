@@ -443,7 +443,16 @@ def save_task_model(model: TaskModel, path: str | os.PathLike) -> Path:
     temporary file is removed and the old file is left as it was.
     """
     path = Path(path)
-    data = task_model_to_json(model)
+    write_atomically(path, task_model_to_json(model))
+    logger.info("saved task model %s v%d (%s) to %s", model.model_id, model.version, model_sha256(model)[:12], path)
+    return path
+
+
+def write_atomically(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same directory, ``fsync`` and ``os.replace``.
+
+    A reader sees the old file or the new one, never a part; on any error the temporary file is removed.
+    """
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
@@ -456,12 +465,10 @@ def save_task_model(model: TaskModel, path: str | os.PathLike) -> Path:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-    _fsync_directory(path.parent)
-    logger.info("saved task model %s v%d (%s) to %s", model.model_id, model.version, model_sha256(model)[:12], path)
-    return path
+    fsync_directory(path.parent)
 
 
-def _fsync_directory(directory: Path) -> None:
+def fsync_directory(directory: Path) -> None:
     # Makes the rename durable on POSIX; not possible (nor needed) on every platform.
     try:
         fd = os.open(directory, os.O_RDONLY)
