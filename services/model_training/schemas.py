@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from teleassist.model_file import MAX_COMPONENTS, MAX_FRAMES
 
@@ -88,7 +88,9 @@ class TrainingJobCreate(Schema):
         description="parts of the state space GMR conditions on, e.g. ['position']"
     )
     output_parts: Annotated[list[PartName], Field(min_length=1, max_length=32)] = Field(
-        description="parts GMR predicts, e.g. ['angle'] or ['orientation']; disjoint from input_parts"
+        description="parts GMR predicts, e.g. ['angle'] or ['orientation']; parts also in input_parts make a "
+        "virtual fixture (e.g. ['position'] -> ['position', 'orientation']: the components weighed at the measured "
+        "position pull the tool to where the demonstrations were)"
     )
     n_components: NComponents | None = Field(
         default=None, description="number of Gaussian components K; null: choose among n_components_candidates"
@@ -125,16 +127,6 @@ class TrainingJobCreate(Schema):
     @classmethod
     def _unique_candidates(cls, value: list[int]) -> list[int]:
         return _unique(value, "candidates")
-
-    @model_validator(mode="after")
-    def _disjoint_parts(self) -> TrainingJobCreate:
-        common = sorted(set(self.input_parts) & set(self.output_parts))
-        if common:
-            raise ValueError(
-                f"output_parts: {common[0]!r} is also in input_parts; GMR predicts the output parts from "
-                "the input parts, so the two must be disjoint"
-            )
-        return self
 
 
 class ActiveModelUpdate(Schema):

@@ -105,8 +105,10 @@ class TaskModel:
     frame_names : tuple of str
         The ``n_frames`` task frames, in the order of the first axis of ``means`` and ``covariances``.
     input_parts, output_parts : tuple of str
-        Disjoint, non-empty sets of parts of ``space``: GMR conditions ``output_parts`` on ``input_parts``
-        (planar: ``("position",) -> ("angle",)``; pose: ``("position",) -> ("orientation",)``).
+        Non-empty sets of parts of ``space``. Disjoint: GMR conditions ``output_parts`` on ``input_parts``
+        (planar: ``("position",) -> ("angle",)``; pose: ``("position",) -> ("orientation",)``). Overlapping: a
+        virtual fixture, the input parts weigh the components and the output parts follow their marginals
+        (:mod:`teleassist.gmr`; the plug task: ``("position",) -> ("position", "orientation")``).
     weights : ndarray of shape (n_components,)
         Mixing weights ``pi_i``: non-negative, summing to 1 (within 1e-6).
     means : ndarray of shape (n_frames, n_components, n_ambient)
@@ -181,9 +183,6 @@ def _validated(m: TaskModel) -> dict:
             raise ModelFormatError(str(exc)) from None
     input_parts = _parts(m.input_parts, "input_parts", space)
     output_parts = _parts(m.output_parts, "output_parts", space)
-    common = sorted(set(input_parts) & set(output_parts))
-    if common:
-        raise ModelFormatError(f"output_parts: {common[0]!r} is also an input part; the two must be disjoint")
 
     n_frames, n_a, n_t = len(frame_names), space.n_ambient, space.n_tangent
     weights = _array(m.weights, "weights")

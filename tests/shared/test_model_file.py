@@ -205,7 +205,7 @@ def _weights_off(doc):
         (lambda d: d.update(format="teleassist-demonstration"), r"format: expected 'teleassist-task-model'"),
         (lambda d: d.update(output_parts=["velocity"]), r"output_parts: 'velocity' is not a part of state space "
                                                         r"'pose'; its parts are \['position', 'orientation'\]"),
-        (lambda d: d.update(output_parts=["position"]), r"output_parts: 'position' is also an input part"),
+        (lambda d: d.update(output_parts=["position", "position"]), r"output_parts: 'position' appears more than"),
         (lambda d: d.update(input_parts=[]), r"input_parts: at least one part is required"),
         (lambda d: d.update(input_parts=["position", "position"]), r"input_parts: 'position' appears more than"),
         (lambda d: d.update(input_parts="position"), r"input_parts: expected a list of str, got str"),
