@@ -3,14 +3,15 @@
 Each function here computes the same numbers as a readable numpy function elsewhere in the library, which is its
 reference (the tests hold the two together to ~1e-10):
 
-- :func:`predict_kernel` - :func:`teleassist.gmr.condition` for one query, Euclidean inputs, one output part
-  (paper eqs. (3)-(7), spread-of-means term included);
+- :func:`predict_kernel` - :func:`teleassist.gmr.condition` for one query, Euclidean inputs, one output part or a
+  whole pose (paper eqs. (3)-(7), spread-of-means term included; virtual fixtures too);
 - :func:`fuse_kernel` - :func:`teleassist.fusion.fuse` (eqs. (8)-(9));
 - :func:`gains_kernel` - :func:`teleassist.lqr.tracking_gains` with a :class:`~teleassist.lqr.GainTable`.
 
 A tick of small matrices costs numpy a few microseconds per call in overhead alone; compiled, the whole tick is a
 few microseconds. Nothing here validates its inputs: :mod:`teleassist.assist` checks them once at model load and
-message decoding. Output part kinds: ``0`` = R^n, ``1`` = S^1, ``2`` = S^3 (quaternion ``(w, x, y, z)``).
+message decoding. Output part kinds: ``0`` = R^n, ``1`` = S^1, ``2`` = S^3 (quaternion ``(w, x, y, z)``), ``3`` =
+a pose R^3 x S^3 (``(p, q)``, tangent ``(v, w)``: the ``pose`` space's conventions, :mod:`teleassist.spaces`).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import math
 import numpy as np
 from numba import njit
 
-KIND_R, KIND_S1, KIND_S3 = 0, 1, 2
+KIND_R, KIND_S1, KIND_S3, KIND_POSE = 0, 1, 2, 3
 _TWO_PI = 2.0 * math.pi
 
 
@@ -101,6 +102,34 @@ def _jr(v, inverse: bool, out) -> None:
 
 
 @njit(cache=True)
+def _pose_log(base, x, out) -> None:
+    """``StateSpace.log`` of the pose space: position difference, then the body rotation vector."""
+    for i in range(3):
+        out[i] = x[i] - base[i]
+    _log_rel(base[3:], x[3:], out[3:])
+
+
+@njit(cache=True)
+def _pose_exp(base, v, out) -> None:
+    e = np.empty(4)
+    for i in range(3):
+        out[i] = base[i] + v[i]
+    _exp(v[3:], e)
+    _qmul(base[3:], e, out[3:])
+
+
+@njit(cache=True)
+def _pose_jr(v, inverse: bool, out) -> None:
+    """``blockdiag(I_3, J_r(w))`` (or its inverse): ``StateSpace.transport_out`` (``transport``) of the pose."""
+    out[:] = 0.0
+    for i in range(3):
+        out[i, i] = 1.0
+    J = np.empty((3, 3))
+    _jr(v[3:], inverse, J)
+    out[3:, 3:] = J
+
+
+@njit(cache=True)
 def predict_kernel(
     kind: int,
     x_in,
@@ -178,6 +207,32 @@ def predict_kernel(
         if m[0] < 0.0:
             m = -m
         out_mean[:] = m
+    elif kind == KIND_POSE:
+        means = np.empty((K, 7))
+        J = np.empty((6, 6))
+        for k in range(K):
+            _pose_exp(mean_out[k], v[k], means[k])
+            _pose_jr(v[k], False, J)
+            covs[k] = J @ cov_out[k] @ J.T
+        m = means[best].copy()
+        tmp = np.empty(7)
+        step = np.empty(6)
+        for _ in range(n_mean_iter):
+            step[:] = 0.0
+            for k in range(K):
+                _pose_log(m, means[k], d[k])
+                step += h[k] * d[k]
+            _pose_exp(m, step, tmp)
+            m[:] = tmp
+            if step[3] * step[3] + step[4] * step[4] + step[5] * step[5] < 1e-24:  # gmr.MEAN_TOL
+                break
+        for k in range(K):
+            _pose_log(m, means[k], d[k])
+            _pose_jr(d[k], True, J)
+            covs[k] = J @ covs[k] @ J.T
+        if m[3] < 0.0:
+            m[3:] = -m[3:]
+        out_mean[:] = m
     else:
         for k in range(K):
             covs[k] = cov_out[k]
@@ -241,6 +296,33 @@ def fuse_kernel(
                 n_iter = it + 1
         if base[0] < 0.0:
             base = -base
+        out_mean[:] = base
+    elif kind == KIND_POSE:
+        base = mean.copy()
+        d_o = np.empty(6)
+        d_m = np.empty(6)
+        J_o = np.empty((6, 6))
+        J_m = np.empty((6, 6))
+        tmp = np.empty(7)
+        lm = lam_m
+        lam = lam_m + op_prec
+        for it in range(n_iter + 1):
+            _pose_log(base, op_mean, d_o)
+            _pose_log(base, mean, d_m)
+            _pose_jr(d_o, True, J_o)
+            _pose_jr(d_m, True, J_m)
+            lm = J_m @ lam_m @ J_m.T
+            lo = J_o @ op_prec @ J_o.T
+            lam = lm + lo
+            if it == n_iter:
+                break
+            step = np.linalg.solve(lam, lm @ d_m + lo @ d_o)
+            _pose_exp(base, step, tmp)
+            base[:] = tmp
+            if step[3] * step[3] + step[4] * step[4] + step[5] * step[5] < tol:
+                n_iter = it + 1
+        if base[3] < 0.0:
+            base[3:] = -base[3:]
         out_mean[:] = base
     else:
         lm = lam_m

@@ -102,21 +102,27 @@ class AssistModel:
         rotations = tuple(
             (space.ambient_slice(p.name), space.tangent_slice(p.name)) for p in space.parts if p.kind == "S3"
         )
+        out_space = space.subspace(task.output_parts)
+        out_kinds = tuple((p.kind, p.n_ambient) for p in out_space.parts)
+        euclidean_in = all(space.parts[space.part_names.index(p)].kind == "R" for p in task.input_parts)
+        if len(out_kinds) == 1:
+            kind = {"R": _k.KIND_R, "S1": _k.KIND_S1, "S3": _k.KIND_S3}[out_kinds[0][0]]
+        elif out_kinds == (("R", 3), ("S3", 4)):
+            kind = _k.KIND_POSE  # a whole pose, e.g. the plug task's fixture
+        else:
+            kind = -1
         return cls(
             task=task,
             config=config,
             table=table,
-            out_space=space.subspace(task.output_parts),
+            out_space=out_space,
             in_ambient=space.ambient_indices(task.input_parts),
             out_ambient=space.ambient_indices(task.output_parts),
             out_tangent=out_tangent,
             other_tangent=others,
             rotation_slices=rotations,
-            fast=len(task.output_parts) == 1
-            and all(space.parts[space.part_names.index(p)].kind == "R" for p in task.input_parts),
-            kind={"R": _k.KIND_R, "S1": _k.KIND_S1, "S3": _k.KIND_S3}[
-                space.parts[space.part_names.index(task.output_parts[0])].kind
-            ],
+            fast=euclidean_in and kind >= 0,
+            kind=kind,
             out_block=np.ix_(out_tangent, out_tangent),
             other_block=np.ix_(others, others),
         )
@@ -201,7 +207,8 @@ def predict(model: AssistModel, data: AssistData, x_in: Array) -> tuple[Array, A
     """GMR, eqs. (3)-(7), for one input on the cached world mixture: the output mean and covariance.
 
     The compiled twin of :func:`teleassist.gmr.condition` (a test holds them together) for Euclidean inputs and one
-    output part; :func:`~teleassist.gmr.condition` itself for other splits.
+    output part or a whole ``(position, orientation)`` pose; :func:`~teleassist.gmr.condition` itself for other
+    splits.
     """
     reg = data.reg
     if not model.fast:

@@ -9,7 +9,9 @@ one:
 - :func:`pose_ndt_metrics`: Section V, the probe and the surface frame (task orientation: 45 degrees to the
   surface, :func:`teleassist.synthetic.ndt_probe_orientation`);
 - :func:`tracking_error`: how closely the measured state follows the fused reference (eqs. 8-9) sent to the arm;
-- :func:`comparison`: ratios of the two runs' errors and two pass/fail verdicts.
+- :func:`comparison`: ratios of the two runs' errors and two pass/fail verdicts;
+- :func:`plug_metrics` and :func:`plug_comparison`: the two-frame plug task (beyond the paper): the final error
+  at the socket, and how freely the arm follows the operator during the approach.
 
 Every sample is seen from the surface frame with eq. (1), ``X = A^{-1} (xi - b)``
 (:meth:`teleassist.spaces.StateSpace.to_local`). A sample is *near* when its distance to the surface (planar: the
@@ -37,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from teleassist import quaternion as quat
 from teleassist.spaces import PLANAR, POSE, StateSpace, space_from_name, wrap_angle
-from teleassist.synthetic import PLANAR_NDT_LOCAL_ANGLE, ndt_probe_orientation
+from teleassist.synthetic import PLANAR_NDT_LOCAL_ANGLE, ndt_probe_orientation, plug_goal_pose
 
 __all__ = [
     "FOLLOW_FAR_FACTOR",
@@ -47,6 +49,9 @@ __all__ = [
     "PLANAR_FAR_M",
     "PLANAR_NEAR_M",
     "PLANAR_TASK_ANGLE",
+    "PLUG_APPROACH_M",
+    "PLUG_FINAL_S",
+    "PLUG_FREE_FLOOR_M",
     "POSE_FAR_M",
     "POSE_NEAR_M",
     "comparison",
@@ -54,6 +59,8 @@ __all__ = [
     "held_states",
     "interpolate_states",
     "planar_ndt_metrics",
+    "plug_comparison",
+    "plug_metrics",
     "pose_ndt_metrics",
     "tracking_error",
 ]
@@ -72,6 +79,9 @@ POSE_FAR_M = 0.25  # m; pose samples higher than this are "far"
 HELPS_NEAR_RATIO = 0.5  # assistance helps near the surface if it at least halves the near error (RMS)
 FOLLOW_FAR_FLOOR_RAD = 0.15  # rad; far from the surface the assisted probe may deviate this much from the operator
 FOLLOW_FAR_FACTOR = 2.0  # ... or this many times the unassisted deviation, whichever is larger
+PLUG_FINAL_S = 0.5  # s; the plug's final error is averaged over the last this many seconds of the script
+PLUG_APPROACH_M = 0.1  # m; plug samples farther than this from the goal are the approach
+PLUG_FREE_FLOOR_M = 0.03  # m; during the approach the assisted arm may deviate this much from the operator ...
 
 
 # ---- statistics ---------------------------------------------------------------------------------------------------
@@ -486,6 +496,123 @@ def comparison(unassisted: dict, assisted: dict) -> dict:
         "far_deviation_ratio": _ratio(a_far, u_far),
         "assistance_helps_near": bool(helps),
         "operator_followed_far": bool(followed),
+    }
+
+
+# ---- the plug task ------------------------------------------------------------------------------------------------
+def plug_metrics(
+    socket: ArrayLike,
+    t: ArrayLike,
+    states: ArrayLike,
+    t_cmd: ArrayLike,
+    commands: ArrayLike,
+    final_s: float = PLUG_FINAL_S,
+    approach: float = PLUG_APPROACH_M,
+) -> dict:
+    """Final error at the socket and freedom during the approach of one plug run (pose space).
+
+    With the goal ``g`` of :func:`teleassist.synthetic.plug_goal_pose` for the socket:
+
+    - final: the states of the last ``final_s`` seconds before the operator's last command, their position error
+      ``|p - p_g|`` and orientation error (sign-aware geodesic angle to ``q_g``), mean and max; the same for the
+      operator's commands over that window (where the operator aimed);
+    - approach: the states farther than ``approach`` from the goal, the distance of the arm from the operator's
+      command at the same time (commands slerped, :func:`interpolate_states`) and the angle between them, RMS.
+
+    Parameters
+    ----------
+    socket : array-like of shape (7,)
+        The socket frame ``(p, q)`` during the run.
+    t, states, t_cmd, commands
+        As :func:`pose_ndt_metrics`: measured tool poses and the operator's commands, world frame, one clock.
+    final_s : float, default=0.5
+    approach : float, default=0.1
+        In m.
+
+    Returns
+    -------
+    dict
+        ``space``, ``n_samples``, ``goal`` (7 numbers), ``final`` (``window_s``, ``n_samples``,
+        ``position_error_{mean,max}_m``, ``orientation_error_{mean,max}_deg``,
+        ``operator_position_error_mean_m``, ``operator_orientation_error_mean_deg``) and ``approach``
+        (``threshold_m``, ``n_samples``, ``deviation_from_operator_rms_m``,
+        ``orientation_deviation_from_operator_rms_deg``). Statistics of an empty set are ``None``.
+    """
+    if not (np.isfinite(final_s) and final_s > 0 and np.isfinite(approach) and approach > 0):
+        raise ValueError(f"final_s and approach must be positive, got {final_s!r} and {approach!r}")
+    socket = np.asarray(socket, dtype=float)
+    if socket.shape != (7,) or not np.all(np.isfinite(socket)) or np.linalg.norm(socket[3:]) < 1e-9:
+        raise ValueError(f"socket: expected a finite (p, q) of shape (7,), got {socket!r}")
+    goal = plug_goal_pose(socket)
+    t, X = _stream(POSE, t, states, "t", "states")
+    t_cmd, U = _stream(POSE, t_cmd, commands, "t_cmd", "commands")
+    final = t >= t_cmd[-1] - final_s
+    final &= t <= t_cmd[-1]
+    final_cmd = t_cmd >= t_cmd[-1] - final_s
+    pos_err = np.linalg.norm(X[:, :3] - goal[:3], axis=1)
+    ori_err = np.degrees(quat.angle_between(X[:, 3:], goal[3:]))
+    U_at = interpolate_states(POSE, t_cmd, U, t)
+    is_approach = pos_err > approach
+    deviation = np.linalg.norm(X[:, :3] - U_at[:, :3], axis=1)
+    angle_deviation = np.degrees(quat.angle_between(X[:, 3:], U_at[:, 3:]))
+    return {
+        "space": POSE.name,
+        "n_samples": len(t),
+        "goal": goal.tolist(),
+        "final": {
+            "window_s": float(final_s),
+            "n_samples": int(final.sum()),
+            "position_error_mean_m": _mean(pos_err[final]),
+            "position_error_max_m": _max(pos_err[final]),
+            "orientation_error_mean_deg": _mean(ori_err[final]),
+            "orientation_error_max_deg": _max(ori_err[final]),
+            "operator_position_error_mean_m": _mean(np.linalg.norm(U[final_cmd, :3] - goal[:3], axis=1)),
+            "operator_orientation_error_mean_deg": _mean(np.degrees(quat.angle_between(U[final_cmd, 3:], goal[3:]))),
+        },
+        "approach": {
+            "threshold_m": float(approach),
+            "n_samples": int(is_approach.sum()),
+            "deviation_from_operator_rms_m": _rms(deviation[is_approach]),
+            "orientation_deviation_from_operator_rms_deg": _rms(angle_deviation[is_approach]),
+        },
+    }
+
+
+def plug_comparison(unassisted: dict, assisted: dict) -> dict:
+    """Compare two plug runs of the same operator script, without and with assistance (:func:`plug_metrics`).
+
+    Returns
+    -------
+    dict
+        ``final_position_error_ratio`` and ``final_orientation_error_ratio`` (assisted / unassisted, means over the
+        final window); ``assistance_helps_final``: both below ``HELPS_NEAR_RATIO`` (0.5);
+        ``approach_deviation_ratio``; ``approach_free``: the assisted approach deviation from the operator is below
+        ``max(PLUG_FREE_FLOOR_M, FOLLOW_FAR_FACTOR * unassisted)`` (0.03 m, 2x); and the values compared. A verdict
+        is ``False`` when a value is missing.
+    """
+    for name, run in (("unassisted", unassisted), ("assisted", assisted)):
+        if not (isinstance(run.get("final"), dict) and isinstance(run.get("approach"), dict)):
+            raise ValueError(f"{name}: not a result of plug_metrics (needs 'final' and 'approach')")
+    u_p, a_p = unassisted["final"]["position_error_mean_m"], assisted["final"]["position_error_mean_m"]
+    u_o, a_o = unassisted["final"]["orientation_error_mean_deg"], assisted["final"]["orientation_error_mean_deg"]
+    u_d = unassisted["approach"]["deviation_from_operator_rms_m"]
+    a_d = assisted["approach"]["deviation_from_operator_rms_m"]
+    known = all(v is not None for v in (u_p, a_p, u_o, a_o))
+    helps = known and a_p < HELPS_NEAR_RATIO * u_p and a_o < HELPS_NEAR_RATIO * u_o
+    free = u_d is not None and a_d is not None and a_d < max(PLUG_FREE_FLOOR_M, FOLLOW_FAR_FACTOR * u_d)
+    return {
+        "space": POSE.name,
+        "unassisted_final_position_error_m": u_p,
+        "assisted_final_position_error_m": a_p,
+        "unassisted_final_orientation_error_deg": u_o,
+        "assisted_final_orientation_error_deg": a_o,
+        "unassisted_approach_deviation_rms_m": u_d,
+        "assisted_approach_deviation_rms_m": a_d,
+        "final_position_error_ratio": _ratio(a_p, u_p),
+        "final_orientation_error_ratio": _ratio(a_o, u_o),
+        "approach_deviation_ratio": _ratio(a_d, u_d),
+        "assistance_helps_final": bool(helps),
+        "approach_free": bool(free),
     }
 
 

@@ -11,6 +11,10 @@ The operator-console service plays one of these at a fixed rate when no person i
   the probe); played slower the right arm tracks it within a few centimetres.
 - ``paper``: the reproduction of the paper's Figs. 2 (right) and 3 (planar) and 5 (pose): the operator moves towards
   the surface and away from it while moving along it, and holds a constant orientation that is *not* the task's.
+- ``plug-expert`` and ``plug-operator`` (pose space, the two-frame plug task; the frame given is the socket): an
+  expert plugging in (one :func:`~teleassist.synthetic.plug_demonstrations` from the start box
+  :data:`PLUG_START_LOW` .. :data:`PLUG_START_HIGH`), and an imprecise operator who aims
+  :data:`PLUG_OPERATOR_POSITION_ERROR` and :data:`PLUG_OPERATOR_ORIENTATION_ERROR_DEG` off the goal.
 
 A script is a pair ``(t, commands)``: times in s from its start and command poses in the world frame.
 """
@@ -24,11 +28,18 @@ from numpy.typing import ArrayLike, NDArray
 
 from teleassist import quaternion as quat
 from teleassist.spaces import PLANAR, POSE, StateSpace, wrap_angle
-from teleassist.synthetic import planar_ndt_demonstrations, pose_ndt_demonstrations
+from teleassist.synthetic import (
+    PLUG_GOAL_ORIENTATION,
+    planar_ndt_demonstrations,
+    plug_demonstrations,
+    plug_goal_pose,
+    pose_ndt_demonstrations,
+    smooth_noise,
+)
 
 Array = NDArray[np.float64]
 
-SCRIPTS = ("expert", "paper")
+SCRIPTS = ("expert", "paper", "plug-expert", "plug-operator")
 
 PAPER_PLANAR_ANGLE_OFFSET = 0.8  # rad; the operator's constant angle, relative to pointing at the line
 PAPER_DISTANCE_FAR = 0.7  # m from the surface at the ends of the paper run (planar)
@@ -37,6 +48,14 @@ PAPER_POSE_HEIGHT_FAR = 0.35  # m above the surface at the ends of the paper run
 PAPER_POSE_HEIGHT_NEAR = 0.01  # m at its middle
 EXPERT_POSE_TIME_SCALE = 2.0  # the pose expert's demonstration lasts this many times the generator's
 EXPERT_POSE_APPROACH_S = 1.5  # s (generator time) of the pose expert's approach; the generator's default is 0.8 s
+#: World box (m) where the plug's approach starts: above the socket boxes, in front of Baxter's right arm.
+PLUG_START_LOW = (0.45, -0.45, -0.05)
+PLUG_START_HIGH = (0.70, -0.20, 0.10)
+PLUG_START_ORIENTATION_SPREAD_DEG = 30.0  # the expert's start orientations, around the goal's
+PLUG_APPROACH_S = 4.0  # s of the approach (expert and operator)
+PLUG_HOLD_S = 2.0  # s at the goal
+PLUG_OPERATOR_POSITION_ERROR = 0.02  # m, where the imprecise operator aims, across the socket axis
+PLUG_OPERATOR_ORIENTATION_ERROR_DEG = 12.0  # deg, about the socket's x axis
 
 
 def expert_script(space: StateSpace, surface_pose: ArrayLike, rng: np.random.Generator) -> tuple[Array, Array]:
@@ -64,6 +83,53 @@ def expert_script(space: StateSpace, surface_pose: ArrayLike, rng: np.random.Gen
         )[0]
         return EXPERT_POSE_TIME_SCALE * np.array(demo.t), np.array(demo.X)
     raise ValueError(f"no expert script for state space {space.name!r}; expected 'planar' or 'pose'")
+
+
+def plug_expert_script(socket_pose: ArrayLike, rng: np.random.Generator) -> tuple[Array, Array]:
+    """An expert plugging into the socket at ``socket_pose`` (pose space, world frame).
+
+    One :func:`~teleassist.synthetic.plug_demonstrations` for this socket: from a start drawn in
+    :data:`PLUG_START_LOW` .. :data:`PLUG_START_HIGH` (orientation within
+    :data:`PLUG_START_ORIENTATION_SPREAD_DEG` of the goal's), a free approach of :data:`PLUG_APPROACH_S` with
+    5 cm and 12 degree excursions, then :data:`PLUG_HOLD_S` at the goal.
+    """
+    demo = plug_demonstrations(
+        rng, 1, socket_pose=socket_pose, start_box=tuple(zip(PLUG_START_LOW, PLUG_START_HIGH, strict=True)),
+        start_orientation_spread_deg=PLUG_START_ORIENTATION_SPREAD_DEG, approach_duration_s=PLUG_APPROACH_S,
+        hold_duration_s=PLUG_HOLD_S, wobble_position=0.05, wobble_orientation_deg=12.0, goal_position_std=0.002,
+        goal_orientation_std_deg=1.0, mix_signs=False,
+    )[0]
+    return np.array(demo.t), np.array(demo.X)
+
+
+def plug_operator_script(
+    socket_pose: ArrayLike, rng: np.random.Generator, *, rate_hz: float = 100.0
+) -> tuple[Array, Array]:
+    """An imprecise operator plugging in: the reproduction run of the plug task (pose space, world frame).
+
+    From the centre of the start box, with the goal orientation tilted 20 degrees about the socket's y axis, a
+    minimum-jerk approach of :data:`PLUG_APPROACH_S` to a pose :data:`PLUG_OPERATOR_POSITION_ERROR` across the
+    socket axis (direction ``(0.6, -0.8, 0)`` in the socket frame) and
+    :data:`PLUG_OPERATOR_ORIENTATION_ERROR_DEG` about the socket's x axis off the goal, then :data:`PLUG_HOLD_S`
+    there; a smooth tremor of 2 mm and 0.5 degree (``rng``) on top.
+    """
+    socket_pose = np.asarray(socket_pose, dtype=float)
+    goal = plug_goal_pose(socket_pose)
+    R_s = quat.matrix_from_quaternion(quat.normalize(socket_pose[3:]))
+    aim = goal.copy()
+    aim[:3] += R_s @ (PLUG_OPERATOR_POSITION_ERROR * np.array([0.6, -0.8, 0.0]))
+    tilt = quat.from_rotvec(math.radians(PLUG_OPERATOR_ORIENTATION_ERROR_DEG) * np.array([1.0, 0.0, 0.0]))
+    aim[3:] = quat.multiply(quat.normalize(socket_pose[3:]), quat.multiply(tilt, PLUG_GOAL_ORIENTATION))
+    start = np.concatenate((0.5 * (np.asarray(PLUG_START_LOW) + np.asarray(PLUG_START_HIGH)),
+                            quat.multiply(goal[3:], quat.from_rotvec(np.radians([0.0, 20.0, 0.0])))))
+    n_app, n_hold = round(PLUG_APPROACH_S * rate_hz), round(PLUG_HOLD_S * rate_hz)
+    s = np.concatenate((np.linspace(0.0, 1.0, n_app), np.ones(n_hold)))
+    s = s**3 * (10.0 - 15.0 * s + 6.0 * s**2)
+    step = POSE.log(start, aim)
+    commands = np.stack([POSE.exp(start, si * step) for si in s])
+    tremor = smooth_noise(rng, len(s), 6, 0.1, rate_hz) * np.array([0.002] * 3 + [math.radians(0.5)] * 3)
+    commands = np.stack([POSE.exp(c, d) for c, d in zip(commands, tremor, strict=True)])
+    return np.arange(len(s)) / rate_hz, commands
 
 
 def _towards_and_away(n: int) -> Array:
@@ -116,7 +182,11 @@ DOWNWARD_ORIENTATION = quat.from_rotvec(np.array([math.pi, 0.0, 0.0]))
 def script(
     name: str, space: StateSpace, surface_pose: ArrayLike, rng: np.random.Generator, **kwargs: float
 ) -> tuple[Array, Array]:
-    """``expert`` or ``paper`` by name."""
+    """A script of :data:`SCRIPTS` by name; the plug scripts take the socket pose as ``surface_pose``."""
+    if name in ("plug-expert", "plug-operator"):
+        if space.name != POSE.name:
+            raise ValueError(f"script {name!r} is for the pose space, not {space.name!r}")
+        return (plug_expert_script if name == "plug-expert" else plug_operator_script)(surface_pose, rng)
     if name == "expert":
         return expert_script(space, surface_pose, rng)
     if name == "paper":

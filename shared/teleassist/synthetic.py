@@ -47,6 +47,12 @@ Array = NDArray[np.float64]
 
 PLANAR_NDT_LOCAL_ANGLE = -math.pi / 2  # rad; the probe points at the line: local angle of its direction
 IDENTITY_POSE = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)  # (p, q) of the world frame
+#: The plug's goal in the socket frame: 0.02 m along the socket axis (m) ...
+PLUG_GOAL_POSITION = np.array([0.0, 0.0, 0.02])
+PLUG_GOAL_POSITION.setflags(write=False)
+#: ... with its z axis along -z of the socket, pointing into it, its x axis the socket's: ``Exp(pi e_x)``.
+PLUG_GOAL_ORIENTATION = np.array([0.0, 1.0, 0.0, 0.0])
+PLUG_GOAL_ORIENTATION.setflags(write=False)
 
 
 def smooth_noise(rng: np.random.Generator, n_samples: int, n_features: int = 1,
@@ -381,14 +387,24 @@ def pose_ndt_demonstrations(
 
 
 # ---- plugging: two frames --------------------------------------------------------------------------------------------
+def plug_goal_pose(socket_pose: ArrayLike) -> Array:
+    """The plug's goal ``(p, q)`` in the world for a socket at ``socket_pose`` (:data:`PLUG_GOAL_POSITION`,
+    :data:`PLUG_GOAL_ORIENTATION` composed with the socket frame; ``w >= 0``)."""
+    socket_pose = np.asarray(socket_pose, dtype=float)
+    q_s = quat.normalize(socket_pose[3:])
+    return np.concatenate((socket_pose[:3] + quat.matrix_from_quaternion(q_s) @ PLUG_GOAL_POSITION,
+                           quat.canonical(quat.multiply(q_s, PLUG_GOAL_ORIENTATION))))
+
+
 def plug_demonstrations(
     rng: np.random.Generator,
     n_demos: int = 8,
     *,
     socket_box: tuple[tuple[float, float], ...] = ((0.5, 0.8), (-0.3, 0.3), (0.1, 0.4)),
+    socket_pose: ArrayLike | None = None,
     socket_orientation: ArrayLike | None = None,
     socket_tilt_max_deg: float = 30.0,
-    goal_position: ArrayLike = (0.0, 0.0, 0.02),
+    goal_position: ArrayLike = PLUG_GOAL_POSITION,
     goal_orientation: ArrayLike | None = None,
     start_box: tuple[tuple[float, float], ...] = ((0.2, 0.45), (-0.4, 0.4), (0.3, 0.6)),
     start_orientation_spread_deg: float = 60.0,
@@ -403,10 +419,10 @@ def plug_demonstrations(
 ) -> list[Demonstration]:
     """Plugging demonstrations in the ``pose`` space with two frames, ``base`` and ``socket``.
 
-    ``base`` is the world frame (identity pose at the origin). ``socket`` is drawn per demonstration: position
-    uniform in ``socket_box`` (m), orientation ``socket_orientation`` rotated about a random axis by up to
-    ``socket_tilt_max_deg``. The plug starts at a random pose (position uniform in ``start_box``, orientation
-    within ``start_orientation_spread_deg`` of the goal's), then
+    ``base`` is the world frame (identity pose at the origin). ``socket`` is ``socket_pose`` if given, else drawn
+    per demonstration: position uniform in ``socket_box`` (m), orientation ``socket_orientation`` rotated about a
+    random axis by up to ``socket_tilt_max_deg``. The plug starts at a random pose (position uniform in
+    ``start_box``, orientation within ``start_orientation_spread_deg`` of the goal's), then
 
     1. approach (``approach_duration_s``): position by minimum jerk, orientation by geodesic interpolation, with
        free smooth excursions (``wobble_position`` m, ``wobble_orientation_deg`` per axis) that fade out as
@@ -421,13 +437,17 @@ def plug_demonstrations(
     rng : numpy.random.Generator
     n_demos : int, default=8
     socket_box, start_box : ((x0, x1), (y0, y1), (z0, z1))
+    socket_pose : array-like of shape (7,), optional
+        One socket pose (p, q) for every demonstration (a scripted expert at the socket the robot shows).
     socket_orientation : array-like of shape (4,), optional
         Nominal ``(w, x, y, z)``; by default ``Exp(-pi/2 e_y)``, the socket's ``z`` axis facing ``-x`` (the
         robot).
     socket_tilt_max_deg : float
     goal_position : array-like of shape (3,)
+        Default :data:`PLUG_GOAL_POSITION`.
     goal_orientation : array-like of shape (4,), optional
-        By default ``Exp(pi e_x)``: the plug's ``z`` axis along ``-z`` of the socket, pointing into it.
+        By default :data:`PLUG_GOAL_ORIENTATION`, ``Exp(pi e_x)``: the plug's ``z`` axis along ``-z`` of the socket,
+        pointing into it.
     start_orientation_spread_deg, wobble_position, wobble_orientation_deg : float
     approach_duration_s, hold_duration_s : float
     goal_position_std, goal_orientation_std_deg : float
@@ -446,8 +466,13 @@ def plug_demonstrations(
     nominal = (quat.from_rotvec(np.array([0.0, -math.pi / 2, 0.0])) if socket_orientation is None
                else quat.normalize(np.asarray(socket_orientation, dtype=float)))
     goal_p = np.asarray(goal_position, dtype=float).reshape(3)
-    goal_q = (quat.from_rotvec(np.array([math.pi, 0.0, 0.0])) if goal_orientation is None
+    goal_q = (PLUG_GOAL_ORIENTATION.copy() if goal_orientation is None
               else quat.normalize(np.asarray(goal_orientation, dtype=float)))
+    fixed_socket = None
+    if socket_pose is not None:
+        fixed_socket = np.asarray(socket_pose, dtype=float)
+        if fixed_socket.shape != (7,) or not np.all(np.isfinite(fixed_socket)):
+            raise ValueError(f"socket_pose must be a finite (p, q) of shape (7,), got {socket_pose!r}")
     goal_q = quat.canonical(goal_q)
     n_app = _n(approach_duration_s, rate_hz, "approach_duration_s")
     n_hold = _n(hold_duration_s, rate_hz, "hold_duration_s")
@@ -457,8 +482,11 @@ def plug_demonstrations(
     sign_rng = np.random.default_rng(rng.integers(2**63))  # drawn either way: mix_signs leaves the rest unchanged
     demos = []
     for i in range(n_demos):
-        p_s = rng.uniform(socket_box_[:, 0], socket_box_[:, 1])
-        q_s = quat.multiply(nominal, _random_rotation(rng, math.radians(socket_tilt_max_deg)))
+        if fixed_socket is None:
+            p_s = rng.uniform(socket_box_[:, 0], socket_box_[:, 1])
+            q_s = quat.multiply(nominal, _random_rotation(rng, math.radians(socket_tilt_max_deg)))
+        else:
+            p_s, q_s = fixed_socket[:3], quat.normalize(fixed_socket[3:])
         p_goal = p_s + quat.matrix_from_quaternion(q_s) @ goal_p
         q_goal = quat.multiply(q_s, goal_q)
         p0 = rng.uniform(start_box_[:, 0], start_box_[:, 1])

@@ -25,28 +25,36 @@ def random_pose(space: StateSpace, rng: np.random.Generator, n: int | None = Non
                           axis=-1)
 
 
-def random_task(space: StateSpace, n_components: int, n_frames: int, rng: np.random.Generator):
+def random_task(space: StateSpace, n_components: int, n_frames: int, rng: np.random.Generator,
+                output_parts: tuple[str, ...] | None = None):
     d = space.n_tangent
     means = random_pose(space, rng, n_frames * n_components).reshape(n_frames, n_components, -1)
     A = rng.normal(size=(n_frames, n_components, d, d)) * 0.3
     covs = A @ np.swapaxes(A, -1, -2) + 1e-3 * np.eye(d)
     return types.SimpleNamespace(
         model_id="m", version=1, space=space, frame_names=tuple(f"f{j}" for j in range(n_frames)),
-        input_parts=("position",), output_parts=(space.parts[1].name,),
+        input_parts=("position",), output_parts=output_parts or (space.parts[1].name,),
         weights=rng.dirichlet(np.ones(n_components)), means=means, covariances=covs,
     )
 
 
+FIXTURE = ("position", "orientation")  # the plug task's virtual fixture: position -> the whole pose
 CASES = [
-    (PLANAR, 2, 1),  # the paper's planar task
-    (POSE, 2, 1),  # the paper's Baxter task
-    (POSE, 5, 2),  # a two-frame pose task
+    (PLANAR, 2, 1, None),  # the paper's planar task
+    (POSE, 2, 1, None),  # the paper's Baxter task
+    (POSE, 5, 2, None),  # a two-frame pose task
+    (POSE, 2, 2, FIXTURE),  # the plug task
+    (POSE, 4, 1, FIXTURE),
 ]
+CASE_IDS = ["planar", "pose", "pose-2-frames", "plug-fixture", "fixture-4"]
 
 
-@pytest.mark.parametrize(("space", "n_components", "n_frames"), CASES)
-def test_compiled_tick_equals_the_numpy_twin(space, n_components, n_frames, rng) -> None:
-    task = random_task(space, n_components, n_frames, rng)
+@pytest.mark.parametrize(("space", "n_components", "n_frames", "outputs"), CASES, ids=CASE_IDS)
+def test_compiled_tick_equals_the_numpy_twin(space, n_components, n_frames, outputs, rng) -> None:
+    task = random_task(space, n_components, n_frames, rng, outputs)
+    # The twin inverts the fused 6x6 covariance of a fixture (condition numbers up to ~1e8 here) where the kernel
+    # keeps the precision: the gains then agree to ~1e-6 relative.
+    gain_tol = 1e-5 if outputs else 1e-7
     fast = AssistModel.build(task)
     slow = dataclasses.replace(fast, fast=False)
     assert fast.fast
@@ -59,15 +67,15 @@ def test_compiled_tick_equals_the_numpy_twin(space, n_components, n_frames, rng)
         assist_tick(slow, d_slow, frames, state, command, cov)
         np.testing.assert_allclose(d_fast.reference, d_slow.reference, atol=1e-9)
         np.testing.assert_allclose(d_fast.model_covariance, d_slow.model_covariance, atol=1e-9)
-        np.testing.assert_allclose(d_fast.stiffness, d_slow.stiffness, rtol=1e-7, atol=1e-7)
-        np.testing.assert_allclose(d_fast.damping, d_slow.damping, rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(d_fast.stiffness, d_slow.stiffness, rtol=gain_tol, atol=gain_tol)
+        np.testing.assert_allclose(d_fast.damping, d_slow.damping, rtol=gain_tol, atol=gain_tol)
         np.testing.assert_allclose(d_fast.authority, d_slow.authority, atol=1e-8)
 
 
-@pytest.mark.parametrize(("space", "n_components", "n_frames"), CASES)
-def test_tick_equals_an_independent_composition(space, n_components, n_frames, rng) -> None:
+@pytest.mark.parametrize(("space", "n_components", "n_frames", "outputs"), CASES, ids=CASE_IDS)
+def test_tick_equals_an_independent_composition(space, n_components, n_frames, outputs, rng) -> None:
     """frames product -> GMR -> fusion -> scipy's DARE -> world frame, composed here step by step."""
-    task = random_task(space, n_components, n_frames, rng)
+    task = random_task(space, n_components, n_frames, rng, outputs)
     config = AssistConfig(min_variance=1e-12)  # no saturation: compare with the exact DARE
     model = AssistModel.build(task, config)
     data = AssistData.for_model(model)

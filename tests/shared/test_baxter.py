@@ -389,7 +389,7 @@ def test_left_arm_ik_reports_an_unreachable_pose(baxter):
 
 
 def test_invalid_inputs_are_rejected(baxter):
-    with pytest.raises(KeyError, match=r"unknown task frame 'probe': Baxter carries surface"):
+    with pytest.raises(KeyError, match=r"unknown task frame 'probe': the left arm carries 'surface'"):
         baxter.set_frame_target("probe", np.r_[0.6, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match=r"pose must be a finite \(p, q\) of shape \(7,\) with a non-zero quaternion"):
         baxter.set_frame_target("surface", np.zeros(7))

@@ -5,7 +5,8 @@ Two robots share one small interface, :class:`Robot`:
 - :class:`~teleassist.robots.planar_probe.PlanarProbe`, the paper's planar NDT example (SSRR 2016, Sec. IV): a rigid
   body ``(x1, x2, angle)`` in the ``planar`` space, and a line ``surface`` task frame;
 - :class:`~teleassist.robots.baxter.Baxter`, the paper's mock-up (Sec. V): the right arm holds the probe in the
-  ``pose`` space under an impedance controller, the left arm's gripper is the ``surface`` task frame.
+  ``pose`` space under an impedance controller, the left arm's gripper is the ``surface`` task frame
+  (``"baxter-plug"``: the same robot set up for the two-frame plug task, frames ``base`` and ``socket``).
 
 Each tick the service calls ``step(dt, reference_pose, stiffness, damping, mode)`` with the newest reference from
 the assistance fusion (``docs/conventions.md``: unit-mass LQR gains in 1/s^2 and 1/s, world frame, acting on the
@@ -46,7 +47,7 @@ __all__ = [
 MODES = ("track", "hold", "free")
 
 #: The names accepted by :func:`make_robot`.
-ROBOT_NAMES = ("planar", "baxter")
+ROBOT_NAMES = ("planar", "baxter", "baxter-plug")
 
 
 @dataclass(frozen=True, slots=True)
@@ -174,8 +175,8 @@ def make_robot(name: str, **kwargs: Any) -> Robot:
 
     Parameters
     ----------
-    name : {"planar", "baxter"}
-        Which robot.
+    name : {"planar", "baxter", "baxter-plug"}
+        Which robot (``"baxter-plug"`` is ``Baxter(task="plug")``).
     **kwargs
         Passed to the robot's constructor.
 
@@ -197,4 +198,8 @@ def make_robot(name: str, **kwargs: Any) -> Robot:
         from teleassist.robots.baxter import Baxter  # imports Pinocchio only when asked for
 
         return Baxter(**kwargs)
+    if name == "baxter-plug":
+        from teleassist.robots.baxter import Baxter
+
+        return Baxter(task="plug", **kwargs)
     raise ValueError(f"unknown robot {name!r}: expected one of {', '.join(map(repr, ROBOT_NAMES))}")

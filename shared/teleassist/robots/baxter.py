@@ -31,6 +31,10 @@ Two frames are added, fixed on the grippers (:func:`build_baxter_model`):
   the scanned patch lies between the arms, clear of the left hand and forearm above its edge. At home the surface
   origin is at (0.595, 0.003, 0.052) m.
 
+The plug task (``task="plug"``) names the same tray frame ``"socket"`` (a receptacle on the tray, its axis the tray
+normal) and adds a fixed ``"base"`` frame at the world origin (the robot's base link): two task frames, the approach
+free in the base frame, the insertion fixed in the socket frame.
+
 The task orientation of the demonstrations, 45 degrees to the surface (:func:`teleassist.synthetic.
 ndt_probe_orientation`), then shares its x axis with the operator's straight-down orientation: the two differ by a
 45-degree tilt, the probe leaning towards the left arm with the right hand on its own side.
@@ -141,11 +145,11 @@ import pinocchio as pin
 from scipy.linalg.lapack import dsyevd
 
 from teleassist import quaternion as quat
-from teleassist.operator_scripts import paper_script
+from teleassist.operator_scripts import PLUG_START_HIGH, PLUG_START_LOW, paper_script
 from teleassist.robots import MODES, FrameTargetResult, StepReport
 from teleassist.robots.impedance import critically_damped_gains, damped_task_inertia, impedance_acceleration
 from teleassist.spaces import POSE
-from teleassist.synthetic import ndt_probe_orientation
+from teleassist.synthetic import PLUG_GOAL_ORIENTATION, PLUG_GOAL_POSITION, ndt_probe_orientation
 
 __all__ = [
     "ARM_JOINT_SUFFIXES",
@@ -178,7 +182,12 @@ _RIGHT_HOME = (0.7, -1.2, 0.0, 2.0, 0.0, 0.8, 0.0)  # in rad
 _MIRROR = np.array([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0])  # right -> left joint signs
 _LEFT = slice(0, 7)
 _RIGHT = slice(7, 14)
-_FRAME_NAMES = ("surface",)
+#: The tasks a :class:`Baxter` is set up for, and the name of the frame the left arm carries in each.
+TASKS = ("ndt", "plug")
+CARRIED_FRAME = {"ndt": "surface", "plug": "socket"}
+#: The plug task's fixed frame: the robot's base link at the world origin (w, x, y, z).
+BASE_POSE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+BASE_POSE.setflags(write=False)
 _SHOULDER_S1 = (1, 8)  # indices of left_s1 and right_s1
 
 #: ``R_probe2gripper``: the probe's z axis is the gripper's (it points where the gripper points) and its x axis is
@@ -277,6 +286,41 @@ def probe_reach_poses(surface_pose: np.ndarray) -> tuple[np.ndarray, tuple[str, 
         for sign in (1.0, -1.0):
             rows.append(np.concatenate((far, quat.multiply(task, quat.from_rotvec(sign * theta * axis)))))
             labels.append(f"far tilt {sign * REACH_FAR_TILT_DEG:+.0f} deg about probe {name}")
+    return np.array(rows), tuple(labels)
+
+
+def plug_reach_poses(socket_pose: np.ndarray) -> tuple[np.ndarray, tuple[str, ...]]:
+    """The plug poses a socket must allow: the start box's corners, the way down, the pre-insertion and goal poses.
+
+    The plug holds the goal orientation ``q_s * q_goal`` (:data:`teleassist.synthetic.PLUG_GOAL_ORIENTATION`)
+    throughout: at the eight corners of the start box
+    (:data:`teleassist.operator_scripts.PLUG_START_LOW` .. ``PLUG_START_HIGH``, world), then 0.15 m and 0.05 m
+    above the goal along the socket's axis, then at the goal (:data:`teleassist.synthetic.PLUG_GOAL_POSITION`).
+
+    Parameters
+    ----------
+    socket_pose : array-like of shape (7,)
+        Socket frame in the world, position (m) and quaternion (w, x, y, z).
+
+    Returns
+    -------
+    poses : ndarray of shape (n_poses, 7)
+    labels : tuple of str
+    """
+    socket_pose = np.asarray(socket_pose, dtype=float)
+    position, orientation = socket_pose[:3], quat.normalize(socket_pose[3:])
+    rotation = quat.matrix_from_quaternion(orientation)
+    goal_q = quat.multiply(orientation, PLUG_GOAL_ORIENTATION)
+    goal_p = position + rotation @ PLUG_GOAL_POSITION
+    low, high = np.asarray(PLUG_START_LOW), np.asarray(PLUG_START_HIGH)
+    rows, labels = [], []
+    for corner in ((0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1), (0, 1, 0), (1, 1, 0), (1, 0, 0), (0, 0, 0)):
+        point = np.where(np.array(corner) == 1, high, low)
+        rows.append(np.concatenate((point, goal_q)))
+        labels.append(f"start corner {np.round(point, 2).tolist()}")
+    for height in (0.15, 0.05, 0.0):
+        rows.append(np.concatenate((goal_p + rotation @ np.array([0.0, 0.0, height]), goal_q)))
+        labels.append("goal" if height == 0.0 else f"{height:.2f} m above the goal")
     return np.array(rows), tuple(labels)
 
 
@@ -537,6 +581,10 @@ class Baxter:
     min_arm_clearance : float, default=0.12
         Smallest distance between the centre lines of the two arms' forearms and hands (:func:`arm_clearance`) at
         a pose :meth:`probe_reach` accepts, in m.
+    task : {"ndt", "plug"}, default="ndt"
+        ``"ndt"``: the left arm carries the ``"surface"`` frame and the reach check is :func:`probe_reach_poses`;
+        ``"plug"``: it carries the ``"socket"`` frame (the same tray), a fixed ``"base"`` frame is published too
+        (:data:`BASE_POSE`) and the reach check is :func:`plug_reach_poses`.
     """
 
     space = "pose"
@@ -568,7 +616,12 @@ class Baxter:
         gravity_margin: float = 0.8,
         surface_tilt_max_deg: float = 30.0,
         min_arm_clearance: float = 0.12,
+        task: str = "ndt",
     ) -> None:
+        if task not in TASKS:
+            raise ValueError(f"task must be one of {', '.join(map(repr, TASKS))}, got {task!r}")
+        self.task = task
+        self.carried_frame = CARRIED_FRAME[task]
         self.model = build_baxter_model() if model is None else model
         self.inertia_damping = inertia_damping
         self.hold_frequency = hold_frequency
@@ -751,15 +804,18 @@ class Baxter:
 
     # -- task frames -----------------------------------------------------------------------------------------
     def frame_poses(self) -> dict[str, np.ndarray]:
-        """The carried task frame, ``{"surface": (p, q)}``, shape (7,), q as (w, x, y, z).
+        """The task frames, each of shape (7,), q as (w, x, y, z): ``{"surface": ...}`` or ``{"base", "socket"}``.
 
-        The surface the left hand holds (module notes, "Frames"): its z axis the surface normal, pointing to the
-        side the probe works from (up when the left gripper points down), its origin 0.30 m from the hand.
+        The tray the left hand holds (module notes, "Frames"): its z axis the surface normal, pointing to the
+        side the probe works from (up when the left gripper points down), its origin 0.30 m from the hand. The
+        plug task adds the fixed ``"base"`` frame first.
         """
         placement = self._data.oMf[self.model.surface_frame_id]
         pose = np.empty(7)
         pose[:3] = placement.translation
         _quaternion_from_matrix(placement.rotation, out=pose[3:])
+        if self.task == "plug":
+            return {"base": BASE_POSE.copy(), "socket": pose}
         return {"surface": pose}
 
     def set_frame_target(self, name: str, pose: np.ndarray) -> FrameTargetResult:
@@ -779,7 +835,7 @@ class Baxter:
         Parameters
         ----------
         name : str
-            ``"surface"``.
+            The carried frame, ``"surface"`` (or ``"socket"`` for the plug task).
         pose : array-like of shape (7,)
             Target position (m) and quaternion (w, x, y, z) in the world; the quaternion is normalised.
 
@@ -794,8 +850,9 @@ class Baxter:
         ValueError
             If ``pose`` is not a finite (7,) array with a non-zero quaternion.
         """
-        if name not in _FRAME_NAMES:
-            raise KeyError(f"unknown task frame {name!r}: Baxter carries {', '.join(_FRAME_NAMES)}")
+        if name != self.carried_frame:
+            fixed = " ('base' is fixed)" if self.task == "plug" and name == "base" else ""
+            raise KeyError(f"unknown task frame {name!r}{fixed}: the left arm carries {self.carried_frame!r}")
         pose = np.asarray(pose, dtype=float)
         if pose.shape != (7,) or not np.all(np.isfinite(pose)) or np.linalg.norm(pose[3:]) < 1e-9:
             raise ValueError(f"pose must be a finite (p, q) of shape (7,) with a non-zero quaternion, got {pose!r}")
@@ -818,7 +875,7 @@ class Baxter:
         Parameters
         ----------
         name : str
-            ``"surface"``.
+            The carried frame, ``"surface"`` (or ``"socket"``).
         pose : array-like of shape (7,)
             Target position (m) and quaternion (w, x, y, z) in the world.
 
@@ -931,7 +988,8 @@ class Baxter:
         )
 
     def probe_reach(self, surface_pose: np.ndarray, left_joints: np.ndarray | None = None) -> ReachReport:
-        """Whether the right arm can put the probe at every pose of :func:`probe_reach_poses` for this surface.
+        """Whether the right arm can put the probe at every pose of :func:`probe_reach_poses` for this surface
+        (:func:`plug_reach_poses` for the plug task).
 
         The poses are solved in order by damped least-squares inverse kinematics of the right arm (the solver of
         :meth:`set_frame_target`), each from the previous solution, as the impedance controller moves through
@@ -962,7 +1020,7 @@ class Baxter:
             q, _, _, _ = self._solve_ik(m.surface_frame_id, _LEFT, surface_pose[:3], rotation, q, margin=_REACH_MARGIN)
         else:
             q[_LEFT] = left_joints
-        poses, labels = probe_reach_poses(surface_pose)
+        poses, labels = (plug_reach_poses if self.task == "plug" else probe_reach_poses)(surface_pose)
         rotation = np.empty((3, 3))
         worst_condition, worst_clearance = 0.0, math.inf
         start = q.copy()
