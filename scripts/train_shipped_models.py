@@ -6,7 +6,10 @@ The same library calls as the model-training service (``services.model_training.
 - ``planar-ndt``: the planar NDT task (paper Section IV): planar space, frame ``surface``, GMR from
   ``position`` to ``angle``, K = 2;
 - ``baxter-ndt``: the NDT task with full poses (Section V): pose space, frame ``surface``, GMR from ``position``
-  to ``orientation``, K = 2.
+  to ``orientation``, K = 2;
+- ``plug``: the two-frame plug task: pose space, frames ``base`` and ``socket``, a virtual fixture from
+  ``position`` to ``position`` and ``orientation``, K = 3 (approach, insertion, hold), on 10 demonstrations
+  with sockets and starts drawn where the Baxter mock-up carries and reaches them (:func:`baxter_plug_demonstrations`).
 
 Each is written as ``<output-dir>/<model_id>/v1.json`` (atomically). Run from the repository root::
 
@@ -28,9 +31,21 @@ import numpy as np
 from services.model_training.jobs import TrainingParams, build_task_model, fit_task_model
 from teleassist.demonstrations import Demonstration
 from teleassist.model_file import TaskModel, model_sha256, save_task_model
-from teleassist.synthetic import planar_ndt_demonstrations, pose_ndt_demonstrations
+from teleassist.operator_scripts import PLUG_EXPERT
+from teleassist.synthetic import planar_ndt_demonstrations, plug_demonstrations, pose_ndt_demonstrations
 
 logger = logging.getLogger("train_shipped_models")
+SCRIPT = "train_shipped_models.py"
+
+
+def baxter_plug_demonstrations(rng: np.random.Generator, n_demos: int) -> list[Demonstration]:
+    """:func:`~teleassist.synthetic.plug_demonstrations` in the Baxter mock-up's geometry: the socket (the tray the
+    left arm carries, axis up) in the box and tilt range of ``Baxter.random_reachable_surface_pose`` (up to 20
+    degrees here), the plug starting in the plug expert's box, as the ``plug-expert`` script plays it."""
+    return plug_demonstrations(
+        rng, n_demos, socket_box=((0.5, 0.65), (-0.15, 0.1), (-0.3, -0.1)), socket_orientation=(1.0, 0.0, 0.0, 0.0),
+        socket_tilt_max_deg=20.0, **PLUG_EXPERT,
+    )
 
 
 @dataclass(frozen=True)
@@ -53,15 +68,22 @@ SHIPPED: tuple[ShippedModel, ...] = (
         params=TrainingParams(frames=("surface",), input_parts=("position",), output_parts=("orientation",),
                               n_components=2, random_state=0),
     ),
+    ShippedModel(
+        "plug", baxter_plug_demonstrations, seed=0, n_demos=10,
+        params=TrainingParams(frames=("base", "socket"), input_parts=("position",),
+                              output_parts=("position", "orientation"), n_components=3, init_params="time",
+                              random_state=0),
+    ),
 )
 
 
 def train(shipped: ShippedModel, version: int = 1, created_at: str | None = None) -> TaskModel:
     """Generate the demonstrations of ``shipped`` and fit its model; returns the ``TaskModel``."""
     demos = shipped.generator(np.random.default_rng(shipped.seed), shipped.n_demos)
+    module, name = shipped.generator.__module__, shipped.generator.__name__
     fit = fit_task_model(demos, shipped.params)
     source = {
-        "generator": f"teleassist.synthetic.{shipped.generator.__name__}",
+        "generator": f"{module}.{name}" if module.startswith("teleassist.") else f"scripts/{SCRIPT}:{name}",
         "seed": shipped.seed,
         "n_demos": shipped.n_demos,
     }

@@ -107,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     demo = sub.add_parser("demo", help="the end-to-end demonstration: record, train, assist, report")
     demo.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
     demo.add_argument("--out", default=None, help="report folder (default reports/<scenario>)")
-    demo.add_argument("--n-demos", type=int, default=6)
+    demo.add_argument("--n-demos", type=int, default=None,
+                      help="demonstrations to record (default 6; 8 for the plug task, whose sockets vary more)")
     demo.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.command == "up":

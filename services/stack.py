@@ -13,6 +13,7 @@ SCENARIOS = {
     # scenario: (robot, default shipped model)
     "planar-ndt": ("planar", "planar-ndt"),
     "baxter-ndt": ("baxter", "baxter-ndt"),
+    "plug": ("baxter-plug", "plug"),
 }
 
 MODULES = {

@@ -112,6 +112,9 @@ class Run:
         The learned model's share per tangent degree of freedom, in ``[0, 1]``.
     reference_status : int array of shape (n_references,)
         :class:`teleassist.messages.StatusCode` values.
+    transition_s : float
+        How long the console moved from the arm's pose to the script's start before playing it (0 if the file does
+        not say).
     """
 
     space: StateSpace
@@ -124,6 +127,7 @@ class Run:
     reference: Array
     authority: Array
     reference_status: NDArray[np.int64]
+    transition_s: float = 0.0
 
 
 def load_run(path: Path) -> Run:
@@ -183,6 +187,11 @@ def load_run(path: Path) -> Run:
     if status.dtype.kind not in "iu":
         raise ReportInputError(f"{path}: field 'reference_status' must hold integers, got dtype {status.dtype}")
     fields["reference_status"] = status.astype(np.int64)
+    if "transition_s" in arrays:
+        transition = numeric("transition_s", ())
+        if float(transition) < 0.0:
+            raise ReportInputError(f"{path}: field 'transition_s' must be >= 0, got {float(transition)}")
+        fields["transition_s"] = float(transition)
     return Run(**fields)
 
 

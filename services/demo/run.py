@@ -6,7 +6,8 @@
    records what the arm did and uploads it to model-training over REST;
 3. train a TP-GMM from the demonstrations over REST and make it the active model;
 4. move the surface to a pose not seen in training and run the paper's scripted operator twice, with the model
-   switched off and on, recording the operator's commands, the fused references and the arm's states over Zenoh;
+   switched off and on, recording the operator's commands, the fused references and the arm's states over Zenoh
+   (the plug task: an imprecise operator on two sockets not seen in training, each without and with assistance);
 5. write the report (figures, ``metrics.json``) and print a summary.
 
 Every stage that fails stops the demo with a non-zero exit code and the reason. The demo is a client of the
@@ -53,11 +54,39 @@ from teleassist.transport import (
 
 logger = logging.getLogger("teleassist.demo")
 
+@dataclass(frozen=True)
+class Task:
+    """What a scenario's demo records, learns and reproduces.
+
+    Time-based EM initialisation separates the demonstrations' phases (far and near, approach and insertion);
+    k-means++ on the stacked data may split a few demonstrations along the surface instead.
+    """
+
+    space: str
+    frames: tuple[str, ...]  # the model's task frames; the last is the one the left arm (or the line) carries
+    input_parts: tuple[str, ...]
+    output_parts: tuple[str, ...]
+    expert: str  # operator-console scripts
+    operator: str
+    n_tests: int = 1  # frame poses not seen in training, each run without and with assistance
+    n_demos: int = 6
+    n_components: int = 2  # far and near; the plug task's approach, insertion and hold
+    transition_s: float = 1.5  # the console's move from the arm's pose to the operator script's start
+    console_args: tuple[str, ...] = ()
+
+    @property
+    def moved_frame(self) -> str:
+        return self.frames[-1]
+
+
 TASK = {
-    # scenario: (space, output part, EM initialisation). Time-based initialisation separates the demonstrations'
-    # far and near phases; k-means++ on the stacked data may split a few demonstrations along the surface instead.
-    "planar-ndt": ("planar", "angle", "time"),
-    "baxter-ndt": ("pose", "orientation", "time"),
+    "planar-ndt": Task("planar", ("surface",), ("position",), ("angle",), "expert", "paper"),
+    "baxter-ndt": Task("pose", ("surface",), ("position",), ("orientation",), "expert", "paper"),
+    # The plug task's operator is stiffer in position (2 cm standard deviation) than the NDT default (10 cm):
+    # demonstrations track the expert closely, and the fixture takes over where it is tighter than that.
+    "plug": Task("pose", ("base", "socket"), ("position",), ("position", "orientation"), "plug-expert",
+                 "plug-operator", n_tests=2, n_demos=8, n_components=3, transition_s=3.0,
+                 console_args=("--frame", "socket", "--position-variance", "4e-4")),
 }
 
 
@@ -122,7 +151,7 @@ class StreamRecorder:
             self.t0 = time.monotonic()
             self.active = True
 
-    def save(self, path: Path, space: str, surface: np.ndarray) -> None:
+    def save(self, path: Path, space: str, surface: np.ndarray, transition_s: float) -> None:
         """Write the run from the operator's first command on (the console's start-up is not part of it)."""
         self.active = False
         with self.lock:
@@ -137,7 +166,7 @@ class StreamRecorder:
                 )
             path.parent.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(
-                path, space=np.array(space), surface=surface,
+                path, space=np.array(space), surface=surface, transition_s=np.array(float(transition_s)),
                 t_state=np.array([s[0] for s in self.states]), state=np.stack([s[1] for s in self.states]),
                 t_command=np.array([c[0] for c in self.commands]), command=np.stack([c[1] for c in self.commands]),
                 t_reference=np.array([r[0] for r in self.references]),
@@ -157,7 +186,8 @@ class Demo:
         self.n_demos = n_demos
         self.rng = np.random.default_rng(seed)
         self.seed = seed
-        self.space, self.output_part, self.init_params = TASK[scenario]
+        self.task = TASK[scenario]
+        self.space = self.task.space
         self.token = secrets.token_urlsafe(24)
         api_port = free_port()
         self.settings = StackSettings(
@@ -184,18 +214,24 @@ class Demo:
                 self._session(session)
                 self._stage(f"record {self.n_demos} demonstrations by teleoperation", self._collect)
                 model_id = self._stage("train the task model", self._train)
-                test_surface = self.robot.random_reachable_surface_pose(self.rng)
-                self._stage("run the operator without assistance",
-                            lambda: self._reproduce("unassisted", test_surface, None))
-                self._stage("run the operator with assistance",
-                            lambda: self._reproduce("assisted", test_surface, model_id))
+                for i in range(self.task.n_tests):
+                    test_pose = self.robot.random_reachable_surface_pose(self.rng)
+                    suffix = f"-{i}" if self.task.n_tests > 1 else ""
+                    self._stage(f"run the operator without assistance{suffix}",
+                                lambda p=test_pose, s=suffix: self._reproduce(f"unassisted{s}", p, None))
+                    self._stage(f"run the operator with assistance{suffix}",
+                                lambda p=test_pose, s=suffix: self._reproduce(f"assisted{s}", p, model_id))
+        from services.demo.plug_report import build_plug_report
         from services.demo.report import build_report
 
-        metrics, summary = self._stage("write the report", lambda: build_report(self.out, self.scenario))
+        metrics, summary = self._stage("write the report", lambda: build_plug_report(self.out) if self.scenario
+                                       == "plug" else build_report(self.out, self.scenario))
         (self.out / "summary.txt").write_text(summary + "\n")
         logger.info("report in %s\n%s", self.out, summary)
         comparison = metrics["comparison"]
-        if not (comparison["assistance_helps_near"] and comparison["operator_followed_far"]):
+        verdicts = ("assistance_helps_final", "approach_free") if self.scenario == "plug" else (
+            "assistance_helps_near", "operator_followed_far")
+        if not all(comparison[v] for v in verdicts):
             logger.error("the assisted run did not behave as learned (see %s/metrics.json): %s", self.out, comparison)
             return 1
         return 0
@@ -230,10 +266,11 @@ class Demo:
         wait_for_subscribers(self.frame_publisher, timeout_s=5.0)
 
     def _move_surface(self, pose: np.ndarray, timeout_s: float = 15.0) -> np.ndarray:
-        """Command the surface frame to ``pose`` and wait until the arm shows it there (and still)."""
+        """Command the carried frame (surface or socket) to ``pose`` and wait until the arm shows it there, still."""
         deadline = time.monotonic() + timeout_s
         self.frame_seq += 1  # receivers drop repeated sequence numbers
-        command = FrameCommand(seq=self.frame_seq, space=self.space, name="surface", pose=pose)
+        name = self.task.moved_frame
+        command = FrameCommand(seq=self.frame_seq, space=self.space, name=name, pose=pose)
         last_put = 0.0
         previous = None
         while time.monotonic() < deadline:
@@ -245,19 +282,19 @@ class Demo:
             if got is None:
                 continue
             msg = got[0]
-            if "surface" not in msg.names:
-                raise DemoError(f"the arm publishes no 'surface' frame (frames: {msg.names})")
-            current = np.array(msg.poses[msg.names.index("surface")])
+            if name not in msg.names:
+                raise DemoError(f"the arm publishes no {name!r} frame (frames: {msg.names})")
+            current = np.array(msg.poses[msg.names.index(name)])
             close = np.max(np.abs(current[:3] - pose[:3])) < 5e-3
             still = previous is not None and np.max(np.abs(current - previous)) < 1e-5
             previous = current
             if close and still:
                 return current
-        raise DemoError(f"the surface frame did not reach {np.round(pose, 3).tolist()} within {timeout_s:.0f} s")
+        raise DemoError(f"the {name} frame did not reach {np.round(pose, 3).tolist()} within {timeout_s:.0f} s")
 
     def _console(self, name: str, argv: list[str], timeout_s: float = 120.0) -> None:
         common = ["--namespace", self.settings.namespace, "--connect", self.settings.router_endpoint,
-                  "--no-multicast-scouting"]
+                  "--no-multicast-scouting", *self.task.console_args]
         rc = self.group.run(name, MODULES["operator-console"], [*common, *argv], timeout_s)
         if rc != 0:
             log = (self.work / "logs" / f"{name}.log").read_text(errors="replace").splitlines()[-15:]
@@ -270,11 +307,11 @@ class Demo:
             surface = self._move_surface(self.robot.random_reachable_surface_pose(self.rng))
             out = self.out / "demonstrations" / f"demo-{i:02d}.json"
             self._console(f"operator-console-demo-{i:02d}", [
-                "--script", "expert", "--seed", str(self.seed * 1000 + i), "--record", f"demo-{i:02d}",
+                "--script", self.task.expert, "--seed", str(self.seed * 1000 + i), "--record", f"demo-{i:02d}",
                 "--upload-url", self.api, "--output", str(out),
             ])
-            logger.info("   demonstration %d/%d recorded with the surface at %s", i + 1, self.n_demos,
-                        np.round(surface, 3).tolist())
+            logger.info("   demonstration %d/%d recorded with the %s at %s", i + 1, self.n_demos,
+                        self.task.moved_frame, np.round(surface, 3).tolist())
 
     def _request(self, method: str, path: str, **kwargs) -> httpx.Response:
         response = httpx.request(method, f"{self.api}/api/v1{path}", headers=self.headers, timeout=60.0, **kwargs)
@@ -289,9 +326,9 @@ class Demo:
             raise DemoError(f"model-training holds {len(ids)} demonstrations, expected {self.n_demos}")
         model_id = f"{self.scenario}-demo"
         job = self._request("POST", "/training-jobs", json={
-            "model_id": model_id, "demonstrations": ids, "frames": ["surface"], "input_parts": ["position"],
-            "output_parts": [self.output_part], "n_components": 2, "init_params": self.init_params,
-            "random_state": self.seed,
+            "model_id": model_id, "demonstrations": ids, "frames": list(self.task.frames),
+            "input_parts": list(self.task.input_parts), "output_parts": list(self.task.output_parts),
+            "n_components": self.task.n_components, "init_params": "time", "random_state": self.seed,
         }).json()
         deadline = time.monotonic() + 300.0
         while True:
@@ -324,15 +361,18 @@ class Demo:
         self._set_active_model(model_id)
         surface = self._move_surface(surface)
         self.recorder.start()
-        self._console(f"operator-console-{name}", ["--script", "paper", "--transition-s", "1.5"])
-        self.recorder.save(self.out / "runs" / f"{name}.npz", self.space, surface)
+        self._console(f"operator-console-{name}", ["--script", self.task.operator, "--transition-s",
+                                                   str(self.task.transition_s)])
+        self.recorder.save(self.out / "runs" / f"{name}.npz", self.space, surface, self.task.transition_s)
 
 
-def run_demo(scenario: str, out: Path, *, n_demos: int = 6, seed: int = 0) -> int:
-    """Run the demo; 0 on success, 1 with the reason logged if a stage failed."""
+def run_demo(scenario: str, out: Path, *, n_demos: int | None = None, seed: int = 0) -> int:
+    """Run the demo (``n_demos`` by default the task's :attr:`Task.n_demos`); 0 on success, 1 with the reason
+    logged if a stage failed."""
     if scenario not in TASK:
         logger.error("unknown scenario %r; expected one of %s", scenario, sorted(TASK))
         return 2
+    n_demos = TASK[scenario].n_demos if n_demos is None else n_demos
     try:
         return Demo(scenario, out, n_demos, seed).run()
     except DemoError as exc:

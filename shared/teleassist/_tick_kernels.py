@@ -130,6 +130,128 @@ def _pose_jr(v, inverse: bool, out) -> None:
 
 
 @njit(cache=True)
+def _pose_collapse(h, means, covs, n_mean_iter: int, out_mean, out_cov) -> None:
+    """:func:`teleassist.gmr.collapse` of one pose mixture (eq. 7): Karcher mean from the heaviest component, the
+    components' covariances carried to it (``J_r^-1``), plus the spread of the means."""
+    K = h.shape[0]
+    best = 0
+    for k in range(K):
+        if h[k] > h[best]:
+            best = k
+    m = means[best].copy()
+    tmp = np.empty(7)
+    step = np.empty(6)
+    d = np.empty((K, 6))
+    for _ in range(n_mean_iter):
+        step[:] = 0.0
+        for k in range(K):
+            _pose_log(m, means[k], d[k])
+            step += h[k] * d[k]
+        _pose_exp(m, step, tmp)
+        m[:] = tmp
+        if step[3] * step[3] + step[4] * step[4] + step[5] * step[5] < 1e-24:  # gmr.MEAN_TOL
+            break
+    J = np.empty((6, 6))
+    dbar = np.zeros(6)
+    for k in range(K):
+        _pose_log(m, means[k], d[k])
+        dbar += h[k] * d[k]
+    out_cov[:] = 0.0
+    for k in range(K):
+        _pose_jr(d[k], True, J)
+        moved = J @ covs[k] @ J.T
+        for i in range(6):
+            di = d[k, i] - dbar[i]
+            for j in range(6):
+                out_cov[i, j] += h[k] * (moved[i, j] + di * (d[k, j] - dbar[j]))
+    for i in range(6):
+        for j in range(i + 1, 6):
+            sym = 0.5 * (out_cov[i, j] + out_cov[j, i])
+            out_cov[i, j] = sym
+            out_cov[j, i] = sym
+    if m[3] < 0.0:
+        m[3:] = -m[3:]
+    out_mean[:] = m
+
+
+@njit(cache=True)
+def _pose_product(mean, lam_m, op_mean, op_prec, n_iter: int, tol: float, out_mean, out_lam) -> None:
+    """Product of two pose Gaussians by Gauss-Newton from ``mean`` (:func:`teleassist.gaussian.product`): the
+    mean and the precision at it."""
+    base = mean.copy()
+    d_o = np.empty(6)
+    d_m = np.empty(6)
+    J_o = np.empty((6, 6))
+    J_m = np.empty((6, 6))
+    tmp = np.empty(7)
+    for it in range(n_iter + 1):
+        _pose_log(base, op_mean, d_o)
+        _pose_log(base, mean, d_m)
+        _pose_jr(d_o, True, J_o)
+        _pose_jr(d_m, True, J_m)
+        lm = J_m @ lam_m @ J_m.T
+        lo = J_o @ op_prec @ J_o.T
+        out_lam[:] = lm + lo
+        if it == n_iter:
+            break
+        step = np.linalg.solve(out_lam, lm @ d_m + lo @ d_o)
+        _pose_exp(base, step, tmp)
+        base[:] = tmp
+        if step[3] * step[3] + step[4] * step[4] + step[5] * step[5] < tol:
+            n_iter = it + 1
+    if base[3] < 0.0:
+        base[3:] = -base[3:]
+    out_mean[:] = base
+
+
+@njit(cache=True)
+def fixture_kernel(
+    gate, log_weights, means, covs, op_mean, op_cov, op_prec, n_mean_iter: int, n_fuse_iter: int, tol: float,
+    out_mean, out_prec, out_authority, out_model_mean, out_model_cov,
+) -> None:
+    """:func:`teleassist.fusion.fuse_mixture` for a pose mixture: the evidence of each component on the gating
+    tangent coordinates ``gate``, each component's product with the operator's Gaussian, the collapse (7)."""
+    K = means.shape[0]
+    g = gate.shape[0]
+    lw = np.empty(K)
+    d = np.empty(6)
+    r = np.empty(g)
+    S = np.empty((g, g))
+    for k in range(K):
+        _pose_log(means[k], op_mean, d)
+        for a in range(g):
+            r[a] = d[gate[a]]
+            for b in range(g):
+                S[a, b] = covs[k, gate[a], gate[b]] + op_cov[gate[a], gate[b]]
+        L = np.linalg.cholesky(S)
+        y = np.linalg.solve(L, r)
+        log_det = 0.0
+        for a in range(g):
+            log_det += 2.0 * math.log(L[a, a])
+        lw[k] = log_weights[k] - 0.5 * (y @ y + log_det + g * math.log(_TWO_PI))
+    w = np.exp(lw - lw.max())
+    w /= w.sum()
+    fused_means = np.empty((K, 7))
+    fused_covs = np.empty((K, 6, 6))
+    lam = np.empty((6, 6))
+    for k in range(K):
+        _pose_product(means[k], np.linalg.inv(covs[k]), op_mean, op_prec, n_fuse_iter, tol, fused_means[k], lam)
+        fused_covs[k] = np.linalg.inv(lam)
+    cov = np.empty((6, 6))
+    _pose_collapse(w, fused_means, fused_covs, n_mean_iter, out_mean, cov)
+    _pose_collapse(w, means, covs, n_mean_iter, out_model_mean, out_model_cov)
+    prec = np.linalg.inv(cov)
+    J = np.empty((6, 6))
+    _pose_log(out_mean, op_mean, d)
+    _pose_jr(d, True, J)
+    share = cov @ (J @ op_prec @ J.T)
+    for i in range(6):
+        out_authority[i] = min(1.0, max(0.0, 1.0 - share[i, i]))
+        for j in range(6):
+            out_prec[i, j] = 0.5 * (prec[i, j] + prec[j, i])
+
+
+@njit(cache=True)
 def predict_kernel(
     kind: int,
     x_in,
@@ -214,25 +336,8 @@ def predict_kernel(
             _pose_exp(mean_out[k], v[k], means[k])
             _pose_jr(v[k], False, J)
             covs[k] = J @ cov_out[k] @ J.T
-        m = means[best].copy()
-        tmp = np.empty(7)
-        step = np.empty(6)
-        for _ in range(n_mean_iter):
-            step[:] = 0.0
-            for k in range(K):
-                _pose_log(m, means[k], d[k])
-                step += h[k] * d[k]
-            _pose_exp(m, step, tmp)
-            m[:] = tmp
-            if step[3] * step[3] + step[4] * step[4] + step[5] * step[5] < 1e-24:  # gmr.MEAN_TOL
-                break
-        for k in range(K):
-            _pose_log(m, means[k], d[k])
-            _pose_jr(d[k], True, J)
-            covs[k] = J @ covs[k] @ J.T
-        if m[3] < 0.0:
-            m[3:] = -m[3:]
-        out_mean[:] = m
+        _pose_collapse(h, means, covs, n_mean_iter, out_mean, out_cov)
+        return
     else:
         for k in range(K):
             covs[k] = cov_out[k]
@@ -298,32 +403,13 @@ def fuse_kernel(
             base = -base
         out_mean[:] = base
     elif kind == KIND_POSE:
-        base = mean.copy()
-        d_o = np.empty(6)
-        d_m = np.empty(6)
-        J_o = np.empty((6, 6))
+        lam = np.empty_like(lam_m)
+        _pose_product(mean, lam_m, op_mean, op_prec, n_iter, tol, out_mean, lam)
+        base_log = np.empty(6)
+        _pose_log(out_mean, mean, base_log)
         J_m = np.empty((6, 6))
-        tmp = np.empty(7)
-        lm = lam_m
-        lam = lam_m + op_prec
-        for it in range(n_iter + 1):
-            _pose_log(base, op_mean, d_o)
-            _pose_log(base, mean, d_m)
-            _pose_jr(d_o, True, J_o)
-            _pose_jr(d_m, True, J_m)
-            lm = J_m @ lam_m @ J_m.T
-            lo = J_o @ op_prec @ J_o.T
-            lam = lm + lo
-            if it == n_iter:
-                break
-            step = np.linalg.solve(lam, lm @ d_m + lo @ d_o)
-            _pose_exp(base, step, tmp)
-            base[:] = tmp
-            if step[3] * step[3] + step[4] * step[4] + step[5] * step[5] < tol:
-                n_iter = it + 1
-        if base[3] < 0.0:
-            base[3:] = -base[3:]
-        out_mean[:] = base
+        _pose_jr(base_log, True, J_m)
+        lm = J_m @ lam_m @ J_m.T
     else:
         lm = lam_m
         lam = lam_m + op_prec

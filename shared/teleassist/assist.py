@@ -9,7 +9,9 @@ first and writes the second:
 2. GMR (paper eqs. (3)-(7)) predicts the output parts (e.g. the orientation) from the input parts of the
    *measured* tool state (e.g. its position);
 3. the product with the operator's Gaussian (8)-(9) gives the reference for the output parts; the other parts
-   follow the operator's command;
+   follow the operator's command. A *virtual fixture* (output parts that include the input parts, e.g. position
+   -> position and orientation) skips step 2: the operator's Gaussian is fused with the whole world mixture
+   (:func:`teleassist.fusion.fuse_mixture`, the components weighed by the command's input parts);
 4. the discrete infinite-horizon LQR of :mod:`teleassist.lqr` turns the reference's precision into full
    stiffness and damping matrices, expressed in the world frame (``docs/conventions.md``).
 
@@ -25,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from teleassist import _tick_kernels as _k
-from teleassist.fusion import fuse
+from teleassist.fusion import fuse, fuse_mixture
 from teleassist.gmr import Regression, condition, global_mixture, regression
 from teleassist.lqr import GainTable
 from teleassist.spaces import StateSpace
@@ -87,6 +89,9 @@ class AssistModel:
     rotation_slices: tuple[tuple[slice, slice], ...]
     fast: bool
     kind: int
+    fixture: bool
+    gate_parts: tuple[str, ...]  # a fixture's parts that weigh its components: the input parts
+    gate: Array  # their tangent indices in the output parts
     out_block: tuple[Array, Array]
     other_block: tuple[Array, Array]
     n_mean_iter: int = 20
@@ -105,6 +110,8 @@ class AssistModel:
         out_space = space.subspace(task.output_parts)
         out_kinds = tuple((p.kind, p.n_ambient) for p in out_space.parts)
         euclidean_in = all(space.parts[space.part_names.index(p)].kind == "R" for p in task.input_parts)
+        fixture = bool(set(task.input_parts) & set(task.output_parts))
+        gate_parts = tuple(p for p in task.input_parts if p in task.output_parts)
         if len(out_kinds) == 1:
             kind = {"R": _k.KIND_R, "S1": _k.KIND_S1, "S3": _k.KIND_S3}[out_kinds[0][0]]
         elif out_kinds == (("R", 3), ("S3", 4)):
@@ -121,8 +128,11 @@ class AssistModel:
             out_tangent=out_tangent,
             other_tangent=others,
             rotation_slices=rotations,
-            fast=euclidean_in and kind >= 0,
+            fast=euclidean_in and kind >= 0 and (kind == _k.KIND_POSE or not fixture),
             kind=kind,
+            fixture=fixture,
+            gate_parts=gate_parts,
+            gate=out_space.tangent_indices(gate_parts) if fixture else np.zeros(0, dtype=np.int64),
             out_block=np.ix_(out_tangent, out_tangent),
             other_block=np.ix_(others, others),
         )
@@ -155,6 +165,7 @@ class AssistData:
     fused_authority: Array
     frame_poses: Array | None = None
     reg: Regression | None = None
+    mixture: tuple[Array, Array, Array] | None = None  # a fixture's world mixture: log weights, means, covariances
     log_norm: Array | None = None
     operator_covariance: Array | None = None
     operator_out_precision: Array | None = None
@@ -183,13 +194,20 @@ class AssistData:
 def update_mixture(model: AssistModel, data: AssistData, frame_poses: Array) -> None:
     """Recompute the world mixture and its regression factors when a frame moved (eqs. (4)-(6) precomputed)."""
     space = model.task.space
-    if data.frame_poses is not None and data.reg is not None:
+    if data.frame_poses is not None and (data.reg is not None or data.mixture is not None):
         if np.array_equal(data.frame_poses, frame_poses):
             return
         moved = np.max(np.abs(space.log(data.frame_poses, frame_poses)))
         if moved <= model.config.frame_tolerance:
             return
     means, covs = global_mixture(space, model.task.means, model.task.covariances, frame_poses)
+    data.frame_poses = np.array(frame_poses, dtype=float)
+    data.n_mixture_updates += 1
+    if model.fixture:
+        oi, ot = model.out_ambient, model.out_tangent
+        data.mixture = (np.log(model.task.weights), np.ascontiguousarray(means[:, oi]),
+                        np.ascontiguousarray(covs[:, ot[:, None], ot]))
+        return
     reg = regression(space, model.task.weights, means, covs, model.task.input_parts, model.task.output_parts)
     data.reg = reg
     d_in = reg.prec_chol_in.shape[-1]
@@ -199,8 +217,6 @@ def update_mixture(model: AssistModel, data: AssistData, frame_poses: Array) -> 
         - 0.5 * d_in * np.log(2.0 * np.pi)
     )
     data.coef = np.ascontiguousarray(reg.coef)
-    data.frame_poses = np.array(frame_poses, dtype=float)
-    data.n_mixture_updates += 1
 
 
 def predict(model: AssistModel, data: AssistData, x_in: Array) -> tuple[Array, Array]:
@@ -248,7 +264,9 @@ def assist_tick(
     _operator_precision(model, data, command_covariance)
     oi, ot = model.out_ambient, model.out_tangent
     reg = data.reg
-    if model.fast:
+    if model.fixture:
+        _fixture(model, data, command[oi], command_covariance[model.out_block])
+    elif model.fast:
         _k.predict_kernel(
             model.kind, state[model.in_ambient], reg.mean_in, reg.prec_chol_in, data.log_norm, data.coef,
             reg.mean_out, reg.cov_out, model.n_mean_iter, data.model_mean, data.model_covariance,
@@ -273,6 +291,24 @@ def assist_tick(
     if len(model.other_tangent):
         data.precision[model.other_block] = data.operator_other_precision
     _gains(model, data)
+
+
+def _fixture(model: AssistModel, data: AssistData, command: Array, command_covariance: Array) -> None:
+    """The operator's Gaussian fused with the whole world mixture (:func:`teleassist.fusion.fuse_mixture`)."""
+    log_weights, means, covs = data.mixture
+    if model.fast:
+        _k.fixture_kernel(
+            model.gate, log_weights, means, covs, command, command_covariance, data.operator_out_precision,
+            model.n_mean_iter, model.n_fuse_iter, FUSE_TOL, data.fused_mean, data.fused_precision,
+            data.fused_authority, data.model_mean, data.model_covariance,
+        )
+        return
+    fused = fuse_mixture(model.out_space, np.exp(log_weights), means, covs, model.gate_parts, command,
+                         command_covariance, n_mean_iter=model.n_mean_iter)
+    data.model_mean[:], data.model_covariance[:] = fused.model_mean, fused.model_covariance
+    data.fused_mean[:] = fused.mean
+    data.fused_precision[:] = np.linalg.inv(fused.covariance)
+    data.fused_authority[:] = fused.authority
 
 
 def _operator_precision(model: AssistModel, data: AssistData, command_covariance: Array) -> None:

@@ -9,6 +9,21 @@ operator's input; GMR gives the learned behaviour ``N(mu_O, Sigma_O)``. Their pr
 
 is the minimiser of the sum of the two squared Mahalanobis distances (10)-(11). Far from the task the model's
 covariance is large and the operator dominates; near it the model's covariance is small and the model dominates.
+
+:func:`fuse_mixture` extends the product to a learned *mixture* over the commanded parts, for virtual fixtures
+(tasks whose model predicts the position too, e.g. plugging in): the posterior of the operator's Gaussian and the
+mixture prior is again a mixture,
+
+.. math::
+    \\mathcal N(\\mu_T, \\Sigma_T) \\sum_k \\pi_k \\mathcal N(\\mu_k, \\Sigma_k) \\propto
+    \\sum_k w_k \\mathcal N(\\hat\\mu_k, \\hat\\Sigma_k), \\quad
+    w_k \\propto \\pi_k \\mathcal N(\\mu_T \\mid \\mu_k, \\Sigma_k + \\Sigma_T)
+
+with each ``(mu_hat_k, Sigma_hat_k)`` the product (8)-(9) of component ``k`` and the operator's Gaussian, collapsed
+into one Gaussian by moment matching (eq. 7). The evidence ``w_k`` is evaluated on the gating parts only (e.g. the
+position): a component is chosen by where the operator takes the tool, not by how it is turned. Far from the
+demonstrations' tight components the wide ones win and the operator commands; near a tight one it takes over,
+within the operator's own uncertainty.
 """
 
 from __future__ import annotations
@@ -18,7 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from teleassist.gaussian import product
+from teleassist.gaussian import log_density_from_residuals, precision_cholesky, product
+from teleassist.gmr import collapse
 from teleassist.spaces import StateSpace
 
 Array = NDArray[np.float64]
@@ -65,3 +81,75 @@ def fuse(
     model_precision = T @ np.linalg.inv(covs[0]) @ T.T  # the model's precision at the fused mean
     authority = np.clip(np.diag(cov @ model_precision), 0.0, 1.0)
     return Fused(mean, cov, authority)
+
+
+@dataclass(frozen=True)
+class FusedMixture(Fused):
+    """:func:`fuse_mixture`'s result: the collapsed posterior (``mean``, ``covariance``, ``authority``), the
+    components' posterior weights, and the learned mixture collapsed with those weights (the model's share).
+
+    Attributes
+    ----------
+    weights : array of shape (n_components,)
+        ``w_k``, summing to 1.
+    model_mean : array of shape (n_ambient,)
+    model_covariance : array of shape (n_tangent, n_tangent)
+    """
+
+    weights: Array
+    model_mean: Array
+    model_covariance: Array
+
+
+def fuse_mixture(
+    space: StateSpace,
+    weights: ArrayLike,
+    means: ArrayLike,
+    covariances: ArrayLike,
+    gate_parts: tuple[str, ...] | list[str],
+    operator_mean: ArrayLike,
+    operator_covariance: ArrayLike,
+    *,
+    n_mean_iter: int = 20,
+) -> FusedMixture:
+    """Posterior of the operator's Gaussian and a learned mixture (module notes), collapsed by eq. (7).
+
+    Parameters
+    ----------
+    space : StateSpace
+        The commanded parts' space (e.g. the whole pose).
+    weights : array-like of shape (n_components,)
+    means : array-like of shape (n_components, n_ambient)
+    covariances : array-like of shape (n_components, n_tangent, n_tangent)
+    gate_parts : sequence of str
+        Parts of ``space`` on which the evidence ``w_k`` is evaluated.
+    operator_mean : array-like of shape (n_ambient,)
+    operator_covariance : array-like of shape (n_tangent, n_tangent)
+
+    Returns
+    -------
+    FusedMixture
+        ``authority`` is ``1 - diag(Sigma_hat Sigma_T^-1)`` (``Sigma_T^-1`` carried to the fused mean): the share
+        of every degree of freedom that is not the operator's; with one component it is :func:`fuse`'s.
+    """
+    weights = np.asarray(weights, dtype=float)
+    means = np.asarray(means, dtype=float)
+    covs = np.asarray(covariances, dtype=float)
+    op_mean = np.asarray(operator_mean, dtype=float)
+    op_cov = np.asarray(operator_covariance, dtype=float)
+    gi = space.tangent_indices(gate_parts)
+    residuals = space.log(means, np.broadcast_to(op_mean, means.shape))[:, gi]  # (K, d_gate), at each mean
+    gate_cov = covs[:, gi[:, None], gi] + op_cov[gi[:, None], gi]
+    log_w = np.log(weights) + log_density_from_residuals(residuals[:, None, :],
+                                                         precision_cholesky(gate_cov, "gate covariance"))[:, 0]
+    w = np.exp(log_w - log_w.max())
+    w /= w.sum()
+    pair_means = np.stack([means, np.broadcast_to(op_mean, means.shape)])
+    pair_covs = np.stack([covs, np.broadcast_to(op_cov, covs.shape)])
+    fused_means, fused_covs = product(space, pair_means, pair_covs)  # (K, n_ambient), (K, d, d)
+    mean, cov = collapse(space, w[None], fused_means[None], fused_covs[None], n_mean_iter=n_mean_iter)
+    model_mean, model_cov = collapse(space, w[None], means[None], covs[None], n_mean_iter=n_mean_iter)
+    T = space.transport(space.log(mean[0], op_mean))
+    op_precision = T @ np.linalg.inv(op_cov) @ T.T  # the operator's precision at the fused mean
+    authority = np.clip(1.0 - np.diag(cov[0] @ op_precision), 0.0, 1.0)
+    return FusedMixture(mean[0], cov[0], authority, w, model_mean[0], model_cov[0])

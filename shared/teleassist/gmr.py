@@ -16,12 +16,6 @@ A TP-GMM reproduces in two steps:
 On manifolds the conditional mean of component ``i`` is ``exp(mu_i^O, Sigma_i^OI Sigma_i^I^-1 log(mu_i^I, x))``
 and its covariance is carried to the tangent space there with the right Jacobian (:meth:`StateSpace.transport_out`).
 On Euclidean spaces every step is the textbook formula.
-
-Virtual fixtures: when the input and output parts overlap (e.g. ``("position",) -> ("position", "orientation")``),
-conditioning an output on itself would return the measurement. :func:`regression` then keeps the responsibilities
-(6) of the input parts but gives each component its *marginal* over the output parts instead of the conditional
-(4)-(5): the mixture evaluated at the measured state pulls the tool towards where the demonstrations were, with the
-demonstrations' precision (Zeestraten et al., RA-L 3(3), 2018). The collapse (7) is unchanged.
 """
 
 from __future__ import annotations
@@ -92,8 +86,6 @@ class Regression:
         ``Sigma^OI Sigma^I^-1`` (4).
     cov_out : array of shape (n_components, n_tangent_out, n_tangent_out)
         ``Sigma^O - Sigma^OI Sigma^I^-1 Sigma^IO`` (5), at ``mean_out``.
-    fixture : bool
-        The input and output parts overlap: ``coef`` is zero and ``cov_out`` is the marginal ``Sigma^O``.
     """
 
     in_space: StateSpace
@@ -104,7 +96,6 @@ class Regression:
     prec_chol_in: Array
     coef: Array
     cov_out: Array
-    fixture: bool = False
 
 
 def regression(
@@ -122,13 +113,10 @@ def regression(
     weights : array-like of shape (n_components,)
     means : array-like of shape (n_components, n_ambient)
     covariances : array-like of shape (n_components, n_tangent, n_tangent)
-    in_parts, out_parts : sequences of part names of ``space``
-        Disjoint for GMR; overlapping for a virtual fixture (module notes): the input parts then only weigh the
-        components (6), whose output marginals are not conditioned.
+    in_parts, out_parts : sequences of part names of ``space``, disjoint
     """
-    if not in_parts or not out_parts:
-        raise ValueError(f"input and output parts must be non-empty, got {list(in_parts)} -> {list(out_parts)}")
-    fixture = bool(set(in_parts) & set(out_parts))
+    if set(in_parts) & set(out_parts):
+        raise ValueError(f"input and output parts overlap: {sorted(set(in_parts) & set(out_parts))}")
     means = np.asarray(means, dtype=float)
     cov = np.asarray(covariances, dtype=float)
     ai, ao = space.ambient_indices(in_parts), space.ambient_indices(out_parts)
@@ -137,12 +125,8 @@ def regression(
     s_oi = cov[:, to[:, None], ti]
     s_oo = cov[:, to[:, None], to]
     prec_chol_in = precision_cholesky(s_ii, "input block of a component covariance")
-    if fixture:
-        coef = np.zeros_like(s_oi)
-        cov_out = s_oo
-    else:
-        coef = np.swapaxes(np.linalg.solve(s_ii, np.swapaxes(s_oi, -1, -2)), -1, -2)  # S_OI S_II^-1, S_II symmetric
-        cov_out = s_oo - coef @ np.swapaxes(s_oi, -1, -2)
+    coef = np.swapaxes(np.linalg.solve(s_ii, np.swapaxes(s_oi, -1, -2)), -1, -2)  # S_OI S_II^-1, S_II symmetric
+    cov_out = s_oo - coef @ np.swapaxes(s_oi, -1, -2)
     return Regression(
         in_space=space.subspace(in_parts),
         out_space=space.subspace(out_parts),
@@ -152,7 +136,6 @@ def regression(
         prec_chol_in=prec_chol_in,
         coef=coef,
         cov_out=0.5 * (cov_out + np.swapaxes(cov_out, -1, -2)),
-        fixture=fixture,
     )
 
 

@@ -508,6 +508,7 @@ def plug_metrics(
     commands: ArrayLike,
     final_s: float = PLUG_FINAL_S,
     approach: float = PLUG_APPROACH_M,
+    approach_after_s: float = 0.0,
 ) -> dict:
     """Final error at the socket and freedom during the approach of one plug run (pose space).
 
@@ -516,8 +517,10 @@ def plug_metrics(
     - final: the states of the last ``final_s`` seconds before the operator's last command, their position error
       ``|p - p_g|`` and orientation error (sign-aware geodesic angle to ``q_g``), mean and max; the same for the
       operator's commands over that window (where the operator aimed);
-    - approach: the states farther than ``approach`` from the goal, the distance of the arm from the operator's
-      command at the same time (commands slerped, :func:`interpolate_states`) and the angle between them, RMS.
+    - approach: the states farther than ``approach`` from the goal and at least ``approach_after_s`` after the
+      operator's first command (a console's transition to its script's start is not the operator's approach), the
+      distance of the arm from the operator's command at the same time (commands slerped,
+      :func:`interpolate_states`) and the angle between them, RMS.
 
     Parameters
     ----------
@@ -528,6 +531,7 @@ def plug_metrics(
     final_s : float, default=0.5
     approach : float, default=0.1
         In m.
+    approach_after_s : float, default=0.0
 
     Returns
     -------
@@ -540,6 +544,8 @@ def plug_metrics(
     """
     if not (np.isfinite(final_s) and final_s > 0 and np.isfinite(approach) and approach > 0):
         raise ValueError(f"final_s and approach must be positive, got {final_s!r} and {approach!r}")
+    if not (np.isfinite(approach_after_s) and approach_after_s >= 0):
+        raise ValueError(f"approach_after_s must be >= 0, got {approach_after_s!r}")
     socket = np.asarray(socket, dtype=float)
     if socket.shape != (7,) or not np.all(np.isfinite(socket)) or np.linalg.norm(socket[3:]) < 1e-9:
         raise ValueError(f"socket: expected a finite (p, q) of shape (7,), got {socket!r}")
@@ -552,7 +558,7 @@ def plug_metrics(
     pos_err = np.linalg.norm(X[:, :3] - goal[:3], axis=1)
     ori_err = np.degrees(quat.angle_between(X[:, 3:], goal[3:]))
     U_at = interpolate_states(POSE, t_cmd, U, t)
-    is_approach = pos_err > approach
+    is_approach = (pos_err > approach) & (t >= t_cmd[0] + approach_after_s)
     deviation = np.linalg.norm(X[:, :3] - U_at[:, :3], axis=1)
     angle_deviation = np.degrees(quat.angle_between(X[:, 3:], U_at[:, 3:]))
     return {

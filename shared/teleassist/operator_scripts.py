@@ -52,8 +52,17 @@ EXPERT_POSE_APPROACH_S = 1.5  # s (generator time) of the pose expert's approach
 PLUG_START_LOW = (0.45, -0.45, -0.05)
 PLUG_START_HIGH = (0.70, -0.20, 0.10)
 PLUG_START_ORIENTATION_SPREAD_DEG = 30.0  # the expert's start orientations, around the goal's
-PLUG_APPROACH_S = 4.0  # s of the approach (expert and operator)
-PLUG_HOLD_S = 2.0  # s at the goal
+PLUG_APPROACH_S = 3.0  # s of the expert's approach to the pre-insertion pose
+PLUG_INSERTION_S = 1.5  # s of the expert's insertion (the imprecise operator approaches in both together)
+PLUG_HOLD_S = 1.5  # s at the goal
+#: The plug expert's settings of :func:`~teleassist.synthetic.plug_demonstrations` (socket pose aside).
+PLUG_EXPERT = {
+    "start_box": tuple(zip(PLUG_START_LOW, PLUG_START_HIGH, strict=True)),
+    "start_orientation_spread_deg": PLUG_START_ORIENTATION_SPREAD_DEG,
+    "approach_duration_s": PLUG_APPROACH_S, "insertion_duration_s": PLUG_INSERTION_S, "hold_duration_s": PLUG_HOLD_S,
+    "wobble_position": 0.05, "wobble_orientation_deg": 12.0, "goal_position_std": 0.002,
+    "goal_orientation_std_deg": 1.0,
+}
 PLUG_OPERATOR_POSITION_ERROR = 0.02  # m, where the imprecise operator aims, across the socket axis
 PLUG_OPERATOR_ORIENTATION_ERROR_DEG = 12.0  # deg, about the socket's x axis
 
@@ -91,14 +100,10 @@ def plug_expert_script(socket_pose: ArrayLike, rng: np.random.Generator) -> tupl
     One :func:`~teleassist.synthetic.plug_demonstrations` for this socket: from a start drawn in
     :data:`PLUG_START_LOW` .. :data:`PLUG_START_HIGH` (orientation within
     :data:`PLUG_START_ORIENTATION_SPREAD_DEG` of the goal's), a free approach of :data:`PLUG_APPROACH_S` with
-    5 cm and 12 degree excursions, then :data:`PLUG_HOLD_S` at the goal.
+    5 cm and 12 degree excursions to a pre-insertion pose 6 cm above the goal, missed by about 1.5 cm and 5
+    degrees, the insertion (:data:`PLUG_INSERTION_S`) that corrects it, then :data:`PLUG_HOLD_S` at the goal.
     """
-    demo = plug_demonstrations(
-        rng, 1, socket_pose=socket_pose, start_box=tuple(zip(PLUG_START_LOW, PLUG_START_HIGH, strict=True)),
-        start_orientation_spread_deg=PLUG_START_ORIENTATION_SPREAD_DEG, approach_duration_s=PLUG_APPROACH_S,
-        hold_duration_s=PLUG_HOLD_S, wobble_position=0.05, wobble_orientation_deg=12.0, goal_position_std=0.002,
-        goal_orientation_std_deg=1.0, mix_signs=False,
-    )[0]
+    demo = plug_demonstrations(rng, 1, socket_pose=socket_pose, mix_signs=False, **PLUG_EXPERT)[0]
     return np.array(demo.t), np.array(demo.X)
 
 
@@ -108,7 +113,8 @@ def plug_operator_script(
     """An imprecise operator plugging in: the reproduction run of the plug task (pose space, world frame).
 
     From the centre of the start box, with the goal orientation tilted 20 degrees about the socket's y axis, a
-    minimum-jerk approach of :data:`PLUG_APPROACH_S` to a pose :data:`PLUG_OPERATOR_POSITION_ERROR` across the
+    minimum-jerk approach of :data:`PLUG_APPROACH_S` + :data:`PLUG_INSERTION_S` to a pose
+    :data:`PLUG_OPERATOR_POSITION_ERROR` across the
     socket axis (direction ``(0.6, -0.8, 0)`` in the socket frame) and
     :data:`PLUG_OPERATOR_ORIENTATION_ERROR_DEG` about the socket's x axis off the goal, then :data:`PLUG_HOLD_S`
     there; a smooth tremor of 2 mm and 0.5 degree (``rng``) on top.
@@ -122,7 +128,7 @@ def plug_operator_script(
     aim[3:] = quat.multiply(quat.normalize(socket_pose[3:]), quat.multiply(tilt, PLUG_GOAL_ORIENTATION))
     start = np.concatenate((0.5 * (np.asarray(PLUG_START_LOW) + np.asarray(PLUG_START_HIGH)),
                             quat.multiply(goal[3:], quat.from_rotvec(np.radians([0.0, 20.0, 0.0])))))
-    n_app, n_hold = round(PLUG_APPROACH_S * rate_hz), round(PLUG_HOLD_S * rate_hz)
+    n_app, n_hold = round((PLUG_APPROACH_S + PLUG_INSERTION_S) * rate_hz), round(PLUG_HOLD_S * rate_hz)
     s = np.concatenate((np.linspace(0.0, 1.0, n_app), np.ones(n_hold)))
     s = s**3 * (10.0 - 15.0 * s + 6.0 * s**2)
     step = POSE.log(start, aim)

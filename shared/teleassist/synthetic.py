@@ -409,9 +409,13 @@ def plug_demonstrations(
     start_box: tuple[tuple[float, float], ...] = ((0.2, 0.45), (-0.4, 0.4), (0.3, 0.6)),
     start_orientation_spread_deg: float = 60.0,
     approach_duration_s: float = 3.0,
+    insertion_duration_s: float = 1.0,
     hold_duration_s: float = 0.5,
     wobble_position: float = 0.05,
     wobble_orientation_deg: float = 15.0,
+    pre_insertion_height: float = 0.06,
+    pre_insertion_spread: float = 0.015,
+    pre_insertion_orientation_spread_deg: float = 5.0,
     goal_position_std: float = 0.001,
     goal_orientation_std_deg: float = 0.5,
     mix_signs: bool = True,
@@ -422,15 +426,21 @@ def plug_demonstrations(
     ``base`` is the world frame (identity pose at the origin). ``socket`` is ``socket_pose`` if given, else drawn
     per demonstration: position uniform in ``socket_box`` (m), orientation ``socket_orientation`` rotated about a
     random axis by up to ``socket_tilt_max_deg``. The plug starts at a random pose (position uniform in
-    ``start_box``, orientation within ``start_orientation_spread_deg`` of the goal's), then
+    ``start_box``, orientation within ``start_orientation_spread_deg`` of the goal's), then, as a person plugs in,
 
-    1. approach (``approach_duration_s``): position by minimum jerk, orientation by geodesic interpolation, with
-       free smooth excursions (``wobble_position`` m, ``wobble_orientation_deg`` per axis) that fade out as
-       ``1 - s`` of the minimum-jerk phase ``s``;
-    2. hold (``hold_duration_s``): at the goal, with a smooth noise of ``goal_position_std`` m and
-       ``goal_orientation_std_deg`` per axis (faded in as ``s`` during the approach).
+    1. approach (``approach_duration_s``): to a pre-insertion pose ``pre_insertion_height`` above the goal along
+       the socket axis, missed by a lateral offset (normal, ``pre_insertion_spread`` m per socket axis ``x``,
+       ``y``) and a tilt (``pre_insertion_orientation_spread_deg`` per axis); position by minimum jerk,
+       orientation by geodesic interpolation, with free smooth excursions (``wobble_position`` m,
+       ``wobble_orientation_deg`` per axis) that fade out as ``1 - s`` of the minimum-jerk phase ``s``;
+    2. insertion (``insertion_duration_s``): the offset and the tilt corrected while going down to the goal, by
+       minimum jerk;
+    3. hold (``hold_duration_s``): at the goal, with a smooth noise of ``goal_position_std`` m and
+       ``goal_orientation_std_deg`` per axis (faded in over the insertion).
 
-    The goal is fixed in the socket frame: ``goal_position`` (m) and ``goal_orientation``.
+    The goal is fixed in the socket frame: ``goal_position`` (m) and ``goal_orientation``. The insertion makes the
+    demonstrations converge from a neighbourhood of the socket (a few centimetres) rather than along one line, so
+    that a model learns how far around the socket the task's constraint holds.
 
     Parameters
     ----------
@@ -449,7 +459,8 @@ def plug_demonstrations(
         By default :data:`PLUG_GOAL_ORIENTATION`, ``Exp(pi e_x)``: the plug's ``z`` axis along ``-z`` of the socket,
         pointing into it.
     start_orientation_spread_deg, wobble_position, wobble_orientation_deg : float
-    approach_duration_s, hold_duration_s : float
+    approach_duration_s, insertion_duration_s, hold_duration_s : float
+    pre_insertion_height, pre_insertion_spread, pre_insertion_orientation_spread_deg : float
     goal_position_std, goal_orientation_std_deg : float
     mix_signs : bool, default=True
         As in :func:`pose_ndt_demonstrations`.
@@ -475,8 +486,9 @@ def plug_demonstrations(
             raise ValueError(f"socket_pose must be a finite (p, q) of shape (7,), got {socket_pose!r}")
     goal_q = quat.canonical(goal_q)
     n_app = _n(approach_duration_s, rate_hz, "approach_duration_s")
+    n_ins = _n(insertion_duration_s, rate_hz, "insertion_duration_s")
     n_hold = _n(hold_duration_s, rate_hz, "hold_duration_s")
-    n = n_app + n_hold
+    n = n_app + n_ins + n_hold
     t = np.arange(n) / rate_hz
     base = np.array(IDENTITY_POSE)
     sign_rng = np.random.default_rng(rng.integers(2**63))  # drawn either way: mix_signs leaves the rest unchanged
@@ -487,20 +499,28 @@ def plug_demonstrations(
             q_s = quat.multiply(nominal, _random_rotation(rng, math.radians(socket_tilt_max_deg)))
         else:
             p_s, q_s = fixed_socket[:3], quat.normalize(fixed_socket[3:])
-        p_goal = p_s + quat.matrix_from_quaternion(q_s) @ goal_p
+        R_s = quat.matrix_from_quaternion(q_s)
+        p_goal = p_s + R_s @ goal_p
         q_goal = quat.multiply(q_s, goal_q)
+        offset = np.array([*(pre_insertion_spread * rng.standard_normal(2)), pre_insertion_height])
+        p_pre = p_goal + R_s @ offset
+        q_pre = quat.multiply(q_goal, quat.from_rotvec(
+            math.radians(pre_insertion_orientation_spread_deg) * rng.standard_normal(3)))
         p0 = rng.uniform(start_box_[:, 0], start_box_[:, 1])
         q0 = quat.multiply(q_goal, _random_rotation(rng, math.radians(start_orientation_spread_deg)))
-        # phase s: minimum jerk from 0 to 1 over the approach, then 1 while holding; the free excursions fade
-        # out as (1 - s) and the holding noise fades in as s, so that the trajectory stays smooth throughout.
-        s = np.concatenate(([0.0], _min_jerk(n_app - 1), np.ones(n_hold)))[:, None]
-        pos = (p0 + (p_goal - p0) * s + (1.0 - s) * wobble_position * smooth_noise(rng, n, 3, 0.4, rate_hz)
-               + s * goal_position_std * smooth_noise(rng, n, 3, 0.05, rate_hz))
-        # geodesic from q0 to q_goal, q0 Exp(s Log(conj(q0) q_goal)), then a body-frame excursion
-        step = quat.to_rotvec(quat.multiply(quat.conjugate(q0), q_goal))
-        excursion = ((1.0 - s) * math.radians(wobble_orientation_deg) * smooth_noise(rng, n, 3, 0.4, rate_hz)
-                     + s * math.radians(goal_orientation_std_deg) * smooth_noise(rng, n, 3, 0.05, rate_hz))
-        rot = quat.multiply(quat.multiply(q0, quat.from_rotvec(s * step)), quat.from_rotvec(excursion))
+        # phases: s1 (minimum jerk 0 -> 1) over the approach, s2 over the insertion, then the hold. The free
+        # excursions fade out as (1 - s1); the holding noise fades in as s2: the trajectory stays smooth.
+        s1 = np.concatenate(([0.0], _min_jerk(n_app - 1), np.ones(n_ins + n_hold)))[:, None]
+        s2 = np.concatenate((np.zeros(n_app), _min_jerk(n_ins), np.ones(n_hold)))[:, None]
+        pos = (p0 + (p_pre - p0) * s1 + (p_goal - p_pre) * s2
+               + (1.0 - s1) * wobble_position * smooth_noise(rng, n, 3, 0.4, rate_hz)
+               + s2 * goal_position_std * smooth_noise(rng, n, 3, 0.05, rate_hz))
+        step_app = quat.to_rotvec(quat.multiply(quat.conjugate(q0), q_pre))
+        step_ins = quat.to_rotvec(quat.multiply(quat.conjugate(q_pre), q_goal))
+        excursion = ((1.0 - s1) * math.radians(wobble_orientation_deg) * smooth_noise(rng, n, 3, 0.4, rate_hz)
+                     + s2 * math.radians(goal_orientation_std_deg) * smooth_noise(rng, n, 3, 0.05, rate_hz))
+        rot = quat.multiply(quat.multiply(quat.multiply(q0, quat.from_rotvec(s1 * step_app)),
+                                          quat.from_rotvec(s2 * step_ins)), quat.from_rotvec(excursion))
         socket = np.concatenate((p_s, q_s))
         if mix_signs:
             rot = _mix_signs(sign_rng, rot)

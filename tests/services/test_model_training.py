@@ -670,11 +670,11 @@ def _script_module() -> Any:
 
 def test_shipped_models_are_reproduced_by_the_script(tmp_path: Path) -> None:
     assert _script_module().main(["--output-dir", str(tmp_path)]) == 0
-    for model_id in ("planar-ndt", "baxter-ndt"):
+    for model_id, frames in (("planar-ndt", ("surface",)), ("baxter-ndt", ("surface",)), ("plug", ("base", "socket"))):
         shipped = load_task_model(SHIPPED_DIR / model_id / "v1.json")
         fresh = load_task_model(tmp_path / model_id / "v1.json")
-        assert (fresh.model_id, fresh.version, fresh.n_components, fresh.frame_names) == (
-            shipped.model_id, shipped.version, 2, ("surface",))
+        assert (fresh.model_id, fresh.version, fresh.frame_names) == (shipped.model_id, shipped.version, frames)
+        assert fresh.n_components == (3 if model_id == "plug" else 2)
         assert (fresh.input_parts, fresh.output_parts) == (shipped.input_parts, shipped.output_parts)
         for name in ("weights", "means", "covariances"):
             np.testing.assert_allclose(getattr(fresh, name), getattr(shipped, name), rtol=1e-9, atol=1e-12,

@@ -10,7 +10,7 @@ import pytest
 
 from teleassist import quaternion as quat
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
-from teleassist.fusion import fuse
+from teleassist.fusion import fuse, fuse_mixture
 from teleassist.gmr import condition, global_mixture, regression
 from teleassist.lqr import scalar_gains, tracking_gains_exact
 from teleassist.spaces import PLANAR, POSE, StateSpace
@@ -38,7 +38,7 @@ def random_task(space: StateSpace, n_components: int, n_frames: int, rng: np.ran
     )
 
 
-FIXTURE = ("position", "orientation")  # the plug task's virtual fixture: position -> the whole pose
+FIXTURE = ("position", "orientation")  # the plug task's virtual fixture: the operator and the whole mixture
 CASES = [
     (PLANAR, 2, 1, None),  # the paper's planar task
     (POSE, 2, 1, None),  # the paper's Baxter task
@@ -52,9 +52,7 @@ CASE_IDS = ["planar", "pose", "pose-2-frames", "plug-fixture", "fixture-4"]
 @pytest.mark.parametrize(("space", "n_components", "n_frames", "outputs"), CASES, ids=CASE_IDS)
 def test_compiled_tick_equals_the_numpy_twin(space, n_components, n_frames, outputs, rng) -> None:
     task = random_task(space, n_components, n_frames, rng, outputs)
-    # The twin inverts the fused 6x6 covariance of a fixture (condition numbers up to ~1e8 here) where the kernel
-    # keeps the precision: the gains then agree to ~1e-6 relative.
-    gain_tol = 1e-5 if outputs else 1e-7
+    gain_tol = 1e-7
     fast = AssistModel.build(task)
     slow = dataclasses.replace(fast, fast=False)
     assert fast.fast
@@ -85,12 +83,16 @@ def test_tick_equals_an_independent_composition(space, n_components, n_frames, o
     assist_tick(model, data, frames, state, command, cov)
 
     means, covs = global_mixture(space, task.means, task.covariances, frames)
-    g = condition(regression(space, task.weights, means, covs, task.input_parts, task.output_parts),
-                  state[None, space.ambient_indices(task.input_parts)])
     out = space.tangent_indices(task.output_parts)
     sub = space.subspace(task.output_parts)
-    fused = fuse(sub, g.mean[0], g.covariance[0], command[space.ambient_indices(task.output_parts)],
-                 cov[np.ix_(out, out)])
+    if outputs is None:
+        g = condition(regression(space, task.weights, means, covs, task.input_parts, task.output_parts),
+                      state[None, space.ambient_indices(task.input_parts)])
+        fused = fuse(sub, g.mean[0], g.covariance[0], command[space.ambient_indices(task.output_parts)],
+                     cov[np.ix_(out, out)])
+    else:  # a fixture: the operator's Gaussian and the whole mixture, weighed by the commanded position
+        fused = fuse_mixture(sub, task.weights, means[:, space.ambient_indices(task.output_parts)],
+                             covs[:, out[:, None], out], ["position"], command, cov)
     reference = command.copy()
     reference[space.ambient_indices(task.output_parts)] = fused.mean
     precision = np.linalg.inv(cov)
@@ -134,11 +136,12 @@ def test_the_variance_floor_bounds_the_stiffness(rng) -> None:
     assert np.linalg.eigvalsh(data.stiffness).max() <= kp_max[0] * (1 + 1e-6)
 
 
-def test_the_world_mixture_is_recomputed_only_when_a_frame_moves(rng) -> None:
-    model = AssistModel.build(random_task(PLANAR, 2, 1, rng))
+@pytest.mark.parametrize(("space", "outputs"), [(PLANAR, None), (POSE, FIXTURE)], ids=["gmr", "fixture"])
+def test_the_world_mixture_is_recomputed_only_when_a_frame_moves(space, outputs, rng) -> None:
+    model = AssistModel.build(random_task(space, 2, 1, rng, outputs))
     data = AssistData.for_model(model)
-    frames, state, command, cov = random_pose(PLANAR, rng, 1), random_pose(PLANAR, rng), random_pose(PLANAR, rng), \
-        np.eye(3) * 1e-2
+    frames, state, command, cov = random_pose(space, rng, 1), random_pose(space, rng), random_pose(space, rng), \
+        np.eye(space.n_tangent) * 1e-2
     for _ in range(3):
         assist_tick(model, data, frames, state, command, cov)
     assert data.n_mixture_updates == 1

@@ -2,7 +2,7 @@
 
 An expert (:func:`teleassist.operator_scripts.plug_expert_script`) plugs in on eight random sockets carried by the
 left arm, teleoperating the right arm at 1 kHz; the poses recorded at 100 Hz make the demonstrations; a TP-GMM
-(K = 2, frames base and socket) is fitted and used as a virtual fixture, position -> (position, orientation)
+(K = 3: approach, insertion, hold; frames base and socket) is fitted and used as a virtual fixture, position -> (position, orientation)
 (:mod:`teleassist.gmr`). An imprecise operator (:func:`teleassist.operator_scripts.plug_operator_script`, aiming
 2 cm and 12 degrees off) then plugs into two sockets not seen in training, without and with assistance. Errors are
 computed here with scipy's rotations from the socket pose, independently of :mod:`teleassist.metrics`.
@@ -97,7 +97,7 @@ def scenario() -> Scenario:
         base = np.tile(baxter.frame_poses()["base"], (len(run.t), 1))
         demos.append(make_demonstration(POSE, run.t, run.states, {"base": base, "socket": run.sockets}, f"plug-{i}"))
     X, phase, _ = local_data(demos, ["base", "socket"])
-    gmm = TPGMM(POSE, n_components=2, init_params="time", random_state=0).fit(X, phase)
+    gmm = TPGMM(POSE, n_components=3, init_params="time", random_state=0).fit(X, phase)
     task = TaskModel("plug-test", 1, POSE, ("base", "socket"), ("position",), FIXTURE, gmm.weights_, gmm.means_,
                      gmm.covariances_)
     model = AssistModel.build(task, AssistConfig(dt_s=DT, control_cost=CONTROL_COST))

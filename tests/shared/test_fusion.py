@@ -255,3 +255,63 @@ def test_planar_task_fusion(planar_task, local_xy, follows):
         assert out.authority[0] < 0.05
         assert abs(wrap(out.mean[0] - operator_angle)) < 0.05 * abs(wrap(operator_angle - mean))
     np.testing.assert_allclose(out.authority[0], 1e-2 / (std**2 + 1e-2), rtol=1e-10)
+
+
+# ---- the operator and a learned mixture (virtual fixtures) ----------------------------------------------------
+def test_mixture_fusion_is_the_posterior_by_brute_force(rng):
+    """On a grid: N(x | cmd, S_T) * sum_k pi_k N(x | mu_k, S_k), normalised; its mean and covariance are the
+    collapsed posterior's (eq. 7 moment matching is exact for the posterior mixture)."""
+    from scipy.stats import multivariate_normal
+
+    from teleassist.fusion import fuse_mixture
+
+    space = euclidean(2)
+    weights = np.array([0.3, 0.5, 0.2])
+    means = rng.normal(size=(3, 2)) * 0.5
+    covs = random_spd(rng, 2, 3, min_eigenvalue=0.02, max_eigenvalue=0.2)
+    cmd, cov_op = np.array([0.2, -0.1]), np.array([[0.08, 0.02], [0.02, 0.05]])
+    g = np.linspace(-3.0, 3.0, 601)
+    X = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
+    density = multivariate_normal(cmd, cov_op).pdf(X) * sum(
+        w * multivariate_normal(m, c).pdf(X) for w, m, c in zip(weights, means, covs, strict=True))
+    density /= density.sum()
+    mean = density @ X
+    cov = (X - mean).T @ ((X - mean) * density[:, None])
+    got = fuse_mixture(space, weights, means, covs, ["x0", "x1"], cmd, cov_op)
+    np.testing.assert_allclose(got.mean, mean, atol=1e-6)
+    np.testing.assert_allclose(got.covariance, cov, atol=1e-6)
+    evidence = weights * np.array([multivariate_normal(m, c + cov_op).pdf(cmd) for m, c in zip(means, covs,
+                                                                                                   strict=True)])
+    np.testing.assert_allclose(got.weights, evidence / evidence.sum(), rtol=1e-10)
+    np.testing.assert_allclose(got.authority, np.clip(1.0 - np.diag(cov @ np.linalg.inv(cov_op)), 0, 1), atol=1e-5)
+
+
+def test_mixture_fusion_gates_on_the_chosen_parts(rng):
+    """The evidence comes from the gating parts only; the products and the collapse use every part."""
+    from scipy.stats import norm
+
+    from teleassist.fusion import fuse_mixture
+
+    space = euclidean(2)
+    weights = np.array([0.6, 0.4])
+    means = np.array([[0.0, 5.0], [1.0, -5.0]])
+    covs = np.array([np.diag([0.1, 0.01]), np.diag([0.2, 0.01])])
+    cmd, cov_op = np.array([0.3, 0.0]), np.diag([0.05, 0.05])
+    got = fuse_mixture(space, weights, means, covs, ["x0"], cmd, cov_op)
+    evidence = weights * norm(means[:, 0], np.sqrt(covs[:, 0, 0] + 0.05)).pdf(0.3)  # x1 does not count
+    np.testing.assert_allclose(got.weights, evidence / evidence.sum(), rtol=1e-10)
+
+
+def test_mixture_fusion_of_one_component_is_the_product(rng):
+    from teleassist.fusion import fuse_mixture
+
+    for space, mean, cmd in ((euclidean(3), rng.normal(size=3), rng.normal(size=3)),
+                             (POSE, np.concatenate((rng.normal(size=3), random_quaternions(rng))),
+                              np.concatenate((rng.normal(size=3), random_quaternions(rng))))):
+        cov, cov_op = random_spd(rng, space.n_tangent), random_spd(rng, space.n_tangent)
+        one = fuse(space, mean, cov, cmd, cov_op)
+        got = fuse_mixture(space, [1.0], mean[None], cov[None], [space.part_names[0]], cmd, cov_op)
+        np.testing.assert_allclose(got.mean, one.mean, atol=1e-9)
+        np.testing.assert_allclose(got.covariance, one.covariance, atol=1e-9)
+        np.testing.assert_allclose(got.authority, one.authority, atol=1e-8)
+        np.testing.assert_allclose(got.model_covariance, cov, atol=1e-12)

@@ -162,7 +162,7 @@ def test_far_query_stays_finite(mixture):
 @pytest.mark.parametrize(
     ("in_parts", "out_parts", "covs", "match"),
     [
-        ([], ["x1"], None, r"input and output parts must be non-empty"),
+        (["x0", "x1"], ["x1", "x2"], None, r"input and output parts overlap: \['x1'\]"),  # shared part
         (
             ["x0", "x1"],
             ["x2"],
@@ -176,42 +176,6 @@ def test_regression_errors(in_parts, out_parts, covs, match):
     covs = np.eye(3)[None] if covs is None else covs
     with pytest.raises(ValueError, match=match):
         regression(euclidean(3), [1.0], np.zeros((1, 3)), covs, in_parts, out_parts)
-
-
-def test_fixture_is_the_mixture_weighed_at_the_measured_input(rng):
-    """Overlapping parts: h_i from the input block (6), each component's output marginal unconditioned, then (7);
-    checked against scipy densities and moment matching by hand."""
-    K = 3
-    means = rng.normal(size=(K, 4))
-    covs = random_spd(rng, 4, K)
-    weights = np.array([0.2, 0.5, 0.3])
-    space = euclidean(4)
-    in_parts, out_parts = ["x0", "x1"], ["x0", "x1", "x2"]
-    reg = regression(space, weights, means, covs, in_parts, out_parts)
-    assert reg.fixture and not np.any(reg.coef)
-    x = rng.normal(size=(5, 2))
-    res = condition(reg, x)
-    for n in range(len(x)):
-        dens = np.array([weights[k] * multivariate_normal(means[k, :2], covs[k, :2, :2]).pdf(x[n]) for k in range(K)])
-        h = dens / dens.sum()
-        np.testing.assert_allclose(res.resp[n], h, rtol=1e-10)
-        mean = h @ means[:, :3]
-        cov = sum(h[k] * (covs[k, :3, :3] + np.outer(means[k, :3] - mean, means[k, :3] - mean)) for k in range(K))
-        np.testing.assert_allclose(res.mean[n], mean, atol=1e-12)
-        np.testing.assert_allclose(res.covariance[n], cov, atol=1e-12)
-    assert not regression(space, weights, means, covs, ["x0"], ["x1"]).fixture
-
-
-def test_fixture_on_the_pose_space_returns_component_poses(rng):
-    """A pose fixture gated on the position: one dominant component gives back its own mean and covariance."""
-    means = np.concatenate((np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]), random_quaternions(rng, 2)), axis=1)
-    covs = random_spd(rng, 6, 2) * 1e-3
-    reg = regression(POSE, [0.5, 0.5], means, covs, ["position"], ["position", "orientation"])
-    res = condition(reg, [[0.98, 0.01, 0.0]])
-    assert res.resp[0, 1] > 1.0 - 1e-12
-    assert_quaternion_equal(res.mean[0, 3:], means[1, 3:], atol=1e-9)
-    np.testing.assert_allclose(res.mean[0, :3], means[1, :3], atol=1e-9)
-    np.testing.assert_allclose(res.covariance[0], covs[1], atol=1e-9)
 
 
 def test_regression_singular_input_block_has_a_clear_message():

@@ -44,7 +44,7 @@ def test_same_seed_same_demonstrations_other_seed_other(generate):
     [
         (planar_ndt_demonstrations, PLANAR, ("surface",), 500),  # 2 s far, 1 s approach, 2 s near
         (pose_ndt_demonstrations, POSE, ("surface",), 480),  # 2 s far, 0.8 s approach, 2 s near
-        (plug_demonstrations, POSE, ("base", "socket"), 350),  # 3 s approach, 0.5 s hold
+        (plug_demonstrations, POSE, ("base", "socket"), 450),  # 3 s approach, 1 s insertion, 0.5 s hold
     ],
 )
 def test_shapes_time_stamps_and_frames(generate, space, frames, n_samples):
@@ -184,7 +184,7 @@ def test_plug_converges_to_the_goal_in_the_socket_frame():
     demos = plug_demonstrations(rng(11))
     X_local, phase, groups = local_data(demos, ["base", "socket"])
     goal_q = quat.from_rotvec([math.pi, 0.0, 0.0])
-    end = phase > 0.9  # the hold
+    end = phase > 0.92  # the hold
     err_p = np.linalg.norm(X_local[1, end, :3] - [0.0, 0.0, 0.02], axis=1)
     err_q = np.degrees(quat.angle_between(X_local[1, end, 3:], goal_q))
     assert math.sqrt(np.mean(err_p**2)) < 0.003 and err_p.max() < 0.01  # 1 mm per axis of noise
@@ -197,7 +197,18 @@ def test_plug_converges_to_the_goal_in_the_socket_frame():
     np.testing.assert_allclose(X_local[0, :, :3], np.concatenate([d.X[:, :3] for d in demos]), atol=1e-15)
     for d in demos:
         np.testing.assert_array_equal(d.frames["base"][0], [0, 0, 0, 1, 0, 0, 0])
-    np.testing.assert_array_equal(groups, np.repeat(np.arange(8), 350))
+    np.testing.assert_array_equal(groups, np.repeat(np.arange(8), 450))
+
+
+def test_plug_insertion_starts_from_a_neighbourhood_above_the_socket():
+    """At the end of the approach the plug is 6 cm above the goal along the socket axis, missed laterally by
+    about pre_insertion_spread (1.5 cm per axis); the wobble has faded out."""
+    demos = plug_demonstrations(rng(13), 40, wobble_position=0.0)
+    X_local, _, _ = local_data(demos, ["base", "socket"])
+    pre = X_local[1].reshape(40, 450, 7)[:, 299, :3]  # the last approach sample
+    np.testing.assert_allclose(pre[:, 2], 0.08, atol=2e-4)
+    assert np.all((pre[:, :2].std(axis=0) > 0.01) & (pre[:, :2].std(axis=0) < 0.02))
+    assert np.all(np.abs(pre[:, :2].mean(axis=0)) < 0.01)
 
 
 def test_plug_sockets_vary_and_signs_are_mixed():
