@@ -3,7 +3,9 @@
 Run: python bench/bench_assist_tick.py
 
 Prints medians in microseconds and the ratio to ``gmr.GMM.predict`` for one sample on the same mixture,
-measured in the same run (the machine is shared and noisy: compare ratios, not absolute numbers).
+measured in the same run (the machine is shared and noisy: compare ratios, not absolute numbers). The last line is
+the plug task's virtual fixture (K = 3, frames base and socket, position -> the whole pose: the operator fused with
+the whole mixture, :func:`teleassist.fusion.fuse_mixture`).
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ def median_us(fn, n: int = 3000) -> float:
     return float(np.median(times) * 1e6)
 
 
-def random_task(space: StateSpace, n_components: int, n_frames: int, rng: np.random.Generator):
+def random_task(space: StateSpace, n_components: int, n_frames: int, rng: np.random.Generator,
+                output_parts: tuple[str, ...] | None = None):
     d = space.n_tangent
     means = np.zeros((n_frames, n_components, space.n_ambient))
     means[..., :3 if space is POSE else 2] = rng.normal(size=(n_frames, n_components, 3 if space is POSE else 2))
@@ -44,7 +47,7 @@ def random_task(space: StateSpace, n_components: int, n_frames: int, rng: np.ran
     out = ("orientation",) if space is POSE else ("angle",)
     return types.SimpleNamespace(
         model_id="bench", version=1, space=space, frame_names=tuple(f"f{j}" for j in range(n_frames)),
-        input_parts=("position",), output_parts=out, weights=np.full(n_components, 1.0 / n_components),
+        input_parts=("position",), output_parts=output_parts or out, weights=np.full(n_components, 1.0 / n_components),
         means=means, covariances=covs,
     )
 
@@ -55,9 +58,9 @@ def frame_poses(space: StateSpace, n_frames: int, rng: np.random.Generator) -> n
     return np.concatenate([rng.normal(size=(n_frames, 2)), rng.uniform(-1, 1, size=(n_frames, 1))], 1)
 
 
-def bench(space: StateSpace, n_components: int, n_frames: int) -> None:
+def bench(space: StateSpace, n_components: int, n_frames: int, output_parts: tuple[str, ...] | None = None) -> None:
     rng = np.random.default_rng(0)
-    task = random_task(space, n_components, n_frames, rng)
+    task = random_task(space, n_components, n_frames, rng, output_parts)
     model = AssistModel.build(task)
     data = AssistData.for_model(model)
     frames = frame_poses(space, n_frames, rng)
@@ -80,8 +83,9 @@ def bench(space: StateSpace, n_components: int, n_frames: int) -> None:
     n_in = 3 if space is POSE else 2
     x = np.zeros((1, n_in))
     ref = median_us(lambda: g.predict(np.arange(n_in), x), n=500)
+    kind = "fixture" if output_parts else space.name
     print(
-        f"{space.name:7s} K={n_components} P={n_frames}: tick {static:8.1f} us (frames static), "
+        f"{kind:7s} K={n_components} P={n_frames}: tick {static:8.1f} us (frames static), "
         f"{moved:8.1f} us (frames moving) | gmr.GMM.predict {ref:8.1f} us | "
         f"speed-up {ref / static:5.1f}x static, {ref / moved:5.1f}x moving"
     )
@@ -92,3 +96,4 @@ if __name__ == "__main__":
         bench(PLANAR, 2, 1)
         bench(POSE, 2, 1)
         bench(POSE, 5, 2)
+        bench(POSE, 3, 2, ("position", "orientation"))

@@ -175,26 +175,27 @@ def _pose_collapse(h, means, covs, n_mean_iter: int, out_mean, out_cov) -> None:
 
 
 @njit(cache=True)
-def _pose_product(mean, lam_m, op_mean, op_prec, n_iter: int, tol: float, out_mean, out_lam) -> None:
-    """Product of two pose Gaussians by Gauss-Newton from ``mean`` (:func:`teleassist.gaussian.product`): the
-    mean and the precision at it."""
-    base = mean.copy()
-    d_o = np.empty(6)
-    d_m = np.empty(6)
-    J_o = np.empty((6, 6))
-    J_m = np.empty((6, 6))
+def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) -> None:
+    """Product of ``P`` pose Gaussians (means (P, 7), precisions (P, 6, 6)) by Gauss-Newton from the first mean
+    (:func:`teleassist.gaussian.product`): the mean and the precision at it."""
+    P = means.shape[0]
+    base = means[0].copy()
+    d = np.empty(6)
+    J = np.empty((6, 6))
+    eta = np.empty(6)
     tmp = np.empty(7)
     for it in range(n_iter + 1):
-        _pose_log(base, op_mean, d_o)
-        _pose_log(base, mean, d_m)
-        _pose_jr(d_o, True, J_o)
-        _pose_jr(d_m, True, J_m)
-        lm = J_m @ lam_m @ J_m.T
-        lo = J_o @ op_prec @ J_o.T
-        out_lam[:] = lm + lo
+        out_lam[:] = 0.0
+        eta[:] = 0.0
+        for j in range(P):
+            _pose_log(base, means[j], d)
+            _pose_jr(d, True, J)
+            lj = J @ lams[j] @ J.T
+            out_lam += lj
+            eta += lj @ d
         if it == n_iter:
             break
-        step = np.linalg.solve(out_lam, lm @ d_m + lo @ d_o)
+        step = np.linalg.solve(out_lam, eta)
         _pose_exp(base, step, tmp)
         base[:] = tmp
         if step[3] * step[3] + step[4] * step[4] + step[5] * step[5] < tol:
@@ -202,6 +203,56 @@ def _pose_product(mean, lam_m, op_mean, op_prec, n_iter: int, tol: float, out_me
     if base[3] < 0.0:
         base[3:] = -base[3:]
     out_mean[:] = base
+
+
+@njit(cache=True)
+def _pose_product(mean, lam_m, op_mean, op_prec, n_iter: int, tol: float, out_mean, out_lam) -> None:
+    """Product of two pose Gaussians (:func:`_pose_product_many`)."""
+    means = np.empty((2, 7))
+    lams = np.empty((2, 6, 6))
+    means[0], means[1], lams[0], lams[1] = mean, op_mean, lam_m, op_prec
+    _pose_product_many(means, lams, n_iter, tol, out_mean, out_lam)
+
+
+@njit(cache=True)
+def frames_product_kernel(means, covs, frames, n_iter: int, tol: float, out_means, out_covs) -> None:
+    """:func:`teleassist.gmr.global_mixture` in the pose space: every component's local Gaussians mapped by the
+    frames (``(R_j p + b_j, q_j q)``, covariance ``blkdiag(R_j, I) Sigma blkdiag(R_j, I)^T``) and multiplied.
+
+    ``means`` (P, K, 7), ``covs`` (P, K, 6, 6), ``frames`` (P, 7); ``out_means`` (K, 7), ``out_covs`` (K, 6, 6).
+    """
+    P, K = means.shape[0], means.shape[1]
+    R = np.empty((P, 3, 3))
+    for j in range(P):
+        w, x, y, z = frames[j, 3], frames[j, 4], frames[j, 5], frames[j, 6]
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        w, x, y, z = w / n, x / n, y / n, z / n
+        R[j, 0, 0], R[j, 0, 1], R[j, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+        R[j, 1, 0], R[j, 1, 1], R[j, 1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+        R[j, 2, 0], R[j, 2, 1], R[j, 2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    world = np.empty((P, 7))
+    lams = np.empty((P, 6, 6))
+    T = np.eye(6)
+    q = np.empty(4)
+    lam = np.empty((6, 6))
+    for k in range(K):
+        for j in range(P):
+            world[j, :3] = R[j] @ means[j, k, :3] + frames[j, :3]
+            _qmul(frames[j, 3:], means[j, k, 3:], q)
+            n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+            s = -1.0 / n if q[0] < 0.0 else 1.0 / n
+            world[j, 3:] = s * q
+            T[:3, :3] = R[j]
+            cov = T @ covs[j, k] @ T.T
+            if P == 1:
+                out_means[k] = world[0]
+                out_covs[k] = 0.5 * (cov + cov.T)
+            else:
+                lams[j] = np.linalg.inv(cov)
+        if P > 1:
+            _pose_product_many(world, lams, n_iter, tol, out_means[k], lam)
+            cov = np.linalg.inv(lam)
+            out_covs[k] = 0.5 * (cov + cov.T)
 
 
 @njit(cache=True)

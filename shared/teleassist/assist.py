@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from teleassist import _tick_kernels as _k
 from teleassist.fusion import fuse, fuse_mixture
-from teleassist.gmr import Regression, condition, global_mixture, regression
+from teleassist.gmr import FRAMES_PRODUCT_ITER, MEAN_TOL, Regression, condition, global_mixture, regression
 from teleassist.lqr import GainTable
 from teleassist.spaces import StateSpace
 
@@ -90,6 +90,9 @@ class AssistModel:
     fast: bool
     kind: int
     fixture: bool
+    pose_frames: bool  # the frames' product is compiled (the pose space)
+    local_means: Array
+    local_covariances: Array
     gate_parts: tuple[str, ...]  # a fixture's parts that weigh its components: the input parts
     gate: Array  # their tangent indices in the output parts
     out_block: tuple[Array, Array]
@@ -131,6 +134,9 @@ class AssistModel:
             fast=euclidean_in and kind >= 0 and (kind == _k.KIND_POSE or not fixture),
             kind=kind,
             fixture=fixture,
+            pose_frames=space.name == "pose",
+            local_means=np.ascontiguousarray(task.means, dtype=float),
+            local_covariances=np.ascontiguousarray(task.covariances, dtype=float),
             gate_parts=gate_parts,
             gate=out_space.tangent_indices(gate_parts) if fixture else np.zeros(0, dtype=np.int64),
             out_block=np.ix_(out_tangent, out_tangent),
@@ -200,7 +206,12 @@ def update_mixture(model: AssistModel, data: AssistData, frame_poses: Array) -> 
         moved = np.max(np.abs(space.log(data.frame_poses, frame_poses)))
         if moved <= model.config.frame_tolerance:
             return
-    means, covs = global_mixture(space, model.task.means, model.task.covariances, frame_poses)
+    if model.pose_frames:
+        means, covs = np.empty(model.task.means.shape[1:]), np.empty(model.task.covariances.shape[1:])
+        _k.frames_product_kernel(model.local_means, model.local_covariances, np.ascontiguousarray(frame_poses),
+                                 FRAMES_PRODUCT_ITER, MEAN_TOL, means, covs)
+    else:
+        means, covs = global_mixture(space, model.task.means, model.task.covariances, frame_poses)
     data.frame_poses = np.array(frame_poses, dtype=float)
     data.n_mixture_updates += 1
     if model.fixture:

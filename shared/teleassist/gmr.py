@@ -31,6 +31,9 @@ from teleassist.spaces import StateSpace
 
 Array = NDArray[np.float64]
 MEAN_TOL = 1e-24  # squared norm of a Karcher-mean step (rad^2) at which eq. (7)'s mean has converged
+#: Most Gauss-Newton steps of the frames' product on S^3: the iteration converges linearly when the frames disagree
+#: (20 steps left 1e-4 rad on random, disagreeing frames; 100 converge), and stops as soon as a step is below tol.
+FRAMES_PRODUCT_ITER = 100
 
 
 def global_mixture(
@@ -67,7 +70,7 @@ def global_mixture(
     cov = T[:, None] @ covariances @ np.swapaxes(T, -1, -2)[:, None]  # (P, K, d, d)
     if means.shape[0] == 1:
         return mu[0], cov[0]
-    return product(space, mu, cov)
+    return product(space, mu, cov, n_iter=FRAMES_PRODUCT_ITER)
 
 
 @dataclass(frozen=True)

@@ -54,7 +54,7 @@ def test_compiled_tick_equals_the_numpy_twin(space, n_components, n_frames, outp
     task = random_task(space, n_components, n_frames, rng, outputs)
     gain_tol = 1e-7
     fast = AssistModel.build(task)
-    slow = dataclasses.replace(fast, fast=False)
+    slow = dataclasses.replace(fast, fast=False, pose_frames=False)
     assert fast.fast
     d_fast, d_slow = AssistData.for_model(fast), AssistData.for_model(slow)
     frames = random_pose(space, rng, n_frames)
@@ -109,6 +109,23 @@ def test_tick_equals_an_independent_composition(space, n_components, n_frames, o
     np.testing.assert_allclose(data.damping, kd, rtol=1e-6, atol=1e-6 * np.abs(kd).max())
     np.testing.assert_allclose(data.authority[out], fused.authority, atol=1e-8)
     assert np.all(data.authority[np.setdiff1d(np.arange(space.n_tangent), out)] == 0.0)
+
+
+@pytest.mark.parametrize("n_frames", [1, 2, 3])
+def test_the_compiled_frames_product_is_global_mixture(n_frames, rng) -> None:
+    from teleassist import _tick_kernels
+
+    task = random_task(POSE, 4, n_frames, rng)
+    frames = random_pose(POSE, rng, n_frames)
+    frames[:, 3:] *= -1.0  # either sign of the frames' quaternions
+    means, covs = np.empty((4, 7)), np.empty((4, 6, 6))
+    _tick_kernels.frames_product_kernel(np.ascontiguousarray(task.means), np.ascontiguousarray(task.covariances),
+                                        frames, 100, 1e-24, means, covs)
+    ref_means, ref_covs = global_mixture(POSE, task.means, task.covariances, frames)
+    np.testing.assert_allclose(means[:, :3], ref_means[:, :3], atol=1e-10)
+    for k in range(4):
+        assert quat.angle_between(means[k, 3:], ref_means[k, 3:]) < 1e-9
+    np.testing.assert_allclose(covs, ref_covs, rtol=1e-8, atol=1e-10)
 
 
 def test_passthrough_follows_the_operator_with_its_own_gains(rng) -> None:
