@@ -5,6 +5,10 @@ Run: python bench/bench_sim_step.py
 Prints medians in microseconds, the fraction of the 1 kHz real-time budget each tick uses, and the ratio to
 Pinocchio's raw ``aba()`` on the same reduced model measured in the same run (the machine is shared and noisy:
 compare ratios, not absolute numbers). BLAS is limited to one thread, as in the service.
+
+The last rows are whole assisted loops as one process would run them, the shipped models' assistance tick
+(:func:`teleassist.assist.assist_tick` at the measured state) followed by the robot's step, with the loop rate
+they allow: the planar NDT task, Baxter's NDT task and Baxter's two-frame plug task (the virtual fixture).
 """
 
 from __future__ import annotations
@@ -12,13 +16,18 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 from threadpoolctl import threadpool_limits
 
+from teleassist.assist import AssistData, AssistModel, assist_tick
+from teleassist.model_file import load_task_model
 from teleassist.robots.baxter import Baxter, build_baxter_model
 from teleassist.robots.planar_probe import PlanarProbe
+
+MODELS = Path(__file__).resolve().parent.parent / "models"
 
 BUDGET_US = 1000.0  # one tick at 1 kHz
 DT = 1e-3  # in s
@@ -77,9 +86,27 @@ def main(n: int) -> None:
     K3, D3 = 25.0 * np.eye(3), 10.0 * np.eye(3)
     rows.append(("PlanarProbe.step track", median_us(lambda: probe.step(DT, reference, K3, D3, "track"), n)))
 
-    print(f"{'tick':58s} {'us':>8s} {'budget':>8s} {'x aba':>8s}")
+    loops = [("planar NDT: assist_tick + PlanarProbe.step", "planar-ndt", probe),
+             ("Baxter NDT: assist_tick + Baxter.step", "baxter-ndt", Baxter(model)),
+             ("Baxter plug (fixture, 2 frames): assist_tick + Baxter.step", "plug", Baxter(model, task="plug"))]
+    for name, model_id, robot in loops:
+        task = load_task_model(MODELS / model_id / "v1.json")
+        assist = AssistModel.build(task)
+        data = AssistData.for_model(assist)
+        poses = robot.frame_poses()
+        frames = np.stack([poses[f] for f in task.frame_names])
+        command = robot.tool_pose()
+        cov = np.eye(len(command) - (1 if len(command) == 7 else 0)) * 1e-2
+
+        def loop(robot=robot, assist=assist, data=data, frames=frames, command=command, cov=cov) -> None:
+            assist_tick(assist, data, frames, robot.tool_pose(), command, cov)
+            robot.step(DT, data.reference, data.stiffness, data.damping, "track")
+
+        rows.append((name, median_us(loop, n)))
+
+    print(f"{'tick':58s} {'us':>8s} {'budget':>8s} {'x aba':>8s} {'rate':>9s}")
     for name, us in rows:
-        print(f"{name:58s} {us:8.1f} {us / BUDGET_US:8.3f} {us / aba_us:8.1f}")
+        print(f"{name:58s} {us:8.1f} {us / BUDGET_US:8.3f} {us / aba_us:8.1f} {1e6 / us:7.0f}Hz")
 
 
 if __name__ == "__main__":
