@@ -16,6 +16,12 @@ responsibility-weighted Karcher mean found by Gauss-Newton (exact in one step on
 The E-step runs in the log domain with log-sum-exp: densities of 14-dimensional data initialised far from the
 samples underflow to zero otherwise, and the responsibilities become 0/0.
 
+Each iteration is two compiled passes over the samples (:mod:`teleassist._em_kernels`): the E-step together with
+the first moments ``sum_n h_{n,i} r_{n,i}^(j)`` (the Gauss-Newton step of the means), then, at the new means,
+the weighted scatter of the residuals (the covariances). The residuals are recomputed in the second pass rather
+than kept, so that besides a copy of the data the memory is ``O(n_samples n_components)`` (the
+responsibilities), whatever the number of frames and dimensions.
+
 References
 ----------
 Calinon, S. "A tutorial on task-parameterized movement learning and retrieval", Intelligent Service Robotics 9(1),
@@ -36,7 +42,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.cluster.vq import kmeans2
 from scipy.special import logsumexp
 
-from teleassist.gaussian import log_density_from_residuals_t, precision_cholesky
+from teleassist import _em_kernels as _k
+from teleassist.gaussian import LOG_2PI, precision_cholesky
 from teleassist.spaces import StateSpace
 
 Array = NDArray[np.float64]
@@ -45,6 +52,11 @@ logger = logging.getLogger(__name__)
 
 class ConvergenceWarning(UserWarning):
     """EM stopped at ``max_iter`` before the log-likelihood gain fell below ``tol``."""
+
+
+def _tangent_major(X: Array) -> Array:
+    """The data as the EM kernels read it, (n_frames, n_ambient, n_samples): each coordinate contiguous."""
+    return np.ascontiguousarray(np.swapaxes(X, 1, 2))
 
 
 def n_parameters(n_components: int, n_frames: int, n_tangent: int) -> int:
@@ -190,14 +202,14 @@ class TPGMM:
         n_frames, n_samples, _ = X.shape
         self._check_params(n_samples)
         self.n_frames_ = n_frames
-        self._initialize(X, phase)
+        XT = _tangent_major(X)
+        self._initialize(X, XT, phase)
         history: list[float] = []
         self.converged_ = False
-        r = self._residuals(X)
         for n_iter in range(1, self.max_iter + 1):
-            log_prob_norm, log_resp = self._e_step(X, r)
-            history.append(log_prob_norm)
-            r = self._m_step(X, np.exp(log_resp), r)
+            log_norm, resp, first = self._e_step(XT)
+            history.append(float(np.mean(log_norm)))
+            self._m_step(XT, resp, first)
             if n_iter >= max(min(self.min_iter, self.max_iter), 2) and abs(history[-1] - history[-2]) < self.tol:
                 self.converged_ = True
                 break
@@ -214,7 +226,7 @@ class TPGMM:
             )
         return self
 
-    def _initialize(self, X: Array, phase: ArrayLike | None) -> None:
+    def _initialize(self, X: Array, XT: Array, phase: ArrayLike | None) -> None:
         P, N, _ = X.shape
         K = self.n_components
         if self.means_init is not None:
@@ -237,13 +249,13 @@ class TPGMM:
         frame_means = np.stack([self.space.mean(Xj, n_iter=3) for Xj in X])  # (P, n_ambient)
         if self.init_params != "time":
             labels = self._kmeans_labels(X, frame_means)
-        resp = np.zeros((N, K))
-        resp[np.arange(N), labels] = 1.0
+        resp = np.zeros((K, N))  # component-major, as the kernels read it
+        resp[labels, np.arange(N)] = 1.0
         # Empty clusters get a sliver of every sample, so the first M-step stays defined.
         resp += 1e-10
-        resp /= resp.sum(axis=1, keepdims=True)
+        resp /= resp.sum(axis=0, keepdims=True)
         self.means_ = frame_means[:, None, :].repeat(K, axis=1)
-        self._m_step(X, resp)
+        self._m_step(XT, resp)
 
     def _kmeans_labels(self, X: Array, frame_means: Array) -> Array:
         """k-means++ on the frame-stacked tangent data at each frame's mean, whitened per coordinate.
@@ -260,49 +272,72 @@ class TPGMM:
         _, labels = kmeans2(Z, self.n_components, minit="++", seed=rng)
         return labels
 
-    def _residuals(self, X: Array) -> Array:
-        """Residuals ``log_{mu_i^(j)}(X^(j))``, tangent-major: (n_frames, n_components, n_tangent, n_samples)."""
-        return self.space.log_many(self.means_, X)
+    def _density_terms(self) -> tuple[Array, Array, Array]:
+        """What the E-step needs besides the means: the factors ``U`` of ``precisions_cholesky_`` (C-contiguous),
+        ``log_const = sum log diag U - d log(2 pi) / 2`` of shape (n_frames, n_components), and ``log pi``."""
+        U = np.ascontiguousarray(self.precisions_cholesky_, dtype=float)
+        d = U.shape[-1]
+        log_const = np.sum(np.log(np.diagonal(U, axis1=-2, axis2=-1)), axis=-1) - 0.5 * d * LOG_2PI
+        return U, log_const, np.log(self.weights_)
 
-    def _estimate_weighted_log_prob(self, X: Array, r: Array | None = None) -> Array:
+    def _estimate_weighted_log_prob(self, XT: Array) -> Array:
         """``log pi_i + sum_j log N(X^(j) | mu_i^(j), Sigma_i^(j))``, shape (n_samples, n_components).
 
-        ``r`` are the residuals at the current means if already known (the M-step leaves them behind).
+        ``XT`` is the data tangent-major, (n_frames, n_ambient, n_samples) (:func:`_tangent_major`).
         """
-        r = self._residuals(X) if r is None else r
-        log_prob = log_density_from_residuals_t(r, self.precisions_cholesky_).sum(axis=0)
-        return log_prob.T + np.log(self.weights_)
+        U, log_const, log_weights = self._density_terms()
+        out = np.empty((XT.shape[2], self.n_components))
+        _k.weighted_log_prob_kernel(
+            XT, np.ascontiguousarray(self.means_), U, log_const, log_weights, _k.part_table(self.space), out
+        )
+        return out
 
-    def _e_step(self, X: Array, r: Array | None = None) -> tuple[float, Array]:
-        weighted = self._estimate_weighted_log_prob(X, r)
-        # log-sum-exp over components: subtract each sample's largest term before exponentiating
-        top = weighted.max(axis=1, keepdims=True)
-        log_norm = np.log(np.exp(weighted - top).sum(axis=1)) + top[:, 0]
-        return float(np.mean(log_norm)), weighted - log_norm[:, None]
+    def _e_step(self, XT: Array) -> tuple[Array, Array, Array]:
+        """Responsibilities and the first moments of the residuals at the current means, in one pass.
 
-    def _m_step(self, X: Array, resp: Array, r: Array | None = None) -> Array:
-        """Update weights, means and covariances; return the residuals at the new means (for the next E-step).
-
-        ``r`` are the residuals at the current means, shape (n_frames, n_components, n_tangent, n_samples).
-        The first Gauss-Newton step of the Karcher mean reuses them; on Euclidean parts the updated residuals
-        are exactly ``r - step``.
+        Returns
+        -------
+        log_norm : array of shape (n_samples,)
+            ``log sum_i pi_i prod_j N(X_n^(j) | mu_i^(j), Sigma_i^(j))``, by log-sum-exp.
+        resp : array of shape (n_components, n_samples)
+            ``h_{n,i}``, component-major.
+        first : array of shape (n_frames, n_components, n_tangent)
+            ``sum_n h_{n,i} log_{mu_i^(j)}(X_n^(j))``: the M-step's first Gauss-Newton step of the means.
         """
-        N = X.shape[1]
+        U, log_const, log_weights = self._density_terms()
+        P, _, N = XT.shape
+        K, d = self.n_components, self.space.n_tangent
+        log_norm, resp, first = np.empty(N), np.empty((K, N)), np.empty((P, K, d))
+        _k.e_step_kernel(
+            XT, np.ascontiguousarray(self.means_), U, log_const, log_weights, _k.part_table(self.space),
+            resp, log_norm, first,
+        )
+        return log_norm, resp, first
+
+    def _m_step(self, XT: Array, resp: Array, first: Array | None = None) -> None:
+        """Update weights, means and covariances from the responsibilities ``resp`` (n_components, n_samples).
+
+        ``first`` are the first moments of the residuals at the current means (the E-step leaves them behind),
+        shape (n_frames, n_components, n_tangent). The mean update is the Gauss-Newton step of the weighted
+        Karcher mean, ``mu <- exp(mu, sum_n w_n log_mu(x_n))`` with ``w = h / sum_n h`` (exact in one step on
+        Euclidean parts), and the covariance the weighted scatter of the residuals at the new means.
+        """
+        N = XT.shape[2]
         d = self.space.n_tangent
-        nk = resp.sum(axis=0) + 10 * np.finfo(float).eps  # (K,)
+        parts = _k.part_table(self.space)
+        nk = resp.sum(axis=1) + 10 * np.finfo(float).eps  # (K,)
         self.weights_ = nk / N
-        w = (resp / nk).T  # (K, N), each row sums to one
         n_mean_iter = 1 if self.space.is_euclidean else self.n_mean_iter
-        r = self._residuals(X) if r is None else r  # (P, K, d, N)
-        for _ in range(n_mean_iter):
-            step = np.einsum("kn,pkdn->pkd", w, r)
-            self.means_ = self.space.exp(self.means_, step)
-            r = self.space.shift_log_many(self.means_, X, r, step)
-        cov = (r * w[None, :, None, :]) @ np.swapaxes(r, -1, -2)  # (P, K, d, d)
-        cov += self.reg_covar * np.eye(d)
-        self.covariances_ = self._floor_eigenvalues(0.5 * (cov + np.swapaxes(cov, -1, -2)))
+        for i in range(n_mean_iter):
+            if first is None or i > 0:
+                first = np.empty((XT.shape[0], self.n_components, d))
+                _k.first_moments_kernel(XT, np.ascontiguousarray(self.means_), resp, parts, first)
+            self.means_ = self.space.exp(self.means_, first / nk[:, None])
+        second = np.empty((XT.shape[0], self.n_components, d, d))
+        _k.second_moments_kernel(XT, np.ascontiguousarray(self.means_), resp, parts, second)
+        cov = second / nk[:, None, None] + self.reg_covar * np.eye(d)  # (P, K, d, d)
+        self.covariances_ = self._floor_eigenvalues(cov)
         self.precisions_cholesky_ = precision_cholesky(self.covariances_)
-        return r
 
     def _floor_eigenvalues(self, cov: Array) -> Array:
         vals, vecs = np.linalg.eigh(cov)
@@ -316,11 +351,19 @@ class TPGMM:
         if not hasattr(self, "weights_"):
             raise RuntimeError("this TPGMM is not fitted yet; call fit(X) first")
 
-    def score_samples(self, X: ArrayLike) -> Array:
-        """Log-likelihood of each sample, shape (n_samples,)."""
+    def _check_scoring_data(self, X: ArrayLike) -> Array:
         self._check_fitted()
         X = self._check_data(X)
-        return logsumexp(self._estimate_weighted_log_prob(X), axis=1)
+        if X.shape[0] != self.means_.shape[0]:
+            raise ValueError(
+                f"X: the model has {self.means_.shape[0]} frames, got data seen from {X.shape[0]}; pass "
+                "X of shape (n_frames, n_samples, n_ambient) with the frames the model was fitted with"
+            )
+        return _tangent_major(X)
+
+    def score_samples(self, X: ArrayLike) -> Array:
+        """Log-likelihood of each sample, shape (n_samples,); ``X`` of shape (n_frames, n_samples, n_ambient)."""
+        return logsumexp(self._estimate_weighted_log_prob(self._check_scoring_data(X)), axis=1)
 
     def score(self, X: ArrayLike) -> float:
         """Average log-likelihood per sample."""
@@ -328,10 +371,8 @@ class TPGMM:
 
     def predict_proba(self, X: ArrayLike) -> Array:
         """Responsibilities ``h_{n,i}``, shape (n_samples, n_components)."""
-        self._check_fitted()
-        X = self._check_data(X)
-        _, log_resp = self._e_step(X)
-        return np.exp(log_resp)
+        weighted = self._estimate_weighted_log_prob(self._check_scoring_data(X))
+        return np.exp(weighted - logsumexp(weighted, axis=1, keepdims=True))
 
     def n_parameters(self) -> int:
         self._check_fitted()

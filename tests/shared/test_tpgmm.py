@@ -6,15 +6,21 @@ import warnings
 
 import numpy as np
 import pytest
-from helpers import assert_quaternion_equal, random_quaternions, random_spd, rot2, rotation, wxyz
+from helpers import assert_quaternion_equal, random_quaternions, random_spd, rot2, rotation, wrap, wxyz
 from scipy.spatial.transform import Rotation
 from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 from sklearn.exceptions import ConvergenceWarning as SklearnConvergenceWarning
 from sklearn.mixture import GaussianMixture
 
-from teleassist.spaces import PLANAR, POSE, euclidean
+from teleassist import _em_kernels
+from teleassist.spaces import PLANAR, POSE, Part, StateSpace, euclidean
 from teleassist.tpgmm import TPGMM, ConvergenceWarning, n_parameters, select_n_components
+
+# Position, a heading, one orientation, a scalar and a second orientation: every part kind, and runs to merge.
+MIXED = StateSpace(
+    "mixed", (Part("p", "R", 2), Part("a", "S1"), Part("q", "S3"), Part("s", "R"), Part("r", "S3"))
+)
 
 
 def blobs(rng: np.random.Generator, centres, scales, n_per: int) -> np.ndarray:
@@ -197,6 +203,196 @@ def test_pose_em_iteration_against_scipy(rng):
 
 def block_diag_pose(s_position: float, s_orientation: float) -> np.ndarray:
     return np.diag([s_position] * 3 + [s_orientation] * 3)
+
+
+# ---- the compiled passes against independent computations ---------------------------------------------------
+def residuals_by_hand(space: StateSpace, mean: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``log_mean(X)`` of shape (n_samples, n_tangent): differences, wrapped angles, scipy rotation vectors."""
+    cols = []
+    for part in space.parts:
+        sa = space.ambient_slice(part.name)
+        if part.kind == "R":
+            cols.append(X[:, sa] - mean[sa])
+        elif part.kind == "S1":
+            cols.append(wrap(X[:, sa] - mean[sa]))
+        else:
+            cols.append((rotation(mean[sa]).inv() * rotation(X[:, sa])).as_rotvec())
+    return np.concatenate(cols, axis=1)
+
+
+def random_states_of(space: StateSpace, rng: np.random.Generator, n: int) -> np.ndarray:
+    """Samples of ``space``: normal Euclidean parts, uniform angles, uniform quaternions with random signs."""
+    cols = []
+    for part in space.parts:
+        if part.kind == "R":
+            cols.append(rng.normal(size=(n, part.size)))
+        elif part.kind == "S1":
+            cols.append(rng.uniform(-np.pi, np.pi, size=(n, 1)))
+        else:
+            cols.append(random_quaternions(rng, n))
+    return space.canonicalize(np.concatenate(cols, axis=1))
+
+
+@pytest.mark.parametrize(
+    "space",
+    [
+        POSE,  # position + quaternion, the benchmark's space
+        PLANAR,  # angles: residuals wrap across the cut
+        euclidean(3),  # plain vectors (three parts merged into one segment)
+        MIXED,  # every part kind, two quaternions
+        euclidean(10),  # more than 8 tangent dimensions: the general quadratic form
+    ],
+    ids=lambda s: s.name,
+)
+def test_kernels_against_scipy(rng, space):
+    """Every pass against residuals built with scipy rotations and densities from scipy.stats, over 2.5 blocks
+    of samples (block boundaries, and a partial last block of odd length)."""
+    P, K, N, d = 2, 3, 2 * _em_kernels.BLOCK_SIZE + 67, space.n_tangent
+    X = np.stack([random_states_of(space, rng, N) for _ in range(P)])
+    means = np.stack([random_states_of(space, rng, K) for _ in range(P)])
+    X[:, 7] = means[:, 0]  # zero residual: the small-angle case of the S^3 logarithm
+    X[:, 8] = space.exp(means[:, 1], 1e-9 * rng.normal(size=(P, d)))  # a residual below its threshold 1e-8
+    cov = random_spd(rng, d, P * K, min_eigenvalue=0.2, max_eigenvalue=2.0).reshape(P, K, d, d)
+    weights = rng.dirichlet(np.ones(K))
+    resp_given = rng.dirichlet(np.ones(K), size=N).T  # (K, N)
+    r = np.stack([[residuals_by_hand(space, means[p, k], X[p]) for k in range(K)] for p in range(P)])  # (P,K,N,d)
+    log_p = np.log(weights) + np.stack(
+        [sum(multivariate_normal(np.zeros(d), cov[p, k]).logpdf(r[p, k]) for p in range(P)) for k in range(K)],
+        axis=1,
+    )  # (N, K)
+    log_norm = logsumexp(log_p, axis=1)
+    h = np.exp(log_p - log_norm[:, None])
+
+    XT = np.ascontiguousarray(X.transpose(0, 2, 1))
+    U = np.ascontiguousarray(np.linalg.inv(np.linalg.cholesky(cov)).transpose(0, 1, 3, 2))
+    log_const = np.log(np.diagonal(U, axis1=-2, axis2=-1)).sum(axis=-1) - 0.5 * d * np.log(2 * np.pi)
+    parts = _em_kernels.part_table(space)
+    out = np.empty((N, K))
+    _em_kernels.weighted_log_prob_kernel(XT, means, U, log_const, np.log(weights), parts, out)
+    np.testing.assert_allclose(out, log_p, rtol=1e-12, atol=1e-12)
+    resp, got_norm, first = np.empty((K, N)), np.empty(N), np.empty((P, K, d))
+    _em_kernels.e_step_kernel(XT, means, U, log_const, np.log(weights), parts, resp, got_norm, first)
+    np.testing.assert_allclose(got_norm, log_norm, rtol=1e-12)
+    np.testing.assert_allclose(resp, h.T, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(first, np.einsum("nk,pknd->pkd", h, r), rtol=1e-11, atol=1e-12)
+    _em_kernels.first_moments_kernel(XT, means, resp_given, parts, first)
+    np.testing.assert_allclose(first, np.einsum("kn,pknd->pkd", resp_given, r), rtol=1e-11, atol=1e-12)
+    second = np.empty((P, K, d, d))
+    _em_kernels.second_moments_kernel(XT, means, resp_given, parts, second)
+    np.testing.assert_allclose(second, np.einsum("kn,pkni,pknj->pkij", resp_given, r, r), rtol=1e-11, atol=1e-12)
+    np.testing.assert_array_equal(second, np.swapaxes(second, -1, -2))
+
+
+@pytest.mark.parametrize(
+    "n_tangent",
+    [
+        1,  # a single dimension
+        3,  # planar
+        6,  # pose
+        8,  # the largest written-out size
+    ],
+)
+def test_written_out_quadratic_form_gives_the_same_bits(rng, n_tangent):
+    nb = _em_kernels.BLOCK_SIZE
+    r = np.zeros((8, nb))
+    r[:n_tangent] = rng.normal(size=(n_tangent, nb))
+    U = np.zeros((8, 8))
+    U[:n_tangent, :n_tangent] = np.triu(rng.normal(size=(n_tangent, n_tangent)))
+    q_general, q_written = np.empty(nb), np.empty(nb)
+    _em_kernels._quad_form(r, U, n_tangent, nb - 3, np.empty(nb), q_general)
+    _em_kernels._quad_form_8(r, U, nb - 3, q_written)
+    np.testing.assert_array_equal(q_written[: nb - 3], q_general[: nb - 3])
+    np.testing.assert_allclose(q_general[: nb - 3], np.sum((r.T @ U) ** 2, axis=1)[: nb - 3], rtol=1e-13)
+
+
+@pytest.mark.parametrize(
+    ("space", "expected"),
+    [
+        (euclidean(7), [[0, 0, 0, 7]]),  # seven R^1 parts: one segment
+        (POSE, [[0, 0, 0, 3], [2, 3, 3, 3]]),  # R^3, then S^3 (4 ambient, 3 tangent)
+        (PLANAR, [[0, 0, 0, 2], [1, 2, 2, 1]]),  # R^2, then S^1
+        (MIXED, [[0, 0, 0, 2], [1, 2, 2, 1], [2, 3, 3, 3], [0, 7, 6, 1], [2, 8, 7, 3]]),  # S^3 parts never merge
+    ],
+    ids=lambda x: x.name if isinstance(x, StateSpace) else "",
+)
+def test_part_table(space, expected):
+    np.testing.assert_array_equal(_em_kernels.part_table(space), expected)
+
+
+def test_atan2_nonneg_against_numpy(rng):
+    """The rational arctangent of the S^3 logarithm, within 2 ulp of numpy's (in extended precision where the
+    platform has it), over every range-reduction case and its boundaries."""
+    y = np.concatenate(
+        (
+            np.abs(rng.normal(size=2000)),
+            rng.uniform(0.0, 1e-6, 200),  # tiny angles
+            [0.0, 1.0, 0.66, np.nextafter(0.66, 1.0), 2.41421356237309504880, 2.4142135623730954, 1.0, 1e-300],
+        )
+    )
+    x = np.concatenate((np.abs(rng.normal(size=2000)), np.ones(200), [1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]))
+    got = np.array([_em_kernels._atan2_nonneg(a, b) for a, b in zip(y, x, strict=True)])
+    ref = np.arctan2(y.astype(np.longdouble), x.astype(np.longdouble))
+    err_ulp = np.abs(got - ref) / np.spacing(np.maximum(ref.astype(float), np.finfo(float).tiny))
+    assert np.max(err_ulp) <= 2.0, np.max(err_ulp)
+    assert got[-8] == 0.0 and got[-7] == np.float64(np.pi / 2)
+
+
+def test_two_frame_pose_em_against_hand_written_em(rng):
+    """Three EM iterations on poses seen from two frames, with two Gauss-Newton steps of the means per M-step,
+    written out with scipy rotations and densities (N spans several blocks of the compiled passes)."""
+    P, K, N, n_iter, n_mean_iter, reg = 2, 2, 300, 3, 2, 1e-6
+    X = np.stack([pose_two_cluster_data(rng, N // 2) for _ in range(P)])
+    w = np.array([0.45, 0.55])
+    mu = X[:, [0, -1]].copy()  # (P, K, 7)
+    S = np.broadcast_to(block_diag_pose(0.01, 0.05), (P, K, 6, 6)).copy()
+    model = TPGMM(
+        POSE, K, reg_covar=reg, tol=0.0, max_iter=n_iter, min_iter=0, n_mean_iter=n_mean_iter,
+        weights_init=w, means_init=mu, covariances_init=S,
+    )
+    with pytest.warns(ConvergenceWarning):
+        model.fit(X)
+    history = []
+    for _ in range(n_iter):
+        log_p = np.log(w) + np.column_stack(
+            [
+                sum(
+                    multivariate_normal(np.zeros(6), S[j, k]).logpdf(residuals_by_hand(POSE, mu[j, k], X[j]))
+                    for j in range(P)
+                )
+                for k in range(K)
+            ]
+        )
+        history.append(logsumexp(log_p, axis=1).mean())
+        h = np.exp(log_p - logsumexp(log_p, axis=1, keepdims=True))
+        w = h.sum(axis=0) / N
+        for j in range(P):
+            for k in range(K):
+                wk = h[:, k] / h[:, k].sum()
+                for _ in range(n_mean_iter):
+                    step = wk @ residuals_by_hand(POSE, mu[j, k], X[j])
+                    mu[j, k, :3] += step[:3]
+                    mu[j, k, 3:] = wxyz(rotation(mu[j, k, 3:]) * Rotation.from_rotvec(step[3:]))
+                r = residuals_by_hand(POSE, mu[j, k], X[j])
+                S[j, k] = (r * wk[:, None]).T @ r + reg * np.eye(6)
+    np.testing.assert_allclose(model.weights_, w, atol=1e-12)
+    np.testing.assert_allclose(model.means_[..., :3], mu[..., :3], atol=1e-12)
+    assert_quaternion_equal(model.means_[..., 3:], mu[..., 3:], atol=1e-12)
+    np.testing.assert_allclose(model.covariances_, S, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(model.report_.history, history, rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "method",
+    [
+        "score_samples",  # per-sample log-likelihood
+        "predict_proba",  # responsibilities
+    ],
+)
+def test_scoring_data_must_have_the_model_frames(rng, method):
+    X = np.stack([pose_two_cluster_data(rng, 40)] * 2)
+    model = fit_quietly(TPGMM(POSE, 2, random_state=0), X)
+    with pytest.raises(ValueError, match=r"X: the model has 2 frames, got data seen from 1"):
+        getattr(model, method)(X[:1])
 
 
 # ---- the log-likelihood never decreases ----------------------------------------------------------------------
