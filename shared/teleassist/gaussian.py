@@ -41,14 +41,6 @@ def log_density_from_residuals(residuals: Array, prec_chol: Array) -> Array:
     return -0.5 * (d * LOG_2PI + np.sum(y * y, axis=-1)) + log_det[..., None]
 
 
-def log_density_from_residuals_t(residuals_t: Array, prec_chol: Array) -> Array:
-    """As :func:`log_density_from_residuals` for tangent-major residuals ``(..., d, n)``; returns ``(..., n)``."""
-    d = residuals_t.shape[-2]
-    y = np.swapaxes(prec_chol, -1, -2) @ residuals_t
-    log_det = np.sum(np.log(np.diagonal(prec_chol, axis1=-2, axis2=-1)), axis=-1)
-    return -0.5 * (d * LOG_2PI + np.einsum("...in,...in->...n", y, y)) + log_det[..., None]
-
-
 def log_density(space: StateSpace, X: ArrayLike, mean: ArrayLike, covariance: ArrayLike) -> Array:
     """``log N(x | mean, covariance)`` on ``space`` for states ``X`` of shape ``(n_samples, n_ambient)``.
 

@@ -171,25 +171,6 @@ class StateSpace:
                 out[..., st, :] = wrap_angle(diff) if part.kind == "S1" else diff
         return out
 
-    def shift_log_many(self, bases: Array, X: Array, r: Array, step: Array) -> Array:
-        """:meth:`log_many` at ``exp(old, step)`` from ``r = log_many(old, X)``, in place in ``r``.
-
-        Euclidean and S^1 parts only shift (``r - step``, wrapped); S^3 parts are recomputed at ``bases``
-        (the new bases). ``step`` has shape ``(..., M, n_tangent)``.
-        """
-        for part, (sa, st) in zip(self.parts, self._slices, strict=True):
-            if part.kind == "S3":
-                M, N = bases.shape[-2], X.shape[-2]
-                lead = r.shape[:-3]
-                b = np.ascontiguousarray(np.broadcast_to(bases[..., sa], (*lead, M, 4)).reshape(-1, M, 4))
-                x = np.ascontiguousarray(np.broadcast_to(X[..., sa], (*lead, N, 4)).reshape(-1, N, 4))
-                _k.s3_log_many_kernel(b, x, r.reshape(-1, M, self.n_tangent, N), st.start)
-            else:
-                r[..., st, :] -= step[..., st, None]
-                if part.kind == "S1":
-                    r[..., st, :] = wrap_angle(r[..., st, :])
-        return r
-
     def exp(self, base: ArrayLike, v: ArrayLike) -> Array:
         """The state reached from ``base`` along the tangent vector ``v``; inverse of :meth:`log`."""
         base = np.asarray(base, dtype=float)

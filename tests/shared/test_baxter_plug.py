@@ -2,8 +2,9 @@
 
 An expert (:func:`teleassist.operator_scripts.plug_expert_script`) plugs in on eight random sockets carried by the
 left arm, teleoperating the right arm at 1 kHz; the poses recorded at 100 Hz make the demonstrations; a TP-GMM
-(K = 3: approach, insertion, hold; frames base and socket) is fitted and used as a virtual fixture, position -> (position, orientation)
-(:mod:`teleassist.gmr`). An imprecise operator (:func:`teleassist.operator_scripts.plug_operator_script`, aiming
+(K = 3: approach, insertion, hold; frames base and socket) is fitted and used as a virtual fixture, position ->
+(position, orientation): the operator's Gaussian fused with the whole mixture (:func:`teleassist.fusion.
+fuse_mixture`). An imprecise operator (:func:`teleassist.operator_scripts.plug_operator_script`, aiming
 2 cm and 12 degrees off) then plugs into two sockets not seen in training, without and with assistance. Errors are
 computed here with scipy's rotations from the socket pose, independently of :mod:`teleassist.metrics`.
 """

@@ -21,7 +21,6 @@ from scipy.stats import multivariate_normal
 from teleassist.gaussian import (
     log_density,
     log_density_from_residuals,
-    log_density_from_residuals_t,
     precision_cholesky,
     product,
 )
@@ -91,12 +90,10 @@ def test_precision_cholesky_rejects_non_positive_definite(cov, what):
         precision_cholesky(cov, what)
 
 
-def test_log_density_from_residuals_layouts_agree(rng):
+def test_log_density_from_residuals_is_scipys(rng):
     r = rng.normal(size=(3, 10, 4))
     U = precision_cholesky(random_spd(rng, 4, 3))
     a = log_density_from_residuals(r, U)
-    b = log_density_from_residuals_t(np.swapaxes(r, -1, -2), U)
-    np.testing.assert_allclose(a, b, rtol=1e-14)
     for k in range(3):
         cov = np.linalg.inv(U[k] @ U[k].T)
         np.testing.assert_allclose(a[k], multivariate_normal(np.zeros(4), cov).logpdf(r[k]), rtol=1e-10)
