@@ -76,19 +76,17 @@ def _exp(v, out) -> None:
 
 @njit(cache=True)
 def _jr(v, inverse: bool, out) -> None:
-    """Right Jacobian of SO(3) (or its inverse), as quaternion.right_jacobian(_inverse)."""
-    theta2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    """Right Jacobian of SO(3) (or its inverse), as quaternion.right_jacobian(_inverse): ``I - a K + b K^2`` with
+    ``K = [v]_x``, written out entry by entry (no temporaries: this runs several times per tick)."""
+    x, y, z = v[0], v[1], v[2]
+    theta2 = x * x + y * y + z * z
     theta = math.sqrt(theta2)
-    K = np.zeros((3, 3))
-    K[0, 1], K[0, 2], K[1, 0], K[1, 2], K[2, 0], K[2, 1] = -v[2], v[1], v[2], -v[0], -v[1], v[0]
-    K2 = K @ K
     if inverse:
-        a = -0.5
+        a = -0.5  # J^-1 = I + K/2 + b K^2
         if theta < 1e-4:
             b = 1.0 / 12.0 + theta2 / 720.0
         else:
             b = 1.0 / theta2 - (1.0 + math.cos(theta)) / (2.0 * theta * math.sin(theta))
-        # J^-1 = I + K/2 + b K^2; written as I - a K + b K^2 with a = -1/2
     else:
         if theta < 1e-4:
             a = 0.5 - theta2 / 24.0
@@ -96,9 +94,72 @@ def _jr(v, inverse: bool, out) -> None:
         else:
             a = (1.0 - math.cos(theta)) / theta2
             b = (theta - math.sin(theta)) / (theta2 * theta)
+    # K = [[0, -z, y], [z, 0, -x], [-y, x, 0]]; K^2 = v v^T - theta^2 I
+    out[0, 0] = 1.0 + b * (x * x - theta2)
+    out[1, 1] = 1.0 + b * (y * y - theta2)
+    out[2, 2] = 1.0 + b * (z * z - theta2)
+    out[0, 1] = a * z + b * x * y
+    out[1, 0] = -a * z + b * x * y
+    out[0, 2] = -a * y + b * x * z
+    out[2, 0] = a * y + b * x * z
+    out[1, 2] = a * x + b * y * z
+    out[2, 1] = -a * x + b * y * z
+
+
+@njit(cache=True)
+def _sandwich3(J, A, out) -> None:
+    """``out = J A J^T`` for 3x3 matrices, written out."""
+    for i in range(3):
+        t0 = J[i, 0] * A[0, 0] + J[i, 1] * A[1, 0] + J[i, 2] * A[2, 0]
+        t1 = J[i, 0] * A[0, 1] + J[i, 1] * A[1, 1] + J[i, 2] * A[2, 1]
+        t2 = J[i, 0] * A[0, 2] + J[i, 1] * A[1, 2] + J[i, 2] * A[2, 2]
+        for j in range(3):
+            out[i, j] = t0 * J[j, 0] + t1 * J[j, 1] + t2 * J[j, 2]
+
+
+@njit(cache=True)
+def _inv3(A, out) -> None:
+    """Inverse of a 3x3 matrix by its adjugate (the precisions and covariances here are well conditioned SPD)."""
+    c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+    c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+    c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+    det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+    inv = 1.0 / det
+    out[0, 0] = c00 * inv
+    out[1, 0] = c01 * inv
+    out[2, 0] = c02 * inv
+    out[0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) * inv
+    out[1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) * inv
+    out[2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) * inv
+    out[0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) * inv
+    out[1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) * inv
+    out[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) * inv
+
+
+@njit(cache=True)
+def _pose_sandwich(J, A, out) -> None:
+    """``out = B A B^T`` with ``B = blkdiag(I_3, J)`` (``J`` 3x3, ``A`` 6x6): a pose tangent transport."""
     for i in range(3):
         for j in range(3):
-            out[i, j] = (1.0 if i == j else 0.0) - a * K[i, j] + b * K2[i, j]
+            out[i, j] = A[i, j]
+    for i in range(3):
+        for j in range(3):
+            acc_r = 0.0  # (A_pr J^T)[i, j]
+            acc_l = 0.0  # (J A_rp)[i, j]
+            for m in range(3):
+                acc_r += A[i, 3 + m] * J[j, m]
+                acc_l += J[i, m] * A[3 + m, j]
+            out[i, 3 + j] = acc_r
+            out[3 + i, j] = acc_l
+    rr = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            rr[i, j] = A[3 + i, 3 + j]
+    tmp = np.empty((3, 3))
+    _sandwich3(J, rr, tmp)
+    for i in range(3):
+        for j in range(3):
+            out[3 + i, 3 + j] = tmp[i, j]
 
 
 @njit(cache=True)
@@ -151,15 +212,16 @@ def _pose_collapse(h, means, covs, n_mean_iter: int, out_mean, out_cov) -> None:
         m[:] = tmp
         if step[3] * step[3] + step[4] * step[4] + step[5] * step[5] < 1e-24:  # gmr.MEAN_TOL
             break
-    J = np.empty((6, 6))
+    J = np.empty((3, 3))
+    moved = np.empty((6, 6))
     dbar = np.zeros(6)
     for k in range(K):
         _pose_log(m, means[k], d[k])
         dbar += h[k] * d[k]
     out_cov[:] = 0.0
     for k in range(K):
-        _pose_jr(d[k], True, J)
-        moved = J @ covs[k] @ J.T
+        _jr(d[k, 3:], True, J)
+        _pose_sandwich(J, covs[k], moved)
         for i in range(6):
             di = d[k, i] - dbar[i]
             for j in range(6):
@@ -181,7 +243,8 @@ def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) 
     P = means.shape[0]
     base = means[0].copy()
     d = np.empty(6)
-    J = np.empty((6, 6))
+    J = np.empty((3, 3))
+    lj = np.empty((6, 6))
     eta = np.empty(6)
     tmp = np.empty(7)
     for it in range(n_iter + 1):
@@ -189,10 +252,14 @@ def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) 
         eta[:] = 0.0
         for j in range(P):
             _pose_log(base, means[j], d)
-            _pose_jr(d, True, J)
-            lj = J @ lams[j] @ J.T
-            out_lam += lj
-            eta += lj @ d
+            _jr(d[3:], True, J)
+            _pose_sandwich(J, lams[j], lj)
+            for a in range(6):
+                acc = 0.0
+                for b in range(6):
+                    out_lam[a, b] += lj[a, b]
+                    acc += lj[a, b] * d[b]
+                eta[a] += acc
         if it == n_iter:
             break
         step = np.linalg.solve(out_lam, eta)
@@ -359,7 +426,7 @@ def predict_kernel(
             _exp(v[k], e)
             _qmul(mean_out[k], e, means[k])
             _jr(v[k], False, J)
-            covs[k] = J @ cov_out[k] @ J.T
+            _sandwich3(J, cov_out[k], covs[k])
         m = means[best].copy()
         tmp = np.empty(4)
         step = np.empty(3)
@@ -373,10 +440,12 @@ def predict_kernel(
             m[:] = tmp
             if step[0] * step[0] + step[1] * step[1] + step[2] * step[2] < 1e-24:  # gmr.MEAN_TOL
                 break
+        moved = np.empty((3, 3))
         for k in range(K):
             _log_rel(m, means[k], d[k])
             _jr(d[k], True, J)
-            covs[k] = J @ covs[k] @ J.T
+            _sandwich3(J, covs[k], moved)
+            covs[k] = moved
         if m[0] < 0.0:
             m = -m
         out_mean[:] = m
@@ -429,22 +498,32 @@ def fuse_kernel(
         d_m = np.empty(3)
         J_o = np.empty((3, 3))
         J_m = np.empty((3, 3))
+        lm = np.empty((3, 3))
+        lo = np.empty((3, 3))
+        lam = np.empty((3, 3))
+        cov_f = np.empty((3, 3))
+        eta = np.empty(3)
+        step = np.empty(3)
         e = np.empty(4)
         tmp = np.empty(4)
-        lm = lam_m
-        lam = lam_m + op_prec
         for it in range(n_iter + 1):
             _log_rel(base, op_mean, d_o)
             _log_rel(base, mean, d_m)
             # Gauss-Newton as gaussian.product: H_m = T Lambda_m T^T with T = J_r(d_m)^-1
             _jr(d_o, True, J_o)
             _jr(d_m, True, J_m)
-            lm = J_m @ lam_m @ J_m.T
-            lo = J_o @ op_prec @ J_o.T
-            lam = lm + lo
+            _sandwich3(J_m, lam_m, lm)
+            _sandwich3(J_o, op_prec, lo)
+            for i in range(3):
+                eta[i] = 0.0
+                for j in range(3):
+                    lam[i, j] = lm[i, j] + lo[i, j]
+                    eta[i] += lm[i, j] * d_m[j] + lo[i, j] * d_o[j]
             if it == n_iter:
                 break  # precisions at the final base
-            step = np.linalg.solve(lam, lm @ d_m + lo @ d_o)
+            _inv3(lam, cov_f)
+            for i in range(3):
+                step[i] = cov_f[i, 0] * eta[0] + cov_f[i, 1] * eta[1] + cov_f[i, 2] * eta[2]
             _exp(step, e)
             _qmul(base, e, tmp)
             base[:] = tmp
