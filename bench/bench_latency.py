@@ -14,22 +14,28 @@ Measured, in one run:
 1. raw Zenoh, with only the router and an echo process (this file, ``--child echo``) running: payloads the size of a
    pose-space ``OperatorCommand`` and of a pose-space ``Reference``, published at 1 kHz on the command key and
    echoed by the echo process's subscriber callback on the reference key, with the same QoS as the services
-   (``publisher_latest``). One-way latency two ways: half the round trip (``perf_counter`` of this process), and
+   (``publisher_latest``) and the same kind of subscriber (a plain callback, which zenoh-python runs on a Python
+   thread of its own). One-way latency two ways: half the round trip (``perf_counter`` of this process), and
    ``time.time_ns()`` stamps written by the sender and read by the receiver (one clock, one machine). The
-   round trip "command-sized out, reference-sized back" crosses the same two hops as command -> reference;
-2. the services (assistance-fusion at 1 kHz, woken by each command and arm state, and arm-simulation) with a
-   TP-GMM (K = 2) trained here from ``teleassist.synthetic``: the planar model on ``--robot planar``, the pose
-   model on ``--robot baxter`` (or, if Baxter cannot keep 1 kHz here, still arm states and task frames from a
-   feeder process, this file with ``--child feeder``).
+   round trip "command-sized out, reference-sized back" crosses the same two hops as command -> reference. This
+   process stamps every arrival on Zenoh's network thread (:class:`Recorder`), for the raw rows as for the others;
+2. the services (assistance-fusion at 1 kHz, woken by each command, and arm-simulation) with a TP-GMM (K = 2)
+   trained here from ``teleassist.synthetic``: the planar model on ``--robot planar``, the pose model on
+   ``--robot baxter`` (or, if Baxter cannot keep 1 kHz here, still arm states and task frames from a feeder
+   process, this file with ``--child feeder``).
    Commands at 1 kHz: command -> the first ``Reference`` naming it (``command_seq``), split with the time
    stamps into command -> fusion publish and fusion publish -> here; reference -> the first ``ArmState``
-   naming it (``reference_seq``), as seen here and by the stamps (fusion publish -> arm state built);
-3. commands fused (distinct ``command_seq`` among the references) against commands sent and accepted, and the
-   fusion's health counters over the run: ticks per second (input-driven and at the deadline), overruns, wakes
-   delayed by the rate bound, time in ticks; the arm's ticks per second and overruns;
+   naming it (``reference_seq``), as seen here and by the stamps (fusion publish -> arm state built). That includes
+   the wait for the arm's next 1 ms tick; the arm's own counters give its mean, and the mean without it;
+3. commands fused (distinct ``command_seq`` among the references) against commands sent and accepted, references
+   received against those the fusion numbered, and the fusion's health counters over the run: ticks per second
+   (input-driven and at the deadline), overruns, wakes delayed by the rate bound, time in ticks; the arm's ticks
+   per second and overruns; the CPU time of every process (and of its busiest threads) while the commands were
+   sent;
 4. optionally (``--fixed-tick``) the planar run again with the fusion on its fixed tick (``--no-wake-on-input``);
-5. the headline: command -> reference minus the raw round trip over the same two hops, at p50 (target: at most
-   100 us added), and their ratio.
+5. the raw round trip again once the services are stopped, to see how far the machine drifted meanwhile;
+6. the headline: command -> reference minus the raw round trip over the same two hops (before and after), at p50
+   (target: at most 100 us added).
 
 The machine is shared and noisy: compare the rows of one run, not runs.
 """
@@ -81,7 +87,7 @@ from teleassist.transport import (
 
 logger = logging.getLogger("bench_latency")
 
-REPO = Path(__file__).resolve().parents[1]  # on the echo child's PYTHONPATH: it runs as `-m bench.bench_latency`
+REPO = Path(__file__).resolve().parents[1]  # on the children's PYTHONPATH: the echo runs as `-m bench.bench_latency`
 
 RATE_HZ = 1000.0  # command rate, and the services' rate
 START_TIMEOUT_S = 120.0  # services load numba's compiled kernels at start-up: slow on a busy machine
@@ -115,13 +121,21 @@ def child_flags(namespace: str, endpoint: str, mode: str) -> list[str]:
 
 
 class Recorder:
-    """Subscriber callback: the arrival (perf_counter_ns, time_ns) and payload of every sample, nothing else."""
+    """Subscriber callback: the arrival (perf_counter_ns, time_ns) and payload of every sample, nothing else.
+
+    :meth:`subscribe` runs it on Zenoh's network thread (``indirect=False``), so that the arrival is stamped when the
+    sample reaches this process, not when a Python callback thread gets to it: the measuring end is the same for
+    the raw rows and the services rows, and adds no thread hand-over of its own to either.
+    """
 
     def __init__(self) -> None:
         self.items: list[tuple[int, int, bytes]] = []
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         self.items.append((time.perf_counter_ns(), time.time_ns(), sample.payload.to_bytes()))
+
+    def subscribe(self, session: zenoh.Session, key: str) -> zenoh.Subscriber:
+        return session.declare_subscriber(key, zenoh.handlers.Callback(self.on_sample, indirect=False))
 
     def take(self) -> list[tuple[int, int, bytes]]:
         items, self.items = self.items, []
@@ -189,6 +203,50 @@ def paced_put(publisher: zenoh.Publisher, payloads: Callable[[int], bytes], n: i
             n_late += 1
             next_t = time.perf_counter_ns()
     return sent_perf, sent_wall, n_late
+
+
+CLOCK_TICKS_PER_S = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> dict[str, float]:
+    """CPU time (user + system) of process ``pid`` so far, in s, per kind of thread; empty if it is gone.
+
+    The kinds: ``"main"`` (the main thread: a service's loop), ``"python"`` (other threads Python or a library
+    started) and Zenoh's runtime threads by name without their number (``"rx"``: receive and subscriber callbacks,
+    ``"tx"``, ``"net"``, ``"acc"``, ...).
+    """
+    seconds: dict[str, float] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return seconds
+    for tid in tids:
+        try:
+            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:
+            continue  # the thread ended
+        name, rest = stat[stat.index("(") + 1:stat.rindex(")")], stat[stat.rindex(")") + 1:].split()
+        kind = "main" if tid == str(pid) else name.rstrip("0123456789").rstrip("-_") or name
+        seconds[kind] = seconds.get(kind, 0.0) + (int(rest[11]) + int(rest[12])) / CLOCK_TICKS_PER_S  # utime, stime
+    return seconds
+
+
+def cpu_snapshot(group: ProcessGroup) -> dict[str, dict[str, float]]:
+    """:func:`cpu_seconds` of every child of ``group`` and of this process (``"bench"``)."""
+    snapshot = {process.name: cpu_seconds(process.popen.pid) for process in group.processes}
+    snapshot["bench"] = cpu_seconds(os.getpid())
+    return snapshot
+
+
+def cpu_text(before: dict[str, dict[str, float]], after: dict[str, dict[str, float]], window_s: float) -> str:
+    """Each process's share of one core between two snapshots, with its three busiest kinds of thread."""
+    parts = []
+    for name, threads in after.items():
+        used = {kind: seconds - before.get(name, {}).get(kind, 0.0) for kind, seconds in threads.items()}
+        busiest = sorted(used.items(), key=lambda item: -item[1])[:3]
+        detail = ", ".join(f"{kind} {100.0 * seconds / window_s:.0f}" for kind, seconds in busiest if seconds > 0)
+        parts.append(f"{name} {100.0 * sum(used.values()) / window_s:.0f} ({detail})")
+    return "; ".join(parts)
 
 
 def percentiles_us(values_ns: Sequence[float] | np.ndarray) -> tuple[float, float, int]:
@@ -263,7 +321,7 @@ def raw_round_trips(
     """``n`` pings of ``ping_size`` bytes at 1 kHz, echoed as ``pong_size`` bytes; latencies in ns."""
     publisher = publisher_latest(session, keys.operator_command)
     recorder = Recorder()
-    subscriber = session.declare_subscriber(keys.reference, recorder.on_sample)
+    subscriber = recorder.subscribe(session, keys.reference)
     try:
         buffer = bytearray(max(ping_size, PING.size))
 
@@ -381,6 +439,9 @@ class ServicesRun:
     arm_counts: dict[str, int] | None
     duration_s: float
     n_late: int
+    cpu: str  # each process's share of a core while the commands were sent (cpu_text)
+    n_references: int  # distinct references received here
+    n_references_numbered: int  # references the fusion numbered from the first to the last of those
 
 
 def command_payloads(space: str, start_pose: np.ndarray, n: int, first_seq: int) -> list[bytes]:
@@ -408,11 +469,11 @@ def counter_deltas(before: Health | None, after: Health | None) -> dict[str, int
 
 def services_run(
     label: str, session: zenoh.Session, keys: Keys, space: str, n: int, first_seq: int, arm: bool,
+    group: ProcessGroup,
 ) -> ServicesRun:
     """Commands at 1 kHz around the arm's current pose; what came back, and the services' counters."""
     references, states = Recorder(), Recorder()
-    subscribers = [session.declare_subscriber(keys.reference, references.on_sample),
-                   session.declare_subscriber(keys.arm_state, states.on_sample)]
+    subscribers = [references.subscribe(session, keys.reference), states.subscribe(session, keys.arm_state)]
     publisher = publisher_latest(session, keys.operator_command)
     try:
         wait_until(lambda: publisher.matching_status.matching, "the fusion's command subscriber")
@@ -428,8 +489,10 @@ def services_run(
         arm_before = health(session, keys, "arm-simulation") if arm else None
         fusion_before = health(session, keys, "assistance-fusion")
         t0 = time.perf_counter()  # the counters' window: from this reply to the next one
+        cpu_before, cpu_t0 = cpu_snapshot(group), time.perf_counter()
         sent_perf, sent_wall, n_late = paced_put(publisher, payloads.__getitem__, n)
         time.sleep(DRAIN_S)
+        cpu_after, cpu_window_s = cpu_snapshot(group), time.perf_counter() - cpu_t0
         fusion_after = health(session, keys, "assistance-fusion")
         duration_s = time.perf_counter() - t0
         arm_after = health(session, keys, "arm-simulation") if arm else None
@@ -448,6 +511,7 @@ def services_run(
         index = reference.command_seq - first_seq_measured
         if 0 <= index < n:
             by_command.setdefault(index, (arrived_perf, arrived_ns, reference.stamp_ns))
+    reference_seqs = sorted(reference_arrival)
     indices = np.array(sorted(by_command), dtype=np.int64)
     arrivals = np.array([by_command[i] for i in indices], dtype=np.int64).reshape(-1, 3)
     to_state, to_state_stamps, seen = [], [], set()
@@ -473,10 +537,14 @@ def services_run(
         arm_counts=counter_deltas(arm_before, arm_after) if arm else None,
         duration_s=duration_s,
         n_late=n_late,
+        cpu=cpu_text(cpu_before, cpu_after, cpu_window_s),
+        n_references=len(reference_seqs),
+        n_references_numbered=reference_seqs[-1] - reference_seqs[0] + 1 if reference_seqs else 0,
     )
 
 
-def report_run(table: Table, run: ServicesRun, raw_p50_us: float) -> None:
+def report_run(table: Table, run: ServicesRun) -> float:
+    """Add ``run``'s rows to ``table``; the p50 of command -> reference, in us."""
     table.section(f"{run.label}: {run.n_sent} commands at 1 kHz")
     p50, _, _ = table.row("command -> reference (command_seq), here -> here", run.command_to_reference)
     table.row("  command put -> fusion's Reference stamp (time_ns)", run.command_to_publish)
@@ -494,6 +562,8 @@ def report_run(table: Table, run: ServicesRun, raw_p50_us: float) -> None:
         f"{f.get('commands_used', 0)} taken by a tick, {run.n_fused} named by a reference here: "
         f"{run.n_sent - run.n_fused} lost ({100.0 * (run.n_sent - run.n_fused) / run.n_sent:.2f} %)"
     )
+    table.text(f"references: {run.n_references} received here of the {run.n_references_numbered} the fusion numbered "
+               f"meanwhile ({run.n_references_numbered - run.n_references} lost on the way)")
     fused = f.get("commands_fused", 0)
     if fused:
         table.text(f"in the fusion, command callback -> put of the first reference naming it: mean "
@@ -502,20 +572,34 @@ def report_run(table: Table, run: ServicesRun, raw_p50_us: float) -> None:
         f"fusion: {f.get('ticks', 0) / dt:.0f} ticks/s ({f.get('input_ticks', 0) / dt:.0f} input-driven, "
         f"{f.get('deadline_ticks', 0) / dt:.0f} at the deadline), {f.get('overruns', 0)} overruns, "
         f"{f.get('rate_limited_wakes', 0)} wakes delayed by the rate bound, "
-        f"{f.get('assist_ticks', 0)} assisted ticks, {1e-4 * f.get('tick_us_total', 0) / dt:.1f} % of a core in ticks"
+        f"{1e-4 * f.get('tick_us_total', 0) / dt:.1f} % of a core in ticks"
+    )
+    holds = sum(f.get(name, 0) for name in ("stale_command_ticks", "paused_ticks", "error_hold_ticks"))
+    table.text(
+        f"fusion ticks by outcome: {f.get('assist_ticks', 0)} assisted ({f.get('unchanged_ticks', 0)} of them with "
+        f"nothing new: not recomputed), {f.get('passthrough_ticks', 0)} passthrough ({f.get('model_error_ticks', 0)} "
+        f"for a model error), {holds} holds, {f.get('stale_state_ticks', 0)} without a fresh arm state; "
+        f"{f.get('repeats_skipped', 0)} repeats not put"
     )
     if run.arm_counts is not None:
         a = run.arm_counts
         table.text(f"arm: {a.get('ticks', 0) / dt:.0f} ticks/s, {a.get('overruns', 0)} overruns, "
                    f"{a.get('skipped_ticks', 0)} skipped ticks")
+        applied, reflected = a.get("references_applied", 0), a.get("references_reflected", 0)
+        if applied and reflected:
+            wait_us = a.get("reference_wait_us_total", 0) / applied
+            state_us = a.get("reference_to_state_us_total", 0) / reflected
+            table.text(
+                f"in the arm, reference callback -> start of the 1 ms tick applying it (the wait for the tick): mean "
+                f"{wait_us:.0f} us over {applied} references; -> put of the first state naming it: mean "
+                f"{state_us:.0f} us over {reflected}, so {state_us - wait_us:.0f} us excluding the wait"
+            )
+    table.text(f"CPU while the commands were sent, % of one core (busiest threads): {run.cpu}")
     ticks_per_s = f.get("ticks", 0) / dt
     keeps_up = ticks_per_s >= MIN_ARM_RATE * RATE_HZ and f.get("overruns", 0) == 0
     table.text(f"fusion sustains 1 kHz: {'yes' if keeps_up else 'no'} ({ticks_per_s:.0f} ticks/s, "
                f"{f.get('overruns', 0)} overruns)")
-    table.headlines.append(
-        f"{run.label}: command -> reference p50 {p50:.0f} us against the raw round trip's {raw_p50_us:.0f} us: "
-        f"the services add {p50 - raw_p50_us:+.0f} us (target <= +100 us), ratio {p50 / raw_p50_us:.2f}"
-    )
+    return p50
 
 
 def arm_keeps_up(session: zenoh.Session, keys: Keys, window_s: float = 1.0) -> tuple[bool, str]:
@@ -543,7 +627,8 @@ def main(args: argparse.Namespace) -> int:
     namespace = f"bench-{os.getpid()}"
     keys, raw_keys = Keys(namespace), Keys(f"{namespace}-raw")
     log_dir = Path(tempfile.mkdtemp(prefix="bench-latency-"))
-    group = ProcessGroup(log_dir, env={"PYTHONPATH": str(REPO)})
+    # The children run this tree's services and library (also when the installed teleassist is another tree's).
+    group = ProcessGroup(log_dir, env={"PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "shared")])})
     load = os.getloadavg()
     command_size = len(command_payloads("pose", np.array([0, 0, 0, 1.0, 0, 0, 0]), 1, 0)[0])
     reference_size = len(Reference("pose", np.array([0, 0, 0, 1.0, 0, 0, 0]), np.eye(6), np.eye(6), np.zeros(6),
@@ -584,6 +669,7 @@ def main(args: argparse.Namespace) -> int:
             stop_child(group, "echo")
 
             # ---- 2. services ----------------------------------------------------------------------------------
+            results: list[tuple[str, float]] = []  # label, p50 of command -> reference in us
             statuses: list[FusionStatus] = []
             status_sub = session.declare_subscriber(
                 keys.fusion_status, lambda s: statuses.append(FusionStatus.decode(s.payload.to_bytes())))
@@ -595,8 +681,8 @@ def main(args: argparse.Namespace) -> int:
             activate(session, keys, models["planar"], statuses)
             seq = 0
             run = services_run("planar model, arm-simulation --robot planar", session, keys, "planar", args.n,
-                               seq, arm=True)
-            report_run(table, run, raw_p50_us)
+                               seq, arm=True, group=group)
+            results.append((run.label, report_run(table, run)))
             seq += args.n + 1000
 
             if args.fixed_tick:
@@ -605,8 +691,8 @@ def main(args: argparse.Namespace) -> int:
                 wait_healthy(session, keys, "assistance-fusion", group)
                 activate(session, keys, models["planar"], statuses)
                 run = services_run("planar model, fusion on its fixed tick (--no-wake-on-input)", session, keys,
-                                   "planar", args.n, seq, arm=True)
-                report_run(table, run, raw_p50_us)
+                                   "planar", args.n, seq, arm=True, group=group)
+                results.append((run.label, report_run(table, run)))
                 seq += args.n + 1000
                 stop_child(group, "assistance-fusion-fixed")
                 group.start("assistance-fusion", "services.assistance_fusion", flags)
@@ -631,9 +717,25 @@ def main(args: argparse.Namespace) -> int:
             activate(session, keys, models["pose"], statuses)
             label = "pose model, " + ("arm-simulation --robot baxter" if arm_mode == "baxter"
                                       else "still arm states from a feeder process")
-            run = services_run(label, session, keys, "pose", args.n, seq, arm=arm_mode == "baxter")
-            report_run(table, run, raw_p50_us)
+            run = services_run(label, session, keys, "pose", args.n, seq, arm=arm_mode == "baxter", group=group)
+            results.append((run.label, report_run(table, run)))
             status_sub.undeclare()
+
+            # ---- 3. raw Zenoh again, the services stopped: how much the machine drifted meanwhile ------------------
+            for name in [process.name for process in group.processes if process.name != "zenoh-router"]:
+                stop_child(group, name)
+            group.start("echo-again", "bench.bench_latency",
+                        ["--child", "echo", *child_flags(raw_keys.namespace, endpoint, args.mode)])
+            table.section("raw Zenoh again after the services runs, router + echo process only")
+            raw = raw_round_trips(session, raw_keys, command_size, reference_size, args.n_raw)
+            raw_after_p50_us, _, _ = table.row("round trip, command size out, reference size back (raw twin)",
+                                               raw["round_trip"])
+            for label, p50 in results:
+                table.headlines.append(
+                    f"{label}: command -> reference p50 {p50:.0f} us against the raw round trip's "
+                    f"{raw_p50_us:.0f} us before / {raw_after_p50_us:.0f} us after: the services add "
+                    f"{p50 - raw_p50_us:+.0f} / {p50 - raw_after_p50_us:+.0f} us (target <= +100 us)"
+                )
     finally:
         group.stop_all()
         print(f"bench_latency: {time.perf_counter() - t_start:.0f} s; 1-minute load average {load[0]:.1f} at the "

@@ -16,6 +16,12 @@ One loop owns the robot. Every tick (``rate_hz``, paced by deadlines, whatever t
 4. publishes :class:`~teleassist.messages.ArmState` (every ``state_every`` ticks) and
    :class:`~teleassist.messages.TaskFrames` (every ``frames_every`` ticks, and at once after a frame moved).
 
+A reference that arrives between two ticks is applied by the next one, and the ``ArmState`` put right after that
+step (the first of its ticks) is the first to name it in ``reference_seq``: the state that reflects it. The physics
+never waits for the network nor ticks early for it, so a reference waits up to one period for its tick; the counters
+``reference_wait_us_total`` (arrival to the start of that tick) and ``reference_to_state_us_total`` (arrival to the
+put of that state) time both on this process's clock.
+
 Status codes (in this order of precedence):
 
 - ``STALE_REFERENCE``: mode ``"track"``, a reference was received once but none is fresh: holding;
@@ -110,6 +116,9 @@ COUNTER_NAMES = (
     "skipped_ticks",  # periods skipped by those overruns (simulated time lost against the wall clock)
     "track_ticks",  # steps with a fresh reference
     "references_applied",  # distinct references applied (at least one step each)
+    "references_reflected",  # applied references named by a published ArmState (the first one after the step)
+    "reference_wait_us_total",  # sum over references_applied: arrival -> start of the tick that first applies it
+    "reference_to_state_us_total",  # sum over references_reflected: arrival -> put of the first state naming it
     "references_wrong_space",  # rejected because their space is not the robot's (also in references_rejected)
     "stale_ticks",  # steps held in "track" mode because the last reference was stale
     "no_reference_ticks",  # steps held in "track" mode before any valid reference
@@ -385,6 +394,7 @@ class ArmSimulation:
         self.reference_seq = -1
         self._applied_mode: str | None = None  # mode given to robot.step at the last tick
         self._applied_reference: Reference | None = None
+        self._unreflected_t: float | None = None  # arrival of the newest applied reference no state named yet
         self._last_reference: tuple[Reference, float] | None = None  # newest valid one seen, fresh or not
         self._report: StepReport | None = None
         self._tick_time = 0.0
@@ -453,7 +463,10 @@ class ArmSimulation:
             if reference is not self._applied_reference:
                 self._applied_reference = reference
                 self.reference_seq = reference.seq
+                arrived = self._last_reference[1]
+                self._unreflected_t = arrived
                 counters.increment("references_applied")
+                counters.increment("reference_wait_us_total", int(1e6 * (now - arrived)))
             counters.increment("track_ticks")
         else:
             report = robot.step(self.dt, mode=applied)
@@ -673,8 +686,8 @@ class ArmSimulation:
                 )
 
             self.tick(now)
-            if index % self.state_every == 0:
-                self._put(state_publisher, self.state_message(), "states_published")
+            if index % self.state_every == 0 and self._put(state_publisher, self.state_message(), "states_published"):
+                self._reflected()
             if self._frames_moved or index % self.frames_every == 0:
                 self._frames_moved = False
                 self._put(frames_publisher, self.frames_message(), "frames_published")
@@ -688,15 +701,23 @@ class ArmSimulation:
             if delay > 0.0:
                 time.sleep(delay)
 
-    def _put(self, publisher: zenoh.Publisher, message: ArmState | TaskFrames, counter: str) -> None:
+    def _put(self, publisher: zenoh.Publisher, message: ArmState | TaskFrames, counter: str) -> bool:
         try:
             publisher.put(message.encode())
         except zenoh.ZError as exc:
             self.counters.increment("publish_errors")
             level = logging.WARNING if self.counters["publish_errors"] == 1 else logging.DEBUG
             logger.log(level, "could not publish a %s: %s", type(message).__name__, exc)
-            return
+            return False
         self.counters.increment(counter)
+        return True
+
+    def _reflected(self) -> None:
+        """After an ``ArmState`` went out: count the time since its reference arrived, if it is the first naming it."""
+        if self._unreflected_t is not None:
+            self.counters.increment("reference_to_state_us_total", int(1e6 * (self.clock() - self._unreflected_t)))
+            self.counters.increment("references_reflected")
+            self._unreflected_t = None
 
 
 def main(config: Config, stop: threading.Event | None = None) -> int:

@@ -87,7 +87,7 @@ def build_parser(environ: Mapping[str, str] | None = None) -> argparse.ArgumentP
         )
     parser.add_argument(
         "--no-wake-on-input", dest="wake_on_input", action="store_false", default=None,
-        help="tick only every 1 / --rate-hz s, not as soon as a command or arm state arrives "
+        help="tick only every 1 / --rate-hz s, not as soon as an operator command arrives "
         "(env TELEASSIST_WAKE_ON_INPUT=0)",
     )
     parser.add_argument(

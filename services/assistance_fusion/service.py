@@ -1,7 +1,8 @@
 """The assistance-fusion service: operator command + arm state + task frames + task model -> reference.
 
-One tick as soon as a new ``OperatorCommand`` or ``ArmState`` has been handed over, and otherwise every
-``1 / rate_hz`` s, so that stale inputs and holds are still detected on time (:class:`FusionLoop`):
+One tick as soon as a new ``OperatorCommand`` has been handed over, and otherwise every ``1 / rate_hz`` s, so that
+stale inputs and holds are still detected on time and a slower command stream is still re-fused with the newest arm
+state (:class:`FusionLoop`):
 
 1. take the newest ``OperatorCommand``, ``ArmState`` and ``TaskFrames`` from their one-slot subscribers (decoded,
    validated and put in order by :class:`~teleassist.transport.LatestSlot` on Zenoh's threads), and swap in a
@@ -21,12 +22,22 @@ One tick as soon as a new ``OperatorCommand`` or ``ArmState`` has been handed ov
 3. publish the ``Reference`` (``keys.reference``), and a ``FusionStatus`` (``keys.fusion_status``) at
    ``status_rate_hz``.
 
-The subscriber callbacks only hand the newest message over and raise a :class:`~.state.Wakeup` that the loop
-waits on, with its next deadline as the timeout: a command is fused within the time it takes to wake a thread,
-not up to a period later. A tick started by an input moves the next deadline one period after it. Input-driven
-ticks are bounded by a token bucket (:class:`~.state.RateBound`, ``max_rate_factor * rate_hz`` on average,
-bursts of :data:`WAKE_BURST`): inputs arriving faster are coalesced (the newest wins), so a flood of commands
-cannot starve the loop or the machine.
+The subscriber callbacks only hand the newest message over. The command's also raises a :class:`~.state.Wakeup`
+that the loop waits on, with its next deadline as the timeout: a command is fused within the time it takes to wake
+a thread, not up to a period later. Arm states (1 kHz) and task frames only refresh their slots, for the next tick to
+use: they never start a tick of their own that a command arriving meanwhile would wait behind. A tick started by a
+command moves the next deadline :data:`INPUT_DEADLINE_PERIODS` periods after it, so that a command stream at
+``rate_hz`` with some jitter is fused by its own ticks, not preceded by a deadline tick that re-fuses the previous
+command. Command-driven ticks are bounded by a token bucket (:class:`~.state.RateBound`,
+``max_rate_factor * rate_hz`` on average, bursts of :data:`WAKE_BURST`): commands arriving faster are coalesced (the
+newest wins), so a flood of commands cannot starve the loop or the machine.
+
+A tick allocates little beyond the published payload: the ``Reference`` wraps the tick buffers
+(:class:`~teleassist.assist.AssistData`) without copying them, is encoded once and put with the publisher declared
+at start-up; the status text of an assisted tick is built once per model, not per tick. A deadline tick that finds
+the very inputs (the same messages, model and frames) of the last reference does not compute it again: it puts it
+again, but not within :data:`REPEAT_MIN_PERIODS` periods of the last put, so that the ticks a late loop catches up
+with, back to back, neither recompute nor flood the arm with copies.
 
 Model announcements (``ActiveModel`` on ``keys.active_model``) are validated and built by :class:`ModelLoader` on
 its own thread, which also queries the active model at start-up until it has an answer, so that a restarted
@@ -104,6 +115,8 @@ TICK_ERROR_LOG_PERIOD_S = 1.0  # at most one log line per this period about fail
 LOOP_STALL_S = 1.0  # health says "error" when the loop has not ticked for this long
 PREWARMED_SPACES = ("planar", "pose")  # passthrough pairs built before the loop starts
 WAKE_BURST = 2  # input-driven ticks allowed back to back (the token bucket's size)
+INPUT_DEADLINE_PERIODS = 1.5  # after a tick a command started, the next deadline tick is this many periods later
+REPEAT_MIN_PERIODS = 0.5  # a reference computed from the same inputs is put again only this many periods after
 MAX_WAIT_S = 0.05  # longest single wait of the loop, in s: it looks at its stop event at least this often
 
 # Statuses under which the health is "ok"; every other one is "degraded" with its text.
@@ -118,8 +131,8 @@ _HOLD_COUNTERS = {
 
 LOOP_COUNTERS = (
     "ticks",
-    "input_ticks",  # ticks started by an arriving command or arm state
-    "deadline_ticks",  # ticks at the period: no input started one within it (or the loop was late)
+    "input_ticks",  # ticks started by an arriving operator command
+    "deadline_ticks",  # ticks at the period: no command started one within it (or the loop was late)
     "rate_limited_wakes",  # input-driven ticks delayed by the rate bound (the inputs meanwhile are coalesced)
     "commands_used",  # distinct operator commands taken by a tick
     "commands_fused",  # distinct operator commands named by a published reference
@@ -131,6 +144,8 @@ LOOP_COUNTERS = (
     "passthrough_ticks",
     "model_error_ticks",
     "assist_ticks",
+    "unchanged_ticks",  # assisted ticks with the inputs of the previous reference: it is not computed again
+    "repeats_skipped",  # ticks that put nothing: the same reference went out less than REPEAT_MIN_PERIODS before
     "tick_errors",
     "error_hold_ticks",
     "models_received",
@@ -177,7 +192,8 @@ class Config:
     status_rate_hz : float
         Rate of ``FusionStatus`` messages, in Hz.
     wake_on_input : bool
-        Tick as soon as a new operator command or arm state arrives (True), or only every ``1 / rate_hz`` s.
+        Tick as soon as a new operator command arrives (True), or only every ``1 / rate_hz`` s. Arm states and task
+        frames never start a tick: the next one uses the newest.
     max_rate_factor : float
         Input-driven ticks run at most at ``max_rate_factor * rate_hz`` on average (>= 1).
     duration_s : float or None
@@ -245,6 +261,15 @@ def _check_space_size(message: OperatorCommand | ArmState | TaskFrames) -> None:
             f"{type(message).__name__}.space: {message.space!r} has {n_ambient} dimensions, more than the "
             f"{MAX_DIMENSION} a task model may have"
         )
+
+
+def _model_name(loaded: LoadedModel) -> str:
+    return f"task model {loaded.model_id} v{loaded.version}"
+
+
+def _all_finite(array: np.ndarray) -> bool:
+    """Whether every value is finite (a count of the finite values: quicker than ``isfinite().all()``)."""
+    return np.count_nonzero(np.isfinite(array)) == array.size
 
 
 @dataclass
@@ -444,8 +469,8 @@ class FusionLoop:
         ``put(payload: bytes)`` of the reference and status publishers.
     clock : callable, default=time.monotonic
     wakeup : Wakeup, optional
-        Raised by the inputs that should start a tick at once (:class:`~.state.WakingSlot`); None ticks only
-        every ``1 / config.rate_hz`` s.
+        Raised by the input that starts a tick at once, the operator command (:class:`~.state.WakingSlot`); None
+        ticks only every ``1 / config.rate_hz`` s.
     """
 
     def __init__(
@@ -480,9 +505,13 @@ class FusionLoop:
         self._state: tuple[ArmState, float] | None = None
         self._frames: tuple[TaskFrames, float] | None = None
         self._loaded: LoadedModel | None = None
+        self._model_ident: tuple[str, int, str] = ("", 0, "")  # the loaded model's id, version and status text
         self._rows_for: tuple[TaskFrames, LoadedModel] | None = None  # inputs of the last frame reordering
         self._rows_problem: str | None = None
         self._latch: _Latch | None = None
+        self._repeat_s = REPEAT_MIN_PERIODS / config.rate_hz
+        self._published: tuple[object, ...] | None = None  # the inputs (by identity) of the last reference put
+        self._last_put_t = -math.inf
         self._reference_seq = 0
         self._status_seq = 0
         self._status: tuple[int, str] = (StatusCode.STALE_STATE, "starting: no arm state received yet")
@@ -550,14 +579,15 @@ class FusionLoop:
         update = self.handover.take()
         if update is None:
             return
-        self._loaded = update.loaded
+        loaded = self._loaded = update.loaded
         self._rows_for = None
-        if update.loaded is None:
+        if loaded is None:
             self.counters.increment("models_cleared")
             logger.info("task model cleared (%s): operator input passed through", update.origin)
         else:
+            self._model_ident = (loaded.model_id, loaded.version, f"assisting with {loaded.model_id} v{loaded.version}")
             self.counters.increment("models_loaded")
-            logger.info("task model %s v%d active (%s)", update.loaded.model_id, update.loaded.version, update.origin)
+            logger.info("task model %s v%d active (%s)", loaded.model_id, loaded.version, update.origin)
 
     def _decide(self, now: float) -> None:
         cfg = self.config
@@ -597,22 +627,27 @@ class FusionLoop:
             self._pass(command, state, StatusCode.MODEL_ERROR, problem + ": operator input passed through")
             return
         data = loaded.data
-        assist_tick(loaded.model, data, loaded.frame_poses, state.pose, command.pose, command.covariance)
-        if not (np.isfinite(data.reference).all() and np.isfinite(data.stiffness).all()
-                and np.isfinite(data.damping).all()):
-            raise FloatingPointError(f"task model {loaded.model_id!r} gave a non-finite reference or gains")
+        inputs = ("assist", loaded, self._command, self._state, self._frames)
+        if self._same_inputs(inputs):
+            # A deadline tick with nothing new: ``data`` still holds this reference (assist_tick is a function of
+            # these inputs alone), so it is not computed again.
+            self.counters.increment("unchanged_ticks")
+        else:
+            assist_tick(loaded.model, data, loaded.frame_poses, state.pose, command.pose, command.covariance)
+            if not (_all_finite(data.reference) and _all_finite(data.stiffness) and _all_finite(data.damping)):
+                raise FloatingPointError(f"task model {loaded.model_id!r} gave a non-finite reference or gains")
         self.counters.increment("assist_ticks")
-        self._set_status(StatusCode.NO_WARNING, f"assisting with {loaded.model_id} v{loaded.version}")
-        self._publish(command.space, data, loaded.model_id, loaded.version, StatusCode.NO_WARNING, command.seq,
-                      state.seq)
+        model_id, version, text = self._model_ident
+        self._set_status(StatusCode.NO_WARNING, text)
+        self._publish(command.space, data, model_id, version, StatusCode.NO_WARNING, command.seq, state.seq, inputs)
 
     def _model_problem(self, loaded: LoadedModel, command: OperatorCommand, now: float) -> str | None:
         """Why the model cannot be used this tick, or None; fills ``loaded.frame_poses`` in the model's order."""
-        name = f"task model {loaded.model_id} v{loaded.version}"
         if loaded.space_name != command.space:
-            return f"{name} is for state space {loaded.space_name!r}, the operator commands {command.space!r}"
+            return f"{_model_name(loaded)} is for state space {loaded.space_name!r}, the operator commands " \
+                f"{command.space!r}"
         if self._frames is None:
-            return f"no TaskFrames received yet ({name} needs {list(loaded.task.frame_names)})"
+            return f"no TaskFrames received yet ({_model_name(loaded)} needs {list(loaded.task.frame_names)})"
         frames, frames_t = self._frames
         age = now - frames_t
         if age > self.config.frames_timeout_s:
@@ -620,11 +655,12 @@ class FusionLoop:
         rows_for = self._rows_for
         if rows_for is None or rows_for[0] is not frames or rows_for[1] is not loaded:
             self._rows_for = (frames, loaded)
-            self._rows_problem = self._reorder_frames(frames, loaded, name)
+            self._rows_problem = self._reorder_frames(frames, loaded)
         return self._rows_problem
 
     @staticmethod
-    def _reorder_frames(frames: TaskFrames, loaded: LoadedModel, name: str) -> str | None:
+    def _reorder_frames(frames: TaskFrames, loaded: LoadedModel) -> str | None:
+        name = _model_name(loaded)
         if frames.space != loaded.space_name:
             return f"TaskFrames are in state space {frames.space!r}, {name} in {loaded.space_name!r}"
         index = {frame: i for i, frame in enumerate(frames.names)}
@@ -642,7 +678,8 @@ class FusionLoop:
         if code == StatusCode.MODEL_ERROR:
             self.counters.increment("model_error_ticks")
         self._set_status(code, text)
-        self._publish(command.space, pair.data, "", 0, code, command.seq, state.seq)
+        inputs = ("pass", pair, code, self._command, self._state)
+        self._publish(command.space, pair.data, "", 0, code, command.seq, state.seq, inputs)
 
     def _hold(self, state: ArmState, code: StatusCode, text: str, command_seq: int) -> None:
         latch = self._latch
@@ -654,14 +691,17 @@ class FusionLoop:
             logger.info("holding at %s (%s)", np.array2string(state.pose, precision=4), text)
         self.counters.increment(_HOLD_COUNTERS[code])
         self._set_status(code, text)
-        self._publish(state.space, latch.data, "", 0, code, command_seq, state.seq)
+        inputs = ("hold", latch, code, self._command, self._state)
+        self._publish(state.space, latch.data, "", 0, code, command_seq, state.seq, inputs)
 
     def _no_reference(self, text: str) -> None:
         self._latch = None  # the arm holds by its own watchdog; hold again where it is once the state is back
+        self._published = None
         self.counters.increment("stale_state_ticks")
         self._set_status(StatusCode.STALE_STATE, text)
 
     def _tick_failed(self, exc: Exception, now: float) -> None:
+        self._published = None  # the failed computation may have written the buffers of the last reference
         self.counters.increment("tick_errors")
         if now >= self._next_error_log_t:
             suppressed = f" ({self._suppressed_errors} more since the last report)" if self._suppressed_errors else ""
@@ -687,20 +727,38 @@ class FusionLoop:
             logger.info("status %s: %s", code.name, text)
         self._status = (code, text)
 
+    def _same_inputs(self, inputs: tuple[object, ...]) -> bool:
+        """Whether ``inputs`` are, object for object, those of the last reference put."""
+        published = self._published
+        return published is not None and len(published) == len(inputs) and all(
+            a is b for a, b in zip(published, inputs, strict=True))
+
     def _publish(
         self, space: str, data: AssistData, model_id: str, model_version: int, code: StatusCode, command_seq: int,
-        state_seq: int,
+        state_seq: int, inputs: tuple[object, ...],
     ) -> None:
-        reference = Reference(
+        """Put the reference in ``data``, computed from ``inputs``, unless the same one went out just before.
+
+        A deadline tick that finds nothing new sends the same reference again (the protocol's minimum rate), but
+        not within :data:`REPEAT_MIN_PERIODS` periods of the last put: the ticks a late loop catches up with, back
+        to back, put it once.
+        """
+        now = self._last_tick_t
+        if self._same_inputs(inputs) and now - self._last_put_t < self._repeat_s:
+            self.counters.increment("repeats_skipped")
+            return
+        self._published, self._last_put_t = inputs, now
+        # The Reference wraps the tick buffers (no copy); encoding copies their bytes into the payload.
+        payload = Reference(
             space, data.reference, data.stiffness, data.damping, data.authority, model_id=model_id,
             model_version=model_version, status=code, command_seq=command_seq, state_seq=state_seq,
             seq=self._reference_seq, stamp_ns=time.time_ns(),
-        )
-        self.put_reference(reference.encode())
+        ).encode()
         if self._unfused_command_t is not None and command_seq >= 0:
             self._command_to_reference_us += int(1e6 * (self.clock() - self._unfused_command_t))
             self._unfused_command_t = None
             self.counters.increment("commands_fused")
+        self.put_reference(payload)
         self._reference_seq += 1
         self.counters.increment("references")
 
@@ -766,12 +824,13 @@ class FusionLoop:
 
         Without a :attr:`wakeup`, or while nothing arrives, the ticks are paced by deadlines
         (``next_t += period``). A raised :attr:`wakeup` starts a tick at once if the rate bound
-        (:class:`~.state.RateBound`) has a token, else as soon as it has one; the next deadline is then one
-        period after that tick. A loop more than :data:`MAX_LAG_PERIODS` periods late skips ahead and counts an
-        overrun.
+        (:class:`~.state.RateBound`) has a token, else as soon as it has one; the next deadline is then
+        :data:`INPUT_DEADLINE_PERIODS` periods after that tick. A loop more than :data:`MAX_LAG_PERIODS` periods
+        late skips ahead and counts an overrun.
         """
         cfg = self.config
         period = 1.0 / cfg.rate_hz
+        input_period = INPUT_DEADLINE_PERIODS * period
         status_period = 1.0 / cfg.status_rate_hz
         debug_period = 10.0
         next_t = self.clock()
@@ -803,7 +862,7 @@ class FusionLoop:
             if now >= next_debug:
                 logger.debug("counters: %s", self.counter_snapshot())
                 next_debug = now + debug_period
-            next_t = now + period if by_input else next_t + period
+            next_t = now + input_period if by_input else next_t + period
             if self.clock() - next_t > MAX_LAG_PERIODS * period:
                 self.counters.increment("overruns")
                 next_t = self.clock()
@@ -880,10 +939,9 @@ def _serve(session: zenoh.Session, keys: Keys, config: Config, stop: threading.E
     wakeup = Wakeup() if config.wake_on_input else None
     if wakeup is not None:
         commands = WakingSlot(OperatorCommand, wakeup, validate=_check_space_size)
-        states = WakingSlot(ArmState, wakeup, validate=_check_space_size)
     else:
         commands = LatestSlot(OperatorCommand, validate=_check_space_size)
-        states = LatestSlot(ArmState, validate=_check_space_size)
+    states = LatestSlot(ArmState, validate=_check_space_size)  # never wakes the loop: the next tick takes it
     frames = LatestSlot(TaskFrames, validate=_check_space_size)
     handover = ModelHandover()
     rejects = RejectLog()
@@ -904,7 +962,7 @@ def _serve(session: zenoh.Session, keys: Keys, config: Config, stop: threading.E
         "timeouts state %.3f s, command %.3f s, frames %.3f s",
         SERVICE, config.zenoh.mode, list(config.zenoh.listen), list(config.zenoh.connect), keys.operator_command,
         keys.arm_state, keys.task_frames, keys.active_model, keys.reference, keys.fusion_status, config.rate_hz,
-        f"woken by commands and states up to {config.max_rate_factor:g}x" if config.wake_on_input
+        f"woken by commands up to {config.max_rate_factor:g}x" if config.wake_on_input
         else "not woken by inputs", config.state_timeout_s, config.command_timeout_s, config.frames_timeout_s,
     )
     loader.start()

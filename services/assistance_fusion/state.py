@@ -10,7 +10,7 @@
   own covariance, paper eq. (10) with the operator's Gaussian alone) has its gain table and buffers.
 - :class:`RejectLog`: the last rejected model, shown as ``MODEL_ERROR`` for a while.
 - :class:`Wakeup` / :class:`WakingSlot`: a one-slot input hand-over that also wakes the loop, so that a new
-  operator command or arm state is fused as soon as it arrives instead of at the next tick boundary.
+  operator command is fused as soon as it arrives instead of at the next tick boundary.
 - :class:`RateBound`: the token bucket that caps how often arriving inputs may wake the loop.
 """
 

@@ -20,7 +20,10 @@ the same schema for clients in other languages.
 ``decode`` validates everything (types, byte lengths, finiteness, shapes, unit quaternions, symmetric positive
 definite covariances, ranges) and raises one error type, :class:`MessageError`, naming the message, the field,
 what was expected and what arrived. ``encode`` only checks array shapes: the receiver is the one that must not
-trust its input.
+trust its input. Both are on the path of every command, state and reference (1 kHz each), so the checks are
+vectorised and the text of an error is only built when a check fails: a message's arrays are decoded, checked for
+finiteness and copied in one NumPy pass, an exactly symmetric covariance is recognised by its bytes and factorised
+once by LAPACK, and each thread reuses one msgpack packer.
 
 Examples
 --------
@@ -35,6 +38,8 @@ import functools
 import hashlib
 import math
 import re
+import sys
+import threading
 import time
 from collections.abc import Hashable
 from dataclasses import dataclass, field, fields
@@ -43,6 +48,7 @@ from typing import Any, NoReturn, Self
 
 import msgpack
 import numpy as np
+from scipy.linalg import lapack
 
 __all__ = [
     "ARM_MODES",
@@ -92,6 +98,11 @@ _UINT64_MAX = 2**64 - 1
 _INT64_MIN = -(2**63)
 _INT64_MAX = 2**63 - 1
 _INT32_MAX = 2**31 - 1
+
+# The wire's float64 arrays are little-endian: on a little-endian host a C-contiguous float64 array's own bytes are
+# the wire bytes, and decoded arrays need no byte swap.
+_F8 = np.dtype("<f8")
+_NATIVE_IS_WIRE = sys.byteorder == "little"
 
 
 class StatusCode(IntEnum):
@@ -338,24 +349,60 @@ class _Reader:
             self.fail(name, _SPACE_EXPECTED, value)
         return value, n_ambient, n_tangent
 
-    def array(self, name: str, shape: tuple[int, ...] | None) -> np.ndarray:
-        """A float64 array of a fixed ``shape``, or of any length when ``shape`` is None."""
+    def _bin_field(self, name: str, shape: tuple[int, ...] | None) -> tuple[bytes, tuple[int, ...]]:
+        """The bytes of a float64 array field after the type and length checks, and the array's shape."""
         value = self.data.get(name, _ABSENT)
         if type(value) is not bytes:
             self.fail(name, f"bin of {_values_text(shape)}", value)
+        n_bytes = len(value)
         if shape is None:
-            if len(value) % 8:
-                _fail(self.message, name, _values_text(shape), f"{len(value)} bytes")
-            shape = (len(value) // 8,)
-        elif len(value) != 8 * math.prod(shape):
-            got = f"{len(value) // 8} float64 values" if len(value) % 8 == 0 else f"{len(value)} bytes"
+            if n_bytes % 8:
+                _fail(self.message, name, _values_text(shape), f"{n_bytes} bytes")
+            return value, (n_bytes // 8,)
+        if n_bytes != 8 * math.prod(shape):
+            got = f"{n_bytes // 8} float64 values" if n_bytes % 8 == 0 else f"{n_bytes} bytes"
             _fail(self.message, name, _values_text(shape), got)
-        # astype copies, so the array is writable, in native byte order and owns its memory.
-        array = np.frombuffer(value, dtype="<f8").astype(np.float64).reshape(shape)
-        if not np.isfinite(array).all():
-            index = tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])
-            _fail(self.message, name, "finite values", f"{array[index]} at index {index}")
-        return array
+        return value, shape
+
+    def array(self, name: str, shape: tuple[int, ...] | None) -> np.ndarray:
+        """A float64 array of a fixed ``shape``, or of any length when ``shape`` is None."""
+        return self.arrays((name, shape))[0]
+
+    def arrays(self, *specs: tuple[str, tuple[int, ...] | None]) -> list[np.ndarray]:
+        """Float64 arrays ``(name, shape)`` (shape None: any length), checked and copied in one vectorised pass.
+
+        The fields' bytes are joined and go through one ``frombuffer``, one count of the finite values and one
+        copy, whatever the number and size of the arrays (per-call overhead dominates at these sizes); the field
+        and index of a non-finite value are only looked for when there is one. The arrays are writable, native
+        byte order views of that copy.
+        """
+        chunks, shapes = [], []
+        for name, shape in specs:
+            chunk, shape = self._bin_field(name, shape)
+            chunks.append(chunk)
+            shapes.append(shape)
+        flat = np.frombuffer(chunks[0] if len(chunks) == 1 else b"".join(chunks), dtype=_F8)
+        if np.count_nonzero(np.isfinite(flat)) != flat.shape[0]:
+            self._fail_non_finite(specs, chunks, shapes)
+        values = flat.astype(np.float64)  # a copy: writable, native byte order
+        arrays, start = [], 0
+        for chunk, shape in zip(chunks, shapes, strict=True):
+            stop = start + len(chunk) // 8
+            part = values[start:stop]
+            arrays.append(part if len(shape) == 1 else part.reshape(shape))
+            start = stop
+        return arrays
+
+    def _fail_non_finite(
+        self, specs: tuple[tuple[str, Any], ...], chunks: list[bytes], shapes: list[tuple[int, ...]]
+    ) -> NoReturn:
+        for (name, _), chunk, shape in zip(specs, chunks, shapes, strict=True):
+            array = np.frombuffer(chunk, dtype=_F8).reshape(shape)
+            bad = np.argwhere(~np.isfinite(array))
+            if len(bad):
+                index = tuple(int(i) for i in bad[0])
+                _fail(self.message, name, "finite values", f"{array[index]} at index {index}")
+        raise AssertionError("unreachable: a non-finite value was counted but not found")
 
 
 def _values_text(shape: tuple[int, ...] | None) -> str:
@@ -390,37 +437,54 @@ def _check_quaternions(message: str, name: str, poses: np.ndarray) -> None:
             rows[i, 3:7] /= norm
 
 
-def _check_spd(message: str, name: str, matrix: np.ndarray) -> None:
-    """Check that a covariance is symmetric positive definite; symmetrise it in place."""
-    asymmetry = np.abs(matrix - matrix.T)
-    scale = float(np.abs(matrix).max())
-    if asymmetry.max() > _SYMMETRY_RTOL * scale:
-        index = tuple(int(i) for i in np.unravel_index(np.argmax(asymmetry), matrix.shape))
-        _fail(
-            message,
-            name,
-            f"a symmetric matrix (|C - C^T| <= {_SYMMETRY_RTOL:g} max|C|)",
-            f"asymmetry {asymmetry[index]:.6g} at {index} with max|C| = {scale:.6g}",
-        )
-    # (C + C^T) / 2 leaves an exactly symmetric matrix bit for bit unchanged.
-    matrix += matrix.T
-    matrix *= 0.5
-    try:
-        np.linalg.cholesky(matrix)
-    except np.linalg.LinAlgError:
+def _check_spd(message: str, name: str, matrix: np.ndarray, wire: bytes) -> None:
+    """Check that a covariance is symmetric positive definite; symmetrise it in place.
+
+    Parameters
+    ----------
+    matrix : ndarray of shape (n, n)
+        The decoded (finite) matrix.
+    wire : bytes
+        Its bytes as received: the matrix is exactly symmetric when its transpose has the same bytes, the common
+        case, which then skips the tolerance check and the symmetrisation (both leave it unchanged).
+    """
+    if matrix.T.tobytes() != wire:
+        asymmetry = np.abs(matrix - matrix.T)
+        scale = float(np.abs(matrix).max())
+        if asymmetry.max() > _SYMMETRY_RTOL * scale:
+            index = tuple(int(i) for i in np.unravel_index(np.argmax(asymmetry), matrix.shape))
+            _fail(
+                message,
+                name,
+                f"a symmetric matrix (|C - C^T| <= {_SYMMETRY_RTOL:g} max|C|)",
+                f"asymmetry {asymmetry[index]:.6g} at {index} with max|C| = {scale:.6g}",
+            )
+        # (C + C^T) / 2 leaves an exactly symmetric matrix bit for bit unchanged.
+        matrix += matrix.T
+        matrix *= 0.5
+    # LAPACK's Cholesky factorisation (what np.linalg.cholesky calls, without its per-call overhead) succeeds
+    # (info == 0) exactly when the symmetric matrix is positive definite; info > 0 names the first leading minor
+    # that is not. The C-order matrix is passed as its Fortran-order transpose, the same symmetric matrix.
+    _, info = lapack.dpotrf(matrix.T, lower=1, clean=0)
+    if info != 0:
         smallest = float(np.linalg.eigvalsh(matrix)[0])
         _fail(message, name, "a positive definite matrix", f"smallest eigenvalue {smallest:.6g}")
 
 
 def _check_unit_interval(message: str, name: str, values: np.ndarray) -> None:
-    for i, value in enumerate(values.tolist()):
-        if not 0.0 <= value <= 1.0:
-            _fail(message, name, "values in [0, 1]", f"{value:.6g} at index {i}")
+    items = values.tolist()
+    if items and (min(items) < 0.0 or max(items) > 1.0):
+        for i, value in enumerate(items):
+            if not 0.0 <= value <= 1.0:
+                _fail(message, name, "values in [0, 1]", f"{value:.6g} at index {i}")
 
 
 def _bin(message: str, name: str, value: Any, shape: tuple[int, ...] | None) -> bytes:
     """Little-endian float64 row-major bytes of ``value``, after checking its shape (None: any 1-D)."""
-    array = np.asarray(value, dtype=np.float64)
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        array = value  # the usual case: no conversion
+    else:
+        array = np.asarray(value, dtype=np.float64)
     if (shape is None and array.ndim != 1) or (shape is not None and array.shape != shape):
         expected = "a 1-D array" if shape is None else f"shape {shape}"
         raise MessageError(
@@ -428,7 +492,21 @@ def _bin(message: str, name: str, value: Any, shape: tuple[int, ...] | None) -> 
             message=message,
             field=name,
         )
-    return array.astype("<f8", copy=False).tobytes()
+    if _NATIVE_IS_WIRE:
+        return array.tobytes()  # C order, whatever the array's layout
+    return array.astype(_F8).tobytes()
+
+
+_packers = threading.local()
+
+
+def _pack(data: dict) -> bytes:
+    """``msgpack.packb(data, use_bin_type=True)`` with one reused packer per thread (building one costs more
+    than packing a small message)."""
+    packer = getattr(_packers, "packer", None)
+    if packer is None:
+        packer = _packers.packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack(data)
 
 
 def _unpack(message: str, payload: Any) -> dict:
@@ -487,7 +565,7 @@ class Message:
             "stamp_ns": int(self.stamp_ns),
         }
         self._put_fields(data)
-        return msgpack.packb(data, use_bin_type=True)
+        return _pack(data)
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
@@ -594,11 +672,10 @@ class OperatorCommand(Message):
     @classmethod
     def _from_reader(cls, r: _Reader, header: dict) -> Self:
         space, n_ambient, n_tangent = r.space()
-        pose = r.array("pose", (n_ambient,))
+        pose, covariance = r.arrays(("pose", (n_ambient,)), ("covariance", (n_tangent, n_tangent)))
         if space == "pose":
             _check_quaternions(r.message, "pose", pose)
-        covariance = r.array("covariance", (n_tangent, n_tangent))
-        _check_spd(r.message, "covariance", covariance)
+        _check_spd(r.message, "covariance", covariance, r.data["covariance"])
         return cls(space, pose, covariance, enabled=r.boolean("enabled"), source=r.text("source"), **header)
 
 
@@ -650,18 +727,20 @@ class ArmState(Message):
     @classmethod
     def _from_reader(cls, r: _Reader, header: dict) -> Self:
         space, n_ambient, n_tangent = r.space()
-        pose = r.array("pose", (n_ambient,))
+        pose, velocity, joint_positions = r.arrays(
+            ("pose", (n_ambient,)), ("velocity", (n_tangent,)), ("joint_positions", None)
+        )
         if space == "pose":
             _check_quaternions(r.message, "pose", pose)
         return cls(
             space,
             pose,
-            r.array("velocity", (n_tangent,)),
+            velocity,
             mode=r.choice("mode", ARM_MODES),
             status=r.status("status"),
             status_text=r.text("status_text"),
             reference_seq=r.integer("reference_seq", -1, _UINT64_MAX),
-            joint_positions=r.array("joint_positions", None),
+            joint_positions=joint_positions,
             **header,
         )
 
@@ -813,16 +892,20 @@ class Reference(Message):
     @classmethod
     def _from_reader(cls, r: _Reader, header: dict) -> Self:
         space, n_ambient, n_tangent = r.space()
-        pose = r.array("pose", (n_ambient,))
+        pose, stiffness, damping, authority = r.arrays(
+            ("pose", (n_ambient,)),
+            ("stiffness", (n_tangent, n_tangent)),
+            ("damping", (n_tangent, n_tangent)),
+            ("authority", (n_tangent,)),
+        )
         if space == "pose":
             _check_quaternions(r.message, "pose", pose)
-        authority = r.array("authority", (n_tangent,))
         _check_unit_interval(r.message, "authority", authority)
         return cls(
             space,
             pose,
-            r.array("stiffness", (n_tangent, n_tangent)),
-            r.array("damping", (n_tangent, n_tangent)),
+            stiffness,
+            damping,
             authority,
             model_id=r.text("model_id"),
             model_version=r.integer("model_version", 0, _INT64_MAX),

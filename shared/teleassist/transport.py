@@ -313,6 +313,11 @@ class LatestSlot(Generic[M]):
     keeps only the newest one with its receive time on the receiver's monotonic clock. Rejects are logged and
     counted, never raised.
 
+    A key expression silent for more than ``restart_after_s`` starts afresh: its next message is kept whatever its
+    ``seq`` (a restart if it is not newer). A sender that restarted, or another sender that took over the key (an
+    arm simulation replaced by another), is then recognised even when its first messages (``seq`` 0) were lost
+    before its publisher matched: otherwise its first ``restart_gap`` messages would look late and be dropped.
+
     Parameters
     ----------
     message_cls : type of Message
@@ -326,6 +331,8 @@ class LatestSlot(Generic[M]):
         ``out_of_order``, ``restarts``, ``ignored`` (delete samples), ``callback_errors``.
     clock : callable, default=time.monotonic
         Receive-time clock, in s.
+    restart_after_s : float, default=1.0
+        Silence of a key expression (on ``clock``, in s) after which its sequence numbers start afresh.
     """
 
     COUNTER_NAMES = (
@@ -347,14 +354,17 @@ class LatestSlot(Generic[M]):
         ordered: bool = True,
         counters: Counters | None = None,
         clock: Callable[[], float] = time.monotonic,
+        restart_after_s: float = 1.0,
     ) -> None:
         self.message_cls = message_cls
         self.validate = validate
         self.ordered = ordered
         self.counters = counters if counters is not None else Counters(self.COUNTER_NAMES)
         self.clock = clock
+        self.restart_after_s = restart_after_s
         self._lock = threading.Lock()
         self._gate = SequenceGate()
+        self._last_kept: dict[str, float] = {}  # receive time of the last message kept, per key expression
         self._item: tuple[M, float] | None = None
 
     def offer(self, payload: bytes, stream: str = "") -> bool:
@@ -384,14 +394,20 @@ class LatestSlot(Generic[M]):
             return False
         with self._lock:
             if self.ordered:
+                restarted = False
+                kept_t = self._last_kept.get(stream)
+                if kept_t is not None and recv_time - kept_t > self.restart_after_s:
+                    restarted = message.seq <= self._gate.last_seq_.get(stream, -1)
+                    self._gate.reset(stream)
                 before = self._gate.n_restarts_
                 if not self._gate.accept(message.seq, stream):
                     last = self._gate.last_seq_[stream]
                     self.counters.increment("duplicates" if message.seq == last else "out_of_order")
                     return False
-                if self._gate.n_restarts_ != before:
+                if restarted or self._gate.n_restarts_ != before:
                     self.counters.increment("restarts")
                     logger.info("%s sender on %r restarted (seq %d)", self.message_cls.__name__, stream, message.seq)
+                self._last_kept[stream] = recv_time
             self._item = (message, recv_time)
         self.counters.increment("accepted")
         return True
@@ -423,6 +439,7 @@ class LatestSlot(Generic[M]):
         with self._lock:
             self._item = None
             self._gate.reset()
+            self._last_kept.clear()
 
 
 def subscribe_latest(session: zenoh.Session, key: str, message_cls: type[M], slot: LatestSlot[M]) -> zenoh.Subscriber:

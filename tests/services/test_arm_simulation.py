@@ -249,7 +249,7 @@ def speed(state: ArmState) -> float:
 @pytest.mark.parametrize(
     ("settings", "match"),
     [
-        ({"robot": "ur5"}, r"robot must be one of 'planar', 'baxter', got 'ur5'"),  # unknown robot
+        ({"robot": "ur5"}, r"robot must be one of 'planar', 'baxter'(, '[a-z-]+')*, got 'ur5'"),  # unknown robot
         ({"rate_hz": 0.0}, r"rate_hz must be a positive finite number, got 0.0"),  # no rate
         ({"state_rate_hz": 2000.0}, r"state_rate_hz must not exceed rate_hz = 1000"),  # faster than the loop
         ({"reference_timeout_s": -1.0}, r"reference_timeout_s must be a positive finite number"),  # negative timeout
@@ -462,6 +462,36 @@ def test_tracks_a_reference_stream_to_its_pose(start_arm):
     applied = [s.reference_seq for s in arm.states.since(0)]
     assert applied == sorted(applied)
     assert counters["effort_limited_ticks"] == counters["joint_bound_ticks"] == 0
+    arm.stop()
+
+
+def test_a_reference_is_applied_by_the_next_tick_and_named_by_the_state_after_it(start_arm):
+    # References sent one at a time, each once a state named the one before. The first state naming reference k
+    # must be exactly one physics step, with reference k, from the state published just before it (an independent
+    # planar probe replays that step), and the arm counts one wait and one reflection per reference.
+    arm = start_arm()
+    dt = 1.0 / arm.config.rate_hz
+    replay = make_robot("planar")
+    n_references, n_replayed = 12, 0
+    for k in range(n_references):
+        target = np.array([0.01 * (k + 1), -0.005 * k, 0.02 * k])  # m, m, rad: a new target each time
+        reference = Reference("planar", target, K_TRACK, D_TRACK, np.ones(3), seq=k)
+        start = len(arm.states)
+        arm.reference_publisher.put(reference.encode())
+        first = arm.states.wait_for(lambda s, k=k: s.reference_seq == k, f"a state naming reference {k}", start=start)
+        before = [s for s in arm.states.since(0) if s.seq == first.seq - 1]
+        assert all(s.reference_seq == k - 1 for s in before), f"the state just before the first naming {k}"
+        if before:  # the state just before may have been dropped on the way (DROP congestion control)
+            replay.set_state(before[0].pose, before[0].velocity)
+            replay.step(dt, target, K_TRACK, D_TRACK, mode="track")
+            np.testing.assert_allclose(first.pose, replay.tool_pose(), rtol=0, atol=1e-15)
+            np.testing.assert_allclose(first.velocity, replay.tool_velocity(), rtol=0, atol=1e-15)
+            n_replayed += 1
+    assert n_replayed >= n_references // 2, f"only {n_replayed} consecutive state pairs on loopback"
+    counters = arm.health().counters
+    assert counters["references_applied"] == counters["references_reflected"] == n_references, counters
+    # Both sums run from the same arrivals; the state is put after its tick started.
+    assert 0 <= counters["reference_wait_us_total"] <= counters["reference_to_state_us_total"], counters
     arm.stop()
 
 

@@ -28,8 +28,16 @@ import zenoh
 
 from services.assistance_fusion import SERVICE, Config, main
 from services.assistance_fusion.__main__ import build_parser, config_from_args
-from services.assistance_fusion.service import MAX_LAG_PERIODS, WAKE_BURST
-from services.assistance_fusion.state import RateBound, Wakeup, WakingSlot
+from services.assistance_fusion.service import LOOP_COUNTERS, MAX_LAG_PERIODS, WAKE_BURST, FusionLoop
+from services.assistance_fusion.state import (
+    ModelHandover,
+    ModelUpdate,
+    RateBound,
+    RejectLog,
+    Wakeup,
+    WakingSlot,
+    load_model,
+)
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick
 from teleassist.keys import Keys
 from teleassist.messages import (
@@ -48,6 +56,8 @@ from teleassist.model_file import TaskModel, task_model_from_json, task_model_to
 from teleassist.spaces import PLANAR, wrap_angle
 from teleassist.tpgmm import TPGMM
 from teleassist.transport import (
+    Counters,
+    LatestSlot,
     ZenohOptions,
     publisher_latest,
     publisher_reliable,
@@ -367,7 +377,8 @@ def test_stale_or_paused_command_holds_the_latched_pose(fusion):
     np.testing.assert_array_equal(held.authority, np.zeros(3))
     assert held.command_seq == last
     after_last = [r for r in h.references.since(start) if r.command_seq == last and r.status == StatusCode.NO_MODEL]
-    # The deadline ticks of the timeout, and one tick per arm state arriving meanwhile (each wakes the loop).
+    # At most one per deadline tick of the timeout, and one per arm state arriving meanwhile (a new input of the
+    # next tick), and those of a catch-up.
     n_states = math.ceil(h.config.command_timeout_s / FEED_PERIOD_S) + 1
     assert len(after_last) <= math.ceil(h.config.command_timeout_s * RATE_HZ) + n_states + MAX_LAG_PERIODS + 2
 
@@ -580,6 +591,35 @@ def test_a_command_is_fused_when_it_arrives_not_at_the_next_tick(fusion):
     assert all(r.status == StatusCode.NO_MODEL for r in references if r.command_seq >= 0)
 
 
+def test_arm_states_refresh_their_slot_but_only_commands_start_ticks(fusion):
+    # 5 Hz: a burst of arm states between two deadline ticks starts no tick of its own (it would delay a command
+    # arriving meanwhile); the next command's tick fuses the newest of them.
+    n_states = 200
+    h = fusion(rate_hz=5.0, max_rate_factor=1000.0, state_timeout_s=60.0, command_timeout_s=60.0)
+    states = publisher_latest(h.session, h.keys.arm_state)
+    commands = publisher_latest(h.session, h.keys.operator_command)
+    assert wait_for_subscribers(states) and wait_for_subscribers(commands), "the service's subscribers did not match"
+    states.put(arm_state([0.1, 0.2, 0.0]).encode())
+    h.reference(lambda r: r.state_seq == 0, "a hold reference from the first arm state")
+    before = h.health()
+    for n in range(1, n_states + 1):
+        states.put(dataclasses.replace(arm_state([0.1, 0.2, 0.0]), seq=n).encode())
+    middle = wait_until(
+        lambda: (health := h.health()).counters["states_accepted"] == before.counters["states_accepted"] + n_states
+        and health,
+        f"the service to accept the {n_states} arm states",
+    )
+    index = len(h.references)
+    commands.put(command([0.3, -0.2, 0.0]).encode())
+    fused = h.references.wait_for(lambda r: r.command_seq == 0, "the reference naming the command", index)
+    after = h.health()
+
+    assert counts_between(before, middle, "input_ticks") == {"input_ticks": 0}
+    assert fused.state_seq == n_states  # the newest arm state
+    assert counts_between(middle, after, "input_ticks")["input_ticks"] <= 1
+    assert after.counters["ticks"] == after.counters["input_ticks"] + after.counters["deadline_ticks"]
+
+
 def test_without_wake_on_input_commands_wait_for_the_tick(fusion):
     # The same exchange on the fixed 10 Hz tick: every command needs a tick of its own, and no input starts one.
     n_commands = 3
@@ -619,6 +659,56 @@ def test_a_flood_of_commands_is_coalesced_and_the_loop_keeps_going(fusion):
     assert len(fused) <= after.counters["commands_fused"] - before.counters["commands_fused"] \
         <= counts["commands_used"], counts
     assert after.status == "ok" and after.counters["tick_errors"] == 0, after
+
+
+def test_a_tick_with_nothing_new_recomputes_nothing_and_sends_it_again_at_the_next_deadline(line_model):
+    # The loop itself on a hand-driven clock (no network): inputs offered to its slots, references captured.
+    task, document = line_model
+    config = Config(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE)
+    period = 1.0 / RATE_HZ
+    t = [100.0]
+
+    def clock() -> float:
+        return t[0]
+
+    commands, states, frames = (LatestSlot(cls, clock=clock) for cls in (OperatorCommand, ArmState, TaskFrames))
+    handover = ModelHandover()
+    handover.put(ModelUpdate(load_model(announcement(task, document), config.assist_config), "put"))
+    references: list[Reference] = []
+    loop = FusionLoop(config, commands, states, frames, handover, RejectLog(), Counters(LOOP_COUNTERS),
+                      lambda payload: references.append(Reference.decode(payload)), lambda payload: None, clock=clock)
+    sent_state, sent_command = arm_state(to_world((0.05, 0.05, 0.0))), command(to_world((0.05, 0.05, 1.0)))
+    frames.offer(line_frames().encode())
+    states.offer(sent_state.encode())
+    commands.offer(sent_command.encode())
+
+    loop.tick(t[0])
+    assert [r.status for r in references] == [StatusCode.NO_WARNING]
+    for dt in (0.01, 0.2, 0.45):  # ticks just after the put (a catch-up): nothing new, nothing put
+        loop.tick(t[0] + dt * period)
+    assert len(references) == 1
+    loop.tick(t[0] + period)  # the next deadline tick: the same reference again
+    first, again = references
+    assert again.seq == first.seq + 1 and (again.command_seq, again.state_seq) == (first.command_seq, 0)
+    for name in ("pose", "stiffness", "damping", "authority"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(first, name))
+    counts = loop.counter_snapshot()
+    assert (counts["assist_ticks"], counts["unchanged_ticks"], counts["repeats_skipped"]) == (5, 4, 3), counts
+
+    # A new arm state is a new input: the next tick computes again, on that state (a direct tick on fresh buffers
+    # is the reference).
+    t[0] += 1.5 * period
+    moved = dataclasses.replace(arm_state(to_world((0.05, 0.3, 0.0))), seq=1)
+    states.offer(moved.encode())
+    loop.tick(t[0])
+    assert len(references) == 3 and references[-1].state_seq == 1
+    assert loop.counter_snapshot()["unchanged_ticks"] == 4
+    model = AssistModel.build(task_model_from_json(document), config.assist_config)
+    data = AssistData.for_model(model)
+    assist_tick(model, data, LINE_POSE[None, :], moved.pose, sent_command.pose, sent_command.covariance)
+    np.testing.assert_allclose(references[-1].pose, data.reference, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(references[-1].stiffness, data.stiffness, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(references[-1].damping, data.damping, rtol=1e-12, atol=0)
 
 
 def test_waking_slot_wakes_the_loop_only_for_kept_messages():

@@ -2,7 +2,9 @@
 
 import hashlib
 import math
+import re
 import struct
+import threading
 
 import msgpack
 import numpy as np
@@ -184,6 +186,40 @@ def test_decoded_arrays_are_independent_of_the_payload(rng):
     decoded.stiffness[0, 0] = 1e9  # writable
     payload[:] = bytes(len(payload))
     assert np.array_equal(decoded.pose, message.pose)
+
+
+def test_decoded_arrays_do_not_overlap(rng):
+    # The arrays of one message are decoded in one pass: writing one must leave the others as they were.
+    message = build("Reference", "pose", rng)
+    decoded = Reference.decode(message.encode())
+    arrays = [decoded.pose, decoded.stiffness, decoded.damping, decoded.authority]
+    for i, array in enumerate(arrays):
+        assert array.flags.writeable and array.flags.c_contiguous and array.dtype == np.dtype("=f8")
+        for other in arrays[i + 1:]:
+            assert not np.shares_memory(array, other)
+    for array in arrays:
+        array[...] = -7.0
+    assert np.all(decoded.pose == -7.0) and np.all(decoded.authority == -7.0)
+    assert np.all(decoded.stiffness == -7.0) and np.all(decoded.damping == -7.0)
+
+
+@pytest.mark.parametrize(
+    "value",
+    [math.nan, math.inf, -math.inf],  # every kind of non-finite value
+)
+def test_a_non_finite_value_is_found_in_any_array_at_any_index(value, rng):
+    # Reference decodes four arrays in one pass; the error must still name the field and the index.
+    message = build("Reference", "pose", rng)
+    for key, shape in (("pose", (7,)), ("stiffness", (6, 6)), ("damping", (6, 6)), ("authority", (6,))):
+        for flat_index in range(math.prod(shape)):
+            data = payload_map(message)
+            values = np.frombuffer(data[key], dtype="<f8").copy()
+            values[flat_index] = value
+            data[key] = values.astype("<f8").tobytes()
+            index = tuple(int(i) for i in np.unravel_index(flat_index, shape))
+            expected = f"Reference.{key}: expected finite values, got {np.float64(value)} at index {index}"
+            with pytest.raises(MessageError, match=re.escape(expected) + "$"):
+                Reference.decode(repack(data))
 
 
 def test_unknown_keys_are_ignored(rng):
@@ -796,6 +832,52 @@ def test_a_message_of_another_type_is_rejected(rng):
         ArmModeCommand.decode(payload)
 
 
+def test_encode_writes_row_major_little_endian_whatever_the_layout(rng):
+    C = rng.normal(size=(6, 6))
+    big = rng.normal(size=(12, 12))
+    authority = rng.uniform(size=6)
+    message = Reference(
+        "pose",
+        [0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0],  # a list
+        np.asfortranarray(C),  # column-major
+        big[::2, ::2],  # not contiguous
+        authority.astype(">f8"),  # big-endian
+    )
+    data = payload_map(message)
+    assert data["pose"] == struct.pack("<7d", 0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0)
+    assert data["stiffness"] == struct.pack("<36d", *C.ravel(order="C").tolist())
+    assert data["damping"] == struct.pack("<36d", *big[::2, ::2].ravel(order="C").tolist())
+    assert data["authority"] == struct.pack("<6d", *authority.tolist())
+
+
+def test_encode_from_several_threads_gives_the_same_bytes(rng):
+    messages = [build(name, space, rng) for name, space in ALL_CASES]
+    expected = [message.encode() for message in messages]
+    mismatches: list[int] = []
+
+    def encode_all() -> None:
+        for _ in range(50):
+            for i, message in enumerate(messages):
+                if message.encode() != expected[i]:
+                    mismatches.append(i)
+
+    threads = [threading.Thread(target=encode_all) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert mismatches == []
+
+
+def test_a_failed_encode_leaves_the_next_one_intact(rng):
+    message = build("OperatorCommand", "planar", rng)
+    expected = msgpack.packb(payload_map(message), use_bin_type=True)
+    broken = OperatorCommand("planar", message.pose, message.covariance, source=object())  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="can not serialize 'object' object"):
+        broken.encode()
+    assert message.encode() == expected
+
+
 def test_encode_checks_shapes():
     with pytest.raises(
         MessageError, match=r"Reference\.stiffness: expected shape \(6, 6\), got shape \(5, 5\) \(cannot encode\)"
@@ -840,6 +922,36 @@ def test_nearly_symmetric_covariance_is_symmetrised(rng):
     decoded = OperatorCommand.decode(message.encode())
     assert np.array_equal(decoded.covariance, decoded.covariance.T)
     assert np.array_equal(decoded.covariance, 0.5 * (C + C.T))
+
+
+def test_covariance_check_agrees_with_the_eigenvalues(rng):
+    # Accepted exactly when every eigenvalue (numpy's eigvalsh, the independent reference) is positive; the
+    # eigenvalues are kept at least 0.05 away from 0 so that rounding cannot decide.
+    n_accepted = n_rejected = 0
+    for _ in range(300):
+        n = int(rng.integers(1, 8))
+        Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+        eigenvalues = rng.uniform(0.05, 2.0, size=n) * rng.choice([1.0, 1.0, -1.0], size=n)
+        C = Q @ np.diag(eigenvalues) @ Q.T
+        C = 0.5 * (C + C.T)
+        payload = OperatorCommand(f"euclidean-{n}", np.zeros(n), C).encode()
+        smallest = float(np.linalg.eigvalsh(C)[0])
+        if smallest > 0:
+            assert np.array_equal(OperatorCommand.decode(payload).covariance, C)
+            n_accepted += 1
+        else:
+            with pytest.raises(MessageError, match=r"expected a positive definite matrix, got smallest eigenvalue"):
+                OperatorCommand.decode(payload)
+            n_rejected += 1
+    assert n_accepted > 50 and n_rejected > 50
+
+
+def test_signed_zeros_are_symmetric():
+    # 0.0 and -0.0 have different bytes but are equal numbers: the matrix is symmetric and passes.
+    C = np.diag([1.0, 2.0, 3.0])
+    C[0, 1], C[1, 0] = 0.0, -0.0
+    decoded = OperatorCommand.decode(OperatorCommand("planar", np.zeros(3), C).encode())
+    np.testing.assert_array_equal(decoded.covariance, np.diag([1.0, 2.0, 3.0]))
 
 
 def test_scale_of_the_covariance_does_not_matter():

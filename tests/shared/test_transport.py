@@ -189,8 +189,8 @@ def test_counters_are_thread_safe():
 
 
 def test_latest_slot_keeps_the_newest_and_counts():
-    clock = iter(range(100)).__next__
-    slot = LatestSlot(OperatorCommand, clock=clock)
+    clock = iter(range(100)).__next__  # 1 s per offer: no silence counts as one here
+    slot = LatestSlot(OperatorCommand, clock=clock, restart_after_s=1000.0)
     assert slot.take() is None and slot.peek() is None
     assert slot.offer(command(5).encode())
     assert slot.offer(command(6, x=1.0).encode())
@@ -215,6 +215,33 @@ def test_latest_slot_keeps_the_newest_and_counts():
     # A sender restart (seq back to 0) is accepted and counted.
     assert slot.offer(command(0).encode())
     assert slot.counters["restarts"] == 1
+
+
+def test_latest_slot_starts_a_key_afresh_after_a_silence():
+    # A sender that took over the key (or restarted) after a pause, its seq 0 lost: its small seqs are kept once
+    # the key was silent for restart_after_s, not dropped as late for its first 1000 messages.
+    t = [0.0]
+    slot = LatestSlot(OperatorCommand, clock=lambda: t[0], restart_after_s=1.0)
+    offers = [  # (receive time, seq, kept, what)
+        (0.0, 500, True, "the first sender"),
+        (0.5, 3, False, "late within the second: out of order"),
+        (0.9, 500, False, "a duplicate within the second"),
+        (2.0, 4, True, "after 2 s of silence: a restart"),
+        (2.1, 5, True, "the new sender goes on"),
+        (10.0, 6000, True, "newer after a silence: kept, no restart"),
+        (10.5, 5990, False, "late again"),
+        (11.2, 5990, True, "1.2 s after the last kept one (the reject does not count): a restart"),
+    ]
+    kept = []
+    for recv_time, seq, _, _ in offers:
+        t[0] = recv_time
+        kept.append(slot.offer(command(seq).encode(), "teleassist/x/operator/command"))
+    assert kept == [row[2] for row in offers], [row[3] for row, k in zip(offers, kept, strict=True) if k != row[2]]
+    counts = slot.counters.snapshot()
+    assert (counts["accepted"], counts["restarts"], counts["out_of_order"], counts["duplicates"]) == (5, 2, 2, 1)
+    assert slot.take()[0].seq == 5990
+    # Other keys are unaffected by one key's silence.
+    assert slot.offer(command(1).encode(), "teleassist/y/operator/command")
 
 
 def test_latest_slot_validate_hook_and_unordered_mode():
