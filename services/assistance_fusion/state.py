@@ -113,9 +113,11 @@ def passthrough_pair(space: StateSpace, config: AssistConfig) -> PassthroughPair
 
 @dataclass(frozen=True)
 class _WarmUpTask:
-    """One component at the identity, one frame: a task model that exercises every compiled kernel of a tick."""
+    """One component at the identity, one frame: a task model that exercises every compiled kernel of a tick
+    (``fixture``: the whole state as output, a virtual fixture's kernels)."""
 
     space: StateSpace
+    fixture: bool = False
     model_id: str = "warm-up"
     version: int = 1
     frame_names: tuple[str, ...] = ("warm-up",)
@@ -126,7 +128,7 @@ class _WarmUpTask:
 
     @property
     def output_parts(self) -> tuple[str, ...]:
-        return self.space.part_names[1:2]
+        return self.space.part_names if self.fixture else self.space.part_names[1:2]
 
     @property
     def weights(self) -> Array:
@@ -142,15 +144,18 @@ class _WarmUpTask:
 
 
 def warm_kernels(space: StateSpace, config: AssistConfig) -> None:
-    """Run one assistance tick on a one-component model of ``space`` (two parts or more).
+    """Run one assistance tick on a one-component model of ``space`` (two parts or more), and on a fixture model
+    too in the pose space.
 
-    The compiled kernels are compiled (or loaded from numba's disk cache) on their first call in a process; doing
-    it at start-up keeps that out of the first model switch.
+    The compiled kernels are compiled (or loaded from numba's disk cache) on their first call in a process, holding
+    the interpreter lock meanwhile (seconds when the cache is cold); doing it at start-up keeps that out of the
+    loop.
     """
-    task = _WarmUpTask(space)
-    model = AssistModel.build(task, config)
     x = identity_state(space)
-    assist_tick(model, AssistData.for_model(model), x[None, :], x, x, np.eye(space.n_tangent) * WARM_UP_VARIANCE)
+    for fixture in (False, True) if space.name == "pose" else (False,):
+        model = AssistModel.build(_WarmUpTask(space, fixture), config)
+        assist_tick(model, AssistData.for_model(model), x[None, :], x, x,
+                    np.eye(space.n_tangent) * WARM_UP_VARIANCE)
 
 
 @dataclass(frozen=True)
