@@ -43,9 +43,10 @@ def api_token(workdir: Path) -> str:
 
 
 def _up(args: argparse.Namespace) -> int:
-    from services.launcher import ProcessGroup, wait_ready
+    from services.launcher import ProcessGroup, interrupt_on_sigterm, wait_ready
     from teleassist.keys import Keys
 
+    interrupt_on_sigterm()
     workdir = Path(args.workdir)
     settings = StackSettings(
         scenario=args.scenario, namespace=args.namespace,
@@ -67,7 +68,7 @@ def _up(args: argparse.Namespace) -> int:
             return 1
         logger.info(
             "teleassist is up (%s): operator console http://127.0.0.1:%d/ , REST %s/docs (token in %s or "
-            "$TELEASSIST_API_TOKEN), Zenoh router %s, logs in %s. Ctrl-C stops everything.",
+            "$TELEASSIST_API_TOKEN), Zenoh router %s, logs in %s. Ctrl-C (or SIGTERM) stops everything.",
             args.scenario, args.web_port, api_url, workdir / "api-token", settings.router_endpoint, workdir / "logs",
         )
         try:
@@ -114,7 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "up":
         return _up(args)
     from services.demo.run import run_demo
+    from services.launcher import interrupt_on_sigterm
 
+    interrupt_on_sigterm()  # a stopped demo stops its services too
     return run_demo(args.scenario, Path(args.out or f"reports/{args.scenario}"), n_demos=args.n_demos, seed=args.seed)
 
 

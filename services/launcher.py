@@ -115,6 +115,16 @@ def open_when_up(options: ZenohOptions, deadline: float) -> zenoh.Session:
             time.sleep(0.2)
 
 
+def interrupt_on_sigterm() -> None:
+    """Make SIGTERM (a supervisor's or ``timeout``'s stop) act as Ctrl-C: it raises KeyboardInterrupt in the main
+    thread, so that leaving a :class:`ProcessGroup` stops every service instead of orphaning them."""
+
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
 def wait_ready(
     group: ProcessGroup, router_endpoint: str, keys: Keys, services: list[str], api_url: str | None,
     timeout_s: float = 60.0,

@@ -160,8 +160,10 @@ class ActiveModelChannel:
 def open_store(settings: Settings) -> Store:
     """Load the store (damaged files are logged and skipped) and apply ``settings.default_active_model``.
 
-    The default model (its latest version) becomes the active model of ``settings.namespace`` only if that
-    namespace has none recorded; a default that is not stored is logged as an error and ignored.
+    The default model (its latest version) becomes the active model of ``settings.namespace`` if that namespace
+    has none recorded, or if the recorded one is for another task setup (another state space or other task frames:
+    left over from another scenario, it could not assist this robot); a model of the same setup, e.g. one trained
+    since, is kept. A default that is not stored is logged as an error and ignored.
     """
     store = Store(settings.models_dir, settings.data_dir)
     report = store.load()
@@ -171,14 +173,24 @@ def open_store(settings: Settings) -> Store:
         len(report.skipped),
     )
     default = settings.default_active_model
-    if default is not None and store.active(settings.namespace) is None:
-        try:
-            record = store.set_active(settings.namespace, default)
-        except NotFoundError:
-            logger.error("--default-active-model %r: no such model in %s; no model is active in %r", default,
-                         settings.models_dir, settings.namespace)
-        else:
-            logger.info("default active model of %r: %s v%d", settings.namespace, record.model_id, record.version)
+    if default is None:
+        return store
+    try:
+        wanted = store.model(default).model
+    except NotFoundError:
+        logger.error("--default-active-model %r: no such model in %s; the active model of %r is unchanged",
+                     default, settings.models_dir, settings.namespace)
+        return store
+    current = store.active(settings.namespace)
+    if current is not None:
+        if (current.model.space, current.model.frame_names) == (wanted.space, wanted.frame_names):
+            return store
+        logger.warning("the active model of %r, %s v%d (%s space, frames %s), is for another task setup than "
+                       "--default-active-model %r (%s, frames %s): activating the default", settings.namespace,
+                       current.model_id, current.version, current.model.space.name, list(current.model.frame_names),
+                       default, wanted.space.name, list(wanted.frame_names))
+    record = store.set_active(settings.namespace, default)
+    logger.info("default active model of %r: %s v%d", settings.namespace, record.model_id, record.version)
     return store
 
 

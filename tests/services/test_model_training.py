@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib.metadata
 import importlib.util
@@ -636,23 +637,35 @@ def test_store_skips_an_unreadable_active_file(tmp_path: Path) -> None:
     assert len(report.skipped) == 1 and "active.json: not valid JSON" in report.skipped[0]
 
 
-def test_default_active_model_applies_only_when_none_is_recorded(
+def test_default_active_model_applies_when_none_or_another_setup_is_recorded(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     models = tmp_path / "models"
-    for model_id in ("planar-ndt", "baxter-ndt"):
+    for model_id in ("planar-ndt", "baxter-ndt", "plug"):
         (models / model_id).mkdir(parents=True)
         (models / model_id / "v1.json").write_bytes((SHIPPED_DIR / model_id / "v1.json").read_bytes())
+    # a model of the baxter-ndt setup (pose space, frame surface) trained since
+    mine = load_task_model(SHIPPED_DIR / "baxter-ndt" / "v1.json")
+    (models / "my-ndt").mkdir()
+    save_task_model(dataclasses.replace(mine, model_id="my-ndt"), models / "my-ndt" / "v1.json")
 
     def settings(**kwargs: Any) -> Settings:
         return Settings(api_token=TOKEN, models_dir=models, data_dir=tmp_path / "data", namespace="robot", **kwargs)
 
+    def active() -> str:
+        return open_store(settings()).active("robot").model_id  # as recorded on disk
+
     store = open_store(settings(default_active_model="planar-ndt"))
     assert store.active("robot").model_id == "planar-ndt"
     assert json.loads((models / "active.json").read_text()) == {"robot": {"model_id": "planar-ndt", "version": 1}}
-    store = open_store(settings(default_active_model="baxter-ndt"))  # one is recorded: unchanged
-    assert store.active("robot").model_id == "planar-ndt"
+    with caplog.at_level(logging.WARNING):
+        open_store(settings(default_active_model="baxter-ndt"))  # planar space: another setup, replaced
+    assert active() == "baxter-ndt" and "is for another task setup" in caplog.text
+    open_store(settings(default_active_model="plug")).set_active("robot", "my-ndt")
+    assert open_store(settings(default_active_model="baxter-ndt")).active("robot").model_id == "my-ndt"  # kept
+    assert open_store(settings(default_active_model="plug")).active("robot").model_id == "plug"  # other frames
     (models / "active.json").unlink()
+    caplog.clear()
     with caplog.at_level(logging.ERROR):
         store = open_store(settings(default_active_model="missing"))
     assert store.active("robot") is None
