@@ -324,11 +324,12 @@ def frames_product_kernel(means, covs, frames, n_iter: int, tol: float, out_mean
 
 @njit(cache=True)
 def fixture_kernel(
-    gate, log_weights, means, covs, op_mean, op_cov, op_prec, n_mean_iter: int, n_fuse_iter: int, tol: float,
+    gate, log_weights, means, covs, precs, op_mean, op_cov, op_prec, n_mean_iter: int, n_fuse_iter: int, tol: float,
     out_mean, out_prec, out_authority, out_model_mean, out_model_cov,
 ) -> None:
     """:func:`teleassist.fusion.fuse_mixture` for a pose mixture: the evidence of each component on the gating
-    tangent coordinates ``gate``, each component's product with the operator's Gaussian, the collapse (7)."""
+    tangent coordinates ``gate``, each component's product with the operator's Gaussian, the collapse (7).
+    ``precs`` are the inverses of ``covs``, computed when the mixture changes."""
     K = means.shape[0]
     g = gate.shape[0]
     lw = np.empty(K)
@@ -353,7 +354,7 @@ def fixture_kernel(
     fused_covs = np.empty((K, 6, 6))
     lam = np.empty((6, 6))
     for k in range(K):
-        _pose_product(means[k], np.linalg.inv(covs[k]), op_mean, op_prec, n_fuse_iter, tol, fused_means[k], lam)
+        _pose_product(means[k], precs[k], op_mean, op_prec, n_fuse_iter, tol, fused_means[k], lam)
         fused_covs[k] = np.linalg.inv(lam)
     cov = np.empty((6, 6))
     _pose_collapse(w, fused_means, fused_covs, n_mean_iter, out_mean, cov)

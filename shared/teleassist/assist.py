@@ -171,7 +171,8 @@ class AssistData:
     fused_authority: Array
     frame_poses: Array | None = None
     reg: Regression | None = None
-    mixture: tuple[Array, Array, Array] | None = None  # a fixture's world mixture: log weights, means, covariances
+    mixture: tuple[Array, Array, Array, Array] | None = None  # a fixture's world mixture: log weights, means,
+    # covariances and their inverses
     log_norm: Array | None = None
     operator_covariance: Array | None = None
     operator_out_precision: Array | None = None
@@ -216,8 +217,9 @@ def update_mixture(model: AssistModel, data: AssistData, frame_poses: Array) -> 
     data.n_mixture_updates += 1
     if model.fixture:
         oi, ot = model.out_ambient, model.out_tangent
-        data.mixture = (np.log(model.task.weights), np.ascontiguousarray(means[:, oi]),
-                        np.ascontiguousarray(covs[:, ot[:, None], ot]))
+        out_covs = np.ascontiguousarray(covs[:, ot[:, None], ot])
+        data.mixture = (np.log(model.task.weights), np.ascontiguousarray(means[:, oi]), out_covs,
+                        np.linalg.inv(out_covs))
         return
     reg = regression(space, model.task.weights, means, covs, model.task.input_parts, model.task.output_parts)
     data.reg = reg
@@ -306,10 +308,10 @@ def assist_tick(
 
 def _fixture(model: AssistModel, data: AssistData, command: Array, command_covariance: Array) -> None:
     """The operator's Gaussian fused with the whole world mixture (:func:`teleassist.fusion.fuse_mixture`)."""
-    log_weights, means, covs = data.mixture
+    log_weights, means, covs, precs = data.mixture
     if model.fast:
         _k.fixture_kernel(
-            model.gate, log_weights, means, covs, command, command_covariance, data.operator_out_precision,
+            model.gate, log_weights, means, covs, precs, command, command_covariance, data.operator_out_precision,
             model.n_mean_iter, model.n_fuse_iter, FUSE_TOL, data.fused_mean, data.fused_precision,
             data.fused_authority, data.model_mean, data.model_covariance,
         )
