@@ -16,6 +16,11 @@ One loop owns the robot. Every tick (``rate_hz``, paced by deadlines, whatever t
 4. publishes :class:`~teleassist.messages.ArmState` (every ``state_every`` ticks) and
    :class:`~teleassist.messages.TaskFrames` (every ``frames_every`` ticks, and at once after a frame moved).
 
+A loop that wakes late (a loaded machine, a slow publish) steps the ticks it owes back to back and publishes once
+after them (``catch_up_ticks``), so simulated time keeps to the wall clock as long as a step costs less than a
+period on average; more than ``OVERRUN_PERIODS`` behind, it skips ahead and that simulated time is lost
+(``overruns``, ``skipped_ticks``).
+
 A reference that arrives between two ticks is applied by the next one, and the ``ArmState`` put right after that
 step (the first of its ticks) is the first to name it in ``reference_seq``: the state that reflects it. The physics
 never waits for the network nor ticks early for it, so a reference waits up to one period for its tick; the counters
@@ -93,8 +98,9 @@ SERVICE = "arm-simulation"
 #: The task frame every simulated robot carries (the surface to scan).
 SURFACE_FRAME = "surface"
 
-#: A loop behind its deadline by more than this many periods skips ahead (and counts an overrun).
-OVERRUN_PERIODS = 5
+#: A loop behind its deadline by up to this many periods steps the ticks it owes back to back; further behind, it
+#: skips ahead (and counts an overrun).
+OVERRUN_PERIODS = 20
 
 #: Interval of the DEBUG log line with the counters, in s.
 LOG_PERIOD_S = 5.0
@@ -114,6 +120,7 @@ COUNTER_NAMES = (
     "ticks",  # robot steps
     "overruns",  # times the loop fell more than OVERRUN_PERIODS behind and skipped ahead
     "skipped_ticks",  # periods skipped by those overruns (simulated time lost against the wall clock)
+    "catch_up_ticks",  # ticks stepped back to back, without a publish of their own, by a loop that woke late
     "track_ticks",  # steps with a fresh reference
     "references_applied",  # distinct references applied (at least one step each)
     "references_reflected",  # applied references named by a published ArmState (the first one after the step)
@@ -671,8 +678,9 @@ class ArmSimulation:
                 break
             lag = now - next_t
             if lag > max_lag:
-                skipped = int(lag / dt)
+                behind, skipped = lag, int(lag / dt)
                 next_t += skipped * dt  # skip ahead, keeping the phase of the deadlines
+                lag -= skipped * dt
                 counters.increment("skipped_ticks", skipped)  # first: a snapshot never sees the overrun alone
                 counters.increment("overruns")
                 self._last_overrun = now
@@ -680,26 +688,38 @@ class ArmSimulation:
                 logger.log(
                     level,
                     "loop %.1f ms behind: skipped %d ticks (overrun %d)",
-                    lag * 1e3,
+                    behind * 1e3,
                     skipped,
                     counters["overruns"],
                 )
 
-            self.tick(now)
-            if index % self.state_every == 0 and self._put(state_publisher, self.state_message(), "states_published"):
+            # Every tick whose deadline has passed is stepped now; the messages go out once, after the last.
+            due = 1 + int(lag / dt) if lag > 0.0 else 1
+            for k in range(due):
+                self.tick(now if k == 0 else clock())
+            if due > 1:
+                counters.increment("catch_up_ticks", due - 1)
+            first, index = index, index + due
+            if self._owes(first, index, self.state_every) and self._put(
+                state_publisher, self.state_message(), "states_published"
+            ):
                 self._reflected()
-            if self._frames_moved or index % self.frames_every == 0:
+            if self._frames_moved or self._owes(first, index, self.frames_every):
                 self._frames_moved = False
                 self._put(frames_publisher, self.frames_message(), "frames_published")
-            index += 1
             if now >= next_log:
                 next_log = now + LOG_PERIOD_S
                 logger.debug("counters: %s", self.counter_snapshot())
 
-            next_t += dt
+            next_t += due * dt
             delay = next_t - clock()
             if delay > 0.0:
                 time.sleep(delay)
+
+    @staticmethod
+    def _owes(first: int, end: int, every: int) -> bool:
+        """Whether ticks ``first .. end - 1`` hold one whose index is a multiple of ``every`` (a publish is due)."""
+        return (end - 1) // every != (first - 1) // every
 
     def _put(self, publisher: zenoh.Publisher, message: ArmState | TaskFrames, counter: str) -> bool:
         try:

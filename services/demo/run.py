@@ -79,6 +79,9 @@ class Task:
         return self.frames[-1]
 
 
+#: Arm states and references recorded per second during a run (both come at 1 kHz).
+RECORD_RATE_HZ = 250.0
+
 TASK = {
     "planar-ndt": Task("planar", ("surface",), ("position",), ("angle",), "expert", "paper"),
     "baxter-ndt": Task("pose", ("surface",), ("position",), ("orientation",), "expert", "paper"),
@@ -209,7 +212,12 @@ class Demo:
         with ProcessGroup(self.work / "logs", env=env) as group:
             self.group = group
             self._stage("start the services", lambda: self._start(group, commands))
-            options = ZenohOptions(mode="client", connect=(self.settings.router_endpoint,), multicast_scouting=False)
+            # A peer like the services (linked to each of them, not through the router), which records the 1 kHz
+            # streams at RECORD_RATE_HZ: Zenoh drops the rest before any Python code runs for them.
+            options = ZenohOptions(
+                connect=(self.settings.router_endpoint,), multicast_scouting=False,
+                ingress_limits=((self.keys.arm_state, RECORD_RATE_HZ), (self.keys.reference, RECORD_RATE_HZ)),
+            )
             with zenoh.open(zenoh_config(options)) as session:
                 self._session(session)
                 self._stage(f"record {self.n_demos} demonstrations by teleoperation", self._collect)

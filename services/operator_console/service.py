@@ -26,6 +26,7 @@ import httpx
 import numpy as np
 import zenoh
 
+from services.operator_console.ingress import watching
 from teleassist import operator_scripts
 from teleassist.demonstration_io import demonstration_from_json, demonstration_to_json
 from teleassist.demonstrations import make_demonstration
@@ -334,7 +335,8 @@ def main(config: Config, *, stop: threading.Event | None = None) -> int:
             from services.operator_console.web import run_web  # viser, uvicorn: only for the web mode
 
             return run_web(config, stop)
-        with zenoh.open(zenoh_config(config.zenoh)) as session:
+        options = watching(config.zenoh, Keys(config.namespace), config.record_rate_hz)
+        with zenoh.open(zenoh_config(options)) as session:
             return Console(config, stop).run(session)
     finally:
         if timer is not None:

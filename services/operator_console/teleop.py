@@ -74,12 +74,7 @@ FRAMES_TIMEOUT_S = 1.0
 #: Bounds of the operator's variance settings, in m^2 and rad^2.
 VARIANCE_RANGE = (1e-6, 10.0)
 
-#: The arm's state and the fused reference come at up to 1 kHz; the console needs far fewer: samples arriving
-#: sooner than this after the last one taken are dropped before decoding (a fifth of a command period at 100 Hz).
-MIN_SAMPLE_INTERVAL_S = 0.004
-
-COUNTER_NAMES = ("ticks", "overruns", "commands", "engagements", "input_rejected", "recorded_samples",
-                 "samples_skipped")
+COUNTER_NAMES = ("ticks", "overruns", "commands", "engagements", "input_rejected", "recorded_samples")
 
 
 class ConsoleError(ValueError):
@@ -481,27 +476,13 @@ class Teleop:
         return Health(service=SERVICE_NAME, status="ok", detail=detail, uptime_s=time.monotonic() - self.started,
                       counters=self.counters.snapshot())
 
-    def _thinned(self, slot: LatestSlot) -> Callable[[zenoh.Sample], None]:
-        """A subscriber callback that hands at most one sample per ``MIN_SAMPLE_INTERVAL_S`` to ``slot``."""
-        last = [-math.inf]
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            now = time.monotonic()
-            if now - last[0] < MIN_SAMPLE_INTERVAL_S:
-                self.counters.increment("samples_skipped")
-                return
-            last[0] = now
-            slot.on_sample(sample)
-
-        return on_sample
-
     def run(self, session: zenoh.Session, stop: threading.Event) -> None:
         """Declare the subscriptions and the publisher, and run the loop until ``stop`` is set."""
         subs = [
-            session.declare_subscriber(self.keys.arm_state, self._thinned(self.states)),
+            subscribe_latest(session, self.keys.arm_state, ArmState, self.states),
             subscribe_latest(session, self.keys.task_frames, TaskFrames, self.task_frames),
             subscribe_latest(session, self.keys.fusion_status, FusionStatus, self.fusion),
-            session.declare_subscriber(self.keys.reference, self._thinned(self.references)),
+            subscribe_latest(session, self.keys.reference, Reference, self.references),
         ]
         alive = session.liveliness().declare_subscriber(self.keys.alive_any, self.on_liveliness, history=True)
         publisher = publisher_latest(session, self.keys.operator_command)

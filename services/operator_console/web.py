@@ -67,6 +67,7 @@ from starlette.routing import Mount, Route, WebSocketRoute
 from starlette.staticfiles import StaticFiles
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
+from services.operator_console.ingress import watching
 from services.operator_console.jog import JogSettings
 from services.operator_console.scene import SceneUpdater
 from services.operator_console.teleop import ConsoleError, OperatorSettings, Teleop
@@ -479,7 +480,8 @@ def run_web(config: Any, stop: threading.Event) -> int:
     exit_code = 0
     threads: list[threading.Thread] = []
     try:
-        with zenoh.open(zenoh_config(config.zenoh)) as session:
+        options = watching(config.zenoh, keys, config.record_rate_hz)
+        with zenoh.open(zenoh_config(options)) as session:
             threads = [
                 threading.Thread(target=teleop.run, args=(session, stop), name="operator-console-loop", daemon=True),
                 threading.Thread(target=updater.run, args=(stop,), name="operator-console-scene", daemon=True),

@@ -24,6 +24,7 @@ import argparse
 import itertools
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -94,6 +95,10 @@ class ZenohOptions:
         Whether to discover peers by UDP multicast; None leaves it to the configuration file.
     config_file : str or None, default=None
         A Zenoh json5 configuration file, applied first; the settings above override it.
+    ingress_limits : sequence of (str, float), default=()
+        ``(key_expr, hz)``: puts arriving on ``key_expr`` faster than ``hz`` are dropped by Zenoh's downsampling
+        interceptor on the way in (the newest sample after each ``1 / hz`` passes), before any Python code runs
+        for them: for a process that only watches a 1 kHz stream. Added to the downsampling of the file, if any.
     """
 
     mode: str | None = "peer"
@@ -101,6 +106,7 @@ class ZenohOptions:
     listen: Sequence[str] = ()
     multicast_scouting: bool | None = True
     config_file: str | None = None
+    ingress_limits: Sequence[tuple[str, float]] = ()
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -114,6 +120,11 @@ class ZenohOptions:
                 if not isinstance(endpoint, str) or "/" not in endpoint:
                     raise ValueError(f"{name}: each endpoint must look like 'tcp/127.0.0.1:7447', got {endpoint!r}")
             object.__setattr__(self, name, endpoints)
+        limits = tuple((str(key), float(hz)) for key, hz in self.ingress_limits)
+        for key, hz in limits:
+            if not key or not math.isfinite(hz) or hz <= 0.0:
+                raise ValueError(f"ingress_limits: each limit must be (key_expr, positive Hz), got ({key!r}, {hz!r})")
+        object.__setattr__(self, "ingress_limits", limits)
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -224,6 +235,12 @@ def zenoh_settings(options: ZenohOptions) -> dict[str, Any]:
         settings["listen/endpoints"] = list(options.listen)
     if options.multicast_scouting is not None:
         settings["scouting/multicast/enabled"] = bool(options.multicast_scouting)
+    if options.ingress_limits:
+        settings["downsampling"] = [{
+            "flows": ["ingress"],
+            "messages": ["put"],
+            "rules": [{"key_expr": key, "freq": hz} for key, hz in options.ingress_limits],
+        }]
     return settings
 
 
@@ -261,6 +278,8 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
     except zenoh.ZError as exc:
         raise ValueError(f"cannot load the Zenoh configuration file {options.config_file!r}: {exc}") from exc
     for path, value in settings.items():
+        if path == "downsampling":
+            value = [*json.loads(config.get_json("downsampling") or "[]"), *value]
         try:
             config.insert_json5(path, json.dumps(value))
         except zenoh.ZError as exc:

@@ -23,7 +23,15 @@ import pytest
 import zenoh
 
 from services.arm_simulation.__main__ import build_parser, config_from_args, parse_args
-from services.arm_simulation.service import SERVICE, Config, arm_status, build_robot, main
+from services.arm_simulation.service import (
+    OVERRUN_PERIODS,
+    SERVICE,
+    ArmSimulation,
+    Config,
+    arm_status,
+    build_robot,
+    main,
+)
 from teleassist.keys import Keys
 from teleassist.messages import (
     ArmModeCommand,
@@ -405,9 +413,13 @@ def test_publishes_state_and_frames_at_the_configured_rates(start_arm, state_rat
 
     counters = arm.health().counters
     ticks = counters["ticks"]
-    # Published at ticks 0, every, 2 every, ...; the snapshot may fall between a tick and its put.
-    assert 0 <= math.ceil(ticks / every) - counters["states_published"] <= 1, counters
-    assert 0 <= math.ceil(ticks / 10) - counters["frames_published"] <= 1, counters
+    # Published at ticks 0, every, 2 every, ..., but once for the ticks a late loop steps back to back; the
+    # snapshot may fall between a tick and its put.
+    late = counters["catch_up_ticks"]
+    assert 0 <= math.ceil(ticks / every) - counters["states_published"] <= 1 + late, counters
+    assert 0 <= math.ceil(ticks / 10) - counters["frames_published"] <= 1 + late, counters
+    if every == 1:  # one state per wake-up of the loop
+        assert 0 <= ticks - late - counters["states_published"] <= 1, counters
     assert counters["publish_errors"] == 0 and not arm.states.errors and not arm.frames.errors
     assert arm.stop() == 0
 
@@ -635,12 +647,35 @@ def test_mode_commands_hold_free_and_track(start_arm):
     arm.stop()
 
 
+def test_a_loop_that_wakes_late_steps_the_ticks_it_owes_and_keeps_to_the_wall_clock(zenoh_session_factory):
+    # The loop's clock jumps 12 periods once, as if the process had not run for 12 ms: the loop steps those ticks
+    # back to back (published once), so every period of the run is simulated; no tick is skipped.
+    session = zenoh_session_factory()
+    config = Config(namespace="test-catch-up", duration_s=0.5)
+    jump = {"calls": 0}
+
+    def clock() -> float:
+        jump["calls"] += 1
+        return time.monotonic() + (0.012 if jump["calls"] > 200 else 0.0)
+
+    arm = ArmSimulation(config, build_robot(config), clock=clock)
+    arm.run(session, threading.Event(), config.duration_s)
+    counters = arm.counter_snapshot()
+    assert counters["catch_up_ticks"] >= 12, counters
+    if counters["overruns"] == 0:  # a loaded machine may also skip ahead; the books balance either way
+        assert counters["skipped_ticks"] == 0, counters
+    # Every period of the 0.5 s on the loop's clock is a tick or a skipped tick (a late last wake-up may end the
+    # run a few periods early).
+    assert 495 <= counters["ticks"] + counters["skipped_ticks"] <= 500, counters
+    assert counters["states_published"] < counters["ticks"], counters
+
+
 def test_a_loop_that_cannot_keep_up_skips_ahead_and_counts_overruns(start_arm):
-    # 50 kHz leaves 20 us per tick, less than one step and one ArmState cost here: the loop falls behind every
-    # few ticks, skips ahead by at least OVERRUN_PERIODS, and keeps publishing.
-    arm = start_arm(rate_hz=50_000.0, state_rate_hz=1000.0)
+    # 500 kHz leaves 2 us per tick, less than one step costs here: catching up never ends, so the loop falls
+    # behind by more than OVERRUN_PERIODS, skips ahead, and keeps publishing.
+    arm = start_arm(rate_hz=500_000.0, state_rate_hz=1000.0)
     counters = wait_until(lambda: (c := arm.health().counters)["overruns"] > 0 and c, "an overrun")
-    assert counters["skipped_ticks"] >= 5 * counters["overruns"], counters
+    assert counters["skipped_ticks"] >= OVERRUN_PERIODS * counters["overruns"], counters
     health = arm.health()
     assert health.status == "degraded" and "the loop fell behind less than 5 s ago" in health.detail
     before = len(arm.states)

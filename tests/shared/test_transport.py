@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import math
 import threading
 import time
 
@@ -142,6 +143,9 @@ def test_zenoh_config_applies_every_setting():
         ({"mode": "server"}, r"Zenoh mode must be one of peer, client, router, got 'server'"),  # unknown mode
         ({"connect": "tcp/127.0.0.1:7447"}, r"connect must be a sequence of endpoints, got the string"),  # bare str
         ({"listen": ["7447"]}, r"listen: each endpoint must look like 'tcp/127.0.0.1:7447', got '7447'"),  # no proto
+        ({"ingress_limits": [("a/b", 0.0)]}, r"ingress_limits: each limit must be \(key_expr, positive Hz\)"),
+        ({"ingress_limits": [("", 10.0)]}, r"ingress_limits: each limit must be \(key_expr, positive Hz\)"),
+        ({"ingress_limits": [("a/b", math.nan)]}, r"ingress_limits: each limit must be"),
     ],
 )
 def test_options_validation(kwargs, match):
@@ -154,6 +158,44 @@ def test_zenoh_refusals_become_value_errors(tmp_path):
         zenoh_config(ZenohOptions(connect=["tcp/"]))
     with pytest.raises(ValueError, match=r"cannot load the Zenoh configuration file '.*missing\.json5'"):
         zenoh_config(ZenohOptions(config_file=str(tmp_path / "missing.json5")))
+
+
+def test_ingress_limits_are_added_to_the_downsampling_of_the_file(tmp_path):
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{ downsampling: [{ flows: ["egress"], messages: ["put"],'
+                    ' rules: [{ key_expr: "x/y", freq: 5 }] }] }')
+    options = ZenohOptions(config_file=str(path), ingress_limits=[("a/**", 250)])
+    items = json.loads(zenoh_config(options).get_json("downsampling"))
+    assert [item["flows"] for item in items] == [["egress"], ["ingress"]]
+    assert items[1]["rules"] == [{"key_expr": "a/**", "freq": 250.0}]
+
+
+def test_ingress_limits_drop_samples_before_the_callback(free_port_factory):
+    # A 1 kHz stream limited to 50 Hz on the way in: about 50 callbacks a second; another key passes untouched.
+    port = free_port_factory()
+    sender = ZenohOptions(listen=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False)
+    receiver = ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False,
+                            ingress_limits=[("test/limited", 50.0)])
+    counts = {"test/limited": 0, "test/free": 0}
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        counts[str(sample.key_expr)] += 1
+
+    with zenoh.open(zenoh_config(sender)) as a, zenoh.open(zenoh_config(receiver)) as b:
+        subscribers = [b.declare_subscriber(key, on_sample) for key in counts]
+        publishers = {key: a.declare_publisher(key) for key in counts}
+        for publisher in publishers.values():
+            assert wait_for_subscribers(publisher, 5.0)
+        start = time.monotonic()
+        for i in range(500):
+            for publisher in publishers.values():
+                publisher.put(b"x" * 200)
+            time.sleep(max(0.0, start + (i + 1) * 1e-3 - time.monotonic()))
+        elapsed = time.monotonic() - start
+        wait_until(lambda: counts["test/free"] >= 450, "the samples of the free key")
+        for subscriber in subscribers:
+            subscriber.undeclare()
+    assert 2 <= counts["test/limited"] <= 50.0 * elapsed + 2, (counts, elapsed)
 
 
 def test_config_opens_an_isolated_session(free_port_factory):
