@@ -480,8 +480,8 @@ def run_web(config: Any, stop: threading.Event) -> int:
     exit_code = 0
     threads: list[threading.Thread] = []
     try:
-        options = watching(config.zenoh, keys, config.record_rate_hz)
-        with zenoh.open(zenoh_config(options)) as session:
+        zenoh_options = watching(config.zenoh, keys, config.record_rate_hz)
+        with zenoh.open(zenoh_config(zenoh_options)) as session:
             threads = [
                 threading.Thread(target=teleop.run, args=(session, stop), name="operator-console-loop", daemon=True),
                 threading.Thread(target=updater.run, args=(stop,), name="operator-console-scene", daemon=True),
