@@ -35,7 +35,9 @@ Measured, in one run:
 4. optionally (``--fixed-tick``) the planar run again with the fusion on its fixed tick (``--no-wake-on-input``);
 5. the raw round trip again once the services are stopped, to see how far the machine drifted meanwhile;
 6. the headline: command -> reference minus the raw round trip over the same two hops (before and after), at p50
-   (target: at most 100 us added).
+   (target: at most 100 us added), and the floor: the raw round trip with the fusion's work for one pose command
+   (decode, tick, encode) done inline in the echo's callback (``--child echo-work``), what any Python fusion on
+   this transport costs at least.
 
 The machine is shared and noisy: compare the rows of one run, not runs.
 """
@@ -61,6 +63,7 @@ import numpy as np
 import zenoh
 
 from services.launcher import ProcessGroup
+from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick
 from teleassist.demonstrations import local_data
 from teleassist.keys import Keys
 from teleassist.messages import (
@@ -292,12 +295,19 @@ class Table:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def echo_main(endpoint: str, namespace: str, mode: str) -> int:
-    """Echo every ping on ``keys.operator_command`` as a pong of the size the ping asks for on ``keys.reference``."""
+def echo_main(endpoint: str, namespace: str, mode: str, work: bool = False) -> int:
+    """Echo every ping on ``keys.operator_command`` as a pong of the size the ping asks for on ``keys.reference``.
+
+    With ``work`` (``--child echo-work``), the callback first does what the fusion does for a command, inline: it
+    decodes a pose ``OperatorCommand`` (a stored one of the ping's size), runs the assistance tick of the pose
+    model (K = 2) and encodes the ``Reference``; the pong is sent after that. This is the floor of any fusion
+    written in Python on this transport: no thread hand-over, no other input, no loop.
+    """
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
     keys = Keys(namespace)
+    fuse = fusion_work() if work else None
     with zenoh.open(zenoh_config(zenoh_options(endpoint, mode))) as session:
         publisher = publisher_latest(session, keys.reference)
         reply = bytearray(1 << 16)
@@ -305,6 +315,8 @@ def echo_main(endpoint: str, namespace: str, mode: str) -> int:
         def on_ping(sample: zenoh.Sample) -> None:
             received_ns = time.time_ns()
             seq, sent_ns, size = PING.unpack_from(sample.payload.to_bytes())
+            if fuse is not None:
+                fuse(seq)
             PONG.pack_into(reply, 0, seq, sent_ns, received_ns, time.time_ns())
             publisher.put(bytes(reply[:size]))
 
@@ -313,6 +325,25 @@ def echo_main(endpoint: str, namespace: str, mode: str) -> int:
         subscriber.undeclare()
         publisher.undeclare()
     return 0
+
+
+def fusion_work() -> Callable[[int], bytes]:
+    """``fuse(seq)``: decode a pose command, one assistance tick of the pose model, encode the reference."""
+    task = train_model(POSE)
+    model = AssistModel.build(task, AssistConfig())
+    data = AssistData.for_model(model)
+    frames = np.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
+    payload = command_payloads("pose", np.array([0.0, 0.0, 0.05, 1.0, 0.0, 0.0, 0.0]), 1, 0)[0]
+
+    def fuse(seq: int) -> bytes:
+        command = OperatorCommand.decode(payload)
+        assist_tick(model, data, frames, command.pose, command.pose, command.covariance)
+        return Reference("pose", data.reference, data.stiffness, data.damping, data.authority,
+                         model_id=task.model_id, model_version=task.version, command_seq=seq, state_seq=seq,
+                         seq=seq).encode()
+
+    fuse(0)  # the compiled kernels' first call
+    return fuse
 
 
 def raw_round_trips(
@@ -667,6 +698,13 @@ def main(args: argparse.Namespace) -> int:
                        f"{len(session.info.peers_zid())} direct peer link(s) and {len(session.info.routers_zid())} "
                        "router(s)")
             stop_child(group, "echo")
+            group.start("echo-work", "bench.bench_latency",
+                        ["--child", "echo-work", *child_flags(raw_keys.namespace, endpoint, args.mode)])
+            raw = raw_round_trips(session, raw_keys, command_size, reference_size, args.n_raw)
+            work_p50_us, _, _ = table.row("  the same, the fusion's work inline in the echo's callback (floor)",
+                                          raw["round_trip"])
+            table.text("  (decode a pose OperatorCommand, the pose model's tick, encode the Reference: no services)")
+            stop_child(group, "echo-work")
 
             # ---- 2. services ----------------------------------------------------------------------------------
             results: list[tuple[str, float]] = []  # label, p50 of command -> reference in us
@@ -736,6 +774,11 @@ def main(args: argparse.Namespace) -> int:
                     f"{raw_p50_us:.0f} us before / {raw_after_p50_us:.0f} us after: the services add "
                     f"{p50 - raw_p50_us:+.0f} / {p50 - raw_after_p50_us:+.0f} us (target <= +100 us)"
                 )
+            table.headlines.append(
+                "floor: the fusion's work alone, inline in the raw echo's callback, adds "
+                f"{work_p50_us - raw_p50_us:+.0f} us at p50 ({work_p50_us:.0f} us round trip); the services' excess "
+                "over it is the fusion process's own cost (thread hand-over, its other inputs, the loop)"
+            )
     finally:
         group.stop_all()
         print(f"bench_latency: {time.perf_counter() - t_start:.0f} s; 1-minute load average {load[0]:.1f} at the "
@@ -755,7 +798,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--mode", choices=("peer", "client"), default="peer",
                         help="Zenoh mode of every session: peer (as the local stack: peers may link directly) or "
                         "client (everything through the router)")
-    parser.add_argument("--child", choices=("echo", "feeder"), help=argparse.SUPPRESS)  # this file as a child
+    # this file as a child
+    parser.add_argument("--child", choices=("echo", "echo-work", "feeder"), help=argparse.SUPPRESS)
     parser.add_argument("--connect", help=argparse.SUPPRESS)  # the child's flags (child_flags)
     parser.add_argument("--namespace", help=argparse.SUPPRESS)
     parser.add_argument("--no-multicast-scouting", action="store_true", help=argparse.SUPPRESS)
@@ -766,7 +810,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 if __name__ == "__main__":
     arguments = parse_args()
     if arguments.child is not None:
-        child_main = echo_main if arguments.child == "echo" else feeder_main
-        sys.exit(child_main(arguments.connect, arguments.namespace, arguments.mode))
+        if arguments.child == "feeder":
+            sys.exit(feeder_main(arguments.connect, arguments.namespace, arguments.mode))
+        sys.exit(echo_main(arguments.connect, arguments.namespace, arguments.mode, arguments.child == "echo-work"))
     logging.basicConfig(level=logging.WARNING)
     sys.exit(main(arguments))
