@@ -103,7 +103,8 @@ class Settings(BaseSettings):
     models_dir : Path
         Task models, ``<models_dir>/<model_id>/v<version>.json``, and the active mapping ``active.json``.
     data_dir : Path
-        Uploaded demonstrations, ``<data_dir>/<id>.json``.
+        Uploaded demonstrations, ``<data_dir>/<id>.json``, and the training-job records,
+        ``<data_dir>/training-jobs/<job id>.json``.
     default_active_model : str or None
         Model made active in ``namespace`` at start-up (latest version) when none is recorded there.
     api_token : SecretStr

@@ -26,7 +26,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -37,6 +37,9 @@ from teleassist.tpgmm import TPGMM, select_n_components
 
 from .schemas import TrainingJobCreate
 from .store import NotFoundError, Store
+
+if TYPE_CHECKING:
+    from .job_records import JobRecords
 
 __all__ = [
     "Job",
@@ -430,18 +433,29 @@ class JobRunner:
         Jobs waiting at most; :meth:`submit` raises :class:`QueueFullError` beyond.
     max_kept : int, default=256
         Finished jobs remembered (the oldest are forgotten first).
+    records : JobRecords, optional
+        Where jobs are recorded when queued, started and finished, and read back from at construction (jobs of an
+        earlier run, the unfinished ones as failed): without it, jobs are forgotten when the process ends.
     """
 
-    def __init__(self, store: Store, *, max_queued: int = 16, max_kept: int = 256) -> None:
+    def __init__(
+        self, store: Store, *, max_queued: int = 16, max_kept: int = 256, records: JobRecords | None = None
+    ) -> None:
         self.store = store
         self.max_queued = max_queued
         self.max_kept = max_kept
+        self.records = records
         self._lock = threading.Lock()
         self._jobs: OrderedDict[str, Job] = OrderedDict()
         self._queue: queue.Queue[Job | None] = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._counts = {"submitted": 0, "succeeded": 0, "failed": 0}
+        if records is not None:
+            for job in records.load():
+                self._jobs[job.id] = job
+            with self._lock:
+                self._prune()
 
     def start(self) -> JobRunner:
         if self._thread is None:
@@ -489,6 +503,8 @@ class JobRunner:
             self._counts["submitted"] += 1
             self._prune()
             snapshot = replace(job)
+        if self.records is not None:
+            self.records.write(snapshot)
         self._queue.put(job)
         logger.info("training job %s queued: %s from %d demonstrations", job.id, plan.model_id,
                     len(plan.demonstration_ids))
@@ -500,7 +516,7 @@ class JobRunner:
             job = self._jobs.get(job_id)
             if job is None:
                 raise NotFoundError(
-                    f"no training job with id {job_id!r} (jobs are forgotten when the service restarts)"
+                    f"no training job with id {job_id!r} (the {self.max_kept} most recent finished jobs are kept)"
                 )
             return replace(job)
 
@@ -516,11 +532,16 @@ class JobRunner:
         finished = [job_id for job_id, job in self._jobs.items() if job.status in ("succeeded", "failed")]
         for job_id in finished[: max(0, len(self._jobs) - self.max_kept)]:
             del self._jobs[job_id]
+            if self.records is not None:
+                self.records.delete(job_id)
 
-    def _update(self, job: Job, **changes: Any) -> None:
+    def _update(self, job: Job, *, record: bool = False, **changes: Any) -> None:
         with self._lock:
             for key, value in changes.items():
                 setattr(job, key, value)
+            snapshot = replace(job)
+        if record and self.records is not None:
+            self.records.write(snapshot)
 
     def _work(self) -> None:
         while True:
@@ -528,7 +549,7 @@ class JobRunner:
             if job is None:
                 break
             if self._stop.is_set():
-                self._update(job, status="failed", message="the service stopped before the job ran",
+                self._update(job, record=True, status="failed", message="the service stopped before the job ran",
                              finished_at=utc_now())
                 continue
             self._run(job)
@@ -539,12 +560,13 @@ class JobRunner:
             except queue.Empty:
                 break
             if job is not None:
-                self._update(job, status="failed", message="the service stopped before the job ran",
+                self._update(job, record=True, status="failed", message="the service stopped before the job ran",
                              finished_at=utc_now())
 
     def _run(self, job: Job) -> None:
         plan = job.plan
-        self._update(job, status="running", started_at=utc_now(), message="loading demonstrations", progress=0.0)
+        self._update(job, record=True, status="running", started_at=utc_now(), message="loading demonstrations",
+                     progress=0.0)
 
         def progress(fraction: float, message: str) -> None:
             if self._stop.is_set():
@@ -597,3 +619,6 @@ class JobRunner:
                 setattr(job, key, value)
             self._counts[status] += 1
             self._prune()
+            snapshot = replace(job) if job.id in self._jobs else None
+        if self.records is not None and snapshot is not None:
+            self.records.write(snapshot)

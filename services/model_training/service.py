@@ -22,6 +22,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import uvicorn
 import zenoh
@@ -32,8 +33,9 @@ from teleassist.transport import Counters, declare_health, publisher_reliable, z
 
 from .api.app import create_app
 from .config import SERVICE, Config, Settings
+from .job_records import JobRecords
 from .jobs import JobRunner
-from .store import ModelRecord, NotFoundError, Store
+from .store import JOB_RECORDS_DIR, ModelRecord, NotFoundError, Store
 
 __all__ = ["ActiveModelChannel", "main", "open_store"]
 
@@ -238,7 +240,8 @@ def _run(config: Config, stop: threading.Event) -> int:
     keys = settings.keys
     started = time.monotonic()
     store = open_store(settings)
-    jobs = JobRunner(store, max_queued=settings.max_queued_jobs)
+    jobs = JobRunner(store, max_queued=settings.max_queued_jobs,
+                     records=JobRecords(Path(settings.data_dir) / JOB_RECORDS_DIR))
     counters = Counters(("announced", "queries", "replies", "query_errors"))
     try:
         session = zenoh.open(zenoh_config(config.zenoh))

@@ -5,6 +5,7 @@ Layout::
     <models_dir>/<model_id>/v<version>.json   task-model files (docs/model-format.md), written by save_task_model
     <models_dir>/active.json                  {namespace: {"model_id": ..., "version": ...}}
     <data_dir>/<id>.json                      demonstration documents (teleassist-demonstration JSON)
+    <data_dir>/training-jobs/<job id>.json    training-job records (:mod:`.job_records`; not the store's)
 
 Every file is validated when the store opens (:meth:`Store.load`); a damaged one is logged, listed in the
 :class:`LoadReport` and skipped, never trusted, and never overwritten by a later write: a damaged ``v3.json``
@@ -72,6 +73,10 @@ ACTIVE_FILE = "active.json"
 MAX_ACTIVE_FILE_BYTES = 4 * 2**20
 _VERSION_FILE = re.compile(r"v([1-9][0-9]{0,9})\.json")
 _DEMONSTRATION_FILE = re.compile(r"([0-9a-f]{32})\.json")
+
+
+#: The folder of ``data_dir`` that holds the training-job records (:mod:`.job_records`).
+JOB_RECORDS_DIR = "training-jobs"
 
 
 class StoreError(Exception):
@@ -237,7 +242,7 @@ class Store:
 
     def _load_demonstrations(self, report: LoadReport) -> None:
         for path in sorted(self.data_dir.iterdir()):
-            if path.name.startswith("."):
+            if path.name.startswith(".") or (path.name == JOB_RECORDS_DIR and path.is_dir()):
                 continue
             match = _DEMONSTRATION_FILE.fullmatch(path.name)
             if match is None or not path.is_file():

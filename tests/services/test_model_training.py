@@ -45,9 +45,16 @@ from scipy.stats import multivariate_normal
 from services.model_training.__main__ import run
 from services.model_training.api.app import create_app
 from services.model_training.config import Settings
+from services.model_training.job_records import (
+    RESTARTED,
+    JobRecords,
+    RecordError,
+    job_document,
+    job_from_document,
+)
 from services.model_training.jobs import JobRunner
 from services.model_training.service import open_store
-from services.model_training.store import Store
+from services.model_training.store import JOB_RECORDS_DIR, Store
 from teleassist.demonstration_io import (
     demonstration_from_dict,
     demonstration_to_csv,
@@ -188,7 +195,8 @@ class Api:
         )
         self.store = Store(self.settings.models_dir, self.settings.data_dir)
         self.report = self.store.load()
-        self.jobs = JobRunner(self.store).start()
+        self.records = JobRecords(self.settings.data_dir / JOB_RECORDS_DIR)
+        self.jobs = JobRunner(self.store, records=self.records).start()
         self.client = TestClient(create_app(self.settings, self.store, self.jobs))
 
     def files(self) -> dict[str, str]:
@@ -323,6 +331,94 @@ def test_train_fixed_k_and_bic_candidates(api: Api, planar_demos: list[Demonstra
     assert std < 0.05
     _, std_far = gmr_angle(model, surface, np.array([0.0, 0.6]))
     assert std_far > 0.25
+
+
+def test_training_jobs_outlive_a_restart_and_unfinished_ones_come_back_failed(
+    api: Api, planar_demos: list[Demonstration], caplog: pytest.LogCaptureFixture
+) -> None:
+    ids = [api.upload(demo)["id"] for demo in planar_demos[:4]]
+    body = {"model_id": "planar-ndt", "demonstrations": ids, "frames": ["surface"], "input_parts": ["position"],
+            "output_parts": ["angle"], "n_components": 2}
+    done = api.train(**body)
+    tampered = api.upload(planar_demos[4])["id"]  # changed on disk after the upload: its job fails when it runs
+    path = api.settings.data_dir / f"{tampered}.json"
+    path.write_bytes(path.read_bytes().replace(b'"planar-ndt-04"', b'"tampered-ndt"'))
+    failed = api.train(**{**body, "demonstrations": [tampered]})
+    assert (done["status"], failed["status"]) == ("succeeded", "failed"), (done, failed)
+    # A job that was running when the process died: its record says "running".
+    interrupted_id = "0" * 32
+    api.records.write(dataclasses.replace(api.jobs.get(done["id"]), id=interrupted_id, status="running",
+                                          finished_at=None, progress=0.4, model_version=None, result=None))
+    plans = {job["id"]: api.jobs.get(job["id"]).plan for job in (done, failed)}
+    api.jobs.stop()
+    # The store's own load passes over the records' folder without a word.
+    assert not any(JOB_RECORDS_DIR in line for line in Store(api.settings.models_dir, api.settings.data_dir)
+                   .load().skipped)
+
+    # Garbage beside the records: skipped with a reason, never fatal.
+    folder = api.records.directory
+    (folder / "notes.json").write_text("{ not json")
+    renamed = dataclasses.replace(api.jobs.get(done["id"]), id="2" * 32)
+    (folder / ("1" * 32 + ".json")).write_bytes(job_document(renamed))
+    (folder / ("3" * 32 + ".json")).write_text('{"format": "teleassist-training-job", "format_version": 9}')
+    with caplog.at_level(logging.WARNING, logger="services.model_training.job_records"):
+        restarted = JobRunner(api.store, records=JobRecords(folder)).start()
+    try:
+        skipped = [r.getMessage() for r in caplog.records if "skipping training-job record" in r.getMessage()]
+        assert len(skipped) == 3, skipped
+        assert any("not JSON" in m for m in skipped) and any("does not match the job id" in m for m in skipped)
+        assert any("of version 1" in m for m in skipped)
+        for job in (done, failed):
+            back = restarted.get(job["id"])
+            assert (back.status, back.message, back.model_version, back.result, back.finished_at) == (
+                job["status"], job["message"], job["model_version"], job["result"], job["finished_at"])
+            assert back.plan == plans[job["id"]]
+        interrupted = restarted.get(interrupted_id)
+        assert (interrupted.status, interrupted.message) == ("failed", RESTARTED)
+        assert interrupted.finished_at is not None
+        # ... and recorded so: the file says "failed" now.
+        assert json.loads((folder / f"{interrupted_id}.json").read_text())["status"] == "failed"
+    finally:
+        restarted.stop()
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"status": "paused"}, r"field 'status' must be one of"),
+        ({"progress": 1.5}, r"field 'progress' must be in \[0, 1\]"),
+        ({"id": "XYZ"}, r"field 'id' must be 32 lowercase hex digits"),
+        ({"model_version": True}, r"field 'model_version' must be int"),  # no bool for an int
+        ({"message": None}, r"field 'message' must be str"),
+        ({"plan": {"model_id": "m"}}, r"missing field 'params'"),
+    ],
+)
+def test_a_job_record_is_checked_field_by_field(api: Api, planar_demos: list[Demonstration], change, match) -> None:
+    ids = [api.upload(demo)["id"] for demo in planar_demos[:2]]
+    job = api.train(model_id="m", demonstrations=ids, frames=["surface"], input_parts=["position"],
+                    output_parts=["angle"], n_components=1)
+    stored = api.jobs.get(job["id"])
+    assert job_from_document(job_document(stored)) == stored  # the record round-trips
+    document = {**json.loads(job_document(stored)), **change}
+    with pytest.raises(RecordError, match=match):
+        job_from_document(json.dumps(document).encode())
+
+
+def test_forgotten_jobs_lose_their_records(tmp_path: Path, planar_demos: list[Demonstration]) -> None:
+    api = Api(tmp_path)
+    try:
+        api.jobs.stop()
+        api.jobs = JobRunner(api.store, records=api.records, max_kept=1).start()
+        api.client = TestClient(create_app(api.settings, api.store, api.jobs))
+        ids = [api.upload(demo)["id"] for demo in planar_demos[:2]]
+        body = {"model_id": "planar-ndt", "demonstrations": ids, "frames": ["surface"],
+                "input_parts": ["position"], "output_parts": ["angle"], "n_components": 1}
+        first, second = api.train(**body), api.train(**body)
+        names = sorted(path.stem for path in api.records.directory.glob("*.json"))
+        assert names == [second["id"]], (names, first["id"], second["id"])
+        assert api.client.get(f"/api/v1/training-jobs/{first['id']}").status_code == 404
+    finally:
+        api.close()
 
 
 def test_a_failing_job_reports_why_and_writes_no_model(api: Api, planar_demos: list[Demonstration]) -> None:
