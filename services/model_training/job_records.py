@@ -16,7 +16,8 @@ Document (``format`` ``teleassist-training-job``, ``format_version`` 1)::
      "plan": {"model_id": str, "demonstration_ids": [str], "space": str, "n_samples": int,
               "params": {"frames": [str], "input_parts": [str], "output_parts": [str],
                          "n_components": int|null, "n_components_candidates": [int], "criterion": str,
-                         "reg_covar": float, "init_params": str, "random_state": int}}}
+                         "reg_covar": float, "init_params": str, "random_state": int,
+                         "background_weight": float}}}
 """
 
 from __future__ import annotations
@@ -105,8 +106,9 @@ def job_from_document(data: bytes) -> Job:
     if not all(isinstance(k, int) and not isinstance(k, bool) for k in candidates):
         raise RecordError("field 'n_components_candidates' must be a list of integers")
     reg_covar = float(_field(params, "reg_covar", (int, float)))
-    if not math.isfinite(reg_covar):
-        raise RecordError("field 'reg_covar' must be finite")
+    background_weight = float(_field(params, "background_weight", (int, float)))
+    if not (math.isfinite(reg_covar) and 0.0 <= background_weight < 1.0):
+        raise RecordError("fields 'reg_covar' and 'background_weight' must be finite, the weight in [0, 1)")
     result = _field(document, "result", (dict,), optional=True)
     return Job(
         id=job_id,
@@ -119,6 +121,7 @@ def job_from_document(data: bytes) -> Job:
                 n_components_candidates=tuple(candidates), criterion=_field(params, "criterion", (str,)),
                 reg_covar=reg_covar, init_params=_field(params, "init_params", (str,)),
                 random_state=_field(params, "random_state", (int,)),
+                background_weight=background_weight,
             ),
             space=_field(plan, "space", (str,)),
             n_samples=_field(plan, "n_samples", (int,)),

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from teleassist.background import BACKGROUND_SPREAD, with_background
 from teleassist.demonstrations import Demonstration, local_data
 from teleassist.model_file import TaskModel
 from teleassist.spaces import StateSpace, space_from_name
@@ -96,6 +97,8 @@ class TrainingParams:
         Variance added to every covariance diagonal, in m^2 / rad^2.
     init_params : {"kmeans++", "time"}
     random_state : int
+    background_weight : float
+        Prior of the wide non-assistive component appended after EM (:mod:`teleassist.background`); 0: none.
     """
 
     frames: tuple[str, ...]
@@ -107,6 +110,7 @@ class TrainingParams:
     reg_covar: float = 1e-6
     init_params: str = "kmeans++"
     random_state: int = 0
+    background_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -131,6 +135,9 @@ class TrainingFit:
     converged : bool
     n_samples : int
         Samples of all demonstrations together.
+    weights, means, covariances : ndarray
+        The model's parameters: the estimator's, with the background component appended last if
+        ``background_weight`` asked for one (``n_components + 1`` components then).
     """
 
     space: StateSpace
@@ -143,6 +150,9 @@ class TrainingFit:
     n_iter: int
     converged: bool
     n_samples: int
+    weights: np.ndarray
+    means: np.ndarray
+    covariances: np.ndarray
 
 
 def fit_task_model(
@@ -195,6 +205,10 @@ def fit_task_model(
         n_components = pick(scores, key=scores.__getitem__)
     estimator = TPGMM(space, n_components, **fit_params).fit(X_local, phase)
     bic = estimator.bic(X_local)
+    parameters = (estimator.weights_, estimator.means_, estimator.covariances_)
+    if params.background_weight > 0.0:
+        parameters = with_background(space, X_local, *parameters, weight=params.background_weight,
+                                     reg_covar=params.reg_covar)
     fit = TrainingFit(
         space=space,
         estimator=estimator,
@@ -206,6 +220,9 @@ def fit_task_model(
         n_iter=int(estimator.n_iter_),
         converged=bool(estimator.converged_),
         n_samples=int(n_samples),
+        weights=np.asarray(parameters[0]),
+        means=np.asarray(parameters[1]),
+        covariances=np.asarray(parameters[2]),
     )
     numbers = [fit.log_likelihood, fit.bic, *(scores or {}).values()]
     if not all(math.isfinite(v) for v in numbers):
@@ -269,10 +286,11 @@ def build_task_model(
         "init_params": params.init_params,
         "random_state": params.random_state,
         "library_version": library_version(),
+        **({"background": {"weight": params.background_weight, "spread": BACKGROUND_SPREAD}}
+           if params.background_weight > 0.0 else {}),
         "created_at": created_at if created_at is not None else utc_now(),
     }
     training.update(extra or {})
-    estimator = fit.estimator
     return TaskModel(
         model_id=model_id,
         version=version,
@@ -280,9 +298,9 @@ def build_task_model(
         frame_names=tuple(params.frames),
         input_parts=tuple(params.input_parts),
         output_parts=tuple(params.output_parts),
-        weights=np.asarray(estimator.weights_),
-        means=np.asarray(estimator.means_),
-        covariances=np.asarray(estimator.covariances_),
+        weights=fit.weights,
+        means=fit.means,
+        covariances=fit.covariances,
         training=training,
     )
 
@@ -385,6 +403,7 @@ def plan_training(store: Store, request: TrainingJobCreate, max_training_samples
         reg_covar=request.reg_covar,
         init_params=request.init_params,
         random_state=request.random_state,
+        background_weight=request.background_weight,
     )
     return TrainingPlan(request.model_id, tuple(request.demonstrations), params, space, n_samples)
 

@@ -107,6 +107,11 @@ class TrainingJobCreate(Schema):
     )
     init_params: Literal["kmeans++", "time"] = Field(default="kmeans++", description="EM initialisation")
     random_state: Annotated[int, Field(ge=0, le=2**32 - 1)] = Field(default=0, description="seed of the fit")
+    background_weight: Annotated[float, Field(ge=0.0, lt=1.0, allow_inf_nan=False)] = Field(
+        default=0.0,
+        description="prior of a wide non-assistive component appended after EM (the data's Gaussian, 3 times "
+        "wider), so that assistance fades far from the demonstrations; 0: none, e.g. 0.001",
+    )
 
     @field_validator("demonstrations")
     @classmethod

@@ -421,6 +421,32 @@ def test_forgotten_jobs_lose_their_records(tmp_path: Path, planar_demos: list[De
         api.close()
 
 
+def test_a_background_component_makes_assistance_fade_far_from_the_demonstrations(
+    api: Api, planar_demos: list[Demonstration]
+) -> None:
+    ids = [api.upload(demo)["id"] for demo in planar_demos]
+    body = {"model_id": "planar-ndt", "demonstrations": ids, "frames": ["surface"], "input_parts": ["position"],
+            "output_parts": ["angle"], "n_components": 2, "init_params": "time"}
+    for bad in (1.0, -0.1, True, "0.1"):
+        response = api.client.post("/api/v1/training-jobs", json={**body, "background_weight": bad}, headers=AUTH)
+        assert response.status_code == 422, (bad, response.text)
+    plain = api.train(**body)
+    background = api.train(**body, background_weight=0.001)
+    assert (plain["status"], background["status"]) == ("succeeded", "succeeded")
+    assert background["result"]["n_components"] == 2  # the learned K; the file holds one more component
+    models = [load_task_model(api.settings.models_dir / "planar-ndt" / f"v{v}.json") for v in (1, 2)]
+    assert [m.weights.shape for m in models] == [(2,), (3,)]
+    np.testing.assert_allclose(models[1].weights, [*(0.999 * models[0].weights), 0.001], rtol=1e-12)
+    assert models[1].training["background"] == {"weight": 0.001, "spread": 3.0}
+    assert "background" not in models[0].training
+    surface = np.array([0.3, -0.2, 0.4])
+    (near_angle, near_std), (bg_near_angle, bg_near_std) = (gmr_angle(m, surface, np.array([0.0, 0.05]))
+                                                            for m in models)
+    assert angle_difference(near_angle, bg_near_angle) < 1e-3 and bg_near_std < 1.2 * near_std
+    far = [gmr_angle(m, surface, np.array([0.0, 4.0]))[1] for m in models]  # far beyond the demonstrations
+    assert far[1] > 2.0 * far[0], far
+
+
 def test_a_failing_job_reports_why_and_writes_no_model(api: Api, planar_demos: list[Demonstration]) -> None:
     summary = api.upload(planar_demos[0])
     path = api.settings.data_dir / f"{summary['id']}.json"
