@@ -120,8 +120,6 @@ class TrainingFit:
     Attributes
     ----------
     space : StateSpace
-    estimator : TPGMM
-        The fitted estimator (``weights_``, ``means_``, ``covariances_``).
     n_components : int
     criterion : {"fixed", "bic", "heldout"}
         How K was chosen ("fixed": it was given).
@@ -136,12 +134,11 @@ class TrainingFit:
     n_samples : int
         Samples of all demonstrations together.
     weights, means, covariances : ndarray
-        The model's parameters: the estimator's, with the background component appended last if
+        The model's parameters: the fitted TP-GMM's, with the background component appended last if
         ``background_weight`` asked for one (``n_components + 1`` components then).
     """
 
     space: StateSpace
-    estimator: TPGMM
     n_components: int
     criterion: str
     scores: dict[int, float] | None
@@ -211,7 +208,6 @@ def fit_task_model(
                                      reg_covar=params.reg_covar)
     fit = TrainingFit(
         space=space,
-        estimator=estimator,
         n_components=int(n_components),
         criterion=criterion,
         scores=scores,
