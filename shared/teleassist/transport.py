@@ -97,8 +97,10 @@ class ZenohOptions:
         A Zenoh json5 configuration file, applied first; the settings above override it.
     ingress_limits : sequence of (str, float), default=()
         ``(key_expr, hz)``: puts arriving on ``key_expr`` faster than ``hz`` are dropped by Zenoh's downsampling
-        interceptor on the way in (the newest sample after each ``1 / hz`` passes), before any Python code runs
-        for them: for a process that only watches a 1 kHz stream. Added to the downsampling of the file, if any.
+        interceptor on the way in, before any Python code runs for them (the first sample to arrive ``1 / hz``
+        after the last one let through passes; a dropped one is never delivered later, so the last of a burst may
+        be lost): for a process that only watches a continuous stream. Added to the downsampling of the file, if
+        any.
     """
 
     mode: str | None = "peer"
