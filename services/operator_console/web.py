@@ -5,6 +5,7 @@ CDN, no outside request):
 
 =================================  ==========================================================================
 ``GET /``                          the page (``static/index.html``, ``console.js``, ``console.css``)
+``GET|POST|DELETE /api/session``   whether the page is signed in; sign in (``{"token"}``); sign out
 ``WS  /ws``                        the page's channel: state out at ``ui_rate_hz``, the operator's input in
 ``GET /viewer/``                   viser's client (the 3D view, in an iframe of the page)
 ``WS  /viewer/ws``                 relayed to the viser server, which listens on 127.0.0.1 on a port of its own
@@ -20,13 +21,18 @@ CDN, no outside request):
 ``GET /healthz``                   liveness
 =================================  ==========================================================================
 
-The API token of model-training stays in the console (TELEASSIST_API_TOKEN); the browser never sees it. The
-page's requests are guarded against other web sites: the ``Host`` header must be one of ``allowed_hosts``,
-the page's websocket and mutating requests must come from the page's own origin, and bodies must be JSON (so that
-a cross-site form cannot post them). The 3D view's websocket carries a per-instance token instead, handed to the
-page in its ``hello``: its iframe is loaded from the other loopback name (127.0.0.1 and localhost are two sites to
-the browser, so the view gets a renderer process of its own, and its software-rendered WebGL frames, where there is
-no GPU, cannot stall the page's input; see ``static/console.js``).
+The API token of model-training stays in the console (TELEASSIST_API_TOKEN); the browser never sees it back.
+Everything but the page's static files, ``/viewer/`` and ``/healthz`` needs a signed-in session: the operator
+types the API token once into the page's sign-in form (``POST /api/session``, compared in constant time), and the
+console answers with a signed session cookie (HttpOnly, SameSite=Strict, 12 h; see :class:`Sessions`), which
+survives a restart of the console and is revoked by signing out. Without it the API answers 401 and the page's
+websocket is refused; a signed-out or expired session's websocket is closed (code 4401). The page's requests are
+also guarded against other web sites: the ``Host`` header must be one of ``allowed_hosts``, the page's websocket
+and mutating requests must come from the page's own origin, and bodies must be JSON (so that a cross-site form
+cannot post them). The 3D view's websocket carries a per-instance token instead, handed to the page in its
+``hello`` (so only to a signed-in page): its iframe is loaded from the other loopback name (127.0.0.1 and
+localhost are two sites to the browser, so the view gets a renderer process of its own, and its
+software-rendered WebGL frames, where there is no GPU, cannot stall the page's input; see ``static/console.js``).
 
 Messages on ``/ws`` (JSON):
 
@@ -40,7 +46,10 @@ Messages on ``/ws`` (JSON):
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
+import hashlib
+import hmac
 import io
 import ipaddress
 import json
@@ -48,7 +57,7 @@ import logging
 import secrets
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
@@ -75,7 +84,7 @@ from services.operator_console.training_client import TrainingApiError, Training
 from teleassist.keys import Keys
 from teleassist.transport import zenoh_config
 
-__all__ = ["STATIC_DIR", "WebOptions", "allowed_hosts_for", "create_app", "run_web"]
+__all__ = ["SESSION_MAX_AGE_S", "STATIC_DIR", "Sessions", "WebOptions", "allowed_hosts_for", "create_app", "run_web"]
 
 logger = logging.getLogger("teleassist.operator_console.web")
 
@@ -84,6 +93,9 @@ VISER_CLIENT = Path(viser.__file__).resolve().parent / "client" / "build" / "ind
 SERVER_START_TIMEOUT_S = 10.0
 SHUTDOWN_TIMEOUT_S = 5.0
 MAX_MESSAGE_BYTES = 64 * 1024  # largest message accepted from the page on /ws
+SESSION_MAX_AGE_S = 12 * 3600.0  # a sign-in lasts this long, in s
+SIGN_IN_FAILURE_DELAY_S = 0.5  # a wrong token is answered this late, in s (slows guessing; tokens are >= 16 chars)
+CLOSE_SIGNED_OUT = 4401  # websocket close code of a page whose session ended
 
 
 @dataclass(frozen=True)
@@ -94,6 +106,8 @@ class WebOptions:
     ----------
     viser_port : int
         Where the viser server listens on 127.0.0.1.
+    sign_in_token : str or None
+        The secret the operator signs in with (the API token); None: nobody can sign in.
     allowed_hosts : tuple of str
         Accepted ``Host`` header names (``"*"``: any).
     ui_rate_hz : float
@@ -103,6 +117,7 @@ class WebOptions:
     """
 
     viser_port: int
+    sign_in_token: str | None = field(default=None, repr=False)
     allowed_hosts: tuple[str, ...] = ("127.0.0.1", "localhost", "[::1]")
     ui_rate_hz: float = 20.0
     frame: str = "surface"
@@ -169,6 +184,91 @@ class _RefusedError(Exception):
         self.detail = detail
 
 
+class Sessions:
+    """Signed sessions of the operator's page: issued on sign-in with the API token, checked on every request.
+
+    A session is the cookie value ``<issued>.<nonce>.<mac>``: the issue time (s since the epoch), 16 random bytes
+    and an HMAC-SHA256 of both under a key derived from the token, so it needs no server-side storage and survives a
+    restart of the console; changing the token ends every session. Signing out revokes the nonce (kept in memory
+    until the session would have expired) and the page forgets the cookie.
+
+    Parameters
+    ----------
+    token : str or None
+        The secret the operator signs in with; None: every sign-in is refused.
+    max_age_s : float, default=SESSION_MAX_AGE_S
+        Lifetime of a session, in s.
+    clock : callable, default=time.time
+        Wall-clock time in s (tests pass their own).
+    """
+
+    def __init__(self, token: str | None, max_age_s: float = SESSION_MAX_AGE_S, clock: Any = time.time) -> None:
+        self._token = token.encode("utf-8") if token else None
+        self._key = hmac.new(self._token, b"teleassist operator console session v1", hashlib.sha256).digest() \
+            if self._token else None
+        self.max_age_s = max_age_s
+        self._clock = clock
+        self._revoked: dict[str, float] = {}  # nonce -> expiry
+        self._lock = threading.Lock()
+
+    @property
+    def enabled(self) -> bool:
+        """Whether anyone can sign in (a token is configured)."""
+        return self._key is not None
+
+    def _mac(self, issued: str, nonce: str) -> str:
+        if self._key is None:  # callers check first
+            raise RuntimeError("no sign-in token configured")
+        digest = hmac.new(self._key, f"{issued}.{nonce}".encode("ascii"), hashlib.sha256).digest()
+        return base64.urlsafe_b64encode(digest).rstrip(b"=").decode("ascii")
+
+    def sign_in(self, given: str) -> str | None:
+        """A new session's cookie value if ``given`` is the token (constant-time comparison), else None."""
+        if self._token is None or not isinstance(given, str):
+            return None
+        if not secrets.compare_digest(given.strip().encode("utf-8"), self._token):
+            return None
+        issued, nonce = str(int(self._clock())), secrets.token_urlsafe(16)
+        return f"{issued}.{nonce}.{self._mac(issued, nonce)}"
+
+    def check(self, value: str | None) -> str | None:
+        """The session's nonce if ``value`` is a valid, unexpired, unrevoked session, else None."""
+        if self._key is None or not value or len(value) > 200:
+            return None
+        parts = value.split(".")
+        if len(parts) != 3 or not parts[0].isdigit():
+            return None
+        issued, nonce, mac = parts
+        try:
+            expected = self._mac(issued, nonce)
+        except UnicodeEncodeError:
+            return None
+        if not secrets.compare_digest(mac.encode("ascii", "replace"), expected.encode("ascii")):
+            return None
+        now = self._clock()
+        if not (now - self.max_age_s <= int(issued) <= now + 60.0):  # expired, or from the future
+            return None
+        with self._lock:
+            if nonce in self._revoked:
+                return None
+        return nonce
+
+    def sign_out(self, value: str | None) -> None:
+        """Revoke the session ``value`` (nothing if it is not a valid one)."""
+        nonce = self.check(value)
+        if nonce is None:
+            return
+        now = self._clock()
+        with self._lock:
+            self._revoked = {n: t for n, t in self._revoked.items() if t > now}
+            self._revoked[nonce] = int(value.split(".")[0]) + self.max_age_s
+
+
+def session_cookie_name(port: int | None) -> str:
+    """The session cookie's name: per port, as browsers share cookies between the ports of one host."""
+    return f"teleassist_console_{port or 0}"
+
+
 # ------------------------------------------------------------------------------------------------------------------
 # The application
 # ------------------------------------------------------------------------------------------------------------------
@@ -198,10 +298,19 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
                                 "(env TELEASSIST_API_URL) and TELEASSIST_API_TOKEN")
         return client
 
-    def guarded(handler):
+    sessions = Sessions(options.sign_in_token)
+
+    def session_of(connection: Request | WebSocket) -> str | None:
+        """The nonce of the connection's valid session, or None."""
+        return sessions.check(connection.cookies.get(session_cookie_name(connection.url.port)))
+
+    def guarded(handler, signed_in: bool = True):
         async def endpoint(request: Request) -> Response:
             if request.method not in ("GET", "HEAD") and not _same_origin(request.headers):
                 return _error(403, "cross-origin request refused")
+            if signed_in and session_of(request) is None:
+                return _error(401, "sign in first: open the console's page and enter the API token "
+                              "(TELEASSIST_API_TOKEN), or POST /api/session {\"token\": ...}")
             try:
                 return JSONResponse(await handler(request))
             except _RefusedError as exc:
@@ -224,6 +333,38 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
 
     async def healthz(request: Request) -> Response:
         return JSONResponse({"status": "ok", "service": "operator-console", "instance": instance})
+
+    async def session(request: Request) -> Response:
+        name = session_cookie_name(request.url.port)
+        if request.method == "GET":
+            return JSONResponse({"signed_in": session_of(request) is not None, "enabled": sessions.enabled})
+        if request.method == "DELETE":
+            sessions.sign_out(request.cookies.get(name))
+            response = JSONResponse({"signed_in": False, "enabled": sessions.enabled})
+            response.delete_cookie(name, path="/", httponly=True, samesite="strict")
+            return response
+        if not _same_origin(request.headers):
+            return _error(403, "cross-origin request refused")
+        try:
+            body = await _json_body(request)
+        except _RefusedError as exc:
+            return _error(exc.status, exc.detail)
+        token = body.get("token")
+        if not isinstance(token, str) or not token:
+            return _error(422, "token must be a non-empty string (the API token, TELEASSIST_API_TOKEN)")
+        value = sessions.sign_in(token)
+        if value is None:
+            await asyncio.sleep(SIGN_IN_FAILURE_DELAY_S)
+            client_host = request.client.host if request.client else "?"
+            logger.warning("a sign-in with a wrong token was refused (from %s)", client_host)
+            detail = "wrong token" if sessions.enabled else \
+                "signing in is disabled: the console was started without TELEASSIST_API_TOKEN"
+            return _error(401, detail)
+        response = JSONResponse({"signed_in": True, "enabled": True})
+        response.set_cookie(name, value, max_age=int(sessions.max_age_s), path="/", httponly=True,
+                            samesite="strict", secure=request.url.scheme == "https")
+        logger.info("the operator signed in (from %s)", request.client.host if request.client else "?")
+        return response
 
     async def status(request: Request) -> dict:
         return teleop.snapshot()
@@ -291,18 +432,29 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
         if not _same_origin(ws.headers):
             await ws.close(code=1008, reason="cross-origin websocket refused")
             return
+        nonce = session_of(ws)
+        if nonce is None:
+            await ws.close(code=1008, reason="sign in first")
+            return
+        cookie = ws.cookies.get(session_cookie_name(ws.url.port))
+
+        def still_signed_in() -> bool:
+            return sessions.check(cookie) is not None
+
         await ws.accept()
         client_id = secrets.token_hex(6)
         await ws.send_text(json.dumps({"type": "hello", "client": client_id, "instance": instance,
                                        "viewer_token": viewer_token}))
-        sender = asyncio.create_task(_send_states(ws, teleop, client_id, options.ui_rate_hz))
+        sender = asyncio.create_task(_send_states(ws, teleop, client_id, options.ui_rate_hz, still_signed_in))
         try:
             while True:
                 text = await ws.receive_text()
+                if not still_signed_in():  # signed out (or expired) meanwhile: nothing more is applied
+                    break
                 reply = _handle_page_message(teleop, client_id, text)
                 if reply is not None:
                     await ws.send_text(json.dumps(reply))
-        except WebSocketDisconnect:
+        except (WebSocketDisconnect, RuntimeError):  # RuntimeError: closed by the sender (signed out)
             pass
         finally:
             teleop.inputs.remove(client_id)
@@ -324,6 +476,7 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
         Route("/viewer/", viewer),
         WebSocketRoute("/viewer/ws", ws_viewer),
         WebSocketRoute("/ws", ws_page),
+        Route("/api/session", session, methods=["GET", "POST", "DELETE"]),
         Route("/api/status", guarded(status)),
         Route("/api/models", guarded(models)),
         Route("/api/active-model", guarded(active_model), methods=["PUT", "DELETE"]),
@@ -365,12 +518,19 @@ def _handle_page_message(teleop: Teleop, client_id: str, text: str) -> dict | No
     return None
 
 
-async def _send_states(ws: WebSocket, teleop: Teleop, client_id: str, rate_hz: float) -> None:
-    """Send the page its state at ``rate_hz``, paced by deadlines, until the socket closes."""
+async def _send_states(ws: WebSocket, teleop: Teleop, client_id: str, rate_hz: float,
+                       signed_in: Any = lambda: True) -> None:
+    """Send the page its state at ``rate_hz``, paced by deadlines, until the socket closes or ``signed_in()`` is
+    false (then the socket is closed with :data:`CLOSE_SIGNED_OUT`)."""
     loop = asyncio.get_running_loop()
     period = 1.0 / rate_hz
     next_t = loop.time()
     while ws.client_state == WebSocketState.CONNECTED:
+        if not signed_in():
+            teleop.inputs.remove(client_id)
+            with contextlib.suppress(Exception):
+                await ws.close(code=CLOSE_SIGNED_OUT, reason="signed out")
+            return
         snapshot = teleop.snapshot(client_id)
         snapshot["type"] = "state"
         await ws.send_text(json.dumps(snapshot))
@@ -454,6 +614,11 @@ def run_web(config: Any, stop: threading.Event) -> int:
         0 after a clean stop; 1 if the HTTP server could not start (e.g. the port is taken).
     """
     keys = Keys(config.namespace)
+    if not config.api_token:
+        logger.error("the web console needs TELEASSIST_API_TOKEN: the operator signs in to the page with it "
+                     "(the token of model-training; generate one with: python -c 'import secrets; "
+                     "print(secrets.token_urlsafe(32))')")
+        return 1
     if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
         # uvicorn logs every websocket's URL (the 3D view's carries its token) and viser's websockets server every
         # connection: only with --log-level DEBUG.
@@ -470,8 +635,8 @@ def run_web(config: Any, stop: threading.Event) -> int:
     viser_server = _start_viser()
     updater = SceneUpdater(viser_server, teleop.scene_view, robot=config.robot, rate_hz=20.0)
     teleop.viewer_status = updater.status
-    options = WebOptions(viser_port=viser_server.get_port(), allowed_hosts=allowed_hosts_for(config.web_host),
-                         frame=config.frame)
+    options = WebOptions(viser_port=viser_server.get_port(), sign_in_token=config.api_token.strip(),
+                         allowed_hosts=allowed_hosts_for(config.web_host), frame=config.frame)
     app = create_app(teleop, client, options)
     server = uvicorn.Server(uvicorn.Config(
         app, host=config.web_host, port=config.web_port, log_config=None, access_log=False, lifespan="off",

@@ -554,6 +554,9 @@ def test_baxter_visual_model_matches_pinocchios_urdf_parser():
             assert type(mine.geometry) is type(theirs.geometry), theirs.name
 
 
+WEB_TOKEN = "test-console-sign-in-token-5c2a"
+
+
 @pytest.mark.filterwarnings("ignore:Using .httpx. with .starlette.testclient. is deprecated")
 def test_web_app_refuses_other_sites_hosts_and_bodies():
     from starlette.testclient import TestClient
@@ -564,12 +567,14 @@ def test_web_app_refuses_other_sites_hosts_and_bodies():
     assert allowed_hosts_for("127.0.0.1") == allowed_hosts_for("localhost")
     assert allowed_hosts_for("0.0.0.0") == ("*",)
     teleop = Teleop(Keys("console-web-guards"))
-    app = create_app(teleop, None, WebOptions(viser_port=9, allowed_hosts=allowed_hosts_for("127.0.0.1")))
+    app = create_app(teleop, None, WebOptions(viser_port=9, sign_in_token=WEB_TOKEN,
+                                              allowed_hosts=allowed_hosts_for("127.0.0.1")))
     client = TestClient(app, base_url="http://127.0.0.1:8080")
     page = client.get("/")
     assert page.status_code == 200 and 'src="/static/console.js"' in page.text
     assert client.get("/static/console.js").status_code == 200
     assert "viser" in client.get("/viewer/").text.lower()
+    assert client.post("/api/session", json={"token": WEB_TOKEN}).status_code == 200
     snapshot = client.get("/api/status").json()
     assert snapshot["arm"] is None and snapshot["space"] is None
     assert any("no arm state received yet" in n["text"] for n in snapshot["notices"])

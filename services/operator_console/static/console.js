@@ -4,6 +4,10 @@
 // INPUT_HZ: a jog twist (vx, vy, vz, wx, wy, wz) in [-1, 1] from the keyboard, the gamepad and the on-screen pad,
 // the dead-man switch and "fine". The console integrates the twist into the command (jog.py); a page that goes
 // quiet for longer than the console's input timeout counts as a released dead-man.
+//
+// Everything but the page itself needs a session: the operator signs in with the API token (POST /api/session;
+// the console sets an HttpOnly cookie the page never sees). A 401 from the API, or the websocket closed with 4401
+// (signed out elsewhere, expired), brings the sign-in form back.
 "use strict";
 
 const INPUT_HZ = 30;
@@ -38,7 +42,7 @@ const KEYMAP = {
 function isTyping(target) {
   if (!target || !target.tagName) return false;
   const tag = target.tagName.toLowerCase();
-  return (tag === "input" && target.type === "text") || tag === "textarea" || tag === "select";
+  return (tag === "input" && (target.type === "text" || target.type === "password")) || tag === "textarea" || tag === "select";
 }
 
 function onKey(event) {
@@ -263,17 +267,86 @@ function showSettings(settings) {
 // ---------------------------------------------------------------------------------------------------------------
 // State from the console
 // ---------------------------------------------------------------------------------------------------------------
+// ---------------------------------------------------------------------------------------------------------------
+// Session: sign in, sign out, and what a 401 means
+// ---------------------------------------------------------------------------------------------------------------
+function showSignIn(reason) {
+  document.body.dataset.auth = "signed-out";
+  releaseAll();
+  setLatched(false);
+  $("signin").classList.remove("hidden");
+  $("signin-error").textContent = reason || "";
+  $("signin-token").focus();
+  if (ui.ws) { const ws = ui.ws; ui.ws = null; ws.onclose = null; ws.close(); }
+  document.body.dataset.ws = "closed";
+  setPill("conn", "signed out", "err");
+}
+
+function signedIn() {
+  document.body.dataset.auth = "signed-in";
+  $("signin").classList.add("hidden");
+  $("signin-error").textContent = "";
+  if (!ui.ws) connect();
+}
+
+// Whether this page holds a session: true, false, or null when the console does not answer.
+async function checkSession() {
+  try {
+    const response = await fetch("/api/session", { cache: "no-store" });
+    if (!response.ok) return null;
+    return (await response.json()).signed_in === true;
+  } catch (err) {
+    return null;
+  }
+}
+
+$("signin-form").addEventListener("submit", async (event) => {
+  event.preventDefault();
+  const field = $("signin-token");
+  $("signin-submit").disabled = true;
+  try {
+    const response = await fetch("/api/session", {
+      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ token: field.value }),
+    });
+    const data = await response.json().catch(() => ({}));
+    if (response.ok) { field.value = ""; signedIn(); }
+    else $("signin-error").textContent = data.detail || `HTTP ${response.status}`;
+  } catch (err) {
+    $("signin-error").textContent = `the console does not answer: ${err.message}`;
+  } finally {
+    $("signin-submit").disabled = false;
+  }
+});
+
+$("sign-out").addEventListener("click", async () => {
+  pause();
+  try { await fetch("/api/session", { method: "DELETE" }); } catch (err) { /* the form comes back anyway */ }
+  showSignIn("signed out");
+});
+
+async function start() {
+  const state = await checkSession();
+  if (state === true) signedIn();
+  else if (state === false) showSignIn();
+  else { setPill("conn", "console unreachable: retrying", "err"); setTimeout(start, 1000); }
+}
+
 function connect() {
   const proto = location.protocol === "https:" ? "wss://" : "ws://";
   const ws = new WebSocket(proto + location.host + "/ws");
   ui.ws = ws;
   ws.onopen = () => { document.body.dataset.ws = "open"; setPill("conn", "console connected", "ok"); };
-  ws.onclose = () => {
+  ws.onclose = async (event) => {
+    if (ui.ws !== ws) return;
+    ui.ws = null;
     document.body.dataset.ws = "closed";
     setPill("conn", "console disconnected: retrying", "err");
     $("viewer-overlay").textContent = "console disconnected: retrying…";
     $("viewer-overlay").classList.remove("hidden");
-    setTimeout(connect, 1000);
+    // Refused or closed for want of a session (a refused handshake shows only as 1006): ask the console.
+    const session = event.code === 4401 ? false : await checkSession();
+    if (session === false) { showSignIn(event.code === 4401 ? "the session ended: sign in again" : ""); return; }
+    setTimeout(() => { if (!ui.ws && document.body.dataset.auth === "signed-in") connect(); }, 1000);
   };
   ws.onmessage = (event) => {
     const message = JSON.parse(event.data);
@@ -470,6 +543,7 @@ async function api(method, path, body) {
   if (body !== undefined) { init.headers["Content-Type"] = "application/json"; init.body = JSON.stringify(body); }
   const response = await fetch(path, init);
   const data = await response.json().catch(() => ({}));
+  if (response.status === 401) showSignIn("the session ended: sign in again");
   if (!response.ok) throw new Error(data.detail || `HTTP ${response.status}`);
   return data;
 }
@@ -619,6 +693,8 @@ async function followJob(id) {
 }
 
 // Other pages (or tools) may change the models and demonstrations: look again now and then.
-setInterval(() => { if (!document.hidden && ui.hello) { refreshModels(); refreshDemos(); } }, 15000);
+setInterval(() => {
+  if (!document.hidden && ui.hello && document.body.dataset.auth === "signed-in") { refreshModels(); refreshDemos(); }
+}, 15000);
 
-connect();
+start();

@@ -1,0 +1,154 @@
+"""The operator console's sign-in: every API call, the page's websocket and the 3D view's token need a session
+made from the API token; a local process without it gets 401 (Starlette's TestClient on the real application)."""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import pytest
+from starlette.websockets import WebSocketDisconnect
+
+from services.operator_console.teleop import Teleop
+from services.operator_console.web import (
+    CLOSE_SIGNED_OUT,
+    Sessions,
+    WebOptions,
+    allowed_hosts_for,
+    create_app,
+    session_cookie_name,
+)
+from teleassist.keys import Keys
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", DeprecationWarning)  # starlette's note on httpx2 (not installed here)
+    from starlette.testclient import TestClient
+
+pytestmark = pytest.mark.filterwarnings("ignore:Using .httpx. with .starlette.testclient. is deprecated")
+
+TOKEN = "test-console-auth-token-0b7f3e"
+BASE = "http://127.0.0.1:8080"
+ORIGIN = {"Origin": BASE}
+COOKIE = session_cookie_name(8080)
+
+# Every route of the console's API except /api/session: (method, path, JSON body).
+API_CALLS = [
+    ("GET", "/api/status", None),  # the state the page shows (the arm's pose, the model)
+    ("GET", "/api/models", None),  # model-training's models, read with the console's token
+    ("GET", "/api/demonstrations", None),  # recorded demonstrations
+    ("PUT", "/api/active-model", {"model_id": "other-robot", "version": None}),  # switch the model
+    ("DELETE", "/api/active-model", None),  # clear it
+    ("POST", "/api/recording/start", {"name": "x"}),  # recording
+    ("POST", "/api/recording/upload", {}),
+    ("POST", "/api/training-jobs", {"model_id": "m", "demonstrations": ["d"]}),  # a training
+    ("GET", "/api/training-jobs/abc", None),  # follow one
+]
+
+
+def make_client(token: str | None = TOKEN) -> tuple[TestClient, Teleop]:
+    teleop = Teleop(Keys("console-auth"))
+    app = create_app(teleop, None, WebOptions(viser_port=9, sign_in_token=token,
+                                              allowed_hosts=allowed_hosts_for("127.0.0.1")))
+    return TestClient(app, base_url=BASE), teleop
+
+
+def call(client: TestClient, method: str, path: str, body: dict | None, **kwargs):
+    return client.request(method, path, json=body, **kwargs) if body is not None else \
+        client.request(method, path, **kwargs)
+
+
+def test_without_a_session_every_call_is_refused_and_health_stays_open():
+    client, _ = make_client()
+    for method, path, body in API_CALLS:
+        response = call(client, method, path, body, headers=ORIGIN)
+        assert response.status_code == 401, (method, path, response.text)
+        assert "sign in first" in response.json()["detail"]
+    assert client.get("/healthz").json()["status"] == "ok"
+    assert client.get("/").status_code == 200  # the page itself, with its sign-in form
+    assert 'id="signin-form"' in client.get("/").text
+    assert client.get("/api/session").json() == {"signed_in": False, "enabled": True}
+    with pytest.raises(WebSocketDisconnect) as closed, client.websocket_connect("ws://127.0.0.1:8080/ws",
+                                                                                headers=ORIGIN):
+        pass
+    assert (closed.value.code, closed.value.reason) == (1008, "sign in first")
+
+
+def test_sign_in_refuses_wrong_tokens_and_other_sites():
+    client, _ = make_client()
+    wrong = client.post("/api/session", json={"token": TOKEN + "x"}, headers=ORIGIN)
+    assert wrong.status_code == 401 and wrong.json()["detail"] == "wrong token" and COOKIE not in wrong.cookies
+    assert client.post("/api/session", json={"token": TOKEN[:-1]}).status_code == 401  # a prefix
+    missing = client.post("/api/session", json={})
+    assert missing.status_code == 422 and "token must be a non-empty string" in missing.json()["detail"]
+    form = client.post("/api/session", content=f"token={TOKEN}".encode(),
+                       headers={"Content-Type": "application/x-www-form-urlencoded"})
+    assert form.status_code == 415  # a cross-site form cannot sign anyone in
+    other = client.post("/api/session", json={"token": TOKEN}, headers={"Origin": "http://evil.example"})
+    assert other.status_code == 403 and other.json()["detail"] == "cross-origin request refused"
+    assert client.get("/api/status").status_code == 401
+
+
+def test_a_signed_in_page_is_served_until_it_signs_out():
+    client, teleop = make_client()
+    signed = client.post("/api/session", json={"token": TOKEN}, headers=ORIGIN)
+    assert signed.status_code == 200 and signed.json()["signed_in"] is True
+    header = signed.headers["set-cookie"]
+    assert header.startswith(f"{COOKIE}=") and "HttpOnly" in header and "SameSite=strict" in header
+    assert "Path=/" in header and TOKEN not in header  # a session, not the token
+    value = client.cookies[COOKIE]
+    assert client.get("/api/session").json()["signed_in"] is True
+    for method, path, body in API_CALLS:
+        response = call(client, method, path, body, headers=ORIGIN)
+        # Past the sign-in: what the console answers without model-training or an arm state.
+        assert response.status_code in (200, 409, 503), (method, path, response.text)
+    assert client.get("/api/status").json()["space"] is None
+    with client.websocket_connect("ws://127.0.0.1:8080/ws", headers=ORIGIN) as ws:
+        hello = ws.receive_json()
+        assert hello["type"] == "hello" and len(hello["viewer_token"]) >= 16
+        ws.send_text('{"type": "input", "twist": [0, 0, 0, 0, 0, 1], "deadman": true, "source": "keyboard"}')
+        deadline = time.monotonic() + 10.0
+        while teleop.inputs.latest(hello["client"]) is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert teleop.inputs.latest(hello["client"]) is not None
+        # Signing out (here from the same browser) closes the open page's channel and drops its input.
+        out = client.delete("/api/session", headers=ORIGIN)
+        assert out.json()["signed_in"] is False and COOKIE not in client.cookies
+        with pytest.raises(WebSocketDisconnect) as closed:
+            while True:
+                ws.receive_json()
+        assert closed.value.code == CLOSE_SIGNED_OUT
+    assert teleop.inputs.latest(hello["client"]) is None
+    # The old cookie, replayed, is revoked.
+    client.cookies.set(COOKIE, value)
+    replay = client.get("/api/status")
+    assert replay.status_code == 401
+
+
+def test_forged_expired_and_foreign_sessions_are_refused():
+    now = [1_800_000_000.0]
+    sessions = Sessions(TOKEN, max_age_s=3600.0, clock=lambda: now[0])
+    value = sessions.sign_in(TOKEN)
+    assert value is not None and sessions.check(value) is not None
+    issued, nonce, mac = value.split(".")
+    cases = [
+        f"{int(issued) + 1}.{nonce}.{mac}",  # a later issue time under the old MAC
+        f"{issued}.{nonce}x.{mac}",  # another nonce
+        f"{issued}.{nonce}.{mac[:-1]}A" if not mac.endswith("A") else f"{issued}.{nonce}.{mac[:-1]}B",  # MAC bit
+        f"{issued}.{nonce}",  # no MAC
+        "", "a.b.c", "1.2.3.4", "x" * 500,  # malformed
+        Sessions("another-token-for-another-console").sign_in("another-token-for-another-console"),
+    ]
+    for forged in cases:
+        assert sessions.check(forged) is None, forged
+    now[0] += 3599.0
+    assert sessions.check(value) is not None
+    now[0] += 2.0
+    assert sessions.check(value) is None, "expired"
+    assert Sessions(None).sign_in("") is None and Sessions(None).check(value) is None
+
+
+def test_without_a_token_nobody_can_sign_in():
+    client, _ = make_client(token=None)
+    refused = client.post("/api/session", json={"token": TOKEN})
+    assert refused.status_code == 401 and "started without TELEASSIST_API_TOKEN" in refused.json()["detail"]
+    assert client.get("/api/status").status_code == 401
