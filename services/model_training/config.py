@@ -3,14 +3,17 @@
 Every setting has an environment fallback ``TELEASSIST_<NAME>`` (``TELEASSIST_PORT``, ``TELEASSIST_MODELS_DIR``,
 ...); values given explicitly (the command line) win over the environment. The API token comes from
 ``TELEASSIST_API_TOKEN`` or from the file named by ``TELEASSIST_API_TOKEN_FILE`` (a Docker or Kubernetes secret),
-never from the command line (it would show in the process list). The service refuses to start without a token,
-with a token shorter than :data:`MIN_TOKEN_LENGTH` characters, or with a well-known placeholder.
+never from the command line (it would show in the process list). An optional read-only token, for clients that only
+read (``GET``), comes from ``TELEASSIST_API_READ_TOKEN`` or ``TELEASSIST_API_READ_TOKEN_FILE``. The service refuses
+to start without an API token, with a token shorter than :data:`MIN_TOKEN_LENGTH` characters, with a well-known
+placeholder, or with a read-only token equal to the API token.
 """
 
 from __future__ import annotations
 
 import logging
 import re
+import secrets
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -111,6 +114,11 @@ class Settings(BaseSettings):
         Bearer token of the mutating endpoints (from ``TELEASSIST_API_TOKEN`` or ``api_token_file``).
     api_token_file : Path or None
         File holding the token (surrounding whitespace is ignored).
+    api_read_token : SecretStr or None
+        Bearer token that reads but changes nothing (``TELEASSIST_API_READ_TOKEN`` or ``api_read_token_file``);
+        None: reads take the API token.
+    api_read_token_file : Path or None
+        File holding the read-only token.
     max_body_size : int
         Largest accepted request body, in bytes; larger ones get 413.
     max_queued_jobs : int
@@ -136,6 +144,8 @@ class Settings(BaseSettings):
     default_active_model: str | None = None
     api_token: SecretStr | None = None
     api_token_file: Path | None = None
+    api_read_token: SecretStr | None = None
+    api_read_token_file: Path | None = None
     max_body_size: Annotated[int, Field(ge=1024, le=2**31)] = DEFAULT_MAX_BODY_SIZE
     max_queued_jobs: Annotated[int, Field(ge=1, le=1024)] = 16
     max_training_samples: Annotated[int, Field(ge=2, le=10_000_000)] = 1_000_000
@@ -175,31 +185,20 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _token(self) -> Settings:
-        if self.api_token is not None and self.api_token_file is not None:
-            raise ValueError(
-                "api_token: set TELEASSIST_API_TOKEN or TELEASSIST_API_TOKEN_FILE (--api-token-file), not both"
-            )
-        if self.api_token_file is not None:
-            try:
-                text = self.api_token_file.read_text(encoding="utf-8")
-            except (OSError, UnicodeDecodeError) as exc:
-                raise ValueError(f"api_token_file: cannot read {str(self.api_token_file)!r}: {exc}") from None
-            token = text.strip()
-            source = f"the file {str(self.api_token_file)!r}"
-        elif self.api_token is not None:
-            token = self.api_token.get_secret_value().strip()
-            source = "TELEASSIST_API_TOKEN"
-        else:
+        token = _resolve_token(self.api_token, self.api_token_file, "api_token", "TELEASSIST_API_TOKEN")
+        if token is None:
             raise ValueError(
                 "api_token: no API token; set TELEASSIST_API_TOKEN or name a file holding it with "
-                "TELEASSIST_API_TOKEN_FILE (--api-token-file); the mutating endpoints need one"
+                "TELEASSIST_API_TOKEN_FILE (--api-token-file); the endpoints need one"
             )
-        try:
-            check_api_token(token)
-        except ValueError as exc:
-            raise ValueError(f"api_token from {source}: {exc}") from None
-        # frozen model: set the resolved token through the object's dict
+        read = _resolve_token(self.api_read_token, self.api_read_token_file, "api_read_token",
+                              "TELEASSIST_API_READ_TOKEN")
+        if read is not None and secrets.compare_digest(read.encode("ascii"), token.encode("ascii")):
+            raise ValueError("api_read_token: the read-only token equals the API token; give it its own value, or "
+                             "leave TELEASSIST_API_READ_TOKEN unset")
+        # frozen model: set the resolved tokens through the object's dict
         object.__setattr__(self, "api_token", SecretStr(token))
+        object.__setattr__(self, "api_read_token", None if read is None else SecretStr(read))
         return self
 
     @property
@@ -210,8 +209,35 @@ class Settings(BaseSettings):
         return self.api_token.get_secret_value().encode("ascii")
 
     @property
+    def read_token_bytes(self) -> bytes | None:
+        """The read-only token as bytes, or None when reads take the API token only."""
+        return None if self.api_read_token is None else self.api_read_token.get_secret_value().encode("ascii")
+
+    @property
     def keys(self) -> Keys:
         return Keys(self.namespace, self.prefix)
+
+
+def _resolve_token(value: SecretStr | None, file: Path | None, name: str, env: str) -> str | None:
+    """The token given as ``value`` or in ``file`` (not both), checked by :func:`check_api_token`; None if neither."""
+    if value is not None and file is not None:
+        raise ValueError(f"{name}: set {env} or {env}_FILE, not both")
+    if file is not None:
+        try:
+            text = file.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{name}_file: cannot read {str(file)!r}: {exc}") from None
+        token, source = text.strip(), f"the file {str(file)!r}"
+    elif value is not None:
+        token, source = value.get_secret_value().strip(), env
+    else:
+        return None
+    try:
+        check_api_token(token)
+    except ValueError as exc:
+        message = str(exc).replace("the API token", "the read-only token") if name == "api_read_token" else str(exc)
+        raise ValueError(f"{name} from {source}: {message}") from None
+    return token
 
 
 @dataclass(frozen=True)

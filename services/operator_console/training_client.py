@@ -1,16 +1,17 @@
 """The console's client of model-training's REST API (``/api/v1``), with the bearer token of TELEASSIST_API_TOKEN.
 
-The routes (``services/model_training/api/routes/``):
+Every request carries the token: model-training answers reads too only with a token (its API token or its read-only
+token). The routes (``services/model_training/api/routes/``):
 
 ================================================  =====================================================
-``GET  /api/v1/models``                            stored task models (latest versions), no auth
-``GET  /api/v1/robots/{namespace}/active-model``   the active model of a namespace, no auth
+``GET  /api/v1/models``                            stored task models (latest versions), auth
+``GET  /api/v1/robots/{namespace}/active-model``   the active model of a namespace, auth
 ``PUT  /api/v1/robots/{namespace}/active-model``   switch it: ``{"model_id", "version"}``, auth
 ``DELETE /api/v1/robots/{namespace}/active-model`` clear it (operator only), auth
-``GET  /api/v1/demonstrations``                    stored demonstrations, no auth
+``GET  /api/v1/demonstrations``                    stored demonstrations, auth
 ``POST /api/v1/demonstrations``                    upload one (JSON document), auth, 201
 ``POST /api/v1/training-jobs``                     queue a training, auth, 202
-``GET  /api/v1/training-jobs/{id}``                follow it, no auth
+``GET  /api/v1/training-jobs/{id}``                follow it, auth
 ================================================  =====================================================
 
 Every method returns the decoded JSON answer or raises :class:`TrainingApiError` with the HTTP status (502 when
@@ -96,7 +97,7 @@ class TrainingClient:
     base_url : str
         E.g. ``http://127.0.0.1:8000`` (without ``/api/v1``).
     token : str or None
-        The API token; mutating requests are refused (401) without it.
+        The API token; every request but the health check is refused (401) without it.
     namespace : str
         The robot namespace whose active model the console switches.
     timeout_s : float, default=10.0

@@ -199,6 +199,10 @@ class Api:
         self.jobs = JobRunner(self.store, records=self.records).start()
         self.client = TestClient(create_app(self.settings, self.store, self.jobs))
 
+    def get(self, url: str, **kwargs: Any) -> httpx.Response:
+        """A read with the API token (every endpoint but /healthz needs one)."""
+        return self.client.get(url, headers=AUTH, **kwargs)
+
     def files(self) -> dict[str, str]:
         return snapshot(self.settings.models_dir, self.settings.data_dir)
 
@@ -222,7 +226,7 @@ class Api:
         assert response.headers["location"] == f"/api/v1/training-jobs/{job_id}"
 
         def finished() -> dict | None:
-            job = self.client.get(f"/api/v1/training-jobs/{job_id}").json()
+            job = self.get(f"/api/v1/training-jobs/{job_id}").json()
             return job if job["status"] in ("succeeded", "failed") else None
 
         return wait_for(finished, f"training job {job_id}")
@@ -250,11 +254,11 @@ def test_upload_list_fetch_delete_in_three_formats(api: Api, planar_demos: list[
         assert summary["name"] == demo.name
         assert (summary["space"], summary["n_samples"], summary["frames"]) == ("planar", 500, ["surface"])
         assert summary["duration_s"] == pytest.approx(4.99, abs=1e-12)
-    listing = api.client.get("/api/v1/demonstrations").json()
+    listing = api.get("/api/v1/demonstrations").json()
     assert listing["count"] == 3
     assert {d["id"] for d in listing["data"]} == {u["id"] for u in uploaded}
     for demo, summary in zip(planar_demos, uploaded, strict=False):
-        document = api.client.get(f"/api/v1/demonstrations/{summary['id']}").json()
+        document = api.get(f"/api/v1/demonstrations/{summary['id']}").json()
         stored = demonstration_from_dict(document)
         # JSON floats, msgpack float64 and CSV repr() all carry the values exactly
         np.testing.assert_array_equal(stored.t, demo.t)
@@ -265,11 +269,11 @@ def test_upload_list_fetch_delete_in_three_formats(api: Api, planar_demos: list[
     gone = uploaded[1]["id"]
     assert api.client.delete(f"/api/v1/demonstrations/{gone}", headers=AUTH).status_code == 204
     assert not (api.settings.data_dir / f"{gone}.json").exists()
-    response = api.client.get(f"/api/v1/demonstrations/{gone}")
+    response = api.get(f"/api/v1/demonstrations/{gone}")
     assert response.status_code == 404
     assert response.json()["detail"] == f"no demonstration with id {gone!r}"
     assert api.client.delete(f"/api/v1/demonstrations/{gone}", headers=AUTH).status_code == 404
-    assert api.client.get("/api/v1/demonstrations").json()["count"] == 2
+    assert api.get("/api/v1/demonstrations").json()["count"] == 2
 
 
 def test_train_fixed_k_and_bic_candidates(api: Api, planar_demos: list[Demonstration]) -> None:
@@ -300,15 +304,15 @@ def test_train_fixed_k_and_bic_candidates(api: Api, planar_demos: list[Demonstra
     assert job["result"]["log_likelihood"] == pytest.approx(log_likelihood / len(X), rel=1e-9)
 
     # The stored files: versions 1..3, each loads and matches what the API serves.
-    listing = api.client.get("/api/v1/models").json()
+    listing = api.get("/api/v1/models").json()
     assert listing["count"] == 1
     entry = listing["data"][0]
     assert (entry["model_id"], entry["version"], entry["versions"]) == ("planar-ndt", 3, [1, 2, 3])
     assert (entry["space"], entry["frames"], entry["n_components"]) == ("planar", ["surface"], 1)
     path = api.settings.models_dir / "planar-ndt" / "v1.json"
     model = load_task_model(path)
-    assert api.client.get("/api/v1/models/planar-ndt/versions/1").content == path.read_bytes()
-    latest = api.client.get("/api/v1/models/planar-ndt")
+    assert api.get("/api/v1/models/planar-ndt/versions/1").content == path.read_bytes()
+    latest = api.get("/api/v1/models/planar-ndt")
     assert latest.content == (api.settings.models_dir / "planar-ndt" / "v3.json").read_bytes()
     assert entry["sha256"] == hashlib.sha256(latest.content).hexdigest()
     assert latest.json()["sha256"] == model_sha256(task_model_from_json(latest.content))
@@ -416,7 +420,7 @@ def test_forgotten_jobs_lose_their_records(tmp_path: Path, planar_demos: list[De
         first, second = api.train(**body), api.train(**body)
         names = sorted(path.stem for path in api.records.directory.glob("*.json"))
         assert names == [second["id"]], (names, first["id"], second["id"])
-        assert api.client.get(f"/api/v1/training-jobs/{first['id']}").status_code == 404
+        assert api.get(f"/api/v1/training-jobs/{first['id']}").status_code == 404
     finally:
         api.close()
 
@@ -457,8 +461,8 @@ def test_a_failing_job_reports_why_and_writes_no_model(api: Api, planar_demos: l
     assert "changed since it was validated; not trusted" in job["message"]
     assert job["model_version"] is None and job["result"] is None
     assert not (api.settings.models_dir / "m").exists()
-    assert api.client.get("/api/v1/models").json()["count"] == 0
-    response = api.client.get(f"/api/v1/demonstrations/{summary['id']}")  # never served either
+    assert api.get("/api/v1/models").json()["count"] == 0
+    response = api.get(f"/api/v1/demonstrations/{summary['id']}")  # never served either
     assert response.status_code == 500
     assert response.json()["detail"].endswith("changed since it was validated; not trusted")
 
@@ -469,7 +473,7 @@ def test_active_model_and_delete_conflict(api: Api, planar_demos: list[Demonstra
         api.train(model_id="planar-ndt", demonstrations=ids, frames=["surface"], input_parts=["position"],
                   output_parts=["angle"], n_components=2)
     empty = {"namespace": "left-arm", "model_id": None, "version": None, "sha256": None}
-    assert api.client.get("/api/v1/robots/left-arm/active-model").json() == empty
+    assert api.get("/api/v1/robots/left-arm/active-model").json() == empty
     response = api.client.put("/api/v1/robots/left-arm/active-model", json={"model_id": "planar-ndt", "version": 1},
                               headers=AUTH)
     assert response.status_code == 200
@@ -489,11 +493,11 @@ def test_active_model_and_delete_conflict(api: Api, planar_demos: list[Demonstra
     assert "is active in robot namespace(s) left-arm, right-arm" in response.json()["detail"]
     for namespace in ("left-arm", "right-arm"):
         assert api.client.delete(f"/api/v1/robots/{namespace}/active-model", headers=AUTH).status_code == 204
-    assert api.client.get("/api/v1/robots/left-arm/active-model").json() == empty
+    assert api.get("/api/v1/robots/left-arm/active-model").json() == empty
     assert json.loads((api.settings.models_dir / "active.json").read_text()) == {}
     assert api.client.delete("/api/v1/models/planar-ndt", headers=AUTH).status_code == 204
     assert not (api.settings.models_dir / "planar-ndt").exists()
-    assert api.client.get("/api/v1/models/planar-ndt").status_code == 404
+    assert api.get("/api/v1/models/planar-ndt").status_code == 404
 
 
 # ---- bad requests: 4xx naming the problem, nothing stored ---------------------------------------------------------
@@ -645,12 +649,13 @@ BAD_REQUESTS = [
         lambda ids: {"json": _job(ids, demonstrations=[ids["planar0"]], n_components=None, criterion="heldout"),
                      "headers": AUTH},
         422, r'"loc": \["body", "criterion"\].*needs at least two'),
-    bad("unknown-job", "GET", "/api/v1/training-jobs/" + "0" * 32, lambda ids: {}, 404, r"no training job with id"),
-    bad("malformed-job-id", "GET", "/api/v1/training-jobs/not-an-id", lambda ids: {},
+    bad("unknown-job", "GET", "/api/v1/training-jobs/" + "0" * 32, lambda ids: {"headers": AUTH},
+        404, r"no training job with id"),
+    bad("malformed-job-id", "GET", "/api/v1/training-jobs/not-an-id", lambda ids: {"headers": AUTH},
         422, r"String should match pattern"),
     # -- models and active models
-    bad("unknown-model", "GET", "/api/v1/models/nope", lambda ids: {}, 404, r"no model with id 'nope'"),
-    bad("unknown-version", "GET", "/api/v1/models/planar-ndt/versions/9", lambda ids: {},
+    bad("unknown-model", "GET", "/api/v1/models/nope", lambda ids: {"headers": AUTH}, 404, r"no model with id 'nope'"),
+    bad("unknown-version", "GET", "/api/v1/models/planar-ndt/versions/9", lambda ids: {"headers": AUTH},
         404, r"has no version 9; it has \[1\]"),
     bad("delete-unknown-model", "DELETE", "/api/v1/models/nope", lambda ids: {"headers": AUTH},
         404, r"no model with id 'nope'"),
@@ -665,7 +670,7 @@ BAD_REQUESTS = [
     bad("wildcard-namespace", "PUT", "/api/v1/robots/a*b/active-model",
         lambda ids: {"json": {"model_id": "planar-ndt"}, "headers": AUTH},
         422, r'"loc": \["path", "namespace"\]'),
-    bad("unknown-demonstration-document", "GET", "/api/v1/demonstrations/" + "0" * 32, lambda ids: {},
+    bad("unknown-demonstration-document", "GET", "/api/v1/demonstrations/" + "0" * 32, lambda ids: {"headers": AUTH},
         404, r"no demonstration with id"),
 ]
 
@@ -692,7 +697,7 @@ def test_bad_requests_get_4xx_and_store_nothing(
 ) -> None:
     api, ids = loaded_api
     before = api.files()
-    listings = api.client.get("/api/v1/demonstrations").json(), api.client.get("/api/v1/models").json()
+    listings = api.get("/api/v1/demonstrations").json(), api.get("/api/v1/models").json()
     response = api.client.request(method, url.format(**ids), **request_kwargs(ids))
     assert response.status_code == status, response.text
     text = json.dumps(response.json()) if response.headers.get("content-type") == "application/json" else response.text
@@ -700,7 +705,7 @@ def test_bad_requests_get_4xx_and_store_nothing(
     if status == 401:
         assert response.headers["www-authenticate"] == "Bearer"
     assert api.files() == before
-    assert (api.client.get("/api/v1/demonstrations").json(), api.client.get("/api/v1/models").json()) == listings
+    assert (api.get("/api/v1/demonstrations").json(), api.get("/api/v1/models").json()) == listings
     assert api.jobs.counts()["submitted"] == 0
 
 
@@ -868,7 +873,7 @@ class ServiceProcess:
         ]
         with open(self.log_path, "wb") as log:
             self.process = subprocess.Popen(command, cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT)
-        self.client = httpx.Client(base_url=self.base_url, timeout=10.0)
+        self.client = httpx.Client(base_url=self.base_url, timeout=10.0, headers=AUTH)
         wait_for(self._ready, f"the service to answer /healthz (log: {self.log_path})", timeout_s=60.0, poll_s=0.05)
 
     def _ready(self) -> bool:

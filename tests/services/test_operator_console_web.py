@@ -41,6 +41,7 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-backg
                  "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
 LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1", "[::1]"}
 TOKEN = "test-operator-console-web-token-8d1e"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
 START_S = 90.0  # bound of the waits for services to come up (imports, Baxter's meshes) on a busy 2-core machine
 WAIT_S = 30.0  # bound of every other wait
 # The services run slower than their defaults, to leave the 2 cores to the browser's software WebGL.
@@ -180,6 +181,17 @@ class Page:
         self.page.goto(url)
         self.page.evaluate("window.__loaded_once = true")  # gone if the page ever reloads
 
+    def sign_in(self, token: str) -> None:
+        """Sign in through the page's form: first a wrong token (refused, the page stays signed out), then ``token``."""
+        self.wait("document.body.dataset.auth === 'signed-out'", "the sign-in form", START_S)
+        assert self.page.evaluate("document.body.dataset.ws") != "open", "the page is live before signing in"
+        self.page.fill("#signin-token", token + "-wrong")
+        self.page.click("#signin-submit")
+        self.wait("document.getElementById('signin-error').textContent === 'wrong token'", "the refused sign-in")
+        self.page.fill("#signin-token", token)
+        self.page.click("#signin-submit")
+        self.wait("document.body.dataset.auth === 'signed-in'", "the sign-in")
+
     def _route(self, route: Any) -> None:
         url = route.request.url
         parts = urlsplit(url)
@@ -277,6 +289,15 @@ def wait_http(url: str, services: Services, what: str) -> None:
     wait_until(up, what, timeout_s=START_S)
 
 
+def signed_in_client(web_port: int) -> httpx.Client:
+    """An HTTP client holding a session of the console on ``web_port`` (as the page does)."""
+    base = f"http://127.0.0.1:{web_port}"
+    client = httpx.Client(base_url=base, timeout=5.0)
+    response = client.post("/api/session", json={"token": TOKEN}, headers={"Origin": base})
+    assert response.status_code == 200, response.text
+    return client
+
+
 def orange_pixels(pixels: np.ndarray) -> int:
     """Pixels of the arm's probe colour, (255, 140, 0) lit and shaded."""
     return int(np.sum((pixels[..., 0] > 200) & (np.abs(pixels[..., 1] - 140) < 50) & (pixels[..., 2] < 90)))
@@ -329,6 +350,7 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
     phase("services up")
     page = Page(browser, console_url)
     try:
+        page.sign_in(TOKEN)
         page.wait("document.body.dataset.ws === 'open' && document.body.dataset.arm === 'ok'",
                   "the page to show a live arm", START_S)
         phase("page live")
@@ -402,15 +424,18 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
                   "the recording to start")
         hold_keys(page, ["Space", "KeyW"])
         status = f"http://127.0.0.1:{web_port}/api/status"
-        wait_until(lambda: httpx.get(status, timeout=2.0).json()["recording"]["n_samples"] >= 60,
+        assert httpx.get(status, timeout=2.0).status_code == 401, "the console's API without a session"
+        console = signed_in_client(web_port)
+        wait_until(lambda: console.get(status).json()["recording"]["n_samples"] >= 60,
                    "60 recorded samples")
         release_keys(page, ["Space", "KeyW"])
         page.page.click("#record-stop")
         page.wait("document.getElementById('recording').textContent.includes('not uploaded')", "the stopped take")
         page.page.click("#record-upload")
         page.wait("document.getElementById('recording').textContent.includes('uploaded (')", "the upload")
-        last = httpx.get(status, timeout=2.0).json()["recording"]["last"]
-        stored = httpx.get(f"http://127.0.0.1:{api_port}/api/v1/demonstrations", timeout=5.0).json()["data"]
+        last = console.get(status).json()["recording"]["last"]
+        stored = httpx.get(f"http://127.0.0.1:{api_port}/api/v1/demonstrations", headers=AUTH,
+                           timeout=5.0).json()["data"]
         assert [(d["name"], d["n_samples"]) for d in stored] == [("browser-session", last["n_samples"])]
         page.wait("document.querySelectorAll('#demos input:checked').length === 1", "the demonstration listed")
         phase("recorded and uploaded")
@@ -420,7 +445,7 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
         page.wait("document.getElementById('model').textContent.includes('planar-teleop v1')",
                   "the trained model to be active in the fusion")
         active = httpx.get(f"http://127.0.0.1:{api_port}/api/v1/robots/{services.namespace}/active-model",
-                           timeout=5.0).json()
+                           headers=AUTH, timeout=5.0).json()
         assert (active["model_id"], active["version"]) == ("planar-teleop", 1)
 
         phase("trained and activated")
@@ -465,6 +490,7 @@ def test_baxter_in_the_browser_jogs_down_and_shows_the_robot(browser, stack, tmp
     phase("services up")
     page = Page(browser, console_url)
     try:
+        page.sign_in(TOKEN)
         page.wait("document.body.dataset.ws === 'open' && document.body.dataset.arm === 'ok'",
                   "the page to show a live arm", START_S)
         phase("page live")

@@ -62,7 +62,9 @@ def test_up_starts_the_plug_scenario_with_its_model_and_sigterm_stops_everything
             if "teleassist is up (plug)" in line or up.poll() is not None:
                 break
         assert any("teleassist is up (plug)" in line for line in lines), "".join(lines[-30:])
-        active = httpx.get(f"http://127.0.0.1:{api_port}/api/v1/robots/lab/active-model", timeout=10.0).json()
+        token = (tmp_path / "up" / "api-token").read_text()  # made by `teleassist up`: reads need it too
+        active = httpx.get(f"http://127.0.0.1:{api_port}/api/v1/robots/lab/active-model", timeout=10.0,
+                           headers={"Authorization": f"Bearer {token}"}).json()
         assert (active["model_id"], active["version"]) == ("plug", 1)  # the planar model could not drive Baxter
         assert len(_services_of(router_port)) == 4  # router, arm-simulation, assistance-fusion, model-training
         up.send_signal(signal.SIGTERM)

@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse
 from ..config import Settings
 from ..jobs import JobRunner, library_version
 from ..store import Store
-from .deps import ServiceState
+from .deps import READ_AUTH_RESPONSES, ReadAuthorized, ServiceState
 from .routes import demonstrations, health, jobs, models, robots
 
 __all__ = ["API_PREFIX", "create_app"]
@@ -22,7 +22,9 @@ Demonstrations in, task models out: upload demonstrations (JSON, msgpack or CSV)
 them in the background, and choose which model assists which robot namespace. Every change of an active model is
 announced on Zenoh (`ActiveModel` on `teleassist/<namespace>/model/active`).
 
-Mutating endpoints (POST, PUT, DELETE) need `Authorization: Bearer <API token>`. Units: s, m, rad; quaternions
+Every endpoint but the health check needs `Authorization: Bearer <token>`: reads (GET) take the read-only token
+(`TELEASSIST_API_READ_TOKEN`, if one is set) or the API token; changes (POST, PUT, DELETE) take the API token
+(`TELEASSIST_API_TOKEN`) only. Units: s, m, rad; quaternions
 `(w, x, y, z)`.
 """
 
@@ -61,8 +63,10 @@ def create_app(settings: Settings, store: Store, jobs_runner: JobRunner) -> Fast
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.state.service = ServiceState(settings=settings, store=store, jobs=jobs_runner)
     api = APIRouter(prefix=API_PREFIX)
-    for module in (demonstrations, jobs, models, robots, health):
-        api.include_router(module.router)
+    for module in (demonstrations, jobs, models, robots):
+        # Every route reads or changes stored data: a token for all (changes check theirs on top).
+        api.include_router(module.router, dependencies=[ReadAuthorized], responses=READ_AUTH_RESPONSES)
+    api.include_router(health.router)
     app.include_router(api)
     # The usual root path for container health checks; the same handler, not in the schema twice.
     app.add_api_route("/healthz", health.healthz, methods=["GET"], include_in_schema=False)

@@ -1,4 +1,8 @@
-"""Dependencies of the routes: the service state, and the one bearer-token check of every mutating endpoint."""
+"""Dependencies of the routes: the service state, and the bearer-token checks.
+
+Every endpoint but ``/healthz`` needs a token: reads take the read-only token (``TELEASSIST_API_READ_TOKEN``, if
+set) or the API token, changes take the API token only.
+"""
 
 from __future__ import annotations
 
@@ -19,13 +23,16 @@ from ..store import Store
 
 __all__ = [
     "AUTH_RESPONSES",
+    "READ_AUTH_RESPONSES",
     "Authorized",
     "JobsDep",
+    "ReadAuthorized",
     "ServiceState",
     "SettingsDep",
     "StateDep",
     "StoreDep",
     "error_responses",
+    "require_read_token",
     "require_token",
     "unprocessable",
 ]
@@ -68,21 +75,13 @@ JobsDep = Annotated[JobRunner, Depends(get_jobs)]
 _bearer = HTTPBearer(
     auto_error=False,
     scheme_name="APIToken",
-    description="The service's API token (TELEASSIST_API_TOKEN), as 'Authorization: Bearer <token>'.",
+    description="The service's API token (TELEASSIST_API_TOKEN), or for reads its read-only token "
+                "(TELEASSIST_API_READ_TOKEN), as 'Authorization: Bearer <token>'.",
 )
 
 
-def require_token(
-    settings: SettingsDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)]
-) -> None:
-    """Let the request through only with ``Authorization: Bearer <the API token>``.
-
-    Raises
-    ------
-    HTTPException
-        401 when the header is missing or malformed, 403 when the token is wrong. The comparison takes the
-        same time whatever the token (:func:`secrets.compare_digest`).
-    """
+def _given_token(credentials: HTTPAuthorizationCredentials | None) -> bytes:
+    """The bearer token's bytes; 401 when the header is missing or malformed."""
     if credentials is None or not credentials.credentials or " " in credentials.credentials:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
@@ -90,12 +89,58 @@ def require_token(
             headers={"WWW-Authenticate": "Bearer"},
         )
     # Header values arrive decoded as latin-1; encoding back gives the bytes that were sent.
-    given = credentials.credentials.encode("latin-1", errors="replace")
-    if not secrets.compare_digest(given, settings.token_bytes):
+    return credentials.credentials.encode("latin-1", errors="replace")
+
+
+def _is_read_token(settings: Settings, given: bytes) -> bool:
+    read = settings.read_token_bytes
+    # Compared even when unset (against the write token again), so that the time taken does not say whether one is.
+    return secrets.compare_digest(given, read if read is not None else settings.token_bytes) and read is not None
+
+
+def require_token(
+    settings: SettingsDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)]
+) -> None:
+    """Let a change through only with ``Authorization: Bearer <the API token>``.
+
+    Raises
+    ------
+    HTTPException
+        401 when the header is missing or malformed, 403 when the token is wrong or is the read-only token. The
+        comparisons take the same time whatever the token (:func:`secrets.compare_digest`).
+    """
+    given = _given_token(credentials)
+    is_write = secrets.compare_digest(given, settings.token_bytes)
+    is_read = _is_read_token(settings, given)
+    if is_write:
+        return
+    if is_read:
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            "the read-only token (TELEASSIST_API_READ_TOKEN) cannot change anything; use the API token",
+        )
+    raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong API token")
+
+
+def require_read_token(
+    settings: SettingsDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)]
+) -> None:
+    """Let a read through with ``Authorization: Bearer <the API token or the read-only token>``.
+
+    Raises
+    ------
+    HTTPException
+        401 when the header is missing or malformed, 403 when the token is neither.
+    """
+    given = _given_token(credentials)
+    is_write = secrets.compare_digest(given, settings.token_bytes)
+    is_read = _is_read_token(settings, given)
+    if not (is_write or is_read):
         raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong API token")
 
 
 Authorized = Depends(require_token)
+ReadAuthorized = Depends(require_read_token)
 
 
 def unprocessable(loc: Sequence[str | int], message: str, kind: str = "value_error") -> RequestValidationError:
@@ -107,7 +152,7 @@ def error_responses(*codes: int) -> dict[int | str, dict]:
     """OpenAPI ``responses`` entries for the given non-validation error codes."""
     text = {
         401: "missing or malformed Authorization header",
-        403: "wrong API token",
+        403: "wrong API token (or, for a change, the read-only token)",
         404: "not found",
         409: "conflict with the current state",
         413: "request body larger than the limit",
@@ -124,3 +169,4 @@ def error_responses(*codes: int) -> dict[int | str, dict]:
 
 
 AUTH_RESPONSES = error_responses(401, 403, 413)
+READ_AUTH_RESPONSES = error_responses(401, 403)
