@@ -50,6 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-body-size", type=int, default=None, metavar="BYTES",
                         help=f"largest request body, larger ones get 413 (env TELEASSIST_MAX_BODY_SIZE; "
                              f"{DEFAULT_MAX_BODY_SIZE})")
+    parser.add_argument("--header-timeout-s", type=float, default=None, metavar="S",
+                        help="a request's headers must arrive within this time, else the connection is closed "
+                             "(env TELEASSIST_HEADER_TIMEOUT_S; 10)")
+    parser.add_argument("--keep-alive-timeout-s", type=float, default=None, metavar="S",
+                        help="idle kept-alive connections are closed after this time "
+                             "(env TELEASSIST_KEEP_ALIVE_TIMEOUT_S; 5)")
     parser.add_argument("--max-queued-jobs", type=int, default=None,
                         help="training jobs waiting at most (env TELEASSIST_MAX_QUEUED_JOBS; 16)")
     parser.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
@@ -62,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 _SETTINGS_FLAGS = (
     "namespace", "host", "port", "models_dir", "data_dir", "default_active_model", "api_token_file",
-    "max_body_size", "max_queued_jobs", "log_level", "duration_s",
+    "max_body_size", "header_timeout_s", "keep_alive_timeout_s", "max_queued_jobs", "log_level", "duration_s",
 )
 
 

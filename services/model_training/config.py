@@ -21,6 +21,7 @@ from typing import Annotated
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from teleassist.http_server import HttpLimits
 from teleassist.keys import DEFAULT_NAMESPACE, DEFAULT_PREFIX, Keys
 from teleassist.model_file import MODEL_ID_PATTERN
 from teleassist.transport import ZenohOptions
@@ -121,6 +122,10 @@ class Settings(BaseSettings):
         File holding the read-only token.
     max_body_size : int
         Largest accepted request body, in bytes; larger ones get 413.
+    header_timeout_s : float
+        A request's line and headers must arrive within this time, in s, else the connection is closed.
+    keep_alive_timeout_s : float
+        An idle kept-alive connection is closed after this time, in s.
     max_queued_jobs : int
         Training jobs waiting at most; more get 503.
     max_training_samples : int
@@ -147,6 +152,8 @@ class Settings(BaseSettings):
     api_read_token: SecretStr | None = None
     api_read_token_file: Path | None = None
     max_body_size: Annotated[int, Field(ge=1024, le=2**31)] = DEFAULT_MAX_BODY_SIZE
+    header_timeout_s: Annotated[float, Field(gt=0.0, lt=3600.0)] = HttpLimits.header_timeout_s
+    keep_alive_timeout_s: Annotated[float, Field(gt=0.0, lt=3600.0)] = HttpLimits.keep_alive_timeout_s
     max_queued_jobs: Annotated[int, Field(ge=1, le=1024)] = 16
     max_training_samples: Annotated[int, Field(ge=2, le=10_000_000)] = 1_000_000
     log_level: str = "INFO"
@@ -212,6 +219,11 @@ class Settings(BaseSettings):
     def read_token_bytes(self) -> bytes | None:
         """The read-only token as bytes, or None when reads take the API token only."""
         return None if self.api_read_token is None else self.api_read_token.get_secret_value().encode("ascii")
+
+    @property
+    def http_limits(self) -> HttpLimits:
+        """What the HTTP server accepts from its clients."""
+        return HttpLimits(header_timeout_s=self.header_timeout_s, keep_alive_timeout_s=self.keep_alive_timeout_s)
 
     @property
     def keys(self) -> Keys:

@@ -27,6 +27,7 @@ from pathlib import Path
 import uvicorn
 import zenoh
 
+from teleassist.http_server import uvicorn_options
 from teleassist.keys import Keys, active_model_any, namespace_from_active_model_key
 from teleassist.messages import ActiveModel, Health
 from teleassist.transport import Counters, declare_health, publisher_reliable, zenoh_config
@@ -170,9 +171,9 @@ def open_store(settings: Settings) -> Store:
     store = Store(settings.models_dir, settings.data_dir)
     report = store.load()
     logger.info(
-        "store: %d model versions in %s, %d demonstrations in %s, %d active, %d files skipped",
-        report.n_models, settings.models_dir, report.n_demonstrations, settings.data_dir, report.n_active,
-        len(report.skipped),
+        "store: %d model versions in %s, %d demonstrations in %s, %d active, %d files skipped, %d temporary files "
+        "of interrupted writes removed", report.n_models, settings.models_dir, report.n_demonstrations,
+        settings.data_dir, report.n_active, len(report.skipped), report.n_temporary_removed,
     )
     default = settings.default_active_model
     if default is None:
@@ -277,6 +278,7 @@ def _run(config: Config, stop: threading.Event) -> int:
                     access_log=settings.log_level == "DEBUG",
                     timeout_graceful_shutdown=5,
                     lifespan="off",
+                    **uvicorn_options(settings.http_limits),
                 )
             )
             # uvicorn in its own thread: it installs no signal handlers there, the main thread keeps them.

@@ -81,6 +81,7 @@ from services.operator_console.jog import JogSettings
 from services.operator_console.scene import SceneUpdater
 from services.operator_console.teleop import ConsoleError, OperatorSettings, Teleop
 from services.operator_console.training_client import TrainingApiError, TrainingClient
+from teleassist.http_server import HttpLimits, uvicorn_options
 from teleassist.keys import Keys
 from teleassist.transport import zenoh_config
 
@@ -640,7 +641,7 @@ def run_web(config: Any, stop: threading.Event) -> int:
     app = create_app(teleop, client, options)
     server = uvicorn.Server(uvicorn.Config(
         app, host=config.web_host, port=config.web_port, log_config=None, access_log=False, lifespan="off",
-        timeout_graceful_shutdown=2, ws_max_size=16 * 1024 * 1024,
+        timeout_graceful_shutdown=2, ws_max_size=16 * 1024 * 1024, **uvicorn_options(HttpLimits()),
     ))
     exit_code = 0
     threads: list[threading.Thread] = []
