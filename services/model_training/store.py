@@ -10,7 +10,8 @@ Layout::
 Every file is validated when the store opens (:meth:`Store.load`); a damaged one is logged, listed in the
 :class:`LoadReport` and skipped, never trusted, and never overwritten by a later write: a damaged ``v3.json``
 keeps version 3 reserved. Every write goes to a temporary file in the same directory, is flushed and fsynced,
-and renamed over the target, so a reader (or a crash) sees the old file or the new one.
+and renamed over the target, so a reader (or a crash) sees the old file or the new one; the temporary files a
+killed process left behind are removed when the store opens (the store's directories have one writer).
 
 The store is thread-safe: one lock serialises every change, and the in-memory index is only updated after the
 file operation succeeded, so a failed write changes nothing.
@@ -47,6 +48,7 @@ from teleassist.model_file import (
     ModelFormatError,
     TaskModel,
     fsync_directory,
+    remove_temporary_files,
     save_task_model,
     task_model_from_json,
     task_model_to_json,
@@ -143,6 +145,7 @@ class LoadReport:
     n_models: int = 0
     n_demonstrations: int = 0
     n_active: int = 0
+    n_temporary_removed: int = 0
     skipped: list[str] = field(default_factory=list)
 
 
@@ -193,6 +196,7 @@ class Store:
             self._models.clear()
             self._reserved.clear()
             self._active.clear()
+            report.n_temporary_removed = self._remove_temporary_files()
             self._load_models(report)
             self._load_demonstrations(report)
             self._load_active(report)
@@ -200,6 +204,16 @@ class Store:
         report.n_demonstrations = len(self._demonstrations)
         report.n_active = len(self._active)
         return report
+
+    def _remove_temporary_files(self) -> int:
+        """Remove the temporary files of writes interrupted by a kill (every directory the store writes to)."""
+        directories = [self.models_dir, self.data_dir, self.data_dir / JOB_RECORDS_DIR]
+        directories += [d for d in sorted(self.models_dir.iterdir()) if _is_model_id(d.name) and d.is_dir()]
+        removed = [path for d in directories if d.is_dir() and not d.is_symlink() for path in remove_temporary_files(d)]
+        if removed:
+            logger.warning("removed %d temporary files of writes interrupted by a kill: %s", len(removed),
+                           ", ".join(str(path) for path in removed[:10]) + (", ..." if len(removed) > 10 else ""))
+        return len(removed)
 
     def _skip(self, report: LoadReport, path: Path, reason: object) -> None:
         line = f"{path}: {reason}"

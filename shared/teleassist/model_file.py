@@ -447,10 +447,15 @@ def save_task_model(model: TaskModel, path: str | os.PathLike) -> Path:
     return path
 
 
+#: Names of :func:`write_atomically`'s temporary files: ``.<target name>.<mkstemp's 8 characters>.tmp``.
+_TEMPORARY_FILE = re.compile(r"\..+\.[A-Za-z0-9_]{8}\.tmp")
+
+
 def write_atomically(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same directory, ``fsync`` and ``os.replace``.
 
-    A reader sees the old file or the new one, never a part; on any error the temporary file is removed.
+    A reader sees the old file or the new one, never a part; on any error the temporary file is removed (a
+    process killed mid-write leaves it: :func:`remove_temporary_files`).
     """
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -465,6 +470,31 @@ def write_atomically(path: Path, data: bytes) -> None:
             os.unlink(tmp)
         raise
     fsync_directory(path.parent)
+
+
+def remove_temporary_files(directory: Path) -> list[Path]:
+    """Remove the temporary files :func:`write_atomically` left in ``directory`` when its process was killed.
+
+    Only for start-up, by the directory's one writer: a write in progress elsewhere would lose its file.
+
+    Returns
+    -------
+    removed : list of Path
+        The files removed (those that vanished meanwhile or could not be removed are logged and left out).
+    """
+    removed = []
+    for path in sorted(directory.iterdir()):
+        if not _TEMPORARY_FILE.fullmatch(path.name) or path.is_symlink() or not path.is_file():
+            continue
+        try:
+            path.unlink()
+        except FileNotFoundError:
+            continue
+        except OSError as exc:
+            logger.warning("could not remove the temporary file %s: %s", path, exc)
+            continue
+        removed.append(path)
+    return removed
 
 
 def fsync_directory(directory: Path) -> None:
