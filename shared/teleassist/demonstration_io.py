@@ -93,6 +93,18 @@ class Limits:
         Size of an encoded document (JSON text, msgpack or CSV), in bytes.
     max_metadata_bytes : int
         Size of the metadata once encoded as JSON, in bytes.
+    max_duration_s : float
+        ``t[-1] - t[0]``, in s (1 day).
+    max_abs_time_s : float
+        ``|t|`` of every time stamp, in s (1e10 s: seconds since 1970 fit, nanoseconds do not).
+    max_abs_position : float
+        ``|x|`` of every coordinate of a real-valued part (positions, in m; each feature of ``euclidean-<n>``),
+        in the states and in the frame poses.
+    max_abs_angle : float
+        ``|angle|`` of every angle before it is wrapped, in rad (159 turns).
+
+    Quaternions must be unit within 1e-3 (:meth:`~teleassist.spaces.StateSpace.check_states`); time stamps must be
+    finite and strictly increasing, every value finite (:func:`~teleassist.demonstrations.make_demonstration`).
     """
 
     max_samples: int = 200_000
@@ -101,6 +113,10 @@ class Limits:
     max_dimension: int = 32
     max_bytes: int = 256 * 2**20
     max_metadata_bytes: int = 64 * 2**10
+    max_duration_s: float = 86_400.0
+    max_abs_time_s: float = 1e10
+    max_abs_position: float = 1e3
+    max_abs_angle: float = 1e3
 
 
 DEFAULT_LIMITS = Limits()
@@ -524,7 +540,40 @@ def _make(space: StateSpace, t: Array, X: Array, frames: dict, name: str, metada
         raise DemonstrationFormatError(
             f"metadata: {meta_bytes} bytes once encoded, more than the limit of {limits.max_metadata_bytes}"
         )
+    t = np.asarray(t, dtype=float)
+    # First: stamps this large lose the resolution of their steps (1.7e18 ns read as s are all "equal").
+    big = np.isfinite(t) & (np.abs(t) > limits.max_abs_time_s)
+    if np.any(big):
+        i = int(np.argmax(big))
+        raise DemonstrationFormatError(
+            f"{prefix}t: t[{i}] = {t[i]:.6g} s is beyond ±{limits.max_abs_time_s:g} s (the limit)")
     try:
-        return make_demonstration(space, t, X, frames, name, metadata)
+        demo = make_demonstration(space, t, X, frames, name, metadata)
     except ValueError as exc:
         raise DemonstrationFormatError(f"{prefix}{exc}") from None
+    # The given values (angles not yet wrapped), of shapes make_demonstration has checked.
+    _check_magnitudes(space, t, {"X": X, **{f"frames[{k!r}]": v for k, v in frames.items()}}, limits, prefix)
+    return demo
+
+
+def _check_magnitudes(space: StateSpace, t: Array, states: dict[str, Any], limits: Limits, prefix: str) -> None:
+    """Refuse durations, positions and angles beyond ``limits`` (finite, well-shaped input)."""
+    duration = float(t[-1] - t[0])
+    if duration > limits.max_duration_s:
+        raise DemonstrationFormatError(
+            f"{prefix}t: the demonstration lasts {duration:.6g} s, more than the limit of {limits.max_duration_s:g} s")
+    for what, value in states.items():
+        arr = np.asarray(value, dtype=float).reshape(-1, space.n_ambient)
+        for part in space.parts:
+            if part.kind == "S3":
+                continue
+            bound, unit = (limits.max_abs_angle, " rad") if part.kind == "S1" else (limits.max_abs_position, "")
+            if space.name in ("planar", "pose") and part.kind == "R":
+                unit = " m"
+            values = arr[:, space.ambient_slice(part.name)]
+            big = np.abs(values) > bound
+            if np.any(big):
+                i, j = np.unravel_index(int(np.argmax(big)), big.shape)
+                raise DemonstrationFormatError(
+                    f"{prefix}{what}: {part.name} of sample {i} is {values[i, j]:.6g}{unit}, beyond ±{bound:g}{unit} "
+                    "(the limit)")

@@ -266,7 +266,8 @@ def _time_stamps(t: ArrayLike) -> Array:
     if np.any(steps <= 0.0):
         i = int(np.argmax(steps <= 0.0)) + 1
         raise ValueError(
-            f"t: time stamps (s) must be strictly increasing; t[{i}] = {t[i]!r} follows t[{i - 1}] = {t[i - 1]!r}"
+            f"t: time stamps (s) must be strictly increasing; t[{i}] = {float(t[i])!r} follows t[{i - 1}] = "
+            f"{float(t[i - 1])!r}"
         )
     return t
 
