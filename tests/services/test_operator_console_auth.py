@@ -7,6 +7,7 @@ import time
 import warnings
 
 import pytest
+from starlette.routing import Route
 from starlette.websockets import WebSocketDisconnect
 
 from services.operator_console.teleop import Teleop
@@ -39,17 +40,50 @@ API_CALLS = [
     ("PUT", "/api/active-model", {"model_id": "other-robot", "version": None}),  # switch the model
     ("DELETE", "/api/active-model", None),  # clear it
     ("POST", "/api/recording/start", {"name": "x"}),  # recording
+    ("POST", "/api/recording/stop", {}),
     ("POST", "/api/recording/upload", {}),
     ("POST", "/api/training-jobs", {"model_id": "m", "demonstrations": ["d"]}),  # a training
     ("GET", "/api/training-jobs/abc", None),  # follow one
 ]
 
 
-def make_client(token: str | None = TOKEN) -> tuple[TestClient, Teleop]:
+def make_client(token: str | None = TOKEN, web_host: str = "127.0.0.1",
+                base_url: str = BASE) -> tuple[TestClient, Teleop]:
     teleop = Teleop(Keys("console-auth"))
     app = create_app(teleop, None, WebOptions(viser_port=9, sign_in_token=token,
-                                              allowed_hosts=allowed_hosts_for("127.0.0.1")))
-    return TestClient(app, base_url=BASE), teleop
+                                              allowed_hosts=allowed_hosts_for(web_host)))
+    return TestClient(app, base_url=base_url), teleop
+
+
+def test_the_calls_cover_every_api_route_and_method():
+    client, _ = make_client()
+    routes = {(route.path, method) for route in client.app.routes
+              if isinstance(route, Route) and route.path.startswith("/api/") and route.path != "/api/session"
+              for method in route.methods - {"HEAD"}}
+    covered = {(route.path, method) for method, path, _ in API_CALLS for route in client.app.routes
+               if isinstance(route, Route) and route.path_regex.fullmatch(path) and method in route.methods}
+    assert routes - covered == set(), "add these console calls to API_CALLS"
+    assert {"PUT", "DELETE"} <= {m for p, m in covered if p == "/api/active-model"}
+
+
+def test_bound_to_every_address_the_console_still_needs_the_session():
+    """--web-host 0.0.0.0: any Host name is accepted, from any client address; nothing is open without the
+    session (the TestClient's client address is not a loopback one)."""
+    lan = "http://192.168.1.20:8080"
+    client, _ = make_client(web_host="0.0.0.0", base_url=lan)
+    assert allowed_hosts_for("0.0.0.0") == ("*",)
+    origin = {"Origin": lan}
+    for method, path, body in API_CALLS:
+        response = call(client, method, path, body, headers=origin)
+        assert response.status_code == 401, (method, path, response.text)
+    with pytest.raises(WebSocketDisconnect) as closed, client.websocket_connect("ws://192.168.1.20:8080/ws",
+                                                                                headers=origin):
+        pass
+    assert closed.value.code == 1008
+    assert client.post("/api/session", json={"token": TOKEN + "x"}, headers=origin).status_code == 401
+    assert client.post("/api/session", json={"token": TOKEN}, headers=origin).status_code == 200
+    for method, path, body in API_CALLS:
+        assert call(client, method, path, body, headers=origin).status_code in (200, 409, 503), (method, path)
 
 
 def call(client: TestClient, method: str, path: str, body: dict | None, **kwargs):
