@@ -6,7 +6,8 @@ What a person would do and see is checked: the page connects and shows the robot
 screenshot, not a blank canvas), keys held in the page jog the ``OperatorCommand`` on Zenoh only while the dead-man
 is held and the arm follows, models are switched, a session is recorded, uploaded and trained into a model that
 becomes active, and the page stays up and says so plainly while the arm and then the console itself restart. Every
-request the page makes is intercepted: one to an address other than this machine fails the test.
+request the page makes is intercepted: one to an address other than this machine fails the test. Half-sent requests
+to the console and to model-training, left hanging meanwhile, are closed by the servers.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import logging
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -298,6 +300,26 @@ def signed_in_client(web_port: int) -> httpx.Client:
     return client
 
 
+def half_sent_request(port: int) -> socket.socket:
+    """A connection to ``port`` that sends half a request line and nothing more."""
+    sock = socket.create_connection(("127.0.0.1", port), timeout=WAIT_S)
+    sock.sendall(b"GET /api/status HTT")
+    return sock
+
+
+def assert_closed_without_an_answer(sock: socket.socket, what: str) -> None:
+    """The server closed ``sock`` (opened well over its header timeout ago) without answering."""
+    try:
+        data = sock.recv(4096)
+    except ConnectionResetError:
+        data = b""
+    except TimeoutError:
+        pytest.fail(f"{what}: a half-sent request is still open")
+    finally:
+        sock.close()
+    assert data == b"", f"{what} answered a half-sent request: {data[:100]!r}"
+
+
 def orange_pixels(pixels: np.ndarray) -> int:
     """Pixels of the arm's probe colour, (255, 140, 0) lit and shaded."""
     return int(np.sum((pixels[..., 0] > 200) & (np.abs(pixels[..., 1] - 140) < 50) & (pixels[..., 2] < 90)))
@@ -348,6 +370,8 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
     wait_http(console_url + "healthz", services, "the console's page")
     wait_http(f"http://127.0.0.1:{api_port}/healthz", services, "model-training")
     phase("services up")
+    # Half-sent requests to both HTTP servers, checked once the header timeout (10 s) is long past.
+    half_sent = {"the console": half_sent_request(web_port), "model-training": half_sent_request(api_port)}
     page = Page(browser, console_url)
     try:
         page.sign_in(TOKEN)
@@ -449,6 +473,8 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
         assert (active["model_id"], active["version"]) == ("planar-teleop", 1)
 
         phase("trained and activated")
+        for what, sock in half_sent.items():
+            assert_closed_without_an_answer(sock, what)
         # The arm goes down and comes back: the page says so, and recovers without a reload.
         services.stop("arm-simulation")
         page.wait("document.body.dataset.arm === 'stale'", "the page to mark the arm state stale")
@@ -475,6 +501,8 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
         page.check_local_only()
     finally:
         page.close()
+        for sock in half_sent.values():
+            sock.close()
 
 
 def test_baxter_in_the_browser_jogs_down_and_shows_the_robot(browser, stack, tmp_path, free_port_factory):
