@@ -226,7 +226,8 @@ def test_expert_recording_is_uploaded_to_model_training(zenoh_hub, run_console, 
             record_rate_hz=50.0, upload_url=api, api_token=TOKEN, output=str(output)))
         thread.join(WAIT_S + 10)
         assert result == [0], "the console should record, upload and exit 0"
-        stored = httpx.get(f"{api}/api/v1/demonstrations", timeout=5.0).json()["data"]
+        stored = httpx.get(f"{api}/api/v1/demonstrations", timeout=5.0,
+                           headers={"Authorization": f"Bearer {TOKEN}"}).json()["data"]  # reads need it too
     finally:
         arm.stop()
         training.terminate()
