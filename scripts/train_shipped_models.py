@@ -1,7 +1,8 @@
 """Train the task models shipped in ``models/`` from seeded synthetic demonstrations.
 
-The same library calls as the model-training service (``services.model_training.jobs.fit_task_model`` and
-``build_task_model``: local data, eq. 1; EM; the model file), on the demonstrations of ``teleassist.synthetic``:
+The same library call as the model-training service (``teleassist.fit`` through
+``services.model_training.jobs.fit_task_model``: local data, eq. 1; EM; the model file), on the demonstrations
+of ``teleassist.synthetic``:
 
 - ``planar-ndt``: the planar NDT task (paper Section IV): planar space, frame ``surface``, GMR from
   ``position`` to ``angle``, K = 2;
@@ -28,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.model_training.jobs import TrainingParams, build_task_model, fit_task_model
+from services.model_training.jobs import TrainingParams, fit_task_model
 from teleassist.demonstrations import Demonstration
 from teleassist.model_file import TaskModel, model_sha256, save_task_model
 from teleassist.operator_scripts import PLUG_EXPERT
@@ -61,18 +62,20 @@ SHIPPED: tuple[ShippedModel, ...] = (
     ShippedModel(
         "planar-ndt", planar_ndt_demonstrations, seed=0, n_demos=8,
         params=TrainingParams(frames=("surface",), input_parts=("position",), output_parts=("angle",),
-                              n_components=2, random_state=0),
+                              n_components=2, init_params=("kmeans++",), n_init=1, random_state=0,
+                              background_weight=0.0),
     ),
     ShippedModel(
         "baxter-ndt", pose_ndt_demonstrations, seed=0, n_demos=8,
         params=TrainingParams(frames=("surface",), input_parts=("position",), output_parts=("orientation",),
-                              n_components=2, random_state=0),
+                              n_components=2, init_params=("kmeans++",), n_init=1, random_state=0,
+                              background_weight=0.0),
     ),
     ShippedModel(
         "plug", baxter_plug_demonstrations, seed=0, n_demos=10,
         params=TrainingParams(frames=("base", "socket"), input_parts=("position",),
-                              output_parts=("position", "orientation"), n_components=3, init_params="time",
-                              random_state=0),
+                              output_parts=("position", "orientation"), n_components=3, init_params=("time",),
+                              random_state=0, background_weight=0.0),
     ),
 )
 
@@ -81,14 +84,13 @@ def train(shipped: ShippedModel, version: int = 1, created_at: str | None = None
     """Generate the demonstrations of ``shipped`` and fit its model; returns the ``TaskModel``."""
     demos = shipped.generator(np.random.default_rng(shipped.seed), shipped.n_demos)
     module, name = shipped.generator.__module__, shipped.generator.__name__
-    fit = fit_task_model(demos, shipped.params)
     source = {
         "generator": f"{module}.{name}" if module.startswith("teleassist.") else f"scripts/{SCRIPT}:{name}",
         "seed": shipped.seed,
         "n_demos": shipped.n_demos,
     }
-    return build_task_model(
-        fit, shipped.params, shipped.model_id, version, [{"id": None, "name": d.name} for d in demos],
+    return fit_task_model(
+        demos, shipped.params, shipped.model_id, version, [{"id": None, "name": d.name} for d in demos],
         created_at=created_at, extra={"source": source},
     )
 

@@ -7,16 +7,17 @@ failed ("the service restarted before the job finished"), since its worker is go
 record is logged and skipped, never fatal. Records of jobs the runner forgets (beyond ``max_kept`` finished ones)
 are deleted.
 
-Document (``format`` ``teleassist-training-job``, ``format_version`` 1)::
+Document (``format`` ``teleassist-training-job``, ``format_version`` 2)::
 
-    {"format": "teleassist-training-job", "format_version": 1, "id": "<32 hex>",
+    {"format": "teleassist-training-job", "format_version": 2, "id": "<32 hex>",
      "status": "queued|running|succeeded|failed", "progress": 0..1, "message": str,
      "model_version": int|null, "result": object|null,
      "created_at": str, "started_at": str|null, "finished_at": str|null,
      "plan": {"model_id": str, "demonstration_ids": [str], "space": str, "n_samples": int,
               "params": {"frames": [str], "input_parts": [str], "output_parts": [str],
                          "n_components": int|null, "n_components_candidates": [int], "criterion": str,
-                         "reg_covar": float, "init_params": str, "random_state": int,
+                         "reg_covar": float, "init_params": [str], "n_init": int,
+                         "max_components": int, "random_state": int,
                          "background_weight": float}}}
 """
 
@@ -38,7 +39,7 @@ from .jobs import Job, TrainingParams, TrainingPlan, utc_now
 logger = logging.getLogger(__name__)
 
 FORMAT = "teleassist-training-job"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 STATUSES = ("queued", "running", "succeeded", "failed")
 RESTARTED = "the service restarted before the job finished"
 _JOB_ID = re.compile(r"[0-9a-f]{32}")
@@ -119,7 +120,8 @@ def job_from_document(data: bytes) -> Job:
                 frames=_strings(params, "frames"), input_parts=_strings(params, "input_parts"),
                 output_parts=_strings(params, "output_parts"), n_components=n_components,
                 n_components_candidates=tuple(candidates), criterion=_field(params, "criterion", (str,)),
-                reg_covar=reg_covar, init_params=_field(params, "init_params", (str,)),
+                reg_covar=reg_covar, init_params=_strings(params, "init_params"),
+                n_init=_field(params, "n_init", (int,)), max_components=_field(params, "max_components", (int,)),
                 random_state=_field(params, "random_state", (int,)),
                 background_weight=background_weight,
             ),

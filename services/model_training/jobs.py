@@ -1,40 +1,26 @@
 """Training jobs: check a request against the stored demonstrations, then fit in one background worker thread.
 
-The fit itself is a short sequence of library calls, shared with ``scripts/train_shipped_models.py`` through
-:func:`fit_task_model` and :func:`build_task_model`:
-
-1. :func:`teleassist.demonstrations.local_data`: the demonstrations seen from each task frame (eq. 1);
-2. if K is not given, :func:`teleassist.tpgmm.select_n_components` scores each candidate (BIC, or the
-   log-likelihood of held-out demonstrations);
-3. :class:`teleassist.tpgmm.TPGMM` fits the chosen K by EM;
-4. :class:`teleassist.model_file.TaskModel` holds the result with its training metadata, and the store writes
-   it as the next version of the model.
-
-Training never runs in the web server's event loop: :class:`JobRunner` owns one worker thread and runs one job
-at a time, in submission order. Jobs live in memory only (a restart forgets them; the models they wrote stay).
+The fit is the library's :func:`teleassist.fit` (held-out model selection, restarts, the fit report); this module
+plans requests and runs them one at a time, in submission order, off the web server's event loop.
 """
 
 from __future__ import annotations
 
 import importlib.metadata
 import logging
-import math
 import queue
 import threading
 import uuid
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from teleassist.background import BACKGROUND_SPREAD, with_background
-from teleassist.demonstrations import Demonstration, local_data
+from teleassist import training
+from teleassist.demonstrations import Demonstration
 from teleassist.model_file import TaskModel
-from teleassist.spaces import StateSpace, space_from_name
-from teleassist.tpgmm import TPGMM, select_n_components
+from teleassist.spaces import space_from_name
 
 from .schemas import TrainingJobCreate
 from .store import NotFoundError, Store
@@ -46,21 +32,16 @@ __all__ = [
     "Job",
     "JobRunner",
     "QueueFullError",
-    "TrainingFit",
     "TrainingParams",
     "TrainingPlan",
     "TrainingRequestError",
-    "build_task_model",
-    "fit_task_model",
+    "fit_params",
     "library_version",
     "plan_training",
     "utc_now",
 ]
 
 logger = logging.getLogger(__name__)
-
-#: Reports progress in [0, 1] with a short message.
-ProgressFn = Callable[[float, str], None]
 
 TRAINER = "teleassist model-training"
 
@@ -78,227 +59,51 @@ def library_version() -> str:
         return "unknown"
 
 
-# ---- the fit ------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class TrainingParams:
-    """Hyper-parameters of one training (see :class:`~services.model_training.schemas.TrainingJobCreate`).
-
-    Attributes
-    ----------
-    frames : tuple of str
-        Task frames, in the order of the model's first axis.
-    input_parts, output_parts : tuple of str
-        GMR's input/output split.
-    n_components : int or None
-        K; None chooses it among ``n_components_candidates`` by ``criterion``.
-    n_components_candidates : tuple of int
-    criterion : {"bic", "heldout"}
-    reg_covar : float
-        Variance added to every covariance diagonal, in m^2 / rad^2.
-    init_params : {"kmeans++", "time"}
-    random_state : int
-    background_weight : float
-        Prior of the wide non-assistive component appended after EM (:mod:`teleassist.background`); 0: none.
-    """
+    """Hyper-parameters of one training, as :func:`teleassist.fit` takes them (see
+    :class:`~services.model_training.schemas.TrainingJobCreate` for their meaning)."""
 
     frames: tuple[str, ...]
     input_parts: tuple[str, ...]
     output_parts: tuple[str, ...]
     n_components: int | None = None
-    n_components_candidates: tuple[int, ...] = (1, 2, 3, 4, 5)
-    criterion: str = "bic"
-    reg_covar: float = 1e-6
-    init_params: str = "kmeans++"
+    n_components_candidates: tuple[int, ...] = training.DEFAULT_CANDIDATES
+    criterion: str = "heldout"
+    reg_covar: float = training.DEFAULT_REG_COVAR
+    init_params: tuple[str, ...] = training.DEFAULT_INIT_PARAMS
+    n_init: int = training.DEFAULT_N_INIT
+    max_components: int = training.DEFAULT_MAX_COMPONENTS
     random_state: int = 0
-    background_weight: float = 0.0
+    background_weight: float = training.DEFAULT_BACKGROUND_WEIGHT
 
 
-@dataclass(frozen=True)
-class TrainingFit:
-    """The outcome of :func:`fit_task_model`.
-
-    Attributes
-    ----------
-    space : StateSpace
-    n_components : int
-    criterion : {"fixed", "bic", "heldout"}
-        How K was chosen ("fixed": it was given).
-    scores : dict of int to float or None
-        Criterion value per candidate K.
-    log_likelihood : float
-        Average log-likelihood per sample at the end of EM.
-    bic : float
-        BIC of the fit on all samples.
-    n_iter : int
-    converged : bool
-    n_samples : int
-        Samples of all demonstrations together.
-    weights, means, covariances : ndarray
-        The model's parameters: the fitted TP-GMM's, with the background component appended last if
-        ``background_weight`` asked for one (``n_components + 1`` components then).
-    """
-
-    space: StateSpace
-    n_components: int
-    criterion: str
-    scores: dict[int, float] | None
-    log_likelihood: float
-    bic: float
-    n_iter: int
-    converged: bool
-    n_samples: int
-    weights: np.ndarray
-    means: np.ndarray
-    covariances: np.ndarray
+def fit_params(params: TrainingParams) -> dict[str, Any]:
+    """The keyword arguments of :func:`teleassist.fit` for ``params``."""
+    return {
+        "frames": params.frames, "inputs": params.input_parts, "outputs": params.output_parts,
+        "n_components": params.n_components, "candidates": params.n_components_candidates,
+        "criterion": params.criterion, "reg_covar": params.reg_covar, "init_params": params.init_params,
+        "n_init": params.n_init, "max_components": params.max_components, "random_state": params.random_state,
+        "background_weight": params.background_weight,
+    }
 
 
 def fit_task_model(
-    demos: Sequence[Demonstration], params: TrainingParams, progress: ProgressFn | None = None
-) -> TrainingFit:
-    """Fit a TP-GMM to demonstrations: local data (eq. 1), optional choice of K, then EM.
-
-    Parameters
-    ----------
-    demos : sequence of Demonstration
-        All in one state space, each with every frame of ``params.frames``.
-    params : TrainingParams
-    progress : callable, optional
-        ``progress(fraction, message)``, called between the fits; it may raise to abandon the training.
-
-    Returns
-    -------
-    TrainingFit
-
-    Raises
-    ------
-    ValueError
-        From the library (e.g. more components than samples), or if the fit's scores are not finite.
-    """
-    report = progress if progress is not None else (lambda fraction, message: None)
-    space = demos[0].space
-    X_local, phase, groups = local_data(demos, params.frames)  # (n_frames, n_samples, n_ambient)
-    n_samples = X_local.shape[1]
-    fit_params: dict[str, Any] = {
-        "reg_covar": params.reg_covar,
-        "init_params": params.init_params,
-        "random_state": params.random_state,
-    }
-    report(0.05, f"{len(demos)} demonstrations, {n_samples} samples, {len(params.frames)} frames")
-    scores: dict[int, float] | None = None
-    if params.n_components is not None:
-        n_components, criterion = params.n_components, "fixed"
-    else:
-        criterion = params.criterion
-        scores = {}
-        candidates = params.n_components_candidates
-        for i, k in enumerate(candidates):
-            _, score = select_n_components(
-                space, X_local, [k], criterion=criterion, groups=groups, phase=phase, **fit_params
-            )
-            scores[k] = float(score[k])
-            report(0.05 + 0.8 * (i + 1) / len(candidates), f"K={k}: {criterion} {scores[k]:.6g}")
-        # BIC: lower is better; held-out log-likelihood: higher is better (as select_n_components)
-        pick = min if criterion == "bic" else max
-        n_components = pick(scores, key=scores.__getitem__)
-    estimator = TPGMM(space, n_components, **fit_params).fit(X_local, phase)
-    bic = estimator.bic(X_local)
-    parameters = (estimator.weights_, estimator.means_, estimator.covariances_)
-    if params.background_weight > 0.0:
-        parameters = with_background(space, X_local, *parameters, weight=params.background_weight,
-                                     reg_covar=params.reg_covar)
-    fit = TrainingFit(
-        space=space,
-        n_components=int(n_components),
-        criterion=criterion,
-        scores=scores,
-        log_likelihood=float(estimator.report_.log_likelihood),
-        bic=float(bic),
-        n_iter=int(estimator.n_iter_),
-        converged=bool(estimator.converged_),
-        n_samples=int(n_samples),
-        weights=np.asarray(parameters[0]),
-        means=np.asarray(parameters[1]),
-        covariances=np.asarray(parameters[2]),
-    )
-    numbers = [fit.log_likelihood, fit.bic, *(scores or {}).values()]
-    if not all(math.isfinite(v) for v in numbers):
-        raise ValueError(
-            f"the fit gave non-finite scores (log-likelihood {fit.log_likelihood}, BIC {fit.bic}); "
-            "increase reg_covar or decrease n_components"
-        )
-    report(0.9, f"fitted K={fit.n_components} in {fit.n_iter} EM iterations")
-    return fit
-
-
-def build_task_model(
-    fit: TrainingFit,
-    params: TrainingParams,
-    model_id: str,
-    version: int,
-    demonstrations: Sequence[dict[str, Any]],
-    *,
-    created_at: str | None = None,
-    extra: dict[str, Any] | None = None,
+    demos: Sequence[Demonstration], params: TrainingParams, model_id: str, version: int,
+    demonstrations: Sequence[dict[str, Any]], *, progress: training.ProgressFn | None = None,
+    created_at: str | None = None, extra: dict[str, Any] | None = None,
 ) -> TaskModel:
-    """The :class:`TaskModel` of a fit, with its training metadata.
-
-    Parameters
-    ----------
-    fit : TrainingFit
-    params : TrainingParams
-    model_id : str
-    version : int
-    demonstrations : sequence of dict
-        One ``{"id": ..., "name": ...}`` per demonstration used, in order.
-    created_at : str, optional
-        ISO 8601 UTC time stamp; now by default.
-    extra : dict, optional
-        More metadata (e.g. the job id, the generator of synthetic demonstrations).
-
-    Returns
-    -------
-    TaskModel
-
-    Raises
-    ------
-    teleassist.model_file.ModelFormatError
-        If the result is not a valid model (e.g. a covariance that is not positive definite).
-    """
-    selection: dict[str, Any] = {"criterion": fit.criterion}
-    if fit.scores is not None:
-        selection["candidates"] = list(fit.scores)
-        selection["scores"] = {str(k): v for k, v in fit.scores.items()}
-    training: dict[str, Any] = {
+    """:func:`teleassist.fit` with the service's training metadata (trainer, demonstrations used, time)."""
+    meta = {
         "trainer": TRAINER,
         "demonstrations": [dict(d) for d in demonstrations],
-        "n_samples": fit.n_samples,
-        "n_components": fit.n_components,
-        "n_components_selection": selection,
-        "bic": fit.bic,
-        "log_likelihood": fit.log_likelihood,
-        "n_iter": fit.n_iter,
-        "converged": fit.converged,
-        "reg_covar": params.reg_covar,
-        "init_params": params.init_params,
-        "random_state": params.random_state,
         "library_version": library_version(),
-        **({"background": {"weight": params.background_weight, "spread": BACKGROUND_SPREAD}}
-           if params.background_weight > 0.0 else {}),
         "created_at": created_at if created_at is not None else utc_now(),
+        **(extra or {}),
     }
-    training.update(extra or {})
-    return TaskModel(
-        model_id=model_id,
-        version=version,
-        space=fit.space,
-        frame_names=tuple(params.frames),
-        input_parts=tuple(params.input_parts),
-        output_parts=tuple(params.output_parts),
-        weights=fit.weights,
-        means=fit.means,
-        covariances=fit.covariances,
-        training=training,
-    )
+    return training.fit(demos, **fit_params(params), model_id=model_id, version=version, training=meta,
+                        progress=progress)
 
 
 # ---- checking a request -------------------------------------------------------------------------------------------
@@ -383,11 +188,10 @@ def plan_training(store: Store, request: TrainingJobCreate, max_training_samples
             raise TrainingRequestError(
                 ("n_components_candidates",), f"candidate {too_many[0]} exceeds the {n_samples} samples"
             )
-        if request.criterion == "heldout" and len(records) < 2:
+        if max(request.n_components_candidates) > request.max_components:
             raise TrainingRequestError(
-                ("criterion",),
-                "'heldout' leaves one demonstration out at a time and needs at least two; use 'bic' or add "
-                "demonstrations",
+                ("n_components_candidates",),
+                f"candidate {max(request.n_components_candidates)} exceeds max_components={request.max_components}",
             )
     params = TrainingParams(
         frames=tuple(request.frames),
@@ -397,7 +201,9 @@ def plan_training(store: Store, request: TrainingJobCreate, max_training_samples
         n_components_candidates=tuple(request.n_components_candidates),
         criterion=request.criterion,
         reg_covar=request.reg_covar,
-        init_params=request.init_params,
+        init_params=(request.init_params,) if isinstance(request.init_params, str) else tuple(request.init_params),
+        n_init=request.n_init,
+        max_components=request.max_components,
         random_state=request.random_state,
         background_weight=request.background_weight,
     )
@@ -590,15 +396,12 @@ class JobRunner:
 
         try:
             demos = self.store.load_demonstrations(list(plan.demonstration_ids))
-            fit = fit_task_model(demos, plan.params, progress)
-            progress(0.95, "writing the model")
             pairs = zip(plan.demonstration_ids, demos, strict=True)
             used = [{"id": demo_id, "name": demo.name} for demo_id, demo in pairs]
-            record = self.store.add_model_version(
-                plan.model_id,
-                lambda version: build_task_model(fit, plan.params, plan.model_id, version, used,
-                                                 extra={"job_id": job.id}),
-            )
+            fitted = fit_task_model(demos, plan.params, plan.model_id, 1, used, progress=progress,
+                                    extra={"job_id": job.id})
+            progress(0.97, "writing the model")
+            record = self.store.add_model_version(plan.model_id, lambda version: replace(fitted, version=version))
         except _StoppedError as exc:
             self._finish(job, "failed", str(exc))
             return
@@ -607,21 +410,22 @@ class JobRunner:
                            exc_info=not isinstance(exc, ValueError))
             self._finish(job, "failed", f"{type(exc).__name__}: {exc}")
             return
+        report = fitted.training["report"]
         result = {
-            "n_components": fit.n_components,
-            "criterion": fit.criterion,
-            "log_likelihood": fit.log_likelihood,
-            "bic": fit.bic,
-            "n_iter": fit.n_iter,
-            "converged": fit.converged,
-            "n_samples": fit.n_samples,
-            "scores": None if fit.scores is None else {str(k): v for k, v in fit.scores.items()},
+            "n_components": report["chosen"]["n_components"],
+            "criterion": report["criterion"],
+            "log_likelihood": report["log_likelihood"],
+            "bic": report["bic"],
+            "n_iter": report["n_iter"],
+            "converged": report["converged"],
+            "n_samples": report["n_samples"],
+            "scores": fitted.training["n_components_selection"].get("scores"),
+            "warnings": report["warnings"],
+            "report": report,
         }
-        note = "" if fit.converged else (
-            f"; EM did not converge in {fit.n_iter} iterations (try a larger reg_covar or fewer components)"
-        )
-        message = (f"trained {plan.model_id} v{record.version}: K={fit.n_components} ({fit.criterion}), "
-                   f"BIC {fit.bic:.6g}{note}")
+        warned = "; ".join(w["message"] for w in report["warnings"])
+        message = (f"trained {plan.model_id} v{record.version}: K={result['n_components']} ({report['reason']})"
+                   + (f"; warnings: {warned}" if warned else ""))
         self._finish(job, "succeeded", message, model_version=record.version, result=result, progress=1.0)
         logger.info("training job %s: %s", job.id, message)
 

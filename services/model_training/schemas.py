@@ -13,6 +13,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from teleassist import training
 from teleassist.model_file import MAX_COMPONENTS, MAX_FRAMES
 
 __all__ = [
@@ -96,21 +97,38 @@ class TrainingJobCreate(Schema):
         default=None, description="number of Gaussian components K; null: choose among n_components_candidates"
     )
     n_components_candidates: Annotated[list[NComponents], Field(min_length=1, max_length=16)] = Field(
-        default=[1, 2, 3, 4, 5], description="candidate K when n_components is null"
+        default=list(training.DEFAULT_CANDIDATES),
+        description="candidate K when n_components is null; the range extends by itself (by 2) while the best K "
+        "sits at its top, up to max_components",
+    )
+    max_components: NComponents = Field(
+        default=training.DEFAULT_MAX_COMPONENTS, description="the largest K the automatic range reaches"
     )
     criterion: Literal["bic", "heldout"] = Field(
-        default="bic",
-        description="how to choose K: lowest BIC, or best log-likelihood of held-out demonstrations (leave one out)",
+        default="heldout",
+        description="how candidates (K x initialisation x start) are scored: 'heldout', the log-likelihood of "
+        "demonstrations left out of the fit (leave one out up to 10 demonstrations, 10 folds beyond), then the "
+        "simplest candidate within one standard error of the best; or 'bic', the lowest BIC on all samples "
+        "(consecutive samples are correlated, so BIC tends to the largest K)",
     )
     reg_covar: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = Field(
-        default=1e-6, description="variance added to every covariance diagonal, in m^2 and rad^2"
+        default=training.DEFAULT_REG_COVAR, description="variance added to every covariance diagonal, in m^2 and rad^2"
     )
-    init_params: Literal["kmeans++", "time"] = Field(default="kmeans++", description="EM initialisation")
+    init_params: Literal["kmeans++", "time"] | Annotated[
+        list[Literal["kmeans++", "time"]], Field(min_length=1, max_length=2)
+    ] = Field(
+        default=list(training.DEFAULT_INIT_PARAMS),
+        description="EM initialisations tried for every K: 'time' (an equal split of each demonstration's phase, "
+        "one start) and 'kmeans++' (n_init seeds on the frame-stacked data)",
+    )
+    n_init: Annotated[int, Field(ge=1, le=16)] = Field(
+        default=training.DEFAULT_N_INIT, description="k-means++ starts per K (seeds random_state, random_state+1, ...)"
+    )
     random_state: Annotated[int, Field(ge=0, le=2**32 - 1)] = Field(default=0, description="seed of the fit")
     background_weight: Annotated[float, Field(ge=0.0, lt=1.0, allow_inf_nan=False)] = Field(
-        default=0.0,
+        default=training.DEFAULT_BACKGROUND_WEIGHT,
         description="prior of a wide non-assistive component appended after EM (the data's Gaussian, 3 times "
-        "wider), so that assistance fades far from the demonstrations; 0: none, e.g. 0.001",
+        "wider), so that assistance fades far from the demonstrations; 0: none",
     )
 
     @field_validator("demonstrations")
@@ -186,6 +204,12 @@ class TrainingJobAccepted(Schema):
     status: Literal["queued", "running", "succeeded", "failed"]
 
 
+class FitWarning(Schema):
+    code: Literal["few_demonstrations", "k_at_cap", "single_demonstration_component", "near_singular_component",
+                  "not_converged"]
+    message: str
+
+
 class TrainingResultPublic(Schema):
     """What a successful training produced."""
 
@@ -197,7 +221,16 @@ class TrainingResultPublic(Schema):
     converged: bool
     n_samples: int
     scores: dict[str, float] | None = Field(
-        default=None, description="criterion value per candidate K (BIC: lower is better; heldout: higher)"
+        default=None, description="criterion value per candidate K, its best start (BIC: lower is better; heldout: "
+        "higher)"
+    )
+    warnings: list[FitWarning] = Field(
+        default_factory=list, description="what to know before trusting the model; the console asks before "
+        "activating a model with warnings"
+    )
+    report: dict[str, Any] | None = Field(
+        default=None, description="the fit report: every candidate's score, the chosen one and why, the support of "
+        "each component (docs/training.md)"
     )
 
 

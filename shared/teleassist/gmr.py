@@ -21,6 +21,7 @@ On Euclidean spaces every step is the textbook formula.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -235,3 +236,40 @@ def gmr(
     """
     x_in = np.atleast_2d(np.asarray(x_in, dtype=float))
     return condition(regression(space, weights, means, covariances, in_parts, out_parts), x_in)
+
+
+def predict_world(task: Any, frame_poses: ArrayLike, x: ArrayLike) -> tuple[Array, Array]:
+    """A task model's prediction at input ``x`` with its frames at ``frame_poses`` (:meth:`TaskModel.predict`).
+
+    Disjoint parts: GMR on the frames' product. Overlapping parts (a virtual fixture): the components are weighed by
+    their input marginal at ``x`` (eq. 6) and keep their output marginals, collapsed by eq. (7).
+    """
+    space = task.space
+    frame_poses = np.asarray(frame_poses, dtype=float)
+    if frame_poses.shape != (task.n_frames, space.n_ambient):
+        raise ValueError(
+            f"frame_poses: expected shape ({task.n_frames}, {space.n_ambient}) (frames {list(task.frame_names)}), "
+            f"got {frame_poses.shape}"
+        )
+    in_space = space.subspace(task.input_parts)
+    x = np.asarray(x, dtype=float)
+    if x.ndim not in (1, 2) or x.shape[-1] != in_space.n_ambient:
+        raise ValueError(
+            f"x: expected shape ({in_space.n_ambient},) or (n_queries, {in_space.n_ambient}) for the input parts "
+            f"{list(task.input_parts)}, got {x.shape}"
+        )
+    x = in_space.check_states(np.atleast_2d(x), what="x")
+    mu, cov = global_mixture(space, task.means, task.covariances, frame_poses)
+    if not set(task.input_parts) & set(task.output_parts):
+        result = gmr(space, task.weights, mu, cov, task.input_parts, task.output_parts, x)
+        return result.mean, result.covariance
+    ai, ao = space.ambient_indices(task.input_parts), space.ambient_indices(task.output_parts)
+    ti, to = space.tangent_indices(task.input_parts), space.tangent_indices(task.output_parts)
+    r = in_space.log(mu[None, :, ai], x[:, None, :])  # (n, K, d_in)
+    log_prob = log_density_from_residuals(np.swapaxes(r, 0, 1), precision_cholesky(cov[:, ti[:, None], ti])).T
+    weighted = log_prob + np.log(task.weights)
+    resp = np.exp(weighted - logsumexp(weighted, axis=1, keepdims=True))
+    n = x.shape[0]
+    means = np.broadcast_to(mu[None, :, ao], (n, *mu[:, ao].shape))
+    covs = np.broadcast_to(cov[None][:, :, to[:, None], to], (n, cov.shape[0], len(to), len(to)))
+    return collapse(space.subspace(task.output_parts), resp, means, covs)

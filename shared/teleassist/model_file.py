@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from teleassist.demonstration_io import Limits, float_array, parse_space_name, strict_json_loads
 from teleassist.demonstrations import canonical_states, check_frame_name, check_json_object
@@ -150,6 +150,29 @@ class TaskModel:
     @property
     def n_components(self) -> int:
         return int(self.weights.shape[0])
+
+    def predict(self, frame_poses: ArrayLike, x: ArrayLike) -> tuple[Array, Array]:
+        """The model's Gaussian over the output parts at input ``x``, with the frames at ``frame_poses``.
+
+        The frames' product (:func:`teleassist.gmr.global_mixture`) then GMR, eqs. (2)-(7); for a virtual fixture
+        (overlapping parts) the components are weighed at ``x`` and keep their output marginals.
+
+        Parameters
+        ----------
+        frame_poses : array-like of shape (n_frames, n_ambient)
+            World poses of the frames, in the order of ``frame_names``.
+        x : array-like of shape (n_ambient_in,) or (n_queries, n_ambient_in)
+            Input parts, in the world frame.
+
+        Returns
+        -------
+        mean : ndarray of shape (n_queries, n_ambient_out)
+        covariance : ndarray of shape (n_queries, n_tangent_out, n_tangent_out)
+            In the tangent space at ``mean``.
+        """
+        from teleassist.gmr import predict_world
+
+        return predict_world(self, frame_poses, x)
 
 
 # ---- validation ---------------------------------------------------------------------------------------------------

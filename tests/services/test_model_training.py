@@ -275,18 +275,21 @@ def test_upload_list_fetch_delete_in_three_formats(api: Api, planar_demos: list[
 def test_train_fixed_k_and_bic_candidates(api: Api, planar_demos: list[Demonstration]) -> None:
     ids = [api.upload(demo)["id"] for demo in planar_demos]
     common = {"model_id": "planar-ndt", "demonstrations": ids, "frames": ["surface"], "input_parts": ["position"],
-              "output_parts": ["angle"]}
+              "output_parts": ["angle"], "background_weight": 0.0}
 
     job = api.train(**common, n_components=2)
     assert (job["status"], job["progress"], job["model_version"]) == ("succeeded", 1.0, 1), job
     assert job["result"]["n_components"] == 2 and job["result"]["criterion"] == "fixed"
     assert job["result"]["n_samples"] == 4000 and job["result"]["scores"] is None
 
-    job = api.train(**common, n_components_candidates=[1, 2, 3], criterion="bic")
+    job = api.train(**common, n_components_candidates=[1, 2, 3], max_components=3, criterion="bic")
     assert job["status"] == "succeeded" and job["model_version"] == 2, job
     scores = {int(k): v for k, v in job["result"]["scores"].items()}
     assert set(scores) == {1, 2, 3}
     assert job["result"]["n_components"] == min(scores, key=scores.__getitem__)
+    # BIC falls all the way on correlated 100 Hz samples: the best K sits at the cap, and the result says so.
+    assert job["result"]["n_components"] == 3 and job["result"]["report"]["cap_hit"]
+    assert "k_at_cap" in [w["code"] for w in job["result"]["warnings"]]
 
     # Independent reference: with K = 1 the TP-GMM is one Gaussian whose maximum-likelihood fit is the sample
     # mean and the (biased) sample covariance plus reg_covar; BIC = -2 log L + 9 log N (3 mean + 6 covariance).
@@ -367,7 +370,7 @@ def test_training_jobs_outlive_a_restart_and_unfinished_ones_come_back_failed(
         skipped = [r.getMessage() for r in caplog.records if "skipping training-job record" in r.getMessage()]
         assert len(skipped) == 3, skipped
         assert any("not JSON" in m for m in skipped) and any("does not match the job id" in m for m in skipped)
-        assert any("of version 1" in m for m in skipped)
+        assert any("of version 2" in m for m in skipped)
         for job in (done, failed):
             back = restarted.get(job["id"])
             assert (back.status, back.message, back.model_version, back.result, back.finished_at) == (
@@ -426,12 +429,12 @@ def test_a_background_component_makes_assistance_fade_far_from_the_demonstration
 ) -> None:
     ids = [api.upload(demo)["id"] for demo in planar_demos]
     body = {"model_id": "planar-ndt", "demonstrations": ids, "frames": ["surface"], "input_parts": ["position"],
-            "output_parts": ["angle"], "n_components": 2, "init_params": "time"}
+            "output_parts": ["angle"], "n_components": 2, "init_params": "time", "background_weight": 0.0}
     for bad in (1.0, -0.1, True, "0.1"):
         response = api.client.post("/api/v1/training-jobs", json={**body, "background_weight": bad}, headers=AUTH)
         assert response.status_code == 422, (bad, response.text)
     plain = api.train(**body)
-    background = api.train(**body, background_weight=0.001)
+    background = api.train(**{**body, "background_weight": 0.001})
     assert (plain["status"], background["status"]) == ("succeeded", "succeeded")
     assert background["result"]["n_components"] == 2  # the learned K; the file holds one more component
     models = [load_task_model(api.settings.models_dir / "planar-ndt" / f"v{v}.json") for v in (1, 2)]
@@ -641,10 +644,10 @@ BAD_REQUESTS = [
     bad("more-components-than-samples", "POST", JOBS,
         lambda ids: {"json": _job(ids, demonstrations=[ids["tiny"]], n_components=8), "headers": AUTH},
         422, r'"loc": \["body", "n_components"\].*8 components for 3 samples'),
-    bad("heldout-with-one-demonstration", "POST", JOBS,
-        lambda ids: {"json": _job(ids, demonstrations=[ids["planar0"]], n_components=None, criterion="heldout"),
+    bad("candidates-beyond-max-components", "POST", JOBS,
+        lambda ids: {"json": _job(ids, n_components=None, n_components_candidates=[2, 9], max_components=8),
                      "headers": AUTH},
-        422, r'"loc": \["body", "criterion"\].*needs at least two'),
+        422, r'"loc": \["body", "n_components_candidates"\].*exceeds max_components=8'),
     bad("unknown-job", "GET", "/api/v1/training-jobs/" + "0" * 32, lambda ids: {}, 404, r"no training job with id"),
     bad("malformed-job-id", "GET", "/api/v1/training-jobs/not-an-id", lambda ids: {},
         422, r"String should match pattern"),

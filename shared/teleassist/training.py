@@ -1,0 +1,490 @@
+"""Training a task model from demonstrations: :func:`fit` and :func:`load_demonstrations`.
+
+Every candidate (K, initialisation, start) is scored by the log-likelihood of demonstrations left out of its fit,
+seen from their own frames; the simplest candidate within one standard error of the best is refitted on all
+demonstrations. The policy and the measurements behind the defaults are in docs/training.md.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from teleassist.background import BACKGROUND_SPREAD, with_background
+from teleassist.demonstrations import Demonstration, local_data
+from teleassist.model_file import MAX_COMPONENTS, TaskModel
+from teleassist.tpgmm import TPGMM, ConvergenceWarning
+
+Array = NDArray[np.float64]
+
+#: Candidate K when none is given; the range grows by :data:`EXTEND_BY` while the best K sits at its top.
+DEFAULT_CANDIDATES = (1, 2, 3, 4, 5)
+EXTEND_BY = 2
+#: The largest K the automatic range reaches (the report says when the best K sat there).
+DEFAULT_MAX_COMPONENTS = 12
+#: Starts per K: the time-based split plus this many k-means++ seeds.
+DEFAULT_N_INIT = 2
+DEFAULT_INIT_PARAMS = ("time", "kmeans++")
+DEFAULT_REG_COVAR = 1e-6  # m^2, rad^2
+#: Prior of the non-assistive background component appended by default (:mod:`teleassist.background`).
+DEFAULT_BACKGROUND_WEIGHT = 1e-3
+#: Samples per second kept for the selection's fits (consecutive teleoperation samples are nearly equal).
+SELECTION_RATE_HZ = 20.0
+#: EM's stopping gain (average log-likelihood per sample) in the selection's fits.
+SELECTION_TOL = 1e-3
+#: Folds at most: leave one demonstration out up to this many demonstrations, k-fold by demonstration beyond.
+MAX_FOLDS = 10
+#: Time blocks that stand in for demonstrations when there is only one.
+SINGLE_DEMONSTRATION_BLOCKS = 3
+#: A component drawing this share of its responsibility from one demonstration is fed by that demonstration.
+SINGLE_DEMONSTRATION_SHARE = 0.8
+#: A demonstration contributing at least this share of a component's responsibility supports it.
+SUPPORT_SHARE = 0.05
+FEW_DEMONSTRATIONS = 3
+#: Condition number of a component covariance beyond which it is reported as near-singular.
+MAX_CONDITION = 1e10
+
+ProgressFn = Callable[[float, str], None]
+
+
+@dataclass(frozen=True)
+class Start:
+    """One EM initialisation: the time-based split, or k-means++ from ``seed``."""
+
+    init: str
+    seed: int | None = None
+
+    @property
+    def label(self) -> str:
+        return self.init if self.seed is None else f"{self.init}#{self.seed}"
+
+
+def _starts(init_params: str | Sequence[str], n_init: int, random_state: int) -> list[Start]:
+    inits = (init_params,) if isinstance(init_params, str) else tuple(init_params)
+    if not inits or any(i not in ("time", "kmeans++") for i in inits):
+        raise ValueError(f"init_params must be 'time', 'kmeans++' or a sequence of them, got {init_params!r}")
+    if not isinstance(n_init, int | np.integer) or n_init < 1:
+        raise ValueError(f"n_init must be a positive integer, got {n_init!r}")
+    starts: list[Start] = []
+    if "time" in inits:
+        starts.append(Start("time"))
+    if "kmeans++" in inits:
+        starts.extend(Start("kmeans++", int(random_state) + i) for i in range(n_init))
+    return starts
+
+
+def _thinned(demos: Sequence[Demonstration], rate_hz: float) -> NDArray[np.bool_]:
+    """Mask over the stacked samples keeping about ``rate_hz`` samples per second of each demonstration."""
+    keep = []
+    for demo in demos:
+        dt = float(np.median(np.diff(demo.t))) if demo.n_samples > 1 else 1.0
+        stride = max(1, round(1.0 / (rate_hz * dt))) if dt > 0 else 1
+        mask = np.zeros(demo.n_samples, dtype=bool)
+        mask[::stride] = True
+        mask[-1] = True
+        keep.append(mask)
+    return np.concatenate(keep)
+
+
+def _folds(groups: NDArray[np.int64], phase: Array, n_demos: int) -> tuple[str, NDArray[np.int64]]:
+    """The fold of every sample and how the folds were made."""
+    if n_demos == 1:
+        blocks = np.minimum((phase * SINGLE_DEMONSTRATION_BLOCKS).astype(int), SINGLE_DEMONSTRATION_BLOCKS - 1)
+        return f"{SINGLE_DEMONSTRATION_BLOCKS} time blocks of the only demonstration", blocks
+    if n_demos <= MAX_FOLDS:
+        return "leave one demonstration out", groups.copy()
+    return f"{MAX_FOLDS}-fold by demonstration", groups % MAX_FOLDS
+
+
+def _fold_phase(phase: Array, folds: NDArray[np.int64], single: bool) -> Array:
+    """Phase within each time block when the blocks stand in for demonstrations (time-based starts need it)."""
+    if not single:
+        return phase
+    out = phase.copy()
+    for f in np.unique(folds):
+        sel = folds == f
+        lo, hi = phase[sel].min(), phase[sel].max()
+        out[sel] = (phase[sel] - lo) / (hi - lo) if hi > lo else 0.0
+    return out
+
+
+def _em(space: Any, K: int, start: Start, X: Array, phase: Array, reg_covar: float, tol: float = 1e-5) -> TPGMM:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        return TPGMM(space, K, reg_covar=reg_covar, init_params=start.init, random_state=start.seed,
+                     tol=tol).fit(X, phase)
+
+
+def component_support(resp: Array, groups: NDArray[np.int64], n_demos: int) -> Array:
+    """Share of each component's responsibility that comes from each demonstration.
+
+    Parameters
+    ----------
+    resp : array of shape (n_samples, n_components)
+    groups : array of shape (n_samples,)
+        Demonstration index of each sample.
+
+    Returns
+    -------
+    share : array of shape (n_components, n_demos)
+        Rows sum to 1.
+    """
+    share = np.zeros((resp.shape[1], n_demos))
+    np.add.at(share.T, groups, resp)
+    return share / np.maximum(share.sum(axis=1, keepdims=True), np.finfo(float).tiny)
+
+
+@dataclass
+class _Candidate:
+    n_components: int
+    start: Start
+    fold_scores: list[float]
+    single_demonstration_components: int = 0
+
+    @property
+    def score(self) -> float:
+        return float(np.mean(self.fold_scores))
+
+    @property
+    def score_se(self) -> float:
+        n = len(self.fold_scores)
+        return float(np.std(self.fold_scores, ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "n_components": self.n_components,
+            "init": self.start.init,
+            "seed": self.start.seed,
+            "score": self.score,
+            "score_se": self.score_se,
+            "fold_scores": list(self.fold_scores),
+            "single_demonstration_components": self.single_demonstration_components,
+        }
+
+
+def _single_demonstration_components(model: TPGMM, X: Array, groups: NDArray[np.int64], n_demos: int) -> int:
+    if n_demos < 2:
+        return 0
+    share = component_support(model.predict_proba(X), groups, n_demos)
+    return int(np.sum(share.max(axis=1) >= SINGLE_DEMONSTRATION_SHARE))
+
+
+def _score_heldout(
+    space: Any, K: int, start: Start, X: Array, phase: Array, folds: NDArray[np.int64], reg_covar: float
+) -> list[float]:
+    scores = []
+    for f in np.unique(folds):
+        train, test = folds != f, folds == f
+        if int(train.sum()) < K:
+            return [-math.inf]
+        try:
+            model = _em(space, K, start, X[:, train], phase[train], reg_covar, SELECTION_TOL)
+            scores.append(float(np.mean(model.score_samples(X[:, test]))))
+        except (ValueError, np.linalg.LinAlgError):
+            return [-math.inf]
+    return scores
+
+
+def fit(
+    demonstrations: Sequence[Demonstration],
+    *,
+    frames: Sequence[str],
+    inputs: Sequence[str],
+    outputs: Sequence[str],
+    n_components: int | None = None,
+    candidates: Sequence[int] | None = None,
+    criterion: str = "heldout",
+    init_params: str | Sequence[str] = DEFAULT_INIT_PARAMS,
+    n_init: int = DEFAULT_N_INIT,
+    max_components: int = DEFAULT_MAX_COMPONENTS,
+    reg_covar: float = DEFAULT_REG_COVAR,
+    background_weight: float = DEFAULT_BACKGROUND_WEIGHT,
+    random_state: int = 0,
+    model_id: str = "model",
+    version: int = 1,
+    training: dict | None = None,
+    progress: ProgressFn | None = None,
+) -> TaskModel:
+    """Learn a task model from demonstrations, choosing K and the initialisation on held-out demonstrations.
+
+    Parameters
+    ----------
+    demonstrations : sequence of Demonstration
+        All in one state space, each with every frame of ``frames``.
+    frames : sequence of str
+        The task frames, in the order of the model's first axis.
+    inputs, outputs : sequence of str
+        Parts of the space: GMR's input and output (overlapping: a virtual fixture).
+    n_components : int, optional
+        K; None chooses it among ``candidates`` (default 1..5, extended by 2 while the best K sits at the top, up
+        to ``max_components``).
+    criterion : {"heldout", "bic"}
+        ``"heldout"``: mean log-likelihood per sample of left-out demonstrations (leave-one-out up to 10
+        demonstrations, 10 folds beyond; three time blocks of a single demonstration), and the simplest candidate
+        within one standard error of the best. ``"bic"``: lowest BIC of the fit on all samples.
+    init_params : "time", "kmeans++" or a sequence of them
+        The initialisations tried for every K: the time-based split (one start), k-means++ (``n_init`` seeds).
+    n_init : int
+        k-means++ seeds per K.
+    reg_covar : float
+        Variance added to every covariance diagonal, in m^2 / rad^2 (tangent units).
+    background_weight : float
+        Prior of the wide non-assistive component appended after EM; 0 for none.
+    random_state : int
+        Seeds the k-means++ starts.
+    model_id, version : str, int
+        The returned model's name and version.
+    training : dict, optional
+        More metadata for ``model.training`` (e.g. the demonstrations' ids).
+    progress : callable, optional
+        ``progress(fraction, message)`` between fits ("candidate i of n"); it may raise to abandon the fit.
+
+    Returns
+    -------
+    TaskModel
+        With ``training["report"]``: every candidate's score, the chosen one and why, the support of each
+        component and the warnings (:func:`fit_warnings`).
+    """
+    report_progress = progress if progress is not None else (lambda fraction, message: None)
+    demos = list(demonstrations)
+    if not demos:
+        raise ValueError("demonstrations: at least one demonstration is required")
+    if criterion not in ("heldout", "bic"):
+        raise ValueError(f"criterion must be 'heldout' or 'bic', got {criterion!r}")
+    if not (0.0 <= background_weight < 1.0):
+        raise ValueError(f"background_weight must be in [0, 1), got {background_weight!r}")
+    if not (isinstance(max_components, int | np.integer) and 1 <= max_components <= MAX_COMPONENTS):
+        raise ValueError(f"max_components must be an integer in [1, {MAX_COMPONENTS}], got {max_components!r}")
+    space = demos[0].space
+    frames, inputs, outputs = tuple(frames), tuple(inputs), tuple(outputs)
+    space.ambient_indices([*inputs, *outputs])  # raises naming a part the space does not have
+    X, phase, groups = local_data(demos, frames)
+    n_demos, n_samples = len(demos), X.shape[1]
+    starts = _starts(init_params, n_init, random_state)
+    if n_components is not None:
+        if not isinstance(n_components, int | np.integer) or not 1 <= n_components <= MAX_COMPONENTS:
+            raise ValueError(f"n_components must be an integer in [1, {MAX_COMPONENTS}], got {n_components!r}")
+        ks = [int(n_components)]
+    else:
+        ks = sorted({int(k) for k in (candidates if candidates is not None else DEFAULT_CANDIDATES)})
+        if not ks or ks[0] < 1 or ks[-1] > max_components:
+            raise ValueError(f"candidates must be integers in [1, {max_components}], got {candidates!r}")
+    report_progress(0.02, f"{n_demos} demonstrations, {n_samples} samples, {len(frames)} frames")
+
+    keep = _thinned(demos, SELECTION_RATE_HZ)
+    Xs, phase_s, groups_s = X[:, keep], phase[keep], groups[keep]
+    fold_kind, folds = _folds(groups_s, phase_s, n_demos)
+    phase_f = _fold_phase(phase_s, folds, n_demos == 1)
+    selection = (criterion == "heldout" and len(ks) * len(starts) > 1) or (criterion == "bic" and len(ks) > 1)
+    scored: list[_Candidate] = []
+    tried: set[int] = set()
+    cap_hit = False
+    while selection:
+        todo = [k for k in ks if k not in tried and k <= Xs.shape[1]]
+        total = len(todo) * len(starts)
+        for i, (k, start) in enumerate((k, s) for k in todo for s in starts):
+            report_progress(0.05 + 0.8 * i / max(total, 1), f"candidate {i + 1} of {total}: K={k}, {start.label}")
+            if criterion == "heldout":
+                fold_scores = _score_heldout(space, k, start, Xs, phase_f, folds, reg_covar)
+            else:
+                model = _em(space, k, start, X, phase, reg_covar)
+                fold_scores = [-model.bic(X)]  # higher is better, like the held-out score
+            candidate = _Candidate(k, start, fold_scores)
+            if criterion == "heldout" and math.isfinite(candidate.score):
+                model = _em(space, k, start, Xs, phase_s, reg_covar)
+                candidate.single_demonstration_components = _single_demonstration_components(
+                    model, Xs, groups_s, n_demos)
+            scored.append(candidate)
+        tried.update(todo)
+        best = max(scored, key=lambda c: c.score)
+        top = max(tried)
+        if n_components is not None or best.n_components < top:
+            break
+        if top >= max_components:
+            cap_hit = True
+            break
+        ks = sorted({*ks, *range(top + 1, min(top + EXTEND_BY, max_components) + 1)})
+
+    if scored:
+        finite = [c for c in scored if math.isfinite(c.score)]
+        if not finite:
+            raise ValueError(
+                "no candidate could be scored on held-out demonstrations (every fit failed); record more "
+                "demonstrations, increase reg_covar or decrease n_components"
+            )
+        best = max(finite, key=lambda c: c.score)
+        if criterion == "heldout":
+            bar = best.score - best.score_se
+            simplest_k = min(c.n_components for c in finite if c.score >= bar)
+            chosen = max((c for c in finite if c.n_components == simplest_k), key=lambda c: c.score)
+            reason = (
+                f"K={chosen.n_components} ({chosen.start.label}) is the simplest candidate within one standard error "
+                f"of the best held-out log-likelihood ({best.score:.4g} +- {best.score_se:.3g} per sample, "
+                f"K={best.n_components}, {best.start.label}; {fold_kind})"
+            )
+        else:
+            chosen = best
+            reason = f"K={chosen.n_components} ({chosen.start.label}) has the lowest BIC ({-chosen.score:.6g})"
+        k_final, start_final = chosen.n_components, chosen.start
+    else:
+        k_final, start_final = ks[0], starts[0]
+        reason = f"K={k_final} and the {start_final.label} initialisation were given"
+    report_progress(0.87, f"fitting K={k_final} ({start_final.label}) on all demonstrations")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConvergenceWarning)
+        if scored:  # the chosen procedure on the selection's samples, then EM on every sample from its result
+            coarse = _em(space, k_final, start_final, Xs, phase_s, reg_covar)
+            estimator = TPGMM(
+                space, k_final, reg_covar=reg_covar, weights_init=coarse.weights_, means_init=coarse.means_,
+                covariances_init=coarse.covariances_,
+            ).fit(X, phase)
+        else:
+            estimator = TPGMM(space, k_final, reg_covar=reg_covar, init_params=start_final.init,
+                              random_state=start_final.seed).fit(X, phase)
+    numbers = [estimator.lower_bound_, estimator.bic(X)]
+    if not all(math.isfinite(v) for v in numbers):
+        raise ValueError(
+            f"the fit gave non-finite scores (log-likelihood {numbers[0]}, BIC {numbers[1]}); "
+            "increase reg_covar or decrease n_components"
+        )
+    share = component_support(estimator.predict_proba(X), groups, n_demos)
+    components = _component_report(estimator, share, n_demos)
+    parameters = (estimator.weights_, estimator.means_, estimator.covariances_)
+    if background_weight > 0.0:
+        parameters = with_background(space, X, *parameters, weight=background_weight, reg_covar=reg_covar)
+    report: dict[str, Any] = {
+        "criterion": "fixed" if n_components is not None or not scored else criterion,  # how K was chosen
+        "folds": fold_kind if scored and criterion == "heldout" else None,
+        "selection_rate_hz": SELECTION_RATE_HZ,
+        "candidates": [c.as_dict() for c in scored],
+        "chosen": {"n_components": k_final, "init": start_final.init, "seed": start_final.seed},
+        "reason": reason,
+        "max_components": int(max_components),
+        "cap_hit": cap_hit,
+        "n_demonstrations": n_demos,
+        "n_samples": int(n_samples),
+        "components": components,
+        "log_likelihood": float(estimator.lower_bound_),
+        "bic": float(numbers[1]),
+        "n_iter": int(estimator.n_iter_),
+        "converged": bool(estimator.converged_) and not caught,
+    }
+    report["warnings"] = fit_warnings(report)
+    sign = -1.0 if criterion == "bic" else 1.0
+    meta: dict[str, Any] = {
+        "n_samples": int(n_samples),
+        "n_components": k_final,
+        "n_components_selection": {"criterion": "fixed"} if report["criterion"] == "fixed" else {
+            "criterion": criterion,
+            "candidates": sorted({c.n_components for c in scored}),
+            # per K, its best start (BIC: the BIC itself, lower is better)
+            "scores": {str(k): sign * max(c.score for c in scored if c.n_components == k)
+                       for k in sorted({c.n_components for c in scored})},
+        },
+        "bic": report["bic"],
+        "log_likelihood": report["log_likelihood"],
+        "n_iter": report["n_iter"],
+        "converged": report["converged"],
+        "reg_covar": reg_covar,
+        "init_params": start_final.init,
+        "random_state": random_state,
+        **({"background": {"weight": background_weight, "spread": BACKGROUND_SPREAD}}
+           if background_weight > 0.0 else {}),
+        "report": report,
+        **(training or {}),
+    }
+    report_progress(0.95, f"fitted K={k_final} in {report['n_iter']} EM iterations")
+    return TaskModel(
+        model_id=model_id, version=version, space=space, frame_names=frames, input_parts=inputs,
+        output_parts=outputs, weights=np.asarray(parameters[0]), means=np.asarray(parameters[1]),
+        covariances=np.asarray(parameters[2]), training=meta,
+    )
+
+
+def _component_report(estimator: TPGMM, share: Array, n_demos: int) -> list[dict[str, Any]]:
+    eig = np.linalg.eigvalsh(estimator.covariances_)  # (P, K, d)
+    out = []
+    for i in range(estimator.n_components):
+        vals = eig[:, i]
+        out.append({
+            "weight": float(estimator.weights_[i]),
+            "n_demonstrations": int(np.sum(share[i] >= SUPPORT_SHARE)),
+            "effective_demonstrations": float(1.0 / np.sum(share[i] ** 2)),
+            "largest_share": float(share[i].max()),
+            "largest_share_demonstration": int(np.argmax(share[i])),
+            "min_variance": float(vals.min()),
+            "condition": float((vals.max(axis=-1) / vals.min(axis=-1)).max()),
+        })
+    return out
+
+
+def fit_warnings(report: dict[str, Any]) -> list[dict[str, str]]:
+    """What a user should know before trusting a fit, from its report: ``[{"code", "message"}]``.
+
+    Codes: ``few_demonstrations``, ``k_at_cap``, ``single_demonstration_component``, ``near_singular_component``,
+    ``not_converged``.
+    """
+    out: list[dict[str, str]] = []
+    n = report["n_demonstrations"]
+    if n < FEW_DEMONSTRATIONS:
+        out.append({"code": "few_demonstrations", "message": (
+            f"only {n} demonstration{'s' if n != 1 else ''}: the model cannot tell the task's constraints from one "
+            f"operator's habits; record at least {FEW_DEMONSTRATIONS}, with the task frames in different poses")})
+    if report["cap_hit"]:
+        out.append({"code": "k_at_cap", "message": (
+            f"the held-out score still improved at K={report['max_components']}, the most components tried; the "
+            "demonstrations may disagree with each other, or max_components is too small")})
+    for i, c in enumerate(report["components"]):
+        if n >= 2 and c["largest_share"] >= SINGLE_DEMONSTRATION_SHARE:
+            out.append({"code": "single_demonstration_component", "message": (
+                f"component {i} draws {100 * c['largest_share']:.0f}% of its responsibility from demonstration "
+                f"{c['largest_share_demonstration']}: it models that demonstration, not the task")})
+        if c["condition"] > MAX_CONDITION:
+            out.append({"code": "near_singular_component", "message": (
+                f"component {i} is near-singular (covariance condition number {c['condition']:.3g}, smallest "
+                f"variance {c['min_variance']:.3g}): increase reg_covar or record more varied demonstrations")})
+    if not report["converged"]:
+        out.append({"code": "not_converged", "message": (
+            f"EM stopped after {report['n_iter']} iterations before converging; increase reg_covar or decrease K")})
+    return out
+
+
+def load_demonstrations(path: str | os.PathLike) -> list[Demonstration]:
+    """Demonstrations from a teleassist demonstration file (``.json``, ``.msgpack``) or a folder of them.
+
+    A folder's files are read in name order; other files in it are ignored. Raises
+    :class:`teleassist.demonstration_io.DemonstrationFormatError` naming the file and the field.
+    """
+    from teleassist.demonstration_io import (
+        DemonstrationFormatError,
+        demonstration_from_json,
+        demonstration_from_msgpack,
+    )
+
+    readers = {".json": demonstration_from_json, ".msgpack": demonstration_from_msgpack}
+    root = Path(path)
+    if root.is_dir():
+        files = sorted(p for p in root.iterdir() if p.suffix in readers and p.is_file())
+        if not files:
+            raise DemonstrationFormatError(f"{root}: no demonstration files (*.json, *.msgpack) in this folder")
+    elif root.is_file():
+        if root.suffix not in readers:
+            raise DemonstrationFormatError(f"{root}: expected a .json or .msgpack demonstration file")
+        files = [root]
+    else:
+        raise FileNotFoundError(f"{root}: no such file or folder")
+    demos = []
+    for file in files:
+        try:
+            demos.append(readers[file.suffix](file.read_bytes()))
+        except DemonstrationFormatError as exc:
+            raise DemonstrationFormatError(f"{file}: {exc}") from None
+    return demos
