@@ -49,8 +49,10 @@ SINGLE_DEMONSTRATION_SHARE = 0.8
 #: A demonstration contributing at least this share of a component's responsibility supports it.
 SUPPORT_SHARE = 0.05
 FEW_DEMONSTRATIONS = 3
-#: Condition number of a component covariance beyond which it is reported as near-singular.
-MAX_CONDITION = 1e10
+TPGMM_MIN_EIGENVALUE = TPGMM(None).min_eigenvalue  # type: ignore[arg-type]
+#: A component covariance is near-singular beyond this condition number, or with a variance within 10 times the
+#: eigenvalue floor (it collapsed onto fewer samples than dimensions).
+MAX_CONDITION = 1e8
 
 ProgressFn = Callable[[float, str], None]
 
@@ -447,7 +449,7 @@ def fit_warnings(report: dict[str, Any]) -> list[dict[str, str]]:
             out.append({"code": "single_demonstration_component", "message": (
                 f"component {i} draws {100 * c['largest_share']:.0f}% of its responsibility from demonstration "
                 f"{c['largest_share_demonstration']}: it models that demonstration, not the task")})
-        if c["condition"] > MAX_CONDITION:
+        if c["condition"] > MAX_CONDITION or c["min_variance"] <= 10 * TPGMM_MIN_EIGENVALUE:
             out.append({"code": "near_singular_component", "message": (
                 f"component {i} is near-singular (covariance condition number {c['condition']:.3g}, smallest "
                 f"variance {c['min_variance']:.3g}): increase reg_covar or record more varied demonstrations")})

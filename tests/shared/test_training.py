@@ -1,0 +1,251 @@
+"""teleassist.fit: held-out model selection, restarts, the fit report and its warnings, predict, loading files."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+import teleassist
+from teleassist import training
+from teleassist.demonstration_io import DemonstrationFormatError, demonstration_to_json, demonstration_to_msgpack
+from teleassist.demonstrations import make_demonstration
+from teleassist.gmr import global_mixture, gmr
+from teleassist.spaces import space_from_name
+from teleassist.synthetic import planar_ndt_demonstrations
+
+REPO = Path(__file__).resolve().parents[2]
+E2 = space_from_name("euclidean-2")
+
+
+def dwell_demonstrations(rng: np.random.Generator, centres: np.ndarray, n_demos: int, *, std: float = 0.02,
+                         dwell_s: float = 1.0, rate_hz: float = 100.0, shift: float = 0.3) -> list:
+    """Demonstrations that visit ``centres`` in order and dwell at each: the true K is ``len(centres)``.
+
+    Each demonstration's frame sits at a different random offset, and the centres are fixed in that frame.
+    """
+    n = int(dwell_s * rate_hz)
+    demos = []
+    for i in range(n_demos):
+        offset = rng.uniform(-shift, shift, size=2)
+        local = np.concatenate([c + std * rng.standard_normal((n, 2)) for c in centres])
+        t = np.arange(len(local)) / rate_hz
+        frame = np.repeat(offset[None], len(local), axis=0)
+        demos.append(make_demonstration(E2, t, local + offset, {"task": frame}, name=f"dwell-{i}"))
+    return demos
+
+
+def fit_e2(demos, **kwargs):
+    return teleassist.fit(demos, frames=["task"], inputs=["x0"], outputs=["x1"], **kwargs)
+
+
+CENTRES_3 = np.array([[0.0, 0.0], [1.0, 0.5], [2.0, -0.5]])
+
+
+def test_held_out_selection_finds_the_true_number_of_components():
+    demos = dwell_demonstrations(np.random.default_rng(0), CENTRES_3, 6)
+    model = fit_e2(demos, background_weight=0.0)
+    report = model.training["report"]
+    assert report["chosen"]["n_components"] == 3, report["reason"]
+    assert report["criterion"] == "heldout" and report["folds"] == "leave one demonstration out"
+    assert not report["cap_hit"] and report["warnings"] == []
+    # Every component is drawn from every demonstration (none models one demonstration).
+    assert all(c["n_demonstrations"] == 6 for c in report["components"])
+    # The fitted means are the centres (independent: the generator's own numbers).
+    means = np.sort(model.means[0, :, 0])
+    np.testing.assert_allclose(means, CENTRES_3[:, 0], atol=0.01)
+    # Candidates K x starts, each with one score per left-out demonstration.
+    assert {(c["n_components"], c["init"]) for c in report["candidates"]} >= {(k, i) for k in range(1, 6)
+                                                                              for i in ("time", "kmeans++")}
+    assert all(len(c["fold_scores"]) == 6 for c in report["candidates"])
+
+
+def test_the_range_extends_while_the_best_k_sits_at_its_top_and_the_cap_is_reported():
+    centres = np.stack([np.arange(7.0), np.where(np.arange(7) % 2, 0.5, -0.5)], axis=1)
+    demos = dwell_demonstrations(np.random.default_rng(1), centres, 4, dwell_s=0.6)
+    extended = fit_e2(demos, candidates=[1, 2, 3], background_weight=0.0)
+    report = extended.training["report"]
+    assert report["chosen"]["n_components"] == 7, report["reason"]
+    assert max(c["n_components"] for c in report["candidates"]) >= 8 and not report["cap_hit"]
+
+    capped = fit_e2(demos, candidates=[1, 2, 3], max_components=4, background_weight=0.0)
+    report = capped.training["report"]
+    assert report["chosen"]["n_components"] == 4 and report["cap_hit"]
+    assert [w["code"] for w in report["warnings"]] == ["k_at_cap"]
+    assert "K=4" in report["warnings"][0]["message"]
+
+
+def test_bic_counts_correlated_samples_as_independent_and_held_out_does_not():
+    # 100 Hz teleoperation-like samples of the planar task (two behaviours, near and far): BIC keeps finding
+    # structure in the correlated samples, the held-out demonstrations do not.
+    demos = planar_ndt_demonstrations(np.random.default_rng(2), 6)
+    common = {"frames": ["surface"], "inputs": ["position"], "outputs": ["angle"], "max_components": 8,
+              "background_weight": 0.0}
+    bic = teleassist.fit(demos, criterion="bic", **common).training["report"]
+    heldout = teleassist.fit(demos, **common).training["report"]
+    assert heldout["chosen"]["n_components"] == 2, heldout["reason"]
+    assert bic["chosen"]["n_components"] >= 5
+
+
+def test_a_single_short_demonstration_is_warned_about_and_fades_far_from_itself():
+    demo = planar_ndt_demonstrations(np.random.default_rng(3), 1)[0]
+    model = teleassist.fit([demo], frames=["surface"], inputs=["position"], outputs=["angle"])
+    report = model.training["report"]
+    assert report["folds"] == "3 time blocks of the only demonstration"
+    codes = [w["code"] for w in report["warnings"]]
+    assert "few_demonstrations" in codes
+    assert "only 1 demonstration" in report["warnings"][codes.index("few_demonstrations")]["message"]
+    # Held out in time blocks, one demonstration does not support a sharp model: the default is wide everywhere
+    # and takes no more than a third of the angle from an operator of variance 1e-2 rad^2.
+    surface, operator = np.zeros((1, 3)), 1e-2
+    queries = np.array([[0.0, 0.01], [0.1, 0.3], [0.2, 0.9], [0.2, 2.0]])  # near ... 2 m up (the data: < 1 m)
+
+    def authority(m):
+        _, cov = m.predict(surface, queries)
+        return operator / (operator + cov[:, 0, 0])
+
+    assert np.all(authority(model) < 0.34), authority(model)
+    # With K forced to 2 the near component is sharp; the default background component still hands the angle
+    # back far from the demonstration, where the same fit without it keeps it.
+    common = {"frames": ["surface"], "inputs": ["position"], "outputs": ["angle"], "n_components": 2}
+    forced = authority(teleassist.fit([demo], **common))
+    plain = authority(teleassist.fit([demo], **common, background_weight=0.0))
+    assert forced[0] > 0.9 and forced[-1] < 0.1, forced
+    assert plain[-1] > 0.9, plain
+
+
+def test_a_component_fed_by_one_demonstration_is_recognised():
+    rng = np.random.default_rng(4)
+    demos = dwell_demonstrations(rng, CENTRES_3[:2], 5)
+    # One more demonstration visits a place no other does.
+    odd = dwell_demonstrations(rng, np.array([[0.0, 0.0], [1.0, 0.5], [4.0, 3.0]]), 1, shift=0.0)[0]
+    model = fit_e2([*demos, odd], n_components=3, background_weight=0.0)
+    warnings = model.training["report"]["warnings"]
+    assert [w["code"] for w in warnings] == ["single_demonstration_component"], warnings
+    assert re.search(r"draws (9\d|100)% of its responsibility from demonstration 5", warnings[0]["message"])
+
+
+def test_a_near_singular_component_is_reported():
+    rng = np.random.default_rng(5)
+    demos = dwell_demonstrations(rng, CENTRES_3, 4)
+    flat = [make_demonstration(E2, d.t, np.stack([d.X[:, 0], np.zeros(d.n_samples)], axis=1),
+                               {"task": np.zeros((d.n_samples, 2))}) for d in demos]  # x1 never varies
+    model = fit_e2(flat, n_components=3, reg_covar=0.0, background_weight=0.0)
+    codes = [w["code"] for w in model.training["report"]["warnings"]]
+    assert "near_singular_component" in codes
+
+
+def test_a_fixed_k_still_chooses_among_its_starts_on_held_out_demonstrations():
+    demos = dwell_demonstrations(np.random.default_rng(6), CENTRES_3, 5)
+    model = fit_e2(demos, n_components=3, n_init=3, background_weight=0.0)
+    report = model.training["report"]
+    assert report["criterion"] == "fixed" and model.training["n_components_selection"] == {"criterion": "fixed"}
+    assert [(c["init"], c["seed"]) for c in report["candidates"]] == [("time", None), ("kmeans++", 0),
+                                                                      ("kmeans++", 1), ("kmeans++", 2)]
+    best = max(report["candidates"], key=lambda c: c["score"])
+    assert (report["chosen"]["init"], report["chosen"]["seed"]) == (best["init"], best["seed"])
+
+
+def test_predict_is_the_frames_product_then_gmr():
+    demos = planar_ndt_demonstrations(np.random.default_rng(7), 4)
+    model = teleassist.fit(demos, frames=["surface"], inputs=["position"], outputs=["angle"], n_components=2,
+                           init_params="time")
+    frame = np.array([[0.3, -0.2, 0.7]])
+    x = np.array([[0.1, 0.4], [0.5, 0.02]])
+    mean, cov = model.predict(frame, x)
+    mu, sigma = global_mixture(model.space, model.means, model.covariances, frame)
+    expected = gmr(model.space, model.weights, mu, sigma, ("position",), ("angle",), x)
+    np.testing.assert_allclose(mean, expected.mean, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(cov, expected.covariance, rtol=0, atol=1e-12)
+    one_mean, one_cov = model.predict(frame, x[0])
+    np.testing.assert_allclose(one_mean, mean[:1], atol=1e-12)
+    np.testing.assert_allclose(one_cov, cov[:1], atol=1e-12)
+    with pytest.raises(ValueError, match=r"frame_poses: expected shape \(1, 3\)"):
+        model.predict(np.zeros((2, 3)), x)
+    with pytest.raises(ValueError, match=r"x: expected shape \(2,\) or \(n_queries, 2\)"):
+        model.predict(frame, np.zeros(3))
+
+
+def test_predict_of_a_virtual_fixture_weighs_the_output_marginals_at_the_input():
+    # Euclidean, one frame: responsibilities of the input marginal (scipy), then moment matching by hand.
+    demos = dwell_demonstrations(np.random.default_rng(8), CENTRES_3, 4, std=0.1)
+    model = teleassist.fit(demos, frames=["task"], inputs=["x0"], outputs=["x0", "x1"], n_components=3,
+                           init_params="time", background_weight=0.0)
+    frame = np.array([[0.5, -0.25]])
+    x = np.array([[1.2], [0.3]])
+    mean, cov = model.predict(frame, x)
+    mu = model.means[0] + frame[0]
+    sigma = model.covariances[0]
+    for n, xn in enumerate(x):
+        h = np.array([w * multivariate_normal(m[0], s[0, 0]).pdf(xn[0])
+                      for w, m, s in zip(model.weights, mu, sigma, strict=True)])
+        h /= h.sum()
+        m_bar = h @ mu
+        c = sum(hk * (sk + np.outer(mk - m_bar, mk - m_bar)) for hk, mk, sk in zip(h, mu, sigma, strict=True))
+        np.testing.assert_allclose(mean[n], m_bar, atol=1e-10)
+        np.testing.assert_allclose(cov[n], c, atol=1e-10)
+
+
+def test_bad_arguments_get_a_clear_error():
+    demos = dwell_demonstrations(np.random.default_rng(9), CENTRES_3, 2)
+    for kwargs, match in (
+        ({"criterion": "aic"}, "criterion must be 'heldout' or 'bic'"),
+        ({"init_params": "random"}, "init_params must be 'time', 'kmeans\\+\\+'"),
+        ({"n_init": 0}, "n_init must be a positive integer"),
+        ({"background_weight": 1.0}, r"background_weight must be in \[0, 1\)"),
+        ({"candidates": [0, 1]}, r"candidates must be integers in \[1, 12\]"),
+        ({"n_components": 99}, r"n_components must be an integer in \[1, 64\]"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            fit_e2(demos, **kwargs)
+    with pytest.raises(ValueError, match="has no part 'x9'"):
+        teleassist.fit(demos, frames=["task"], inputs=["x0"], outputs=["x9"])
+    with pytest.raises(ValueError, match="at least one demonstration"):
+        fit_e2([])
+
+
+def test_load_demonstrations_reads_files_and_folders(tmp_path: Path):
+    demos = planar_ndt_demonstrations(np.random.default_rng(10), 2)
+    (tmp_path / "a.json").write_bytes(demonstration_to_json(demos[0]))
+    (tmp_path / "b.msgpack").write_bytes(demonstration_to_msgpack(demos[1]))
+    (tmp_path / "notes.txt").write_text("not a demonstration")
+    loaded = teleassist.load_demonstrations(tmp_path)
+    assert [d.name for d in loaded] == [demos[0].name, demos[1].name]
+    np.testing.assert_array_equal(loaded[1].X, demos[1].X)
+    assert teleassist.load_demonstrations(tmp_path / "a.json")[0].name == demos[0].name
+    (tmp_path / "c.json").write_text('{"format": "something else"}')
+    with pytest.raises(DemonstrationFormatError, match=r"c\.json: "):
+        teleassist.load_demonstrations(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no such file or folder"):
+        teleassist.load_demonstrations(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DemonstrationFormatError, match=r"no demonstration files"):
+        teleassist.load_demonstrations(tmp_path / "empty")
+
+
+def test_the_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    text = (REPO / "README.md").read_text()
+    block = re.search(r"## Train in a notebook\n.*?```python\n(.*?)```", text, re.S)
+    assert block, "README.md has no '## Train in a notebook' section with a python block"
+    folder = tmp_path / "demonstrations"
+    folder.mkdir()
+    for i, demo in enumerate(planar_ndt_demonstrations(np.random.default_rng(11), 4)):
+        (folder / f"{i}.json").write_bytes(demonstration_to_json(demo))
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(compile(block.group(1), "README.md", "exec"), namespace)
+    mean, cov = namespace["mean"], namespace["cov"]
+    assert mean.shape == (1, 1) and cov.shape == (1, 1, 1)
+    assert abs(mean[0, 0] + np.pi / 2) < 0.05  # the planar task's near-surface angle, -pi/2 in the frame
+
+
+def test_defaults_are_the_documented_ones():
+    # docs/training.md states these; a change must be measured again (bench/bench_training_heldout.py).
+    assert training.DEFAULT_INIT_PARAMS == ("time", "kmeans++")
+    assert training.DEFAULT_CANDIDATES == (1, 2, 3, 4, 5)
+    doc = (REPO / "docs" / "training.md").read_text()
+    assert f"n_init = {training.DEFAULT_N_INIT}" in doc
+    assert f"background_weight = {training.DEFAULT_BACKGROUND_WEIGHT:g}" in doc
