@@ -6,8 +6,9 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Response, status
 
+from ...plot import model_png
 from ...schemas import MAX_VERSION, MODEL_ID_REGEX, ModelPublic, ModelsPublic, TaskModelDocument
-from ...store import ConflictError, ModelRecord, NotFoundError
+from ...store import ConflictError, ModelRecord, NotFoundError, StoreError
 from ..deps import AUTH_RESPONSES, Authorized, StoreDep, error_responses
 
 router = APIRouter(prefix="/models", tags=["models"])
@@ -90,3 +91,27 @@ def delete_model(model_id: ModelIdPath, store: StoreDep) -> Response:
     except ConflictError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get(
+    "/{model_id}/versions/{version}/plot.png",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}, "description": "the figure"}, **error_responses(404)},
+    summary="A figure of one version over its demonstrations: its Gaussians in every task frame, its authority "
+    "along the data",
+)
+def get_model_plot(model_id: ModelIdPath, version: VersionPath, store: StoreDep) -> Response:
+    try:
+        model = store.model(model_id, version).model
+    except NotFoundError as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+    ids = [d.get("id") for d in model.training.get("demonstrations", []) if isinstance(d, dict)]
+    demos = []
+    for demo_id in ids:
+        if not isinstance(demo_id, str):
+            continue  # a model trained outside the service (the shipped ones) names no stored demonstration
+        try:
+            demos.extend(store.load_demonstrations([demo_id]))
+        except StoreError:
+            continue  # deleted or damaged since: drawn without it
+    return Response(content=model_png(model, demos), media_type="image/png")
