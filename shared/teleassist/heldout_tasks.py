@@ -14,11 +14,11 @@ a training procedure tuned on them may not hold elsewhere. The tasks here differ
   through the slot at an orientation fixed in the guide frame, then is inserted into the socket as in ``valve``.
 - ``planar-wrap``: ``planar`` space, one frame ``edge`` at any angle in ``[-pi, pi)``; near the edge the tool's
   angle in the edge frame is ``PLANAR_WRAP_LOCAL_ANGLE``, close to ``pi``: with the noise it crosses ``+-pi``
-  in the local frame, and in the world for every frame angle.
+  in the local frame (and in the world wherever the edge's angle is near 0).
 
 Every trajectory is sampled at 100 Hz and is smooth as a person's would be: minimum-jerk moves between random
 points, with free excursions and noise that are white noise through a Gaussian low-pass filter
-(:func:`teleassist.synthetic.smooth_noise`); the free excursions fade out as the move ends.
+(:func:`teleassist.synthetic.smooth_noise`); the free excursions of a move grow from its start and fade out at its end.
 
 Ground truth. A task's constraint is a list of :class:`Zone` s: in a box of positions fixed in one frame, the output
 (orientation or angle) is a fixed value in that frame (zones never overlap). :meth:`HeldoutTask.required_output`
@@ -296,6 +296,11 @@ def _move(a: Array, b: Array, n: int) -> Array:
     return a + (b - a) * _min_jerk(n)[:, None]
 
 
+def _envelope(s: Array) -> Array:
+    """``4 s (1 - s)`` as a column: free excursions grow from a move's start and fade out at its end."""
+    return (4.0 * s * (1.0 - s))[:, None]
+
+
 def _slerp(q0: Array, q1: Array, s: Array) -> Array:
     step = quat.to_rotvec(quat.multiply(quat.conjugate(q0), q1))
     return quat.multiply(q0, quat.from_rotvec(s[:, None] * step))
@@ -428,7 +433,7 @@ def _insertion(rng: np.random.Generator, frame: Array, q_goal_local: Array, p_fr
     p_goal = p_f + R_f @ np.array([0.0, 0.0, GOAL_DEPTH_M])
     p_pre = p_f + R_f @ np.array([*(0.003 * rng.standard_normal(2)), GOAL_DEPTH_M + PRE_HEIGHT_M])
     s1 = _min_jerk(n_app + 1)[1:]
-    fade = (1.0 - s1)[:, None]
+    fade = _envelope(s1)
     pos_app = _move(p_from, p_pre, n_app + 1)[1:] + fade * 0.04 * smooth_noise(rng, n_app, 3, 0.4, RATE_HZ)
     rot_app = quat.multiply(_slerp(q_from, q_goal, s1),
                             quat.from_rotvec(fade * math.radians(10.0) * smooth_noise(rng, n_app, 3, 0.4, RATE_HZ)))
@@ -500,7 +505,7 @@ def _slot_task(spec: TaskSpec, rng: np.random.Generator, test_rng: np.random.Gen
         p_exit = g[:3] + R_g @ np.array([0.0, 0.0, SLOT_EXIT_M])
         n_app, n_slot = _samples(rng, 1.5, 2.2), _samples(rng, 0.6, 0.9)
         s1 = _min_jerk(n_app + 1)[1:]
-        fade = (1.0 - s1)[:, None]
+        fade = _envelope(s1)
         pos = [_move(p0, p_entry, n_app + 1)[1:] + fade * 0.04 * smooth_noise(rng, n_app, 3, 0.4, RATE_HZ),
                _move(p_entry, p_exit, n_slot + 1)[1:]]
         rot = [_slerp(q0, q_s, s1), np.repeat(q_s[None], n_slot, axis=0)]
