@@ -112,7 +112,8 @@ class TrainingJobCreate(Schema):
         "(consecutive samples are correlated, so BIC tends to the largest K)",
     )
     reg_covar: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = Field(
-        default=training.DEFAULT_REG_COVAR, description="variance added to every covariance diagonal, in m^2 and rad^2"
+        default=training.DEFAULT_REG_COVAR, description="variance added to every covariance diagonal, in m^2 and rad^2 "
+        "(rotation vector: 4x a variance on quaternion components)"
     )
     init_params: Literal["kmeans++", "time"] | Annotated[
         list[Literal["kmeans++", "time"]], Field(min_length=1, max_length=2)
@@ -281,7 +282,10 @@ class SpaceDocument(Schema):
 class TaskModelDocument(Schema):
     """A task-model file (``teleassist-task-model``, format_version 1; see ``docs/model-format.md``)."""
 
-    covariances: list[list[list[list[float]]]]
+    covariances: list[list[list[list[float]]]] = Field(description=(
+        "per frame and component, on the tangent space: m^2 for positions, rad^2 on the rotation vector for "
+        "orientations (a variance s on quaternion vector components, the paper's convention, is 4 s here; "
+        "docs/conventions.md)"))
     format: Literal["teleassist-task-model"]
     format_version: int
     frame_names: list[str]

@@ -11,6 +11,7 @@ The routes (``services/model_training/api/routes/``):
 ``POST /api/v1/demonstrations``                    upload one (JSON document), auth, 201
 ``POST /api/v1/training-jobs``                     queue a training, auth, 202
 ``GET  /api/v1/training-jobs/{id}``                follow it, no auth
+``GET  /api/v1/models/{id}/versions/{v}/plot.png`` a figure of a version over its demonstrations (PNG)
 ================================================  =====================================================
 
 Every method returns the decoded JSON answer or raises :class:`TrainingApiError` with the HTTP status (502 when
@@ -170,7 +171,7 @@ class TrainingClient:
         """Queue a training of a new version of ``model_id`` from stored demonstrations.
 
         The input and output parts follow the scenario (:func:`training_parts`); ``n_components=None`` lets
-        model-training choose K by BIC.
+        model-training choose K on held-out demonstrations (its default request).
 
         Returns
         -------
@@ -189,3 +190,15 @@ class TrainingClient:
     def job(self, job_id: str) -> dict:
         """A training job (``TrainingJobPublic``: status, progress, message, model_version, result, ...)."""
         return self._request("GET", f"/training-jobs/{job_id}", (200,))
+
+    def model_plot(self, model_id: str, version: int) -> bytes:
+        """The PNG figure of ``model_id`` version ``version`` over its demonstrations (model-training draws it)."""
+        try:
+            response = self._client.get(f"/models/{model_id}/versions/{version}/plot.png")
+        except httpx.HTTPError as exc:
+            raise TrainingApiError(502, f"model-training at {self.base_url} is unreachable: {exc}") from None
+        if response.status_code != 200:
+            raise TrainingApiError(response.status_code, _detail(response))
+        if response.headers.get("content-type") != "image/png":
+            raise TrainingApiError(502, f"model-training answered {response.headers.get('content-type')!r}, not PNG")
+        return response.content

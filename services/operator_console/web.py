@@ -17,6 +17,7 @@ CDN, no outside request):
 ``POST /api/recording/upload``     upload the stopped recording to model-training
 ``POST /api/training-jobs``        train ``{"model_id", "demonstrations", "n_components"}``
 ``GET /api/training-jobs/{id}``    follow a training
+``GET /api/models/{id}/versions/{v}/plot.png``  the figure of a trained version (model-training draws it)
 ``GET /healthz``                   liveness
 =================================  ==========================================================================
 
@@ -73,6 +74,7 @@ from services.operator_console.scene import SceneUpdater
 from services.operator_console.teleop import ConsoleError, OperatorSettings, Teleop
 from services.operator_console.training_client import TrainingApiError, TrainingClient
 from teleassist.keys import Keys
+from teleassist.model_file import MODEL_ID_PATTERN
 from teleassist.transport import zenoh_config
 
 __all__ = ["STATIC_DIR", "WebOptions", "allowed_hosts_for", "create_app", "run_web"]
@@ -203,7 +205,8 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
             if request.method not in ("GET", "HEAD") and not _same_origin(request.headers):
                 return _error(403, "cross-origin request refused")
             try:
-                return JSONResponse(await handler(request))
+                result = await handler(request)
+                return result if isinstance(result, Response) else JSONResponse(result)
             except _RefusedError as exc:
                 return _error(exc.status, exc.detail)
             except ConsoleError as exc:
@@ -246,6 +249,13 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
         if version is not None and (isinstance(version, bool) or not isinstance(version, int)):
             raise _RefusedError(422, "version must be an integer or null (the latest)")
         return await run_in_threadpool(api.set_active_model, model_id, version)
+
+    async def model_plot(request: Request) -> Response:
+        model_id, version = request.path_params["model_id"], request.path_params["version"]
+        if not MODEL_ID_PATTERN.fullmatch(model_id):
+            raise _RefusedError(422, f"not a model id: {model_id[:64]!r}")
+        png = await run_in_threadpool(upstream().model_plot, model_id, version)
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
     async def demonstrations(request: Request) -> dict:
         return {"demonstrations": await run_in_threadpool(upstream().demonstrations)}
@@ -327,6 +337,7 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
         Route("/api/status", guarded(status)),
         Route("/api/models", guarded(models)),
         Route("/api/active-model", guarded(active_model), methods=["PUT", "DELETE"]),
+        Route("/api/models/{model_id}/versions/{version:int}/plot.png", guarded(model_plot)),
         Route("/api/demonstrations", guarded(demonstrations)),
         Route("/api/recording/{action}", guarded(recording), methods=["POST"]),
         Route("/api/training-jobs", guarded(training_jobs), methods=["POST"]),

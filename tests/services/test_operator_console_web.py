@@ -417,13 +417,30 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
         page.page.select_option("#train-k", "1")
         page.page.click("#train")
         page.wait("document.getElementById('training').dataset.status === 'succeeded'", "the training", 60.0)
+        # One demonstration: the model comes with a warning, is not activated, and its figure is shown.
+        page.wait("document.querySelector('#training-warnings li[data-code=\"few_demonstrations\"]') !== null",
+                  "the warning about too few demonstrations")
+        page.wait("document.getElementById('training-plot').complete && "
+                  "document.getElementById('training-plot').naturalWidth > 300", "the trained model's figure")
+        active_url = f"http://127.0.0.1:{api_port}/api/v1/robots/{services.namespace}/active-model"
+        assert httpx.get(active_url, timeout=5.0).json()["model_id"] == "planar-ndt", "activated despite a warning"
+        assert "planar-ndt v1" in page.text("#model")
+        # The operator declines once (nothing changes), then confirms.
+        messages: list[str] = []
+        page.page.once("dialog", lambda dialog: (messages.append(dialog.message), dialog.dismiss()))
+        page.page.click("#training-activate")
+        page.wait("document.getElementById('training-activate').offsetParent !== null", "the button to stay")
+        assert len(messages) == 1, messages
+        assert "despite these warnings" in messages[0] and "demonstration" in messages[0], messages
+        assert httpx.get(active_url, timeout=5.0).json()["model_id"] == "planar-ndt", "activated though declined"
+        page.page.once("dialog", lambda dialog: dialog.accept())
+        page.page.click("#training-activate")
         page.wait("document.getElementById('model').textContent.includes('planar-teleop v1')",
-                  "the trained model to be active in the fusion")
-        active = httpx.get(f"http://127.0.0.1:{api_port}/api/v1/robots/{services.namespace}/active-model",
-                           timeout=5.0).json()
+                  "the confirmed model to be active in the fusion")
+        active = httpx.get(active_url, timeout=5.0).json()
         assert (active["model_id"], active["version"]) == ("planar-teleop", 1)
 
-        phase("trained and activated")
+        phase("trained, confirmed and activated")
         # The arm goes down and comes back: the page says so, and recovers without a reload.
         services.stop("arm-simulation")
         page.wait("document.body.dataset.arm === 'stale'", "the page to mark the arm state stale")

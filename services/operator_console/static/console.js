@@ -597,25 +597,69 @@ $("train").addEventListener("click", async () => {
   } catch (err) { $("demos-error").textContent = err.message; }
 });
 
+// A trained model with warnings (too few demonstrations, a component fed by one demonstration, ...) is not made
+// active by "activate when trained": the page lists the warnings and asks the operator to confirm.
 async function followJob(id) {
   const box = $("training");
+  showTrained(null);
   while (ui.job === id) {
     let job;
     try { job = await api("GET", `/api/training-jobs/${id}`); }
     catch (err) { box.textContent = `training: ${err.message}`; return; }
-    box.textContent = `training ${job.model_id}: ${job.status} ${(100 * job.progress).toFixed(0)}% ${job.message || ""}`;
+    box.textContent = `training ${job.model_id}: ${job.status} ${(100 * job.progress).toFixed(0)}%` +
+      (job.message ? ` (${job.message})` : "");
     box.dataset.status = job.status;
     if (job.status === "succeeded") {
       const r = job.result || {};
-      box.textContent = `trained ${job.model_id} v${job.model_version}: K=${r.n_components}, ` +
-        `log-likelihood ${r.log_likelihood !== undefined ? r.log_likelihood.toFixed(2) : "?"} per sample`;
-      if ($("train-activate").checked) await activate(job.model_id, job.model_version);
+      const report = r.report || {};
+      box.textContent = `trained ${job.model_id} v${job.model_version}: K=${r.n_components}` +
+        (report.reason ? ` (${report.reason})` : "") +
+        `, log-likelihood ${r.log_likelihood !== undefined ? r.log_likelihood.toFixed(2) : "?"} per sample`;
+      const warnings = r.warnings || [];
+      showTrained(job, warnings);
+      if ($("train-activate").checked && !warnings.length) await activate(job.model_id, job.model_version);
       refreshModels();
       return;
     }
     if (job.status === "failed") { box.textContent = `training failed: ${job.message}`; return; }
     await new Promise((resolve) => setTimeout(resolve, 500));
   }
+}
+
+// The trained model's warnings, the button that activates it anyway, and its figure (null: clear them).
+function showTrained(job, warnings) {
+  const list = $("training-warnings");
+  const button = $("training-activate");
+  const plot = $("training-plot");
+  list.innerHTML = "";
+  button.classList.add("hidden");
+  button.onclick = null;
+  if (!job) { plot.classList.add("hidden"); plot.removeAttribute("src"); return; }
+  for (const w of warnings) {
+    const li = document.createElement("li");
+    li.className = "warning";
+    li.dataset.code = w.code;
+    li.textContent = w.message;
+    list.append(li);
+  }
+  if (warnings.length) {
+    const note = document.createElement("li");
+    note.className = "info";
+    note.textContent = $("train-activate").checked
+      ? "not activated: this model has warnings; activate it only if you accept them"
+      : "this model has warnings";
+    list.append(note);
+    button.textContent = `Activate ${job.model_id} v${job.model_version} despite ${warnings.length} warning(s)`;
+    button.classList.remove("hidden");
+    button.onclick = async () => {
+      const text = warnings.map((w) => `- ${w.message}`).join("\n");
+      if (!window.confirm(`Activate ${job.model_id} v${job.model_version} despite these warnings?\n\n${text}`)) return;
+      button.classList.add("hidden");
+      await activate(job.model_id, job.model_version);
+    };
+  }
+  plot.src = `/api/models/${encodeURIComponent(job.model_id)}/versions/${job.model_version}/plot.png`;
+  plot.classList.remove("hidden");
 }
 
 // Other pages (or tools) may change the models and demonstrations: look again now and then.
