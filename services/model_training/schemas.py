@@ -107,8 +107,8 @@ class TrainingJobCreate(Schema):
     criterion: Literal["bic", "heldout"] = Field(
         default="heldout",
         description="how candidates (K x initialisation x start) are scored: 'heldout', the log-likelihood of "
-        "demonstrations left out of the fit (leave one out up to 10 demonstrations, 10 folds beyond), then the "
-        "simplest candidate within one standard error of the best; or 'bic', the lowest BIC on all samples "
+        "demonstrations left out of the fit (leave one out up to 10 demonstrations, 10 folds beyond), the best "
+        "candidate chosen; or 'bic', the lowest BIC on all samples "
         "(consecutive samples are correlated, so BIC tends to the largest K)",
     )
     reg_covar: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = Field(

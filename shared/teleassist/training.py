@@ -1,8 +1,8 @@
 """Training a task model from demonstrations: :func:`fit` and :func:`load_demonstrations`.
 
 Every candidate (K, initialisation, start) is scored by the log-likelihood of demonstrations left out of its fit,
-seen from their own frames; the simplest candidate within one standard error of the best is refitted on all
-demonstrations. The policy and the measurements behind the defaults are in docs/training.md.
+seen from their own frames; the best one is refitted on all demonstrations. The policy and the measurements
+behind the defaults are in docs/training.md.
 """
 
 from __future__ import annotations
@@ -230,8 +230,8 @@ def fit(
         to ``max_components``).
     criterion : {"heldout", "bic"}
         ``"heldout"``: mean log-likelihood per sample of left-out demonstrations (leave-one-out up to 10
-        demonstrations, 10 folds beyond; three time blocks of a single demonstration), and the simplest candidate
-        within one standard error of the best. ``"bic"``: lowest BIC of the fit on all samples.
+        demonstrations, 10 folds beyond; three time blocks of a single demonstration), the best candidate chosen.
+        ``"bic"``: lowest BIC of the fit on all samples.
     init_params : "time", "kmeans++" or a sequence of them
         The initialisations tried for every K: the time-based split (one start), k-means++ (``n_init`` seeds).
     n_init : int
@@ -323,17 +323,13 @@ def fit(
                 "demonstrations, increase reg_covar or decrease n_components"
             )
         best = max(finite, key=lambda c: c.score)
+        chosen = best
         if criterion == "heldout":
-            bar = best.score - best.score_se
-            simplest_k = min(c.n_components for c in finite if c.score >= bar)
-            chosen = max((c for c in finite if c.n_components == simplest_k), key=lambda c: c.score)
             reason = (
-                f"K={chosen.n_components} ({chosen.start.label}) is the simplest candidate within one standard error "
-                f"of the best held-out log-likelihood ({best.score:.4g} +- {best.score_se:.3g} per sample, "
-                f"K={best.n_components}, {best.start.label}; {fold_kind})"
+                f"K={chosen.n_components} ({chosen.start.label}) has the best held-out log-likelihood "
+                f"({best.score:.4g} +- {best.score_se:.3g} per sample; {fold_kind})"
             )
         else:
-            chosen = best
             reason = f"K={chosen.n_components} ({chosen.start.label}) has the lowest BIC ({-chosen.score:.6g})"
         k_final, start_final = chosen.n_components, chosen.start
     else:

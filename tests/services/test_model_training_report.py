@@ -84,7 +84,7 @@ def test_the_default_request_chooses_on_held_out_demonstrations_and_reports(clie
     assert n_candidates >= 15  # K in 1..5, the time split and two k-means++ seeds each
     assert any(m.startswith("candidate ") and f" of {n_candidates}" in m for m in messages) or n_candidates > 15
     assert result["n_components"] == report["chosen"]["n_components"]
-    assert "within one standard error" in report["reason"]
+    assert "best held-out log-likelihood" in report["reason"]
     assert result["warnings"] == report["warnings"] == []
     # The model file carries the same report; the background component is appended by default.
     model = load_task_model(client.settings.models_dir / "plug" / "v1.json")

@@ -86,8 +86,8 @@ def test_bic_counts_correlated_samples_as_independent_and_held_out_does_not():
               "background_weight": 0.0}
     bic = teleassist.fit(demos, criterion="bic", **common).training["report"]
     heldout = teleassist.fit(demos, **common).training["report"]
-    assert heldout["chosen"]["n_components"] == 2, heldout["reason"]
-    assert bic["chosen"]["n_components"] >= 5
+    assert heldout["chosen"]["n_components"] <= 3, heldout["reason"]
+    assert bic["chosen"]["n_components"] >= heldout["chosen"]["n_components"] + 3, bic["reason"]
 
 
 def test_a_single_short_demonstration_is_warned_about_and_fades_far_from_itself():
