@@ -53,9 +53,10 @@ def test_demonstrations_were_recorded_by_teleoperation(report: Path) -> None:
 
 def test_the_learned_model_is_perpendicular_near_the_line(report: Path) -> None:
     model = load_task_model(report / "model.json")
-    assert len(model.weights) == 2
-    local_angles = model.means[0, :, 2]
-    distances = model.means[0, :, 1]
+    # Two learned components and the wide background one appended last (docs/training.md).
+    assert len(model.weights) == 3 and "background" in model.training
+    local_angles = model.means[0, :2, 2]
+    distances = model.means[0, :2, 1]
     near = int(np.argmin(distances))
     assert abs(math.remainder(local_angles[near] + math.pi / 2, 2 * math.pi)) < 0.05
     assert model.covariances[0, near, 2, 2] < 0.1**2  # rad^2
