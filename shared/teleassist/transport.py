@@ -29,7 +29,8 @@ import os
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Generic, TypeVar
 
 import zenoh
@@ -40,8 +41,14 @@ from teleassist.messages import Health, Message, MessageError, SequenceGate
 __all__ = [
     "ENV_CONFIG",
     "ENV_CONNECT",
+    "ENV_CREDENTIALS",
     "ENV_LISTEN",
     "ENV_MODE",
+    "ENV_PASSWORD",
+    "ENV_TLS_CERT",
+    "ENV_TLS_KEY",
+    "ENV_TLS_ROOT_CA",
+    "ENV_USER",
     "MODES",
     "Counters",
     "HealthHandle",
@@ -53,6 +60,7 @@ __all__ = [
     "publisher_reliable",
     "query_all",
     "query_latest",
+    "read_credentials",
     "serve_message",
     "subscribe_latest",
     "wait_for_subscribers",
@@ -70,6 +78,12 @@ ENV_CONNECT = "TELEASSIST_ZENOH_CONNECT"  # comma-separated endpoints
 ENV_LISTEN = "TELEASSIST_ZENOH_LISTEN"  # comma-separated endpoints
 ENV_MODE = "TELEASSIST_ZENOH_MODE"  # peer | client | router
 ENV_CONFIG = "ZENOH_CONFIG"  # a Zenoh json5 configuration file
+ENV_CREDENTIALS = "TELEASSIST_ZENOH_CREDENTIALS"  # a file holding one "user:password" line
+ENV_USER = "TELEASSIST_ZENOH_USER"  # with ENV_PASSWORD, instead of a credentials file
+ENV_PASSWORD = "TELEASSIST_ZENOH_PASSWORD"
+ENV_TLS_ROOT_CA = "TELEASSIST_ZENOH_TLS_ROOT_CA"  # the CA certificate that signed the router's certificate
+ENV_TLS_CERT = "TELEASSIST_ZENOH_TLS_CERT"  # this service's certificate, for mutual TLS
+ENV_TLS_KEY = "TELEASSIST_ZENOH_TLS_KEY"  # its private key
 
 M = TypeVar("M", bound=Message)
 
@@ -101,6 +115,15 @@ class ZenohOptions:
         after the last one let through passes; a dropped one is never delivered later, so the last of a burst may
         be lost): for a process that only watches a continuous stream. Added to the downsampling of the file, if
         any.
+    user : str or None, default=None
+        User name to log in to the router with (its ``transport/auth/usrpwd``); needs ``password``.
+    password : str or None, default=None
+        The password; never shown by ``repr`` nor in error messages.
+    tls_root_ca : str or None, default=None
+        CA certificate file that the router's TLS certificate must be signed by (for ``tls/`` endpoints).
+    tls_certificate, tls_private_key : str or None, default=None
+        This session's own certificate and key files: mutual TLS (the router identifies the session by the
+        certificate's common name). Both or neither.
     """
 
     mode: str | None = "peer"
@@ -109,6 +132,11 @@ class ZenohOptions:
     multicast_scouting: bool | None = True
     config_file: str | None = None
     ingress_limits: Sequence[tuple[str, float]] = ()
+    user: str | None = None
+    password: str | None = field(default=None, repr=False)
+    tls_root_ca: str | None = None
+    tls_certificate: str | None = None
+    tls_private_key: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -127,6 +155,13 @@ class ZenohOptions:
             if not key or not math.isfinite(hz) or hz <= 0.0:
                 raise ValueError(f"ingress_limits: each limit must be (key_expr, positive Hz), got ({key!r}, {hz!r})")
         object.__setattr__(self, "ingress_limits", limits)
+        if (self.user is None) != (self.password is None):
+            raise ValueError("user and password go together: give both (a credentials file holds 'user:password')")
+        if self.user is not None and (not self.user or ":" in self.user or not self.password):
+            raise ValueError(f"user must be a non-empty name without ':' and the password non-empty, got user "
+                             f"{self.user!r}")
+        if (self.tls_certificate is None) != (self.tls_private_key is None):
+            raise ValueError("tls_certificate and tls_private_key go together (mutual TLS): give both or neither")
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -175,7 +210,50 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
         default=None,
         help="do not discover peers by UDP multicast (use explicit --connect/--listen endpoints)",
     )
+    group.add_argument(
+        "--credentials",
+        dest="zenoh_credentials",
+        default=None,
+        metavar="FILE",
+        help=f"file holding one 'user:password' line to log in to the router (env {ENV_CREDENTIALS}, or "
+        f"{ENV_USER} and {ENV_PASSWORD}); never pass the password itself on the command line",
+    )
+    group.add_argument(
+        "--tls-root-ca", dest="zenoh_tls_root_ca", default=None, metavar="FILE",
+        help=f"CA certificate that signed the router's TLS certificate, for tls/ endpoints (env {ENV_TLS_ROOT_CA})",
+    )
+    group.add_argument(
+        "--tls-cert", dest="zenoh_tls_cert", default=None, metavar="FILE",
+        help=f"this service's certificate for mutual TLS, with --tls-key (env {ENV_TLS_CERT})",
+    )
+    group.add_argument(
+        "--tls-key", dest="zenoh_tls_key", default=None, metavar="FILE",
+        help=f"the private key of --tls-cert (env {ENV_TLS_KEY})",
+    )
     return parser
+
+
+def read_credentials(path: str | os.PathLike[str]) -> tuple[str, str]:
+    """``(user, password)`` from a file holding one ``user:password`` line (as ``teleassist certs`` writes them).
+
+    Raises
+    ------
+    ValueError
+        If the file cannot be read or does not hold exactly one ``user:password`` line. The message never
+        quotes the file's content.
+    """
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"cannot read the Zenoh credentials file {os.fspath(path)!r}: {exc.strerror}") from exc
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    user, sep, password = lines[0].partition(":") if len(lines) == 1 else ("", "", "")
+    if not (sep and user and password):
+        raise ValueError(
+            f"the Zenoh credentials file {os.fspath(path)!r} must hold exactly one 'user:password' line "
+            "(make one with `teleassist certs --out DIR`)"
+        )
+    return user, password
 
 
 def _split_endpoints(text: str) -> tuple[str, ...]:
@@ -210,12 +288,22 @@ def zenoh_options_from_args(namespace: argparse.Namespace, environ: Mapping[str,
     multicast = getattr(namespace, "zenoh_multicast_scouting", None)
     if multicast is None and config_file is None:
         multicast = True
+    credentials = getattr(namespace, "zenoh_credentials", None) or env.get(ENV_CREDENTIALS) or None
+    if credentials is not None:
+        user, password = read_credentials(credentials)
+    else:
+        user, password = env.get(ENV_USER) or None, env.get(ENV_PASSWORD) or None
     return ZenohOptions(
         mode=mode,
         connect=tuple(connect),
         listen=tuple(listen),
         multicast_scouting=multicast,
         config_file=config_file,
+        user=user,
+        password=password,
+        tls_root_ca=getattr(namespace, "zenoh_tls_root_ca", None) or env.get(ENV_TLS_ROOT_CA) or None,
+        tls_certificate=getattr(namespace, "zenoh_tls_cert", None) or env.get(ENV_TLS_CERT) or None,
+        tls_private_key=getattr(namespace, "zenoh_tls_key", None) or env.get(ENV_TLS_KEY) or None,
     )
 
 
@@ -243,7 +331,21 @@ def zenoh_settings(options: ZenohOptions) -> dict[str, Any]:
             "messages": ["put"],
             "rules": [{"key_expr": key, "freq": hz} for key, hz in options.ingress_limits],
         }]
+    if options.user is not None:
+        settings["transport/auth/usrpwd/user"] = options.user
+        settings["transport/auth/usrpwd/password"] = options.password
+    if options.tls_root_ca is not None:
+        settings["transport/link/tls/root_ca_certificate"] = options.tls_root_ca
+    if options.tls_certificate is not None:
+        settings["transport/link/tls/connect_certificate"] = options.tls_certificate
+        settings["transport/link/tls/connect_private_key"] = options.tls_private_key
+        settings["transport/link/tls/enable_mtls"] = True
     return settings
+
+
+def _redacted(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """``settings`` without secrets, for error messages and logs."""
+    return {path: "<redacted>" if path.endswith("password") else value for path, value in settings.items()}
 
 
 def zenoh_config(options: ZenohOptions) -> zenoh.Config:
@@ -274,7 +376,7 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
         try:
             return zenoh.Config.from_json5(json.dumps(nested))
         except zenoh.ZError as exc:
-            raise ValueError(f"Zenoh refused the settings {settings}: {exc}") from exc
+            raise ValueError(f"Zenoh refused the settings {_redacted(settings)}: {exc}") from exc
     try:
         config = zenoh.Config.from_file(options.config_file)
     except zenoh.ZError as exc:
@@ -285,7 +387,8 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
         try:
             config.insert_json5(path, json.dumps(value))
         except zenoh.ZError as exc:
-            raise ValueError(f"Zenoh refused the setting {path} = {value!r}: {exc}") from exc
+            shown = "<redacted>" if path.endswith("password") else repr(value)
+            raise ValueError(f"Zenoh refused the setting {path} = {shown}: {exc}") from exc
     return config
 
 
