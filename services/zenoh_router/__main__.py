@@ -2,12 +2,14 @@
 
 No ``zenohd`` binary is installable on every machine; the router built into eclipse-zenoh routes pub/sub,
 queries and liveliness for peers and clients (no plugins). Deployments use the ``eclipse/zenoh`` image instead
-(docker-compose.yml); local runs and tests use this.
+(docker-compose.yml); local runs and tests use this. ``--config FILE`` takes the same JSON5 file as ``zenohd -c``
+(``teleassist certs`` writes one: user/password logins, TLS, the access-control list; see docs/security.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import signal
@@ -20,16 +22,43 @@ from teleassist.transport import ZenohOptions, zenoh_config
 
 logger = logging.getLogger("teleassist.zenoh_router")
 
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
-def main(listen: tuple[str, ...], stop: threading.Event | None = None) -> int:
-    """Run a router listening on ``listen`` until ``stop`` is set (or SIGINT/SIGTERM)."""
+
+def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_file: str | None = None) -> int:
+    """Run a router listening on ``listen`` (else the file's endpoints) until ``stop`` is set (or SIGINT/SIGTERM).
+
+    Returns 2, with the reason logged, if the configuration file cannot be used.
+    """
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, lambda *_: stop.set())
-    options = ZenohOptions(mode="router", listen=listen, multicast_scouting=False)
-    with zenoh.open(zenoh_config(options)) as session:
-        logger.info("zenoh router %s listening on %s", session.info.zid(), ", ".join(listen))
+    if config_file is None and not listen:
+        listen = (DEFAULT_LISTEN,)
+    options = ZenohOptions(mode="router", listen=listen, multicast_scouting=False, config_file=config_file)
+    try:
+        config = zenoh_config(options)
+    except ValueError as exc:
+        logger.error("%s", exc)
+        return 2
+    acl = json.loads(config.get_json("access_control") or "{}")
+    auth = json.loads(config.get_json("transport/auth/usrpwd/dictionary_file") or "null")
+    if not acl.get("enabled"):
+        logger.warning("no access-control list: every session that reaches this router may put on every key")
+    if auth is None:
+        logger.warning("no user/password dictionary: sessions are not authenticated")
+    endpoints = json.loads(config.get_json("listen/endpoints") or "[]")
+    endpoints = tuple(endpoints.get("router", []) if isinstance(endpoints, dict) else endpoints)
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as exc:
+        logger.error("cannot start the router on %s: %s", ", ".join(endpoints), exc)
+        return 2
+    with session:
+        logger.info("zenoh router %s listening on %s (access control %s, %d rules; logins %s)", session.info.zid(),
+                    ", ".join(endpoints), "on" if acl.get("enabled") else "OFF", len(acl.get("rules") or []),
+                    "required" if auth is not None else "NOT required")
         stop.wait()
     return 0
 
@@ -37,11 +66,13 @@ def main(listen: tuple[str, ...], stop: threading.Event | None = None) -> int:
 def run(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="teleassist serve zenoh-router", description=__doc__)
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
-                        help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+                        help=f"endpoint to listen on (repeatable; default the file's, else {DEFAULT_LISTEN})")
+    parser.add_argument("--config", metavar="FILE", default=None,
+                        help="JSON5 router configuration (as `teleassist certs` writes: logins, TLS, ACL)")
     parser.add_argument("--log-level", default=os.environ.get("TELEASSIST_LOG_LEVEL", "INFO"))
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return main(tuple(args.listen or ["tcp/127.0.0.1:7447"]))
+    return main(tuple(args.listen or ()), config_file=args.config)
 
 
 if __name__ == "__main__":
