@@ -4,6 +4,7 @@
     teleassist up [--scenario S]         every service as a local process, until Ctrl-C
     teleassist demo [--scenario S] [--out DIR]
                                          record demonstrations by teleoperation, train, assist; write a report
+    teleassist certs --out DIR           a CA, per-service certificates and logins, the router's configuration
 """
 
 from __future__ import annotations
@@ -44,15 +45,20 @@ def api_token(workdir: Path) -> str:
 
 def _up(args: argparse.Namespace) -> int:
     from services.launcher import ProcessGroup, interrupt_on_sigterm, wait_ready
+    from services.zenoh_router.credentials import client_options, ensure_credentials
     from teleassist.keys import Keys
+    from teleassist.security import LAUNCHER
 
     interrupt_on_sigterm()
     workdir = Path(args.workdir)
+    router_endpoint = f"tcp/127.0.0.1:{args.router_port}"  # loopback only: no TLS needed, logins still are
+    security = workdir / "security"
+    ensure_credentials(security, Keys(args.namespace), [router_endpoint])
     settings = StackSettings(
         scenario=args.scenario, namespace=args.namespace,
-        router_endpoint=f"tcp/127.0.0.1:{args.router_port}", api_port=args.api_port,
+        router_endpoint=router_endpoint, api_port=args.api_port,
         models_dir=args.models_dir, data_dir=str(workdir / "demonstrations"),
-        console=None if args.no_console else "web", web_port=args.web_port,
+        console=None if args.no_console else "web", web_port=args.web_port, security_dir=str(security.resolve()),
     )
     token = api_token(workdir)
     commands = service_commands(settings)
@@ -62,7 +68,8 @@ def _up(args: argparse.Namespace) -> int:
             group.start(name, MODULES[name], argv)
         try:
             wait_ready(group, settings.router_endpoint, Keys(args.namespace),
-                       [n for n in commands if n != "zenoh-router"], api_url)
+                       [n for n in commands if n != "zenoh-router"], api_url,
+                       zenoh_options=client_options(security, LAUNCHER, settings.router_endpoint))
         except RuntimeError as exc:
             logger.error("%s", exc)
             return 1
@@ -81,6 +88,21 @@ def _up(args: argparse.Namespace) -> int:
                 time.sleep(0.5)
         except KeyboardInterrupt:
             logger.info("stopping")
+    return 0
+
+
+def _certs(args: argparse.Namespace) -> int:
+    from services.zenoh_router.credentials import write_security
+    from teleassist.keys import Keys
+
+    try:
+        path = write_security(args.out, Keys(args.namespace), args.listen or ["tls/0.0.0.0:7447"], hosts=args.host,
+                              mount_dir=args.mount_dir, mtls=args.mtls, rotate=args.rotate)
+    except (ValueError, RuntimeError) as exc:
+        logger.error("%s", exc)
+        return 2
+    logger.info("credentials and certificates in %s (mode 600; give each host only its own folder); router "
+                "configuration %s", args.out, path)
     return 0
 
 
@@ -111,9 +133,23 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--n-demos", type=int, default=None,
                       help="demonstrations to record (default 6; 8 for the plug task, whose sockets vary more)")
     demo.add_argument("--seed", type=int, default=0)
+    certs = sub.add_parser("certs", help="make a CA, per-service certificates and logins, the router's config")
+    certs.add_argument("--out", required=True, help="output folder (one sub-folder per service, router, CA)")
+    certs.add_argument("--namespace", default="default", help="robot namespace the access-control list grants")
+    certs.add_argument("--listen", action="append", metavar="ENDPOINT",
+                       help="router endpoint (repeatable; default tls/0.0.0.0:7447; non-loopback ones must be tls/)")
+    certs.add_argument("--host", action="append", default=[], metavar="NAME",
+                       help="extra DNS name or IP address for the router's certificate (repeatable)")
+    certs.add_argument("--mount-dir", default=None,
+                       help="where the router sees its folder, e.g. /config in docker-compose (default: here)")
+    certs.add_argument("--mtls", action="store_true",
+                       help="identify services by their certificate (mutual TLS) instead of user/password")
+    certs.add_argument("--rotate", action="store_true", help="new passwords and certificates (the CA is kept)")
     args = parser.parse_args(argv)
     if args.command == "up":
         return _up(args)
+    if args.command == "certs":
+        return _certs(args)
     from services.demo.run import run_demo
     from services.launcher import interrupt_on_sigterm
 

@@ -127,10 +127,13 @@ def interrupt_on_sigterm() -> None:
 
 def wait_ready(
     group: ProcessGroup, router_endpoint: str, keys: Keys, services: list[str], api_url: str | None,
-    timeout_s: float = 60.0,
+    timeout_s: float = 60.0, zenoh_options: ZenohOptions | None = None,
 ) -> None:
-    """Wait until every service's liveliness token is up (and /healthz answers); raise with the reason if not."""
-    options = ZenohOptions(mode="client", connect=(router_endpoint,), multicast_scouting=False)
+    """Wait until every service's liveliness token is up (and /healthz answers); raise with the reason if not.
+
+    ``zenoh_options`` (e.g. with the launcher's login) default to a plain client of ``router_endpoint``.
+    """
+    options = zenoh_options or ZenohOptions(mode="client", connect=(router_endpoint,), multicast_scouting=False)
     deadline = time.monotonic() + timeout_s
     missing = set(services)
     with open_when_up(options, deadline) as session:

@@ -42,6 +42,10 @@ class StackSettings:
     web_port: int = 8080
     api_url: str | None = None  # how the console reaches model-training (default http://127.0.0.1:<api_port>)
     seed: int = 0
+    # Folder of `teleassist certs` as the services see it: each service logs in with <dir>/<name>/credentials,
+    # checks a tls/ router against <dir>/<name>/ca.pem; the router reads <router_config>. None: no login (tests).
+    security_dir: str | None = None
+    router_config: str | None = None  # the router's JSON5 file (default <security_dir>/router/router.json5)
 
 
 def service_commands(settings: StackSettings) -> dict[str, list[str]]:
@@ -49,21 +53,40 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
     if settings.scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {settings.scenario!r}; expected one of {sorted(SCENARIOS)}")
     robot, model = SCENARIOS[settings.scenario]
-    common = ["--namespace", settings.namespace, "--connect", settings.router_endpoint, "--no-multicast-scouting"]
-    training = [*common, "--host", settings.api_host, "--port", str(settings.api_port),
+    base = ["--namespace", settings.namespace, "--mode", "client", "--connect", settings.router_endpoint,
+            "--no-multicast-scouting"]
+    commons = {name: [*base, *_security_flags(settings, name)] for name in MODULES}
+    common = commons["arm-simulation"]
+    training = [*commons["model-training"], "--host", settings.api_host, "--port", str(settings.api_port),
                 "--models-dir", settings.models_dir, "--data-dir", settings.data_dir]
     if settings.default_model:
         training += ["--default-active-model", model]
+    router = ["--listen", settings.router_endpoint]
+    router_config = settings.router_config or (
+        f"{settings.security_dir}/router/router.json5" if settings.security_dir is not None else None)
+    if router_config is not None:
+        router += ["--config", router_config]
     commands = {
-        "zenoh-router": ["--listen", settings.router_endpoint],
+        "zenoh-router": router,
         "arm-simulation": [*common, "--robot", robot, "--seed", str(settings.seed)],
-        "assistance-fusion": [*common],
+        "assistance-fusion": [*commons["assistance-fusion"]],
         "model-training": training,
     }
+    console = commons["operator-console"]
     if settings.console == "web":
         api_url = settings.api_url or f"http://127.0.0.1:{settings.api_port}"
-        commands["operator-console"] = [*common, "--web", "--web-host", settings.web_host,
+        commands["operator-console"] = [*console, "--web", "--web-host", settings.web_host,
                                         "--web-port", str(settings.web_port), "--api-url", api_url]
     elif settings.console is not None:
-        commands["operator-console"] = [*common, "--script", settings.console, "--repeat"]
+        commands["operator-console"] = [*console, "--script", settings.console, "--repeat"]
     return commands
+
+
+def _security_flags(settings: StackSettings, subject: str) -> list[str]:
+    """``subject``'s login (a file path, never the password) and, for a tls/ router, the CA to check it with."""
+    if settings.security_dir is None:
+        return []
+    flags = ["--credentials", f"{settings.security_dir}/{subject}/credentials"]
+    if settings.router_endpoint.startswith(("tls/", "quic/")):
+        flags += ["--tls-root-ca", f"{settings.security_dir}/{subject}/ca.pem"]
+    return flags

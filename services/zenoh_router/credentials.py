@@ -27,9 +27,12 @@ from pathlib import Path
 
 from teleassist.keys import Keys
 from teleassist.security import SUBJECTS, acl_config, router_config
-from teleassist.transport import read_credentials
+from teleassist.transport import ZenohOptions, read_credentials
 
-__all__ = ["CREDENTIALS", "ROUTER", "ROUTER_CONFIG", "ensure_credentials", "subject_dir", "write_security"]
+__all__ = [
+    "CREDENTIALS", "ROUTER", "ROUTER_CONFIG", "client_options", "ensure_credentials", "subject_dir",
+    "write_security",
+]
 
 ROUTER = "router"
 ROUTER_CONFIG = "router.json5"
@@ -162,3 +165,15 @@ def write_security(
 def ensure_credentials(out: str | os.PathLike[str], keys: Keys, listen: Sequence[str]) -> Path:
     """What ``teleassist up`` needs on loopback: passwords (kept if present) and a router configuration."""
     return write_security(out, keys, listen, certificates=(Path(out) / "ca" / "ca.pem").exists())
+
+
+def client_options(out: str | os.PathLike[str], subject: str, endpoint: str, **kwargs: object) -> ZenohOptions:
+    """A client of the router at ``endpoint`` logged in as ``subject`` (``launcher``, ``demo-recorder``, ...).
+
+    ``kwargs`` go to :class:`~teleassist.transport.ZenohOptions` (e.g. ``ingress_limits``).
+    """
+    folder = subject_dir(out, subject)
+    user, password = read_credentials(folder / CREDENTIALS)
+    root_ca = str(folder / "ca.pem") if endpoint.startswith(("tls/", "quic/")) else None
+    return ZenohOptions(mode="client", connect=(endpoint,), multicast_scouting=False, user=user, password=password,
+                        tls_root_ca=root_ca, **kwargs)  # type: ignore[arg-type]
