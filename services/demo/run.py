@@ -32,6 +32,7 @@ import zenoh
 
 from services.launcher import ProcessGroup, wait_ready
 from services.stack import MODULES, SCENARIOS, StackSettings, service_commands
+from services.zenoh_router.credentials import client_options, ensure_credentials
 from teleassist.keys import Keys
 from teleassist.messages import (
     ArmState,
@@ -43,9 +44,9 @@ from teleassist.messages import (
     TaskFrames,
 )
 from teleassist.robots import make_robot
+from teleassist.security import LAUNCHER, RECORDER
 from teleassist.transport import (
     LatestSlot,
-    ZenohOptions,
     publisher_reliable,
     subscribe_latest,
     wait_for_subscribers,
@@ -196,7 +197,7 @@ class Demo:
         self.settings = StackSettings(
             scenario=scenario, router_endpoint=f"tcp/127.0.0.1:{free_port()}", api_port=api_port,
             models_dir=str(self.work / "models"), data_dir=str(self.work / "demonstrations"),
-            default_model=False, console=None, seed=seed,
+            default_model=False, console=None, seed=seed, security_dir=str((self.work / "security").resolve()),
         )
         self.api = f"http://127.0.0.1:{api_port}"
         self.keys = Keys(self.settings.namespace)
@@ -208,14 +209,17 @@ class Demo:
         if self.work.exists():
             shutil.rmtree(self.work)
         env = {"TELEASSIST_API_TOKEN": self.token, "TELEASSIST_API_URL": self.api}
+        self.security = Path(self.settings.security_dir)  # logins for every service, the ACL on the router
+        ensure_credentials(self.security, self.keys, [self.settings.router_endpoint])
         commands = service_commands(self.settings)
         with ProcessGroup(self.work / "logs", env=env) as group:
             self.group = group
             self._stage("start the services", lambda: self._start(group, commands))
-            # A peer like the services (linked to each of them, not through the router), which records the 1 kHz
-            # streams at RECORD_RATE_HZ: Zenoh drops the rest before any Python code runs for them.
-            options = ZenohOptions(
-                connect=(self.settings.router_endpoint,), multicast_scouting=False,
+            # A client of the router like the services, logged in as the recorder (it reads every stream and
+            # moves the task frames), which records the 1 kHz streams at RECORD_RATE_HZ: Zenoh drops the rest
+            # before any Python code runs for them.
+            options = client_options(
+                self.security, RECORDER, self.settings.router_endpoint,
                 ingress_limits=((self.keys.arm_state, RECORD_RATE_HZ), (self.keys.reference, RECORD_RATE_HZ)),
             )
             with zenoh.open(zenoh_config(options)) as session:
@@ -255,7 +259,8 @@ class Demo:
         for name, argv in commands.items():
             group.start(name, MODULES[name], argv)
         wait_ready(group, self.settings.router_endpoint, self.keys, [n for n in commands if n != "zenoh-router"],
-                   self.api, timeout_s=90.0)
+                   self.api, timeout_s=90.0,
+                   zenoh_options=client_options(self.security, LAUNCHER, self.settings.router_endpoint))
 
     def _session(self, session: zenoh.Session) -> None:
         self.session = session
@@ -301,8 +306,9 @@ class Demo:
         raise DemoError(f"the {name} frame did not reach {np.round(pose, 3).tolist()} within {timeout_s:.0f} s")
 
     def _console(self, name: str, argv: list[str], timeout_s: float = 120.0) -> None:
-        common = ["--namespace", self.settings.namespace, "--connect", self.settings.router_endpoint,
-                  "--no-multicast-scouting", *self.task.console_args]
+        common = ["--namespace", self.settings.namespace, "--mode", "client", "--connect",
+                  self.settings.router_endpoint, "--no-multicast-scouting", "--credentials",
+                  str(self.security / "operator-console" / "credentials"), *self.task.console_args]
         rc = self.group.run(name, MODULES["operator-console"], [*common, *argv], timeout_s)
         if rc != 0:
             log = (self.work / "logs" / f"{name}.log").read_text(errors="replace").splitlines()[-15:]
