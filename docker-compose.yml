@@ -1,8 +1,10 @@
 # The teleassist stack: a Zenoh router and the four services, with the same commands as the local launcher
 # (services/stack.py; tests/system/test_compose.py holds the two together).
-#   docker compose up                      # planar NDT scenario, REST on http://localhost:8000/docs
-#   TELEASSIST_API_TOKEN=... docker compose up
-# Zenoh clients of your own connect to tcp/localhost:7447.
+#   teleassist certs --out secrets --mount-dir /config   # once: CA, certificates, logins, the router's ACL
+#   TELEASSIST_API_TOKEN=... docker compose up            # planar NDT scenario, REST on http://127.0.0.1:8000/docs
+# The router speaks TLS only and admits only the logins in secrets/router/users.txt; every container mounts its own
+# folder of secrets/ and nothing else. Ports are published on 127.0.0.1 only: to reach them from another host, see
+# docs/security.md. Zenoh clients of your own connect to tls/localhost:7447 with a login and secrets/<name>/ca.pem.
 name: teleassist
 
 x-service: &service
@@ -19,44 +21,59 @@ services:
   zenoh:
     image: eclipse/zenoh:1.10.2
     restart: unless-stopped
+    command: ["-c", "/config/router.json5"]
     ports:
-      - "7447:7447"
+      - "127.0.0.1:7447:7447"
     environment:
       RUST_LOG: info
+    volumes:
+      - ./secrets/router:/config:ro
 
   arm-simulation:
     <<: *service
-    command: ["python", "-m", "services.arm_simulation", "--namespace", "default", "--connect", "tcp/zenoh:7447",
-              "--no-multicast-scouting", "--robot", "planar", "--seed", "0"]
+    command: ["python", "-m", "services.arm_simulation", "--namespace", "default", "--mode", "client", "--connect",
+              "tls/zenoh:7447", "--no-multicast-scouting", "--credentials", "/secrets/arm-simulation/credentials",
+              "--tls-root-ca", "/secrets/arm-simulation/ca.pem", "--robot", "planar", "--seed", "0"]
+    volumes:
+      - ./secrets/arm-simulation:/secrets/arm-simulation:ro
 
   assistance-fusion:
     <<: *service
-    command: ["python", "-m", "services.assistance_fusion", "--namespace", "default", "--connect", "tcp/zenoh:7447",
-              "--no-multicast-scouting"]
+    command: ["python", "-m", "services.assistance_fusion", "--namespace", "default", "--mode", "client",
+              "--connect", "tls/zenoh:7447", "--no-multicast-scouting", "--credentials",
+              "/secrets/assistance-fusion/credentials", "--tls-root-ca", "/secrets/assistance-fusion/ca.pem"]
+    volumes:
+      - ./secrets/assistance-fusion:/secrets/assistance-fusion:ro
 
   model-training:
     <<: *service
-    command: ["python", "-m", "services.model_training", "--namespace", "default", "--connect", "tcp/zenoh:7447",
-              "--no-multicast-scouting", "--host", "0.0.0.0", "--port", "8000", "--models-dir", "/data/models",
-              "--data-dir", "/data/demonstrations", "--default-active-model", "planar-ndt"]
+    command: ["python", "-m", "services.model_training", "--namespace", "default", "--mode", "client", "--connect",
+              "tls/zenoh:7447", "--no-multicast-scouting", "--credentials", "/secrets/model-training/credentials",
+              "--tls-root-ca", "/secrets/model-training/ca.pem", "--host", "0.0.0.0", "--port", "8000",
+              "--models-dir", "/data/models", "--data-dir", "/data/demonstrations", "--default-active-model",
+              "planar-ndt"]
     environment:
       <<: *environment
       TELEASSIST_API_TOKEN: ${TELEASSIST_API_TOKEN:?set TELEASSIST_API_TOKEN to a secret of 16 characters or more}
     ports:
-      - "8000:8000"
+      - "127.0.0.1:8000:8000"  # the REST API (bearer token); see docs/security.md to serve other hosts
     volumes:
       - teleassist-data:/data
+      - ./secrets/model-training:/secrets/model-training:ro
 
   operator-console:
     <<: *service
-    command: ["python", "-m", "services.operator_console", "--namespace", "default", "--connect", "tcp/zenoh:7447",
-              "--no-multicast-scouting", "--web", "--web-host", "0.0.0.0", "--web-port", "8080",
-              "--api-url", "http://model-training:8000"]
+    command: ["python", "-m", "services.operator_console", "--namespace", "default", "--mode", "client",
+              "--connect", "tls/zenoh:7447", "--no-multicast-scouting", "--credentials",
+              "/secrets/operator-console/credentials", "--tls-root-ca", "/secrets/operator-console/ca.pem", "--web",
+              "--web-host", "0.0.0.0", "--web-port", "8080", "--api-url", "http://model-training:8000"]
     environment:
       <<: *environment
       TELEASSIST_API_TOKEN: ${TELEASSIST_API_TOKEN:?set TELEASSIST_API_TOKEN to a secret of 16 characters or more}
     ports:
       - "127.0.0.1:8080:8080"  # the operator's page
+    volumes:
+      - ./secrets/operator-console:/secrets/operator-console:ro
 
 volumes:
   teleassist-data:
