@@ -15,8 +15,12 @@ from teleassist.messages import ArmModeCommand, Health, OperatorCommand, Referen
 from teleassist.transport import (
     ENV_CONFIG,
     ENV_CONNECT,
+    ENV_CREDENTIALS,
     ENV_LISTEN,
     ENV_MODE,
+    ENV_PASSWORD,
+    ENV_TLS_ROOT_CA,
+    ENV_USER,
     Counters,
     LatestSlot,
     ZenohOptions,
@@ -26,6 +30,7 @@ from teleassist.transport import (
     publisher_reliable,
     query_all,
     query_latest,
+    read_credentials,
     serve_message,
     subscribe_latest,
     wait_for_subscribers,
@@ -151,6 +156,72 @@ def test_zenoh_config_applies_every_setting():
 def test_options_validation(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ZenohOptions(**kwargs)
+
+
+def test_credentials_from_a_file_or_the_environment_and_tls_files(tmp_path):
+    cred = tmp_path / "credentials"
+    cred.write_text("arm-simulation:s3cret-pw\n")
+    options = parse(["--credentials", str(cred), "--tls-root-ca", "ca.pem", "--tls-cert", "c.pem",
+                     "--tls-key", "k.pem"])
+    assert (options.user, options.password) == ("arm-simulation", "s3cret-pw")
+    assert (options.tls_root_ca, options.tls_certificate, options.tls_private_key) == ("ca.pem", "c.pem", "k.pem")
+    assert "s3cret-pw" not in repr(options)  # the password never reaches a log through the options
+    assert zenoh_settings(options) == {
+        "mode": "peer",
+        "scouting/multicast/enabled": True,
+        "transport/auth/usrpwd/user": "arm-simulation",
+        "transport/auth/usrpwd/password": "s3cret-pw",
+        "transport/link/tls/root_ca_certificate": "ca.pem",
+        "transport/link/tls/connect_certificate": "c.pem",
+        "transport/link/tls/connect_private_key": "k.pem",
+        "transport/link/tls/enable_mtls": True,
+    }
+    config = zenoh_config(options)  # Zenoh knows every key
+    assert json.loads(config.get_json("transport/auth/usrpwd/user")) == "arm-simulation"
+    assert json.loads(config.get_json("transport/link/tls/enable_mtls")) is True
+    assert parse([], {ENV_CREDENTIALS: str(cred)}).user == "arm-simulation"
+    env = parse([], {ENV_USER: "launcher", ENV_PASSWORD: "pw-from-env", ENV_TLS_ROOT_CA: "/ca.pem"})
+    assert (env.user, env.password, env.tls_root_ca) == ("launcher", "pw-from-env", "/ca.pem")
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("no-colon\n", r"must hold exactly one 'user:password' line"),  # no separator
+        ("a:b\nc:d\n", r"must hold exactly one 'user:password' line"),  # two logins
+        (":pw\n", r"must hold exactly one 'user:password' line"),  # no user
+        ("user:\n", r"must hold exactly one 'user:password' line"),  # no password
+    ],
+)
+def test_bad_credentials_files_are_refused_without_quoting_them(tmp_path, text, match):
+    path = tmp_path / "credentials"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match) as info:
+        read_credentials(path)
+    assert "pw" not in str(info.value).replace("password", "")
+    with pytest.raises(ValueError, match=r"cannot read the Zenoh credentials file .*missing"):
+        read_credentials(tmp_path / "missing")
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"user": "a"}, r"user and password go together"),  # no password
+        ({"password": "p"}, r"user and password go together"),  # no user
+        ({"user": "a:b", "password": "p"}, r"user must be a non-empty name without ':'"),  # ':' in the name
+        ({"tls_certificate": "c.pem"}, r"tls_certificate and tls_private_key go together"),  # no key
+    ],
+)
+def test_login_options_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ZenohOptions(**kwargs)
+
+
+def test_refused_settings_never_show_the_password():
+    options = ZenohOptions(connect=["tcp/"], user="u", password="do-not-print-me")
+    with pytest.raises(ValueError, match=r"Zenoh refused the settings .*<redacted>") as info:
+        zenoh_config(options)
+    assert "do-not-print-me" not in str(info.value)
 
 
 def test_zenoh_refusals_become_value_errors(tmp_path):
