@@ -104,7 +104,7 @@ class ZenohOptions:
     connect : sequence of str, default=()
         Endpoints to connect to, e.g. ``"tcp/127.0.0.1:7447"``.
     listen : sequence of str, default=()
-        Endpoints to listen on.
+        Endpoints to listen on; none for a client (a client only connects: it opens no port others could reach).
     multicast_scouting : bool or None, default=True
         Whether to discover peers by UDP multicast; None leaves it to the configuration file.
     config_file : str or None, default=None
@@ -150,6 +150,9 @@ class ZenohOptions:
                 if not isinstance(endpoint, str) or "/" not in endpoint:
                     raise ValueError(f"{name}: each endpoint must look like 'tcp/127.0.0.1:7447', got {endpoint!r}")
             object.__setattr__(self, name, endpoints)
+        if self.mode == "client" and self.listen:
+            raise ValueError(f"a Zenoh client only connects and listens on nothing, got listen={list(self.listen)}: "
+                             "drop the listen endpoints (or run as a peer or router)")
         limits = tuple((str(key), float(hz)) for key, hz in self.ingress_limits)
         for key, hz in limits:
             if not key or not math.isfinite(hz) or hz <= 0.0:
@@ -389,7 +392,20 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
         except zenoh.ZError as exc:
             shown = "<redacted>" if path.endswith("password") else repr(value)
             raise ValueError(f"Zenoh refused the setting {path} = {shown}: {exc}") from exc
+    _check_client_listens_nowhere(config, options.config_file)
     return config
+
+
+def _check_client_listens_nowhere(config: zenoh.Config, source: str) -> None:
+    """Refuse a configuration (file) that makes a client listen: Zenoh would open the port."""
+    if json.loads(config.get_json("mode") or "null") != "client":
+        return
+    endpoints = json.loads(config.get_json("listen/endpoints") or "[]")
+    if isinstance(endpoints, dict):  # per mode: {"router": [...], "peer": [...], "client": [...]}
+        endpoints = endpoints.get("client", [])
+    if endpoints:
+        raise ValueError(f"{source!r} makes a Zenoh client listen on {endpoints}: a client only connects; "
+                         "remove listen/endpoints from the file (or run as a peer or router)")
 
 
 # ---------------------------------------------------------------------------------------------------------

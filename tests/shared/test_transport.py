@@ -3,8 +3,12 @@
 import argparse
 import json
 import math
+import os
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -39,6 +43,7 @@ from teleassist.transport import (
     zenoh_settings,
 )
 
+ROOT = Path(__file__).resolve().parents[2]
 WAIT_S = 5.0  # bound of every wait for the network; reached only when something is broken
 
 
@@ -74,7 +79,7 @@ def test_flags():
     options = parse(
         [
             "--mode",
-            "client",
+            "peer",
             "--connect",
             "tcp/127.0.0.1:7447",
             "--connect",
@@ -85,7 +90,7 @@ def test_flags():
         ]
     )
     assert options == ZenohOptions(
-        mode="client",
+        mode="peer",
         connect=("tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"),
         listen=("tcp/127.0.0.1:0",),
         multicast_scouting=False,
@@ -98,12 +103,12 @@ def test_defaults_without_flags_or_environment():
 
 def test_environment_fallback_and_flags_win():
     environ = {
-        ENV_MODE: "client",
+        ENV_MODE: "router",
         ENV_CONNECT: "tcp/router:7447, tcp/other:7447",
         ENV_LISTEN: "tcp/0.0.0.0:7448",
     }
     options = parse([], environ)
-    assert options.mode == "client"
+    assert options.mode == "router"
     assert options.connect == ("tcp/router:7447", "tcp/other:7447")
     assert options.listen == ("tcp/0.0.0.0:7448",)
     options = parse(["--mode", "peer", "--connect", "tcp/127.0.0.1:1"], environ)
@@ -156,6 +161,83 @@ def test_zenoh_config_applies_every_setting():
 def test_options_validation(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ZenohOptions(**kwargs)
+
+
+def test_a_client_listens_on_nothing(tmp_path):
+    with pytest.raises(ValueError, match=r"a Zenoh client only connects and listens on nothing, got listen="):
+        ZenohOptions(mode="client", connect=["tcp/127.0.0.1:7447"], listen=["tcp/127.0.0.1:7448"])
+    with pytest.raises(ValueError, match=r"a Zenoh client only connects"):  # the environment is no way around
+        parse(["--mode", "client"], {ENV_LISTEN: "tcp/0.0.0.0:7448"})
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{ mode: "client", listen: { endpoints: ["tcp/127.0.0.1:7448"] } }')
+    with pytest.raises(ValueError, match=r"makes a Zenoh client listen on \['tcp/127.0.0.1:7448'\]"):
+        zenoh_config(ZenohOptions(mode=None, multicast_scouting=None, config_file=str(path)))
+    with pytest.raises(ValueError, match=r"makes a Zenoh client listen"):  # a client by the flag, a file's listen
+        path.write_text('{ listen: { endpoints: ["tcp/127.0.0.1:7448"] } }')
+        zenoh_config(ZenohOptions(mode="client", config_file=str(path)))
+    # Zenoh's own default for a client is no listener; a peer's file may listen.
+    config = zenoh_config(ZenohOptions(mode="client", connect=["tcp/127.0.0.1:7447"]))
+    assert json.loads(config.get_json("listen/endpoints")).get("client", []) == []
+    zenoh_config(ZenohOptions(mode="peer", config_file=str(path)))
+
+
+def _listening_ports(pid: int) -> set[int]:
+    """TCP ports process ``pid`` listens on, from /proc (the sockets of its descriptors in state LISTEN)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[len("socket:["):-1])
+    ports = set()
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == "0A" and fields[9] in inodes:  # 0A: TCP_LISTEN
+                ports.add(int(fields[1].rsplit(":", 1)[1], 16))
+    return ports
+
+
+def test_a_client_session_opens_no_port(free_port):
+    """A service process in client mode, connected to a router in another process, listens on no TCP port."""
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    router = subprocess.Popen([sys.executable, "-m", "services.zenoh_router", "--listen", endpoint], cwd=ROOT,
+                              env=_child_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    client = None
+    try:
+        client = subprocess.Popen(
+            [sys.executable, "-c", CLIENT_SCRIPT, endpoint], cwd=ROOT, env=_child_env(),
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )
+        assert client.stdout.readline().strip() == "connected"
+        assert _listening_ports(client.pid) == set()
+        assert free_port in _listening_ports(router.pid)  # the check sees a listener when there is one
+    finally:
+        for process in (client, router):
+            if process is not None:
+                process.terminate()
+                process.wait(timeout=WAIT_S * 4)
+
+
+# A client as the services open it (teleassist.transport, client mode), waiting for its router.
+CLIENT_SCRIPT = """
+import sys, time, zenoh
+from teleassist.transport import ZenohOptions, zenoh_config
+options = ZenohOptions(mode="client", connect=(sys.argv[1],), multicast_scouting=False)
+config = zenoh_config(options)
+config.insert_json5("connect/timeout_ms", "20000")  # bounded: a missing router fails the test
+session = zenoh.open(config)
+while not session.info.routers_zid():
+    time.sleep(0.01)
+print("connected", flush=True)
+sys.stdin.read()
+"""
+
+
+def _child_env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "shared"), str(ROOT)])}
 
 
 def test_credentials_from_a_file_or_the_environment_and_tls_files(tmp_path):
