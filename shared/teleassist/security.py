@@ -131,7 +131,7 @@ def grants(keys: Keys) -> dict[str, Grants]:
             query=(keys.health_any,),
         ),
     }
-    return table
+    return {subject: table[subject] for subject in SUBJECTS}
 
 
 def acl_config(
