@@ -6,6 +6,7 @@
   (multicast scouting off, no scouting delay, explicit ``tcp/127.0.0.1:<port>`` endpoints only).
 - ``zenoh_session_factory(...)``: same arguments, opens the session and closes it at teardown.
 - ``zenoh_pair``: two connected peer sessions ``(listener, connector)`` on a fresh port.
+- ``listening_ports(pid)``: the TCP ports a process listens on, read from /proc.
 
 The configurations are built here with plain dictionaries, independently of ``teleassist.transport``, which
 has its own tests.
@@ -14,9 +15,11 @@ has its own tests.
 from __future__ import annotations
 
 import json
+import os
 import socket
 import time
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -114,3 +117,27 @@ def zenoh_pair(
     connector = zenoh_session_factory(connect=[free_port])
     wait_connected(listener)
     return listener, connector
+
+
+def _listening_ports(pid: int) -> set[int]:
+    """TCP ports process ``pid`` listens on: its socket descriptors that /proc/net/tcp{,6} shows in state LISTEN."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:  # closed meanwhile
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[len("socket:["):-1])
+    ports = set()
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == "0A" and fields[9] in inodes:  # 0A: TCP_LISTEN; fields[9]: the socket's inode
+                ports.add(int(fields[1].rsplit(":", 1)[1], 16))
+    return ports
+
+
+@pytest.fixture
+def listening_ports() -> Callable[[int], set[int]]:
+    return _listening_ports

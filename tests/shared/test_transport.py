@@ -181,26 +181,7 @@ def test_a_client_listens_on_nothing(tmp_path):
     zenoh_config(ZenohOptions(mode="peer", config_file=str(path)))
 
 
-def _listening_ports(pid: int) -> set[int]:
-    """TCP ports process ``pid`` listens on, from /proc (the sockets of its descriptors in state LISTEN)."""
-    inodes = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
-        try:
-            target = os.readlink(fd)
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(target[len("socket:["):-1])
-    ports = set()
-    for table in ("tcp", "tcp6"):
-        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
-            fields = line.split()
-            if fields[3] == "0A" and fields[9] in inodes:  # 0A: TCP_LISTEN
-                ports.add(int(fields[1].rsplit(":", 1)[1], 16))
-    return ports
-
-
-def test_a_client_session_opens_no_port(free_port):
+def test_a_client_session_opens_no_port(free_port, listening_ports):
     """A service process in client mode, connected to a router in another process, listens on no TCP port."""
     endpoint = f"tcp/127.0.0.1:{free_port}"
     router = subprocess.Popen([sys.executable, "-m", "services.zenoh_router", "--listen", endpoint], cwd=ROOT,
@@ -212,8 +193,8 @@ def test_a_client_session_opens_no_port(free_port):
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
         )
         assert client.stdout.readline().strip() == "connected"
-        assert _listening_ports(client.pid) == set()
-        assert free_port in _listening_ports(router.pid)  # the check sees a listener when there is one
+        assert listening_ports(client.pid) == set()
+        assert free_port in listening_ports(router.pid)  # the check sees a listener when there is one
     finally:
         for process in (client, router):
             if process is not None:

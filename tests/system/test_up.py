@@ -1,5 +1,7 @@
 """`teleassist up` as a user runs it: every service as a local process, the scenario's shipped model active, and a
-SIGTERM (or Ctrl-C) stops them all - none is left running."""
+SIGTERM (or Ctrl-C) stops them all - none is left running. Security is on: each service logs in to the loopback
+router with its own password, the router refuses sessions without one, the services listen on no Zenoh port, and no
+password reaches a log."""
 
 from __future__ import annotations
 
@@ -14,6 +16,12 @@ from pathlib import Path
 
 import httpx
 import pytest
+import zenoh
+
+from services.zenoh_router.credentials import client_options
+from teleassist.keys import Keys
+from teleassist.security import LAUNCHER, SUBJECTS
+from teleassist.transport import ZenohOptions, read_credentials, zenoh_config
 
 pytestmark = pytest.mark.slow
 
@@ -41,7 +49,39 @@ def _services_of(router_port: int) -> list[int]:
     return pids
 
 
-def test_up_starts_the_plug_scenario_with_its_model_and_sigterm_stops_everything(tmp_path: Path) -> None:
+def _module_of(pid: int) -> str:
+    argv = (Path("/proc") / str(pid) / "cmdline").read_bytes().split(b"\0")
+    return argv[argv.index(b"-m") + 1].decode()
+
+
+def _session(options: ZenohOptions) -> zenoh.Session:
+    config = zenoh_config(options)
+    config.insert_json5("connect/timeout_ms", "2000")
+    return zenoh.open(config)
+
+
+def _check_security(workdir: Path, router_port: int, api_port: int, listening_ports) -> None:
+    """The stack of ``teleassist up`` admits only its logins, and its services open no Zenoh port."""
+    security = workdir / "security"
+    files = [p for p in security.rglob("*") if p.is_file()]
+    assert files and all(p.stat().st_mode & 0o077 == 0 for p in files)  # nobody else may read them
+    endpoint = f"tcp/127.0.0.1:{router_port}"
+    with pytest.raises(zenoh.ZError, match=r"Unable to connect"):
+        _session(ZenohOptions(mode="client", connect=(endpoint,), multicast_scouting=False))
+    with _session(client_options(security, LAUNCHER, endpoint)) as launcher:
+        alive = {str(r.ok.key_expr) for r in launcher.liveliness().get(Keys("lab").alive_any, timeout=5.0) if r.ok}
+    assert alive == {Keys("lab").alive(s) for s in ("arm-simulation", "assistance-fusion", "model-training")}
+    ports = {_module_of(pid): listening_ports(pid) for pid in _services_of(router_port)}
+    assert ports == {"services.zenoh_router": {router_port}, "services.arm_simulation": set(),
+                     "services.assistance_fusion": set(), "services.model_training": {api_port}}
+    passwords = [read_credentials(security / s / "credentials")[1] for s in SUBJECTS]
+    logs = [p.read_text(errors="replace") for p in (workdir / "logs").rglob("*") if p.is_file()]
+    assert logs and not any(pw in log for pw in passwords for log in logs)
+
+
+def test_up_starts_the_plug_scenario_with_its_model_and_sigterm_stops_everything(
+    tmp_path: Path, listening_ports
+) -> None:
     models = tmp_path / "models"
     shutil.copytree(REPO / "models", models, ignore=shutil.ignore_patterns("active.json"))
     (models / "active.json").write_text('{"lab": {"model_id": "planar-ndt", "version": 1}}')  # another setup
@@ -61,12 +101,16 @@ def test_up_starts_the_plug_scenario_with_its_model_and_sigterm_stops_everything
             lines.append(line)
             if "teleassist is up (plug)" in line or up.poll() is not None:
                 break
-        assert any("teleassist is up (plug)" in line for line in lines), "".join(lines[-30:])
+        assert any("teleassist is up (plug)" in line for line in lines), "".join([ln for ln in lines if ln][-30:])
         active = httpx.get(f"http://127.0.0.1:{api_port}/api/v1/robots/lab/active-model", timeout=10.0).json()
         assert (active["model_id"], active["version"]) == ("plug", 1)  # the planar model could not drive Baxter
         assert len(_services_of(router_port)) == 4  # router, arm-simulation, assistance-fusion, model-training
+        _check_security(tmp_path / "up", router_port, api_port, listening_ports)
         up.send_signal(signal.SIGTERM)
         assert up.wait(timeout=60.0) == 0
+        passwords = [read_credentials(tmp_path / "up" / "security" / s / "credentials")[1] for s in SUBJECTS]
+        output = "".join(lines) + up.stdout.read()
+        assert not any(pw in output for pw in passwords)
         deadline = time.monotonic() + 10.0
         while _services_of(router_port) and time.monotonic() < deadline:
             time.sleep(0.1)
