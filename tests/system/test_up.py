@@ -20,7 +20,8 @@ import zenoh
 
 from services.zenoh_router.credentials import client_options
 from teleassist.keys import Keys
-from teleassist.security import LAUNCHER, SUBJECTS
+from teleassist.messages import ArmState, FusionStatus
+from teleassist.security import LAUNCHER, RECORDER, SUBJECTS
 from teleassist.transport import ZenohOptions, read_credentials, zenoh_config
 
 pytestmark = pytest.mark.slow
@@ -71,6 +72,21 @@ def _check_security(workdir: Path, router_port: int, api_port: int, listening_po
     with _session(client_options(security, LAUNCHER, endpoint)) as launcher:
         alive = {str(r.ok.key_expr) for r in launcher.liveliness().get(Keys("lab").alive_any, timeout=5.0) if r.ok}
     assert alive == {Keys("lab").alive(s) for s in ("arm-simulation", "assistance-fusion", "model-training")}
+    # The chain runs through the ACL: the fusion has the active model (queried from model-training) and the arm
+    # state, the arm applies the fusion's references (a hold: there is no operator).
+    keys = Keys("lab")
+    states: list[ArmState] = []
+    statuses: list[FusionStatus] = []
+    with _session(client_options(security, RECORDER, endpoint)) as recorder:
+        subscribers = [recorder.declare_subscriber(keys.arm_state, lambda s: states.append(
+                           ArmState.decode(s.payload.to_bytes()))),
+                       recorder.declare_subscriber(keys.fusion_status, lambda s: statuses.append(
+                           FusionStatus.decode(s.payload.to_bytes())))]
+        deadline = time.monotonic() + 30.0
+        while not (any(s.reference_seq >= 0 for s in states) and any(s.model_id == "plug" for s in statuses)):
+            assert time.monotonic() < deadline, (states[-1:], statuses[-1:])
+            time.sleep(0.05)
+        del subscribers
     ports = {_module_of(pid): listening_ports(pid) for pid in _services_of(router_port)}
     assert ports == {"services.zenoh_router": {router_port}, "services.arm_simulation": set(),
                      "services.assistance_fusion": set(), "services.model_training": {api_port}}
