@@ -46,8 +46,10 @@ def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_fi
     auth = json.loads(config.get_json("transport/auth/usrpwd/dictionary_file") or "null")
     if not acl.get("enabled"):
         logger.warning("no access-control list: every session that reaches this router may put on every key")
-    if auth is None:
-        logger.warning("no user/password dictionary: sessions are not authenticated")
+    mtls = json.loads(config.get_json("transport/link/tls/enable_mtls") or "false") is True
+    logins = "user/password" if auth is not None else "client certificate (mutual TLS)" if mtls else "NOT required"
+    if auth is None and not mtls:
+        logger.warning("no user/password dictionary and no mutual TLS: sessions are not authenticated")
     endpoints = json.loads(config.get_json("listen/endpoints") or "[]")
     endpoints = tuple(endpoints.get("router", []) if isinstance(endpoints, dict) else endpoints)
     try:
@@ -56,9 +58,8 @@ def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_fi
         logger.error("cannot start the router on %s: %s", ", ".join(endpoints), exc)
         return 2
     with session:
-        logger.info("zenoh router %s listening on %s (access control %s, %d rules; logins %s)", session.info.zid(),
-                    ", ".join(endpoints), "on" if acl.get("enabled") else "OFF", len(acl.get("rules") or []),
-                    "required" if auth is not None else "NOT required")
+        logger.info("zenoh router %s listening on %s (access control %s, %d rules; login %s)", session.info.zid(),
+                    ", ".join(endpoints), "on" if acl.get("enabled") else "OFF", len(acl.get("rules") or []), logins)
         stop.wait()
     return 0
 

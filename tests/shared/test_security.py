@@ -501,3 +501,20 @@ def test_grants_dataclass_is_complete():
     from teleassist.security import _MESSAGES
 
     assert set(_MESSAGES) == set(Grants.__dataclass_fields__)
+
+
+@pytest.mark.parametrize(("mtls", "login"), [(False, "login user/password"),
+                                             (True, "login client certificate (mutual TLS)")])
+def test_the_router_says_how_sessions_log_in(tmp_path, free_port, keys, caplog, mtls, login):
+    path = write_security(tmp_path / "sec", keys, [f"tls/localhost:{free_port}"], mtls=mtls)
+    stop = threading.Event()
+    stop.set()  # open, log, close
+    with caplog.at_level("INFO", logger="teleassist"):
+        assert router_main.main((), stop, str(path)) == 0
+    assert f"access control on, {len(acl_config(keys)['rules'])} rules; {login})" in caplog.text
+    assert "not authenticated" not in caplog.text
+    open_path = tmp_path / "open.json5"
+    open_path.write_text(json.dumps(router_config([f"tcp/127.0.0.1:{free_port}"], None)))
+    with caplog.at_level("INFO", logger="teleassist"):
+        assert router_main.main((), stop, str(open_path)) == 0
+    assert "no user/password dictionary and no mutual TLS: sessions are not authenticated" in caplog.text
