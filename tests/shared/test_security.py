@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from services.cli import main as cli_main
 from services.zenoh_router import __main__ as router_main
 from services.zenoh_router.credentials import client_options, write_security
 from teleassist.keys import SERVICES, Keys
@@ -518,3 +519,34 @@ def test_the_router_says_how_sessions_log_in(tmp_path, free_port, keys, caplog, 
     with caplog.at_level("INFO", logger="teleassist"):
         assert router_main.main((), stop, str(open_path)) == 0
     assert "no user/password dictionary and no mutual TLS: sessions are not authenticated" in caplog.text
+
+
+def test_the_documented_two_host_setup(tmp_path, free_port, keys):
+    """docs/security.md, "Two hosts": certs on one machine, the router's folder copied to the robot, a service
+    started with the documented flags connecting over TLS by the robot's address."""
+    import argparse
+    import shutil
+
+    from teleassist.transport import add_zenoh_arguments, zenoh_options_from_args
+
+    made, robot = tmp_path / "secrets", tmp_path / "robot" / "router"
+    assert cli_main(["certs", "--out", str(made), "--namespace", keys.namespace, "--listen",
+                     f"tls/0.0.0.0:{free_port}", "--host", "127.0.0.1", "--mount-dir", str(robot)]) == 0
+    shutil.copytree(made / "router", robot)
+    shutil.rmtree(made / "router")  # the router runs from its copy only
+
+    def service(name: str, address: str) -> zenoh.Session:
+        parser = add_zenoh_arguments(argparse.ArgumentParser())
+        args = parser.parse_args(["--mode", "client", "--connect", f"tls/{address}:{free_port}",
+                                  "--no-multicast-scouting", "--credentials", str(made / name / "credentials"),
+                                  "--tls-root-ca", str(made / name / "ca.pem")])
+        return open_session(zenoh_options_from_args(args, environ={}), 5000)
+
+    with zenoh.open(zenoh.Config.from_file(str(robot / "router.json5"))):
+        arm, fusion = service("arm-simulation", "localhost"), service("assistance-fusion", "127.0.0.1")
+        try:
+            assert _put_arrives(arm, fusion, keys.arm_state)
+            assert not _put_arrives(fusion, arm, keys.arm_state)
+        finally:
+            arm.close()
+            fusion.close()
