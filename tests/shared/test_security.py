@@ -63,16 +63,16 @@ OWNERS = {
     "active_model": {"model-training"},
     "frame_command": {RECORDER},
 }
-# A subject allowed to receive each key (the one that consumes it in the stack).
-RECEIVER = {
-    "operator_command": "assistance-fusion",
-    "arm_mode": "arm-simulation",
-    "reference": "arm-simulation",
-    "fusion_status": "operator-console",
-    "arm_state": "assistance-fusion",
-    "task_frames": "assistance-fusion",
-    "active_model": "assistance-fusion",
-    "frame_command": "arm-simulation",
+# Who may receive each key, by hand likewise: the subjects that consume it in the stack.
+READERS = {
+    "operator_command": {"assistance-fusion", RECORDER},
+    "arm_mode": {"arm-simulation"},
+    "reference": {"arm-simulation", "operator-console", RECORDER},
+    "fusion_status": {"operator-console", RECORDER},
+    "arm_state": {"assistance-fusion", "operator-console", RECORDER},
+    "task_frames": {"assistance-fusion", "operator-console", RECORDER},
+    "active_model": {"assistance-fusion"},
+    "frame_command": {"arm-simulation"},
 }
 
 
@@ -105,6 +105,9 @@ def test_every_key_is_put_by_its_owner_only(keys):
         key = getattr(keys, attr)
         puts = {s for s, g in table.items() if any(zenoh.KeyExpr(p).includes(zenoh.KeyExpr(key)) for p in g.put)}
         assert puts == owners, attr
+        readers = {s for s, g in table.items()
+                   if any(zenoh.KeyExpr(p).includes(zenoh.KeyExpr(key)) for p in g.subscribe)}
+        assert readers == READERS[attr], attr
     assert table[LAUNCHER].put == ()
     for service in SERVICES:  # each its own token and health, nobody else's
         assert table[service].token == (keys.alive(service),)
@@ -207,17 +210,18 @@ def test_a_client_without_a_valid_login_cannot_connect(secured):
         peer.close()
 
 
-def test_only_each_keys_owner_can_put_on_it(secured, keys):
+def test_only_each_keys_owner_can_put_on_it_and_only_its_readers_receive_it(secured, keys):
+    """Every subject puts on every key and subscribes to every key: only the owners' puts reach only the readers."""
     folder, endpoint, _ = secured
     sessions = {s: open_session(client_options(folder, s, endpoint)) for s in SUBJECTS}
     # The receivers in sessions of their own: a session delivers its own puts to its own subscribers locally.
-    receivers = {s: open_session(client_options(folder, s, endpoint)) for s in set(RECEIVER.values())}
+    receivers = {s: open_session(client_options(folder, s, endpoint)) for s in SUBJECTS}
     try:
-        received: dict[str, list[str]] = {attr: [] for attr in OWNERS}
+        received: dict[tuple[str, str], list[str]] = {(s, a): [] for s in SUBJECTS for a in OWNERS}
         subscribers = [
-            receivers[RECEIVER[attr]].declare_subscriber(
-                getattr(keys, attr), lambda sample, a=attr: received[a].append(sample.payload.to_bytes().decode()))
-            for attr in OWNERS
+            receivers[s].declare_subscriber(
+                getattr(keys, a), lambda sample, k=(s, a): received[k].append(sample.payload.to_bytes().decode()))
+            for s, a in received
         ]
         publishers = {(s, attr): sessions[s].declare_publisher(getattr(keys, attr))
                       for s in SUBJECTS for attr in OWNERS}
@@ -228,9 +232,11 @@ def test_only_each_keys_owner_can_put_on_it(secured, keys):
             for (subject, _attr), publisher in publishers.items():
                 publisher.put(subject.encode())
             time.sleep(0.05)
-        wait_until(lambda: all(received[a] for a in OWNERS), "the owners' samples")
+        wait_until(lambda: all(received[r, a] for a, readers in READERS.items() for r in readers),
+                   "the owners' samples at every reader")
         time.sleep(SETTLE_S)
-        assert {attr: set(got) for attr, got in received.items()} == OWNERS
+        expected = {(s, a): OWNERS[a] if s in READERS[a] else set() for s, a in received}
+        assert {k: set(got) for k, got in received.items()} == expected
         del subscribers
     finally:
         for session in [*sessions.values(), *receivers.values()]:
