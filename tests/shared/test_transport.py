@@ -3,8 +3,12 @@
 import argparse
 import json
 import math
+import os
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,8 +19,12 @@ from teleassist.messages import ArmModeCommand, Health, OperatorCommand, Referen
 from teleassist.transport import (
     ENV_CONFIG,
     ENV_CONNECT,
+    ENV_CREDENTIALS,
     ENV_LISTEN,
     ENV_MODE,
+    ENV_PASSWORD,
+    ENV_TLS_ROOT_CA,
+    ENV_USER,
     Counters,
     LatestSlot,
     ZenohOptions,
@@ -26,6 +34,7 @@ from teleassist.transport import (
     publisher_reliable,
     query_all,
     query_latest,
+    read_credentials,
     serve_message,
     subscribe_latest,
     wait_for_subscribers,
@@ -34,6 +43,7 @@ from teleassist.transport import (
     zenoh_settings,
 )
 
+ROOT = Path(__file__).resolve().parents[2]
 WAIT_S = 5.0  # bound of every wait for the network; reached only when something is broken
 
 
@@ -69,7 +79,7 @@ def test_flags():
     options = parse(
         [
             "--mode",
-            "client",
+            "peer",
             "--connect",
             "tcp/127.0.0.1:7447",
             "--connect",
@@ -80,7 +90,7 @@ def test_flags():
         ]
     )
     assert options == ZenohOptions(
-        mode="client",
+        mode="peer",
         connect=("tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"),
         listen=("tcp/127.0.0.1:0",),
         multicast_scouting=False,
@@ -93,12 +103,12 @@ def test_defaults_without_flags_or_environment():
 
 def test_environment_fallback_and_flags_win():
     environ = {
-        ENV_MODE: "client",
+        ENV_MODE: "router",
         ENV_CONNECT: "tcp/router:7447, tcp/other:7447",
         ENV_LISTEN: "tcp/0.0.0.0:7448",
     }
     options = parse([], environ)
-    assert options.mode == "client"
+    assert options.mode == "router"
     assert options.connect == ("tcp/router:7447", "tcp/other:7447")
     assert options.listen == ("tcp/0.0.0.0:7448",)
     options = parse(["--mode", "peer", "--connect", "tcp/127.0.0.1:1"], environ)
@@ -151,6 +161,130 @@ def test_zenoh_config_applies_every_setting():
 def test_options_validation(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ZenohOptions(**kwargs)
+
+
+def test_a_client_listens_on_nothing(tmp_path):
+    with pytest.raises(ValueError, match=r"a Zenoh client only connects and listens on nothing, got listen="):
+        ZenohOptions(mode="client", connect=["tcp/127.0.0.1:7447"], listen=["tcp/127.0.0.1:7448"])
+    with pytest.raises(ValueError, match=r"a Zenoh client only connects"):  # the environment is no way around
+        parse(["--mode", "client"], {ENV_LISTEN: "tcp/0.0.0.0:7448"})
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{ mode: "client", listen: { endpoints: ["tcp/127.0.0.1:7448"] } }')
+    with pytest.raises(ValueError, match=r"makes a Zenoh client listen on \['tcp/127.0.0.1:7448'\]"):
+        zenoh_config(ZenohOptions(mode=None, multicast_scouting=None, config_file=str(path)))
+    with pytest.raises(ValueError, match=r"makes a Zenoh client listen"):  # a client by the flag, a file's listen
+        path.write_text('{ listen: { endpoints: ["tcp/127.0.0.1:7448"] } }')
+        zenoh_config(ZenohOptions(mode="client", config_file=str(path)))
+    # Zenoh's own default for a client is no listener; a peer's file may listen.
+    config = zenoh_config(ZenohOptions(mode="client", connect=["tcp/127.0.0.1:7447"]))
+    assert json.loads(config.get_json("listen/endpoints")).get("client", []) == []
+    zenoh_config(ZenohOptions(mode="peer", config_file=str(path)))
+
+
+def test_a_client_session_opens_no_port(free_port, listening_ports):
+    """A service process in client mode, connected to a router in another process, listens on no TCP port."""
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    router = subprocess.Popen([sys.executable, "-m", "services.zenoh_router", "--listen", endpoint], cwd=ROOT,
+                              env=_child_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    client = None
+    try:
+        client = subprocess.Popen(
+            [sys.executable, "-c", CLIENT_SCRIPT, endpoint], cwd=ROOT, env=_child_env(),
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )
+        assert client.stdout.readline().strip() == "connected"
+        assert listening_ports(client.pid) == set()
+        assert free_port in listening_ports(router.pid)  # the check sees a listener when there is one
+    finally:
+        for process in (client, router):
+            if process is not None:
+                process.terminate()
+                process.wait(timeout=WAIT_S * 4)
+
+
+# A client as the services open it (teleassist.transport, client mode), waiting for its router.
+CLIENT_SCRIPT = """
+import sys, time, zenoh
+from teleassist.transport import ZenohOptions, zenoh_config
+options = ZenohOptions(mode="client", connect=(sys.argv[1],), multicast_scouting=False)
+config = zenoh_config(options)
+config.insert_json5("connect/timeout_ms", "20000")  # bounded: a missing router fails the test
+session = zenoh.open(config)
+while not session.info.routers_zid():
+    time.sleep(0.01)
+print("connected", flush=True)
+sys.stdin.read()
+"""
+
+
+def _child_env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "shared"), str(ROOT)])}
+
+
+def test_credentials_from_a_file_or_the_environment_and_tls_files(tmp_path):
+    cred = tmp_path / "credentials"
+    cred.write_text("arm-simulation:s3cret-pw\n")
+    options = parse(["--credentials", str(cred), "--tls-root-ca", "ca.pem", "--tls-cert", "c.pem",
+                     "--tls-key", "k.pem"])
+    assert (options.user, options.password) == ("arm-simulation", "s3cret-pw")
+    assert (options.tls_root_ca, options.tls_certificate, options.tls_private_key) == ("ca.pem", "c.pem", "k.pem")
+    assert "s3cret-pw" not in repr(options)  # the password never reaches a log through the options
+    assert zenoh_settings(options) == {
+        "mode": "peer",
+        "scouting/multicast/enabled": True,
+        "transport/auth/usrpwd/user": "arm-simulation",
+        "transport/auth/usrpwd/password": "s3cret-pw",
+        "transport/link/tls/root_ca_certificate": "ca.pem",
+        "transport/link/tls/connect_certificate": "c.pem",
+        "transport/link/tls/connect_private_key": "k.pem",
+        "transport/link/tls/enable_mtls": True,
+    }
+    config = zenoh_config(options)  # Zenoh knows every key
+    assert json.loads(config.get_json("transport/auth/usrpwd/user")) == "arm-simulation"
+    assert json.loads(config.get_json("transport/link/tls/enable_mtls")) is True
+    assert parse([], {ENV_CREDENTIALS: str(cred)}).user == "arm-simulation"
+    env = parse([], {ENV_USER: "launcher", ENV_PASSWORD: "pw-from-env", ENV_TLS_ROOT_CA: "/ca.pem"})
+    assert (env.user, env.password, env.tls_root_ca) == ("launcher", "pw-from-env", "/ca.pem")
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("no-colon\n", r"must hold exactly one 'user:password' line"),  # no separator
+        ("a:b\nc:d\n", r"must hold exactly one 'user:password' line"),  # two logins
+        (":pw\n", r"must hold exactly one 'user:password' line"),  # no user
+        ("user:\n", r"must hold exactly one 'user:password' line"),  # no password
+    ],
+)
+def test_bad_credentials_files_are_refused_without_quoting_them(tmp_path, text, match):
+    path = tmp_path / "credentials"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match) as info:
+        read_credentials(path)
+    assert "pw" not in str(info.value).replace("password", "")
+    with pytest.raises(ValueError, match=r"cannot read the Zenoh credentials file .*missing"):
+        read_credentials(tmp_path / "missing")
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"user": "a"}, r"user and password go together"),  # no password
+        ({"password": "p"}, r"user and password go together"),  # no user
+        ({"user": "a:b", "password": "p"}, r"user must be a non-empty name without ':'"),  # ':' in the name
+        ({"tls_certificate": "c.pem"}, r"tls_certificate and tls_private_key go together"),  # no key
+    ],
+)
+def test_login_options_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ZenohOptions(**kwargs)
+
+
+def test_refused_settings_never_show_the_password():
+    options = ZenohOptions(connect=["tcp/"], user="u", password="do-not-print-me")
+    with pytest.raises(ValueError, match=r"Zenoh refused the settings .*<redacted>") as info:
+        zenoh_config(options)
+    assert "do-not-print-me" not in str(info.value)
 
 
 def test_zenoh_refusals_become_value_errors(tmp_path):
