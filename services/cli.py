@@ -43,10 +43,18 @@ def api_token(workdir: Path) -> str:
 
 
 def _up(args: argparse.Namespace) -> int:
-    from services.launcher import ProcessGroup, interrupt_on_sigterm, wait_ready
+    from services.launcher import ProcessGroup, Supervisor, check_ports_free, interrupt_on_sigterm, wait_ready
     from teleassist.keys import Keys
 
     interrupt_on_sigterm()
+    ports = {"--router-port": args.router_port, "--api-port": args.api_port}
+    if not args.no_console:
+        ports["--web-port"] = args.web_port
+    try:
+        check_ports_free(ports)  # before anything starts: a readiness check could see another stack
+    except RuntimeError as exc:
+        logger.error("%s", exc)
+        return 1
     workdir = Path(args.workdir)
     settings = StackSettings(
         scenario=args.scenario, namespace=args.namespace,
@@ -71,16 +79,13 @@ def _up(args: argparse.Namespace) -> int:
             "$TELEASSIST_API_TOKEN), Zenoh router %s, logs in %s. Ctrl-C (or SIGTERM) stops everything.",
             args.scenario, args.web_port, api_url, workdir / "api-token", settings.router_endpoint, workdir / "logs",
         )
+        supervisor = Supervisor(group)  # a service that exits is started again, with backoff
         try:
             while True:
-                dead = group.dead()
-                if dead:
-                    p = dead[0]
-                    logger.error("%s exited with code %s:\n%s", p.name, p.popen.returncode, group.tail(p))
-                    return 1
-                time.sleep(0.5)
+                supervisor.poll()
+                time.sleep(0.1)
         except KeyboardInterrupt:
-            logger.info("stopping")
+            logger.info("stopping (a second Ctrl-C kills what is left)")
     return 0
 
 

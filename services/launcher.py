@@ -1,18 +1,33 @@
-"""Start the services as separate local processes, watch them, and stop them cleanly.
+"""Start the services as separate local processes, watch them, restart them, and stop them cleanly.
 
-Each service runs as ``python -m <module> <flags>`` (:mod:`services.stack`), with its output in a log file.
-Readiness is what a user would check: every service's liveliness token on Zenoh and model-training's
-``/healthz`` over HTTP.
+Each service runs as ``python -m <module> <flags>`` (:mod:`services.stack`), with its output in a log file, in a
+process group of its own (so that stopping it stops its descendants too). A child never outlives the launcher, even
+one killed by SIGKILL: on Linux the kernel sends it SIGTERM when the launcher dies (``PR_SET_PDEATHSIG``); elsewhere,
+or when the group is used from another thread than the main one, a thread in the child watches its parent
+(``python -m services.launcher --watch-parent PID MODULE ...``).
+
+:class:`Supervisor` restarts a service that exits with exponential backoff (:class:`RestartPolicy`), like compose's
+``restart: unless-stopped``, and gives up on a crash loop. :meth:`ProcessGroup.stop_all` stops every child on the
+first signal and kills what is left on the second. :func:`check_ports_free` finds taken ports before anything starts.
+Readiness is what a user would check: every service's liveliness token on Zenoh and model-training's ``/healthz``
+over HTTP.
 """
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import logging
 import os
+import runpy
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,36 +45,111 @@ SERVICE_ENV = {
     "PYTHONUNBUFFERED": "1",
 }
 
+#: The signals that stop a stack (Ctrl-C, a supervisor's or ``timeout``'s stop, a closed terminal).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+PARENT_DEATH_MODES = ("auto", "signal", "watch")
+PARENT_WATCH_PERIOD_S = 0.2  # how often a watched child looks for its parent
+PARENT_GONE_GRACE_S = 5.0  # after SIGTERM to itself, a watched child kills its own process group
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _load_prctl() -> Callable[..., int] | None:
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_prctl = _load_prctl()  # resolved here, in the parent: the child only calls it between fork and exec
+
+
+def _die_with_parent(parent_pid: int) -> Callable[[], None]:
+    """A ``preexec_fn``: SIGTERM to the child when its parent dies (the kernel keeps it across exec)."""
+
+    def preexec() -> None:
+        if _prctl is not None:
+            _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        if os.getppid() != parent_pid:  # the parent died before the request took effect
+            os._exit(1)
+
+    return preexec
+
+
+def describe_exit(returncode: int) -> str:
+    """``"exit code 1"`` or, for a negative return code, ``"signal SIGKILL"``."""
+    if returncode < 0:
+        try:
+            return f"signal {signal.Signals(-returncode).name}"
+        except ValueError:
+            return f"signal {-returncode}"
+    return f"exit code {returncode}"
+
 
 @dataclass
 class Process:
     name: str
     popen: subprocess.Popen
     log_path: Path
+    module: str = ""
+    argv: list[str] = field(default_factory=list)
+    started_at: float = 0.0  # time.monotonic() at start
 
 
 @dataclass
 class ProcessGroup:
-    """Child processes of one stack; a context manager that stops them all on exit."""
+    """Child processes of one stack; a context manager that stops them all on exit.
+
+    ``parent_death`` says how a child learns that the launcher died: ``"signal"`` (Linux ``PR_SET_PDEATHSIG``;
+    only from the main thread, since the kernel watches the thread that forked), ``"watch"`` (a thread in the child
+    polls its parent) or ``"auto"`` (``"signal"`` where it works, else ``"watch"``).
+    """
 
     log_dir: Path
     env: dict[str, str] = field(default_factory=dict)
     processes: list[Process] = field(default_factory=list)
+    parent_death: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.parent_death not in PARENT_DEATH_MODES:
+            raise ValueError(f"parent_death must be one of {', '.join(PARENT_DEATH_MODES)}, got {self.parent_death!r}")
+
+    def _parent_death_mode(self) -> str:
+        if self.parent_death != "auto":
+            return self.parent_death
+        main = threading.current_thread() is threading.main_thread()
+        return "signal" if _prctl is not None and main else "watch"
 
     def start(self, name: str, module: str, argv: list[str]) -> Process:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name}.log"
         log = log_path.open("ab")
         env = {**os.environ, **SERVICE_ENV, **self.env}
+        command = [sys.executable, "-m", module, *argv]
+        preexec = None
+        if self._parent_death_mode() == "signal":
+            preexec = _die_with_parent(os.getpid())
+        else:
+            command = [sys.executable, "-m", "services.launcher", "--watch-parent", str(os.getpid()), module, *argv]
         popen = subprocess.Popen(
-            [sys.executable, "-m", module, *argv], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env=env, start_new_session=True,
+            command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            env=env, start_new_session=True, preexec_fn=preexec,
         )
         log.close()
-        process = Process(name, popen, log_path)
+        process = Process(name, popen, log_path, module, list(argv), time.monotonic())
         self.processes.append(process)
         logger.info("started %s (pid %d): %s", name, popen.pid, " ".join([module, *argv]))
         return process
+
+    def restart(self, process: Process) -> Process:
+        """Start ``process``'s command again; the new process takes the old one's place (and stop order)."""
+        index = self.processes.index(process)
+        new = self.start(process.name, process.module, process.argv)
+        self.processes.remove(new)
+        self.processes[index] = new
+        return new
 
     def run(self, name: str, module: str, argv: list[str], timeout_s: float) -> int:
         """Run a short-lived process to completion (e.g. a scripted operator); its return code."""
@@ -77,19 +167,29 @@ class ProcessGroup:
         return [p for p in self.processes if p.popen.poll() is not None]
 
     def stop_one(self, process: Process, timeout_s: float = 5.0) -> None:
-        if process.popen.poll() is None:
-            os.killpg(process.popen.pid, signal.SIGTERM)
-            try:
-                process.popen.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                logger.warning("%s ignored SIGTERM for %.0f s: killing it", process.name, timeout_s)
-                os.killpg(process.popen.pid, signal.SIGKILL)
-                process.popen.wait()
+        self._stop([process], timeout_s)
 
-    def stop_all(self) -> None:
-        for process in reversed(self.processes):  # the router last
-            self.stop_one(process)
+    def stop_all(self, timeout_s: float = 5.0) -> None:
+        """Stop every child: SIGTERM to each process group, SIGKILL to those still there after ``timeout_s``; the
+        first one started (the router) last. A stop signal (SIGINT, SIGTERM, SIGHUP) meanwhile kills at once."""
+        self._stop(self.processes[1:], timeout_s)
+        self._stop(self.processes[:1], timeout_s)
         self.processes.clear()
+
+    def _stop(self, processes: list[Process], timeout_s: float) -> None:
+        with _kill_on_signal(processes):
+            for process in processes:
+                if process.popen.poll() is None:
+                    _signal_group(process, signal.SIGTERM)
+            deadline = time.monotonic() + timeout_s
+            for process in processes:
+                while process.popen.poll() is None and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                if process.popen.poll() is None:
+                    logger.warning("%s ignored SIGTERM for %.0f s: killing it", process.name, timeout_s)
+                    _signal_group(process, signal.SIGKILL)
+                    process.popen.wait()
+                _signal_group(process, signal.SIGKILL)  # descendants left behind in its group, if any
 
     def tail(self, process: Process, n_lines: int = 20) -> str:
         try:
@@ -104,6 +204,136 @@ class ProcessGroup:
         self.stop_all()
 
 
+def _signal_group(process: Process, signum: signal.Signals) -> None:
+    """Send ``signum`` to ``process``'s process group (its id is the child's pid: a new session each)."""
+    with suppress(ProcessLookupError, PermissionError):  # gone (or, long gone, its id reused by another user)
+        os.killpg(process.popen.pid, signum)
+
+
+@contextmanager
+def _kill_on_signal(processes: list[Process]) -> Iterator[None]:
+    """While stopping: a stop signal SIGKILLs every process group of ``processes`` instead of interrupting the stop
+    (which would orphan the children). Only the main thread can handle signals; elsewhere this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def kill_now(signum: int, frame: object) -> None:
+        logger.warning("%s while stopping: killing %s", signal.Signals(signum).name,
+                       ", ".join(p.name for p in processes if p.popen.poll() is None) or "nothing")
+        for process in processes:
+            _signal_group(process, signal.SIGKILL)
+
+    previous = {s: signal.signal(s, kill_now) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """When a supervised service that exited is started again.
+
+    The ``n``-th failure in a row waits ``min(initial_delay_s * 2 ** (n - 1), max_delay_s)``; a run of at least
+    ``reset_after_s`` ends the row (its failure counts as the first of a new one). At the ``max_failures``-th
+    failure in a row the service is given up on (the others keep running).
+    """
+
+    initial_delay_s: float = 0.5  # in s
+    max_delay_s: float = 8.0  # in s
+    reset_after_s: float = 10.0  # in s
+    max_failures: int = 5
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.initial_delay_s <= self.max_delay_s:
+            raise ValueError(f"RestartPolicy needs 0 < initial_delay_s <= max_delay_s, got initial_delay_s "
+                             f"{self.initial_delay_s} and max_delay_s {self.max_delay_s}")
+        if not self.reset_after_s > 0.0:
+            raise ValueError(f"RestartPolicy.reset_after_s must be > 0, got {self.reset_after_s}")
+        if self.max_failures < 1:
+            raise ValueError(f"RestartPolicy.max_failures must be >= 1, got {self.max_failures}")
+
+    def after_exit(self, failures: int, ran_s: float) -> tuple[int, float | None]:
+        """The failure count after an exit that follows ``failures`` failures in a row and a run of ``ran_s``
+        seconds, and the delay before the next start (None: give up)."""
+        failures = 1 if ran_s >= self.reset_after_s else failures + 1
+        if failures >= self.max_failures:
+            return failures, None
+        return failures, min(self.initial_delay_s * 2.0 ** (failures - 1), self.max_delay_s)
+
+
+class Supervisor:
+    """Restart the processes of a :class:`ProcessGroup` that exit, following a :class:`RestartPolicy`.
+
+    Call :meth:`poll` periodically from the thread that owns the group. Every exit is logged with its exit code
+    and the tail of the service's log; a service given up on stays down and is named in :attr:`given_up`.
+    """
+
+    def __init__(self, group: ProcessGroup, policy: RestartPolicy | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.group = group
+        self.policy = policy or RestartPolicy()
+        self.clock = clock
+        self.failures: dict[str, int] = {}
+        self.restarts: dict[str, int] = {}
+        self.pending: dict[str, float] = {}  # name -> when to start it again (clock time)
+        self.given_up: list[str] = []
+
+    def poll(self) -> None:
+        now = self.clock()
+        for process in list(self.group.processes):
+            name = process.name
+            if name in self.given_up:
+                continue
+            if name in self.pending:
+                if now >= self.pending[name]:
+                    del self.pending[name]
+                    self.restarts[name] = self.restarts.get(name, 0) + 1
+                    logger.info("restarting %s (restart %d)", name, self.restarts[name])
+                    self.group.restart(process)
+                continue
+            returncode = process.popen.poll()
+            if returncode is None:
+                continue
+            ran_s = now - process.started_at
+            failures, delay = self.policy.after_exit(self.failures.get(name, 0), ran_s)
+            self.failures[name] = failures
+            tail = self.group.tail(process)
+            if delay is None:
+                self.given_up.append(name)
+                logger.error(
+                    "%s exited (%s) after %.1f s, failure %d in a row: giving up on it; the other services keep "
+                    "running. Fix the cause (log %s) and start teleassist again. Last lines:\n%s", name,
+                    describe_exit(returncode), ran_s, failures, process.log_path, tail)
+                continue
+            self.pending[name] = now + delay
+            logger.error("%s exited (%s) after %.1f s; restarting it in %.1f s (failure %d in a row, %d at most). "
+                         "Last lines of %s:\n%s", name, describe_exit(returncode), ran_s, delay, failures,
+                         self.policy.max_failures, process.log_path, tail)
+
+
+def check_ports_free(ports: Mapping[str, int], host: str = "127.0.0.1") -> None:
+    """Raise ``RuntimeError`` (one line: the port and the option to change) if a port of ``ports`` (option ->
+    port) is invalid, given twice, or cannot be bound on ``host`` now."""
+    seen: dict[int, str] = {}
+    for option, port in ports.items():
+        if not 1 <= port <= 65535:
+            raise RuntimeError(f"{option} {port} is not a TCP port: choose one in 1-65535")
+        if port in seen:
+            raise RuntimeError(f"{seen[port]} and {option} are both {port}: choose different ports")
+        seen[port] = option
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as servers do: TIME_WAIT is no obstacle
+            try:
+                sock.bind((host, port))
+            except OSError as exc:
+                reason = "is already in use" if exc.errno == errno.EADDRINUSE else f"cannot be bound ({exc.strerror})"
+                raise RuntimeError(f"port {port} ({option}) on {host} {reason}: stop what holds it or choose "
+                                   f"another with {option}") from None
+
+
 def open_when_up(options: ZenohOptions, deadline: float) -> zenoh.Session:
     """Open a session to a router that may still be starting: retry until ``deadline`` (monotonic)."""
     while True:
@@ -116,13 +346,15 @@ def open_when_up(options: ZenohOptions, deadline: float) -> zenoh.Session:
 
 
 def interrupt_on_sigterm() -> None:
-    """Make SIGTERM (a supervisor's or ``timeout``'s stop) act as Ctrl-C: it raises KeyboardInterrupt in the main
-    thread, so that leaving a :class:`ProcessGroup` stops every service instead of orphaning them."""
+    """Make SIGTERM (a supervisor's or ``timeout``'s stop) and SIGHUP (a closed terminal) act as Ctrl-C: they raise
+    KeyboardInterrupt in the main thread, so that leaving a :class:`ProcessGroup` stops every service instead of
+    orphaning them."""
 
     def handler(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, handler)
+    for s in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, handler)
 
 
 def wait_ready(
@@ -148,6 +380,10 @@ def wait_ready(
                 raise RuntimeError(f"services not up after {timeout_s:.0f} s: {sorted(missing)}")
             time.sleep(0.2)
     while api_url is not None:
+        dead = group.dead()
+        if dead:  # what answers would not be ours
+            raise RuntimeError(f"{dead[0].name} exited ({describe_exit(dead[0].popen.returncode)}):\n"
+                               f"{group.tail(dead[0])}")
         try:
             if httpx.get(f"{api_url}/healthz", timeout=2.0).status_code == 200:
                 break
@@ -156,3 +392,29 @@ def wait_ready(
         if time.monotonic() > deadline:
             raise RuntimeError(f"model-training's REST endpoint {api_url} is not up after {timeout_s:.0f} s")
         time.sleep(0.2)
+
+
+def _run_watched(argv: list[str]) -> int:
+    """``python -m services.launcher --watch-parent PID MODULE ARGS...``: run ``MODULE`` as ``python -m`` would,
+    with a thread that stops this process (SIGTERM, then SIGKILL of its process group) once PID is no longer its
+    parent: the launcher's fallback where the kernel cannot signal a parent's death."""
+    if len(argv) < 3 or argv[0] != "--watch-parent" or not argv[1].isdigit():
+        sys.stderr.write("usage: python -m services.launcher --watch-parent PID MODULE [ARGS...]\n")
+        return 2
+    parent_pid, module = int(argv[1]), argv[2]
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_WATCH_PERIOD_S)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(PARENT_GONE_GRACE_S)
+        os.killpg(os.getpgid(0), signal.SIGKILL)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    sys.argv = [module, *argv[3:]]
+    runpy.run_module(module, run_name="__main__", alter_sys=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_run_watched(sys.argv[1:]))
