@@ -43,7 +43,14 @@ def api_token(workdir: Path) -> str:
 
 
 def _up(args: argparse.Namespace) -> int:
-    from services.launcher import ProcessGroup, Supervisor, check_ports_free, interrupt_on_sigterm, wait_ready
+    from services.launcher import (
+        ProcessGroup,
+        Supervisor,
+        check_ports_free,
+        interrupt_on_sigterm,
+        keep_stopping,
+        wait_ready,
+    )
     from teleassist.keys import Keys
 
     interrupt_on_sigterm()
@@ -72,8 +79,13 @@ def _up(args: argparse.Namespace) -> int:
             wait_ready(group, settings.router_endpoint, Keys(args.namespace),
                        [n for n in commands if n != "zenoh-router"], api_url)
         except RuntimeError as exc:
+            keep_stopping()
             logger.error("%s", exc)
             return 1
+        except KeyboardInterrupt:
+            keep_stopping()
+            logger.info("stopping before the services were up")
+            return 130
         logger.info(
             "teleassist is up (%s): operator console http://127.0.0.1:%d/ , REST %s/docs (token in %s or "
             "$TELEASSIST_API_TOKEN), Zenoh router %s, logs in %s. Ctrl-C (or SIGTERM) stops everything.",
@@ -85,6 +97,7 @@ def _up(args: argparse.Namespace) -> int:
                 supervisor.poll()
                 time.sleep(0.1)
         except KeyboardInterrupt:
+            keep_stopping()
             logger.info("stopping (a second Ctrl-C kills what is left)")
     return 0
 

@@ -6,9 +6,11 @@ one killed by SIGKILL: on Linux the kernel sends it SIGTERM when the launcher di
 or when the group is used from another thread than the main one, a thread in the child watches its parent
 (``python -m services.launcher --watch-parent PID MODULE ...``).
 
-:class:`Supervisor` restarts a service that exits with exponential backoff (:class:`RestartPolicy`), like compose's
-``restart: unless-stopped``, and gives up on a crash loop. :meth:`ProcessGroup.stop_all` stops every child on the
-first signal and kills what is left on the second. :func:`check_ports_free` finds taken ports before anything starts.
+:class:`Supervisor` restarts a service that exits, like compose's ``restart: unless-stopped``: after 0.5 s
+following a long run, after a delay that doubles up to a cap (:class:`RestartPolicy`) while it keeps dying soon
+after its start (a crash loop, logged as such); the other services are left alone. :meth:`ProcessGroup.stop_all`
+stops every child on the first signal and kills what is left on the second. :func:`check_ports_free` finds taken
+ports before anything starts.
 Readiness is what a user would check: every service's liveliness token on Zenoh and model-training's ``/healthz``
 over HTTP.
 """
@@ -172,8 +174,9 @@ class ProcessGroup:
     def stop_all(self, timeout_s: float = 5.0) -> None:
         """Stop every child: SIGTERM to each process group, SIGKILL to those still there after ``timeout_s``; the
         first one started (the router) last. A stop signal (SIGINT, SIGTERM, SIGHUP) meanwhile kills at once."""
-        self._stop(self.processes[1:], timeout_s)
-        self._stop(self.processes[:1], timeout_s)
+        with _kill_on_signal(list(self.processes)):
+            self._stop(self.processes[1:], timeout_s)
+            self._stop(self.processes[:1], timeout_s)
         self.processes.clear()
 
     def _stop(self, processes: list[Process], timeout_s: float) -> None:
@@ -236,30 +239,33 @@ def _kill_on_signal(processes: list[Process]) -> Iterator[None]:
 class RestartPolicy:
     """When a supervised service that exited is started again.
 
-    The ``n``-th failure in a row waits ``min(initial_delay_s * 2 ** (n - 1), max_delay_s)``; a run of at least
-    ``reset_after_s`` ends the row (its failure counts as the first of a new one). At the ``max_failures``-th
-    failure in a row the service is given up on (the others keep running).
+    An exit within ``crash_window_s`` of the service's start continues a crash loop; the ``n``-th exit of a loop
+    waits ``min(initial_delay_s * 2 ** (n - 1), max_delay_s)`` before the next start. A run of at least
+    ``crash_window_s`` ends the loop: its exit counts as the first of a new one (restarted after
+    ``initial_delay_s``). With ``max_failures`` set, the ``max_failures``-th exit of a loop gives the service up
+    (the others keep running); by default (None) a crash-looping service is retried at the capped delay for good,
+    like compose's ``restart: unless-stopped``.
     """
 
     initial_delay_s: float = 0.5  # in s
-    max_delay_s: float = 8.0  # in s
-    reset_after_s: float = 10.0  # in s
-    max_failures: int = 5
+    max_delay_s: float = 8.0  # in s, the cap of the backoff
+    crash_window_s: float = 10.0  # in s: an exit sooner after the start continues a crash loop
+    max_failures: int | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 < self.initial_delay_s <= self.max_delay_s:
             raise ValueError(f"RestartPolicy needs 0 < initial_delay_s <= max_delay_s, got initial_delay_s "
                              f"{self.initial_delay_s} and max_delay_s {self.max_delay_s}")
-        if not self.reset_after_s > 0.0:
-            raise ValueError(f"RestartPolicy.reset_after_s must be > 0, got {self.reset_after_s}")
-        if self.max_failures < 1:
-            raise ValueError(f"RestartPolicy.max_failures must be >= 1, got {self.max_failures}")
+        if not self.crash_window_s > 0.0:
+            raise ValueError(f"RestartPolicy.crash_window_s must be > 0, got {self.crash_window_s}")
+        if self.max_failures is not None and self.max_failures < 1:
+            raise ValueError(f"RestartPolicy.max_failures must be None or >= 1, got {self.max_failures}")
 
     def after_exit(self, failures: int, ran_s: float) -> tuple[int, float | None]:
-        """The failure count after an exit that follows ``failures`` failures in a row and a run of ``ran_s``
-        seconds, and the delay before the next start (None: give up)."""
-        failures = 1 if ran_s >= self.reset_after_s else failures + 1
-        if failures >= self.max_failures:
+        """The failure count after an exit that follows ``failures`` failures in a row (0: none yet) and a run of
+        ``ran_s`` seconds, and the delay before the next start (None: give up)."""
+        failures = 1 if ran_s >= self.crash_window_s else failures + 1
+        if self.max_failures is not None and failures >= self.max_failures:
             return failures, None
         return failures, min(self.initial_delay_s * 2.0 ** (failures - 1), self.max_delay_s)
 
@@ -267,8 +273,11 @@ class RestartPolicy:
 class Supervisor:
     """Restart the processes of a :class:`ProcessGroup` that exit, following a :class:`RestartPolicy`.
 
-    Call :meth:`poll` periodically from the thread that owns the group. Every exit is logged with its exit code
-    and the tail of the service's log; a service given up on stays down and is named in :attr:`given_up`.
+    Call :meth:`poll` periodically from the thread that owns the group. Every exit is logged with the service's
+    name, its exit code or signal, how long it ran, the delay before its restart and the tail of its log; every
+    restart with its count (:attr:`restarts`). A crash loop (an exit within the policy's ``crash_window_s`` of the
+    start, after another one) is named as such; a service given up on stays down and is named in
+    :attr:`given_up`. The other services are never touched.
     """
 
     def __init__(self, group: ProcessGroup, policy: RestartPolicy | None = None,
@@ -297,21 +306,28 @@ class Supervisor:
             returncode = process.popen.poll()
             if returncode is None:
                 continue
-            ran_s = now - process.started_at
-            failures, delay = self.policy.after_exit(self.failures.get(name, 0), ran_s)
-            self.failures[name] = failures
-            tail = self.group.tail(process)
-            if delay is None:
-                self.given_up.append(name)
-                logger.error(
-                    "%s exited (%s) after %.1f s, failure %d in a row: giving up on it; the other services keep "
-                    "running. Fix the cause (log %s) and start teleassist again. Last lines:\n%s", name,
-                    describe_exit(returncode), ran_s, failures, process.log_path, tail)
-                continue
-            self.pending[name] = now + delay
-            logger.error("%s exited (%s) after %.1f s; restarting it in %.1f s (failure %d in a row, %d at most). "
-                         "Last lines of %s:\n%s", name, describe_exit(returncode), ran_s, delay, failures,
-                         self.policy.max_failures, process.log_path, tail)
+            self._exited(process, returncode, now)
+
+    def _exited(self, process: Process, returncode: int, now: float) -> None:
+        name, policy = process.name, self.policy
+        ran_s = max(0.0, now - process.started_at)
+        failures, delay = policy.after_exit(self.failures.get(name, 0), ran_s)
+        self.failures[name] = failures
+        exited = f"{name} exited ({describe_exit(returncode)}) after {ran_s:.1f} s"
+        loop = (f"crash loop: exit {failures} in a row within {policy.crash_window_s:g} s of its start"
+                if failures > 1 else "")
+        tail = f"Last lines of {process.log_path}:\n{self.group.tail(process)}"
+        if delay is None:
+            self.given_up.append(name)
+            logger.error("%s; %s: giving up on it; the other services keep running. Fix the cause and start "
+                         "teleassist again. %s", exited, loop or f"exit {failures} in a row", tail)
+            return
+        self.pending[name] = now + delay
+        if loop:
+            logger.error("%s; %s: restarting it in %g s (the delay doubles up to %g s; the other services keep "
+                         "running). %s", exited, loop, delay, policy.max_delay_s, tail)
+        else:
+            logger.error("%s; restarting it in %g s. %s", exited, delay, tail)
 
 
 def check_ports_free(ports: Mapping[str, int], host: str = "127.0.0.1") -> None:
@@ -348,13 +364,27 @@ def open_when_up(options: ZenohOptions, deadline: float) -> zenoh.Session:
 def interrupt_on_sigterm() -> None:
     """Make SIGTERM (a supervisor's or ``timeout``'s stop) and SIGHUP (a closed terminal) act as Ctrl-C: they raise
     KeyboardInterrupt in the main thread, so that leaving a :class:`ProcessGroup` stops every service instead of
-    orphaning them."""
+    orphaning them. SIGINT does so too even where a shell started us ignoring it (``cmd &`` in a script); SIGHUP
+    stays ignored under ``nohup``."""
 
     def handler(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
-    for s in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(s, handler)
+    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        if s != signal.SIGHUP or signal.getsignal(s) is not signal.SIG_IGN:
+            signal.signal(s, handler)
+
+
+def keep_stopping() -> None:
+    """Once a stop has begun, a further stop signal must not interrupt it (KeyboardInterrupt would leave the
+    children to the kernel): it is only logged here, and :meth:`ProcessGroup.stop_all` kills what is left."""
+
+    def handler(signum: int, frame: object) -> None:
+        logger.warning("%s: already stopping", signal.Signals(signum).name)
+
+    for s in STOP_SIGNALS:
+        if s != signal.SIGHUP or signal.getsignal(s) is not signal.SIG_IGN:
+            signal.signal(s, handler)
 
 
 def wait_ready(
