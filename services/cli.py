@@ -73,9 +73,9 @@ def _up(args: argparse.Namespace) -> int:
     commands = service_commands(settings)
     api_url = f"http://127.0.0.1:{args.api_port}"
     with ProcessGroup(workdir / "logs", env={"TELEASSIST_API_TOKEN": token, "TELEASSIST_API_URL": api_url}) as group:
-        for name, argv in commands.items():
-            group.start(name, MODULES[name], argv)
         try:
+            for name, argv in commands.items():
+                group.start(name, MODULES[name], argv)
             wait_ready(group, settings.router_endpoint, Keys(args.namespace),
                        [n for n in commands if n != "zenoh-router"], api_url)
         except RuntimeError as exc:

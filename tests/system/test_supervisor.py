@@ -7,6 +7,7 @@ as a user does (``python -m services.cli up``, free ports everywhere) and watch 
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
@@ -18,19 +19,24 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
 
+from services.arm_simulation.service import Config as ArmConfig
 from services.launcher import ProcessGroup, RestartPolicy, Supervisor, check_ports_free, describe_exit
 from teleassist.keys import Keys
-from teleassist.messages import ArmState, StatusCode
+from teleassist.messages import ArmState, OperatorCommand, StatusCode
+from teleassist.robots import make_robot
+from teleassist.transport import publisher_latest
 
 REPO = Path(__file__).resolve().parents[2]
 KEYS = Keys("default")
-BACK_WITHIN_S = 5.0  # every killed service is back (liveliness token up again) within this
+RESTART_WITHIN_S = 5.0  # the launcher starts a killed service again within this (by its log's clock)
+BACK_TIMEOUT_S = 60.0  # how long a test waits for a restarted service's liveliness token (the machine may be busy)
 
 STUB = '''
 import os, signal, subprocess, sys, time
@@ -324,6 +330,13 @@ class Up:
         """The newest pid of each service, from the launcher's "started <name> (pid <n>)" lines."""
         return {name: int(pid) for name, pid in re.findall(r"started (\S+) \(pid (\d+)\)", self.output())}
 
+    def restarted_at(self, name: str, count: int) -> float:
+        """When the launcher logged the ``count``-th restart of ``name`` (its log's clock, seconds since the epoch)."""
+        match = re.search(rf"^(\S+ \S+) teleassist.launcher INFO restarting {name} \(restart {count}\)$", self.output(),
+                          re.MULTILINE)
+        assert match, f"no restart {count} of {name} in the launcher's output"
+        return datetime.strptime(match.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
     def all_pids(self) -> set[int]:
         return {int(pid) for pid in re.findall(r"started \S+ \(pid (\d+)\)", self.output())}
 
@@ -356,12 +369,12 @@ def client_session(router_port: int) -> zenoh.Session:
 
 
 class Watch:
-    """Liveliness tokens (the set of services alive now) and the arm's published poses, from a client session."""
+    """Liveliness tokens (the set of services alive now) and the arm's published states, from a client session."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self.lock = threading.Lock()
         self.alive: set[str] = set()
-        self.poses: list[tuple[float, np.ndarray, int]] = []  # (receive time, pose, status)
+        self.states: list[tuple[float, ArmState]] = []  # (receive time, state)
         self.subscribers = [
             session.liveliness().declare_subscriber(KEYS.alive_any, self._on_token, history=True),
             session.declare_subscriber(KEYS.arm_state, self._on_state),
@@ -378,16 +391,16 @@ class Watch:
     def _on_state(self, sample: zenoh.Sample) -> None:
         state = ArmState.decode(sample.payload.to_bytes())
         with self.lock:
-            self.poses.append((time.monotonic(), np.array(state.pose), state.status))
-            del self.poses[:-5000]
+            self.states.append((time.monotonic(), state))
+            del self.states[:-20000]
 
     def is_alive(self, service: str) -> bool:
         with self.lock:
             return service in self.alive
 
-    def poses_since(self, t: float) -> list[tuple[float, np.ndarray, int]]:
+    def states_since(self, t: float) -> list[tuple[float, ArmState]]:
         with self.lock:
-            return [p for p in self.poses if p[0] >= t]
+            return [p for p in self.states if p[0] >= t]
 
 
 SERVICES = ["arm-simulation", "assistance-fusion", "model-training", "operator-console"]
@@ -408,36 +421,45 @@ def test_up_restarts_every_killed_service_within_seconds_and_the_arm_holds_meanw
     assert second.returncode != 0
     assert f"port {up.router_port} (--router-port) on 127.0.0.1 is already in use" in second.stderr
     assert "is up" not in second.stderr + second.stdout
-    back_s = {}
+    assert len(second.stderr.strip().splitlines()) == 1, second.stderr
+    back_s, restarted_s = {}, {}
     with client_session(up.router_port) as session:
         watch = Watch(session)
         wait_until(lambda: all(watch.is_alive(s) for s in SERVICES), 10, "every service's token")
-        wait_until(lambda: len(watch.poses_since(time.monotonic() - 0.5)) > 10, 10, "the arm's state")
+        wait_until(lambda: len(watch.states_since(time.monotonic() - 0.5)) > 10, 10, "the arm's state")
         for victim in [*SERVICES, "zenoh-router"]:
             old = up.pids()[victim]
-            killed_at = time.monotonic()
+            killed_at, killed_wall = time.monotonic(), time.time()
             os.kill(old, signal.SIGKILL)
             if victim == "zenoh-router":  # every token goes with it; the restarted router routes them again
                 wait_until(lambda: not watch.is_alive("arm-simulation"), 5, "the tokens to vanish with the router")
-                wait_until(lambda: all(watch.is_alive(s) for s in SERVICES), BACK_WITHIN_S,
+                wait_until(lambda: all(watch.is_alive(s) for s in SERVICES), BACK_TIMEOUT_S,
                            "every token back through the restarted router")
             else:
                 wait_until(lambda v=victim: not watch.is_alive(v), 5, f"{victim}'s token to vanish")
-                wait_until(lambda v=victim: watch.is_alive(v), BACK_WITHIN_S, f"{victim}'s token back")
+                wait_until(lambda v=victim: watch.is_alive(v), BACK_TIMEOUT_S, f"{victim}'s token back")
             back_s[victim] = time.monotonic() - killed_at
+            restarted_s[victim] = up.restarted_at(victim, 1) - killed_wall
+            assert restarted_s[victim] < RESTART_WITHIN_S, f"{victim} restarted {restarted_s[victim]:.1f} s after kill"
             assert up.pids()[victim] != old and alive(up.pids()[victim])
-            if victim == "assistance-fusion":  # the arm held while no reference came
-                during = watch.poses_since(killed_at)
-                assert any(status == StatusCode.STALE_REFERENCE for _, _, status in during)
-                poses = np.array([pose for _, pose, _ in during])
-                moved = np.max(np.linalg.norm(poses[:, :2] - poses[0, :2], axis=1))
-                assert moved < 3e-3, f"the arm moved {moved * 1e3:.1f} mm while the fusion was down"
-            assert re.search(rf"{victim} exited \(signal SIGKILL\) after [\d.]+ s; restarting it in 0.5 s",
-                             up.output())
             time.sleep(0.5)
+            # Nobody operates: the arm holds still through the kill and the restart (a restarted arm-simulation
+            # starts where the arm rests, at its home).
+            during = watch.states_since(killed_at)
+            poses = np.array([state.pose for _, state in during])
+            moved = np.max(np.linalg.norm(poses[:, :2] - poses[0, :2], axis=1))
+            assert moved < 3e-3, f"the arm moved {moved * 1e3:.1f} mm while {victim} was restarted"
+            speed = max(np.linalg.norm(state.velocity[:2]) for _, state in during)
+            assert speed < 1e-2, f"the arm moved at {speed:.3f} m/s while {victim} was restarted"
+            if victim == "assistance-fusion":  # the arm held while no reference came
+                assert any(state.status == StatusCode.STALE_REFERENCE for _, state in during)
+            assert re.search(rf"{victim} exited \(signal SIGKILL\) after [\d.]+ s; restarting it in 0.5 s\.",
+                             up.output())
+            assert f"restarting {victim} (restart 1)" in up.output()
         for s in watch.subscribers:
             s.undeclare()
-    print(f"back after kill -9 (s): {json.dumps({k: round(v, 2) for k, v in back_s.items()})}")
+    print(f"restarted after kill -9 (s): {json.dumps({k: round(v, 2) for k, v in restarted_s.items()})}")
+    print(f"token back after kill -9 (s): {json.dumps({k: round(v, 2) for k, v in back_s.items()})}")
     assert "Traceback" not in up.output()
     up.popen.send_signal(signal.SIGINT)  # a double Ctrl-C, the second one while stopping: no service is left behind
     wait_until(lambda: "stopping (a second Ctrl-C kills what is left)" in up.output(), 30, "the stop to begin")
@@ -447,6 +469,113 @@ def test_up_restarts_every_killed_service_within_seconds_and_the_arm_holds_meanw
     print("the second SIGINT", "killed" if "SIGINT while stopping: killing" in up.output() else "was logged")
     assert "Traceback" not in up.output() and "KeyboardInterrupt" not in up.output()
     wait_until(lambda: not any(alive(pid) for pid in up.all_pids()), 10, "every service to stop")
+
+
+def resume_speed_m_s() -> float:
+    """The arm's bound on its speed when it resumes tracking after a hold (or a start): arm-simulation's
+    ``resume_speed_m_s`` where it ramps, else the planar robot's bound on its speed."""
+    return getattr(ArmConfig(), "resume_speed_m_s", None) or make_robot("planar").max_speed
+
+
+def assert_speed_bounded(states: list[tuple[float, ArmState]], bound: float, what: str) -> None:
+    """Neither the arm's own velocity nor its pose from one published state to the next (on the arm's clock: the
+    states' stamps, with 1 mm of slack) goes faster than ``bound`` (with 50 % over it for the impedance's lag)."""
+    assert len(states) > 100, f"too few arm states {what}: {len(states)}"
+    limit = 1.5 * bound
+    speed = max(float(np.linalg.norm(state.velocity[:2])) for _, state in states)
+    print(f"the arm's top speed {what}: {speed:.3f} m/s (bound {bound:g} m/s)")
+    assert speed <= limit, f"the arm moved at {speed:.3f} m/s {what}; its bound is {bound:g} m/s"
+    for (_, s0), (_, s1) in itertools.pairwise(states):
+        step = float(np.linalg.norm(np.asarray(s1.pose[:2]) - np.asarray(s0.pose[:2])))
+        dt = (s1.stamp_ns - s0.stamp_ns) * 1e-9
+        assert step <= limit * dt + 1e-3, f"the arm jumped {step * 1e3:.1f} mm in {dt:.3f} s {what} (states " \
+                                          f"{s0.seq} and {s1.seq})"
+
+
+def settled(watch: Watch, what: str, timeout_s: float = 30.0) -> None:
+    """Wait until the arm has been still (below 2 mm/s) for half a second."""
+    def still() -> bool:
+        recent = watch.states_since(time.monotonic() - 0.5)
+        return len(recent) > 50 and all(np.linalg.norm(state.velocity[:2]) < 2e-3 for _, state in recent)
+
+    wait_until(still, timeout_s, what)
+
+
+def speed_profile(states: list[tuple[float, ArmState]]) -> str:
+    """The arm's top speed in each 0.25 s after the first state, in mm/s (for the test's output)."""
+    t0, bins = states[0][0], {}
+    for t, state in states:
+        k = int((t - t0) / 0.25)
+        bins[k] = max(bins.get(k, 0.0), float(np.linalg.norm(state.velocity[:2])) * 1e3)
+    return " ".join(f"{bins[k]:.0f}" for k in sorted(bins))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("victim", ["assistance-fusion", "arm-simulation"])
+def test_up_the_arm_resumes_at_its_bounded_speed_after_a_restart(up_factory: Callable[..., Up], victim: str) -> None:
+    """This test is the operator (no console), engaged; the arm rests where the fusion puts it. Then ``victim`` is
+    killed by SIGKILL and restarted by the launcher, and the arm goes on at no more than its bounded resume speed:
+
+    - the fusion: the arm holds while it is down; the operator moves 5 cm meanwhile, and the arm resumes toward
+      the new reference;
+    - the arm-simulation (the operator moved 5 cm first, and the arm followed): the restarted one starts at its
+      home, 5 cm from where the reference holds it, and does not race there.
+    """
+    up = up_factory("--no-console")
+    up.wait_up()
+    bound = resume_speed_m_s()
+    with client_session(up.router_port) as session:
+        watch = Watch(session)
+        wait_until(lambda: len(watch.states_since(time.monotonic() - 0.5)) > 10, 10, "the arm's state")
+        start = np.array(watch.states_since(0.0)[-1][1].pose)
+        publisher = publisher_latest(session, KEYS.operator_command)
+        offset = np.zeros(3)
+        stop = threading.Event()
+
+        def operate() -> None:
+            seq = 0
+            while not stop.is_set():
+                publisher.put(OperatorCommand(seq=seq, space="planar", pose=start + offset,
+                                              covariance=np.eye(3) * 1e-2, enabled=True, source="test").encode())
+                seq += 1
+                time.sleep(0.01)
+
+        operator = threading.Thread(target=operate, daemon=True)
+        operator.start()
+        try:
+            settled(watch, "the arm to rest under the operator's command")
+            if victim == "arm-simulation":
+                offset[0] = 0.05
+                wait_until(lambda: watch.states_since(0.0)[-1][1].pose[0] - start[0] > 0.03, 20,
+                           "the arm to follow the operator")
+                settled(watch, "the arm to rest where the operator moved it")
+            old = up.pids()[victim]
+            killed_at = time.monotonic()
+            os.kill(old, signal.SIGKILL)
+            wait_until(lambda: not watch.is_alive(victim), 5, f"{victim}'s token to vanish")
+            if victim == "assistance-fusion":
+                offset[0] = 0.05  # the operator moves on while the fusion is down
+            wait_until(lambda: watch.is_alive(victim), BACK_TIMEOUT_S, f"{victim}'s token back")
+            back_at = time.monotonic()
+            time.sleep(1.0)
+            settled(watch, f"the arm to rest after {victim} restarted")
+            if victim == "assistance-fusion":
+                during = watch.states_since(killed_at)
+                assert any(state.status == StatusCode.STALE_REFERENCE for _, state in during)
+            else:  # the new arm's states only: it starts at its home, wherever the old one was
+                during = watch.states_since(back_at)
+            print(f"after {victim} restarted, top speed per 0.25 s (mm/s): {speed_profile(during)}")
+            assert_speed_bounded(during, bound, f"after {victim} restarted")
+            travelled = abs(during[-1][1].pose[0] - during[0][1].pose[0])
+            assert travelled > 0.02, f"the arm went {travelled * 1e3:.0f} mm only: the test saw no resume"
+            assert up.pids()[victim] != old
+        finally:
+            stop.set()
+            operator.join(timeout=5)
+            for s in watch.subscribers:
+                s.undeclare()
+            publisher.undeclare()
+    assert "Traceback" not in up.output()
 
 
 @pytest.mark.slow
