@@ -249,7 +249,7 @@ class RestartPolicy:
 
     initial_delay_s: float = 0.5  # in s
     max_delay_s: float = 8.0  # in s, the cap of the backoff
-    crash_window_s: float = 10.0  # in s: an exit sooner after the start continues a crash loop
+    crash_window_s: float = 30.0  # in s: an exit sooner after the start continues a crash loop
     max_failures: int | None = None
 
     def __post_init__(self) -> None:

@@ -579,6 +579,48 @@ def test_up_the_arm_resumes_at_its_bounded_speed_after_a_restart(up_factory: Cal
 
 
 @pytest.mark.slow
+def test_up_a_service_that_keeps_dying_is_retried_with_a_growing_delay_and_the_others_keep_running(
+    up_factory: Callable[..., Up],
+) -> None:
+    """The operator console is killed and its web port taken meanwhile: every restart fails at once (port in use),
+    a crash loop the launcher names, retried after 0.5, 1, 2, 4 s...; the other services run on undisturbed. Once
+    the port is free the console comes back."""
+    up = up_factory()
+    up.wait_up()
+    before = up.pids()
+    with client_session(up.router_port) as session:
+        watch = Watch(session)
+        wait_until(lambda: all(watch.is_alive(s) for s in SERVICES), 10, "every service's token")
+        port_holder = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            os.kill(before["operator-console"], signal.SIGKILL)
+            wait_until(lambda: not watch.is_alive("operator-console"), 10, "the console's token to vanish")
+            port_holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            port_holder.bind(("127.0.0.1", up.web_port))  # before the restart, 0.5 s after the exit
+            port_holder.listen()
+            wait_until(lambda: "crash loop: exit 3 in a row" in up.output(), 180, "three exits in a row")
+            for name in ("arm-simulation", "assistance-fusion", "model-training", "zenoh-router"):  # untouched
+                assert up.pids()[name] == before[name] and alive(before[name]), name
+                assert f"{name} exited" not in up.output()
+            assert all(watch.is_alive(s) for s in SERVICES if s != "operator-console")
+            assert len(watch.states_since(time.monotonic() - 0.5)) > 10  # the arm runs on
+        finally:
+            port_holder.close()
+        wait_until(lambda: watch.is_alive("operator-console"), BACK_TIMEOUT_S, "the console back on its free port")
+        for s in watch.subscribers:
+            s.undeclare()
+    exits = [line for line in up.output().splitlines() if "operator-console exited" in line]
+    print("\n".join(exits))
+    assert re.search(r"exited \(signal SIGKILL\) after [\d.]+ s; restarting it in 0\.5 s\.", exits[0])
+    for n, delay in [(2, "1"), (3, "2"), (4, "4"), (5, "8"), (6, "8")][:len(exits) - 1]:
+        assert re.search(rf"exited \(exit code 1\) after [\d.]+ s; crash loop: exit {n} in a row within 30 s of its "
+                         rf"start: restarting it in {delay} s \(the delay doubles up to 8 s; the other services keep "
+                         r"running\)", exits[n - 1]), exits[n - 1]
+    assert "is the port taken?" in up.output()  # the console's own reason, in the log's tail
+    assert "Traceback" not in up.output()
+
+
+@pytest.mark.slow
 def test_sigkill_of_up_stops_every_service(up_factory: Callable[..., Up]) -> None:
     up = up_factory("--no-console")
     up.wait_up()
