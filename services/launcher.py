@@ -135,11 +135,13 @@ class ProcessGroup:
             preexec = _die_with_parent(os.getpid())
         else:
             command = [sys.executable, "-m", "services.launcher", "--watch-parent", str(os.getpid()), module, *argv]
-        popen = subprocess.Popen(
-            command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env=env, start_new_session=True, preexec_fn=preexec,
-        )
-        log.close()
+        try:
+            popen = subprocess.Popen(
+                command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                env=env, start_new_session=True, preexec_fn=preexec,
+            )
+        finally:
+            log.close()
         process = Process(name, popen, log_path, module, list(argv), time.monotonic())
         self.processes.append(process)
         logger.info("started %s (pid %d): %s", name, popen.pid, " ".join([module, *argv]))
@@ -301,7 +303,12 @@ class Supervisor:
                     del self.pending[name]
                     self.restarts[name] = self.restarts.get(name, 0) + 1
                     logger.info("restarting %s (restart %d)", name, self.restarts[name])
-                    self.group.restart(process)
+                    try:
+                        self.group.restart(process)
+                    except OSError as exc:  # no process to start (e.g. out of memory or processes): try again later
+                        delay = self.policy.max_delay_s
+                        self.pending[name] = now + delay
+                        logger.error("cannot restart %s: %s; trying again in %g s", name, exc, delay)
                 continue
             returncode = process.popen.poll()
             if returncode is None:

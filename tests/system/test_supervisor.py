@@ -216,6 +216,32 @@ def test_a_crash_looping_service_waits_longer_each_time_up_to_the_cap_and_the_re
     assert restarts == [f"restarting crasher (restart {n})" for n in range(1, 7)]
 
 
+def test_a_restart_that_cannot_start_is_tried_again_at_the_capped_delay(
+    tmp_path: Path, stub_env: dict[str, str], caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="teleassist.launcher")
+    clock = FakeClock()
+    logs = tmp_path / "logs"
+    with ProcessGroup(logs, env=stub_env) as group:
+        crasher = group.start("crasher", "stub_service", ["crash", "3"])
+        supervisor = Supervisor(group, RestartPolicy(initial_delay_s=0.5, max_delay_s=2.0), clock=clock)
+        crasher.popen.wait(timeout=30)
+        supervisor.poll()
+        logs.rename(tmp_path / "logs.moved")
+        logs.write_text("not a folder")  # the log cannot be opened: the start fails
+        clock.now += 0.5
+        supervisor.poll()
+        assert group.processes == [crasher] and supervisor.pending["crasher"] - clock.now == 2.0
+        assert any(r.getMessage().startswith("cannot restart crasher: ") and "trying again in 2 s" in r.getMessage()
+                   for r in caplog.records)
+        logs.unlink()
+        clock.now += 2.0
+        supervisor.poll()
+        assert group.processes[0] is not crasher and supervisor.restarts == {"crasher": 2}
+        group.processes[0].popen.wait(timeout=30)
+    assert "boom: cannot go on" in (logs / "crasher.log").read_text()
+
+
 def test_a_service_is_given_up_on_at_max_failures_and_the_rest_keeps_running(
     tmp_path: Path, stub_env: dict[str, str], caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -422,6 +448,8 @@ def test_up_restarts_every_killed_service_within_seconds_and_the_arm_holds_meanw
     assert f"port {up.router_port} (--router-port) on 127.0.0.1 is already in use" in second.stderr
     assert "is up" not in second.stderr + second.stdout
     assert len(second.stderr.strip().splitlines()) == 1, second.stderr
+    assert not (up.workdir.parent / "second").exists()  # it started nothing
+    assert all(alive(pid) for pid in up.all_pids()) and "exited" not in up.output()  # the first stack runs on
     back_s, restarted_s = {}, {}
     with client_session(up.router_port) as session:
         watch = Watch(session)
