@@ -1,5 +1,6 @@
-"""The supervisor of ``teleassist up`` (services/launcher.py): restarts with backoff, stops on every signal (the
-second one kills), children that die with the launcher, and ports in use found before anything starts.
+"""The supervisor of ``teleassist up`` (services/launcher.py): restarts with backoff (crash loops too), stops on
+every signal (the second one kills), children that die with the launcher, and ports in use found before anything
+starts.
 
 The launcher parts run stub services (a module written to ``tmp_path``); the end-to-end tests run the real stack
 as a user does (``python -m services.cli up``, free ports everywhere) and watch it over Zenoh.
