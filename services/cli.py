@@ -44,12 +44,27 @@ def api_token(workdir: Path) -> str:
 
 
 def _up(args: argparse.Namespace) -> int:
-    from services.launcher import ProcessGroup, interrupt_on_sigterm, wait_ready
+    from services.launcher import (
+        ProcessGroup,
+        Supervisor,
+        check_ports_free,
+        interrupt_on_sigterm,
+        keep_stopping,
+        wait_ready,
+    )
     from services.zenoh_router.credentials import client_options, ensure_credentials
     from teleassist.keys import Keys
     from teleassist.security import LAUNCHER
 
     interrupt_on_sigterm()
+    ports = {"--router-port": args.router_port, "--api-port": args.api_port}
+    if not args.no_console:
+        ports["--web-port"] = args.web_port
+    try:
+        check_ports_free(ports)  # before anything starts: a readiness check could see another stack
+    except RuntimeError as exc:
+        logger.error("%s", exc)
+        return 1
     workdir = Path(args.workdir)
     router_endpoint = f"tcp/127.0.0.1:{args.router_port}"  # loopback only: no TLS needed, logins still are
     security = workdir / "security"
@@ -64,30 +79,33 @@ def _up(args: argparse.Namespace) -> int:
     commands = service_commands(settings)
     api_url = f"http://127.0.0.1:{args.api_port}"
     with ProcessGroup(workdir / "logs", env={"TELEASSIST_API_TOKEN": token, "TELEASSIST_API_URL": api_url}) as group:
-        for name, argv in commands.items():
-            group.start(name, MODULES[name], argv)
         try:
+            for name, argv in commands.items():
+                group.start(name, MODULES[name], argv)
             wait_ready(group, settings.router_endpoint, Keys(args.namespace),
                        [n for n in commands if n != "zenoh-router"], api_url,
                        zenoh_options=client_options(security, LAUNCHER, settings.router_endpoint))
         except RuntimeError as exc:
+            keep_stopping()
             logger.error("%s", exc)
             return 1
+        except KeyboardInterrupt:
+            keep_stopping()
+            logger.info("stopping before the services were up")
+            return 130
         logger.info(
             "teleassist is up (%s): operator console http://127.0.0.1:%d/ , REST %s/docs (token in %s or "
             "$TELEASSIST_API_TOKEN), Zenoh router %s, logs in %s. Ctrl-C (or SIGTERM) stops everything.",
             args.scenario, args.web_port, api_url, workdir / "api-token", settings.router_endpoint, workdir / "logs",
         )
+        supervisor = Supervisor(group)  # a service that exits is started again, with backoff
         try:
             while True:
-                dead = group.dead()
-                if dead:
-                    p = dead[0]
-                    logger.error("%s exited with code %s:\n%s", p.name, p.popen.returncode, group.tail(p))
-                    return 1
-                time.sleep(0.5)
+                supervisor.poll()
+                time.sleep(0.1)
         except KeyboardInterrupt:
-            logger.info("stopping")
+            keep_stopping()
+            logger.info("stopping (a second Ctrl-C kills what is left)")
     return 0
 
 
