@@ -24,6 +24,7 @@ GET_ROUTES = [
     "/api/v1/models",  # the stored models
     "/api/v1/models/planar-ndt",  # one model's document
     "/api/v1/models/planar-ndt/versions/1",  # one version
+    "/api/v1/models/planar-ndt/versions/1/plot.png",  # its figure
     "/api/v1/demonstrations",  # the recorded demonstrations
     "/api/v1/demonstrations/" + "0" * 32,  # one of them
     "/api/v1/training-jobs/" + "0" * 32,  # a training job

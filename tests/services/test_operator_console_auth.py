@@ -36,6 +36,7 @@ COOKIE = session_cookie_name(8080)
 API_CALLS = [
     ("GET", "/api/status", None),  # the state the page shows (the arm's pose, the model)
     ("GET", "/api/models", None),  # model-training's models, read with the console's token
+    ("GET", "/api/models/planar-ndt/versions/1/plot.png", None),  # a trained version's figure
     ("GET", "/api/demonstrations", None),  # recorded demonstrations
     ("PUT", "/api/active-model", {"model_id": "other-robot", "version": None}),  # switch the model
     ("DELETE", "/api/active-model", None),  # clear it
