@@ -472,7 +472,8 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
         page.wait("document.getElementById('training-plot').complete && "
                   "document.getElementById('training-plot').naturalWidth > 300", "the trained model's figure")
         active_url = f"http://127.0.0.1:{api_port}/api/v1/robots/{services.namespace}/active-model"
-        assert httpx.get(active_url, timeout=5.0).json()["model_id"] == "planar-ndt", "activated despite a warning"
+        active_id = lambda: httpx.get(active_url, headers=AUTH, timeout=5.0).json()["model_id"]  # noqa: E731
+        assert active_id() == "planar-ndt", "activated despite a warning"
         assert "planar-ndt v1" in page.text("#model")
         # The operator declines once (nothing changes), then confirms.
         messages: list[str] = []
@@ -481,7 +482,7 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
         page.wait("document.getElementById('training-activate').offsetParent !== null", "the button to stay")
         assert len(messages) == 1, messages
         assert "despite these warnings" in messages[0] and "demonstration" in messages[0], messages
-        assert httpx.get(active_url, timeout=5.0).json()["model_id"] == "planar-ndt", "activated though declined"
+        assert active_id() == "planar-ndt", "activated though declined"
         page.page.once("dialog", lambda dialog: dialog.accept())
         page.page.click("#training-activate")
         page.wait("document.getElementById('model').textContent.includes('planar-teleop v1')",
