@@ -3,7 +3,8 @@ every signal (the second one kills), children that die with the launcher, and po
 starts.
 
 The launcher parts run stub services (a module written to ``tmp_path``); the end-to-end tests run the real stack
-as a user does (``python -m services.cli up``, free ports everywhere) and watch it over Zenoh.
+as a user does (``python -m services.cli up``, free ports everywhere) and watch it over Zenoh, logged in with the
+passwords it made (the router admits no session without one).
 """
 
 from __future__ import annotations
