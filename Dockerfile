@@ -16,3 +16,5 @@ COPY models ./models-shipped
 RUN useradd --create-home --uid 1000 teleassist && mkdir -p /data/models /data/demonstrations \
     && cp -r models-shipped/. /data/models/ && chown -R teleassist /data
 USER teleassist
+COPY scripts/warm_numba_cache.py ./scripts/
+RUN python scripts/warm_numba_cache.py
