@@ -127,6 +127,22 @@ def build_parser(environ: Mapping[str, str] | None = None) -> argparse.ArgumentP
         help="tool-Jacobian condition number reported as HALT_FOR_SINGULARITY (env TELEASSIST_HALT_CONDITION; "
         "%(default)s)",
     )
+    for flag, default, text in (
+        ("--max-linear-stiffness", "2e4", "largest translational stiffness of a reference accepted, in 1/s^2"),
+        ("--max-angular-stiffness", "2e4", "largest rotational stiffness of a reference accepted, in 1/s^2"),
+        ("--max-linear-damping", "500", "largest translational damping of a reference accepted, in 1/s"),
+        ("--max-angular-damping", "500", "largest rotational damping of a reference accepted, in 1/s"),
+        ("--max-target-distance-m", "0.5", "a reference further than this from the tool is refused, in m"),
+        ("--resume-speed-m-s", "0.05", "speed of the approach to the reference after a hold, in m/s"),
+        ("--resume-angular-speed-rad-s", "0.5", "angular speed of that approach, in rad/s"),
+    ):
+        env_name = "TELEASSIST_" + flag[2:].upper().replace("-", "_")
+        parser.add_argument(
+            flag,
+            type=_positive_float,
+            default=env.get(env_name, default),
+            help=f"{text} (env {env_name}; %(default)s)",
+        )
     parser.add_argument(
         "--duration-s",
         type=_non_negative_float,
@@ -166,6 +182,13 @@ def config_from_args(args: argparse.Namespace, environ: Mapping[str, str] | None
         seed=args.seed,
         initial_mode=args.initial_mode,
         halt_condition=args.halt_condition,
+        max_linear_stiffness=args.max_linear_stiffness,
+        max_angular_stiffness=args.max_angular_stiffness,
+        max_linear_damping=args.max_linear_damping,
+        max_angular_damping=args.max_angular_damping,
+        max_target_distance_m=args.max_target_distance_m,
+        resume_speed_m_s=args.resume_speed_m_s,
+        resume_angular_speed_rad_s=args.resume_angular_speed_rad_s,
         duration_s=args.duration_s,
     )
 

@@ -27,8 +27,27 @@ never waits for the network nor ticks early for it, so a reference waits up to o
 ``reference_wait_us_total`` (arrival to the start of that tick) and ``reference_to_state_us_total`` (arrival to the
 put of that state) time both on this process's clock.
 
+Every reference is checked once, when it arrives (on the subscriber's thread, never in the tick): its space, its
+stiffness and damping (finite, symmetric, positive semi-definite within ``GainBounds.rtol``, diagonal entries
+within ``max_*_stiffness`` / ``max_*_damping``) and its target (no further than ``max_target_distance_m`` from the
+tool pose of the last tick). A refused reference is counted by reason (``references_refused_*``), named in the
+status text, and the arm holds for ``reference_timeout_s`` after it (``REFERENCE_REFUSED``), as if the stream had
+gone stale: a refused message stops the arm, it never steers it.
+
+Nothing non-finite enters the simulated state: a robot step whose force or new state is not finite is undone by the
+robot (:class:`~teleassist.robots.StepReport` ``undone``); the arm then holds where it was, the reference that gave
+it is not applied again, and the status says why (``REFERENCE_REFUSED``, ``steps_undone``).
+
+Leaving a hold ramps: on the first tracking tick after any hold (stale, refused or undone reference, mode
+``"hold"``, start-up) the pose the controller tracks starts at the tool pose and approaches the reference by at most
+``resume_speed_m_s`` and ``resume_angular_speed_rad_s`` (:func:`~teleassist.robots.impedance.approach_pose`),
+until it has caught up with it (``ramp_ticks``). The arm therefore resumes at a bounded speed, never at its speed
+limit, however far the reference moved meanwhile.
+
 Status codes (in this order of precedence):
 
+- ``REFERENCE_REFUSED``: mode ``"track"``, a reference was refused (or its step undone) less than
+  ``reference_timeout_s`` ago: holding;
 - ``STALE_REFERENCE``: mode ``"track"``, a reference was received once but none is fresh: holding;
 - ``HOLDING``: mode ``"hold"``, or mode ``"track"`` before any valid reference arrived;
 - ``HALT_FOR_SINGULARITY``: the tool Jacobian's condition number reached ``halt_condition`` (the damped
@@ -68,6 +87,7 @@ from teleassist.messages import (
     status_text,
 )
 from teleassist.robots import ROBOT_NAMES, Robot, StepReport, make_robot
+from teleassist.robots.impedance import GainBounds, approach_pose, gain_problem, n_linear
 from teleassist.spaces import space_from_name
 from teleassist.transport import (
     Counters,
@@ -127,6 +147,12 @@ COUNTER_NAMES = (
     "reference_wait_us_total",  # sum over references_applied: arrival -> start of the tick that first applies it
     "reference_to_state_us_total",  # sum over references_reflected: arrival -> put of the first state naming it
     "references_wrong_space",  # rejected because their space is not the robot's (also in references_rejected)
+    "references_refused_stiffness",  # K not symmetric PSD or above its bounds (also in references_rejected)
+    "references_refused_damping",  # D likewise (also in references_rejected)
+    "references_refused_far",  # target too far from the tool (also in references_rejected)
+    "refused_ticks",  # steps held in "track" mode because a reference was refused or a step undone lately
+    "steps_undone",  # robot steps that gave a non-finite state and were undone
+    "ramp_ticks",  # tracking steps on the ramp from a hold toward the reference
     "stale_ticks",  # steps held in "track" mode because the last reference was stale
     "no_reference_ticks",  # steps held in "track" mode before any valid reference
     "hold_ticks",  # steps in commanded "hold" mode
@@ -177,6 +203,17 @@ class Config:
         Mode before the first ``ArmModeCommand``.
     halt_condition : float, default=1000.0
         Tool-Jacobian condition number from which the state reports ``HALT_FOR_SINGULARITY``.
+    max_linear_stiffness, max_angular_stiffness : float, default=2e4
+        Largest diagonal entry of a reference's unit-mass stiffness accepted, translational / rotational
+        coordinates, in 1/s^2 (the fusion's LQR gains stay below ~3e3 at its default ``min_variance``).
+    max_linear_damping, max_angular_damping : float, default=500.0
+        The same for the damping, in 1/s (``D dt`` stays below 1 at 1 kHz).
+    max_target_distance_m : float, default=0.5
+        A reference whose position is further than this from the tool is refused, in m.
+    resume_speed_m_s : float, default=0.05
+        Speed at which the tracked pose approaches the reference after a hold, in m/s.
+    resume_angular_speed_rad_s : float, default=0.5
+        The same for the orientation, in rad/s.
     duration_s : float or None, default=None
         Run this long, then exit 0; None runs until SIGINT/SIGTERM (or the ``stop`` event of :func:`main`).
     """
@@ -193,13 +230,24 @@ class Config:
     seed: int = 0
     initial_mode: str = "track"
     halt_condition: float = 1000.0
+    max_linear_stiffness: float = 2e4  # in 1/s^2
+    max_angular_stiffness: float = 2e4  # in 1/s^2
+    max_linear_damping: float = 500.0  # in 1/s
+    max_angular_damping: float = 500.0  # in 1/s
+    max_target_distance_m: float = 0.5  # in m
+    resume_speed_m_s: float = 0.05  # in m/s
+    resume_angular_speed_rad_s: float = 0.5  # in rad/s
     duration_s: float | None = None  # in s
 
     def __post_init__(self) -> None:
         Keys(self.namespace)  # validates the namespace
         if self.robot not in ROBOT_NAMES:
             raise ValueError(f"robot must be one of {', '.join(map(repr, ROBOT_NAMES))}, got {self.robot!r}")
-        for name in ("rate_hz", "frames_rate_hz", "reference_timeout_s", "halt_condition"):
+        for name in (
+            "rate_hz", "frames_rate_hz", "reference_timeout_s", "halt_condition", "max_linear_stiffness",
+            "max_angular_stiffness", "max_linear_damping", "max_angular_damping", "max_target_distance_m",
+            "resume_speed_m_s", "resume_angular_speed_rad_s",
+        ):
             _check_positive(name, getattr(self, name))
         if self.state_rate_hz is not None:
             _check_positive("state_rate_hz", self.state_rate_hz)
@@ -231,6 +279,12 @@ class Config:
                     f"surface quaternion (qw, qx, qy, qz) must have unit norm (within 1e-3), got {values[3:]!r}"
                 )
             object.__setattr__(self, "surface", values)
+
+    @property
+    def gain_bounds(self) -> GainBounds:
+        """The bounds on a reference's gains."""
+        return GainBounds(self.max_linear_stiffness, self.max_angular_stiffness, self.max_linear_damping,
+                          self.max_angular_damping)
 
 
 def _check_positive(name: str, value: object) -> None:
@@ -316,7 +370,13 @@ def _settle_frame(robot: Robot, name: str, target: np.ndarray, dt: float) -> Non
 
 
 def arm_status(
-    mode: str, report: StepReport, *, fresh_reference: bool, had_reference: bool, halt_condition: float
+    mode: str,
+    report: StepReport,
+    *,
+    fresh_reference: bool,
+    had_reference: bool,
+    halt_condition: float,
+    refused: bool = False,
 ) -> StatusCode:
     """The status code of one tick, in the order of precedence of the module notes.
 
@@ -332,11 +392,15 @@ def arm_status(
         A valid reference was ever received.
     halt_condition : float
         Condition number from which the tool Jacobian counts as singular (``HALT_FOR_SINGULARITY``).
+    refused : bool, default=False
+        A reference was refused, or a step undone, lately: the arm holds for it.
 
     Returns
     -------
     status : StatusCode
     """
+    if mode == "track" and (refused or report.undone):
+        return StatusCode.REFERENCE_REFUSED
     if mode == "track" and not fresh_reference:
         return StatusCode.STALE_REFERENCE if had_reference else StatusCode.HOLDING
     if mode == "hold":
@@ -411,6 +475,15 @@ class ArmSimulation:
         self._n_ticks = 0
         self._last_overrun = -math.inf
         self._started = clock()
+        self._gain_bounds = config.gain_bounds
+        self._n_linear = n_linear(robot.space)
+        self._tool_pose = robot.tool_pose()  # of the last tick, for the distance check on the Zenoh thread
+        self._refused: tuple[str, float] | None = None  # why and when (clock) the last reference was refused
+        self._undone_reference: Reference | None = None  # the reference whose step was undone: never again
+        self._ramping = False  # the tracked pose is on its way from the hold to the reference
+        self._tracked = np.empty(robot.n_amb)  # the pose given to robot.step while ramping
+        self._ramp_linear = config.resume_speed_m_s * self.dt  # longest ramp step, in m
+        self._ramp_angular = config.resume_angular_speed_rad_s * self.dt  # in rad
 
     # -- validation hooks, run by the slots on Zenoh's threads (raise ValueError to reject and count) ---------
     def _check_reference(self, message: Reference) -> None:
@@ -420,6 +493,29 @@ class ArmSimulation:
                 f"Reference.space: expected {self.robot.space!r} (the {self.config.robot} robot's space), "
                 f"got {message.space!r}"
             )
+        bounds, n_lin = self._gain_bounds, self._n_linear
+        for name, matrix, max_linear, max_angular, unit in (
+            ("stiffness", message.stiffness, bounds.max_linear_stiffness, bounds.max_angular_stiffness, "1/s^2"),
+            ("damping", message.damping, bounds.max_linear_damping, bounds.max_angular_damping, "1/s"),
+        ):
+            problem = gain_problem(name, matrix, n_lin, max_linear, max_angular, unit, bounds.rtol)
+            if problem is not None:
+                self._refuse(f"references_refused_{name}", f"Reference.{problem}", message)
+        offset = message.pose[:n_lin] - self._tool_pose[:n_lin]
+        distance = math.sqrt(float(offset @ offset))
+        if not distance <= self.config.max_target_distance_m:
+            self._refuse(
+                "references_refused_far",
+                f"Reference.pose: target {distance:.3f} m from the tool, further than max_target_distance_m = "
+                f"{self.config.max_target_distance_m:g} m",
+                message,
+            )
+
+    def _refuse(self, counter: str, text: str, message: Reference) -> None:
+        """Count and record a refused reference (the arm holds for it), then raise to reject it."""
+        self.counters.increment(counter)
+        self._refused = (f"reference seq {message.seq} refused: {text}", self.clock())
+        raise ValueError(text)
 
     def _check_frame_command(self, message: FrameCommand) -> None:
         if message.space != self.robot.space:
@@ -456,17 +552,37 @@ class ArmSimulation:
 
         mode = self.mode
         reference = None
+        refused = False
         if mode == "track":
             self._last_reference = self.references.peek()
             if self._last_reference is not None and now - self._last_reference[1] <= self.config.reference_timeout_s:
                 reference = self._last_reference[0]
+            refusal = self._refused
+            if refusal is not None and now - refusal[1] <= self.config.reference_timeout_s:
+                refused = True
+            if reference is not None and reference is self._undone_reference:
+                refused = True
+            if refused:
+                reference = None
         applied = mode if reference is not None or mode != "track" else "hold"
         if applied == "hold" and self._applied_mode != "hold":
             robot.hold()  # latch the pose at the transition
+        if applied == "track" and self._applied_mode != "track":
+            self._ramping = True  # leaving a hold (or starting): approach the reference at the resume speed
+            self._tracked[:] = robot.tool_pose()
         self._applied_mode = applied
 
         if reference is not None:
-            report = robot.step(self.dt, reference.pose, reference.stiffness, reference.damping, mode="track")
+            target = reference.pose
+            if self._ramping:
+                self._ramping = not approach_pose(
+                    robot.space, self._tracked, target, self._ramp_linear, self._ramp_angular, out=self._tracked
+                )
+                target = self._tracked
+                counters.increment("ramp_ticks")
+            report = robot.step(self.dt, target, reference.stiffness, reference.damping, mode="track")
+            if report.undone:
+                self._undo(reference, now)
             if reference is not self._applied_reference:
                 self._applied_reference = reference
                 self.reference_seq = reference.seq
@@ -477,8 +593,14 @@ class ArmSimulation:
             counters.increment("track_ticks")
         else:
             report = robot.step(self.dt, mode=applied)
+            if report.undone:
+                counters.increment("steps_undone")
+                logger.warning("a %s step gave a non-finite state: undone", applied)
             if mode == "track":
-                counters.increment("stale_ticks" if self._last_reference is not None else "no_reference_ticks")
+                if refused:
+                    counters.increment("refused_ticks")
+                else:
+                    counters.increment("stale_ticks" if self._last_reference is not None else "no_reference_ticks")
             else:
                 counters.increment("hold_ticks" if mode == "hold" else "free_ticks")
         self._report = report
@@ -489,9 +611,19 @@ class ArmSimulation:
             fresh_reference=reference is not None,
             had_reference=self._last_reference is not None,
             halt_condition=self.config.halt_condition,
+            refused=refused,
         )
         counters.increment("ticks")
         self._n_ticks += 1
+
+    def _undo(self, reference: Reference, now: float) -> None:
+        """A step under ``reference`` was undone by the robot: hold, and never apply that reference again."""
+        self.counters.increment("steps_undone")
+        self._undone_reference = reference
+        self._refused = (f"reference seq {reference.seq} gave a non-finite step: undone, holding", now)
+        self.robot.hold()
+        self._applied_mode = "hold"  # the next tracking tick ramps from here
+        logger.warning("reference seq %d gave a non-finite step: undone, holding", reference.seq)
 
     def _move_frame(self, command: FrameCommand) -> None:
         result = self.robot.set_frame_target(command.name, command.pose)
@@ -515,7 +647,9 @@ class ArmSimulation:
     def status_text(self) -> str:
         """Human-readable detail of the last tick's status."""
         status, report = self.status, self._report
-        if status == StatusCode.STALE_REFERENCE and self._last_reference is not None:
+        if status == StatusCode.REFERENCE_REFUSED and self._refused is not None:
+            text = f"holding: {self._refused[0]}"
+        elif status == StatusCode.STALE_REFERENCE and self._last_reference is not None:
             message, recv_time = self._last_reference
             text = (
                 f"holding: no fresh reference (seq {message.seq} arrived {self._tick_time - recv_time:.3f} s ago, "
@@ -526,11 +660,18 @@ class ArmSimulation:
         elif status == StatusCode.NO_WARNING:
             if self.mode == "track":
                 text = f"tracking reference seq {self.reference_seq}"
+                if self._ramping:
+                    text += (
+                        f" (resuming at {self.config.resume_speed_m_s:g} m/s, "
+                        f"{self.config.resume_angular_speed_rad_s:g} rad/s)"
+                    )
             else:
                 text = "free: gravity compensation only"
         else:
             text = status_text(status)
-        if report is not None and status in (StatusCode.STALE_REFERENCE, StatusCode.HOLDING):
+        if report is not None and status in (
+            StatusCode.STALE_REFERENCE, StatusCode.HOLDING, StatusCode.REFERENCE_REFUSED
+        ):
             limits = [
                 name
                 for name, flag in (
@@ -550,9 +691,11 @@ class ArmSimulation:
     def state_message(self) -> ArmState:
         """The ``ArmState`` of the last tick, with the next sequence number."""
         robot = self.robot
+        pose = robot.tool_pose()
+        self._tool_pose = pose  # one assignment: the Zenoh thread's distance check reads a whole array
         message = ArmState(
             robot.space,
-            robot.tool_pose(),
+            pose,
             robot.tool_velocity(),
             mode=self.mode,
             status=self.status,

@@ -127,6 +127,8 @@ class StatusCode(IntEnum):
     OPERATOR_PAUSED = 105
     STALE_STATE = 106
     MODEL_ERROR = 107
+    REFERENCE_REFUSED = 108
+    STATE_DISCONTINUITY = 109
 
 
 #: Short description of each :class:`StatusCode`.
@@ -146,6 +148,8 @@ STATUS_TEXT: dict[StatusCode, str] = {
     StatusCode.OPERATOR_PAUSED: "operator released the dead-man switch",
     StatusCode.STALE_STATE: "holding: no fresh arm state",
     StatusCode.MODEL_ERROR: "the task model failed: operator input passed through",
+    StatusCode.REFERENCE_REFUSED: "holding: a reference was refused or its step undone",
+    StatusCode.STATE_DISCONTINUITY: "holding: the arm's state jumped (a restarted arm?); re-engage to go on",
 }
 
 _STATUS_BY_VALUE: dict[int, StatusCode] = {int(code): code for code in StatusCode}

@@ -480,8 +480,9 @@ def test_tracks_a_reference_stream_to_its_pose(start_arm):
 def test_a_reference_is_applied_by_the_next_tick_and_named_by_the_state_after_it(start_arm):
     # References sent one at a time, each once a state named the one before. The first state naming reference k
     # must be exactly one physics step, with reference k, from the state published just before it (an independent
-    # planar probe replays that step), and the arm counts one wait and one reflection per reference.
-    arm = start_arm()
+    # planar probe replays that step), and the arm counts one wait and one reflection per reference. The resume ramp
+    # (tested in test_control_path_safety.py) is made faster than any of these steps: the targets are tracked as sent.
+    arm = start_arm(resume_speed_m_s=1e3, resume_angular_speed_rad_s=1e3)
     dt = 1.0 / arm.config.rate_hz
     replay = make_robot("planar")
     n_references, n_replayed = 12, 0
@@ -507,8 +508,11 @@ def test_a_reference_is_applied_by_the_next_tick_and_named_by_the_state_after_it
     arm.stop()
 
 
+FAST_RESUME = {"resume_speed_m_s": 1e3, "resume_angular_speed_rad_s": 1e3}  # no ramp worth the name
+
+
 def test_limits_met_while_tracking_are_reported(start_arm):
-    arm = start_arm(state_rate_hz=500.0)
+    arm = start_arm(state_rate_hz=500.0, **FAST_RESUME)
     # 1e4 1/s^2 on 0.4 m asks for 4 kN against the 50 N bound; then the 1 m/s speed bound is reached.
     stream = ReferenceStream(arm, [0.4, 0.0, 0.0], 1e4 * np.eye(3), 10.0 * np.eye(3))
     try:
@@ -525,7 +529,7 @@ def test_limits_met_while_tracking_are_reported(start_arm):
 
 
 def test_stale_reference_holds_the_pose_latched_at_the_timeout(start_arm):
-    arm = start_arm(state_rate_hz=500.0)
+    arm = start_arm(state_rate_hz=500.0, **FAST_RESUME)
     target = np.array([0.2, 0.0, 0.0])
     stiffness, damping = 25.0 * np.eye(3), 10.0 * np.eye(3)  # omega = 5 rad/s: at most 0.37 m/s
     stream = ReferenceStream(arm, target, stiffness, damping)

@@ -68,6 +68,9 @@ class StepReport:
         The tool Jacobian's condition number exceeds the robot's threshold.
     condition_number : float
         Condition number of the tool Jacobian at the start of the tick (1.0 for the planar probe).
+    undone : bool
+        The step gave a non-finite state (or a numerical failure): it was undone, the robot is where it was before
+        the tick, at rest, and nothing non-finite entered its state.
     """
 
     mode: str
@@ -76,6 +79,7 @@ class StepReport:
     velocity_limited: bool = False
     near_singular: bool = False
     condition_number: float = 1.0
+    undone: bool = False
 
 
 @dataclass(frozen=True, slots=True)

@@ -715,6 +715,8 @@ class Baxter:
         self._spring = np.zeros(14)  # shoulder spring torques, non-zero at s1 only
         self._spring_coefficients = tuple(tuple(float(c) for c in row) for row in m.spring_coefficients)
         self._reference_rotation = np.empty((3, 3))
+        self._previous_q = np.empty(14)  # the state at the start of a tick, restored if the step is not finite
+        self._previous_left_set = np.empty(7)
         self.reset()
 
     # -- state -----------------------------------------------------------------------------------------------
@@ -1141,9 +1143,38 @@ class Baxter:
         report : StepReport
             Effort, joint-position and velocity limit flags of the right (tool) arm, whose status the service
             publishes, and the probe Jacobian's condition at the start of the tick. The left arm's limits are
-            enforced the same way but not reported.
+            enforced the same way but not reported. ``undone`` when the step failed numerically or gave a
+            non-finite state: the robot is then back where it was, at rest.
         """
         applied = self._applied_mode(mode, reference_pose)
+        self._previous_q[:] = self._q
+        self._previous_left_set[:] = self._left_set
+        try:
+            report = self._step(dt, applied, reference_pose, stiffness, damping)
+        except (FloatingPointError, np.linalg.LinAlgError, ValueError):  # e.g. a non-finite inverse inertia
+            return self._undo(applied)
+        if not (np.isfinite(self._q).all() and np.isfinite(self._v).all() and np.isfinite(self._position).all()):
+            return self._undo(applied)
+        return report
+
+    def _undo(self, applied: str) -> StepReport:
+        """Back to the configuration of the start of the tick, at rest: a non-finite step never lands."""
+        self._q[:] = self._previous_q
+        self._v[:] = 0.0
+        self._left_set[:] = self._previous_left_set
+        self._tau[:] = 0.0
+        self._effort_scaled = False
+        self._update_kinematics()
+        return StepReport(mode=applied, undone=True)
+
+    def _step(
+        self,
+        dt: float,
+        applied: str,
+        reference_pose: np.ndarray | None,
+        stiffness: np.ndarray | None,
+        damping: np.ndarray | None,
+    ) -> StepReport:
         condition = self.jacobian_condition()
         model, data, tau = self._pin_model, self._data, self._tau
         q = self._q
@@ -1440,7 +1471,7 @@ def _scale_into_limits(control: np.ndarray, compensation: np.ndarray, limit: np.
 
 def _clip_arms(values: np.ndarray, bound: np.ndarray) -> bool:
     """Clip ``values`` (14,) into ``[-bound, bound]`` in place; return whether a right-arm entry was clipped."""
-    if not np.any(np.abs(values) > bound):
+    if np.all(np.abs(values) <= bound):  # False for a NaN too (``nan > bound`` would let it through)
         return False
     right_clipped = bool(np.any(np.abs(values[_RIGHT]) > bound[_RIGHT]))
     np.clip(values, -bound, bound, out=values)

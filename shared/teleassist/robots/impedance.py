@@ -29,15 +29,22 @@ References
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg.lapack import dposv
 
+from teleassist import quaternion as quat
+
 __all__ = [
+    "GainBounds",
+    "approach_pose",
     "clip_norm",
     "critically_damped_gains",
     "damped_task_inertia",
+    "gain_problem",
     "impedance_acceleration",
+    "n_linear",
     "wrap_angle",
 ]
 
@@ -149,10 +156,13 @@ def clip_norm(vector: np.ndarray, max_norm: float) -> bool:
         Whether the vector was scaled down.
     """
     norm = math.sqrt(float(vector @ vector))
-    if norm > max_norm:
+    if norm <= max_norm:  # False for a NaN norm: ``nan > max_norm`` would let it through
+        return False
+    if math.isfinite(norm):
         vector *= max_norm / norm
-        return True
-    return False
+    else:  # a NaN or an infinite entry has no direction to keep: nothing is commanded
+        vector[:] = 0.0
+    return True
 
 
 def critically_damped_gains(natural_frequency: float, n_tan: int) -> tuple[np.ndarray, np.ndarray]:
@@ -174,3 +184,134 @@ def critically_damped_gains(natural_frequency: float, n_tan: int) -> tuple[np.nd
     """
     eye = np.eye(n_tan)
     return natural_frequency**2 * eye, 2.0 * natural_frequency * eye
+
+
+def n_linear(space: str) -> int:
+    """How many leading tangent coordinates of ``space`` are translations (m): 2 for ``planar``, 3 for ``pose``.
+
+    The others are rotations (rad): the angle of ``planar``, the rotation vector of ``pose``.
+    """
+    if space == "planar":
+        return 2
+    if space == "pose":
+        return 3
+    raise ValueError(f"unknown robot space {space!r}: expected 'planar' or 'pose'")
+
+
+@dataclass(frozen=True, slots=True)
+class GainBounds:
+    """What a reference's unit-mass gains may be (``docs/conventions.md``) for the arm to accept it.
+
+    Attributes
+    ----------
+    max_linear_stiffness, max_angular_stiffness : float
+        Bound on each diagonal entry of ``K`` of the translational / rotational coordinates, in 1/s^2.
+    max_linear_damping, max_angular_damping : float
+        The same for ``D``, in 1/s.
+    rtol : float
+        Relative tolerance of the symmetry and positive semi-definiteness checks (of the largest entry).
+
+    Notes
+    -----
+    A symmetric positive semi-definite matrix has ``|K_ij| <= sqrt(K_ii K_jj)``: bounding its diagonal bounds every
+    entry, so the coupling terms need no bound of their own.
+    """
+
+    max_linear_stiffness: float = 2e4  # in 1/s^2
+    max_angular_stiffness: float = 2e4  # in 1/s^2
+    max_linear_damping: float = 500.0  # in 1/s
+    max_angular_damping: float = 500.0  # in 1/s
+    rtol: float = 1e-9
+
+
+def gain_problem(
+    name: str, matrix: np.ndarray, n_lin: int, max_linear: float, max_angular: float, unit: str, rtol: float
+) -> str | None:
+    """Why a gain matrix is unacceptable, or None: not finite, not symmetric, not PSD, or a diagonal too large.
+
+    Parameters
+    ----------
+    name : str
+        ``"stiffness"`` or ``"damping"``, for the message.
+    matrix : ndarray of shape (n_tan, n_tan)
+    n_lin : int
+        Leading translational coordinates (:func:`n_linear`).
+    max_linear, max_angular : float
+        Bounds on the diagonal entries of the translational and rotational coordinates, in ``unit``.
+    unit : str
+        ``"1/s^2"`` or ``"1/s"``.
+    rtol : float
+        Relative tolerance (of the largest absolute entry) of the symmetry and eigenvalue checks.
+
+    Returns
+    -------
+    problem : str or None
+    """
+    if not np.all(np.isfinite(matrix)):
+        return f"{name} has non-finite entries"
+    scale = float(np.max(np.abs(matrix))) if matrix.size else 0.0
+    tol = rtol * max(1.0, scale)
+    asymmetry = float(np.max(np.abs(matrix - matrix.T))) if matrix.size else 0.0
+    if asymmetry > tol:
+        return f"{name} is not symmetric (largest |K - K^T| entry {asymmetry:.3g})"
+    diagonal = np.diagonal(matrix)
+    for part, values, bound in (("translational", diagonal[:n_lin], max_linear),
+                                ("rotational", diagonal[n_lin:], max_angular)):
+        if values.size and float(values.max()) > bound:
+            largest = float(values.max())
+            return f"{name} of the {part} coordinates is {largest:.3g} {unit}, above the bound {bound:g} {unit}"
+    smallest = float(np.linalg.eigvalsh(0.5 * (matrix + matrix.T))[0]) if matrix.size else 0.0
+    if smallest < -tol:
+        return f"{name} is not positive semi-definite (smallest eigenvalue {smallest:.3g} {unit})"
+    return None
+
+
+def approach_pose(
+    space: str, current: np.ndarray, target: np.ndarray, max_linear: float, max_angular: float, out: np.ndarray
+) -> bool:
+    """Move ``current`` toward ``target`` by at most ``max_linear`` (m) and ``max_angular`` (rad); write ``out``.
+
+    The translation moves along the straight line; the rotation along the geodesic (planar: the angle the short way
+    round; pose: the world-frame rotation vector of ``target * conj(current)``, scaled down to ``max_angular``).
+
+    Parameters
+    ----------
+    space : {"planar", "pose"}
+    current, target : ndarray of shape (n_amb,)
+        ``(x1, x2, angle)`` or ``(p, q)`` with q as (w, x, y, z).
+    max_linear, max_angular : float
+        Longest step, in m and rad (a speed times a tick).
+    out : ndarray of shape (n_amb,)
+        Written in place; may alias ``current``.
+
+    Returns
+    -------
+    reached : bool
+        Whether ``out`` is ``target`` (the remaining distance was within both steps).
+    """
+    n_lin = n_linear(space)
+    delta = target[:n_lin] - current[:n_lin]
+    distance = math.sqrt(float(delta @ delta))
+    reached = distance <= max_linear
+    if space == "planar":
+        turn = wrap_angle(float(target[2] - current[2]))
+        angle_reached = abs(turn) <= max_angular
+        new_angle = float(target[2]) if angle_reached else wrap_angle(
+            float(current[2]) + math.copysign(max_angular, turn)
+        )
+    else:
+        rotvec = quat.to_rotvec(quat.multiply(target[3:], quat.conjugate(current[3:])))
+        angle = float(np.linalg.norm(rotvec))
+        angle_reached = angle <= max_angular
+        new_q = target[3:] if angle_reached else quat.multiply(
+            quat.from_rotvec(rotvec * (max_angular / angle)), current[3:]
+        )
+    if reached:
+        out[:n_lin] = target[:n_lin]
+    else:
+        out[:n_lin] = current[:n_lin] + delta * (max_linear / distance)
+    if space == "planar":
+        out[2] = new_angle
+    else:
+        out[3:] = new_q
+    return reached and angle_reached

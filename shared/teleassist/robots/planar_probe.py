@@ -140,6 +140,7 @@ class PlanarProbe:
         self._error = np.empty(3)
         self._accel = np.empty(3)
         self._effort = np.zeros(3)
+        self._previous_pose = np.empty(3)
         self.reset()
 
     # -- state -----------------------------------------------------------------------------------------------
@@ -272,8 +273,10 @@ class PlanarProbe:
         -------
         report : StepReport
             ``effort_limited`` and ``velocity_limited`` flags; the probe has no joint limits nor singularities.
+            ``undone`` when the force or the new state was not finite: the body then stays where it was, at rest.
         """
         applied = self._applied_mode(mode, reference_pose)
+        self._previous_pose[:] = self._pose
         effort = self._effort
         if applied == "free":
             effort[:] = 0.0
@@ -290,8 +293,10 @@ class PlanarProbe:
             error[2] = wrap_angle(target[2] - self._pose[2])
             impedance_acceleration(error, self._velocity, K, D, out=self._accel)
             np.multiply(self._inertia_diag, self._accel, out=effort)
+        if not (math.isfinite(effort[0]) and math.isfinite(effort[1]) and math.isfinite(effort[2])):
+            return self._undo(applied)  # e.g. K e overflowing: no force can be applied, nothing moves
         effort_limited = clip_norm(effort[:2], self.max_force)
-        if abs(effort[2]) > self.max_torque:
+        if not abs(effort[2]) <= self.max_torque:
             effort[2] = math.copysign(self.max_torque, effort[2])
             effort_limited = True
 
@@ -310,7 +315,16 @@ class PlanarProbe:
         self._pose[0] += dt * self._velocity[0]
         self._pose[1] += dt * self._velocity[1]
         self._pose[2] = wrap_angle(self._pose[2] + dt * self._velocity[2])
+        if not (np.isfinite(self._pose).all() and np.isfinite(self._velocity).all()):
+            self._pose[:] = self._previous_pose
+            return self._undo(applied)
         return StepReport(mode=applied, effort_limited=effort_limited, velocity_limited=velocity_limited)
+
+    def _undo(self, applied: str) -> StepReport:
+        """Keep the pose of the start of the tick, at rest, with no effort: a non-finite step never lands."""
+        self._velocity[:] = 0.0
+        self._effort[:] = 0.0
+        return StepReport(mode=applied, undone=True)
 
     def _applied_mode(self, mode: str, reference_pose: np.ndarray | None) -> str:
         if mode not in MODES:
