@@ -580,7 +580,8 @@ class ArmSimulation:
                 )
                 target = self._tracked
                 counters.increment("ramp_ticks")
-            report = robot.step(self.dt, target, reference.stiffness, reference.damping, mode="track")
+            with np.errstate(over="ignore", invalid="ignore"):  # an overflow is undone by the robot, not raised
+                report = robot.step(self.dt, target, reference.stiffness, reference.damping, mode="track")
             if report.undone:
                 self._undo(reference, now)
             if reference is not self._applied_reference:

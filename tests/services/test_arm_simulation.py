@@ -782,3 +782,134 @@ def test_baxter_refuses_an_unreachable_surface():
     with pytest.raises(ValueError, match=r"the baxter robot refused the initial surface pose .*out of the left arm"):
         build_robot(config)
     assert main(config) == 1
+
+
+# ------------------------------------------------------------------------------------------------------------
+# References that must not take over: refused at arrival, undone steps, bounded resume
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _all_finite_states(states: list[ArmState]) -> bool:
+    return all(np.isfinite(s.pose).all() and np.isfinite(s.velocity).all() for s in states)
+
+
+@pytest.mark.parametrize(
+    ("stiffness", "damping", "counter", "match"),
+    [
+        (1e308 * np.eye(3), 1e308 * np.eye(3), "references_refused_stiffness", "above the bound 20000 1/s\\^2"),
+        (np.array([[100.0, 50.0, 0.0], [0.0, 100.0, 0.0], [0.0, 0.0, 100.0]]), D_TRACK,
+         "references_refused_stiffness", "stiffness is not symmetric"),
+        (-100.0 * np.eye(3), D_TRACK, "references_refused_stiffness", "not positive semi-definite"),
+        (K_TRACK, np.diag([20.0, 20.0, -1.0]), "references_refused_damping", "damping is not positive semi-definite"),
+        (K_TRACK, 1e4 * np.eye(3), "references_refused_damping", "damping of the translational coordinates"),
+    ],
+    ids=["1e308", "asymmetric", "negative", "negative-damping", "damping-too-large"],
+)
+def test_dangerous_gains_are_refused_and_the_arm_holds_finite(start_arm, stiffness, damping, counter, match):
+    arm = start_arm(state_rate_hz=500.0)
+    target = arm.first_state.pose + np.array([0.05, 0.0, 0.0])
+    stream = ReferenceStream(arm, target, stiffness, damping)
+    try:
+        refused = arm.states.wait_for(lambda s: s.status == StatusCode.REFERENCE_REFUSED, "status REFERENCE_REFUSED")
+        states = arm.states.collect(0.3)
+    finally:
+        stream.stop()
+    assert _search(match, refused.status_text), refused.status_text
+    assert refused.status_text.startswith("holding: reference seq ")
+    counters = arm.health().counters
+    assert counters[counter] >= 1 and counters["references_accepted"] == counters["references_applied"] == 0
+    assert counters["references_rejected"] == counters[counter] and counters["refused_ticks"] > 0
+    states = [*arm.states.since(0)]
+    assert _all_finite_states(states)
+    moved = max(float(np.linalg.norm(s.pose - arm.first_state.pose)) for s in states)
+    assert moved < 1e-9, f"a refused reference moved the arm {moved} m"
+    assert {s.status for s in states if s.seq > refused.seq} <= {StatusCode.REFERENCE_REFUSED}
+    arm.stop()
+
+
+def test_a_far_target_is_refused(start_arm):
+    arm = start_arm(max_target_distance_m=0.2)
+    far = arm.first_state.pose + np.array([0.0, 0.25, 0.0])  # 0.25 m away, the bound is 0.2 m
+    stream = ReferenceStream(arm, far, K_TRACK, D_TRACK)
+    try:
+        refused = arm.states.wait_for(lambda s: s.status == StatusCode.REFERENCE_REFUSED, "status REFERENCE_REFUSED")
+    finally:
+        stream.stop()
+    assert "target 0.250 m from the tool, further than max_target_distance_m = 0.2 m" in refused.status_text
+    counters = arm.health().counters
+    assert counters["references_refused_far"] >= 1 and counters["references_applied"] == 0
+    assert max(float(np.linalg.norm(s.pose - arm.first_state.pose)) for s in arm.states.since(0)) < 1e-9
+    arm.stop()
+
+
+def test_a_step_that_would_be_non_finite_is_undone_and_the_arm_holds(start_arm):
+    # Bounds as loose as floats allow: 1e308 gains pass the checks, K e overflows on a 2 m error (no ramp), and the
+    # probe undoes the step.
+    loose = {name: 1.7e308 for name in ("max_linear_stiffness", "max_angular_stiffness", "max_linear_damping",
+                                        "max_angular_damping")}
+    arm = start_arm(state_rate_hz=500.0, max_target_distance_m=10.0, **loose, **FAST_RESUME)
+    far = arm.first_state.pose + np.array([2.0, 0.0, 0.0])
+    target = arm.first_state.pose + np.array([0.05, 0.0, 0.0])
+    stream = ReferenceStream(arm, far, 1e308 * np.eye(3), 1e308 * np.eye(3))
+    try:
+        undone = arm.states.wait_for(lambda s: "gave a non-finite step" in s.status_text, "an undone step")
+        later = arm.states.collect(0.3)
+    finally:
+        stream.stop()
+    assert undone.status == StatusCode.REFERENCE_REFUSED
+    counters = arm.health().counters
+    assert counters["steps_undone"] >= 1 and counters["references_rejected"] == 0
+    states = [*arm.states.since(0)]
+    assert _all_finite_states(states) and later
+    # Each new reference gets one finite (clipped) step on its way before the overflowing one is undone: a few
+    # 50 N ticks of 1 ms, 0.05 mm each, per reference timeout.
+    assert max(float(np.linalg.norm(s.pose - arm.first_state.pose)) for s in states) < 2e-3
+
+    # A sane reference afterwards is tracked again (after the hold, at the resume speed).
+    stream = ReferenceStream(arm, target, K_TRACK, D_TRACK)
+    try:
+        arm.states.wait_for(lambda s: planar_error(s, target)[0] < 1e-3, "tracking a sane reference again")
+    finally:
+        stream.stop()
+    arm.stop()
+
+
+def test_resume_after_a_freeze_of_the_reference_stream_is_speed_bounded(start_arm):
+    # The stream freezes (the arm holds), then comes back 0.1 m further, as when the operator moved meanwhile.
+    # Without the ramp the stiff gains would race there (K e = 100 * 0.1 m/s^2: about 0.5 m/s within 0.1 s).
+    resume_speed = 0.05  # m/s, the default
+    arm = start_arm(state_rate_hz=500.0)
+    start = arm.first_state.pose.copy()
+    stream = ReferenceStream(arm, start, K_TRACK, D_TRACK)
+    arm.states.wait_for(lambda s: s.status == StatusCode.NO_WARNING, "tracking")
+    stream.stop()
+    arm.states.wait_for(lambda s: s.status == StatusCode.STALE_REFERENCE, "holding after the freeze")
+    arm.states.collect(0.3)
+    target = start + np.array([0.1, 0.0, 0.0])
+    stream = ReferenceStream(arm, target, K_TRACK, D_TRACK)
+    first_index = len(arm.states)
+    try:
+        ramping = arm.states.wait_for(lambda s: "resuming at 0.05 m/s" in s.status_text, "the resume ramp")
+        arm.states.wait_for(lambda s: planar_error(s, target)[0] < 1e-3, "the probe at the new reference", 10.0)
+    finally:
+        stream.stop()
+    assert ramping.status == StatusCode.NO_WARNING
+    states = [s for s in arm.states.since(first_index)]
+    # The speed from the published poses and their time stamps, over windows of >= 50 ms (a loop that woke late
+    # publishes once after several ticks: single pairs of states jitter), and the arm's own reported velocity.
+    speeds = []
+    j = 0
+    for b in states:
+        while j < len(states) and b.stamp_ns - states[j].stamp_ns >= 50_000_000:
+            j += 1
+        if j > 0:
+            a = states[j - 1]
+            speeds.append(float(np.linalg.norm(b.pose[:2] - a.pose[:2])) / ((b.stamp_ns - a.stamp_ns) * 1e-9))
+    fastest = max(speeds)
+    assert fastest <= resume_speed * 1.15, f"resumed at {fastest:.3f} m/s, the bound is {resume_speed} m/s"
+    assert fastest > 0.5 * resume_speed  # it did move at about the ramp's speed
+    reported = max(float(np.linalg.norm(s.velocity[:2])) for s in states)
+    assert reported <= resume_speed * 1.001, f"the arm reported {reported:.4f} m/s"
+    assert arm.health().counters["ramp_ticks"] > 0
+    print(f"resume speed {fastest * 1e3:.1f} mm/s (bound {resume_speed * 1e3:.0f} mm/s)")
+    arm.stop()

@@ -155,7 +155,7 @@ def clip_norm(vector: np.ndarray, max_norm: float) -> bool:
     clipped : bool
         Whether the vector was scaled down.
     """
-    norm = math.sqrt(float(vector @ vector))
+    norm = math.hypot(*vector.tolist())  # no overflow for large finite entries, unlike sqrt(v @ v)
     if norm <= max_norm:  # False for a NaN norm: ``nan > max_norm`` would let it through
         return False
     if math.isfinite(norm):
@@ -249,10 +249,17 @@ def gain_problem(
     """
     if not np.all(np.isfinite(matrix)):
         return f"{name} has non-finite entries"
+    with np.errstate(over="ignore", invalid="ignore"):  # entries near the float range: an inf is a refusal
+        return _gain_problem(name, matrix, n_lin, max_linear, max_angular, unit, rtol)
+
+
+def _gain_problem(
+    name: str, matrix: np.ndarray, n_lin: int, max_linear: float, max_angular: float, unit: str, rtol: float
+) -> str | None:
     scale = float(np.max(np.abs(matrix))) if matrix.size else 0.0
     tol = rtol * max(1.0, scale)
     asymmetry = float(np.max(np.abs(matrix - matrix.T))) if matrix.size else 0.0
-    if asymmetry > tol:
+    if not asymmetry <= tol:
         return f"{name} is not symmetric (largest |K - K^T| entry {asymmetry:.3g})"
     diagonal = np.diagonal(matrix)
     for part, values, bound in (("translational", diagonal[:n_lin], max_linear),
@@ -260,8 +267,8 @@ def gain_problem(
         if values.size and float(values.max()) > bound:
             largest = float(values.max())
             return f"{name} of the {part} coordinates is {largest:.3g} {unit}, above the bound {bound:g} {unit}"
-    smallest = float(np.linalg.eigvalsh(0.5 * (matrix + matrix.T))[0]) if matrix.size else 0.0
-    if smallest < -tol:
+    smallest = float(np.linalg.eigvalsh(matrix)[0]) if matrix.size else 0.0  # symmetric within tol: one triangle
+    if not smallest >= -tol:
         return f"{name} is not positive semi-definite (smallest eigenvalue {smallest:.3g} {unit})"
     return None
 
