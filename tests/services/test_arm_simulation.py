@@ -718,7 +718,7 @@ def test_python_dash_m_serves_until_sigterm(zenoh_session_factory, free_port):
         f"tcp/127.0.0.1:{free_port}",
         "--no-multicast-scouting",
     ]
-    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join((str(REPO / "shared"), str(REPO)))}
     process = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         state = states.wait_for(lambda s: True, "a state from the subprocess", START_S, start=0)
