@@ -54,6 +54,7 @@ __all__ = [
     "ARM_MODES",
     "HEALTH_STATUSES",
     "MAX_EUCLIDEAN_DIM",
+    "MAX_SEQ_JUMP",
     "MESSAGE_TYPES",
     "SCHEMA_VERSION",
     "STATUS_TEXT",
@@ -1083,38 +1084,50 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
 # Sequence numbers
 # ----------------------------------------------------------------------------------------------------------
 
+#: Largest forward step of a stream's ``seq`` that :class:`SequenceGate` accepts: 100 s of lost messages at 1 kHz.
+#: (A silence resets a stream in :class:`~teleassist.transport.LatestSlot` long before that.)
+MAX_SEQ_JUMP = 100_000
+
 
 class SequenceGate:
-    """Keep messages in order per stream: pass new sequence numbers, drop old and repeated ones.
+    """Keep messages in order per stream: pass new sequence numbers, drop old, repeated and absurd ones.
 
-    A message is *new* when its ``seq`` is larger than the last one passed on its stream. A duplicate
-    (``seq == last``) or an out-of-order message (``last - restart_gap <= seq < last``) is dropped and
-    counted. A much smaller ``seq`` (``seq < last - restart_gap``), or ``seq == 0``, means the sender
-    restarted: it is passed and counted as a restart. Pure bookkeeping, no I/O, not thread-safe (guard it
-    with the caller's lock).
+    A message is *new* when its ``seq`` is larger than the last one passed on its stream, by at most
+    ``max_jump``. A duplicate (``seq == last``) or an out-of-order message (``last - restart_gap <= seq < last``) is
+    dropped and counted. A much smaller ``seq`` (``seq < last - restart_gap``), or ``seq == 0``, means the sender
+    restarted: it is passed and counted as a restart. A jump forward by more than ``max_jump`` (``1e12`` where the
+    stream was at 100) is no sender's next message: it is dropped and counted, and the stream's last ``seq`` stays,
+    so that such a message cannot make the sender's own next ones look late. Pure bookkeeping, no I/O, not
+    thread-safe (guard it with the caller's lock).
 
     Parameters
     ----------
     restart_gap : int, default=1000
         How far back a ``seq`` must jump to count as a sender restart rather than a late message.
+    max_jump : int, default=MAX_SEQ_JUMP
+        Largest forward step of ``seq`` accepted on a stream (lost messages in between).
 
     Attributes
     ----------
     last_seq_ : dict
         Last passed ``seq`` per stream.
-    n_accepted_, n_duplicates_, n_out_of_order_, n_restarts_ : int
+    n_accepted_, n_duplicates_, n_out_of_order_, n_restarts_, n_jumps_ : int
         Counts since construction (restarts are also counted as accepted).
     """
 
-    def __init__(self, restart_gap: int = 1000) -> None:
+    def __init__(self, restart_gap: int = 1000, max_jump: int = MAX_SEQ_JUMP) -> None:
         if type(restart_gap) is not int or restart_gap < 0:
             raise ValueError(f"restart_gap must be a non-negative int, got {restart_gap!r}")
+        if type(max_jump) is not int or max_jump < 1:
+            raise ValueError(f"max_jump must be a positive int, got {max_jump!r}")
         self.restart_gap = restart_gap
+        self.max_jump = max_jump
         self.last_seq_: dict[Hashable, int] = {}
         self.n_accepted_ = 0
         self.n_duplicates_ = 0
         self.n_out_of_order_ = 0
         self.n_restarts_ = 0
+        self.n_jumps_ = 0
 
     def accept(self, seq: int, stream: Hashable = "") -> bool:
         """Whether a message with ``seq`` on ``stream`` is new; records it if so.
@@ -1132,8 +1145,12 @@ class SequenceGate:
             True to use the message, False to drop it.
         """
         last = self.last_seq_.get(stream)
-        if last is None or seq > last:
+        if last is None:
             pass
+        elif seq > last:
+            if seq - last > self.max_jump:
+                self.n_jumps_ += 1
+                return False
         elif seq == last:
             self.n_duplicates_ += 1
             return False
@@ -1154,10 +1171,11 @@ class SequenceGate:
             self.last_seq_.pop(stream, None)
 
     def counts(self) -> dict[str, int]:
-        """The counts as a dict: ``accepted``, ``duplicates``, ``out_of_order``, ``restarts``."""
+        """The counts as a dict: ``accepted``, ``duplicates``, ``out_of_order``, ``restarts``, ``jumps``."""
         return {
             "accepted": self.n_accepted_,
             "duplicates": self.n_duplicates_,
             "out_of_order": self.n_out_of_order_,
             "restarts": self.n_restarts_,
+            "jumps": self.n_jumps_,
         }

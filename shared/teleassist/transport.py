@@ -46,6 +46,7 @@ __all__ = [
     "Counters",
     "HealthHandle",
     "LatestSlot",
+    "SourcedPublisher",
     "ZenohOptions",
     "add_zenoh_arguments",
     "declare_health",
@@ -53,6 +54,7 @@ __all__ = [
     "publisher_reliable",
     "query_all",
     "query_latest",
+    "sample_sender",
     "serve_message",
     "subscribe_latest",
     "wait_for_subscribers",
@@ -334,10 +336,18 @@ class LatestSlot(Generic[M]):
     keeps only the newest one with its receive time on the receiver's monotonic clock. Rejects are logged and
     counted, never raised.
 
-    A key expression silent for more than ``restart_after_s`` starts afresh: its next message is kept whatever its
-    ``seq`` (a restart if it is not newer). A sender that restarted, or another sender that took over the key (an
-    arm simulation replaced by another), is then recognised even when its first messages (``seq`` 0) were lost
-    before its publisher matched: otherwise its first ``restart_gap`` messages would look late and be dropped.
+    Sequence numbers are gated per sender: a stream is a key expression and the sending session (the Zenoh id in
+    the sample's source info, which :func:`publisher_latest` and :func:`publisher_reliable` set; "" when a sample
+    carries none). One sender owns a key at a time: while its messages keep coming, another sender's are dropped and
+    counted (``foreign``), so that a second publisher can neither interleave with the current one nor, with a huge
+    ``seq``, disable its gate; within a stream a forward jump beyond
+    :data:`~teleassist.messages.MAX_SEQ_JUMP` is dropped too (``jumps``).
+
+    A key expression whose owner has been silent (no message kept) for more than ``restart_after_s`` starts afresh:
+    any sender may take it over (``takeovers``), and its next message is kept whatever its ``seq`` (a restart if it
+    is not newer). A sender that restarted, or another sender that took over the key (an arm simulation replaced
+    by another), is then recognised even when its first messages (``seq`` 0) were lost before its publisher
+    matched: otherwise its first ``restart_gap`` messages would look late and be dropped.
 
     Parameters
     ----------
@@ -349,7 +359,8 @@ class LatestSlot(Generic[M]):
         Drop messages whose ``seq`` is not newer than the last one kept from the same key expression.
     counters : Counters, optional
         Where to count; a new one by default. Names: ``received``, ``accepted``, ``rejected``, ``duplicates``,
-        ``out_of_order``, ``restarts``, ``ignored`` (delete samples), ``callback_errors``.
+        ``out_of_order``, ``restarts``, ``jumps``, ``foreign``, ``takeovers``, ``ignored`` (delete samples),
+        ``callback_errors``.
     clock : callable, default=time.monotonic
         Receive-time clock, in s.
     restart_after_s : float, default=1.0
@@ -363,6 +374,9 @@ class LatestSlot(Generic[M]):
         "duplicates",
         "out_of_order",
         "restarts",
+        "jumps",
+        "foreign",
+        "takeovers",
         "ignored",
         "callback_errors",
     )
@@ -385,10 +399,11 @@ class LatestSlot(Generic[M]):
         self.restart_after_s = restart_after_s
         self._lock = threading.Lock()
         self._gate = SequenceGate()
+        self._owner: dict[str, str] = {}  # the sender whose messages each key expression keeps
         self._last_kept: dict[str, float] = {}  # receive time of the last message kept, per key expression
         self._item: tuple[M, float] | None = None
 
-    def offer(self, payload: bytes, stream: str = "") -> bool:
+    def offer(self, payload: bytes, stream: str = "", sender: str = "") -> bool:
         """Decode ``payload`` and keep it if valid and new; what the subscriber callback does.
 
         Parameters
@@ -396,7 +411,9 @@ class LatestSlot(Generic[M]):
         payload : bytes
             The msgpack payload.
         stream : str, default=""
-            Sender stream for ordering, the sample's key expression.
+            The sample's key expression.
+        sender : str, default=""
+            The sending session (:func:`sample_sender`), "" if unknown.
 
         Returns
         -------
@@ -416,18 +433,37 @@ class LatestSlot(Generic[M]):
         with self._lock:
             if self.ordered:
                 restarted = False
+                owner = self._owner.get(stream)
                 kept_t = self._last_kept.get(stream)
-                if kept_t is not None and recv_time - kept_t > self.restart_after_s:
-                    restarted = message.seq <= self._gate.last_seq_.get(stream, -1)
-                    self._gate.reset(stream)
-                before = self._gate.n_restarts_
-                if not self._gate.accept(message.seq, stream):
-                    last = self._gate.last_seq_[stream]
-                    self.counters.increment("duplicates" if message.seq == last else "out_of_order")
+                silent = kept_t is not None and recv_time - kept_t > self.restart_after_s
+                if owner is not None and owner != sender:
+                    if not silent:
+                        self.counters.increment("foreign")
+                        level = logging.WARNING if self.counters["foreign"] == 1 else logging.DEBUG
+                        logger.log(level, "dropped a %s on %r from sender %r: %r sends on it",
+                                   self.message_cls.__name__, stream, sender, owner)
+                        return False
+                    self.counters.increment("takeovers")
+                    logger.info("%s sender %r took %r over from %r", self.message_cls.__name__, sender, owner, stream)
+                    self._gate.reset((stream, owner))
+                gate_stream = (stream, sender)
+                if silent:
+                    restarted = message.seq <= self._gate.last_seq_.get(gate_stream, -1)
+                    self._gate.reset(gate_stream)
+                before = self._gate.n_restarts_, self._gate.n_jumps_
+                if not self._gate.accept(message.seq, gate_stream):
+                    last = self._gate.last_seq_[gate_stream]
+                    if self._gate.n_jumps_ != before[1]:
+                        self.counters.increment("jumps")
+                        logger.debug("dropped a %s on %r: seq %d jumps from %d", self.message_cls.__name__,
+                                     stream, message.seq, last)
+                    else:
+                        self.counters.increment("duplicates" if message.seq == last else "out_of_order")
                     return False
-                if restarted or self._gate.n_restarts_ != before:
+                if restarted or self._gate.n_restarts_ != before[0]:
                     self.counters.increment("restarts")
                     logger.info("%s sender on %r restarted (seq %d)", self.message_cls.__name__, stream, message.seq)
+                self._owner[stream] = sender
                 self._last_kept[stream] = recv_time
             self._item = (message, recv_time)
         self.counters.increment("accepted")
@@ -439,7 +475,7 @@ class LatestSlot(Generic[M]):
             if sample.kind != zenoh.SampleKind.PUT:
                 self.counters.increment("ignored")
                 return
-            self.offer(sample.payload.to_bytes(), str(sample.key_expr))
+            self.offer(sample.payload.to_bytes(), str(sample.key_expr), sample_sender(sample))
         except Exception:  # Zenoh would print and swallow it: count it instead
             self.counters.increment("callback_errors")
             logger.exception("unexpected error in the %s subscriber callback", self.message_cls.__name__)
@@ -460,7 +496,16 @@ class LatestSlot(Generic[M]):
         with self._lock:
             self._item = None
             self._gate.reset()
+            self._owner.clear()
             self._last_kept.clear()
+
+
+def sample_sender(sample: zenoh.Sample) -> str:
+    """The sending session of ``sample``: the Zenoh id of its source info, "" when it carries none."""
+    info = sample.source_info
+    if info is None:
+        return ""
+    return str(info.source_id.zid)
 
 
 def subscribe_latest(session: zenoh.Session, key: str, message_cls: type[M], slot: LatestSlot[M]) -> zenoh.Subscriber:
@@ -494,29 +539,51 @@ def subscribe_latest(session: zenoh.Session, key: str, message_cls: type[M], slo
 # ---------------------------------------------------------------------------------------------------------
 
 
+class SourcedPublisher:
+    """A ``zenoh.Publisher`` whose puts carry its source info (its id and a count), for per-sender gating.
+
+    Everything but :meth:`put` is the wrapped publisher's (``matching_status``, ``undeclare``, ...).
+    """
+
+    def __init__(self, publisher: zenoh.Publisher) -> None:
+        self._publisher = publisher
+        self._id = publisher.id
+        self._sn = itertools.count()
+        self._lock = threading.Lock()
+
+    def put(self, payload: bytes, **kwargs: Any) -> None:
+        with self._lock:
+            sn = next(self._sn) & 0xFFFFFFFF
+        self._publisher.put(payload, source_info=zenoh.SourceInfo(self._id, sn), **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._publisher, name)
+
+
 def publisher_latest(
     session: zenoh.Session, key: str, priority: zenoh.Priority = zenoh.Priority.REAL_TIME
-) -> zenoh.Publisher:
+) -> SourcedPublisher:
     """Publisher for a stream where only the newest value matters (commands, states, references).
 
     Congestion control DROP (a full queue drops the message rather than delaying the next one), express off
-    (express with DROP lost bursts at 1 kHz here), priority REAL_TIME by default.
+    (express with DROP lost bursts at 1 kHz here), priority REAL_TIME by default. Its puts carry the source info
+    that :class:`LatestSlot` gates per sender.
     """
-    return session.declare_publisher(
+    return SourcedPublisher(session.declare_publisher(
         key, congestion_control=zenoh.CongestionControl.DROP, priority=priority, express=False
-    )
+    ))
 
 
 def publisher_reliable(
     session: zenoh.Session, key: str, priority: zenoh.Priority = zenoh.Priority.DATA
-) -> zenoh.Publisher:
+) -> SourcedPublisher:
     """Publisher for messages that must all arrive (models, demonstrations, mode switches, statuses).
 
-    Congestion control BLOCK (a full queue makes ``put`` wait), express off.
+    Congestion control BLOCK (a full queue makes ``put`` wait), express off; its puts carry their source info.
     """
-    return session.declare_publisher(
+    return SourcedPublisher(session.declare_publisher(
         key, congestion_control=zenoh.CongestionControl.BLOCK, priority=priority, express=False
-    )
+    ))
 
 
 def wait_for_subscribers(publisher: zenoh.Publisher, timeout_s: float = 2.0, poll_s: float = 0.002) -> bool:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from teleassist.messages import (
+    MAX_SEQ_JUMP,
     MESSAGE_TYPES,
     SCHEMA_VERSION,
     STATUS_TEXT,
@@ -1019,6 +1020,8 @@ def test_status_codes():
         "OPERATOR_PAUSED": 105,
         "STALE_STATE": 106,
         "MODEL_ERROR": 107,
+        "REFERENCE_REFUSED": 108,
+        "STATE_DISCONTINUITY": 109,
     }
     assert {code.name: int(code) for code in StatusCode} == moveit | ours
     assert set(STATUS_TEXT) == set(StatusCode)
@@ -1075,7 +1078,8 @@ def test_message_error_is_a_value_error_with_fields():
 def test_sequence_gate(seqs, accepted, counts):
     gate = SequenceGate(restart_gap=1000)
     assert [int(gate.accept(seq)) for seq in seqs] == accepted
-    assert gate.counts() == dict(zip(("accepted", "duplicates", "out_of_order", "restarts"), counts, strict=True))
+    assert gate.counts() == {**dict(zip(("accepted", "duplicates", "out_of_order", "restarts"), counts, strict=True)),
+                             "jumps": 0}
 
 
 def test_sequence_gate_streams_are_independent():
@@ -1104,6 +1108,17 @@ def test_sequence_gate_matches_brute_force(rng):
         if new:
             last = seq
     assert [gate.accept(seq) for seq in seqs] == expected
+
+
+def test_sequence_gate_refuses_absurd_jumps():
+    gate = SequenceGate(max_jump=100)
+    assert gate.accept(5) and not gate.accept(10**12) and not gate.accept(106)
+    assert gate.last_seq_ == {"": 5}  # the refused jumps left the stream where it was
+    assert gate.accept(105) and gate.accept(6, "other") and not gate.accept(2**64 - 1, "other")
+    assert gate.counts()["jumps"] == 3 and gate.counts()["accepted"] == 3
+    assert SequenceGate().max_jump == MAX_SEQ_JUMP
+    with pytest.raises(ValueError, match=r"max_jump must be a positive int, got 0"):
+        SequenceGate(max_jump=0)
 
 
 def test_sequence_gate_validates_restart_gap():

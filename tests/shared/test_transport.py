@@ -251,6 +251,9 @@ def test_latest_slot_keeps_the_newest_and_counts():
         "duplicates": 1,
         "out_of_order": 1,
         "restarts": 0,
+        "jumps": 0,
+        "foreign": 0,
+        "takeovers": 0,
         "ignored": 0,
         "callback_errors": 0,
     }
@@ -372,6 +375,9 @@ def test_latest_slot_over_zenoh(zenoh_pair, keys):
         "duplicates": 0,
         "out_of_order": 1,
         "restarts": 0,
+        "jumps": 0,
+        "foreign": 0,
+        "takeovers": 0,
         "ignored": 1,
         "callback_errors": 0,
     }
@@ -514,3 +520,61 @@ def test_latest_slot_hands_over_across_threads(zenoh_pair, keys):
     assert taken == sorted(set(taken))
     assert slot.counters["rejected"] == 0 and slot.counters["callback_errors"] == 0
     subscriber.undeclare()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Per-sender sequence gates
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_latest_slot_gates_per_sender_and_one_sender_owns_a_key():
+    t = [0.0]
+    slot = LatestSlot(OperatorCommand, clock=lambda: t[0], restart_after_s=1.0)
+    key = "teleassist/x/operator/command"
+    offers = [  # (receive time, sender, seq, kept, what)
+        (0.00, "a", 100, True, "the first sender owns the key"),
+        (0.01, "b", 10**12, False, "another sender with a huge seq: foreign"),
+        (0.02, "a", 101, True, "the owner goes on: its gate is untouched"),
+        (0.03, "", 102, False, "a sample without source info is another sender"),
+        (0.04, "a", 10**12, False, "the owner's own absurd jump"),
+        (0.05, "a", 102, True, "the owner's next message after the refused jump"),
+        (0.06, "a", 102 + 100_000, True, "the largest accepted jump"),
+        (0.07, "b", 0, False, "a restart of the other sender does not take over either"),
+        (1.50, "b", 5, True, "after 1 s of silence of the owner: the other sender takes over"),
+        (1.51, "a", 100_103, False, "now the first sender is the foreign one"),
+    ]
+    kept = []
+    for recv_time, sender, seq, _, _ in offers:
+        t[0] = recv_time
+        kept.append(slot.offer(command(seq).encode(), key, sender))
+    assert kept == [row[3] for row in offers], [row[4] for row, k in zip(offers, kept, strict=True) if k != row[3]]
+    counts = slot.counters.snapshot()
+    assert (counts["foreign"], counts["jumps"], counts["takeovers"], counts["accepted"]) == (4, 1, 1, 5)
+    assert slot.take()[0].seq == 5
+
+
+def test_a_second_session_cannot_capture_a_stream_over_zenoh(zenoh_session_factory, free_port, keys):
+    listener = zenoh_session_factory(listen=[free_port])
+    owner_session = zenoh_session_factory(connect=[free_port])
+    intruder_session = zenoh_session_factory(connect=[free_port])
+    slot = LatestSlot(OperatorCommand)
+    subscriber = subscribe_latest(listener, keys.operator_command, OperatorCommand, slot)
+    owner = publisher_reliable(owner_session, keys.operator_command)
+    intruder = publisher_reliable(intruder_session, keys.operator_command)
+    bare = intruder_session.declare_publisher(keys.operator_command)  # no source info
+    for publisher in (owner, intruder, bare):
+        assert wait_for_subscribers(publisher, WAIT_S)
+    owner.put(command(0, x=1.0).encode())
+    wait_until(lambda: slot.peek() is not None, "the owner's first message")
+    n = 40
+    for seq in range(1, n):
+        intruder.put(command(10**12 + seq, x=-1.0).encode())
+        bare.put(command(10**12 + seq, x=-2.0).encode())
+        owner.put(command(seq, x=1.0).encode())
+        wait_until(lambda s=seq: slot.peek()[0].seq == s, f"the owner's seq {seq}")
+        assert slot.peek()[0].pose[0] == 1.0
+    wait_until(lambda: slot.counters["received"] == 3 * n - 2, "every sample")
+    counts = slot.counters.snapshot()
+    assert (counts["accepted"], counts["foreign"], counts["takeovers"]) == (n, 2 * (n - 1), 0), counts
+    subscriber.undeclare()
+    bare.undeclare()
