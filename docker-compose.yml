@@ -32,7 +32,10 @@ services:
   assistance-fusion:
     <<: *service
     command: ["python", "-m", "services.assistance_fusion", "--namespace", "default", "--connect", "tcp/zenoh:7447",
-              "--no-multicast-scouting"]
+              "--no-multicast-scouting", "--api-url", "http://model-training:8000"]
+    environment:
+      <<: *environment
+      TELEASSIST_API_TOKEN: ${TELEASSIST_API_TOKEN:?set TELEASSIST_API_TOKEN to a secret of 16 characters or more}
 
   model-training:
     <<: *service

@@ -40,7 +40,7 @@ class StackSettings:
     console: str | None = "web"  # "web": the operator's page; a script name ("paper"): a scripted operator; None
     web_host: str = "127.0.0.1"
     web_port: int = 8080
-    api_url: str | None = None  # how the console reaches model-training (default http://127.0.0.1:<api_port>)
+    api_url: str | None = None  # how the console and the fusion reach model-training (http://127.0.0.1:<api_port>)
     seed: int = 0
 
 
@@ -54,14 +54,14 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
                 "--models-dir", settings.models_dir, "--data-dir", settings.data_dir]
     if settings.default_model:
         training += ["--default-active-model", model]
+    api_url = settings.api_url or f"http://127.0.0.1:{settings.api_port}"
     commands = {
         "zenoh-router": ["--listen", settings.router_endpoint],
         "arm-simulation": [*common, "--robot", robot, "--seed", str(settings.seed)],
-        "assistance-fusion": [*common],
+        "assistance-fusion": [*common, "--api-url", api_url],
         "model-training": training,
     }
     if settings.console == "web":
-        api_url = settings.api_url or f"http://127.0.0.1:{settings.api_port}"
         commands["operator-console"] = [*common, "--web", "--web-host", settings.web_host,
                                         "--web-port", str(settings.web_port), "--api-url", api_url]
     elif settings.console is not None:

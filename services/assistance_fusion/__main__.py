@@ -1,7 +1,9 @@
 """Command line of the assistance-fusion service: ``python -m services.assistance_fusion [options]``.
 
 Every option falls back to an environment variable ``TELEASSIST_<OPTION>`` (``--rate-hz`` ->
-``TELEASSIST_RATE_HZ``); the Zenoh flags to those of :func:`teleassist.transport.add_zenoh_arguments`.
+``TELEASSIST_RATE_HZ``); the Zenoh flags to those of :func:`teleassist.transport.add_zenoh_arguments`. The bearer token
+of the requests to model-training is read from ``TELEASSIST_API_READ_TOKEN``, else ``TELEASSIST_API_TOKEN``, never
+from the command line (it would show in the process list).
 """
 
 from __future__ import annotations
@@ -31,8 +33,8 @@ _NUMBERS = (
     ("--control-dt-s", "control_dt_s", "period of the arm's controller that applies the gains, in s"),
     ("--control-cost", "control_cost", "r of the LQR's R = r I"),
     ("--min-variance", "min_variance", "floor of the reference covariance's eigenvalues, in m^2 / rad^2"),
-    ("--model-query-period-s", "model_query_period_s", "period of the active-model query until answered, in s"),
-    ("--model-query-timeout-s", "model_query_timeout_s", "timeout of one active-model query, in s"),
+    ("--model-query-period-s", "model_query_period_s", "period of the request to model-training till it answers, s"),
+    ("--model-query-timeout-s", "model_query_timeout_s", "timeout of one request to model-training, in s"),
     ("--model-error-display-s", "model_error_display_s", "how long a rejected model shows as MODEL_ERROR, in s"),
     ("--status-rate-hz", "status_rate_hz", "rate of FusionStatus messages, in Hz"),
     ("--max-rate-factor", "max_rate_factor", "bound of the input-driven tick rate, as a multiple of --rate-hz"),
@@ -86,6 +88,12 @@ def build_parser(environ: Mapping[str, str] | None = None) -> argparse.ArgumentP
             help=f"{text} (env {env_name}; {default})",
         )
     parser.add_argument(
+        "--api-url", default=env.get("TELEASSIST_API_URL"),
+        help="model-training's base URL, where announced task models are fetched from, e.g. http://127.0.0.1:8000 "
+        "(env TELEASSIST_API_URL; without it every model is refused); the bearer token comes from "
+        "TELEASSIST_API_READ_TOKEN, else TELEASSIST_API_TOKEN",
+    )
+    parser.add_argument(
         "--no-wake-on-input", dest="wake_on_input", action="store_false", default=None,
         help="tick only every 1 / --rate-hz s, not as soon as an operator command arrives "
         "(env TELEASSIST_WAKE_ON_INPUT=0)",
@@ -108,8 +116,11 @@ def config_from_args(args: argparse.Namespace, environ: Mapping[str, str] | None
     wake_on_input = args.wake_on_input
     if wake_on_input is None:
         wake_on_input = _env_bool(env, "TELEASSIST_WAKE_ON_INPUT", Config.wake_on_input)
+    token = env.get("TELEASSIST_API_READ_TOKEN") or env.get("TELEASSIST_API_TOKEN") or None
     return Config(
         namespace=args.namespace,
+        api_url=args.api_url or None,
+        api_token=token,
         zenoh=zenoh_options_from_args(args, environ),
         duration_s=args.duration_s,
         wake_on_input=wake_on_input,

@@ -39,9 +39,10 @@ the very inputs (the same messages, model and frames) of the last reference does
 again, but not within :data:`REPEAT_MIN_PERIODS` periods of the last put, so that the ticks a late loop catches up
 with, back to back, neither recompute nor flood the arm with copies.
 
-Model announcements (``ActiveModel`` on ``keys.active_model``) are validated and built by :class:`ModelLoader` on
-its own thread, which also queries the active model at start-up until it has an answer, so that a restarted
-fusion recovers the model from model-training.
+Model announcements (``ActiveModel`` on ``keys.active_model``) are hints: :class:`ModelLoader`, on its own thread,
+checks them with model-training's REST API (``config.api_url``), fetches the model file from there, checks its digest,
+validates and builds it; a model carried in an announcement is never used. It also asks model-training for the
+active model at start-up until it has an answer, so that a restarted fusion recovers the model.
 
 References
 ----------
@@ -51,19 +52,27 @@ doi:10.1109/SSRR.2016.7784298, eqs. (8)-(10).
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
+import re
 import signal
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+from urllib.parse import urlsplit
 
 import numpy as np
 import zenoh
 
+from services.assistance_fusion.model_source import (
+    ActiveRecord,
+    ModelFetchError,
+    ModelSource,
+    check_announcement,
+    check_document,
+)
 from services.assistance_fusion.state import (
     LoadedModel,
     ModelHandover,
@@ -100,7 +109,6 @@ from teleassist.transport import (
     ZenohOptions,
     declare_health,
     publisher_latest,
-    query_latest,
     subscribe_latest,
     zenoh_config,
 )
@@ -118,6 +126,9 @@ WAKE_BURST = 2  # input-driven ticks allowed back to back (the token bucket's si
 INPUT_DEADLINE_PERIODS = 1.5  # after a tick a command started, the next deadline tick is this many periods later
 REPEAT_MIN_PERIODS = 0.5  # a reference computed from the same inputs is put again only this many periods after
 MAX_WAIT_S = 0.05  # longest single wait of the loop, in s: it looks at its stop event at least this often
+MAX_ANNOUNCEMENT_SKEW_S = 60.0  # an ActiveModel stamped further in the future than this (wall clock) is refused
+
+_TOKEN_CHARS = re.compile(r"[\x21-\x7e]+")  # what an HTTP header carries unchanged
 
 # Statuses under which the health is "ok"; every other one is "degraded" with its text.
 _HEALTHY = (StatusCode.NO_WARNING, StatusCode.NO_MODEL, StatusCode.OPERATOR_PAUSED)
@@ -153,6 +164,10 @@ LOOP_COUNTERS = (
     "models_cleared",
     "models_rejected",
     "models_unchanged",
+    "models_stale",
+    "models_unverified",
+    "models_fetch_failed",
+    "models_digest_mismatch",
     "model_queries",
     "model_query_answers",
     "model_callback_errors",
@@ -183,10 +198,15 @@ class Config:
         ``r`` of the LQR's ``R = r I`` (:class:`teleassist.assist.AssistConfig`).
     min_variance : float
         Floor of the reference covariance's eigenvalues, in m^2 / rad^2.
+    api_url : str or None
+        model-training's base URL (``http://127.0.0.1:8000``), where announced task models are fetched from; None:
+        every model is refused.
+    api_token : str or None
+        Bearer token of the requests to model-training (never shown in ``repr`` or logs).
     model_query_period_s : float
-        Period of the active-model query while no answer has come, in s.
+        Period of the active-model request to model-training while it has not answered, in s.
     model_query_timeout_s : float
-        Timeout of one such query, in s.
+        Timeout of one request to model-training, in s.
     model_error_display_s : float
         How long a rejected model shows as ``MODEL_ERROR`` in the status, in s.
     status_rate_hz : float
@@ -210,8 +230,10 @@ class Config:
     control_dt_s: float = 1e-3
     control_cost: float = 1e-2
     min_variance: float = 1e-5
+    api_url: str | None = None
+    api_token: str | None = field(default=None, repr=False)
     model_query_period_s: float = 1.0
-    model_query_timeout_s: float = 0.5
+    model_query_timeout_s: float = 5.0
     model_error_display_s: float = 2.0
     status_rate_hz: float = 10.0
     wake_on_input: bool = True
@@ -231,6 +253,15 @@ class Config:
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
                     or value <= 0:
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        if self.api_url is not None:
+            parts = urlsplit(self.api_url) if isinstance(self.api_url, str) else None
+            if parts is None or parts.scheme not in ("http", "https") or not parts.hostname or parts.query \
+                    or parts.fragment:
+                raise ValueError(f"api_url must be an http(s) base URL such as http://127.0.0.1:8000, got "
+                                 f"{self.api_url!r}")
+        if self.api_token is not None and not (isinstance(self.api_token, str)
+                                               and _TOKEN_CHARS.fullmatch(self.api_token)):
+            raise ValueError("api_token must be visible ASCII characters without spaces (the token is not shown)")
         if not isinstance(self.wake_on_input, bool):
             raise ValueError(f"wake_on_input must be a bool, got {self.wake_on_input!r}")
         if self.max_rate_factor < 1:
@@ -286,12 +317,25 @@ class _Latch:
 
 
 class ModelLoader:
-    """Validates and builds announced task models on its own thread, and hands them to the loop.
+    """Fetches announced task models from model-training's REST API on its own thread, and hands them to the loop.
 
-    The ``ActiveModel`` subscriber callback (:meth:`on_sample`) only decodes the announcement and puts it in a
-    one-slot inbox (the newest wins). The thread validates the document (:func:`load_model`), builds and warms
-    the model and puts the result in ``handover``. While no announcement has come (by put or query), it queries
-    ``keys.active_model`` every ``config.model_query_period_s``.
+    An ``ActiveModel`` announcement is a hint, never the model: only its ``model_id``, ``model_version``,
+    ``sha256`` and ``stamp_ns`` are read (a document it carries is ignored). The subscriber callback
+    (:meth:`on_sample`) decodes it and puts it in a one-slot inbox (the newest wins). The thread then
+
+    1. ignores it if it is older (``stamp_ns``) than the announcement of the current model (``models_stale``),
+       and refuses one stamped more than :data:`MAX_ANNOUNCEMENT_SKEW_S` in the future;
+    2. asks model-training which model is active for the namespace and refuses the announcement if it names
+       another one (``models_unverified``): a forged announcement, or one overtaken by a newer change;
+    3. fetches that version's file, checks its SHA-256 against the digest (``models_digest_mismatch``), validates
+       it (:func:`load_model`), builds and warms the model and puts the result in ``handover``; "no active model"
+       (model-training's answer as well as the announcement's) clears it.
+
+    A failed request (``models_fetch_failed``) or any refusal keeps the current model, is counted, logged and
+    shown as ``MODEL_ERROR`` in the status for a while. Until model-training has answered once, and again after a
+    failed request, the thread asks it for the active model every ``config.model_query_period_s`` and applies its
+    answer: a restarted fusion recovers the model, and one that missed a change (model-training was restarting)
+    catches up.
 
     Parameters
     ----------
@@ -303,8 +347,11 @@ class ModelLoader:
     rejects : RejectLog
         Where rejected announcements are recorded.
     counters : Counters
-        ``models_received``, ``models_rejected``, ``models_unchanged``, ``model_queries``,
-        ``model_query_answers``, ``model_callback_errors``.
+        ``models_received``, ``models_rejected``, ``models_unchanged``, ``models_stale``, ``models_unverified``,
+        ``models_fetch_failed``, ``models_digest_mismatch``, ``model_queries``, ``model_query_answers``,
+        ``model_callback_errors``.
+    source : ModelSource, optional
+        The REST client; by default one for ``config.api_url`` (None without one: every model is refused).
     """
 
     def __init__(
@@ -315,6 +362,7 @@ class ModelLoader:
         handover: ModelHandover,
         rejects: RejectLog,
         counters: Counters,
+        source: ModelSource | None = None,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -322,13 +370,18 @@ class ModelLoader:
         self.handover = handover
         self.rejects = rejects
         self.counters = counters
+        if source is None and config.api_url is not None:
+            source = ModelSource(config.api_url, config.api_token, keys.namespace, config.model_query_timeout_s)
+        self.source = source
         self._assist_config = config.assist_config
         self._cond = threading.Condition()
         self._inbox: tuple[ActiveModel, str] | None = None
         self._answered = False
         self._n_puts = 0
         self._stopping = False
-        self._active_sha: str | None = None  # document handed over last ("" = no model, None = nothing yet)
+        self._active_sha: str | None = None  # model handed over last ("" = no model, None = nothing yet)
+        self._current_stamp_ns = -(2**63)  # stamp_ns of the announcement of the current model
+        self._n_query_failures = 0
         self._thread = threading.Thread(target=self._run, name="fusion-model-loader", daemon=True)
 
     # ---- Zenoh thread ---------------------------------------------------------------------------------------
@@ -352,22 +405,26 @@ class ModelLoader:
             return False
         with self._cond:
             self._inbox = (message, origin)
-            self._answered = True
             self._n_puts += 1
             self._cond.notify()
         return True
 
     # ---- life cycle -----------------------------------------------------------------------------------------
     def start(self) -> None:
+        if self.source is None:
+            logger.warning("no model-training URL (--api-url / TELEASSIST_API_URL): every announced task model will "
+                           "be refused, operator input is passed through")
         self._thread.start()
 
     def stop(self, timeout_s: float | None = None) -> None:
-        """Stop the thread (waits for a query or a model build in progress)."""
+        """Stop the thread (waits for a request or a model build in progress)."""
         with self._cond:
             self._stopping = True
             self._cond.notify()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
+        if self.source is not None:
+            self.source.close()
 
     # ---- loader thread --------------------------------------------------------------------------------------
     def _run(self) -> None:
@@ -375,7 +432,7 @@ class ModelLoader:
         while True:
             with self._cond:
                 while not self._stopping and self._inbox is None:
-                    if self._answered:
+                    if self._answered or self.source is None:
                         self._cond.wait()
                         continue
                     wait_s = next_query - time.monotonic()
@@ -387,63 +444,116 @@ class ModelLoader:
                 item, self._inbox = self._inbox, None
                 n_puts = self._n_puts
             if item is not None:
-                self._load(*item)
+                self._announced(*item)
                 continue
             next_query = time.monotonic() + self.config.model_query_period_s
-            reply = self._query()
-            if reply is None:
+            active = self._query()
+            if active is None:
                 continue
             with self._cond:
                 if self._n_puts != n_puts:
-                    continue  # a put arrived during the query: it is newer than the answer
-                self._answered = True
+                    continue  # an announcement arrived during the query: it is handled next
             self.counters.increment("model_query_answers")
-            self.counters.increment("models_received")
-            self._load(reply, "query")
+            if self._apply(active, "query"):
+                with self._cond:
+                    self._answered = True
 
-    def _query(self) -> ActiveModel | None:
+    def _query(self) -> ActiveRecord | None:
+        """model-training's active model, or None (logged) if it cannot be asked."""
         self.counters.increment("model_queries")
+        assert self.source is not None
         try:
-            return query_latest(self.session, self.keys.active_model, ActiveModel, self.config.model_query_timeout_s)
-        except Exception as exc:  # a closing session, a Zenoh error: try again at the next period
-            logger.warning("active-model query on %r failed: %s", self.keys.active_model, exc)
+            active = self.source.active()
+        except ModelFetchError as exc:
+            self._n_query_failures += 1
+            level = logging.WARNING if self._n_query_failures in (1, 10, 100) else logging.DEBUG
+            logger.log(level, "cannot ask model-training for the active model (%d failures): %s",
+                       self._n_query_failures, exc)
             return None
+        self._n_query_failures = 0
+        return active
 
-    def _load(self, message: ActiveModel, origin: str) -> None:
-        if not message.document:
+    def _announced(self, message: ActiveModel, origin: str) -> None:
+        name = f"{message.model_id or 'no model'!r} v{message.model_version}"
+        if message.stamp_ns < self._current_stamp_ns:
+            self.counters.increment("models_stale")
+            logger.info("ignored the announcement of %s: older than the current model's", name)
+            return
+        if message.stamp_ns > time.time_ns() + int(MAX_ANNOUNCEMENT_SKEW_S * 1e9):
+            self._reject(f"refused the announcement of {name}: stamped more than {MAX_ANNOUNCEMENT_SKEW_S:g} s in "
+                         "the future")
+            return
+        if self.source is None:
+            self._reject(f"refused the announcement of {name}: no model-training URL to fetch models from "
+                         "(--api-url)")
+            return
+        try:
+            active = self.source.active()
+        except ModelFetchError as exc:
+            self._fetch_failed(f"could not check the announcement of {name} with model-training: {exc}")
+            return
+        problem = check_announcement(message, active)
+        if problem is not None:
+            self.counters.increment("models_unverified")
+            self._reject(f"refused: {problem}")
+            return
+        if self._apply(active, origin):
+            self._current_stamp_ns = message.stamp_ns
+            with self._cond:
+                self._answered = True
+
+    def _apply(self, active: ActiveRecord, origin: str) -> bool:
+        """Make model-training's active model the fusion's; whether it is now (False: refused, counted)."""
+        if not active.model_id:
             if self._active_sha == "":
                 self.counters.increment("models_unchanged")
-                return
+                return True
             self._active_sha = ""
             self.handover.put(ModelUpdate(None, origin))
             logger.info("no active task model (%s)", origin)
-            return
-        sha = hashlib.sha256(message.document).hexdigest()
-        if sha == self._active_sha:
+            return True
+        name = f"task model {active.model_id!r} v{active.version}"
+        if active.sha256 == self._active_sha:
             self.counters.increment("models_unchanged")
-            logger.debug("task model %s v%d unchanged (%s)", message.model_id, message.model_version, origin)
-            return
+            logger.debug("%s unchanged (%s)", name, origin)
+            return True
+        assert self.source is not None
         t0 = time.perf_counter()
         try:
-            loaded = load_model(message, self._assist_config, origin)
+            document = self.source.document(active.model_id, active.version)
+        except ModelFetchError as exc:
+            self._fetch_failed(f"could not fetch {name}: {exc}")
+            return False
+        problem = check_document(document, active.sha256)
+        if problem is not None:
+            self.counters.increment("models_digest_mismatch")
+            self._reject(f"rejected {name} ({origin}): {problem}")
+            return False
+        try:
+            loaded = load_model(ActiveModel(active.model_id, active.version, active.sha256, document),
+                                self._assist_config, origin)
         except Exception as exc:  # ModelFormatError, or anything the build or the warm-up tick raised
-            self._reject(
-                f"rejected task model {message.model_id!r} v{message.model_version} ({origin}): "
-                f"{type(exc).__name__}: {exc}"
-            )
-            return
-        self._active_sha = sha
+            self._reject(f"rejected {name} ({origin}): {type(exc).__name__}: {exc}")
+            return False
+        self._active_sha = active.sha256
         self.handover.put(ModelUpdate(loaded, origin))
         logger.info(
-            "task model %s v%d (%s, %s, frames %s, %d components) ready in %.1f ms",
-            loaded.model_id, loaded.version, sha[:12], origin, list(loaded.task.frame_names),
+            "task model %s v%d (%s, %s, frames %s, %d components) fetched and ready in %.1f ms",
+            loaded.model_id, loaded.version, active.sha256[:12], origin, list(loaded.task.frame_names),
             loaded.task.n_components, 1e3 * (time.perf_counter() - t0),
         )
+        return True
+
+    def _fetch_failed(self, text: str) -> None:
+        self.counters.increment("models_fetch_failed")
+        self._reject(text)
+        with self._cond:
+            self._answered = False  # ask model-training again every period until it answers
 
     def _reject(self, text: str) -> None:
         self.counters.increment("models_rejected")
         self.rejects.record(text, time.monotonic())
-        logger.warning("%s; the previous model stays active", text)
+        logger.warning("%s; the current model stays active", text)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -959,11 +1069,12 @@ def _serve(session: zenoh.Session, keys: Keys, config: Config, stop: threading.E
     ]
     logger.info(
         "%s: zenoh mode %s, listen %s, connect %s; subscribes %s, %s, %s, %s; publishes %s, %s; %.0f Hz, %s, "
-        "timeouts state %.3f s, command %.3f s, frames %.3f s",
+        "timeouts state %.3f s, command %.3f s, frames %.3f s; task models from %s",
         SERVICE, config.zenoh.mode, list(config.zenoh.listen), list(config.zenoh.connect), keys.operator_command,
         keys.arm_state, keys.task_frames, keys.active_model, keys.reference, keys.fusion_status, config.rate_hz,
         f"woken by commands up to {config.max_rate_factor:g}x" if config.wake_on_input
         else "not woken by inputs", config.state_timeout_s, config.command_timeout_s, config.frames_timeout_s,
+        config.api_url or "nowhere (no --api-url)",
     )
     loader.start()
     deadline = None if config.duration_s is None else time.monotonic() + config.duration_s
@@ -971,7 +1082,7 @@ def _serve(session: zenoh.Session, keys: Keys, config: Config, stop: threading.E
         with declare_health(session, keys, SERVICE, loop.health):
             loop.run(stop, deadline)
     finally:
-        loader.stop(timeout_s=config.model_query_timeout_s + 5.0)
+        loader.stop(timeout_s=2 * config.model_query_timeout_s + 5.0)
         for subscriber in subscribers:
             subscriber.undeclare()
         reference_pub.undeclare()

@@ -355,9 +355,9 @@ class WakingSlot(LatestSlot[M]):
         super().__init__(message_cls, **kwargs)  # type: ignore[arg-type]
         self.wakeup = wakeup
 
-    def offer(self, payload: bytes, stream: str = "") -> bool:
+    def offer(self, payload: bytes, stream: str = "", sender: str = "") -> bool:
         """:meth:`LatestSlot.offer <teleassist.transport.LatestSlot.offer>`, then wake the loop if kept."""
-        kept = super().offer(payload, stream)
+        kept = super().offer(payload, stream, sender)
         if kept:
             self.wakeup.notify()
         return kept

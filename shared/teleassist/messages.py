@@ -969,18 +969,23 @@ _SHA256_HEX = re.compile(r"[0-9a-fA-F]{64}")
 
 @dataclass(eq=False)
 class ActiveModel(Message):
-    """The active task model, with the model file's content.
+    """Announcement of the active task model: which model, and the digest of its file.
+
+    An announcement is a hint, not a trusted source: assistance-fusion takes only ``model_id``, ``model_version``,
+    ``sha256`` and ``stamp_ns`` from it, checks them with model-training's REST API and fetches the file from there
+    (whoever can put on the key could otherwise hand the arm a crafted model). ``document`` may still carry the
+    file, for other listeners.
 
     Parameters
     ----------
     model_id : str, default=""
-        Identifier of the model, "" if none.
+        Identifier of the model; "" means "no active model" (then ``sha256`` must be "").
     model_version : int, default=0
         Version, 0 if none.
     sha256 : str, default=""
-        Hex SHA-256 of ``document`` (64 characters), or "" (no check). Decode verifies it.
+        Hex SHA-256 of the model file's bytes (64 characters), as model-training gives it; or "".
     document : bytes, default=b""
-        The model file's bytes; empty means "no active model" (then ``sha256`` must be "").
+        The model file's bytes, or empty. When both are given, decode verifies ``sha256`` against it.
 
     See Also
     --------
@@ -1009,12 +1014,12 @@ class ActiveModel(Message):
         model_id = r.text("model_id")
         model_version = r.integer("model_version", 0, _INT64_MAX)
         sha256 = r.text("sha256")
-        document = r.binary("document")
+        document = r.binary("document") if "document" in r.data else b""
         if sha256 and not _SHA256_HEX.fullmatch(sha256):
             _fail(r.message, "sha256", "'' or 64 hex digits", _describe(sha256))
-        if sha256 and not document:
-            _fail(r.message, "sha256", "'' when document is empty (no active model)", _describe(sha256))
-        if sha256 and hashlib.sha256(document).hexdigest() != sha256.lower():
+        if sha256 and not model_id:
+            _fail(r.message, "sha256", "'' when model_id is empty (no active model)", _describe(sha256))
+        if sha256 and document and hashlib.sha256(document).hexdigest() != sha256.lower():
             _fail(
                 r.message,
                 "document",

@@ -10,6 +10,7 @@ from scipy's discrete Riccati solver; the assisted references are checked agains
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
 import signal
@@ -21,6 +22,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 import scipy.linalg
@@ -28,6 +30,7 @@ import zenoh
 
 from services.assistance_fusion import SERVICE, Config, main
 from services.assistance_fusion.__main__ import build_parser, config_from_args
+from services.assistance_fusion.model_source import ActiveRecord, check_announcement, check_document
 from services.assistance_fusion.service import LOOP_COUNTERS, MAX_LAG_PERIODS, WAKE_BURST, FusionLoop
 from services.assistance_fusion.state import (
     ModelHandover,
@@ -38,6 +41,9 @@ from services.assistance_fusion.state import (
     WakingSlot,
     load_model,
 )
+from services.model_training.config import Config as TrainingConfig
+from services.model_training.config import Settings as TrainingSettings
+from services.model_training.service import main as training_main
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick
 from teleassist.keys import Keys
 from teleassist.messages import (
@@ -62,7 +68,6 @@ from teleassist.transport import (
     publisher_latest,
     publisher_reliable,
     query_latest,
-    serve_message,
     wait_for_subscribers,
 )
 
@@ -75,6 +80,8 @@ FEED_PERIOD_S = 0.01  # period of the test's command / state / frames streams
 DT_S, CONTROL_COST, MIN_VARIANCE = 1e-3, 1e-2, 1e-5
 LINE_POSE = np.array([0.2, -0.1, 0.4])  # the "line" task frame in the world: x, y (m), angle (rad)
 REPO = Path(__file__).resolve().parents[2]
+TOKEN = "fusion-test-token-4f1c9a7e2b"  # model-training's API token in these tests
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -248,6 +255,7 @@ class Harness:
     feeder: Feeder
     references: Collector
     statuses: Collector
+    training: Training | None = None
 
     def status(self, predicate: Callable[[FusionStatus], bool], what: str) -> FusionStatus:
         return self.statuses.wait_for(predicate, what, start=max(0, len(self.statuses) - 1))
@@ -261,18 +269,78 @@ class Harness:
         return health
 
 
-@pytest.fixture
-def fusion(zenoh_session_factory, free_port_factory) -> Iterator[Callable[..., Harness]]:
-    """``start(before=None, **config)``: a listening test session and the service connected to it."""
-    running: list[tuple[threading.Event, threading.Thread, Feeder, dict]] = []
+class Training:
+    """model-training, run for real (``main`` in a thread: REST on uvicorn, announcements on Zenoh)."""
 
-    def start(before: Callable[[zenoh.Session, Keys], None] | None = None, **overrides: Any) -> Harness:
+    def __init__(self, root: Path, port: int, zenoh_port: int, namespace: str, models: dict[tuple[str, int], bytes],
+                 active: str | None) -> None:
+        models_dir = root / "models"
+        for (model_id, version), document in models.items():
+            (models_dir / model_id).mkdir(parents=True, exist_ok=True)
+            (models_dir / model_id / f"v{version}.json").write_bytes(document)
+        models_dir.mkdir(parents=True, exist_ok=True)
+        self.url = f"http://127.0.0.1:{port}"
+        self.namespace = namespace
+        settings = TrainingSettings(
+            api_token=TOKEN, namespace=namespace, host="127.0.0.1", port=port, models_dir=models_dir,
+            data_dir=root / "data", default_active_model=active,
+        )
+        zenoh_options = ZenohOptions(mode="peer", connect=(f"tcp/127.0.0.1:{zenoh_port}",), multicast_scouting=False)
+        self._stop, self._result = threading.Event(), {}
+        self._thread = threading.Thread(
+            target=lambda: self._result.setdefault("exit_code", training_main(
+                TrainingConfig(settings=settings, zenoh=zenoh_options), stop=self._stop)),
+            name="model-training", daemon=True,
+        )
+        self._thread.start()
+        wait_until(self._up, "model-training's REST API", START_WAIT_S)
+
+    def _up(self) -> bool:
+        try:
+            return httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def activate(self, model_id: str, version: int | None = None) -> None:
+        response = httpx.put(f"{self.url}/api/v1/robots/{self.namespace}/active-model", headers=AUTH,
+                             json={"model_id": model_id, "version": version}, timeout=10.0)
+        assert response.status_code == 200, response.text
+
+    def clear(self) -> None:
+        response = httpx.delete(f"{self.url}/api/v1/robots/{self.namespace}/active-model", headers=AUTH, timeout=10.0)
+        assert response.status_code == 204, response.text
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(15.0)
+        assert not self._thread.is_alive(), "model-training did not stop within 15 s"
+        assert self._result.get("exit_code") == 0
+
+
+@pytest.fixture
+def fusion(zenoh_session_factory, free_port_factory, tmp_path) -> Iterator[Callable[..., Harness]]:
+    """``start(before=None, models=None, active=None, **config)``: a listening test session, model-training (when
+    ``models``, ``{(model_id, version): document}``, is given; ``active``: its default active model) and the
+    service, both connected to the session."""
+    running: list[tuple[threading.Event, threading.Thread, Feeder, dict]] = []
+    trainings: list[Training] = []
+
+    def start(before: Callable[[zenoh.Session, Keys], None] | None = None,
+              models: dict[tuple[str, int], bytes] | None = None, active: str | None = None,
+              **overrides: Any) -> Harness:
         port = free_port_factory()
         session = zenoh_session_factory(listen=[port])
         keys = Keys(f"fusion-{port}")
         if before is not None:
             before(session, keys)
+        training = None
+        if models is not None:
+            training = Training(tmp_path / f"training-{port}", free_port_factory(), port, keys.namespace, models,
+                                active)
+            trainings.append(training)
         settings = dict(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE)
+        if training is not None:
+            settings.update(api_url=training.url, api_token=TOKEN)
         settings.update(overrides)
         config = Config(
             namespace=keys.namespace,
@@ -287,15 +355,18 @@ def fusion(zenoh_session_factory, free_port_factory) -> Iterator[Callable[..., H
         feeder = Feeder(session, keys)
         running.append((stop, thread, feeder, result))
         statuses.wait_for(lambda s: True, "the service's first FusionStatus", timeout_s=START_WAIT_S)
-        return Harness(session, keys, config, feeder, references, statuses)
+        return Harness(session, keys, config, feeder, references, statuses, training)
 
     yield start
     for stop, thread, feeder, result in running:
         feeder.close()
         stop.set()
-        thread.join(10.0)
-        assert not thread.is_alive(), "the service did not stop within 10 s"
+        thread.join(15.0)
+        assert not thread.is_alive(), "the service did not stop within 15 s"
         assert result.get("exit_code") == 0
+    for training in trainings:
+        if training._thread.is_alive():
+            training.stop()
 
 
 def command(pose, variances=(1e-2, 1e-2, 1e-2), enabled: bool = True) -> OperatorCommand:
@@ -407,10 +478,8 @@ def test_stale_or_paused_command_holds_the_latched_pose(fusion):
 
 def test_a_model_assists_near_the_line_and_the_operator_leads_far_from_it(fusion, line_model):
     task, document = line_model
-    h = fusion()
-    models = publisher_reliable(h.session, h.keys.active_model)
-    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
-    models.put(announcement(task, document).encode())
+    h = fusion(models={(task.model_id, task.version): document})
+    h.training.activate(task.model_id)  # model-training announces it; the fusion fetches it over REST
     h.status(lambda s: s.model_id == task.model_id, "the model to become active")
 
     reference_model = AssistModel.build(
@@ -462,40 +531,67 @@ def test_a_model_assists_near_the_line_and_the_operator_leads_far_from_it(fusion
     np.testing.assert_array_equal(ref.authority, np.zeros(3))
     assert ref.model_id == ""
 
-    # An empty document: no active model any more.
+    # A forged "no active model" announcement changes nothing: model-training says line-scan is active.
+    models = publisher_reliable(h.session, h.keys.active_model)
+    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
+    cleared = h.status(lambda s: True, "a status").counters["models_cleared"]  # at start-up: none active yet
     models.put(ActiveModel().encode())
+    status = h.status(lambda s: s.counters["models_unverified"] == 1, "the forged clearing to be refused")
+    assert (status.model_id, status.counters["models_cleared"]) == (task.model_id, cleared)
+
+    # Cleared in model-training: no active model any more.
+    h.training.clear()
     status = h.status(lambda s: s.model_id == "" and s.status == StatusCode.NO_MODEL, "the model to be cleared")
-    assert status.counters["models_cleared"] == 1
+    assert status.counters["models_cleared"] == cleared + 1
     assert status.counters["models_loaded"] == 1
 
 
-def test_bad_models_and_bad_commands_are_counted_and_the_previous_model_stays(fusion, line_model):
+def crafted(task: TaskModel) -> bytes:
+    """The same model id and version as ``task``, with the angle of every component turned by 1 rad: a valid model
+    file (its own sha256 matches) that model-training never stored."""
+    means = task.means.copy()
+    means[..., 2] += 1.0
+    return task_model_to_json(dataclasses.replace(task, means=means))
+
+
+def test_forged_announcements_and_bad_commands_are_counted_and_the_model_stays(fusion, line_model):
     task, document = line_model
-    h = fusion(model_error_display_s=60.0)
-    models = publisher_reliable(h.session, h.keys.active_model)
-    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
-    models.put(announcement(task, document).encode())
-    h.status(lambda s: s.model_id == task.model_id, "the model to become active")
+    other = dataclasses.replace(task, version=4)
+    h = fusion(models={(task.model_id, 3): document, (task.model_id, 4): task_model_to_json(other)},
+               active=task.model_id, model_error_display_s=60.0)
+    h.training.activate(task.model_id, 3)
+    h.status(lambda s: (s.model_id, s.model_version) == (task.model_id, 3), "line-scan v3 to become active")
     h.feeder.set("frames", line_frames())
     h.feeder.set("state", arm_state(to_world((0.0, 0.05, 0.0))))
     h.feeder.set("command", command(to_world((0.0, 0.05, 0.0))))
     h.reference(lambda r: r.status == StatusCode.NO_WARNING, "an assisted reference")
+    loaded_before = h.status(lambda s: True, "a status").counters["models_loaded"]
 
-    damaged = document.replace(b'"version":3', b'"version":4')  # the file's sha256 no longer matches
-    assert damaged != document
-    # One at a time: the loader keeps only the newest announcement it has not started on.
-    models.put(ActiveModel.from_document("line-scan", 3, b"{not json").encode())
-    h.status(lambda s: s.counters["models_rejected"] == 1, "the invalid JSON document to be rejected")
-    models.put(b"\x00 not msgpack")
-    h.status(lambda s: s.counters["models_rejected"] == 2, "the undecodable announcement to be rejected")
-    models.put(ActiveModel.from_document("line-scan", 4, damaged).encode())
-    status = h.status(lambda s: s.counters["models_rejected"] == 3, "the damaged document to be rejected")
-    assert status.status == StatusCode.MODEL_ERROR
-    assert "sha256" in status.status_text and "line-scan" in status.status_text, status.status_text
-    assert (status.model_id, status.model_version) == (task.model_id, task.version)
-    assert status.counters["models_loaded"] == 1
-    ref = h.reference(lambda r: True, "a reference after the rejects")
-    assert (ref.status, ref.model_id) == (StatusCode.NO_WARNING, task.model_id)
+    models = publisher_reliable(h.session, h.keys.active_model)
+    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
+    forged = crafted(task)
+    forgeries = [  # one at a time: the loader keeps only the newest announcement it has not started on
+        (ActiveModel.from_document(task.model_id, 3, forged).encode(), "models_unverified", 1, "a crafted model"),
+        (ActiveModel(task.model_id, 3, "0" * 64).encode(), "models_unverified", 2, "a digest REST does not serve"),
+        (announcement(other, task_model_to_json(other)).encode(), "models_unverified", 3, "a stored, inactive one"),
+        (b"\x00 not msgpack", "models_rejected", 4, "an undecodable announcement"),
+    ]
+    for payload, counter, n, what in forgeries:
+        models.put(payload)
+        status = h.status(lambda s, c=counter, n=n: s.counters[c] == n, f"{what} to be refused")
+        assert (status.model_id, status.model_version) == (task.model_id, 3), what
+    assert status.status == StatusCode.MODEL_ERROR and status.counters["models_loaded"] == loaded_before
+    assert status.counters["models_digest_mismatch"] == status.counters["models_fetch_failed"] == 0
+    ref = h.reference(lambda r: True, "a reference after the forgeries")
+    assert (ref.status, ref.model_id, ref.model_version) == (StatusCode.NO_WARNING, task.model_id, 3)
+    # The reference is line-scan v3's, not the crafted model's: a direct tick on the inputs it names.
+    reference_model = AssistModel.build(task, AssistConfig(dt_s=DT_S, control_cost=CONTROL_COST,
+                                                           min_variance=MIN_VARIANCE))
+    data = AssistData.for_model(reference_model)
+    sent_command, sent_state = h.feeder.sent["command"][ref.command_seq], h.feeder.sent["state"][ref.state_seq]
+    assist_tick(reference_model, data, LINE_POSE[None, :], sent_state.pose, sent_command.pose,
+                sent_command.covariance)
+    np.testing.assert_allclose(ref.pose, data.reference, rtol=0, atol=1e-9)
 
     garbage = publisher_reliable(h.session, h.keys.operator_command)
     garbage.put(b"\xc1")  # never valid msgpack
@@ -511,33 +607,64 @@ def test_bad_models_and_bad_commands_are_counted_and_the_previous_model_stays(fu
     assert ref.model_id == task.model_id
     assert not any(r.pose[0] == 0.9 for r in h.references.since(0)), "the out-of-order command was used"
     health = h.health()
-    assert health.counters["commands_rejected"] == 3 and health.counters["models_rejected"] == 3, health.counters
+    assert health.counters["commands_rejected"] == 3 and health.counters["models_rejected"] == 4, health.counters
     assert health.counters["ticks"] > before and health.counters["tick_errors"] == 0
     assert health.status == "degraded" and "MODEL_ERROR" in health.detail, health
 
+    # model-training gone: a genuine-looking announcement of v4 cannot be fetched; v3 stays, the failure shows.
+    h.training.stop()
+    models.put(announcement(other, task_model_to_json(other)).encode())
+    status = h.status(lambda s: s.counters["models_fetch_failed"] >= 1, "the failed request to be counted")
+    assert (status.model_id, status.model_version, status.status) == (task.model_id, 3, StatusCode.MODEL_ERROR)
+    assert "could not check" in status.status_text and TOKEN not in status.status_text, status.status_text
+    ref = h.reference(lambda r: True, "a reference without model-training")
+    assert (ref.status, ref.model_id, ref.model_version) == (StatusCode.NO_WARNING, task.model_id, 3)
 
-def test_recovers_the_active_model_by_query_at_start_up(fusion, line_model):
+
+def test_the_announcement_checks_are_exact(line_model):
     task, document = line_model
-    queries = []
+    digest = hashlib.sha256(document).hexdigest()
+    active = ActiveRecord(task.model_id, task.version, digest)
+    assert check_announcement(announcement(task, document), active) is None
+    assert check_announcement(ActiveModel(task.model_id, task.version, digest.upper()), active) is None
+    for forged in (ActiveModel(task.model_id, task.version + 1, digest), ActiveModel("other", task.version, digest),
+                   ActiveModel(task.model_id, task.version, "0" * 64), ActiveModel()):
+        assert "is not model-training's active model (line-scan v3)" in check_announcement(forged, active)
+    assert check_announcement(ActiveModel(), ActiveRecord()) is None
+    assert check_document(document, digest) is None
+    assert "digest mismatch" in check_document(crafted(task), digest)
 
-    def serve(session: zenoh.Session, keys: Keys) -> None:
-        message = announcement(task, document)
-        serve_message(session, keys.active_model, lambda: queries.append(1) or message)
 
-    h = fusion(before=serve, model_query_period_s=0.05)
-    status = h.status(lambda s: s.model_id == task.model_id, "the model recovered from the queryable")
+def test_recovers_the_active_model_from_model_training_at_start_up(fusion, line_model):
+    task, document = line_model
+    h = fusion(models={(task.model_id, task.version): document}, active=task.model_id, model_query_period_s=0.05)
+    status = h.status(lambda s: s.model_id == task.model_id, "the model recovered from model-training")
     assert status.model_version == task.version
-    assert status.counters["model_query_answers"] == 1
+    assert status.counters["model_query_answers"] >= 1
     assert status.counters["models_loaded"] == 1
     n = len(h.statuses)
     later = h.statuses.wait_for(lambda s: True, "five more statuses", n + 4)  # 10 query periods later
     assert later.counters["model_queries"] == status.counters["model_queries"]  # answered: no more queries
-    assert 1 <= len(queries) <= later.counters["model_queries"]  # a query before the queryable was seen: no reply
     h.feeder.set("frames", line_frames())
     h.feeder.set("state", arm_state(to_world((0.0, 0.05, 0.0))))
     h.feeder.set("command", command(to_world((0.0, 0.05, 0.0))))
     ref = h.reference(lambda r: r.status == StatusCode.NO_WARNING, "an assisted reference")
     assert ref.model_id == task.model_id
+
+
+def test_without_model_training_no_announced_model_is_used(fusion, line_model):
+    task, document = line_model
+    h = fusion(model_error_display_s=60.0)  # no api_url
+    h.feeder.set("state", arm_state([0.1, 0.2, 0.0]))
+    h.feeder.set("command", command([0.1, 0.2, 0.0]))
+    models = publisher_reliable(h.session, h.keys.active_model)
+    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
+    models.put(announcement(task, document).encode())
+    status = h.status(lambda s: s.counters["models_rejected"] == 1 and s.status == StatusCode.MODEL_ERROR,
+                      "the announcement to be refused")
+    assert status.model_id == "" and "no model-training URL" in status.status_text, status.status_text
+    ref = h.reference(lambda r: True, "a reference")
+    assert (ref.status, ref.model_id) == (StatusCode.NO_MODEL, "")
 
 
 # ---------------------------------------------------------------------------------------------------------------

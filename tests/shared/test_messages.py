@@ -760,9 +760,9 @@ MALFORMED = [
     (
         "ActiveModel",
         "-",
-        _set("document", b""),
-        r"ActiveModel\.sha256: expected '' when document is empty \(no active model\), got str '[0-9a-f]{64}'",
-    ),  # hash without document
+        _set("model_id", ""),
+        r"ActiveModel\.sha256: expected '' when model_id is empty \(no active model\), got str '[0-9a-f]{64}'",
+    ),  # hash without a model
     (
         "ActiveModel",
         "-",
