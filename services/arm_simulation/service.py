@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import logging
 import math
+import secrets
 import signal
 import threading
 import time
@@ -441,6 +442,8 @@ class ArmSimulation:
         Status of the last tick.
     reference_seq : int
         ``seq`` of the last reference applied, -1 if none.
+    boot_id : str
+        ``ArmState.boot_id`` of this run (random, new at every start).
     counters : Counters
         :data:`COUNTER_NAMES`.
     """
@@ -463,6 +466,7 @@ class ArmSimulation:
         self.mode = config.initial_mode
         self.status = StatusCode.HOLDING
         self.reference_seq = -1
+        self.boot_id = secrets.token_hex(8)  # new at every start: receivers of the state see a restart
         self._applied_mode: str | None = None  # mode given to robot.step at the last tick
         self._applied_reference: Reference | None = None
         self._unreflected_t: float | None = None  # arrival of the newest applied reference no state named yet
@@ -703,6 +707,7 @@ class ArmSimulation:
             status_text=self.status_text(),
             reference_seq=self.reference_seq,
             joint_positions=robot.joint_positions(),
+            boot_id=self.boot_id,
             seq=self._state_seq,
         )
         self._state_seq += 1

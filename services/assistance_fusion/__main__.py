@@ -29,6 +29,7 @@ _NUMBERS = (
     ("--state-timeout-s", "state_timeout_s", "arm state age beyond which no reference is sent, in s"),
     ("--command-timeout-s", "command_timeout_s", "operator command age beyond which the arm holds, in s"),
     ("--frames-timeout-s", "frames_timeout_s", "task frames age beyond which the model is not used, in s"),
+    ("--state-jump-m", "state_jump_m", "largest step between consecutive arm states (m, rad): beyond, hold"),
     ("--hold-variance", "hold_variance", "variance of the hold covariance, in m^2 / rad^2"),
     ("--control-dt-s", "control_dt_s", "period of the arm's controller that applies the gains, in s"),
     ("--control-cost", "control_cost", "r of the LQR's R = r I"),

@@ -11,6 +11,9 @@ state (:class:`FusionLoop`):
 
    - no arm state, or one older than ``state_timeout_s``: publish nothing (``STALE_STATE``; the arm holds by its
      own watchdog);
+   - an arm state that does not follow the previous one (another ``boot_id``: a restarted arm; or a jump of more
+     than ``state_jump_m``): hold where the arm is now (``STATE_DISCONTINUITY``) until the operator lets go (the
+     dead-man switch released, or no fresh command) and engages again;
    - no operator command, one older than ``command_timeout_s``, or the dead-man switch released: hold the arm
      pose latched when the command went stale, with the LQR gains of a fixed hold covariance and authority 0
      (``STALE_COMMAND`` / ``OPERATOR_PAUSED``);
@@ -84,6 +87,7 @@ from services.assistance_fusion.state import (
     WakingSlot,
     load_model,
     passthrough_pair,
+    state_jump,
     warm_kernels,
 )
 from teleassist.assist import AssistConfig, AssistData, assist_tick, passthrough_tick
@@ -138,6 +142,7 @@ _HOLD_COUNTERS = {
     StatusCode.STALE_COMMAND: "stale_command_ticks",
     StatusCode.OPERATOR_PAUSED: "paused_ticks",
     StatusCode.HOLDING: "error_hold_ticks",
+    StatusCode.STATE_DISCONTINUITY: "discontinuity_hold_ticks",
 }
 
 LOOP_COUNTERS = (
@@ -159,6 +164,8 @@ LOOP_COUNTERS = (
     "repeats_skipped",  # ticks that put nothing: the same reference went out less than REPEAT_MIN_PERIODS before
     "tick_errors",
     "error_hold_ticks",
+    "state_discontinuities",  # arm states that jumped from the previous one, or came from another boot of the arm
+    "discontinuity_hold_ticks",
     "models_received",
     "models_loaded",
     "models_cleared",
@@ -190,6 +197,10 @@ class Config:
     state_timeout_s, command_timeout_s, frames_timeout_s : float
         Age (receiver's clock, in s) beyond which the arm state, the operator command and the task frames are
         stale.
+    state_jump_m : float
+        Largest distance between two consecutive arm states (position in m, orientation in rad): a larger jump, or
+        a change of ``ArmState.boot_id``, is a discontinuity (a restarted arm), and the fusion holds
+        (``STATE_DISCONTINUITY``) until the operator lets go and engages again.
     hold_variance : float
         Variance of the hold covariance ``hold_variance * I`` whose LQR gains hold the arm, in m^2 / rad^2.
     control_dt_s : float
@@ -226,6 +237,7 @@ class Config:
     state_timeout_s: float = 0.1
     command_timeout_s: float = 0.1
     frames_timeout_s: float = 0.5
+    state_jump_m: float = 0.05
     hold_variance: float = 1e-3
     control_dt_s: float = 1e-3
     control_cost: float = 1e-2
@@ -245,7 +257,8 @@ class Config:
         if not isinstance(self.zenoh, ZenohOptions):
             raise ValueError(f"zenoh must be a ZenohOptions, got {type(self.zenoh).__name__}")
         for name in (
-            "rate_hz", "state_timeout_s", "command_timeout_s", "frames_timeout_s", "hold_variance", "control_dt_s",
+            "rate_hz", "state_timeout_s", "command_timeout_s", "frames_timeout_s", "state_jump_m", "hold_variance",
+            "control_dt_s",
             "control_cost", "min_variance", "model_query_period_s", "model_query_timeout_s", "status_rate_hz",
             "max_rate_factor",
         ):
@@ -619,6 +632,7 @@ class FusionLoop:
         self._rows_for: tuple[TaskFrames, LoadedModel] | None = None  # inputs of the last frame reordering
         self._rows_problem: str | None = None
         self._latch: _Latch | None = None
+        self._discontinuity: str | None = None  # why the fusion holds until the operator re-engages
         self._repeat_s = REPEAT_MIN_PERIODS / config.rate_hz
         self._published: tuple[object, ...] | None = None  # the inputs (by identity) of the last reference put
         self._last_put_t = -math.inf
@@ -680,6 +694,9 @@ class FusionLoop:
             self.counters.increment("commands_used")
         item = self.states.take()
         if item is not None:
+            previous = self._state
+            if previous is not None:
+                self._check_continuity(previous[0], item[0])
             self._state = item
         item = self.frames.take()
         if item is not None:
@@ -699,6 +716,22 @@ class FusionLoop:
             self.counters.increment("models_loaded")
             logger.info("task model %s v%d active (%s)", loaded.model_id, loaded.version, update.origin)
 
+    def _check_continuity(self, previous: ArmState, state: ArmState) -> None:
+        """Latch a discontinuity if ``state`` does not follow ``previous`` (another boot of the arm, or a jump)."""
+        if state.boot_id != previous.boot_id:
+            why = f"the arm restarted (boot id {previous.boot_id or '-'} -> {state.boot_id or '-'})"
+        elif state.space != previous.space:
+            why = f"the arm's state space changed from {previous.space!r} to {state.space!r}"
+        else:
+            jump = state_jump(state.space, previous.pose, state.pose)
+            if jump <= self.config.state_jump_m:
+                return
+            why = f"the arm's state jumped by {jump:.3g} (more than {self.config.state_jump_m:g})"
+        self.counters.increment("state_discontinuities")
+        self._latch = None  # hold where the arm is now, not where the previous one was
+        self._discontinuity = f"holding: {why}; release and engage again to go on"
+        logger.warning("%s", self._discontinuity)
+
     def _decide(self, now: float) -> None:
         cfg = self.config
         if self._state is None:
@@ -709,6 +742,13 @@ class FusionLoop:
         if age > cfg.state_timeout_s:
             self._no_reference(f"arm state is {age:.3f} s old (timeout {cfg.state_timeout_s} s)")
             return
+        if self._discontinuity is not None:
+            item = self._command
+            if item is None or now - item[1] > cfg.command_timeout_s or not item[0].enabled:
+                self._discontinuity = None  # the operator let go: the next engagement starts from here
+            else:
+                self._hold(state, StatusCode.STATE_DISCONTINUITY, self._discontinuity, item[0].seq)
+                return
         if self._command is None:
             self._hold(state, StatusCode.STALE_COMMAND, "no operator command received yet", -1)
             return

@@ -46,6 +46,7 @@ __all__ = [
     "identity_state",
     "load_model",
     "passthrough_pair",
+    "state_jump",
     "warm_kernels",
 ]
 
@@ -67,6 +68,25 @@ def identity_state(space: StateSpace) -> Array:
         if part.kind == "S3":
             x[space.ambient_slice(part.name).start] = 1.0
     return x
+
+
+def state_jump(space: str, a: Array, b: Array) -> float:
+    """How far apart two tool states of ``space`` are: the larger of the position distance (m) and the rotation
+    angle (rad) between them; for ``euclidean-<n>`` the Euclidean distance.
+
+    Plain float arithmetic on a few values (it runs for every arm state a tick takes).
+    """
+    if space == "planar":
+        ax, ay, aa = a.tolist()
+        bx, by, ba = b.tolist()
+        turn = abs((ba - aa + math.pi) % (2.0 * math.pi) - math.pi)
+        return max(math.hypot(bx - ax, by - ay), turn)
+    if space == "pose":
+        av, bv = a.tolist(), b.tolist()
+        dot = abs(sum(av[i] * bv[i] for i in range(3, 7)))
+        turn = 2.0 * math.acos(min(1.0, dot))
+        return max(math.dist(av[:3], bv[:3]), turn)
+    return math.dist(a.tolist(), b.tolist())
 
 
 @dataclass(frozen=True)

@@ -53,6 +53,7 @@ from scipy.linalg import lapack
 __all__ = [
     "ARM_MODES",
     "HEALTH_STATUSES",
+    "MAX_BOOT_ID_LENGTH",
     "MAX_EUCLIDEAN_DIM",
     "MAX_SEQ_JUMP",
     "MESSAGE_TYPES",
@@ -80,6 +81,9 @@ SCHEMA_VERSION = 1
 
 #: Largest ``n`` accepted in an ``"euclidean-<n>"`` state space.
 MAX_EUCLIDEAN_DIM = 1024
+
+#: Longest accepted ``ArmState.boot_id``.
+MAX_BOOT_ID_LENGTH = 64
 
 #: Arm modes: follow the reference (``track``), gravity-compensated and compliant (``free``), keep the current
 #: pose (``hold``).
@@ -307,6 +311,12 @@ class _Reader:
         value = self.data.get(name, _ABSENT)
         if type(value) is not str or (nonempty and not value):
             self.fail(name, "non-empty str" if nonempty else "str", value)
+        return value
+
+    def short_text(self, name: str, max_length: int) -> str:
+        value = self.data.get(name, _ABSENT)
+        if type(value) is not str or len(value) > max_length:
+            self.fail(name, f"str of at most {max_length} characters", value)
         return value
 
     def choice(self, name: str, choices: tuple[str, ...]) -> str:
@@ -706,6 +716,9 @@ class ArmState(Message):
         ``seq`` of the last ``Reference`` applied, -1 if none.
     joint_positions : ndarray of shape (n_q,), default=empty
         Joint positions in rad (may be empty); the joint names are not sent.
+    boot_id : str, default=""
+        Identifier of the arm's run, new at every start (at most :data:`MAX_BOOT_ID_LENGTH` characters; ""
+        if unknown, and when the field is missing): a receiver that sees it change knows the arm restarted.
     """
 
     space: str
@@ -716,6 +729,7 @@ class ArmState(Message):
     status_text: str = ""
     reference_seq: int = -1
     joint_positions: np.ndarray = field(default_factory=_empty)
+    boot_id: str = ""
 
     def _put_fields(self, data: dict) -> None:
         n_ambient, n_tangent = space_dims(self.space)
@@ -728,6 +742,7 @@ class ArmState(Message):
         data["status_text"] = self.status_text
         data["reference_seq"] = int(self.reference_seq)
         data["joint_positions"] = _bin(name, "joint_positions", self.joint_positions, None)
+        data["boot_id"] = self.boot_id
 
     @classmethod
     def _from_reader(cls, r: _Reader, header: dict) -> Self:
@@ -746,6 +761,7 @@ class ArmState(Message):
             status_text=r.text("status_text"),
             reference_seq=r.integer("reference_seq", -1, _UINT64_MAX),
             joint_positions=joint_positions,
+            boot_id=r.short_text("boot_id", MAX_BOOT_ID_LENGTH) if "boot_id" in r.data else "",
             **header,
         )
 

@@ -424,6 +424,14 @@ def test_publishes_state_and_frames_at_the_configured_rates(start_arm, state_rat
     assert arm.stop() == 0
 
 
+def test_every_start_has_its_own_boot_id(start_arm):
+    first, second = start_arm(), start_arm()
+    boot_ids = {first.first_state.boot_id, second.first_state.boot_id}
+    assert len(boot_ids) == 2 and all(len(b) == 16 for b in boot_ids), boot_ids
+    later = first.states.wait_for(lambda s: s.seq > first.first_state.seq + 5, "more states")
+    assert later.boot_id == first.first_state.boot_id  # one run, one boot id
+
+
 def test_holds_still_without_a_reference_and_reports_holding(start_arm):
     arm = start_arm(surface=(0.1, -0.2, 0.3))
     assert arm.first_state.space == "planar" and arm.first_state.mode == "track"

@@ -40,6 +40,7 @@ from services.assistance_fusion.state import (
     Wakeup,
     WakingSlot,
     load_model,
+    state_jump,
 )
 from services.model_training.config import Config as TrainingConfig
 from services.model_training.config import Settings as TrainingSettings
@@ -338,7 +339,9 @@ def fusion(zenoh_session_factory, free_port_factory, tmp_path) -> Iterator[Calla
             training = Training(tmp_path / f"training-{port}", free_port_factory(), port, keys.namespace, models,
                                 active)
             trainings.append(training)
-        settings = dict(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE)
+        # The feeder teleports the arm state between poses on purpose: the jump bound is lifted unless a test sets it.
+        settings = dict(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE,
+                        state_jump_m=1e3)
         if training is not None:
             settings.update(api_url=training.url, api_token=TOKEN)
         settings.update(overrides)
@@ -373,8 +376,8 @@ def command(pose, variances=(1e-2, 1e-2, 1e-2), enabled: bool = True) -> Operato
     return OperatorCommand("planar", np.array(pose, dtype=float), np.diag(variances), enabled=enabled, source="test")
 
 
-def arm_state(pose) -> ArmState:
-    return ArmState("planar", np.array(pose, dtype=float), np.zeros(3))
+def arm_state(pose, boot_id: str = "") -> ArmState:
+    return ArmState("planar", np.array(pose, dtype=float), np.zeros(3), boot_id=boot_id)
 
 
 def line_frames(names=("start", "line")) -> TaskFrames:
@@ -409,8 +412,17 @@ def test_without_a_model_the_command_goes_through_with_its_own_gains(fusion):
     health = h.health()
     assert health.service == SERVICE and health.status == "ok", health
 
-    # An arm in another state space: the command still passes through, and the status says why.
+    # An arm in another state space: another arm, held as a discontinuity until the operator engages again; then
+    # the command passes through, and the status says why.
     h.feeder.set("state", ArmState("pose", np.array([0, 0, 0, 1.0, 0, 0, 0]), np.zeros(6)))
+    status = h.status(lambda s: s.status == StatusCode.STATE_DISCONTINUITY, "the discontinuity status")
+    assert "state space changed from 'planar' to 'pose'" in status.status_text, status.status_text
+    ref = h.reference(lambda r: r.status == StatusCode.STATE_DISCONTINUITY, "a hold in the arm's space")
+    assert ref.space == "pose"
+    np.testing.assert_array_equal(ref.pose, [0, 0, 0, 1.0, 0, 0, 0])
+    first = h.feeder.set("command", command([0.3, -0.2, 1.0], variances, enabled=False))
+    h.reference(lambda r: r.command_seq >= first and r.status == StatusCode.OPERATOR_PAUSED, "the release")
+    h.feeder.set("command", command([0.3, -0.2, 1.0], variances))
     status = h.status(lambda s: "differs from the arm state space" in s.status_text, "the space mismatch status")
     assert status.status == StatusCode.NO_MODEL
     assert "'planar'" in status.status_text and "'pose'" in status.status_text
@@ -667,6 +679,64 @@ def test_without_model_training_no_announced_model_is_used(fusion, line_model):
     assert (ref.status, ref.model_id) == (StatusCode.NO_MODEL, "")
 
 
+ANGLE = math.pi - 0.01  # the arm's angle in the discontinuity tests: a smooth step crosses the wrap-around
+
+
+@pytest.mark.parametrize(
+    ("after", "why"),
+    [
+        (arm_state([0.45, 0.2, ANGLE], boot_id="boot-1"), "jumped by 0.35"),  # the position jumps 0.35 m
+        (arm_state([0.1, 0.2, ANGLE], boot_id="boot-2"), "restarted (boot id boot-1 -> boot-2)"),  # another boot
+        (arm_state([0.1, 0.2, 0.0], boot_id="boot-1"), "jumped by 3.13"),  # the angle jumps 3.13 rad
+    ],
+)
+def test_a_discontinuity_of_the_arm_state_holds_until_the_operator_engages_again(fusion, after, why):
+    h = fusion(state_jump_m=0.05)
+    before = arm_state([0.1, 0.2, ANGLE], boot_id="boot-1")
+    h.feeder.set("state", before)
+    first = h.feeder.set("command", command([0.12, 0.2, ANGLE]))
+    h.reference(lambda r: r.status == StatusCode.NO_MODEL and r.command_seq >= first, "passthrough")
+    # Smooth motion, across the angle's wrap-around too, is no discontinuity.
+    for state in (arm_state([0.11, 0.2, -ANGLE], boot_id="boot-1"), before):
+        first_state = h.feeder.set("state", state)
+        h.reference(lambda r, s=first_state: r.state_seq >= s and r.status == StatusCode.NO_MODEL, "a smooth step")
+    assert h.status(lambda s: True, "a status").counters["state_discontinuities"] == 0
+
+    first_state = h.feeder.set("state", after)
+    held = h.reference(lambda r: r.status == StatusCode.STATE_DISCONTINUITY, "a hold after the discontinuity")
+    assert held.state_seq >= first_state
+    np.testing.assert_array_equal(held.pose, after.pose)  # where the new arm is, not where the old one was
+    np.testing.assert_array_equal(held.authority, np.zeros(3))
+    status = h.status(lambda s: s.status == StatusCode.STATE_DISCONTINUITY, "status STATE_DISCONTINUITY")
+    assert why in status.status_text and "engage again" in status.status_text, status.status_text
+    assert status.counters["state_discontinuities"] == 1
+    # The operator keeps the dead-man switch pressed: still held, whatever the command says.
+    first = h.feeder.set("command", command([0.4, 0.25, 0.2]))
+    start = len(h.references)
+    h.reference(lambda r: r.command_seq >= first + 20, "20 more commands")
+    later = h.references.since(start)
+    assert later and {r.status for r in later} == {StatusCode.STATE_DISCONTINUITY}
+    assert all(np.array_equal(r.pose, after.pose) for r in later)
+    assert h.health().status == "degraded"
+
+    # Let go, then engage again: the operator's command goes through.
+    first = h.feeder.set("command", command([0.4, 0.25, 0.2], enabled=False))
+    h.reference(lambda r: r.status == StatusCode.OPERATOR_PAUSED and r.command_seq >= first, "the release")
+    first = h.feeder.set("command", command([0.42, 0.25, 0.2]))
+    ref = h.reference(lambda r: r.status == StatusCode.NO_MODEL and r.command_seq >= first, "passthrough once more")
+    np.testing.assert_array_equal(ref.pose, [0.42, 0.25, 0.2])
+    assert h.status(lambda s: True, "a status").counters["state_discontinuities"] == 1
+
+
+def test_state_jump_measures_positions_and_rotations():
+    assert state_jump("planar", np.array([0.0, 0.0, math.pi - 0.01]), np.array([0.03, 0.04, -math.pi + 0.01])) \
+        == pytest.approx(0.05)
+    q = np.array([math.cos(0.2), 0.0, 0.0, math.sin(0.2)])  # 0.4 rad about z
+    assert state_jump("pose", np.r_[0.0, 0, 0, 1, 0, 0, 0], np.r_[0.01, 0, 0, q]) == pytest.approx(0.4)
+    assert state_jump("pose", np.r_[0.0, 0, 0, 1, 0, 0, 0], np.r_[0.0, 0, 0, -1, 0, 0, 0]) == 0.0  # the same rotation
+    assert state_jump("euclidean-2", np.array([0.0, 0.0]), np.array([3.0, 4.0])) == 5.0
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Event-driven ticks
 # ---------------------------------------------------------------------------------------------------------------
@@ -791,7 +861,8 @@ def test_a_flood_of_commands_is_coalesced_and_the_loop_keeps_going(fusion):
 def test_a_tick_with_nothing_new_recomputes_nothing_and_sends_it_again_at_the_next_deadline(line_model):
     # The loop itself on a hand-driven clock (no network): inputs offered to its slots, references captured.
     task, document = line_model
-    config = Config(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE)
+    config = Config(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE,
+                    state_jump_m=1e3)  # the arm state below is teleported
     period = 1.0 / RATE_HZ
     t = [100.0]
 
@@ -937,6 +1008,9 @@ def test_default_rate_bound_is_twice_the_rate():
         (["--hold-variance", "1e-7"], "hold_variance .* is below min_variance"),  # a hold stiffer than any reference
         (["--namespace", "a/b"], "namespace 'a/b' contains '/'"),  # not a key chunk
         (["--max-rate-factor", "0.5"], r"max_rate_factor must be >= 1 \(the deadline ticks"),  # below the tick rate
+        (["--api-url", "ftp://host"], "api_url must be an http"),  # not HTTP
+        (["--api-url", "http://"], "api_url must be an http"),  # no host
+        (["--state-jump-m", "0"], "state_jump_m must be a positive finite number"),
     ],
 )
 def test_invalid_settings_are_refused(argv, match):
@@ -968,11 +1042,26 @@ def test_environment_fallbacks():
     assert not config.wake_on_input
 
 
+def test_model_training_url_and_token_from_the_environment():
+    env = {"TELEASSIST_API_URL": "http://training:8000", "TELEASSIST_API_TOKEN": "write-token-0123456789"}
+    config = config_from_args(build_parser(environ=env).parse_args([]), environ=env)
+    assert (config.api_url, config.api_token) == ("http://training:8000", "write-token-0123456789")
+    assert "write-token" not in repr(config)
+    env["TELEASSIST_API_READ_TOKEN"] = "read-token-0123456789"  # a read token wins
+    config = config_from_args(build_parser(environ=env).parse_args(["--api-url", "https://x:1"]), environ=env)
+    assert (config.api_url, config.api_token) == ("https://x:1", "read-token-0123456789")
+    config = config_from_args(build_parser(environ={}).parse_args([]), environ={})
+    assert (config.api_url, config.api_token) == (None, None)
+    with pytest.raises(ValueError, match=r"api_token must be visible ASCII") as info:
+        Config(api_token="has a secret space")
+    assert "secret" not in str(info.value)
+
+
 def test_runs_as_a_module_and_stops_cleanly_on_sigterm(zenoh_session_factory, free_port):
     session = zenoh_session_factory(listen=[free_port])
     keys = Keys(f"fusion-cli-{free_port}")
     statuses = Collector(session, keys.fusion_status, FusionStatus)
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=os.pathsep.join((str(REPO / "shared"), str(REPO))))
     process = subprocess.Popen(
         [sys.executable, "-m", "services.assistance_fusion", "--namespace", keys.namespace, "--rate-hz", "200",
          "--no-multicast-scouting", "--connect", f"tcp/127.0.0.1:{free_port}", "--log-level", "WARNING"],

@@ -71,6 +71,7 @@ def build(name, space, rng):
             status_text="joint 3 at its limit",
             reference_seq=41,
             joint_positions=rng.normal(size=7),
+            boot_id="3f2a9c1e",
             **header,
         )
     if name == "TaskFrames":
@@ -1124,3 +1125,14 @@ def test_sequence_gate_refuses_absurd_jumps():
 def test_sequence_gate_validates_restart_gap():
     with pytest.raises(ValueError, match=r"restart_gap must be a non-negative int, got -1"):
         SequenceGate(restart_gap=-1)
+
+
+def test_arm_state_boot_id_is_optional_and_bounded():
+    state = ArmState("planar", [0.1, 0.2, 0.3], [0.0, 0.0, 0.0], boot_id="a" * 64)
+    assert ArmState.decode(state.encode()).boot_id == "a" * 64
+    data = msgpack.unpackb(state.encode())
+    del data["boot_id"]  # an older sender
+    assert ArmState.decode(msgpack.packb(data)).boot_id == ""
+    data["boot_id"] = "a" * 65
+    with pytest.raises(MessageError, match=r"ArmState\.boot_id: expected str of at most 64 characters"):
+        ArmState.decode(msgpack.packb(data))
