@@ -134,6 +134,9 @@ DEGRADED_AFTER_OVERRUN_S = 5.0
 SETTLE_TOLERANCE = 1e-4
 SETTLE_MAX_S = 10.0
 
+#: A ``FrameCommand`` that puts a task frame further than this from the world origin is refused, in m.
+MAX_FRAME_DISTANCE_M = 10.0
+
 #: Loop counters, all reported by the health queryable (with the hand-over counters of the three subscriptions,
 #: prefixed ``references_``, ``mode_commands_`` and ``frame_commands_``: ``received``, ``accepted``,
 #: ``rejected``, ``duplicates``, ``out_of_order``, ``restarts``, ``ignored``, ``callback_errors``).
@@ -166,6 +169,7 @@ COUNTER_NAMES = (
     "frame_commands_failed",  # accepted but refused by the robot (e.g. out of reach)
     "frame_commands_unknown_frame",  # also in frame_commands_rejected
     "frame_commands_wrong_space",  # also in frame_commands_rejected
+    "frame_commands_far",  # a frame further than MAX_FRAME_DISTANCE_M from the origin (also in frame_commands_rejected)
     "states_published",
     "frames_published",
     "publish_errors",
@@ -532,6 +536,14 @@ class ArmSimulation:
             self.counters.increment("frame_commands_unknown_frame")
             raise ValueError(
                 f"FrameCommand.name: expected one of {', '.join(map(repr, self.frame_names))}, got {message.name!r}"
+            )
+        n_position = 2 if message.space == "planar" else 3 if message.space == "pose" else len(message.pose)
+        distance = float(np.linalg.norm(message.pose[:n_position]))
+        if not distance <= MAX_FRAME_DISTANCE_M:
+            self.counters.increment("frame_commands_far")
+            raise ValueError(
+                f"FrameCommand.pose: the frame {distance:.3g} m from the world origin, further than "
+                f"{MAX_FRAME_DISTANCE_M:g} m"
             )
 
     # -- one tick ----------------------------------------------------------------------------------------------

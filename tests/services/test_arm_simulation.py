@@ -588,9 +588,11 @@ def test_frame_commands_move_the_surface_and_bad_ones_are_counted(start_arm):
     assert moved.names == ["surface"]
     arm.send_frame("planar", "start", [0.5, 0.5, 0.0])  # unknown frame
     arm.send_frame("pose", "surface", [0.3, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # wrong space
-    counters = arm.wait_counter("frame_commands_rejected", 2)
+    arm.send_frame("planar", "surface", [1e300, 0.0, 0.0])  # far away
+    counters = arm.wait_counter("frame_commands_rejected", 3)
     assert counters["frame_commands_unknown_frame"] == counters["frame_commands_wrong_space"] == 1
-    assert counters["frame_commands_applied"] == 1 and counters["frame_commands_received"] == 3
+    assert counters["frame_commands_far"] == 1
+    assert counters["frame_commands_applied"] == 1 and counters["frame_commands_received"] == 4
     frames = arm.frames.collect(0.05)
     assert frames and all(np.allclose(f.poses[0], [0.2, 0.1, -0.5], rtol=0, atol=1e-12) for f in frames)
     arm.stop()
