@@ -93,7 +93,7 @@ def test_killed_fusion_means_the_arm_holds_and_a_restart_recovers_the_model(tmp_
                 drift = np.linalg.norm(np.array(states.peek()[0].pose)[:2] - resting[:2])
                 assert drift < 1e-4, f"drifted {drift} m while holding"
 
-                # Restart it: it recovers the active model over Zenoh and assistance resumes.
+                # Restart it: it recovers the active model from model-training (REST) and assistance resumes.
                 references.clear()
                 group.processes.remove(processes["assistance-fusion"])
                 group.start("assistance-fusion", MODULES["assistance-fusion"], commands["assistance-fusion"])
