@@ -136,6 +136,7 @@ class Harness:
 
     def __init__(self, session: zenoh.Session, port: int, **overrides):
         self.session = session
+        self.port = port
         self.keys = Keys(f"test-{port}")
         self.states = Collector(session, self.keys.arm_state, ArmState)
         self.frames = Collector(session, self.keys.task_frames, TaskFrames)
@@ -482,6 +483,29 @@ def test_tracks_a_reference_stream_to_its_pose(start_arm):
     applied = [s.reference_seq for s in arm.states.since(0)]
     assert applied == sorted(applied)
     assert counters["effort_limited_ticks"] == counters["joint_bound_ticks"] == 0
+    arm.stop()
+
+
+def test_another_session_cannot_capture_the_reference_stream(start_arm, zenoh_session_factory):
+    # The stream's owner tracks its target; a second session sends valid references elsewhere, one with a seq jump
+    # of 1e12: they are dropped as foreign while the owner's keep coming, and the owner's stream goes on.
+    arm = start_arm()
+    target = np.array([0.15, -0.1, 0.5])
+    stream = ReferenceStream(arm, target, K_TRACK, D_TRACK)
+    intruder = publisher_latest(zenoh_session_factory(connect=[arm.port]), arm.keys.reference)
+    try:
+        assert wait_for_subscribers(intruder, WAIT_S)
+        arm.states.wait_for(lambda s: s.reference_seq >= 0, "the owner's references applied")
+        elsewhere = Reference("planar", np.array([0.1, 0.1, 0.5]), K_TRACK, D_TRACK, np.ones(3))
+        for seq in (stream.last_seq + 10**12, 0, stream.last_seq + 1, 10**12 + 1):
+            elsewhere.seq = seq
+            intruder.put(elsewhere.encode())
+        counters = arm.wait_counter("references_foreign", 4)
+        settled = arm.states.wait_for(lambda s: max(planar_error(s, target)) < 1e-3, "the probe at the owner's target")
+        assert settled.reference_seq > 0 and counters["references_takeovers"] == 0
+    finally:
+        stream.stop()
+    assert max(s.reference_seq for s in arm.states.since(0)) <= stream.last_seq  # only the owner's were applied
     arm.stop()
 
 
