@@ -49,6 +49,7 @@ import dataclasses
 import logging
 import math
 import os
+import secrets
 import signal
 import socket
 import struct
@@ -59,6 +60,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import httpx
 import numpy as np
 import zenoh
 
@@ -67,7 +69,6 @@ from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick
 from teleassist.demonstrations import local_data
 from teleassist.keys import Keys
 from teleassist.messages import (
-    ActiveModel,
     ArmState,
     FusionStatus,
     Health,
@@ -82,9 +83,7 @@ from teleassist.tpgmm import TPGMM
 from teleassist.transport import (
     ZenohOptions,
     publisher_latest,
-    publisher_reliable,
     query_latest,
-    wait_for_subscribers,
     zenoh_config,
 )
 
@@ -438,15 +437,20 @@ def train_model(space: StateSpace) -> TaskModel:
     )
 
 
-def activate(session: zenoh.Session, keys: Keys, task: TaskModel, statuses: list[FusionStatus]) -> None:
-    """Announce ``task`` on ``keys.active_model`` (reliable) and wait until the fusion says it is active."""
-    publisher = publisher_reliable(session, keys.active_model)
-    try:
-        wait_until(lambda: wait_for_subscribers(publisher, 0.1), "the fusion's ActiveModel subscriber")
-        publisher.put(ActiveModel.from_document(task.model_id, task.version, task_model_to_json(task)).encode())
-        wait_until(lambda: any(s.model_id == task.model_id for s in statuses[-3:]), f"{task.model_id} to be active")
-    finally:
-        publisher.undeclare()
+def activate(api_url: str, token: str, keys: Keys, task: TaskModel, statuses: list[FusionStatus]) -> None:
+    """Make ``task`` the active model in model-training (REST) and wait until the fusion says it is active."""
+
+    def up() -> bool:
+        try:
+            return httpx.get(f"{api_url}/healthz", timeout=2.0).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    wait_until(up, "model-training's REST API")
+    response = httpx.put(f"{api_url}/api/v1/robots/{keys.namespace}/active-model", timeout=10.0,
+                         headers={"Authorization": f"Bearer {token}"}, json={"model_id": task.model_id})
+    response.raise_for_status()
+    wait_until(lambda: any(s.model_id == task.model_id for s in statuses[-3:]), f"{task.model_id} to be active")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -659,7 +663,10 @@ def main(args: argparse.Namespace) -> int:
     keys, raw_keys = Keys(namespace), Keys(f"{namespace}-raw")
     log_dir = Path(tempfile.mkdtemp(prefix="bench-latency-"))
     # The children run this tree's services and library (also when the installed teleassist is another tree's).
-    group = ProcessGroup(log_dir, env={"PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "shared")])})
+    token = secrets.token_urlsafe(24)
+    api_url = f"http://127.0.0.1:{free_port()}"
+    group = ProcessGroup(log_dir, env={"PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "shared")]),
+                                       "TELEASSIST_API_TOKEN": token})
     load = os.getloadavg()
     command_size = len(command_payloads("pose", np.array([0, 0, 0, 1.0, 0, 0, 0]), 1, 0)[0])
     reference_size = len(Reference("pose", np.array([0, 0, 0, 1.0, 0, 0, 0]), np.eye(6), np.eye(6), np.zeros(6),
@@ -671,6 +678,12 @@ def main(args: argparse.Namespace) -> int:
         group.start("echo", "bench.bench_latency",
                     ["--child", "echo", *child_flags(raw_keys.namespace, endpoint, args.mode)])
         models = {"planar": train_model(PLANAR), "pose": train_model(POSE)}  # while the children start
+        for task in models.values():  # model-training serves them; the fusion fetches them from there
+            (log_dir / "models" / task.model_id).mkdir(parents=True)
+            (log_dir / "models" / task.model_id / f"v{task.version}.json").write_bytes(task_model_to_json(task))
+        group.start("model-training", "services.model_training",
+                    [*child_flags(namespace, endpoint, args.mode), "--port", api_url.rsplit(":", 1)[1],
+                     "--models-dir", str(log_dir / "models"), "--data-dir", str(log_dir / "data")])
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:
             try:
@@ -712,11 +725,12 @@ def main(args: argparse.Namespace) -> int:
             status_sub = session.declare_subscriber(
                 keys.fusion_status, lambda s: statuses.append(FusionStatus.decode(s.payload.to_bytes())))
             flags = child_flags(namespace, endpoint, args.mode)
-            group.start("assistance-fusion", "services.assistance_fusion", flags)
+            fusion_flags = [*flags, "--api-url", api_url]
+            group.start("assistance-fusion", "services.assistance_fusion", fusion_flags)
             group.start("arm-simulation", "services.arm_simulation", [*flags, "--robot", "planar"])
             wait_healthy(session, keys, "assistance-fusion", group)
             wait_healthy(session, keys, "arm-simulation", group)
-            activate(session, keys, models["planar"], statuses)
+            activate(api_url, token, keys, models["planar"], statuses)
             seq = 0
             run = services_run("planar model, arm-simulation --robot planar", session, keys, "planar", args.n,
                                seq, arm=True, group=group)
@@ -725,15 +739,16 @@ def main(args: argparse.Namespace) -> int:
 
             if args.fixed_tick:
                 stop_child(group, "assistance-fusion")
-                group.start("assistance-fusion-fixed", "services.assistance_fusion", [*flags, "--no-wake-on-input"])
+                group.start("assistance-fusion-fixed", "services.assistance_fusion",
+                            [*fusion_flags, "--no-wake-on-input"])
                 wait_healthy(session, keys, "assistance-fusion", group)
-                activate(session, keys, models["planar"], statuses)
+                activate(api_url, token, keys, models["planar"], statuses)
                 run = services_run("planar model, fusion on its fixed tick (--no-wake-on-input)", session, keys,
                                    "planar", args.n, seq, arm=True, group=group)
                 results.append((run.label, report_run(table, run)))
                 seq += args.n + 1000
                 stop_child(group, "assistance-fusion-fixed")
-                group.start("assistance-fusion", "services.assistance_fusion", flags)
+                group.start("assistance-fusion", "services.assistance_fusion", fusion_flags)
                 wait_healthy(session, keys, "assistance-fusion", group)
 
             stop_child(group, "arm-simulation")
@@ -752,7 +767,7 @@ def main(args: argparse.Namespace) -> int:
             if arm_mode == "feeder":
                 group.start("feeder", "bench.bench_latency",
                             ["--child", "feeder", *flags])
-            activate(session, keys, models["pose"], statuses)
+            activate(api_url, token, keys, models["pose"], statuses)
             label = "pose model, " + ("arm-simulation --robot baxter" if arm_mode == "baxter"
                                       else "still arm states from a feeder process")
             run = services_run(label, session, keys, "pose", args.n, seq, arm=arm_mode == "baxter", group=group)

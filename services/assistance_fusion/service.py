@@ -436,7 +436,7 @@ class ModelLoader:
             self._cond.notify()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
-        if self.source is not None:
+        if self.source is not None and not self._thread.is_alive():
             self.source.close()
 
     # ---- loader thread --------------------------------------------------------------------------------------

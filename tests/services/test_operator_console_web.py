@@ -259,7 +259,8 @@ def start_common(services: Services, robot: str, model: str, web_port: int, api_
     shutil.copytree(REPO / "models", tmp_path / "models")
     services.start("arm-simulation", "services.arm_simulation", "--robot", robot, *ARM_ARGS,
                    *([f"--surface={surface}"] if surface else []))
-    services.start("assistance-fusion", "services.assistance_fusion", *FUSION_ARGS)
+    services.start("assistance-fusion", "services.assistance_fusion", *FUSION_ARGS, "--api-url",
+                   f"http://127.0.0.1:{api_port}")
     services.start("model-training", "services.model_training", "--port", str(api_port), "--models-dir",
                    str(tmp_path / "models"), "--data-dir", str(tmp_path / "data"), "--default-active-model", model)
     services.start("operator-console", "services.operator_console", "--web", "--web-port", str(web_port),
