@@ -198,9 +198,10 @@ class Config:
         Age (receiver's clock, in s) beyond which the arm state, the operator command and the task frames are
         stale.
     state_jump_m : float
-        Largest distance between two consecutive arm states (position in m, orientation in rad): a larger jump, or
-        a change of ``ArmState.boot_id``, is a discontinuity (a restarted arm), and the fusion holds
-        (``STATE_DISCONTINUITY``) until the operator lets go and engages again.
+        Largest distance between two consecutive arm states (position in m, orientation in rad) beyond what the
+        arm's reported speed covers between their arrivals: a larger jump, or a change of ``ArmState.boot_id``, is a
+        discontinuity (a restarted arm), and the fusion holds (``STATE_DISCONTINUITY``) until the operator lets go
+        and engages again.
     hold_variance : float
         Variance of the hold covariance ``hold_variance * I`` whose LQR gains hold the arm, in m^2 / rad^2.
     control_dt_s : float
@@ -696,7 +697,7 @@ class FusionLoop:
         if item is not None:
             previous = self._state
             if previous is not None:
-                self._check_continuity(previous[0], item[0])
+                self._check_continuity(previous, item)
             self._state = item
         item = self.frames.take()
         if item is not None:
@@ -716,8 +717,11 @@ class FusionLoop:
             self.counters.increment("models_loaded")
             logger.info("task model %s v%d active (%s)", loaded.model_id, loaded.version, update.origin)
 
-    def _check_continuity(self, previous: ArmState, state: ArmState) -> None:
-        """Latch a discontinuity if ``state`` does not follow ``previous`` (another boot of the arm, or a jump)."""
+    def _check_continuity(self, previous_item: tuple[ArmState, float], item: tuple[ArmState, float]) -> None:
+        """Latch a discontinuity if the state of ``item`` does not follow the previous one: another boot of the arm,
+        or a jump of more than ``state_jump_m`` beyond what the arm's speed covers between their arrivals (twice the
+        larger of the two speeds: a state that arrives late after a fast move is no discontinuity)."""
+        previous, state = previous_item[0], item[0]
         if state.boot_id != previous.boot_id:
             why = f"the arm restarted (boot id {previous.boot_id or '-'} -> {state.boot_id or '-'})"
         elif state.space != previous.space:
@@ -726,7 +730,12 @@ class FusionLoop:
             jump = state_jump(state.space, previous.pose, state.pose)
             if jump <= self.config.state_jump_m:
                 return
-            why = f"the arm's state jumped by {jump:.3g} (more than {self.config.state_jump_m:g})"
+            speed = max(math.sqrt(float(previous.velocity @ previous.velocity)),
+                        math.sqrt(float(state.velocity @ state.velocity)))
+            allowed = self.config.state_jump_m + 2.0 * speed * max(0.0, item[1] - previous_item[1])
+            if jump <= allowed:
+                return
+            why = f"the arm's state jumped by {jump:.3g} (more than {allowed:.3g})"
         self.counters.increment("state_discontinuities")
         self._latch = None  # hold where the arm is now, not where the previous one was
         self._discontinuity = f"holding: {why}; release and engage again to go on"

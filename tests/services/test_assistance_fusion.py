@@ -696,8 +696,9 @@ def test_a_discontinuity_of_the_arm_state_holds_until_the_operator_engages_again
     h.feeder.set("state", before)
     first = h.feeder.set("command", command([0.12, 0.2, ANGLE]))
     h.reference(lambda r: r.status == StatusCode.NO_MODEL and r.command_seq >= first, "passthrough")
-    # Smooth motion, across the angle's wrap-around too, is no discontinuity.
-    for state in (arm_state([0.11, 0.2, -ANGLE], boot_id="boot-1"), before):
+    # Smooth motion, across the angle's wrap-around too, is no discontinuity; nor is a step the arm's speed covers.
+    fast = ArmState("planar", np.array([0.2, 0.2, ANGLE]), np.array([60.0, 0.0, 0.0]), boot_id="boot-1")
+    for state in (arm_state([0.11, 0.2, -ANGLE], boot_id="boot-1"), before, fast, before):
         first_state = h.feeder.set("state", state)
         h.reference(lambda r, s=first_state: r.state_seq >= s and r.status == StatusCode.NO_MODEL, "a smooth step")
     assert h.status(lambda s: True, "a status").counters["state_discontinuities"] == 0
