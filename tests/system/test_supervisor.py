@@ -548,7 +548,8 @@ def test_up_the_arm_resumes_at_its_bounded_speed_after_a_restart(up_factory: Cal
     - the fusion: the arm holds while it is down; the operator moves 5 cm meanwhile, and the arm resumes toward
       the new reference;
     - the arm-simulation (the operator moved 5 cm first, and the arm followed): the restarted one starts at its
-      home, 5 cm from where the reference holds it, and does not race there.
+      home, 5 cm from where the reference holds it; the fusion holds it there (another boot of the arm) until the
+      operator lets go and engages again, and then it does not race there.
     """
     up = up_factory("--no-console")
     up.wait_up()
@@ -559,13 +560,16 @@ def test_up_the_arm_resumes_at_its_bounded_speed_after_a_restart(up_factory: Cal
         start = np.array(watch.states_since(0.0)[-1][1].pose)
         publisher = publisher_latest(session, KEYS.operator_command)
         offset = np.zeros(3)
+        engaged = threading.Event()
+        engaged.set()
         stop = threading.Event()
 
         def operate() -> None:
             seq = 0
             while not stop.is_set():
                 publisher.put(OperatorCommand(seq=seq, space="planar", pose=start + offset,
-                                              covariance=np.eye(3) * 1e-2, enabled=True, source="test").encode())
+                                              covariance=np.eye(3) * 1e-2, enabled=engaged.is_set(),
+                                              source="test").encode())
                 seq += 1
                 time.sleep(0.01)
 
@@ -587,6 +591,13 @@ def test_up_the_arm_resumes_at_its_bounded_speed_after_a_restart(up_factory: Cal
             wait_until(lambda: watch.is_alive(victim), BACK_TIMEOUT_S, f"{victim}'s token back")
             back_at = time.monotonic()
             time.sleep(1.0)
+            if victim == "arm-simulation":  # held where the new arm is until the operator engages again
+                held = watch.states_since(back_at + 0.5)
+                moved = max(float(np.linalg.norm(s.pose[:2] - held[0][1].pose[:2])) for _, s in held)
+                assert moved < 3e-3, f"the restarted arm moved {moved * 1e3:.1f} mm before the operator re-engaged"
+                engaged.clear()
+                time.sleep(0.3)
+                engaged.set()
             settled(watch, f"the arm to rest after {victim} restarted")
             if victim == "assistance-fusion":
                 during = watch.states_since(killed_at)
