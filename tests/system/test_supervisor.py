@@ -29,10 +29,11 @@ import zenoh
 
 from services.arm_simulation.service import Config as ArmConfig
 from services.launcher import ProcessGroup, RestartPolicy, Supervisor, check_ports_free, describe_exit
+from services.zenoh_router.credentials import client_options
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, OperatorCommand, StatusCode
 from teleassist.robots import make_robot
-from teleassist.transport import publisher_latest
+from teleassist.transport import publisher_latest, zenoh_config
 
 REPO = Path(__file__).resolve().parents[2]
 KEYS = Keys("default")
@@ -389,10 +390,11 @@ def up_factory(tmp_path: Path, free_port_factory: Callable[[], int]) -> Iterator
         up.cleanup()
 
 
-def client_session(router_port: int) -> zenoh.Session:
-    settings = {"mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{router_port}"]},
-                "scouting": {"multicast": {"enabled": False}, "delay": 0}}
-    return zenoh.open(zenoh.Config.from_json5(json.dumps(settings)))
+def client_session(up: Up) -> zenoh.Session:
+    """A client of ``up``'s router, logged in as the operator console (the router admits logins only): it may watch
+    the arm and put operator commands."""
+    options = client_options(up.workdir / "security", "operator-console", f"tcp/127.0.0.1:{up.router_port}")
+    return zenoh.open(zenoh_config(options))
 
 
 class Watch:
@@ -452,7 +454,7 @@ def test_up_restarts_every_killed_service_within_seconds_and_the_arm_holds_meanw
     assert not (up.workdir.parent / "second").exists()  # it started nothing
     assert all(alive(pid) for pid in up.all_pids()) and "exited" not in up.output()  # the first stack runs on
     back_s, restarted_s = {}, {}
-    with client_session(up.router_port) as session:
+    with client_session(up) as session:
         watch = Watch(session)
         wait_until(lambda: all(watch.is_alive(s) for s in SERVICES), 10, "every service's token")
         wait_until(lambda: len(watch.states_since(time.monotonic() - 0.5)) > 10, 10, "the arm's state")
@@ -554,7 +556,7 @@ def test_up_the_arm_resumes_at_its_bounded_speed_after_a_restart(up_factory: Cal
     up = up_factory("--no-console")
     up.wait_up()
     bound = resume_speed_m_s()
-    with client_session(up.router_port) as session:
+    with client_session(up) as session:
         watch = Watch(session)
         wait_until(lambda: len(watch.states_since(time.monotonic() - 0.5)) > 10, 10, "the arm's state")
         start = np.array(watch.states_since(0.0)[-1][1].pose)
@@ -628,7 +630,7 @@ def test_up_a_service_that_keeps_dying_is_retried_with_a_growing_delay_and_the_o
     up = up_factory()
     up.wait_up()
     before = up.pids()
-    with client_session(up.router_port) as session:
+    with client_session(up) as session:
         watch = Watch(session)
         wait_until(lambda: all(watch.is_alive(s) for s in SERVICES), 10, "every service's token")
         port_holder = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
