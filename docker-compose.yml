@@ -41,7 +41,11 @@ services:
     <<: *service
     command: ["python", "-m", "services.assistance_fusion", "--namespace", "default", "--mode", "client",
               "--connect", "tls/zenoh:7447", "--no-multicast-scouting", "--credentials",
-              "/secrets/assistance-fusion/credentials", "--tls-root-ca", "/secrets/assistance-fusion/ca.pem"]
+              "/secrets/assistance-fusion/credentials", "--tls-root-ca", "/secrets/assistance-fusion/ca.pem",
+              "--api-url", "http://model-training:8000"]
+    environment:
+      <<: *environment
+      TELEASSIST_API_TOKEN: ${TELEASSIST_API_TOKEN:?set TELEASSIST_API_TOKEN to a secret of 16 characters or more}
     volumes:
       - ./secrets/assistance-fusion:/secrets/assistance-fusion:ro
 

@@ -53,7 +53,9 @@ from scipy.linalg import lapack
 __all__ = [
     "ARM_MODES",
     "HEALTH_STATUSES",
+    "MAX_BOOT_ID_LENGTH",
     "MAX_EUCLIDEAN_DIM",
+    "MAX_SEQ_JUMP",
     "MESSAGE_TYPES",
     "SCHEMA_VERSION",
     "STATUS_TEXT",
@@ -79,6 +81,9 @@ SCHEMA_VERSION = 1
 
 #: Largest ``n`` accepted in an ``"euclidean-<n>"`` state space.
 MAX_EUCLIDEAN_DIM = 1024
+
+#: Longest accepted ``ArmState.boot_id``.
+MAX_BOOT_ID_LENGTH = 64
 
 #: Arm modes: follow the reference (``track``), gravity-compensated and compliant (``free``), keep the current
 #: pose (``hold``).
@@ -127,6 +132,8 @@ class StatusCode(IntEnum):
     OPERATOR_PAUSED = 105
     STALE_STATE = 106
     MODEL_ERROR = 107
+    REFERENCE_REFUSED = 108
+    STATE_DISCONTINUITY = 109
 
 
 #: Short description of each :class:`StatusCode`.
@@ -146,6 +153,8 @@ STATUS_TEXT: dict[StatusCode, str] = {
     StatusCode.OPERATOR_PAUSED: "operator released the dead-man switch",
     StatusCode.STALE_STATE: "holding: no fresh arm state",
     StatusCode.MODEL_ERROR: "the task model failed: operator input passed through",
+    StatusCode.REFERENCE_REFUSED: "holding: a reference was refused or its step undone",
+    StatusCode.STATE_DISCONTINUITY: "holding: the arm's state jumped (a restarted arm?); re-engage to go on",
 }
 
 _STATUS_BY_VALUE: dict[int, StatusCode] = {int(code): code for code in StatusCode}
@@ -302,6 +311,12 @@ class _Reader:
         value = self.data.get(name, _ABSENT)
         if type(value) is not str or (nonempty and not value):
             self.fail(name, "non-empty str" if nonempty else "str", value)
+        return value
+
+    def short_text(self, name: str, max_length: int) -> str:
+        value = self.data.get(name, _ABSENT)
+        if type(value) is not str or len(value) > max_length:
+            self.fail(name, f"str of at most {max_length} characters", value)
         return value
 
     def choice(self, name: str, choices: tuple[str, ...]) -> str:
@@ -701,6 +716,9 @@ class ArmState(Message):
         ``seq`` of the last ``Reference`` applied, -1 if none.
     joint_positions : ndarray of shape (n_q,), default=empty
         Joint positions in rad (may be empty); the joint names are not sent.
+    boot_id : str, default=""
+        Identifier of the arm's run, new at every start (at most :data:`MAX_BOOT_ID_LENGTH` characters; ""
+        if unknown, and when the field is missing): a receiver that sees it change knows the arm restarted.
     """
 
     space: str
@@ -711,6 +729,7 @@ class ArmState(Message):
     status_text: str = ""
     reference_seq: int = -1
     joint_positions: np.ndarray = field(default_factory=_empty)
+    boot_id: str = ""
 
     def _put_fields(self, data: dict) -> None:
         n_ambient, n_tangent = space_dims(self.space)
@@ -723,6 +742,7 @@ class ArmState(Message):
         data["status_text"] = self.status_text
         data["reference_seq"] = int(self.reference_seq)
         data["joint_positions"] = _bin(name, "joint_positions", self.joint_positions, None)
+        data["boot_id"] = self.boot_id
 
     @classmethod
     def _from_reader(cls, r: _Reader, header: dict) -> Self:
@@ -741,6 +761,7 @@ class ArmState(Message):
             status_text=r.text("status_text"),
             reference_seq=r.integer("reference_seq", -1, _UINT64_MAX),
             joint_positions=joint_positions,
+            boot_id=r.short_text("boot_id", MAX_BOOT_ID_LENGTH) if "boot_id" in r.data else "",
             **header,
         )
 
@@ -964,18 +985,23 @@ _SHA256_HEX = re.compile(r"[0-9a-fA-F]{64}")
 
 @dataclass(eq=False)
 class ActiveModel(Message):
-    """The active task model, with the model file's content.
+    """Announcement of the active task model: which model, and the digest of its file.
+
+    An announcement is a hint, not a trusted source: assistance-fusion takes only ``model_id``, ``model_version``,
+    ``sha256`` and ``stamp_ns`` from it, checks them with model-training's REST API and fetches the file from there
+    (whoever can put on the key could otherwise hand the arm a crafted model). ``document`` may still carry the
+    file, for other listeners.
 
     Parameters
     ----------
     model_id : str, default=""
-        Identifier of the model, "" if none.
+        Identifier of the model; "" means "no active model" (then ``sha256`` must be "").
     model_version : int, default=0
         Version, 0 if none.
     sha256 : str, default=""
-        Hex SHA-256 of ``document`` (64 characters), or "" (no check). Decode verifies it.
+        Hex SHA-256 of the model file's bytes (64 characters), as model-training gives it; or "".
     document : bytes, default=b""
-        The model file's bytes; empty means "no active model" (then ``sha256`` must be "").
+        The model file's bytes, or empty. When both are given, decode verifies ``sha256`` against it.
 
     See Also
     --------
@@ -1004,12 +1030,12 @@ class ActiveModel(Message):
         model_id = r.text("model_id")
         model_version = r.integer("model_version", 0, _INT64_MAX)
         sha256 = r.text("sha256")
-        document = r.binary("document")
+        document = r.binary("document") if "document" in r.data else b""
         if sha256 and not _SHA256_HEX.fullmatch(sha256):
             _fail(r.message, "sha256", "'' or 64 hex digits", _describe(sha256))
-        if sha256 and not document:
-            _fail(r.message, "sha256", "'' when document is empty (no active model)", _describe(sha256))
-        if sha256 and hashlib.sha256(document).hexdigest() != sha256.lower():
+        if sha256 and not model_id:
+            _fail(r.message, "sha256", "'' when model_id is empty (no active model)", _describe(sha256))
+        if sha256 and document and hashlib.sha256(document).hexdigest() != sha256.lower():
             _fail(
                 r.message,
                 "document",
@@ -1079,38 +1105,50 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
 # Sequence numbers
 # ----------------------------------------------------------------------------------------------------------
 
+#: Largest forward step of a stream's ``seq`` that :class:`SequenceGate` accepts: 100 s of lost messages at 1 kHz.
+#: (A silence resets a stream in :class:`~teleassist.transport.LatestSlot` long before that.)
+MAX_SEQ_JUMP = 100_000
+
 
 class SequenceGate:
-    """Keep messages in order per stream: pass new sequence numbers, drop old and repeated ones.
+    """Keep messages in order per stream: pass new sequence numbers, drop old, repeated and absurd ones.
 
-    A message is *new* when its ``seq`` is larger than the last one passed on its stream. A duplicate
-    (``seq == last``) or an out-of-order message (``last - restart_gap <= seq < last``) is dropped and
-    counted. A much smaller ``seq`` (``seq < last - restart_gap``), or ``seq == 0``, means the sender
-    restarted: it is passed and counted as a restart. Pure bookkeeping, no I/O, not thread-safe (guard it
-    with the caller's lock).
+    A message is *new* when its ``seq`` is larger than the last one passed on its stream, by at most
+    ``max_jump``. A duplicate (``seq == last``) or an out-of-order message (``last - restart_gap <= seq < last``) is
+    dropped and counted. A much smaller ``seq`` (``seq < last - restart_gap``), or ``seq == 0``, means the sender
+    restarted: it is passed and counted as a restart. A jump forward by more than ``max_jump`` (``1e12`` where the
+    stream was at 100) is no sender's next message: it is dropped and counted, and the stream's last ``seq`` stays,
+    so that such a message cannot make the sender's own next ones look late. Pure bookkeeping, no I/O, not
+    thread-safe (guard it with the caller's lock).
 
     Parameters
     ----------
     restart_gap : int, default=1000
         How far back a ``seq`` must jump to count as a sender restart rather than a late message.
+    max_jump : int, default=MAX_SEQ_JUMP
+        Largest forward step of ``seq`` accepted on a stream (lost messages in between).
 
     Attributes
     ----------
     last_seq_ : dict
         Last passed ``seq`` per stream.
-    n_accepted_, n_duplicates_, n_out_of_order_, n_restarts_ : int
+    n_accepted_, n_duplicates_, n_out_of_order_, n_restarts_, n_jumps_ : int
         Counts since construction (restarts are also counted as accepted).
     """
 
-    def __init__(self, restart_gap: int = 1000) -> None:
+    def __init__(self, restart_gap: int = 1000, max_jump: int = MAX_SEQ_JUMP) -> None:
         if type(restart_gap) is not int or restart_gap < 0:
             raise ValueError(f"restart_gap must be a non-negative int, got {restart_gap!r}")
+        if type(max_jump) is not int or max_jump < 1:
+            raise ValueError(f"max_jump must be a positive int, got {max_jump!r}")
         self.restart_gap = restart_gap
+        self.max_jump = max_jump
         self.last_seq_: dict[Hashable, int] = {}
         self.n_accepted_ = 0
         self.n_duplicates_ = 0
         self.n_out_of_order_ = 0
         self.n_restarts_ = 0
+        self.n_jumps_ = 0
 
     def accept(self, seq: int, stream: Hashable = "") -> bool:
         """Whether a message with ``seq`` on ``stream`` is new; records it if so.
@@ -1128,8 +1166,12 @@ class SequenceGate:
             True to use the message, False to drop it.
         """
         last = self.last_seq_.get(stream)
-        if last is None or seq > last:
+        if last is None:
             pass
+        elif seq > last:
+            if seq - last > self.max_jump:
+                self.n_jumps_ += 1
+                return False
         elif seq == last:
             self.n_duplicates_ += 1
             return False
@@ -1150,10 +1192,11 @@ class SequenceGate:
             self.last_seq_.pop(stream, None)
 
     def counts(self) -> dict[str, int]:
-        """The counts as a dict: ``accepted``, ``duplicates``, ``out_of_order``, ``restarts``."""
+        """The counts as a dict: ``accepted``, ``duplicates``, ``out_of_order``, ``restarts``, ``jumps``."""
         return {
             "accepted": self.n_accepted_,
             "duplicates": self.n_duplicates_,
             "out_of_order": self.n_out_of_order_,
             "restarts": self.n_restarts_,
+            "jumps": self.n_jumps_,
         }

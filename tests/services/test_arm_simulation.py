@@ -136,6 +136,7 @@ class Harness:
 
     def __init__(self, session: zenoh.Session, port: int, **overrides):
         self.session = session
+        self.port = port
         self.keys = Keys(f"test-{port}")
         self.states = Collector(session, self.keys.arm_state, ArmState)
         self.frames = Collector(session, self.keys.task_frames, TaskFrames)
@@ -424,6 +425,14 @@ def test_publishes_state_and_frames_at_the_configured_rates(start_arm, state_rat
     assert arm.stop() == 0
 
 
+def test_every_start_has_its_own_boot_id(start_arm):
+    first, second = start_arm(), start_arm()
+    boot_ids = {first.first_state.boot_id, second.first_state.boot_id}
+    assert len(boot_ids) == 2 and all(len(b) == 16 for b in boot_ids), boot_ids
+    later = first.states.wait_for(lambda s: s.seq > first.first_state.seq + 5, "more states")
+    assert later.boot_id == first.first_state.boot_id  # one run, one boot id
+
+
 def test_holds_still_without_a_reference_and_reports_holding(start_arm):
     arm = start_arm(surface=(0.1, -0.2, 0.3))
     assert arm.first_state.space == "planar" and arm.first_state.mode == "track"
@@ -477,11 +486,35 @@ def test_tracks_a_reference_stream_to_its_pose(start_arm):
     arm.stop()
 
 
+def test_another_session_cannot_capture_the_reference_stream(start_arm, zenoh_session_factory):
+    # The stream's owner tracks its target; a second session sends valid references elsewhere, one with a seq jump
+    # of 1e12: they are dropped as foreign while the owner's keep coming, and the owner's stream goes on.
+    arm = start_arm()
+    target = np.array([0.15, -0.1, 0.5])
+    stream = ReferenceStream(arm, target, K_TRACK, D_TRACK)
+    intruder = publisher_latest(zenoh_session_factory(connect=[arm.port]), arm.keys.reference)
+    try:
+        assert wait_for_subscribers(intruder, WAIT_S)
+        arm.states.wait_for(lambda s: s.reference_seq >= 0, "the owner's references applied")
+        elsewhere = Reference("planar", np.array([0.1, 0.1, 0.5]), K_TRACK, D_TRACK, np.ones(3))
+        for seq in (stream.last_seq + 10**12, 0, stream.last_seq + 1, 10**12 + 1):
+            elsewhere.seq = seq
+            intruder.put(elsewhere.encode())
+        counters = arm.wait_counter("references_foreign", 4)
+        settled = arm.states.wait_for(lambda s: max(planar_error(s, target)) < 1e-3, "the probe at the owner's target")
+        assert settled.reference_seq > 0 and counters["references_takeovers"] == 0
+    finally:
+        stream.stop()
+    assert max(s.reference_seq for s in arm.states.since(0)) <= stream.last_seq  # only the owner's were applied
+    arm.stop()
+
+
 def test_a_reference_is_applied_by_the_next_tick_and_named_by_the_state_after_it(start_arm):
     # References sent one at a time, each once a state named the one before. The first state naming reference k
     # must be exactly one physics step, with reference k, from the state published just before it (an independent
-    # planar probe replays that step), and the arm counts one wait and one reflection per reference.
-    arm = start_arm()
+    # planar probe replays that step), and the arm counts one wait and one reflection per reference. The resume ramp
+    # (tested in test_control_path_safety.py) is made faster than any of these steps: the targets are tracked as sent.
+    arm = start_arm(resume_speed_m_s=1e3, resume_angular_speed_rad_s=1e3)
     dt = 1.0 / arm.config.rate_hz
     replay = make_robot("planar")
     n_references, n_replayed = 12, 0
@@ -507,8 +540,11 @@ def test_a_reference_is_applied_by_the_next_tick_and_named_by_the_state_after_it
     arm.stop()
 
 
+FAST_RESUME = {"resume_speed_m_s": 1e3, "resume_angular_speed_rad_s": 1e3}  # no ramp worth the name
+
+
 def test_limits_met_while_tracking_are_reported(start_arm):
-    arm = start_arm(state_rate_hz=500.0)
+    arm = start_arm(state_rate_hz=500.0, **FAST_RESUME)
     # 1e4 1/s^2 on 0.4 m asks for 4 kN against the 50 N bound; then the 1 m/s speed bound is reached.
     stream = ReferenceStream(arm, [0.4, 0.0, 0.0], 1e4 * np.eye(3), 10.0 * np.eye(3))
     try:
@@ -525,7 +561,7 @@ def test_limits_met_while_tracking_are_reported(start_arm):
 
 
 def test_stale_reference_holds_the_pose_latched_at_the_timeout(start_arm):
-    arm = start_arm(state_rate_hz=500.0)
+    arm = start_arm(state_rate_hz=500.0, **FAST_RESUME)
     target = np.array([0.2, 0.0, 0.0])
     stiffness, damping = 25.0 * np.eye(3), 10.0 * np.eye(3)  # omega = 5 rad/s: at most 0.37 m/s
     stream = ReferenceStream(arm, target, stiffness, damping)
@@ -576,9 +612,11 @@ def test_frame_commands_move_the_surface_and_bad_ones_are_counted(start_arm):
     assert moved.names == ["surface"]
     arm.send_frame("planar", "start", [0.5, 0.5, 0.0])  # unknown frame
     arm.send_frame("pose", "surface", [0.3, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # wrong space
-    counters = arm.wait_counter("frame_commands_rejected", 2)
+    arm.send_frame("planar", "surface", [1e300, 0.0, 0.0])  # far away
+    counters = arm.wait_counter("frame_commands_rejected", 3)
     assert counters["frame_commands_unknown_frame"] == counters["frame_commands_wrong_space"] == 1
-    assert counters["frame_commands_applied"] == 1 and counters["frame_commands_received"] == 3
+    assert counters["frame_commands_far"] == 1
+    assert counters["frame_commands_applied"] == 1 and counters["frame_commands_received"] == 4
     frames = arm.frames.collect(0.05)
     assert frames and all(np.allclose(f.poses[0], [0.2, 0.1, -0.5], rtol=0, atol=1e-12) for f in frames)
     arm.stop()
@@ -714,7 +752,7 @@ def test_python_dash_m_serves_until_sigterm(zenoh_session_factory, free_port):
         f"tcp/127.0.0.1:{free_port}",
         "--no-multicast-scouting",
     ]
-    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join((str(REPO / "shared"), str(REPO)))}
     process = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         state = states.wait_for(lambda s: True, "a state from the subprocess", START_S, start=0)
@@ -778,3 +816,134 @@ def test_baxter_refuses_an_unreachable_surface():
     with pytest.raises(ValueError, match=r"the baxter robot refused the initial surface pose .*out of the left arm"):
         build_robot(config)
     assert main(config) == 1
+
+
+# ------------------------------------------------------------------------------------------------------------
+# References that must not take over: refused at arrival, undone steps, bounded resume
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _all_finite_states(states: list[ArmState]) -> bool:
+    return all(np.isfinite(s.pose).all() and np.isfinite(s.velocity).all() for s in states)
+
+
+@pytest.mark.parametrize(
+    ("stiffness", "damping", "counter", "match"),
+    [
+        (1e308 * np.eye(3), 1e308 * np.eye(3), "references_refused_stiffness", "above the bound 20000 1/s\\^2"),
+        (np.array([[100.0, 50.0, 0.0], [0.0, 100.0, 0.0], [0.0, 0.0, 100.0]]), D_TRACK,
+         "references_refused_stiffness", "stiffness is not symmetric"),
+        (-100.0 * np.eye(3), D_TRACK, "references_refused_stiffness", "not positive semi-definite"),
+        (K_TRACK, np.diag([20.0, 20.0, -1.0]), "references_refused_damping", "damping is not positive semi-definite"),
+        (K_TRACK, 1e4 * np.eye(3), "references_refused_damping", "damping of the translational coordinates"),
+    ],
+    ids=["1e308", "asymmetric", "negative", "negative-damping", "damping-too-large"],
+)
+def test_dangerous_gains_are_refused_and_the_arm_holds_finite(start_arm, stiffness, damping, counter, match):
+    arm = start_arm(state_rate_hz=500.0)
+    target = arm.first_state.pose + np.array([0.05, 0.0, 0.0])
+    stream = ReferenceStream(arm, target, stiffness, damping)
+    try:
+        refused = arm.states.wait_for(lambda s: s.status == StatusCode.REFERENCE_REFUSED, "status REFERENCE_REFUSED")
+        states = arm.states.collect(0.3)
+    finally:
+        stream.stop()
+    assert _search(match, refused.status_text), refused.status_text
+    assert refused.status_text.startswith("holding: reference seq ")
+    counters = arm.health().counters
+    assert counters[counter] >= 1 and counters["references_accepted"] == counters["references_applied"] == 0
+    assert counters["references_rejected"] == counters[counter] and counters["refused_ticks"] > 0
+    states = [*arm.states.since(0)]
+    assert _all_finite_states(states)
+    moved = max(float(np.linalg.norm(s.pose - arm.first_state.pose)) for s in states)
+    assert moved < 1e-9, f"a refused reference moved the arm {moved} m"
+    assert {s.status for s in states if s.seq > refused.seq} <= {StatusCode.REFERENCE_REFUSED}
+    arm.stop()
+
+
+def test_a_far_target_is_refused(start_arm):
+    arm = start_arm(max_target_distance_m=0.2)
+    far = arm.first_state.pose + np.array([0.0, 0.25, 0.0])  # 0.25 m away, the bound is 0.2 m
+    stream = ReferenceStream(arm, far, K_TRACK, D_TRACK)
+    try:
+        refused = arm.states.wait_for(lambda s: s.status == StatusCode.REFERENCE_REFUSED, "status REFERENCE_REFUSED")
+    finally:
+        stream.stop()
+    assert "target 0.250 m from the tool, further than max_target_distance_m = 0.2 m" in refused.status_text
+    counters = arm.health().counters
+    assert counters["references_refused_far"] >= 1 and counters["references_applied"] == 0
+    assert max(float(np.linalg.norm(s.pose - arm.first_state.pose)) for s in arm.states.since(0)) < 1e-9
+    arm.stop()
+
+
+def test_a_step_that_would_be_non_finite_is_undone_and_the_arm_holds(start_arm):
+    # Bounds as loose as floats allow: 1e308 gains pass the checks, K e overflows on a 2 m error (no ramp), and the
+    # probe undoes the step.
+    loose = {name: 1.7e308 for name in ("max_linear_stiffness", "max_angular_stiffness", "max_linear_damping",
+                                        "max_angular_damping")}
+    arm = start_arm(state_rate_hz=500.0, max_target_distance_m=10.0, **loose, **FAST_RESUME)
+    far = arm.first_state.pose + np.array([2.0, 0.0, 0.0])
+    target = arm.first_state.pose + np.array([0.05, 0.0, 0.0])
+    stream = ReferenceStream(arm, far, 1e308 * np.eye(3), 1e308 * np.eye(3))
+    try:
+        undone = arm.states.wait_for(lambda s: "gave a non-finite step" in s.status_text, "an undone step")
+        later = arm.states.collect(0.3)
+    finally:
+        stream.stop()
+    assert undone.status == StatusCode.REFERENCE_REFUSED
+    counters = arm.health().counters
+    assert counters["steps_undone"] >= 1 and counters["references_rejected"] == 0
+    states = [*arm.states.since(0)]
+    assert _all_finite_states(states) and later
+    # Each new reference gets one finite (clipped) step on its way before the overflowing one is undone: a few
+    # 50 N ticks of 1 ms, 0.05 mm each, per reference timeout.
+    assert max(float(np.linalg.norm(s.pose - arm.first_state.pose)) for s in states) < 2e-3
+
+    # A sane reference afterwards is tracked again (after the hold, at the resume speed).
+    stream = ReferenceStream(arm, target, K_TRACK, D_TRACK)
+    try:
+        arm.states.wait_for(lambda s: planar_error(s, target)[0] < 1e-3, "tracking a sane reference again")
+    finally:
+        stream.stop()
+    arm.stop()
+
+
+def test_resume_after_a_freeze_of_the_reference_stream_is_speed_bounded(start_arm):
+    # The stream freezes (the arm holds), then comes back 0.1 m further, as when the operator moved meanwhile.
+    # Without the ramp the stiff gains would race there (K e = 100 * 0.1 m/s^2: about 0.5 m/s within 0.1 s).
+    resume_speed = 0.05  # m/s, the default
+    arm = start_arm(state_rate_hz=500.0)
+    start = arm.first_state.pose.copy()
+    stream = ReferenceStream(arm, start, K_TRACK, D_TRACK)
+    arm.states.wait_for(lambda s: s.status == StatusCode.NO_WARNING, "tracking")
+    stream.stop()
+    arm.states.wait_for(lambda s: s.status == StatusCode.STALE_REFERENCE, "holding after the freeze")
+    arm.states.collect(0.3)
+    target = start + np.array([0.1, 0.0, 0.0])
+    stream = ReferenceStream(arm, target, K_TRACK, D_TRACK)
+    first_index = len(arm.states)
+    try:
+        ramping = arm.states.wait_for(lambda s: "resuming at 0.05 m/s" in s.status_text, "the resume ramp")
+        arm.states.wait_for(lambda s: planar_error(s, target)[0] < 1e-3, "the probe at the new reference", 10.0)
+    finally:
+        stream.stop()
+    assert ramping.status == StatusCode.NO_WARNING
+    states = [s for s in arm.states.since(first_index)]
+    # The speed from the published poses and their time stamps, over windows of >= 50 ms (a loop that woke late
+    # publishes once after several ticks: single pairs of states jitter), and the arm's own reported velocity.
+    speeds = []
+    j = 0
+    for b in states:
+        while j < len(states) and b.stamp_ns - states[j].stamp_ns >= 50_000_000:
+            j += 1
+        if j > 0:
+            a = states[j - 1]
+            speeds.append(float(np.linalg.norm(b.pose[:2] - a.pose[:2])) / ((b.stamp_ns - a.stamp_ns) * 1e-9))
+    fastest = max(speeds)
+    assert fastest <= resume_speed * 1.15, f"resumed at {fastest:.3f} m/s, the bound is {resume_speed} m/s"
+    assert fastest > 0.5 * resume_speed  # it did move at about the ramp's speed
+    reported = max(float(np.linalg.norm(s.velocity[:2])) for s in states)
+    assert reported <= resume_speed * 1.001, f"the arm reported {reported:.4f} m/s"
+    assert arm.health().counters["ramp_ticks"] > 0
+    print(f"resume speed {fastest * 1e3:.1f} mm/s (bound {resume_speed * 1e3:.0f} mm/s)")
+    arm.stop()

@@ -10,6 +10,7 @@ from scipy's discrete Riccati solver; the assisted references are checked agains
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
 import signal
@@ -21,6 +22,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 import scipy.linalg
@@ -28,6 +30,7 @@ import zenoh
 
 from services.assistance_fusion import SERVICE, Config, main
 from services.assistance_fusion.__main__ import build_parser, config_from_args
+from services.assistance_fusion.model_source import ActiveRecord, check_announcement, check_document
 from services.assistance_fusion.service import LOOP_COUNTERS, MAX_LAG_PERIODS, WAKE_BURST, FusionLoop
 from services.assistance_fusion.state import (
     ModelHandover,
@@ -37,7 +40,11 @@ from services.assistance_fusion.state import (
     Wakeup,
     WakingSlot,
     load_model,
+    state_jump,
 )
+from services.model_training.config import Config as TrainingConfig
+from services.model_training.config import Settings as TrainingSettings
+from services.model_training.service import main as training_main
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick
 from teleassist.keys import Keys
 from teleassist.messages import (
@@ -62,7 +69,6 @@ from teleassist.transport import (
     publisher_latest,
     publisher_reliable,
     query_latest,
-    serve_message,
     wait_for_subscribers,
 )
 
@@ -75,6 +81,8 @@ FEED_PERIOD_S = 0.01  # period of the test's command / state / frames streams
 DT_S, CONTROL_COST, MIN_VARIANCE = 1e-3, 1e-2, 1e-5
 LINE_POSE = np.array([0.2, -0.1, 0.4])  # the "line" task frame in the world: x, y (m), angle (rad)
 REPO = Path(__file__).resolve().parents[2]
+TOKEN = "fusion-test-token-4f1c9a7e2b"  # model-training's API token in these tests
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -248,6 +256,7 @@ class Harness:
     feeder: Feeder
     references: Collector
     statuses: Collector
+    training: Training | None = None
 
     def status(self, predicate: Callable[[FusionStatus], bool], what: str) -> FusionStatus:
         return self.statuses.wait_for(predicate, what, start=max(0, len(self.statuses) - 1))
@@ -261,18 +270,80 @@ class Harness:
         return health
 
 
-@pytest.fixture
-def fusion(zenoh_session_factory, free_port_factory) -> Iterator[Callable[..., Harness]]:
-    """``start(before=None, **config)``: a listening test session and the service connected to it."""
-    running: list[tuple[threading.Event, threading.Thread, Feeder, dict]] = []
+class Training:
+    """model-training, run for real (``main`` in a thread: REST on uvicorn, announcements on Zenoh)."""
 
-    def start(before: Callable[[zenoh.Session, Keys], None] | None = None, **overrides: Any) -> Harness:
+    def __init__(self, root: Path, port: int, zenoh_port: int, namespace: str, models: dict[tuple[str, int], bytes],
+                 active: str | None) -> None:
+        models_dir = root / "models"
+        for (model_id, version), document in models.items():
+            (models_dir / model_id).mkdir(parents=True, exist_ok=True)
+            (models_dir / model_id / f"v{version}.json").write_bytes(document)
+        models_dir.mkdir(parents=True, exist_ok=True)
+        self.url = f"http://127.0.0.1:{port}"
+        self.namespace = namespace
+        settings = TrainingSettings(
+            api_token=TOKEN, namespace=namespace, host="127.0.0.1", port=port, models_dir=models_dir,
+            data_dir=root / "data", default_active_model=active,
+        )
+        zenoh_options = ZenohOptions(mode="peer", connect=(f"tcp/127.0.0.1:{zenoh_port}",), multicast_scouting=False)
+        self._stop, self._result = threading.Event(), {}
+        self._thread = threading.Thread(
+            target=lambda: self._result.setdefault("exit_code", training_main(
+                TrainingConfig(settings=settings, zenoh=zenoh_options), stop=self._stop)),
+            name="model-training", daemon=True,
+        )
+        self._thread.start()
+        wait_until(self._up, "model-training's REST API", START_WAIT_S)
+
+    def _up(self) -> bool:
+        try:
+            return httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def activate(self, model_id: str, version: int | None = None) -> None:
+        response = httpx.put(f"{self.url}/api/v1/robots/{self.namespace}/active-model", headers=AUTH,
+                             json={"model_id": model_id, "version": version}, timeout=10.0)
+        assert response.status_code == 200, response.text
+
+    def clear(self) -> None:
+        response = httpx.delete(f"{self.url}/api/v1/robots/{self.namespace}/active-model", headers=AUTH, timeout=10.0)
+        assert response.status_code == 204, response.text
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(15.0)
+        assert not self._thread.is_alive(), "model-training did not stop within 15 s"
+        assert self._result.get("exit_code") == 0
+
+
+@pytest.fixture
+def fusion(zenoh_session_factory, free_port_factory, tmp_path) -> Iterator[Callable[..., Harness]]:
+    """``start(before=None, models=None, active=None, **config)``: a listening test session, model-training (when
+    ``models``, ``{(model_id, version): document}``, is given; ``active``: its default active model) and the
+    service, both connected to the session."""
+    running: list[tuple[threading.Event, threading.Thread, Feeder, dict]] = []
+    trainings: list[Training] = []
+
+    def start(before: Callable[[zenoh.Session, Keys], None] | None = None,
+              models: dict[tuple[str, int], bytes] | None = None, active: str | None = None,
+              **overrides: Any) -> Harness:
         port = free_port_factory()
         session = zenoh_session_factory(listen=[port])
         keys = Keys(f"fusion-{port}")
         if before is not None:
             before(session, keys)
-        settings = dict(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE)
+        training = None
+        if models is not None:
+            training = Training(tmp_path / f"training-{port}", free_port_factory(), port, keys.namespace, models,
+                                active)
+            trainings.append(training)
+        # The feeder teleports the arm state between poses on purpose: the jump bound is lifted unless a test sets it.
+        settings = dict(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE,
+                        state_jump_m=1e3)
+        if training is not None:
+            settings.update(api_url=training.url, api_token=TOKEN)
         settings.update(overrides)
         config = Config(
             namespace=keys.namespace,
@@ -287,23 +358,26 @@ def fusion(zenoh_session_factory, free_port_factory) -> Iterator[Callable[..., H
         feeder = Feeder(session, keys)
         running.append((stop, thread, feeder, result))
         statuses.wait_for(lambda s: True, "the service's first FusionStatus", timeout_s=START_WAIT_S)
-        return Harness(session, keys, config, feeder, references, statuses)
+        return Harness(session, keys, config, feeder, references, statuses, training)
 
     yield start
     for stop, thread, feeder, result in running:
         feeder.close()
         stop.set()
-        thread.join(10.0)
-        assert not thread.is_alive(), "the service did not stop within 10 s"
+        thread.join(15.0)
+        assert not thread.is_alive(), "the service did not stop within 15 s"
         assert result.get("exit_code") == 0
+    for training in trainings:
+        if training._thread.is_alive():
+            training.stop()
 
 
 def command(pose, variances=(1e-2, 1e-2, 1e-2), enabled: bool = True) -> OperatorCommand:
     return OperatorCommand("planar", np.array(pose, dtype=float), np.diag(variances), enabled=enabled, source="test")
 
 
-def arm_state(pose) -> ArmState:
-    return ArmState("planar", np.array(pose, dtype=float), np.zeros(3))
+def arm_state(pose, boot_id: str = "") -> ArmState:
+    return ArmState("planar", np.array(pose, dtype=float), np.zeros(3), boot_id=boot_id)
 
 
 def line_frames(names=("start", "line")) -> TaskFrames:
@@ -338,8 +412,17 @@ def test_without_a_model_the_command_goes_through_with_its_own_gains(fusion):
     health = h.health()
     assert health.service == SERVICE and health.status == "ok", health
 
-    # An arm in another state space: the command still passes through, and the status says why.
+    # An arm in another state space: another arm, held as a discontinuity until the operator engages again; then
+    # the command passes through, and the status says why.
     h.feeder.set("state", ArmState("pose", np.array([0, 0, 0, 1.0, 0, 0, 0]), np.zeros(6)))
+    status = h.status(lambda s: s.status == StatusCode.STATE_DISCONTINUITY, "the discontinuity status")
+    assert "state space changed from 'planar' to 'pose'" in status.status_text, status.status_text
+    ref = h.reference(lambda r: r.status == StatusCode.STATE_DISCONTINUITY, "a hold in the arm's space")
+    assert ref.space == "pose"
+    np.testing.assert_array_equal(ref.pose, [0, 0, 0, 1.0, 0, 0, 0])
+    first = h.feeder.set("command", command([0.3, -0.2, 1.0], variances, enabled=False))
+    h.reference(lambda r: r.command_seq >= first and r.status == StatusCode.OPERATOR_PAUSED, "the release")
+    h.feeder.set("command", command([0.3, -0.2, 1.0], variances))
     status = h.status(lambda s: "differs from the arm state space" in s.status_text, "the space mismatch status")
     assert status.status == StatusCode.NO_MODEL
     assert "'planar'" in status.status_text and "'pose'" in status.status_text
@@ -407,10 +490,8 @@ def test_stale_or_paused_command_holds_the_latched_pose(fusion):
 
 def test_a_model_assists_near_the_line_and_the_operator_leads_far_from_it(fusion, line_model):
     task, document = line_model
-    h = fusion()
-    models = publisher_reliable(h.session, h.keys.active_model)
-    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
-    models.put(announcement(task, document).encode())
+    h = fusion(models={(task.model_id, task.version): document})
+    h.training.activate(task.model_id)  # model-training announces it; the fusion fetches it over REST
     h.status(lambda s: s.model_id == task.model_id, "the model to become active")
 
     reference_model = AssistModel.build(
@@ -462,40 +543,67 @@ def test_a_model_assists_near_the_line_and_the_operator_leads_far_from_it(fusion
     np.testing.assert_array_equal(ref.authority, np.zeros(3))
     assert ref.model_id == ""
 
-    # An empty document: no active model any more.
+    # A forged "no active model" announcement changes nothing: model-training says line-scan is active.
+    models = publisher_reliable(h.session, h.keys.active_model)
+    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
+    cleared = h.status(lambda s: True, "a status").counters["models_cleared"]  # at start-up: none active yet
     models.put(ActiveModel().encode())
+    status = h.status(lambda s: s.counters["models_unverified"] == 1, "the forged clearing to be refused")
+    assert (status.model_id, status.counters["models_cleared"]) == (task.model_id, cleared)
+
+    # Cleared in model-training: no active model any more.
+    h.training.clear()
     status = h.status(lambda s: s.model_id == "" and s.status == StatusCode.NO_MODEL, "the model to be cleared")
-    assert status.counters["models_cleared"] == 1
+    assert status.counters["models_cleared"] == cleared + 1
     assert status.counters["models_loaded"] == 1
 
 
-def test_bad_models_and_bad_commands_are_counted_and_the_previous_model_stays(fusion, line_model):
+def crafted(task: TaskModel) -> bytes:
+    """The same model id and version as ``task``, with the angle of every component turned by 1 rad: a valid model
+    file (its own sha256 matches) that model-training never stored."""
+    means = task.means.copy()
+    means[..., 2] += 1.0
+    return task_model_to_json(dataclasses.replace(task, means=means))
+
+
+def test_forged_announcements_and_bad_commands_are_counted_and_the_model_stays(fusion, line_model):
     task, document = line_model
-    h = fusion(model_error_display_s=60.0)
-    models = publisher_reliable(h.session, h.keys.active_model)
-    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
-    models.put(announcement(task, document).encode())
-    h.status(lambda s: s.model_id == task.model_id, "the model to become active")
+    other = dataclasses.replace(task, version=4)
+    h = fusion(models={(task.model_id, 3): document, (task.model_id, 4): task_model_to_json(other)},
+               active=task.model_id, model_error_display_s=60.0)
+    h.training.activate(task.model_id, 3)
+    h.status(lambda s: (s.model_id, s.model_version) == (task.model_id, 3), "line-scan v3 to become active")
     h.feeder.set("frames", line_frames())
     h.feeder.set("state", arm_state(to_world((0.0, 0.05, 0.0))))
     h.feeder.set("command", command(to_world((0.0, 0.05, 0.0))))
     h.reference(lambda r: r.status == StatusCode.NO_WARNING, "an assisted reference")
+    loaded_before = h.status(lambda s: True, "a status").counters["models_loaded"]
 
-    damaged = document.replace(b'"version":3', b'"version":4')  # the file's sha256 no longer matches
-    assert damaged != document
-    # One at a time: the loader keeps only the newest announcement it has not started on.
-    models.put(ActiveModel.from_document("line-scan", 3, b"{not json").encode())
-    h.status(lambda s: s.counters["models_rejected"] == 1, "the invalid JSON document to be rejected")
-    models.put(b"\x00 not msgpack")
-    h.status(lambda s: s.counters["models_rejected"] == 2, "the undecodable announcement to be rejected")
-    models.put(ActiveModel.from_document("line-scan", 4, damaged).encode())
-    status = h.status(lambda s: s.counters["models_rejected"] == 3, "the damaged document to be rejected")
-    assert status.status == StatusCode.MODEL_ERROR
-    assert "sha256" in status.status_text and "line-scan" in status.status_text, status.status_text
-    assert (status.model_id, status.model_version) == (task.model_id, task.version)
-    assert status.counters["models_loaded"] == 1
-    ref = h.reference(lambda r: True, "a reference after the rejects")
-    assert (ref.status, ref.model_id) == (StatusCode.NO_WARNING, task.model_id)
+    models = publisher_reliable(h.session, h.keys.active_model)
+    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
+    forged = crafted(task)
+    forgeries = [  # one at a time: the loader keeps only the newest announcement it has not started on
+        (ActiveModel.from_document(task.model_id, 3, forged).encode(), "models_unverified", 1, "a crafted model"),
+        (ActiveModel(task.model_id, 3, "0" * 64).encode(), "models_unverified", 2, "a digest REST does not serve"),
+        (announcement(other, task_model_to_json(other)).encode(), "models_unverified", 3, "a stored, inactive one"),
+        (b"\x00 not msgpack", "models_rejected", 4, "an undecodable announcement"),
+    ]
+    for payload, counter, n, what in forgeries:
+        models.put(payload)
+        status = h.status(lambda s, c=counter, n=n: s.counters[c] == n, f"{what} to be refused")
+        assert (status.model_id, status.model_version) == (task.model_id, 3), what
+    assert status.status == StatusCode.MODEL_ERROR and status.counters["models_loaded"] == loaded_before
+    assert status.counters["models_digest_mismatch"] == status.counters["models_fetch_failed"] == 0
+    ref = h.reference(lambda r: True, "a reference after the forgeries")
+    assert (ref.status, ref.model_id, ref.model_version) == (StatusCode.NO_WARNING, task.model_id, 3)
+    # The reference is line-scan v3's, not the crafted model's: a direct tick on the inputs it names.
+    reference_model = AssistModel.build(task, AssistConfig(dt_s=DT_S, control_cost=CONTROL_COST,
+                                                           min_variance=MIN_VARIANCE))
+    data = AssistData.for_model(reference_model)
+    sent_command, sent_state = h.feeder.sent["command"][ref.command_seq], h.feeder.sent["state"][ref.state_seq]
+    assist_tick(reference_model, data, LINE_POSE[None, :], sent_state.pose, sent_command.pose,
+                sent_command.covariance)
+    np.testing.assert_allclose(ref.pose, data.reference, rtol=0, atol=1e-9)
 
     garbage = publisher_reliable(h.session, h.keys.operator_command)
     garbage.put(b"\xc1")  # never valid msgpack
@@ -511,33 +619,123 @@ def test_bad_models_and_bad_commands_are_counted_and_the_previous_model_stays(fu
     assert ref.model_id == task.model_id
     assert not any(r.pose[0] == 0.9 for r in h.references.since(0)), "the out-of-order command was used"
     health = h.health()
-    assert health.counters["commands_rejected"] == 3 and health.counters["models_rejected"] == 3, health.counters
+    assert health.counters["commands_rejected"] == 3 and health.counters["models_rejected"] == 4, health.counters
     assert health.counters["ticks"] > before and health.counters["tick_errors"] == 0
     assert health.status == "degraded" and "MODEL_ERROR" in health.detail, health
 
+    # model-training gone: a genuine-looking announcement of v4 cannot be fetched; v3 stays, the failure shows.
+    h.training.stop()
+    models.put(announcement(other, task_model_to_json(other)).encode())
+    status = h.status(lambda s: s.counters["models_fetch_failed"] >= 1, "the failed request to be counted")
+    assert (status.model_id, status.model_version, status.status) == (task.model_id, 3, StatusCode.MODEL_ERROR)
+    assert "could not check" in status.status_text and TOKEN not in status.status_text, status.status_text
+    ref = h.reference(lambda r: True, "a reference without model-training")
+    assert (ref.status, ref.model_id, ref.model_version) == (StatusCode.NO_WARNING, task.model_id, 3)
 
-def test_recovers_the_active_model_by_query_at_start_up(fusion, line_model):
+
+def test_the_announcement_checks_are_exact(line_model):
     task, document = line_model
-    queries = []
+    digest = hashlib.sha256(document).hexdigest()
+    active = ActiveRecord(task.model_id, task.version, digest)
+    assert check_announcement(announcement(task, document), active) is None
+    assert check_announcement(ActiveModel(task.model_id, task.version, digest.upper()), active) is None
+    for forged in (ActiveModel(task.model_id, task.version + 1, digest), ActiveModel("other", task.version, digest),
+                   ActiveModel(task.model_id, task.version, "0" * 64), ActiveModel()):
+        assert "is not model-training's active model (line-scan v3)" in check_announcement(forged, active)
+    assert check_announcement(ActiveModel(), ActiveRecord()) is None
+    assert check_document(document, digest) is None
+    assert "digest mismatch" in check_document(crafted(task), digest)
 
-    def serve(session: zenoh.Session, keys: Keys) -> None:
-        message = announcement(task, document)
-        serve_message(session, keys.active_model, lambda: queries.append(1) or message)
 
-    h = fusion(before=serve, model_query_period_s=0.05)
-    status = h.status(lambda s: s.model_id == task.model_id, "the model recovered from the queryable")
+def test_recovers_the_active_model_from_model_training_at_start_up(fusion, line_model):
+    task, document = line_model
+    h = fusion(models={(task.model_id, task.version): document}, active=task.model_id, model_query_period_s=0.05)
+    status = h.status(lambda s: s.model_id == task.model_id, "the model recovered from model-training")
     assert status.model_version == task.version
-    assert status.counters["model_query_answers"] == 1
+    assert status.counters["model_query_answers"] >= 1
     assert status.counters["models_loaded"] == 1
     n = len(h.statuses)
     later = h.statuses.wait_for(lambda s: True, "five more statuses", n + 4)  # 10 query periods later
     assert later.counters["model_queries"] == status.counters["model_queries"]  # answered: no more queries
-    assert 1 <= len(queries) <= later.counters["model_queries"]  # a query before the queryable was seen: no reply
     h.feeder.set("frames", line_frames())
     h.feeder.set("state", arm_state(to_world((0.0, 0.05, 0.0))))
     h.feeder.set("command", command(to_world((0.0, 0.05, 0.0))))
     ref = h.reference(lambda r: r.status == StatusCode.NO_WARNING, "an assisted reference")
     assert ref.model_id == task.model_id
+
+
+def test_without_model_training_no_announced_model_is_used(fusion, line_model):
+    task, document = line_model
+    h = fusion(model_error_display_s=60.0)  # no api_url
+    h.feeder.set("state", arm_state([0.1, 0.2, 0.0]))
+    h.feeder.set("command", command([0.1, 0.2, 0.0]))
+    models = publisher_reliable(h.session, h.keys.active_model)
+    assert wait_for_subscribers(models), "the service's ActiveModel subscriber did not match"
+    models.put(announcement(task, document).encode())
+    status = h.status(lambda s: s.counters["models_rejected"] == 1 and s.status == StatusCode.MODEL_ERROR,
+                      "the announcement to be refused")
+    assert status.model_id == "" and "no model-training URL" in status.status_text, status.status_text
+    ref = h.reference(lambda r: True, "a reference")
+    assert (ref.status, ref.model_id) == (StatusCode.NO_MODEL, "")
+
+
+ANGLE = math.pi - 0.01  # the arm's angle in the discontinuity tests: a smooth step crosses the wrap-around
+
+
+@pytest.mark.parametrize(
+    ("after", "why"),
+    [
+        (arm_state([0.45, 0.2, ANGLE], boot_id="boot-1"), "jumped by 0.35"),  # the position jumps 0.35 m
+        (arm_state([0.1, 0.2, ANGLE], boot_id="boot-2"), "restarted (boot id boot-1 -> boot-2)"),  # another boot
+        (arm_state([0.1, 0.2, 0.0], boot_id="boot-1"), "jumped by 3.13"),  # the angle jumps 3.13 rad
+    ],
+)
+def test_a_discontinuity_of_the_arm_state_holds_until_the_operator_engages_again(fusion, after, why):
+    h = fusion(state_jump_m=0.05)
+    before = arm_state([0.1, 0.2, ANGLE], boot_id="boot-1")
+    h.feeder.set("state", before)
+    first = h.feeder.set("command", command([0.12, 0.2, ANGLE]))
+    h.reference(lambda r: r.status == StatusCode.NO_MODEL and r.command_seq >= first, "passthrough")
+    # Smooth motion, across the angle's wrap-around too, is no discontinuity; nor is a step the arm's speed covers.
+    fast = ArmState("planar", np.array([0.2, 0.2, ANGLE]), np.array([60.0, 0.0, 0.0]), boot_id="boot-1")
+    for state in (arm_state([0.11, 0.2, -ANGLE], boot_id="boot-1"), before, fast, before):
+        first_state = h.feeder.set("state", state)
+        h.reference(lambda r, s=first_state: r.state_seq >= s and r.status == StatusCode.NO_MODEL, "a smooth step")
+    assert h.status(lambda s: True, "a status").counters["state_discontinuities"] == 0
+
+    first_state = h.feeder.set("state", after)
+    held = h.reference(lambda r: r.status == StatusCode.STATE_DISCONTINUITY, "a hold after the discontinuity")
+    assert held.state_seq >= first_state
+    np.testing.assert_array_equal(held.pose, after.pose)  # where the new arm is, not where the old one was
+    np.testing.assert_array_equal(held.authority, np.zeros(3))
+    status = h.status(lambda s: s.status == StatusCode.STATE_DISCONTINUITY, "status STATE_DISCONTINUITY")
+    assert why in status.status_text and "engage again" in status.status_text, status.status_text
+    assert status.counters["state_discontinuities"] == 1
+    # The operator keeps the dead-man switch pressed: still held, whatever the command says.
+    first = h.feeder.set("command", command([0.4, 0.25, 0.2]))
+    start = len(h.references)
+    h.reference(lambda r: r.command_seq >= first + 20, "20 more commands")
+    later = h.references.since(start)
+    assert later and {r.status for r in later} == {StatusCode.STATE_DISCONTINUITY}
+    assert all(np.array_equal(r.pose, after.pose) for r in later)
+    assert h.health().status == "degraded"
+
+    # Let go, then engage again: the operator's command goes through.
+    first = h.feeder.set("command", command([0.4, 0.25, 0.2], enabled=False))
+    h.reference(lambda r: r.status == StatusCode.OPERATOR_PAUSED and r.command_seq >= first, "the release")
+    first = h.feeder.set("command", command([0.42, 0.25, 0.2]))
+    ref = h.reference(lambda r: r.status == StatusCode.NO_MODEL and r.command_seq >= first, "passthrough once more")
+    np.testing.assert_array_equal(ref.pose, [0.42, 0.25, 0.2])
+    assert h.status(lambda s: True, "a status").counters["state_discontinuities"] == 1
+
+
+def test_state_jump_measures_positions_and_rotations():
+    assert state_jump("planar", np.array([0.0, 0.0, math.pi - 0.01]), np.array([0.03, 0.04, -math.pi + 0.01])) \
+        == pytest.approx(0.05)
+    q = np.array([math.cos(0.2), 0.0, 0.0, math.sin(0.2)])  # 0.4 rad about z
+    assert state_jump("pose", np.r_[0.0, 0, 0, 1, 0, 0, 0], np.r_[0.01, 0, 0, q]) == pytest.approx(0.4)
+    assert state_jump("pose", np.r_[0.0, 0, 0, 1, 0, 0, 0], np.r_[0.0, 0, 0, -1, 0, 0, 0]) == 0.0  # the same rotation
+    assert state_jump("euclidean-2", np.array([0.0, 0.0]), np.array([3.0, 4.0])) == 5.0
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -664,7 +862,8 @@ def test_a_flood_of_commands_is_coalesced_and_the_loop_keeps_going(fusion):
 def test_a_tick_with_nothing_new_recomputes_nothing_and_sends_it_again_at_the_next_deadline(line_model):
     # The loop itself on a hand-driven clock (no network): inputs offered to its slots, references captured.
     task, document = line_model
-    config = Config(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE)
+    config = Config(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE,
+                    state_jump_m=1e3)  # the arm state below is teleported
     period = 1.0 / RATE_HZ
     t = [100.0]
 
@@ -810,6 +1009,9 @@ def test_default_rate_bound_is_twice_the_rate():
         (["--hold-variance", "1e-7"], "hold_variance .* is below min_variance"),  # a hold stiffer than any reference
         (["--namespace", "a/b"], "namespace 'a/b' contains '/'"),  # not a key chunk
         (["--max-rate-factor", "0.5"], r"max_rate_factor must be >= 1 \(the deadline ticks"),  # below the tick rate
+        (["--api-url", "ftp://host"], "api_url must be an http"),  # not HTTP
+        (["--api-url", "http://"], "api_url must be an http"),  # no host
+        (["--state-jump-m", "0"], "state_jump_m must be a positive finite number"),
     ],
 )
 def test_invalid_settings_are_refused(argv, match):
@@ -841,11 +1043,26 @@ def test_environment_fallbacks():
     assert not config.wake_on_input
 
 
+def test_model_training_url_and_token_from_the_environment():
+    env = {"TELEASSIST_API_URL": "http://training:8000", "TELEASSIST_API_TOKEN": "write-token-0123456789"}
+    config = config_from_args(build_parser(environ=env).parse_args([]), environ=env)
+    assert (config.api_url, config.api_token) == ("http://training:8000", "write-token-0123456789")
+    assert "write-token" not in repr(config)
+    env["TELEASSIST_API_READ_TOKEN"] = "read-token-0123456789"  # a read token wins
+    config = config_from_args(build_parser(environ=env).parse_args(["--api-url", "https://x:1"]), environ=env)
+    assert (config.api_url, config.api_token) == ("https://x:1", "read-token-0123456789")
+    config = config_from_args(build_parser(environ={}).parse_args([]), environ={})
+    assert (config.api_url, config.api_token) == (None, None)
+    with pytest.raises(ValueError, match=r"api_token must be visible ASCII") as info:
+        Config(api_token="has a secret space")
+    assert "secret" not in str(info.value)
+
+
 def test_runs_as_a_module_and_stops_cleanly_on_sigterm(zenoh_session_factory, free_port):
     session = zenoh_session_factory(listen=[free_port])
     keys = Keys(f"fusion-cli-{free_port}")
     statuses = Collector(session, keys.fusion_status, FusionStatus)
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=os.pathsep.join((str(REPO / "shared"), str(REPO))))
     process = subprocess.Popen(
         [sys.executable, "-m", "services.assistance_fusion", "--namespace", keys.namespace, "--rate-hz", "200",
          "--no-multicast-scouting", "--connect", f"tcp/127.0.0.1:{free_port}", "--log-level", "WARNING"],

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from teleassist.messages import (
+    MAX_SEQ_JUMP,
     MESSAGE_TYPES,
     SCHEMA_VERSION,
     STATUS_TEXT,
@@ -70,6 +71,7 @@ def build(name, space, rng):
             status_text="joint 3 at its limit",
             reference_seq=41,
             joint_positions=rng.normal(size=7),
+            boot_id="3f2a9c1e",
             **header,
         )
     if name == "TaskFrames":
@@ -759,9 +761,9 @@ MALFORMED = [
     (
         "ActiveModel",
         "-",
-        _set("document", b""),
-        r"ActiveModel\.sha256: expected '' when document is empty \(no active model\), got str '[0-9a-f]{64}'",
-    ),  # hash without document
+        _set("model_id", ""),
+        r"ActiveModel\.sha256: expected '' when model_id is empty \(no active model\), got str '[0-9a-f]{64}'",
+    ),  # hash without a model
     (
         "ActiveModel",
         "-",
@@ -1019,6 +1021,8 @@ def test_status_codes():
         "OPERATOR_PAUSED": 105,
         "STALE_STATE": 106,
         "MODEL_ERROR": 107,
+        "REFERENCE_REFUSED": 108,
+        "STATE_DISCONTINUITY": 109,
     }
     assert {code.name: int(code) for code in StatusCode} == moveit | ours
     assert set(STATUS_TEXT) == set(StatusCode)
@@ -1075,7 +1079,8 @@ def test_message_error_is_a_value_error_with_fields():
 def test_sequence_gate(seqs, accepted, counts):
     gate = SequenceGate(restart_gap=1000)
     assert [int(gate.accept(seq)) for seq in seqs] == accepted
-    assert gate.counts() == dict(zip(("accepted", "duplicates", "out_of_order", "restarts"), counts, strict=True))
+    assert gate.counts() == {**dict(zip(("accepted", "duplicates", "out_of_order", "restarts"), counts, strict=True)),
+                             "jumps": 0}
 
 
 def test_sequence_gate_streams_are_independent():
@@ -1106,6 +1111,28 @@ def test_sequence_gate_matches_brute_force(rng):
     assert [gate.accept(seq) for seq in seqs] == expected
 
 
+def test_sequence_gate_refuses_absurd_jumps():
+    gate = SequenceGate(max_jump=100)
+    assert gate.accept(5) and not gate.accept(10**12) and not gate.accept(106)
+    assert gate.last_seq_ == {"": 5}  # the refused jumps left the stream where it was
+    assert gate.accept(105) and gate.accept(6, "other") and not gate.accept(2**64 - 1, "other")
+    assert gate.counts()["jumps"] == 3 and gate.counts()["accepted"] == 3
+    assert SequenceGate().max_jump == MAX_SEQ_JUMP
+    with pytest.raises(ValueError, match=r"max_jump must be a positive int, got 0"):
+        SequenceGate(max_jump=0)
+
+
 def test_sequence_gate_validates_restart_gap():
     with pytest.raises(ValueError, match=r"restart_gap must be a non-negative int, got -1"):
         SequenceGate(restart_gap=-1)
+
+
+def test_arm_state_boot_id_is_optional_and_bounded():
+    state = ArmState("planar", [0.1, 0.2, 0.3], [0.0, 0.0, 0.0], boot_id="a" * 64)
+    assert ArmState.decode(state.encode()).boot_id == "a" * 64
+    data = msgpack.unpackb(state.encode())
+    del data["boot_id"]  # an older sender
+    assert ArmState.decode(msgpack.packb(data)).boot_id == ""
+    data["boot_id"] = "a" * 65
+    with pytest.raises(MessageError, match=r"ArmState\.boot_id: expected str of at most 64 characters"):
+        ArmState.decode(msgpack.packb(data))
