@@ -42,7 +42,10 @@ Leaving a hold ramps: on the first tracking tick after any hold (stale, refused 
 ``"hold"``, start-up) the pose the controller tracks starts at the tool pose and approaches the reference by at most
 ``resume_speed_m_s`` and ``resume_angular_speed_rad_s`` (:func:`~teleassist.robots.impedance.approach_pose`),
 until it has caught up with it (``ramp_ticks``). The arm therefore resumes at a bounded speed, never at its speed
-limit, however far the reference moved meanwhile.
+limit, however far the reference moved meanwhile. The same ramp starts again whenever a new reference lies further
+from the pose being tracked than the resume speeds cover in ``REFERENCE_JUMP_S`` (``reference_jumps``): a
+reference stream that leaves the fusion's own hold (the hold's reference sits at the tool, the next one where the
+operator is) is approached at the resume speed too.
 
 Status codes (in this order of precedence):
 
@@ -136,6 +139,9 @@ SETTLE_MAX_S = 10.0
 
 #: A ``FrameCommand`` that puts a task frame further than this from the world origin is refused, in m.
 MAX_FRAME_DISTANCE_M = 10.0
+#: A new reference further from the tracked pose than the resume speeds cover in this time is approached on the
+#: ramp (10 mm and 0.1 rad at the default speeds; the fusion's references step by about 1 mm at the operator's rate).
+REFERENCE_JUMP_S = 0.2
 
 #: Loop counters, all reported by the health queryable (with the hand-over counters of the three subscriptions,
 #: prefixed ``references_``, ``mode_commands_`` and ``frame_commands_``: ``received``, ``accepted``,
@@ -157,6 +163,7 @@ COUNTER_NAMES = (
     "refused_ticks",  # steps held in "track" mode because a reference was refused or a step undone lately
     "steps_undone",  # robot steps that gave a non-finite state and were undone
     "ramp_ticks",  # tracking steps on the ramp from a hold toward the reference
+    "reference_jumps",  # new references too far from the tracked pose: approached on the ramp
     "stale_ticks",  # steps held in "track" mode because the last reference was stale
     "no_reference_ticks",  # steps held in "track" mode before any valid reference
     "hold_ticks",  # steps in commanded "hold" mode
@@ -489,9 +496,12 @@ class ArmSimulation:
         self._refused: tuple[str, float] | None = None  # why and when (clock) the last reference was refused
         self._undone_reference: Reference | None = None  # the reference whose step was undone: never again
         self._ramping = False  # the tracked pose is on its way from the hold to the reference
-        self._tracked = np.empty(robot.n_amb)  # the pose given to robot.step while ramping
+        self._tracked = np.empty(robot.n_amb)  # the pose last given to robot.step
+        self._jump_probe = np.empty(robot.n_amb)
         self._ramp_linear = config.resume_speed_m_s * self.dt  # longest ramp step, in m
         self._ramp_angular = config.resume_angular_speed_rad_s * self.dt  # in rad
+        self._jump_linear = config.resume_speed_m_s * REFERENCE_JUMP_S  # a larger step of a new reference ramps
+        self._jump_angular = config.resume_angular_speed_rad_s * REFERENCE_JUMP_S
 
     # -- validation hooks, run by the slots on Zenoh's threads (raise ValueError to reject and count) ---------
     def _check_reference(self, message: Reference) -> None:
@@ -590,12 +600,19 @@ class ArmSimulation:
 
         if reference is not None:
             target = reference.pose
+            if (not self._ramping and reference is not self._applied_reference
+                    and not approach_pose(robot.space, self._tracked, target, self._jump_linear, self._jump_angular,
+                                          out=self._jump_probe)):
+                self._ramping = True  # the new reference jumped: approach it from the tracked pose
+                counters.increment("reference_jumps")
             if self._ramping:
                 self._ramping = not approach_pose(
                     robot.space, self._tracked, target, self._ramp_linear, self._ramp_angular, out=self._tracked
                 )
                 target = self._tracked
                 counters.increment("ramp_ticks")
+            else:
+                self._tracked[:] = target
             with np.errstate(over="ignore", invalid="ignore"):  # an overflow is undone by the robot, not raised
                 report = robot.step(self.dt, target, reference.stiffness, reference.damping, mode="track")
             if report.undone:

@@ -908,6 +908,37 @@ def test_a_step_that_would_be_non_finite_is_undone_and_the_arm_holds(start_arm):
     arm.stop()
 
 
+def test_a_reference_stream_that_jumps_is_approached_at_the_resume_speed_and_small_steps_are_followed(start_arm):
+    # No freeze: the stream goes on and its reference jumps 0.1 m at once (a fusion leaving its own hold, whose
+    # references sat at the tool). Then the reference moves 1 mm per reference (an operator at 0.2 m/s): followed
+    # without the ramp.
+    resume_speed = 0.05  # m/s, the default
+    arm = start_arm(state_rate_hz=500.0)
+    start = arm.first_state.pose.copy()
+    stream = ReferenceStream(arm, start, K_TRACK, D_TRACK)
+    try:
+        arm.states.wait_for(lambda s: s.status == StatusCode.NO_WARNING and "resuming" not in s.status_text,
+                            "tracking, off the start-up ramp")
+        first_index = len(arm.states)
+        target = start + np.array([0.1, 0.0, 0.0])
+        stream.reference.pose[:] = target
+        arm.states.wait_for(lambda s: planar_error(s, target)[0] < 1e-3, "the probe at the new reference", 10.0)
+        states = arm.states.since(first_index)
+        reported = max(float(np.linalg.norm(s.velocity[:2])) for s in states)
+        assert reported <= resume_speed * 1.001, f"the arm reported {reported:.4f} m/s after the jump"
+        jumps = arm.health().counters["reference_jumps"]
+        assert jumps >= 1
+        for _ in range(100):  # 0.2 m/s in 1 mm steps at the stream's 200 Hz
+            stream.reference.pose[0] += 1e-3
+            time.sleep(0.005)
+        goal = stream.reference.pose.copy()
+        arm.states.wait_for(lambda s: planar_error(s, goal)[0] < 2e-3, "the probe following the steps", 10.0)
+        assert arm.health().counters["reference_jumps"] == jumps, "small steps of the reference were ramped"
+    finally:
+        stream.stop()
+    arm.stop()
+
+
 def test_resume_after_a_freeze_of_the_reference_stream_is_speed_bounded(start_arm):
     # The stream freezes (the arm holds), then comes back 0.1 m further, as when the operator moved meanwhile.
     # Without the ramp the stiff gains would race there (K e = 100 * 0.1 m/s^2: about 0.5 m/s within 0.1 s).

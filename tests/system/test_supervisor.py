@@ -605,6 +605,9 @@ def test_up_the_arm_resumes_at_its_bounded_speed_after_a_restart(up_factory: Cal
                 engaged.clear()
                 time.sleep(0.3)
                 engaged.set()
+                held_x = held[-1][1].pose[0]
+                wait_until(lambda: abs(watch.states_since(0.0)[-1][1].pose[0] - held_x) > 0.01, 20,
+                           "the arm to resume toward the operator once engaged again")
             settled(watch, f"the arm to rest after {victim} restarted")
             if victim == "assistance-fusion":
                 during = watch.states_since(killed_at)
