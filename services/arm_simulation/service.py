@@ -41,11 +41,12 @@ it is not applied again, and the status says why (``REFERENCE_REFUSED``, ``steps
 Leaving a hold ramps: on the first tracking tick after any hold (stale, refused or undone reference, mode
 ``"hold"``, start-up) the pose the controller tracks starts at the tool pose and approaches the reference by at most
 ``resume_speed_m_s`` and ``resume_angular_speed_rad_s`` (:func:`~teleassist.robots.impedance.approach_pose`),
-until it has caught up with it (``ramp_ticks``). The arm therefore resumes at a bounded speed, never at its speed
-limit, however far the reference moved meanwhile. The same ramp starts again whenever a new reference lies further
-from the pose being tracked than the resume speeds cover in ``REFERENCE_JUMP_S`` (``reference_jumps``): a
-reference stream that leaves the fusion's own hold (the hold's reference sits at the tool, the next one where the
-operator is) is approached at the resume speed too.
+until it has caught up with it (``ramp_ticks``); a reference that moves meanwhile carries the ramp along
+(:func:`~teleassist.robots.impedance.carry_pose`), so only the offset closes at the bounded speed. The arm
+therefore resumes at a bounded speed, never at its speed limit, however far the reference moved meanwhile. The
+same ramp starts again whenever a new reference lies further from the pose being tracked than the resume speeds
+cover in ``REFERENCE_JUMP_S`` (``reference_jumps``): a reference stream that leaves the fusion's own hold (the
+hold's reference sits at the tool, the next one where the operator is) is approached at the resume speed too.
 
 Status codes (in this order of precedence):
 
@@ -91,7 +92,7 @@ from teleassist.messages import (
     status_text,
 )
 from teleassist.robots import ROBOT_NAMES, Robot, StepReport, make_robot
-from teleassist.robots.impedance import GainBounds, approach_pose, gain_problem, n_linear
+from teleassist.robots.impedance import GainBounds, approach_pose, carry_pose, gain_problem, n_linear
 from teleassist.spaces import space_from_name
 from teleassist.transport import (
     Counters,
@@ -498,6 +499,8 @@ class ArmSimulation:
         self._ramping = False  # the tracked pose is on its way from the hold to the reference
         self._tracked = np.empty(robot.n_amb)  # the pose last given to robot.step
         self._jump_probe = np.empty(robot.n_amb)
+        self._ramp_target = np.empty(robot.n_amb)  # the reference the ramp's last step approached
+        self._ramp_target_set = False
         self._ramp_linear = config.resume_speed_m_s * self.dt  # longest ramp step, in m
         self._ramp_angular = config.resume_angular_speed_rad_s * self.dt  # in rad
         self._jump_linear = config.resume_speed_m_s * REFERENCE_JUMP_S  # a larger step of a new reference ramps
@@ -595,6 +598,7 @@ class ArmSimulation:
             robot.hold()  # latch the pose at the transition
         if applied == "track" and self._applied_mode != "track":
             self._ramping = True  # leaving a hold (or starting): approach the reference at the resume speed
+            self._ramp_target_set = False
             self._tracked[:] = robot.tool_pose()
         self._applied_mode = applied
 
@@ -604,11 +608,16 @@ class ArmSimulation:
                     and not approach_pose(robot.space, self._tracked, target, self._jump_linear, self._jump_angular,
                                           out=self._jump_probe)):
                 self._ramping = True  # the new reference jumped: approach it from the tracked pose
+                self._ramp_target_set = False
                 counters.increment("reference_jumps")
             if self._ramping:
+                if self._ramp_target_set:  # the reference's own motion passes through; the offset shrinks
+                    carry_pose(robot.space, self._tracked, self._ramp_target, target, out=self._tracked)
                 self._ramping = not approach_pose(
                     robot.space, self._tracked, target, self._ramp_linear, self._ramp_angular, out=self._tracked
                 )
+                self._ramp_target[:] = target
+                self._ramp_target_set = self._ramping
                 target = self._tracked
                 counters.increment("ramp_ticks")
             else:

@@ -939,6 +939,36 @@ def test_a_reference_stream_that_jumps_is_approached_at_the_resume_speed_and_sma
     arm.stop()
 
 
+def test_the_resume_ramp_ends_on_a_reference_that_moves_faster_than_the_resume_speed(start_arm):
+    # After a freeze the stream comes back 0.03 m away and moving at 0.1 m/s, twice the resume speed: the ramp
+    # carries its pose along with the reference and closes only the offset, so it ends (a ramp that chased the
+    # moving reference at the resume speed would never catch it).
+    arm = start_arm(state_rate_hz=500.0)
+    start = arm.first_state.pose.copy()
+    stream = ReferenceStream(arm, start, K_TRACK, D_TRACK)
+    arm.states.wait_for(lambda s: s.status == StatusCode.NO_WARNING, "tracking")
+    stream.stop()
+    arm.states.wait_for(lambda s: s.status == StatusCode.STALE_REFERENCE, "holding after the freeze")
+    moving = start + np.array([0.03, 0.0, 0.0])
+    stream = ReferenceStream(arm, moving, K_TRACK, D_TRACK)
+    try:
+        arm.states.wait_for(lambda s: "resuming" in s.status_text, "the resume ramp")
+        t0 = time.monotonic()
+        ended = None
+        y0 = float(moving[1])
+        while time.monotonic() - t0 < 3.0:
+            stream.reference.pose[1] = y0 + 0.1 * (time.monotonic() - t0)
+            state = arm.states.latest()
+            if state is not None and state.status == StatusCode.NO_WARNING and "resuming" not in state.status_text:
+                ended = time.monotonic() - t0
+                break
+            time.sleep(0.005)
+    finally:
+        stream.stop()
+    assert ended is not None, "the ramp never ended on a reference moving at 0.1 m/s"
+    arm.stop()
+
+
 def test_resume_after_a_freeze_of_the_reference_stream_is_speed_bounded(start_arm):
     # The stream freezes (the arm holds), then comes back 0.1 m further, as when the operator moved meanwhile.
     # Without the ramp the stiff gains would race there (K e = 100 * 0.1 m/s^2: about 0.5 m/s within 0.1 s).

@@ -322,3 +322,26 @@ def approach_pose(
     else:
         out[3:] = new_q
     return reached and angle_reached
+
+
+def carry_pose(space: str, pose: np.ndarray, moved_from: np.ndarray, moved_to: np.ndarray, out: np.ndarray) -> None:
+    """Apply to ``pose`` the motion of a reference from ``moved_from`` to ``moved_to``; write ``out``.
+
+    The translation is added; the rotation (planar: the angle the short way round; pose: the world-frame rotation
+    ``moved_to * conj(moved_from)``) is applied on the left. A ramp that carries its pose with the reference and
+    then :func:`approach_pose` s it closes its offset from a moving reference at a bounded speed, while the
+    reference's own motion passes through.
+
+    Parameters
+    ----------
+    space : {"planar", "pose"}
+    pose, moved_from, moved_to : ndarray of shape (n_amb,)
+    out : ndarray of shape (n_amb,)
+        Written in place; may alias ``pose``.
+    """
+    n_lin = n_linear(space)
+    out[:n_lin] = pose[:n_lin] + (moved_to[:n_lin] - moved_from[:n_lin])
+    if space == "planar":
+        out[2] = wrap_angle(float(pose[2]) + wrap_angle(float(moved_to[2] - moved_from[2])))
+    else:
+        out[3:] = quat.multiply(quat.multiply(moved_to[3:], quat.conjugate(moved_from[3:])), pose[3:])
