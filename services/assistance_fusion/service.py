@@ -201,7 +201,8 @@ class Config:
         Largest distance between two consecutive arm states (position in m, orientation in rad) beyond what the
         arm's reported speed covers between their arrivals: a larger jump, or a change of ``ArmState.boot_id``, is a
         discontinuity (a restarted arm), and the fusion holds (``STATE_DISCONTINUITY``) until the operator lets go
-        and engages again.
+        and engages again. Default 0.25: a restarted simulator announces itself by its boot id; the jump catches
+        an arm without one that reappears elsewhere.
     hold_variance : float
         Variance of the hold covariance ``hold_variance * I`` whose LQR gains hold the arm, in m^2 / rad^2.
     control_dt_s : float
@@ -238,7 +239,7 @@ class Config:
     state_timeout_s: float = 0.1
     command_timeout_s: float = 0.1
     frames_timeout_s: float = 0.5
-    state_jump_m: float = 0.05
+    state_jump_m: float = 0.25  # at 0.05, a fast move whose states arrived late counted as one (0.074)
     hold_variance: float = 1e-3
     control_dt_s: float = 1e-3
     control_cost: float = 1e-2
