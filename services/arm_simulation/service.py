@@ -93,7 +93,7 @@ from teleassist.messages import (
 )
 from teleassist.robots import ROBOT_NAMES, Robot, StepReport, make_robot
 from teleassist.robots.impedance import GainBounds, approach_pose, carry_pose, gain_problem, n_linear
-from teleassist.spaces import space_from_name
+from teleassist.spaces import pose_distances, space_from_name
 from teleassist.transport import (
     Counters,
     LatestSlot,
@@ -498,13 +498,17 @@ class ArmSimulation:
         self._undone_reference: Reference | None = None  # the reference whose step was undone: never again
         self._ramping = False  # the tracked pose is on its way from the hold to the reference
         self._tracked = np.empty(robot.n_amb)  # the pose last given to robot.step
-        self._jump_probe = np.empty(robot.n_amb)
         self._ramp_target = np.empty(robot.n_amb)  # the reference the ramp's last step approached
         self._ramp_target_set = False
         self._ramp_linear = config.resume_speed_m_s * self.dt  # longest ramp step, in m
         self._ramp_angular = config.resume_angular_speed_rad_s * self.dt  # in rad
         self._jump_linear = config.resume_speed_m_s * REFERENCE_JUMP_S  # a larger step of a new reference ramps
         self._jump_angular = config.resume_angular_speed_rad_s * REFERENCE_JUMP_S
+
+    def _jumps(self, target: np.ndarray) -> bool:
+        """Whether ``target`` lies further from the tracked pose than the resume speeds cover in REFERENCE_JUMP_S."""
+        linear, angular = pose_distances(self.robot.space, self._tracked, target)
+        return linear > self._jump_linear or angular > self._jump_angular
 
     # -- validation hooks, run by the slots on Zenoh's threads (raise ValueError to reject and count) ---------
     def _check_reference(self, message: Reference) -> None:
@@ -604,9 +608,7 @@ class ArmSimulation:
 
         if reference is not None:
             target = reference.pose
-            if (not self._ramping and reference is not self._applied_reference
-                    and not approach_pose(robot.space, self._tracked, target, self._jump_linear, self._jump_angular,
-                                          out=self._jump_probe)):
+            if not self._ramping and reference is not self._applied_reference and self._jumps(target):
                 self._ramping = True  # the new reference jumped: approach it from the tracked pose
                 self._ramp_target_set = False
                 counters.increment("reference_jumps")

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
 from teleassist.messages import ActiveModel, Message
 from teleassist.model_file import ModelFormatError, TaskModel, task_model_from_json
-from teleassist.spaces import StateSpace
+from teleassist.spaces import StateSpace, pose_distances
 from teleassist.transport import LatestSlot
 
 __all__ = [
@@ -72,21 +72,8 @@ def identity_state(space: StateSpace) -> Array:
 
 def state_jump(space: str, a: Array, b: Array) -> float:
     """How far apart two tool states of ``space`` are: the larger of the position distance (m) and the rotation
-    angle (rad) between them; for ``euclidean-<n>`` the Euclidean distance.
-
-    Plain float arithmetic on a few values (it runs for every arm state a tick takes).
-    """
-    if space == "planar":
-        ax, ay, aa = a.tolist()
-        bx, by, ba = b.tolist()
-        turn = abs((ba - aa + math.pi) % (2.0 * math.pi) - math.pi)
-        return max(math.hypot(bx - ax, by - ay), turn)
-    if space == "pose":
-        av, bv = a.tolist(), b.tolist()
-        dot = abs(sum(av[i] * bv[i] for i in range(3, 7)))
-        turn = 2.0 * math.acos(min(1.0, dot))
-        return max(math.dist(av[:3], bv[:3]), turn)
-    return math.dist(a.tolist(), b.tolist())
+    angle (rad) between them (:func:`teleassist.spaces.pose_distances`)."""
+    return max(pose_distances(space, a, b))
 
 
 @dataclass(frozen=True)

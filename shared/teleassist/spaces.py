@@ -23,6 +23,7 @@ Havoutis, I. and Calinon, S. "Learning assistive teleoperation behaviors from de
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Literal
@@ -371,3 +372,20 @@ def space_from_name(name: str) -> StateSpace:
     if name.startswith("euclidean-") and name[len("euclidean-"):].isdigit():
         return euclidean(int(name[len("euclidean-"):]))
     raise ValueError(f"unknown state space {name!r}; expected 'planar', 'pose' or 'euclidean-<n>'")
+
+
+def pose_distances(space: str, a: NDArray[np.float64], b: NDArray[np.float64]) -> tuple[float, float]:
+    """How far apart two tool states of ``space`` are: (position distance in m, rotation angle in rad); for
+    ``euclidean-<n>`` the Euclidean distance and 0.
+
+    Plain float arithmetic on a few values, no array is made (it runs on the control path, every tick).
+    """
+    if space == "planar":
+        ax, ay, aa = a.tolist()
+        bx, by, ba = b.tolist()
+        return math.hypot(bx - ax, by - ay), abs((ba - aa + math.pi) % (2.0 * math.pi) - math.pi)
+    if space == "pose":
+        av, bv = a.tolist(), b.tolist()
+        dot = abs(sum(av[i] * bv[i] for i in range(3, 7)))
+        return math.dist(av[:3], bv[:3]), 2.0 * math.acos(min(1.0, dot))
+    return math.dist(a.tolist(), b.tolist()), 0.0
