@@ -25,6 +25,9 @@ logger = logging.getLogger("teleassist.zenoh_router")
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
+CLOSE_TIMEOUT_S = 3.0  # longest wait for the session to close on stop, in s
+
+
 def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_file: str | None = None) -> int:
     """Run a router listening on ``listen`` (else the file's endpoints) until ``stop`` is set (or SIGINT/SIGTERM).
 
@@ -57,10 +60,18 @@ def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_fi
     except zenoh.ZError as exc:
         logger.error("cannot start the router on %s: %s", ", ".join(endpoints), exc)
         return 2
-    with session:
-        logger.info("zenoh router %s listening on %s (access control %s, %d rules; login %s)", session.info.zid(),
-                    ", ".join(endpoints), "on" if acl.get("enabled") else "OFF", len(acl.get("rules") or []), logins)
-        stop.wait()
+    logger.info("zenoh router %s listening on %s (access control %s, %d rules; login %s)", session.info.zid(),
+                ", ".join(endpoints), "on" if acl.get("enabled") else "OFF", len(acl.get("rules") or []), logins)
+    stop.wait()
+    # Closing can hang while every client drops at once (the launcher and its services killed together): bounded.
+    closer = threading.Thread(target=session.close, name="router-close", daemon=True)
+    closer.start()
+    closer.join(CLOSE_TIMEOUT_S)
+    if closer.is_alive():
+        logger.warning("the router's session did not close within %.0f s: exiting without it", CLOSE_TIMEOUT_S)
+        logging.shutdown()
+        os._exit(0)
+    logger.info("zenoh router stopped")
     return 0
 
 

@@ -676,8 +676,14 @@ def test_sigkill_of_up_stops_every_service(up_factory: Callable[..., Up]) -> Non
     up.wait_up()
     pids = up.all_pids()
     assert len(pids) == 4 and all(alive(pid) for pid in pids)
+    names = {int(pid): name for name, pid in re.findall(r"started (\S+) \(pid (\d+)\)", up.output())}
     up.popen.kill()
-    wait_until(lambda: not any(alive(pid) for pid in pids), 15, f"the services {pids} to stop with the launcher")
+    try:
+        wait_until(lambda: not any(alive(pid) for pid in pids), 15, f"the services {pids} to stop with the launcher")
+    except AssertionError as exc:
+        left = {names.get(pid, pid): Path(f"/proc/{pid}/status").read_text().split("\n")[2] for pid in pids
+                if alive(pid)}
+        raise AssertionError(f"{exc}; still running: {left}") from None
 
 
 @pytest.mark.slow
