@@ -62,7 +62,10 @@ def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_fi
         return 2
     logger.info("zenoh router %s listening on %s (access control %s, %d rules; login %s)", session.info.zid(),
                 ", ".join(endpoints), "on" if acl.get("enabled") else "OFF", len(acl.get("rules") or []), logins)
-    stop.wait()
+    # A timed wait: SIGTERM often lands on one of zenoh's threads, and a plain wait() in the main thread would
+    # then never see the handler run (it runs only when the main thread wakes).
+    while not stop.wait(0.2):
+        pass
     # Closing can hang while every client drops at once (the launcher and its services killed together): bounded.
     closer = threading.Thread(target=session.close, name="router-close", daemon=True)
     closer.start()
