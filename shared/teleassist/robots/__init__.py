@@ -1,30 +1,7 @@
 """Simulated robots stepped by the arm-simulation service (pure computation, no transport).
 
-Two robots share one small interface, :class:`Robot`:
-
-- :class:`~teleassist.robots.planar_probe.PlanarProbe`, the paper's planar NDT example (SSRR 2016, Sec. IV): a rigid
-  body ``(x1, x2, angle)`` in the ``planar`` space, and a line ``surface`` task frame;
-- :class:`~teleassist.robots.baxter.Baxter`, the paper's mock-up (Sec. V): the right arm holds the probe in the
-  ``pose`` space under an impedance controller, the left arm's gripper is the ``surface`` task frame
-  (``"baxter-plug"``: the same robot set up for the two-frame plug task, frames ``base`` and ``socket``).
-
-Each tick the service calls ``step(dt, reference_pose, stiffness, damping, mode)`` with the newest reference from
-the assistance fusion (``docs/conventions.md``: unit-mass LQR gains in 1/s^2 and 1/s, world frame, acting on the
-world-frame tangent error); the robot scales them by its own task-space inertia:
-
-.. math:: a = K e - D v, \\qquad f = \\Lambda a.
-
-Modes
------
-``"track"``
-    Follow ``reference_pose`` with the given gains. Without a reference (``None``) the robot holds instead and the
-    report says ``mode="hold"``: a stale or missing command means hold still.
-``"hold"``
-    Track the latched pose (:meth:`Robot.hold`, or the pose on entering the mode) with fixed, critically damped
-    gains chosen by the robot: it decelerates to rest and stays there.
-``"free"``
-    Gravity compensation only; an external wrench (:meth:`Robot.apply_external_wrench`) moves the tool, as a hand
-    does in kinesthetic demonstration.
+:class:`Robot` is the interface both robots share, :class:`~teleassist.robots.planar_probe.PlanarProbe` and
+:class:`~teleassist.robots.baxter.Baxter`; its ``step`` and modes are described in docs/design/robots.md.
 """
 
 from __future__ import annotations

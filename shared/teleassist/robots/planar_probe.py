@@ -1,23 +1,7 @@
 """The planar NDT probe of the paper's running example (SSRR 2016, Sec. IV), simulated as a rigid body.
 
-The probe is a body in the plane with state ``(x1, x2, angle)`` (m, m, rad; the ``planar`` space of
-``docs/conventions.md``), mass ``m`` and rotational inertia ``I`` about the vertical axis, with linear viscous damping
-and no gravity (the plane is horizontal). Each tick applies the impedance of the reference,
-
-.. math::
-
-    f = \\Lambda (K e - D v), \\qquad \\Lambda = \\operatorname{diag}(m, m, I),
-
-with the tangent error ``e = (p_ref - p, wrap(angle_ref - angle))`` (the S^1 part wrapped to ``[-pi, pi)``, so the
-probe turns the short way), clips the force and torque to the effort limits, and integrates with semi-implicit
-(symplectic) Euler:
-
-.. math::
-
-    v_{k+1} = v_k + dt\\, \\Lambda^{-1} (f_k + f_{ext} - c\\, v_k), \\qquad x_{k+1} = x_k + dt\\, v_{k+1},
-
-then clips the velocity to the velocity limits. The body carries one task frame, ``"surface"``: the line to scan,
-given as a pose ``(x, y, angle)`` (a point on the line and its direction) and set directly.
+A body ``(x1, x2, angle)`` in the horizontal plane under the reference's impedance, integrated by semi-implicit
+Euler, with a line ``surface`` task frame; the dynamics are in docs/design/robots.md.
 """
 
 from __future__ import annotations
