@@ -1,47 +1,7 @@
 """Held-out tasks for judging training: seeded demonstrations with a known constraint, and an independent scorer.
 
-The shipped models were trained on tasks that :mod:`teleassist.synthetic` generates (planar-ndt, baxter-ndt, plug);
-a training procedure tuned on them may not hold elsewhere. The tasks here differ on purpose:
-
-- ``surface-<angle>``: ``pose`` space, one frame ``surface`` whose pose (position, tilt *and* a free yaw) changes
-  with every demonstration. Near the surface (height below ``SURFACE_NEAR_M``) the tool is held at ``angle`` degrees
-  to the surface with a fixed roll (a full-orientation constraint, :func:`surface_tool_orientation`); far from it
-  the operator holds it freely. Curved strokes, random phase durations, a retreat at the end.
-- ``valve``: two frames, ``base`` (a mobile base) and ``valve``, moving independently. The tool starts in a region
-  fixed to the base, approaches a pre-grasp pose 13 cm out along the handle's axis, then goes straight in, at
-  the grasp orientation, to a goal pose fixed in the valve frame, and holds it.
-- ``slot``: three frames, ``base``, ``guide`` (a plate with a slot) and ``socket``. The tool passes straight
-  through the slot at an orientation fixed in the guide frame, then is inserted into the socket as in ``valve``.
-- ``planar-wrap``: ``planar`` space, one frame ``edge`` at any angle in ``[-pi, pi)``; near the edge the tool's
-  angle in the edge frame is ``PLANAR_WRAP_LOCAL_ANGLE``, close to ``pi``: with the noise it crosses ``+-pi``
-  in the local frame (and in the world wherever the edge's angle is near 0).
-
-Every trajectory is sampled at 100 Hz and is smooth as a person's would be: minimum-jerk moves between random
-points, with free excursions and noise that are white noise through a Gaussian low-pass filter
-(:func:`teleassist.synthetic.smooth_noise`); the free excursions of a move grow from its start and fade out at its end.
-
-Ground truth. A task's constraint is a list of :class:`Zone` s: in a box of positions fixed in one frame, the output
-(orientation or angle) is a fixed value in that frame (zones never overlap). :meth:`HeldoutTask.required_output`
-gives the world output a constraint requires at world positions for given frame poses, and which positions are in a
-zone; goal tasks also have a :class:`Goal`, a pose fixed in one frame. The demonstrations obey the zones up to their
-noise (the tests check it).
-
-Test conditions. ``test_frame_poses`` are drawn from a separate random stream *and* from a different region than any
-demonstration's frames: the frame positions of the tests lie in a box next to, and disjoint from, the box the
-demonstrations' frames were drawn from; orientations come from the same distribution. ``test_queries`` are world
-positions drawn uniformly in the zones at those frame poses.
-
-Scoring (:func:`score`) uses the constraint itself, never the model's own likelihood:
-
-- orientation error: the geodesic angle (deg) between the model's prediction ``predict(frame_poses, x)`` at each
-  test query and :meth:`HeldoutTask.required_output`; reported as the median over all queries of all test poses;
-- goal error (goal tasks): at each test frame configuration, the model's mixture is mapped into the world through
-  the frames (ICRA 2017 eqs. (8)-(9), :func:`teleassist.gmr.global_mixture`); the *goal component* is the one with
-  the highest responsibility ``h_i`` (eq. (6), on the position marginal) at the true goal position, and the error is
-  the distance (mm) of its mean position from the true goal, reported as the median over the test poses. A model
-  without a component at the goal therefore scores the distance of whichever component covers the goal instead.
-
-Everything here is pure numpy: no I/O; randomness comes from a seed or a ``np.random.Generator``.
+The tasks (``surface-<angle>``, ``valve``, ``slot``, ``planar-wrap``) differ on purpose from the shipped ones;
+their ground truth, test conditions and :func:`score` are described in docs/design/heldout-tasks.md.
 """
 
 from __future__ import annotations
@@ -654,7 +614,7 @@ def goal_errors_mm(task: HeldoutTask, space: StateSpace, weights: ArrayLike, mea
     ``weights`` (n_components,), ``means`` (n_frames, n_components, n_ambient) and ``covariances``
     (n_frames, n_components, n_tangent, n_tangent) are the TP-GMM's, frames in ``task.frame_names`` order (a
     ``TaskModel``'s fields). The goal component is the one with the highest responsibility on the position marginal
-    at the true goal position (module docstring).
+    at the true goal position (docs/design/heldout-tasks.md).
     """
     if task.goal is None:
         raise ValueError(f"task {task.name!r} has no goal")
