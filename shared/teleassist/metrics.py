@@ -1,33 +1,7 @@
 """Metrics of an NDT run: does the probe meet the task constraint near the surface and follow the operator far from it?
 
-The paper judges its reproductions by eye (Figs. 3 and 5): near the surface the probe takes the task orientation,
-"down-weighting" the operator's input; far from it the probe returns to the operator's orientation. These pure
-functions put numbers on both halves of that statement for one run, and compare an assisted run with an unassisted
-one:
-
-- :func:`planar_ndt_metrics`: Section IV, the planar probe and the line (task angle: pointing at the line);
-- :func:`pose_ndt_metrics`: Section V, the probe and the surface frame (task orientation: 45 degrees to the
-  surface, :func:`teleassist.synthetic.ndt_probe_orientation`);
-- :func:`tracking_error`: how closely the measured state follows the fused reference (eqs. 8-9) sent to the arm;
-- :func:`comparison`: ratios of the two runs' errors and two pass/fail verdicts;
-- :func:`plug_metrics` and :func:`plug_comparison`: the two-frame plug task (beyond the paper): the final error
-  at the socket, and how freely the arm follows the operator during the approach.
-
-Every sample is seen from the surface frame with eq. (1), ``X = A^{-1} (xi - b)``
-(:meth:`teleassist.spaces.StateSpace.to_local`). A sample is *near* when its distance to the surface (planar: the
-local ``x2``; pose: the local ``z``, the height along the surface normal) is below ``near`` and *far* when it is
-above ``far``; samples in between count for neither. The distance is signed (positive on the side the probe works
-from), so a sample behind the surface counts as near.
-
-Errors between orientations are geodesic angles in rad: wrapped angle differences on S^1 and
-:func:`teleassist.quaternion.angle_between` on S^3, which is sign-aware (``q`` and ``-q`` give the same error).
-A statistic over an empty set of samples is ``None``, so that every dict returned here is JSON-serialisable as it
-is (plain ``float``, ``int``, ``bool``, ``str`` and ``None``).
-
-References
-----------
-Havoutis, I. and Calinon, S. "Learning assistive teleoperation behaviors from demonstration", SSRR 2016,
-doi:10.1109/SSRR.2016.7784298, Sections IV and V, Figs. 3 and 5.
+Pure functions for the planar and pose NDT tasks and the plug task, one run or an assisted run against an unassisted
+one; what each measures, the near/far split and the error conventions are in docs/design/metrics.md.
 """
 
 from __future__ import annotations

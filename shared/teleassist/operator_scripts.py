@@ -1,22 +1,7 @@
 """Scripted operators: command trajectories relative to the current task frame (pure functions).
 
-The operator-console service plays one of these at a fixed rate when no person is at the controls:
-
-- ``expert``: how a skilled operator performs the task, used to record demonstrations by teleoperation, as in
-  the paper's data collection. It is one demonstration of :mod:`teleassist.synthetic` drawn for the surface pose
-  the simulation currently shows. In the ``pose`` space (the Baxter mock-up) the expert moves at half the
-  generator's speed and approaches in 1.5 s instead of 0.8 s (:data:`EXPERT_POSE_TIME_SCALE`,
-  :data:`EXPERT_POSE_APPROACH_S`): at the generator's own pace the probe turns at up to 4 rad/s and moves at up to
-  0.9 m/s, beyond what Baxter's shoulder and elbow joints (1.5 rad/s) can follow (about 0.5 m/s and 1 rad/s at
-  the probe); played slower the right arm tracks it within a few centimetres.
-- ``paper``: the reproduction of the paper's Figs. 2 (right) and 3 (planar) and 5 (pose): the operator moves towards
-  the surface and away from it while moving along it, and holds a constant orientation that is *not* the task's.
-- ``plug-expert`` and ``plug-operator`` (pose space, the two-frame plug task; the frame given is the socket): an
-  expert plugging in (one :func:`~teleassist.synthetic.plug_demonstrations` from the start box
-  :data:`PLUG_START_LOW` .. :data:`PLUG_START_HIGH`), and an imprecise operator who aims
-  :data:`PLUG_OPERATOR_POSITION_ERROR` and :data:`PLUG_OPERATOR_ORIENTATION_ERROR_DEG` off the goal.
-
-A script is a pair ``(t, commands)``: times in s from its start and command poses in the world frame.
+The operator console plays one (``expert``, ``paper``, ``plug-expert``, ``plug-operator``) when no person is at the
+controls; a script is ``(t, commands)``, times in s and world-frame poses. The scripts are in docs/design/synthetic.md.
 """
 
 from __future__ import annotations

@@ -1,26 +1,7 @@
-"""Seeded synthetic demonstrations of the paper's two tasks and of a plugging task.
+"""Seeded synthetic demonstrations of the paper's two tasks (planar and pose NDT) and of a two-frame plugging task.
 
-Pure functions: the randomness comes from the ``np.random.Generator`` passed in, so a seed gives the same
-demonstrations on every machine. Trajectories are sampled at ``rate_hz`` (100 Hz by default) and are smooth, as a
-human's would be: every random excursion is white noise passed through a Gaussian low-pass filter.
-
-- :func:`planar_ndt_demonstrations`: Section IV and Fig. 2. A planar probe ``(x1, x2, angle)`` wanders far from a
-  line, approaches it and scans along it; near the line it points at it, far from it its angle varies widely.
-- :func:`pose_ndt_demonstrations`: Section V and Fig. 4. The same behaviour in 3D with a surface frame at random
-  poses; near the surface the probe meets it at 45 degrees (:func:`ndt_probe_orientation`).
-- :func:`plug_demonstrations`: two frames (``base`` and ``socket``); the plug approaches from random start poses and
-  converges to a fixed pose in the socket frame.
-
-Near/far behaviour. For the NDT tasks the deviation of the probe's orientation from the task orientation is
-scaled by ``w(d)``, a smoothstep of the distance ``d`` to the surface that is 0 up to the end of the near band and
-1 from the start of the far band, plus a small noise everywhere:
-
-.. math:: \\theta^{(surface)} = \\theta^* + w(d)\\, \\delta(t) + \\epsilon(t)
-
-References
-----------
-Havoutis, I. and Calinon, S. "Learning assistive teleoperation behaviors from demonstration", SSRR 2016,
-doi:10.1109/SSRR.2016.7784298, Sections IV and V.
+Pure functions of the ``np.random.Generator`` passed in, sampled at ``rate_hz`` and smoothed by a Gaussian low-pass
+filter; the tasks and the near/far weighting ``w(d)`` are described in docs/design/synthetic.md.
 """
 
 from __future__ import annotations
@@ -178,7 +159,7 @@ def planar_ndt_demonstrations(
     3. scan (``scan_duration_s``): a minimum-jerk sweep along the line over a random length in ``scan_length``
        at a distance in ``near_band``, pointing at the line.
 
-    The local angle is ``-pi/2 + w(d) * deviation + noise`` (module docstring), with ``w`` rising from 0 at
+    The local angle is ``-pi/2 + w(d) * deviation + noise`` (docs/design/synthetic.md), with ``w`` rising from 0 at
     ``near_band[1]`` to 1 at ``far_band[0]`` and a smooth noise of std ``near_angle_std``. Pointing at the line
     means a probe angle equal to the frame angle - pi/2.
 

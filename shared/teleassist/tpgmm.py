@@ -1,34 +1,7 @@
-"""Task-parameterized Gaussian mixture model (TP-GMM) learned by expectation-maximisation.
+"""Task-parameterized Gaussian mixture model (TP-GMM) learned by expectation-maximisation: :class:`TPGMM`.
 
-Every sample is observed from ``n_frames`` task frames (eq. 1); component ``i`` has one Gaussian per frame,
-``N(mu_i^(j), Sigma_i^(j))``, and shares its responsibility across frames (AURO 2019, Appendix I):
-
-.. math::
-    h_{n,i} = \\frac{\\pi_i \\prod_j N(X_n^{(j)} | \\mu_i^{(j)}, \\Sigma_i^{(j)})}
-                   {\\sum_k \\pi_k \\prod_j N(X_n^{(j)} | \\mu_k^{(j)}, \\Sigma_k^{(j)})}
-
-    \\pi_i = \\frac{1}{N} \\sum_n h_{n,i}, \\quad
-    \\Sigma_i^{(j)} = \\frac{\\sum_n h_{n,i} r_{n,i}^{(j)} r_{n,i}^{(j)T}}{\\sum_n h_{n,i}} + \\lambda I
-
-with ``r = log_mu(X)`` the tangent residual at the component mean (:mod:`teleassist.spaces`), and the mean the
-responsibility-weighted Karcher mean found by Gauss-Newton (exact in one step on Euclidean parts).
-
-The E-step runs in the log domain with log-sum-exp: densities of 14-dimensional data initialised far from the
-samples underflow to zero otherwise, and the responsibilities become 0/0.
-
-Each iteration is two compiled passes over the samples (:mod:`teleassist._em_kernels`): the E-step together with
-the first moments ``sum_n h_{n,i} r_{n,i}^(j)`` (the Gauss-Newton step of the means), then, at the new means,
-the weighted scatter of the residuals (the covariances). The residuals are recomputed in the second pass rather
-than kept, so that besides a copy of the data the memory is ``O(n_samples n_components)`` (the
-responsibilities), whatever the number of frames and dimensions.
-
-References
-----------
-Calinon, S. "A tutorial on task-parameterized movement learning and retrieval", Intelligent Service Robotics 9(1),
-2016, doi:10.1007/s11370-015-0187-9.
-Havoutis, I. and Calinon, S. "Learning from demonstration for semi-autonomous teleoperation", Autonomous Robots
-43(3), 2019, doi:10.1007/s10514-018-9745-2.
-Zeestraten, M. J. A. et al. "An approach for imitation learning on Riemannian manifolds", RA-L 2(3), 2017.
+Responsibilities are shared across the frames (eq. 1), the E-step runs in the log domain and the means are Karcher
+means; the EM equations, the two compiled passes and the references are in docs/design/tpgmm.md.
 """
 
 from __future__ import annotations
