@@ -1,23 +1,8 @@
 """Demonstration formats accepted over REST and in files: JSON, msgpack and CSV.
 
-Pure functions, bytes / str / dict in and :class:`~teleassist.demonstrations.Demonstration` out. Every parser
-enforces :class:`Limits` and reports every problem as one exception type, :class:`DemonstrationFormatError`, whose
-message names the field (and for CSV the row and column).
-
-JSON and dict (``format_version`` 1)::
-
-    {"format": "teleassist-demonstration", "format_version": 1, "name": "run-3", "space": "planar",
-     "t": [0.0, 0.01, ...],                          # s, strictly increasing
-     "X": [[x1, x2, angle], ...],                     # tool states in the world frame
-     "frames": {"surface": [[x1, x2, angle], ...]},  # frame poses, one per sample
-     "metadata": {...}}                               # optional, any JSON object
-
-``space`` is ``"planar"``, ``"pose"`` or ``"euclidean-<n>"``; ``name`` and ``metadata`` are optional. msgpack
-carries the same map; there an array may also be given as ``{"shape": [...], "dtype": "<f8", "data": <bin>}``
-(little-endian float64, row-major), which :func:`demonstration_to_msgpack` uses.
-
-CSV has a header row with ``t``, the state columns of the space (:func:`state_columns`) and, for each frame, the
-same columns prefixed with ``<frame>.``, in any order; the space and the name are given as arguments.
+Pure functions, bytes / str / dict in and :class:`~teleassist.demonstrations.Demonstration` out; every parser
+enforces :class:`Limits` and raises :class:`DemonstrationFormatError` naming the field. The formats are described
+in docs/design/demonstrations.md.
 """
 
 from __future__ import annotations
@@ -247,7 +232,7 @@ def _binary_array(value: Mapping, what: str, ndim: int, max_elements: int,
 
 # ---- dict / JSON / msgpack ----------------------------------------------------------------------------------------
 def demonstration_from_dict(doc: object, limits: Limits = DEFAULT_LIMITS) -> Demonstration:
-    """Validate a decoded document (see the module docstring) and build the demonstration.
+    """Validate a decoded document (docs/design/demonstrations.md) and build the demonstration.
 
     Parameters
     ----------
@@ -360,7 +345,7 @@ def _binary(a: Array) -> dict:
 # ---- CSV ----------------------------------------------------------------------------------------------------------
 def demonstration_from_csv(text: str | bytes, space_name: str, name: str = "",
                            limits: Limits = DEFAULT_LIMITS) -> Demonstration:
-    """Parse a CSV table with a header row (see the module docstring).
+    """Parse a CSV table with a header row (docs/design/demonstrations.md).
 
     Parameters
     ----------

@@ -1,18 +1,7 @@
 """Demonstrations: time-stamped tool states with the poses of the task frames, and their local view (eq. 1).
 
-A :class:`Demonstration` holds what one recording of a task provides: the tool states ``X`` in the world frame,
-one time stamp per sample, and the pose of every task frame at every sample (a frame may move during a
-demonstration; a fixed frame is simply repeated). :func:`local_data` turns a set of demonstrations into the
-frame-local data ``X^(j)`` that a TP-GMM is fitted on.
-
-Build demonstrations with :func:`make_demonstration`, which validates every field and raises ``ValueError`` with
-a message naming the field. Conventions (units, quaternion order, state spaces) are those of
-``docs/conventions.md``: seconds, metres, radians, unit quaternions ``(w, x, y, z)``.
-
-References
-----------
-Havoutis, I. and Calinon, S. "Learning assistive teleoperation behaviors from demonstration", SSRR 2016,
-doi:10.1109/SSRR.2016.7784298, eq. (1).
+:class:`Demonstration` is one recording, :func:`make_demonstration` builds one (``ValueError`` naming the field) and
+:func:`local_data` gives the frame-local data a TP-GMM is fitted on; see docs/design/demonstrations.md.
 """
 
 from __future__ import annotations

@@ -1,23 +1,8 @@
 """The versioned task-model file: language-neutral JSON with a SHA-256 over its bytes, never pickle.
 
-A :class:`TaskModel` is a learned TP-GMM with everything needed to use it: the state space, the task frames, the
-input/output split used by GMR (eqs. 2-7) and, per frame and component, a local mean on the manifold and a
-covariance in the tangent space at that mean (``docs/conventions.md``). ``docs/model-format.md`` describes the
-file for readers in other languages.
-
-Functions: :func:`task_model_to_json` / :func:`task_model_from_json` (bytes), :func:`save_task_model` (atomic) /
-:func:`load_task_model` (files) and :func:`model_sha256`. Every problem with a model or a file is reported as
-:class:`ModelFormatError` with a message naming the field.
-
-The integrity rule (``sha256``) is byte-level, so that any language can check it without re-serialising: the
-digest is the SHA-256 of the file's bytes in which the digest itself (the 64 hex characters of the top-level
-``sha256`` value) is replaced by 64 ASCII ``0``. A writer serialises with ``"sha256": "000...0"``, hashes those
-bytes and substitutes the digest.
-
-References
-----------
-Havoutis, I. and Calinon, S. "Learning assistive teleoperation behaviors from demonstration", SSRR 2016,
-doi:10.1109/SSRR.2016.7784298.
+:class:`TaskModel`, :func:`task_model_to_json` / :func:`task_model_from_json`, :func:`save_task_model` (atomic) /
+:func:`load_task_model` and :func:`model_sha256`; every problem is a :class:`ModelFormatError` naming the field.
+The format, its integrity rule and the checks are in docs/model-format.md.
 """
 
 from __future__ import annotations
@@ -346,7 +331,7 @@ def task_model_to_json(model: TaskModel) -> bytes:
     """The canonical file content: compact JSON, sorted keys, ASCII, one line ending in ``\\n``.
 
     Floats are written in their shortest round-trip form, so :func:`task_model_from_json` returns the same
-    arrays bit for bit. ``sha256`` follows the byte-level rule of the module docstring.
+    arrays bit for bit. ``sha256`` follows the byte-level rule of docs/model-format.md.
     """
     return _encode(model)[0]
 
