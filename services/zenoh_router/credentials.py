@@ -1,17 +1,7 @@
 """``teleassist certs``: a CA, per-subject certificates and passwords, and the router's configuration file.
 
-Layout of the output folder (every file mode 600, every folder 700)::
-
-    ca/ca.pem, ca/ca-key.pem            the certificate authority (keep ca-key.pem offline)
-    router/router.json5                 the router's configuration: listen endpoints, user/password dictionary,
-                                        TLS certificate, the access-control list (teleassist.security)
-    router/users.txt                    one "user:password" line per subject
-    router/cert.pem, key.pem, ca.pem    the router's TLS certificate (names: localhost, 127.0.0.1, zenoh, --host)
-    <subject>/credentials               one "user:password" line (the service's --credentials FILE)
-    <subject>/cert.pem, key.pem, ca.pem its certificate (common name = subject) for mutual TLS, and the CA
-
-Each container (or host) gets only its own folder. Existing passwords and certificates are kept unless
-``rotate`` is set; the router's files are always rewritten from them.
+Existing passwords and certificates are kept unless ``rotate`` is set; the router's files are always rewritten.
+The output folder's layout and how to deploy and rotate it are in docs/security.md.
 """
 
 from __future__ import annotations

@@ -1,12 +1,7 @@
-"""Limits of the HTTP servers (model-training's REST API, the operator console's page): header and keep-alive
-timeouts, header size, connection count, given to uvicorn in one place.
+"""Limits of the HTTP servers (model-training's REST API, the operator console's page), given to uvicorn in one place.
 
-uvicorn closes an idle keep-alive connection after ``timeout_keep_alive`` but has no timeout for a request's
-headers: a client that opens a connection and sends nothing, or half a request line, keeps it open for good
-(a thousand of them exhaust the server's file descriptors). :func:`header_timeout_protocol` adds that timeout to
-uvicorn's h11 protocol: from the moment a connection opens, and from the first byte of each next request on a
-kept-alive one, the request's headers must be complete within ``header_timeout_s``, else the connection is
-closed. Bodies are bounded in size by the applications themselves (model-training's ``max_body_size``).
+Header and keep-alive timeouts, header size and connection count; :func:`header_timeout_protocol` adds the header
+timeout uvicorn lacks. Why, and the values, are in docs/security.md ("HTTP limits").
 """
 
 from __future__ import annotations
@@ -55,7 +50,7 @@ class HttpLimits:
 
 
 def header_timeout_protocol(header_timeout_s: float) -> type[asyncio.Protocol]:
-    """uvicorn's h11 protocol with a timeout on each request's headers (see the module docstring).
+    """uvicorn's h11 protocol with a timeout on each request's headers (docs/security.md, "HTTP limits").
 
     Parameters
     ----------

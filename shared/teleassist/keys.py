@@ -1,16 +1,7 @@
-"""Every Zenoh key expression used by teleassist, built from one prefix.
+"""Every Zenoh key expression used by teleassist, built from one prefix: :class:`Keys`.
 
-All keys live under ``<prefix>/<namespace>/...`` (default ``teleassist/default/...``), so several robots, or
-several test runs, can share one Zenoh network without seeing each other. No key string is spelled anywhere
-else: services, tests and command-line defaults take them from :class:`Keys`.
-
-Examples
---------
->>> keys = Keys("left-arm")
->>> keys.operator_command
-'teleassist/left-arm/operator/command'
->>> keys.alive("assistance-fusion")
-'teleassist/left-arm/alive/assistance-fusion'
+All keys live under ``<prefix>/<namespace>/...`` (default ``teleassist/default/...``) and no key string is spelled
+anywhere else; the keys and what travels on them are in docs/protocol.md, section 1.
 """
 
 from __future__ import annotations

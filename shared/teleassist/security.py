@@ -1,19 +1,8 @@
 """Who may say what on Zenoh: the access-control list of the router, built from :mod:`teleassist.keys`.
 
-The router denies everything by default. Each *subject* (a service, the launcher, the demo) is granted exactly the
-keys it uses, as listed by :func:`grants`; :func:`acl_config` turns the grants into the router's
-``access_control`` section and :func:`router_config` into a whole router configuration (user/password
-authentication, optional TLS). Everything here is pure: dictionaries in, dictionaries out; files are written by
-``teleassist certs`` (:mod:`services.zenoh_router.credentials`).
-
-Examples
---------
->>> from teleassist.keys import Keys
->>> acl = acl_config(Keys("lab"))
->>> acl["default_permission"]
-'deny'
->>> sorted(grants(Keys("lab"))["assistance-fusion"].put)
-['teleassist/lab/fusion/reference', 'teleassist/lab/fusion/status']
+:func:`grants` lists the keys each subject may use (the router denies the rest), :func:`acl_config` and
+:func:`router_config` turn them into the router's configuration (pure: dictionaries in, dictionaries out). The
+table and the threat model are in docs/security.md.
 """
 
 from __future__ import annotations
