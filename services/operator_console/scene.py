@@ -1,17 +1,7 @@
 """The console's 3D view: a viser scene drawn from the newest ``ArmState`` / ``TaskFrames`` / command / reference.
 
-Two scenes, chosen by the arm's state space (or forced with ``robot``):
-
-- :class:`PlanarScene` (``planar``): the plane, the surface line of the ``surface`` frame, and three probes drawn
-  as bodies in the plane with their tips at the state's position and pointing along its angle: the arm's
-  (orange), the operator's command (blue, translucent) and the fused reference (green, translucent);
-- :class:`PoseScene` (``pose``): Baxter's meshes posed from ``ArmState.joint_positions`` through Pinocchio's
-  ``ViserVisualizer`` (when the state carries Baxter's 14 joints; the meshes load in the background, a few
-  seconds), the task frames with a plate for the surface, and the probe, command and reference as axes with a
-  probe body along their z axis.
-
-:class:`SceneUpdater` owns the viser server's scene: one thread redraws it at ``rate_hz`` from
-:meth:`~services.operator_console.teleop.Teleop.scene_view`.
+:class:`PlanarScene` (the plane and three probes) or :class:`PoseScene` (Baxter's meshes, frames and axes), chosen
+by the arm's state space, redrawn at ``rate_hz`` by :class:`SceneUpdater`; see docs/design/console-scene.md.
 """
 
 from __future__ import annotations
@@ -74,7 +64,7 @@ def _place(handle, position: np.ndarray, wxyz: np.ndarray) -> None:
 
 
 class PlanarScene:
-    """The planar probe task, in the plane z = 0 (see the module docstring)."""
+    """The planar probe task, in the plane z = 0 (docs/design/console-scene.md)."""
 
     kind = "planar"
     probe_length = 0.16  # in m

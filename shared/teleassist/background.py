@@ -1,18 +1,7 @@
 """A wide "non-assistive" component appended to a learned TP-GMM, so that assistance fades outside the demonstrations.
 
-GMR (paper eqs. (3)-(7)) weighs the components by their responsibilities ``h_i(x)``; far from every demonstration
-the nearest component still wins them all, and its (possibly tight) output covariance keeps assisting the operator
-where nothing was demonstrated. One more component, centred on the data and ``spread`` times wider than it in every
-frame, with a small prior ``weight``, changes little near the demonstrations (its density there is small against
-theirs) and takes over far from them: its conditional output covariance is ``spread**2`` times the data's, so the
-product with the operator's Gaussian (eqs. (8)-(9)) hands the authority back to the operator (the extension of
-Zeestraten et al., "Programming by demonstration for shared control with an application in teleoperation",
-RA-L 2018).
-
-The component is the maximum-likelihood single Gaussian of the local data (a one-component TP-GMM: in each frame the
-data's mean, Karcher mean on the orientation parts, and covariance in the tangent space at it), its covariances
-scaled by ``spread**2``; the learned components' weights are scaled by ``1 - weight``. The result is an ordinary
-TP-GMM of ``K + 1`` components: GMR, the frames' product and the model file need nothing else.
+The data's Gaussian in each frame, ``spread`` times wider, with a small prior ``weight``, appended as an ordinary
+last component (Zeestraten et al., RA-L 2018). Why and how it hands authority back is in docs/training.md.
 """
 
 from __future__ import annotations
