@@ -1,7 +1,8 @@
 """teleassist: assistive teleoperation learned from demonstration (TP-GMM, GMR, Gaussian fusion, LQR).
 
 ``teleassist.fit(demonstrations, frames=..., inputs=..., outputs=...)`` learns a task model,
-``model.predict(frame_poses, x)`` queries it, and ``teleassist.load_demonstrations(path)`` reads recordings.
+``model.predict(frame_poses, x)`` queries it, and ``teleassist.load_demonstrations(path)`` reads recordings;
+the docs are in docs/ (conventions, protocol, model format, training) and docs/design/ (the modules' design notes).
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Gaussians on state spaces: log-densities, conditioning and products in precision form.
 
 A Gaussian on a :class:`~teleassist.spaces.StateSpace` has a mean on the manifold (``(n_ambient,)``) and a
-covariance in the tangent space at the mean (``(n_tangent, n_tangent)``). On Euclidean spaces every function
-here reduces to the textbook formula.
+covariance in the tangent space at the mean (``(n_tangent, n_tangent)``, docs/conventions.md); on Euclidean
+spaces every function here reduces to the textbook formula.
 """
 
 from __future__ import annotations
