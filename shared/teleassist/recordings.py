@@ -16,9 +16,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from rosbags.serde import SerdeError
 
 from teleassist import quaternion as quat
-from teleassist.demonstrations import Demonstration, make_demonstration
+from teleassist.demonstrations import Demonstration, check_frame_name, make_demonstration
 from teleassist.ros2 import ns_from_ros_time, pose_from_ros_pose, pose_from_ros_transform, typestore
 from teleassist.spaces import space_from_name
 
@@ -104,6 +105,11 @@ def demonstrations_from_recording(
         raise RecordingError("tool: give a topic or a tf frame for the tool's pose")
     if not frames:
         raise RecordingError("frames: give at least one task frame, e.g. {'surface': '/surface_pose'}")
+    try:
+        for frame_name in frames:
+            check_frame_name(frame_name, "frames")
+    except ValueError as exc:
+        raise RecordingError(str(exc)) from None
     if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
         raise RecordingError(f"rate_hz: expected a positive number of Hz, got {rate_hz!r}")
     if not (math.isfinite(split_gap_s) and split_gap_s > 0):
@@ -157,7 +163,7 @@ def _read(path: Path, wanted: list[str]) -> tuple[dict[str, str], dict[str, list
             return _read_rosbags(path, wanted)
     except RecordingError:
         raise
-    except (OSError, EOFError, ValueError, KeyError, IndexError, TypeError, AssertionError, struct.error) as exc:
+    except (OSError, EOFError, IndexError, ValueError, struct.error, SerdeError) as exc:  # a corrupt payload, say
         raise RecordingError(f"{path}: cannot be read ({type(exc).__name__}: {exc}); is it complete?") from None
     raise RecordingError(f"{path}: expected a ROS 1 .bag, a rosbag2 folder or a .mcap file")
 

@@ -173,6 +173,7 @@ def test_tf_chain_with_static_frame(tmp_path):
         stamp = int(t_ns[i])
         messages.append(("/tf", stamp, ros2.tf_message([ros2.transform_stamped(base[i], stamp, "world", "base"),
                                                         ros2.transform_stamped(probe[i], stamp, "base", "probe")])))
+        messages.append(("/probe_in_base", stamp, ros2.pose_stamped(probe[i], stamp, "base")))  # the same, a topic
     path = write_rosbag2(tmp_path / "bag", messages, StoragePlugin.MCAP)
     (demo,) = demonstrations_from_recording(path, tool="probe", frames={"surface": "surface"})
     R_base = rotation(base[:, 3:])
@@ -181,6 +182,8 @@ def test_tf_chain_with_static_frame(tmp_path):
     np.testing.assert_allclose(demo.X[:, :3], expected_p, rtol=0, atol=1e-12)
     assert_quaternion_equal(demo.X[:, 3:], expected_q, atol=1e-12)
     np.testing.assert_allclose(demo.frames["surface"], np.broadcast_to(surface, (n, 7)), rtol=0, atol=1e-15)
+    (from_topic,) = demonstrations_from_recording(path, tool="/probe_in_base", frames={"surface": "surface"})
+    np.testing.assert_array_equal(from_topic.X, demo.X)  # a topic's poses in a tf frame are composed the same way
     with pytest.raises(RecordingError, match="no tf path to the parent frame 'map'"):
         demonstrations_from_recording(path, tool="probe", frames={"surface": "surface"}, parent="map")
 
@@ -225,6 +228,7 @@ def _bag_with(tmp_path, extra=(), types=None, stamps_reversed=False):
     # bad arguments
     ({"space": "joint"}, r"space: expected 'pose' or 'planar'"),
     ({"rate_hz": 0.0}, r"rate_hz: expected a positive number of Hz"),
+    ({"frames": {"sur.face": "/surface_pose"}}, r"frames: 'sur.face' is not a valid frame name"),
     ({"start": 10.0}, r"no demonstration of 2 samples or more"),
 ])
 def test_bad_sources_are_named(tmp_path, kwargs, match):
