@@ -5,6 +5,8 @@
     teleassist demo [--scenario S] [--out DIR]
                                          record demonstrations by teleoperation, train, assist; write a report
     teleassist certs --out DIR           a CA, per-service certificates and logins, the router's configuration
+    teleassist link --upstream HOST:PORT [flags]
+                                         a TCP relay that emulates a slow, lossy link (teleassist link -h)
 """
 
 from __future__ import annotations
@@ -132,10 +134,13 @@ def main(argv: list[str] | None = None) -> int:
             sys.stderr.write(f"usage: teleassist serve <service> [flags]; services: {sorted(MODULES)}\n")
             return 2
         return _serve(argv[1], argv[2:])
+    if argv[:1] == ["link"]:
+        return importlib.import_module("services.link_emulator").run(argv[1:])
     parser = argparse.ArgumentParser(prog="teleassist", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("serve", help="run one service (teleassist serve <service> -h)")
+    sub.add_parser("link", help="a TCP relay that emulates a slow, lossy link (teleassist link -h)")
     up = sub.add_parser("up", help="start every service locally until Ctrl-C")
     up.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
     up.add_argument("--namespace", default="default")

@@ -107,8 +107,12 @@ class LinkEmulator:
         self._close(reset=False)
 
     async def _open(self) -> None:
-        self._server = await asyncio.start_server(self._handle, *self.listen)
-        self.listen = self.listen[0], self._server.sockets[0].getsockname()[1]
+        # The socket is bound here, not by start_server, which would resolve the host on a thread first: after a
+        # cut, the link is up again within a millisecond.
+        host, port = self.listen
+        sock = socket.create_server((host, port), family=socket.AF_INET6 if ":" in host else socket.AF_INET)
+        self._server = await asyncio.start_server(self._handle, sock=sock)
+        self.listen = host, sock.getsockname()[1]
 
     def _close(self, reset: bool) -> None:
         if self._server is not None:
