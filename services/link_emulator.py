@@ -15,6 +15,7 @@ import signal
 import socket
 import struct
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TypeVar
@@ -85,18 +86,18 @@ class LinkEmulator:
         return self.listen[1]
 
     def now_s(self) -> float:
-        """Link time: s since the relay started (the clock of the profile's stalls and cuts)."""
-        return asyncio.get_running_loop().time() - self._t0
+        """Link time: s since the relay started (the clock of the profile's stalls and cuts; any thread)."""
+        return time.monotonic() - self._t0  # the event loop's clock too
 
     def counters(self) -> Counters:
-        """A snapshot of the counters, with the current queue delays."""
+        """A snapshot of the counters, with the current queue delays (any thread)."""
         now_s = self.now_s()
         return replace(self._counters,
                        forward=replace(self._counters.forward, queue_delay_s=self._forward.queue_delay_s(now_s)),
                        back=replace(self._counters.back, queue_delay_s=self._back.queue_delay_s(now_s)))
 
     async def __aenter__(self) -> LinkEmulator:
-        self._t0 = asyncio.get_running_loop().time()
+        self._t0 = time.monotonic()
         await self._open()
         self._tasks = [asyncio.create_task(self._cuts()), asyncio.create_task(self._log())]
         return self

@@ -7,6 +7,7 @@ when a line is written and when the upstream server or the client reads it back.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import os
 import re
@@ -16,11 +17,12 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from services.link_emulator import LinkEmulator, run
 from teleassist.link import LinkProfile
@@ -28,6 +30,7 @@ from teleassist.link import LinkProfile
 REPO = Path(__file__).resolve().parents[2]
 LINE_LIMIT = 1 << 22  # the longest line the test's streams read, in bytes
 TOLERANCE_S = 0.02  # late wake-ups on a loaded machine: every measured time may be this much later, in s
+logger = logging.getLogger(__name__)  # the measured figures (pytest -o log_cli=true -o log_cli_level=INFO)
 
 
 class Stamper:
@@ -97,6 +100,8 @@ def test_delay_per_direction_is_measured_as_configured():
 
     forward, back = asyncio.run(_with_link(LinkProfile(delay_s=0.3, return_delay_s=0.2), body))
     for delays, delay_s in ((forward, 0.3), (back, 0.2)):
+        logger.info("delay %.3f s measured %.4f s mean, %.4f-%.4f s over %d lines", delay_s, delays.mean(),
+                    delays.min(), delays.max(), delays.size)
         assert delays.min() >= delay_s - 1e-3, delays
         assert delays.max() <= delay_s + TOLERANCE_S, delays
         assert abs(delays.mean() - delay_s) < 5e-3, delays  # 0.3 s +- a few ms over 40 one-way trips
@@ -108,6 +113,7 @@ def test_jitter_stays_within_its_bounds_and_keeps_the_order():
         return _arrived(stamper, 60) - sent  # _arrived checks the order
 
     delays = asyncio.run(_with_link(LinkProfile(delay_s=0.2, jitter_s=0.05, seed=1), body))
+    logger.info("delay 0.2 s +- 0.05 s measured %.4f-%.4f s", delays.min(), delays.max())
     assert delays.min() >= 0.15 - 1e-3, delays
     assert delays.max() <= 0.25 + TOLERANCE_S, delays
     assert delays.max() - delays.min() > 0.06, delays  # the jitter is there
@@ -131,6 +137,7 @@ def test_rate_cap_is_measured_within_ten_percent(caplog: pytest.LogCaptureFixtur
     with caplog.at_level(logging.INFO, logger="teleassist.link"):
         measured_bps, queue_delay_s, counters = asyncio.run(
             _with_link(LinkProfile(delay_s=delay_s, rate_bps=rate_bps), body))
+    logger.info("rate cap %.0f B/s measured %.0f B/s", rate_bps, measured_bps)
     assert measured_bps == pytest.approx(rate_bps, rel=0.1)
     assert queue_delay_s == pytest.approx(n_bytes / rate_bps - 0.05, abs=0.1)
     assert counters.forward.bytes_in == counters.forward.bytes_out == n_bytes
@@ -153,6 +160,8 @@ def test_stall_holds_the_bytes_then_releases_them():
     free = (sent < stall_at_s - 0.01) | (sent > stall_at_s + stall_s + 0.01)
     assert held.sum() >= 15 and free.sum() >= 25
     release_s = stall_at_s + stall_s + delay_s
+    logger.info("stall (0.5 s, 1.0 s): held lines arrived %.4f-%.4f s (release %.1f s), longest gap %.4f s",
+                arrived[held].min(), arrived[held].max(), release_s, np.diff(arrived).max())
     assert np.all((arrived[held] >= release_s - 1e-3) & (arrived[held] <= release_s + TOLERANCE_S)), arrived[held]
     np.testing.assert_allclose(arrived[free] - sent[free], delay_s, atol=TOLERANCE_S)
     assert np.diff(arrived).max() == pytest.approx(stall_s, abs=0.06)  # the receiver saw nothing for ~ the stall
@@ -193,6 +202,9 @@ def test_cut_resets_connections_refuses_new_ones_then_accepts_again():
 
     reset_s, refused, accepted, round_trip_s = asyncio.run(
         _with_link(LinkProfile(delay_s=0.05, cuts=((cut_at_s, cut_s),)), body_and_resets))
+    logger.info("cut (0.5 s, 1.0 s): reset at %.4f s (upstream %.4f s), %d connects refused %.4f-%.4f s, "
+                "accepted at %.4f s", reset_s, stamper_resets[0], len(refused), refused[0], refused[-1],
+                accepted[0])
     assert cut_at_s <= reset_s <= cut_at_s + TOLERANCE_S
     assert len(stamper_resets) == 1 and cut_at_s <= stamper_resets[0] <= cut_at_s + TOLERANCE_S  # upstream too
     assert len(refused) > 20 and refused[0] <= cut_at_s + TOLERANCE_S and refused[-1] < cut_at_s + cut_s + 2e-3
@@ -246,3 +258,103 @@ def test_cli_rejects(argv: list[str], match: str, capsys: pytest.CaptureFixture[
         run(["--upstream", "127.0.0.1:7447", *argv])
     assert exit_info.value.code == 2
     assert re.search(match, capsys.readouterr().err)
+
+
+class LinkThread:
+    """A :class:`LinkEmulator` on its own event loop in a thread, for tests whose other parts block."""
+
+    def __init__(self, profile: LinkProfile, upstream_port: int) -> None:
+        self.link = LinkEmulator(profile, ("127.0.0.1", upstream_port))
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=asyncio.run, args=(self._serve(),), daemon=True)
+
+    async def _serve(self) -> None:
+        self._stop = asyncio.Event()
+        self._loop = asyncio.get_running_loop()
+        async with self.link:
+            self._ready.set()
+            await self._stop.wait()
+
+    def __enter__(self) -> LinkEmulator:
+        self._thread.start()
+        assert self._ready.wait(5.0), "the link did not start"
+        return self.link
+
+    def __exit__(self, *exc: object) -> None:
+        self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(5.0)
+
+
+@pytest.fixture
+def router_factory() -> Iterator[Callable[..., subprocess.Popen[str]]]:
+    """``router_factory(*argv)``: ``python -m services.zenoh_router *argv``, stopped (SIGTERM) at teardown."""
+    routers: list[subprocess.Popen[str]] = []
+
+    def start(*argv: str) -> subprocess.Popen[str]:
+        routers.append(subprocess.Popen([sys.executable, "-m", "services.zenoh_router", *argv], cwd=REPO,
+                                        text=True, stderr=subprocess.PIPE,
+                                        env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}))
+        return routers[-1]
+
+    yield start
+    for router in reversed(routers):
+        router.send_signal(signal.SIGTERM)
+        try:
+            router.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            router.communicate()
+
+
+def test_two_zenoh_routers_see_the_delay_and_reconnect_after_a_cut(
+    free_port_factory: Callable[[], int], zenoh_session_factory: Callable[..., zenoh.Session],
+    router_factory: Callable[..., subprocess.Popen[str]], listening_ports: Callable[[int], set[int]],
+    tmp_path: Path,
+):
+    """Operator side: publisher -> router 2 -> link -> router 1 -> subscriber, robot side."""
+    delay_s, cut_at_s, cut_s = 0.3, 10.0, 2.0
+    robot_port, operator_port = free_port_factory(), free_port_factory()
+    config = tmp_path / "operator-router.json5"
+
+    def wait_listening(router: subprocess.Popen[str], port: int) -> None:
+        deadline = time.monotonic() + 30.0
+        while port not in listening_ports(router.pid):
+            assert time.monotonic() < deadline and router.poll() is None, f"no router on port {port}"
+            time.sleep(0.05)
+
+    wait_listening(router_factory("--listen", f"tcp/127.0.0.1:{robot_port}"), robot_port)  # else the link
+    # would reset the operator router's first connection, and Zenoh would back off before trying again
+    with LinkThread(LinkProfile(delay_s=delay_s, cuts=((cut_at_s, cut_s),)), robot_port) as link:
+        config.write_text(json.dumps({
+            "mode": "router", "listen": {"endpoints": [f"tcp/127.0.0.1:{operator_port}"]},
+            "connect": {"endpoints": [f"tcp/127.0.0.1:{link.port}"]},
+            "scouting": {"multicast": {"enabled": False}},
+        }))
+        wait_listening(router_factory("--config", str(config)), operator_port)
+        arrivals: list[tuple[float, float]] = []  # (sent, arrived) in link time
+        subscriber_session = zenoh_session_factory(connect=[robot_port], mode="client")
+        subscriber = subscriber_session.declare_subscriber(  # noqa: F841 (kept open)
+            "test/link", lambda s: arrivals.append((float(s.payload.to_string()), link.now_s())))
+        publisher = zenoh_session_factory(connect=[operator_port], mode="client").declare_publisher("test/link")
+        accepted_s = []  # when the link accepted each connection, in link time
+        while link.now_s() < cut_at_s + cut_s + 30.0 and sum(t > cut_at_s + cut_s for t, _ in arrivals) < 20:
+            publisher.put(repr(link.now_s()))
+            time.sleep(0.05)
+            accepted_s += [link.now_s()] * (link.counters().connections - len(accepted_s))
+        counters = link.counters()
+    sent, arrived = np.array(arrivals).T
+    assert sent[0] < cut_at_s - 2.0, "the routers took too long to connect through the link"
+    before, after = sent < cut_at_s, sent > cut_at_s + cut_s
+    delays = (arrived - sent)[before & (sent > sent[0] + 0.5)]  # once the routes have settled
+    assert delays.size > 20
+    assert delays.min() >= delay_s - 1e-3 and delays.mean() == pytest.approx(delay_s, abs=0.02), delays
+    assert not np.any((arrived > cut_at_s + TOLERANCE_S) & (arrived < cut_at_s + cut_s))  # nothing while cut
+    assert counters.reset == 1 and counters.connections == len(accepted_s) == 2
+    reconnect_s = accepted_s[1] - (cut_at_s + cut_s)
+    first_put_s = sent[after][0] - (cut_at_s + cut_s)  # the first put to get through after the cut
+    logger.info(
+        "routers connected through the link at %.2f s (first put through); after the cut, the link accepted "
+        "again %.2f s and the first put got through %.2f s after it ended; delay %.4f s mean, %.4f s max over "
+        "%d puts", sent[0], reconnect_s, first_put_s, delays.mean(), delays.max(), delays.size)
+    assert 0 <= reconnect_s < first_put_s < 15.0
+    np.testing.assert_allclose((arrived - sent)[after][5:], delay_s, atol=0.05)
