@@ -121,7 +121,10 @@ class LinkEmulator:
             self._server = None
         for task, writers in list(self._connections.items()):
             for writer in writers:
-                _reset(writer) if reset else writer.close()
+                if reset:
+                    _reset(writer)
+                else:
+                    writer.close()
             task.cancel()
         self._counters.reset += len(self._connections) if reset else 0
 
@@ -155,7 +158,7 @@ class LinkEmulator:
         try:
             up_reader, up_writer = await asyncio.open_connection(*self.upstream)
         except OSError as exc:
-            logger.warning("upstream %s:%d refused a connection: %s", *self.upstream, exc)
+            logger.warning("cannot connect upstream to %s:%d: %s", *self.upstream, exc)
             _reset(writer)
             return
         if self._server is None:  # cut while connecting upstream

@@ -108,20 +108,24 @@ class Schedule:
         self.link_free_s = 0.0  # when the link has carried everything written so far, in s since the start
         self.last_delivery_s = 0.0
 
-    def deliver_at(self, sent_s: float, n_bytes: int) -> float:
-        """When a chunk of ``n_bytes`` written at ``sent_s`` (s since the link started) reaches the far end."""
+    def _start_s(self, sent_s: float) -> float:
+        """When the link starts carrying a byte written at ``sent_s``: after the backlog, outside the stalls."""
         start_s = max(sent_s, self.link_free_s)
         for at_s, duration_s in self.stalls:  # sorted: a stall that ends inside the next one defers to its end
             if at_s <= start_s < at_s + duration_s:
                 start_s = at_s + duration_s
-        self.link_free_s = start_s + (n_bytes / self.rate_bps if self.rate_bps else 0.0)
+        return start_s
+
+    def deliver_at(self, sent_s: float, n_bytes: int) -> float:
+        """When a chunk of ``n_bytes`` written at ``sent_s`` (s since the link started) reaches the far end."""
+        self.link_free_s = self._start_s(sent_s) + (n_bytes / self.rate_bps if self.rate_bps else 0.0)
         jitter_s = self.jitter_s * self.random_state.uniform(-1.0, 1.0) if self.jitter_s else 0.0
         self.last_delivery_s = max(self.link_free_s + self.delay_s + jitter_s, self.last_delivery_s)
         return self.last_delivery_s
 
     def queue_delay_s(self, now_s: float) -> float:
         """How long a byte written at ``now_s`` waits before the link carries it (rate backlog, stall), in s."""
-        return max(0.0, self.link_free_s - now_s)
+        return self._start_s(now_s) - now_s
 
 
 def schedules(profile: LinkProfile) -> tuple[Schedule, Schedule]:

@@ -31,9 +31,9 @@ def test_rate_cap_serialises_chunks():
 def test_stall_holds_bytes_until_it_ends():
     schedule = _schedule(delay_s=0.1, stalls=((1.0, 2.0), (2.5, 1.0)))  # overlapping: held until 3.5 s
     assert schedule.deliver_at(0.5, 10) == pytest.approx(0.6)
-    assert schedule.queue_delay_s(1.5) == 0.0
+    assert schedule.queue_delay_s(0.5) == 0.0
+    assert schedule.queue_delay_s(1.5) == 2.0  # stalled: nothing written yet, but a byte written now would wait
     assert schedule.deliver_at(1.5, 10) == pytest.approx(3.6)
-    assert schedule.queue_delay_s(1.5) == 2.0
     assert schedule.deliver_at(4.0, 10) == pytest.approx(4.1)
 
 
