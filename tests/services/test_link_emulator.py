@@ -137,7 +137,8 @@ def test_rate_cap_is_measured_within_ten_percent(caplog: pytest.LogCaptureFixtur
     with caplog.at_level(logging.INFO, logger="teleassist.link"):
         measured_bps, queue_delay_s, counters = asyncio.run(
             _with_link(LinkProfile(delay_s=delay_s, rate_bps=rate_bps), body))
-    logger.info("rate cap %.0f B/s measured %.0f B/s", rate_bps, measured_bps)
+    logger.info("rate cap %.0f B/s measured %.0f B/s; queue delay %.3f s after the write", rate_bps, measured_bps,
+                queue_delay_s)
     assert measured_bps == pytest.approx(rate_bps, rel=0.1)
     assert queue_delay_s == pytest.approx(n_bytes / rate_bps - 0.05, abs=0.1)
     assert counters.forward.bytes_in == counters.forward.bytes_out == n_bytes
