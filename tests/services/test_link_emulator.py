@@ -171,7 +171,7 @@ def test_stall_holds_the_bytes_then_releases_them():
 def test_cut_resets_connections_refuses_new_ones_then_accepts_again():
     cut_at_s, cut_s = 0.5, 1.0
 
-    async def body(link: LinkEmulator, stamper: Stamper) -> tuple[float, list[float], list[float], float]:
+    async def body(link: LinkEmulator, stamper: Stamper) -> tuple[float, list[float], list[float], float, list]:
         reader, writer = await asyncio.open_connection("127.0.0.1", link.port)
         try:
             await asyncio.wait_for(reader.read(), 2.0)
@@ -192,17 +192,10 @@ def test_cut_resets_connections_refuses_new_ones_then_accepts_again():
         round_trip_s = link.now_s() - accepted[0]
         writer.close()
         assert link.counters().reset == 1 and link.counters().connections == 2
-        return reset_s, refused, accepted, round_trip_s
+        return reset_s, refused, accepted, round_trip_s, stamper.resets
 
-    stamper_resets: list[float] = []
-
-    async def body_and_resets(link: LinkEmulator, stamper: Stamper) -> object:
-        result = await body(link, stamper)
-        stamper_resets.extend(stamper.resets)
-        return result
-
-    reset_s, refused, accepted, round_trip_s = asyncio.run(
-        _with_link(LinkProfile(delay_s=0.05, cuts=((cut_at_s, cut_s),)), body_and_resets))
+    reset_s, refused, accepted, round_trip_s, stamper_resets = asyncio.run(
+        _with_link(LinkProfile(delay_s=0.05, cuts=((cut_at_s, cut_s),)), body))
     logger.info("cut (0.5 s, 1.0 s): reset at %.4f s (upstream %.4f s), %d connects refused %.4f-%.4f s, "
                 "accepted at %.4f s", reset_s, stamper_resets[0], len(refused), refused[0], refused[-1],
                 accepted[0])
