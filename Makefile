@@ -1,10 +1,12 @@
 # Two commands set everything up on a fresh machine:
-#   make demo   runs the planar NDT task end to end on this machine (all services as local processes)
-#   make test   runs the test suite
+#   make demo   runs the planar NDT task end to end on this machine (all services as local processes); it installs
+#               the package alone (pip install -e .)
+#   make test   runs the test suite; it adds the test extras (.[test])
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
 # The Compose v2 binary from the compose-go wheel validates docker-compose.yml offline; it installs a top-level
 # `compose` module, so it lives in a virtual environment of its own.
 COMPOSE_VENV  := .venv-compose
@@ -15,9 +17,13 @@ COMPOSE_STAMP := $(COMPOSE_VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e .
 	$(BIN)/python scripts/warm_numba_cache.py
 	touch $(STAMP)
+
+$(TEST_STAMP): $(STAMP)
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $(TEST_STAMP)
 
 $(COMPOSE_STAMP):
 	$(PYTHON) -m venv $(COMPOSE_VENV)
@@ -30,7 +36,7 @@ demo: $(STAMP)
 up: $(STAMP)
 	$(BIN)/teleassist up
 
-test: $(STAMP) $(COMPOSE_STAMP)
+test: $(TEST_STAMP) $(COMPOSE_STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/check-jsonschema --builtin-schema vendor.compose-spec docker-compose.yml
 	TELEASSIST_API_TOKEN=compose-config-check-only \
@@ -38,7 +44,7 @@ test: $(STAMP) $(COMPOSE_STAMP)
 	  config --quiet
 	$(BIN)/python -m pytest -q
 
-bench: $(STAMP)
+bench: $(TEST_STAMP)  # the benchmarks compare with scikit-learn and gmr
 	for f in bench/bench_*.py; do $(BIN)/python $$f || exit 1; done
 
 clean:

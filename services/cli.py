@@ -1,11 +1,8 @@
-"""The ``teleassist`` command: run one service, the whole stack, or the end-to-end demonstration.
-
+"""The ``teleassist`` command (what it writes goes to the per-user data directory unless a flag names a folder):
     teleassist serve <service> [flags]   one service in the foreground (flags: teleassist serve <service> -h)
     teleassist up [--scenario S]         every service as a local process, until Ctrl-C
-    teleassist demo [--scenario S] [--out DIR]
-                                         record demonstrations by teleoperation, train, assist; write a report
-    teleassist certs --out DIR           a CA, per-service certificates and logins, the router's configuration
-"""
+    teleassist demo [--scenario S]       record demonstrations by teleoperation, train, assist; write a report
+    teleassist certs --out DIR           a CA, per-service certificates and logins, the router's configuration"""
 
 from __future__ import annotations
 
@@ -19,6 +16,7 @@ import time
 from pathlib import Path
 
 from services.stack import MODULES, SCENARIOS, StackSettings, service_commands
+from teleassist.paths import user_data_dir
 
 logger = logging.getLogger("teleassist")
 
@@ -65,14 +63,14 @@ def _up(args: argparse.Namespace) -> int:
     except RuntimeError as exc:
         logger.error("%s", exc)
         return 1
-    workdir = Path(args.workdir)
+    workdir = Path(args.workdir) if args.workdir else user_data_dir() / "up"
     router_endpoint = f"tcp/127.0.0.1:{args.router_port}"  # loopback only: no TLS needed, logins still are
     security = workdir / "security"
     ensure_credentials(security, Keys(args.namespace), [router_endpoint])
     settings = StackSettings(
         scenario=args.scenario, namespace=args.namespace,
         router_endpoint=router_endpoint, api_port=args.api_port,
-        models_dir=args.models_dir, data_dir=str(workdir / "demonstrations"),
+        models_dir=args.models_dir, data_dir=args.data_dir,
         console=None if args.no_console else "web", web_port=args.web_port, security_dir=str(security.resolve()),
     )
     token = api_token(workdir)
@@ -85,6 +83,7 @@ def _up(args: argparse.Namespace) -> int:
             wait_ready(group, settings.router_endpoint, Keys(args.namespace),
                        [n for n in commands if n != "zenoh-router"], api_url,
                        zenoh_options=client_options(security, LAUNCHER, settings.router_endpoint))
+            is_active, active = _active_model(api_url, args.namespace, token)
         except RuntimeError as exc:
             keep_stopping()
             logger.error("%s", exc)
@@ -93,11 +92,16 @@ def _up(args: argparse.Namespace) -> int:
             keep_stopping()
             logger.info("stopping before the services were up")
             return 130
-        logger.info(
-            "teleassist is up (%s): operator console http://127.0.0.1:%d/ , REST %s/docs (token in %s or "
-            "$TELEASSIST_API_TOKEN), Zenoh router %s, logs in %s. Ctrl-C (or SIGTERM) stops everything.",
-            args.scenario, args.web_port, api_url, workdir / "api-token", settings.router_endpoint, workdir / "logs",
-        )
+        console = "" if args.no_console else f"operator console http://127.0.0.1:{args.web_port}/ , "
+        where = (f"{console}REST {api_url}/docs (token in {workdir / 'api-token'} or $TELEASSIST_API_TOKEN), "
+                 f"Zenoh router {settings.router_endpoint}, logs in {workdir / 'logs'}. Ctrl-C (or SIGTERM) stops "
+                 "everything.")
+        if is_active:
+            logger.info("teleassist is up (%s): %s; %s", args.scenario, active, where)
+        else:  # not "up": nothing assists the operator
+            logger.warning("teleassist started (%s) with %s: no assistance until a model is made active (train "
+                           "one, or PUT /api/v1/robots/%s/active-model); %s", args.scenario, active, args.namespace,
+                           where)
         supervisor = Supervisor(group)  # a service that exits is started again, with backoff
         try:
             while True:
@@ -107,6 +111,23 @@ def _up(args: argparse.Namespace) -> int:
             keep_stopping()
             logger.info("stopping (a second Ctrl-C kills what is left)")
     return 0
+
+
+def _active_model(api_url: str, namespace: str, token: str) -> tuple[bool, str]:
+    """Whether model-training serves (and announces) an active model for ``namespace``, and which: ``"active model
+    plug v1"``, ``"no active model"``, or why it is unknown."""
+    import httpx
+
+    try:
+        reply = httpx.get(f"{api_url}/api/v1/robots/{namespace}/active-model", timeout=10.0,
+                          headers={"Authorization": f"Bearer {token}"})
+        reply.raise_for_status()
+        body = reply.json()
+    except (httpx.HTTPError, ValueError) as exc:
+        return False, f"an unknown active model ({exc})"
+    if body["model_id"] is None:
+        return False, "no active model"
+    return True, f"active model {body['model_id']} v{body['version']}"
 
 
 def _certs(args: argparse.Namespace) -> int:
@@ -141,13 +162,14 @@ def main(argv: list[str] | None = None) -> int:
     up.add_argument("--namespace", default="default")
     up.add_argument("--router-port", type=int, default=7447)
     up.add_argument("--api-port", type=int, default=8000)
-    up.add_argument("--models-dir", default="models")
-    up.add_argument("--workdir", default="var/up")
+    up.add_argument("--models-dir", default=None, help="model-training's task models (default: its own, per user)")
+    up.add_argument("--data-dir", default=None, help="model-training's demonstrations (default: its own, per user)")
+    up.add_argument("--workdir", default=None, help="logs, API token, logins (default: <user data dir>/up)")
     up.add_argument("--web-port", type=int, default=8080, help="the operator's page")
     up.add_argument("--no-console", action="store_true", help="do not start the operator console")
     demo = sub.add_parser("demo", help="the end-to-end demonstration: record, train, assist, report")
     demo.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
-    demo.add_argument("--out", default=None, help="report folder (default reports/<scenario>)")
+    demo.add_argument("--out", default=None, help="report folder (default <user data dir>/reports/<scenario>)")
     demo.add_argument("--n-demos", type=int, default=None,
                       help="demonstrations to record (default 6; 8 for the plug task, whose sockets vary more)")
     demo.add_argument("--seed", type=int, default=0)
@@ -172,7 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     from services.launcher import interrupt_on_sigterm
 
     interrupt_on_sigterm()  # a stopped demo stops its services too
-    return run_demo(args.scenario, Path(args.out or f"reports/{args.scenario}"), n_demos=args.n_demos, seed=args.seed)
+    out = Path(args.out) if args.out else user_data_dir() / "reports" / args.scenario
+    return run_demo(args.scenario, out, n_demos=args.n_demos, seed=args.seed)
 
 
 if __name__ == "__main__":

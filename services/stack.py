@@ -34,8 +34,8 @@ class StackSettings:
     router_endpoint: str = "tcp/127.0.0.1:7447"  # the router listens here; every service connects to it
     api_host: str = "127.0.0.1"
     api_port: int = 8000
-    models_dir: str = "models"
-    data_dir: str = "var/demonstrations"
+    models_dir: str | None = None  # None: model-training's own stores (teleassist.paths), shipped models included
+    data_dir: str | None = None
     default_model: bool = True  # start with the scenario's shipped model active
     console: str | None = "web"  # "web": the operator's page; a script name ("paper"): a scripted operator; None
     web_host: str = "127.0.0.1"
@@ -57,8 +57,9 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
             "--no-multicast-scouting"]
     commons = {name: [*base, *_security_flags(settings, name)] for name in MODULES}
     common = commons["arm-simulation"]
-    training = [*commons["model-training"], "--host", settings.api_host, "--port", str(settings.api_port),
-                "--models-dir", settings.models_dir, "--data-dir", settings.data_dir]
+    training = [*commons["model-training"], "--host", settings.api_host, "--port", str(settings.api_port)]
+    training += ["--models-dir", settings.models_dir] if settings.models_dir is not None else []
+    training += ["--data-dir", settings.data_dir] if settings.data_dir is not None else []
     if settings.default_model:
         training += ["--default-active-model", model]
     api_url = settings.api_url or f"http://127.0.0.1:{settings.api_port}"
