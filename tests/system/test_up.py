@@ -105,7 +105,7 @@ def test_up_starts_the_plug_scenario_with_its_model_and_sigterm_stops_everything
     up = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "up", "--scenario", "plug", "--no-console", "--namespace", "lab",
          "--router-port", str(router_port), "--api-port", str(api_port), "--workdir", str(tmp_path / "up"),
-         "--models-dir", str(models)],
+         "--models-dir", str(models), "--data-dir", str(tmp_path / "demonstrations")],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},
     )
