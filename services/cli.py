@@ -93,15 +93,10 @@ def _up(args: argparse.Namespace) -> int:
             logger.info("stopping before the services were up")
             return 130
         console = "" if args.no_console else f"operator console http://127.0.0.1:{args.web_port}/ , "
-        where = (f"{console}REST {api_url}/docs (token in {workdir / 'api-token'} or $TELEASSIST_API_TOKEN), "
-                 f"Zenoh router {settings.router_endpoint}, logs in {workdir / 'logs'}. Ctrl-C (or SIGTERM) stops "
-                 "everything.")
-        if is_active:
-            logger.info("teleassist is up (%s): %s; %s", args.scenario, active, where)
-        else:  # not "up": nothing assists the operator
-            logger.warning("teleassist started (%s) with %s: no assistance until a model is made active (train "
-                           "one, or PUT /api/v1/robots/%s/active-model); %s", args.scenario, active, args.namespace,
-                           where)
+        (logger.info if is_active else logger.warning)(  # not "up" while nothing can assist the operator
+            "teleassist %s (%s): %s; %sREST %s/docs (token in %s or $TELEASSIST_API_TOKEN), Zenoh router %s, logs in "
+            "%s. Ctrl-C (or SIGTERM) stops everything.", "is up" if is_active else "started", args.scenario, active,
+            console, api_url, workdir / "api-token", settings.router_endpoint, workdir / "logs")
         supervisor = Supervisor(group)  # a service that exits is started again, with backoff
         try:
             while True:
@@ -114,8 +109,7 @@ def _up(args: argparse.Namespace) -> int:
 
 
 def _active_model(api_url: str, namespace: str, token: str) -> tuple[bool, str]:
-    """Whether model-training serves (and announces) an active model for ``namespace``, and which: ``"active model
-    plug v1"``, ``"no active model"``, or why it is unknown."""
+    """Whether model-training serves (and announces) an active model for ``namespace``, and what to say of it."""
     import httpx
 
     try:
@@ -124,9 +118,9 @@ def _active_model(api_url: str, namespace: str, token: str) -> tuple[bool, str]:
         reply.raise_for_status()
         body = reply.json()
     except (httpx.HTTPError, ValueError) as exc:
-        return False, f"an unknown active model ({exc})"
+        return False, f"active model unknown ({exc})"
     if body["model_id"] is None:
-        return False, "no active model"
+        return False, f"no active model (no assistance: train one, or PUT /api/v1/robots/{namespace}/active-model)"
     return True, f"active model {body['model_id']} v{body['version']}"
 
 
@@ -164,12 +158,12 @@ def main(argv: list[str] | None = None) -> int:
     up.add_argument("--api-port", type=int, default=8000)
     up.add_argument("--models-dir", default=None, help="model-training's task models (default: its own, per user)")
     up.add_argument("--data-dir", default=None, help="model-training's demonstrations (default: its own, per user)")
-    up.add_argument("--workdir", default=None, help="logs, API token, logins (default: <user data dir>/up)")
+    up.add_argument("--workdir", default=None, help=f"logs, API token, logins (default {user_data_dir() / 'up'})")
     up.add_argument("--web-port", type=int, default=8080, help="the operator's page")
     up.add_argument("--no-console", action="store_true", help="do not start the operator console")
     demo = sub.add_parser("demo", help="the end-to-end demonstration: record, train, assist, report")
     demo.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
-    demo.add_argument("--out", default=None, help="report folder (default <user data dir>/reports/<scenario>)")
+    demo.add_argument("--out", default=None, help=f"report folder (default {user_data_dir() / 'reports'}/<scenario>)")
     demo.add_argument("--n-demos", type=int, default=None,
                       help="demonstrations to record (default 6; 8 for the plug task, whose sockets vary more)")
     demo.add_argument("--seed", type=int, default=0)
