@@ -8,7 +8,7 @@ Wiring, in order:
    namespace), and it answers queries on the active-model key of any namespace with that namespace's current
    ``ActiveModel`` (an empty document when none);
 3. the liveliness token and health queryable (``declare_health``);
-4. the training worker (:class:`~services.model_training.jobs.JobRunner`) and uvicorn, in their own threads.
+4. the training worker (:class:`~services.model_training.runner.JobRunner`) and uvicorn, in their own threads.
 
 The main thread waits for SIGINT/SIGTERM (or ``--duration-s``, or the server dying), then stops uvicorn, the
 worker and the Zenoh declarations, closes the session and returns 0.
@@ -35,7 +35,7 @@ from teleassist.transport import Counters, declare_health, publisher_reliable, z
 from .api.app import create_app
 from .config import SERVICE, Config, Settings
 from .job_records import JobRecords
-from .jobs import JobRunner
+from .runner import JobRunner
 from .store import JOB_RECORDS_DIR, ModelRecord, NotFoundError, Store
 
 __all__ = ["ActiveModelChannel", "main", "open_store"]

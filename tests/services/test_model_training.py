@@ -52,7 +52,7 @@ from services.model_training.job_records import (
     job_document,
     job_from_document,
 )
-from services.model_training.jobs import JobRunner
+from services.model_training.runner import JobRunner
 from services.model_training.service import open_store
 from services.model_training.store import JOB_RECORDS_DIR, Store
 from teleassist.demonstration_io import (
@@ -392,12 +392,13 @@ def test_training_jobs_outlive_a_restart_and_unfinished_ones_come_back_failed(
 @pytest.mark.parametrize(
     ("change", "match"),
     [
-        ({"status": "paused"}, r"field 'status' must be one of"),
-        ({"progress": 1.5}, r"field 'progress' must be in \[0, 1\]"),
-        ({"id": "XYZ"}, r"field 'id' must be 32 lowercase hex digits"),
-        ({"model_version": True}, r"field 'model_version' must be int"),  # no bool for an int
-        ({"message": None}, r"field 'message' must be str"),
-        ({"plan": {"model_id": "m"}}, r"missing field 'params'"),
+        ({"status": "paused"}, r"field 'status': Input should be 'queued', 'running', 'succeeded' or 'failed'"),
+        ({"progress": 1.5}, r"field 'progress': Input should be less than or equal to 1"),
+        ({"id": "XYZ"}, r"field 'id': String should match pattern '\^\[0-9a-f\]\{32\}\$'"),
+        ({"model_version": True}, r"field 'model_version': Input should be a valid integer"),  # no bool for an int
+        ({"message": None}, r"field 'message': Input should be a valid string"),
+        ({"plan": {"model_id": "m"}}, r"field 'plan.params': Field required"),
+        ({"surprise": 1}, r"field 'surprise': Unexpected keyword argument"),  # a closed format
     ],
 )
 def test_a_job_record_is_checked_field_by_field(api: Api, planar_demos: list[Demonstration], change, match) -> None:

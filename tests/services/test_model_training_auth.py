@@ -13,7 +13,7 @@ from pydantic import ValidationError
 
 from services.model_training.api.app import create_app
 from services.model_training.config import Settings
-from services.model_training.jobs import JobRunner
+from services.model_training.runner import JobRunner
 from services.model_training.store import Store
 
 TOKEN = "auth-write-token-0123456789"

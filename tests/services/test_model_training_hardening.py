@@ -28,7 +28,7 @@ from fastapi.testclient import TestClient
 
 from services.model_training.api.app import create_app
 from services.model_training.config import Settings
-from services.model_training.jobs import JobRunner
+from services.model_training.runner import JobRunner
 from services.model_training.service import open_store
 from services.model_training.store import JOB_RECORDS_DIR, Store
 from teleassist.demonstration_io import demonstration_to_csv, demonstration_to_dict

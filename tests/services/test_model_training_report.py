@@ -14,7 +14,7 @@ from PIL import Image
 
 from services.model_training.api.app import create_app
 from services.model_training.config import Settings
-from services.model_training.jobs import JobRunner
+from services.model_training.runner import JobRunner
 from services.model_training.store import Store
 from teleassist.demonstration_io import demonstration_to_json
 from teleassist.model_file import load_task_model

@@ -21,7 +21,7 @@ from schemathesis.specs.openapi.checks import response_schema_conformance
 
 from services.model_training.api.app import create_app
 from services.model_training.config import Settings
-from services.model_training.jobs import JobRunner
+from services.model_training.runner import JobRunner
 from services.model_training.store import Store
 from teleassist.demonstration_io import demonstration_to_json
 from teleassist.model_file import load_task_model, save_task_model

@@ -8,7 +8,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from ..config import Settings
-from ..jobs import JobRunner, library_version
+from ..jobs import library_version
+from ..runner import JobRunner
 from ..store import Store
 from .deps import READ_AUTH_RESPONSES, ReadAuthorized, ServiceState
 from .routes import demonstrations, health, jobs, models, robots

@@ -17,7 +17,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from ..config import Settings
-from ..jobs import JobRunner
+from ..runner import JobRunner
 from ..schemas import ErrorMessage
 from ..store import Store
 

@@ -6,7 +6,8 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Response, status
 
-from ...jobs import Job, QueueFullError, TrainingRequestError, plan_training
+from ...jobs import Job, TrainingRequestError, plan_training
+from ...runner import QueueFullError
 from ...schemas import (
     JOB_ID_PATTERN,
     TrainingJobAccepted,
