@@ -1,9 +1,7 @@
 """Command line of the model-training service: ``python -m services.model_training`` or
 ``teleassist serve model-training``.
 
-Every flag falls back to an environment variable ``TELEASSIST_<FLAG>`` (``TELEASSIST_PORT``,
-``TELEASSIST_MODELS_DIR``, ...), then to its default. The API token is read from ``TELEASSIST_API_TOKEN`` or from
-the file given by ``--api-token-file`` / ``TELEASSIST_API_TOKEN_FILE``; it is never a flag.
+Every flag falls back to ``TELEASSIST_<FLAG>``, then to its default (:mod:`.config`); the API token is never a flag.
 """
 
 from __future__ import annotations
@@ -16,6 +14,7 @@ import sys
 from pydantic import ValidationError
 
 from teleassist.keys import DEFAULT_NAMESPACE
+from teleassist.paths import DATA_DIR_ENV, default_demonstrations_dir, default_models_dir
 from teleassist.transport import add_zenoh_arguments, zenoh_options_from_args
 
 from .config import DEFAULT_MAX_BODY_SIZE, LOG_LEVELS, Config, Settings
@@ -38,10 +37,12 @@ def build_parser() -> argparse.ArgumentParser:
                              f"(env TELEASSIST_NAMESPACE; {DEFAULT_NAMESPACE})")
     parser.add_argument("--host", default=None, help="HTTP bind address (env TELEASSIST_HOST; 127.0.0.1)")
     parser.add_argument("--port", type=int, default=None, help="HTTP port (env TELEASSIST_PORT; 8000)")
-    parser.add_argument("--models-dir", default=None, help="task models and active.json (env TELEASSIST_MODELS_DIR; "
-                        "models/)")
-    parser.add_argument("--data-dir", default=None, help="uploaded demonstrations (env TELEASSIST_DATA_DIR; "
-                        "var/demonstrations/)")
+    parser.add_argument("--models-dir", default=None,
+                        help=f"task models and active.json; the shipped models are installed into a new one (env "
+                             f"TELEASSIST_MODELS_DIR; {default_models_dir()})")
+    parser.add_argument("--data-dir", default=None,
+                        help=f"uploaded demonstrations and training-job records ({default_demonstrations_dir()}; "
+                             f"env {DATA_DIR_ENV} moves both defaults)")
     parser.add_argument("--default-active-model", default=None, metavar="MODEL_ID",
                         help="make this model (latest version) active in --namespace at start-up if none is recorded "
                              "(env TELEASSIST_DEFAULT_ACTIVE_MODEL)")

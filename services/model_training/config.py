@@ -14,16 +14,18 @@ from __future__ import annotations
 import logging
 import re
 import secrets
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from teleassist.http_server import HttpLimits
 from teleassist.keys import DEFAULT_NAMESPACE, DEFAULT_PREFIX, Keys
 from teleassist.model_file import MODEL_ID_PATTERN
+from teleassist.paths import default_demonstrations_dir, default_models_dir
 from teleassist.transport import ZenohOptions
 
 __all__ = [
@@ -105,10 +107,12 @@ class Settings(BaseSettings):
     port : int
         HTTP port (0: any free port).
     models_dir : Path
-        Task models, ``<models_dir>/<model_id>/v<version>.json``, and the active mapping ``active.json``.
+        Task models, ``<models_dir>/<model_id>/v<version>.json``, and the active mapping ``active.json``; by
+        default ``teleassist.paths.default_models_dir()``, where the shipped models are installed when it is new.
     data_dir : Path
         Uploaded demonstrations, ``<data_dir>/<id>.json``, and the training-job records,
-        ``<data_dir>/training-jobs/<job id>.json``.
+        ``<data_dir>/training-jobs/<job id>.json``; by default ``teleassist.paths.default_demonstrations_dir()``
+        (``$TELEASSIST_DATA_DIR`` is the root of both defaults, not this setting).
     default_active_model : str or None
         Model made active in ``namespace`` at start-up (latest version) when none is recorded there.
     api_token : SecretStr
@@ -144,8 +148,8 @@ class Settings(BaseSettings):
     prefix: str = DEFAULT_PREFIX
     host: str = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535)] = 8000
-    models_dir: Path = Path("models")
-    data_dir: Path = Path("var/demonstrations")
+    models_dir: Path = Field(default_factory=default_models_dir)
+    data_dir: Path = Field(default_factory=default_demonstrations_dir)
     default_active_model: str | None = None
     api_token: SecretStr | None = None
     api_token_file: Path | None = None
@@ -158,6 +162,19 @@ class Settings(BaseSettings):
     max_training_samples: Annotated[int, Field(ge=2, le=10_000_000)] = 1_000_000
     log_level: str = "INFO"
     duration_s: Annotated[float, Field(gt=0.0, allow_inf_nan=False)] | None = None
+
+    @classmethod
+    def settings_customise_sources(
+        cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource, dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[Callable[[], dict[str, Any]], ...]:
+        """The environment without ``TELEASSIST_DATA_DIR``: in teleassist.paths it names the root of the stores."""
+
+        def environment() -> dict[str, Any]:
+            return {name: value for name, value in env_settings().items() if name != "data_dir"}
+
+        return init_settings, environment, dotenv_settings, file_secret_settings
 
     @field_validator("namespace")
     @classmethod

@@ -30,13 +30,14 @@ import zenoh
 from teleassist.http_server import uvicorn_options
 from teleassist.keys import Keys, active_model_any, namespace_from_active_model_key
 from teleassist.messages import ActiveModel, Health
+from teleassist.paths import shipped_models_dir
 from teleassist.transport import Counters, declare_health, publisher_reliable, zenoh_config
 
 from .api.app import create_app
 from .config import SERVICE, Config, Settings
 from .job_records import JobRecords
 from .runner import JobRunner
-from .store import JOB_RECORDS_DIR, ModelRecord, NotFoundError, Store
+from .store import JOB_RECORDS_DIR, ModelRecord, NotFoundError, Store, install_shipped_models
 
 __all__ = ["ActiveModelChannel", "main", "open_store"]
 
@@ -161,13 +162,19 @@ class ActiveModelChannel:
 
 # ---- wiring -------------------------------------------------------------------------------------------------------
 def open_store(settings: Settings) -> Store:
-    """Load the store (damaged files are logged and skipped) and apply ``settings.default_active_model``.
+    """Install the shipped models into a store that has none, load it and apply ``settings.default_active_model``.
 
-    The default model (its latest version) becomes the active model of ``settings.namespace`` if that namespace
-    has none recorded, or if the recorded one is for another task setup (another state space or other task frames:
-    left over from another scenario, it could not assist this robot); a model of the same setup, e.g. one trained
-    since, is kept. A default that is not stored is logged as an error and ignored.
+    Damaged files are logged and skipped. The default model (its latest version) becomes the active model of
+    ``settings.namespace`` if that namespace has none recorded, or if the recorded one is for another task setup
+    (another state space or other task frames: left over from another scenario, it could not assist this robot); a
+    model of the same setup, e.g. one trained since, is kept. A default that is not stored is logged as an error and
+    ignored. The store, its models and the active one are logged; a namespace left without a model is a warning.
     """
+    shipped = shipped_models_dir()
+    installed = install_shipped_models(settings.models_dir, shipped)
+    if installed:
+        logger.info("installed the shipped models into %s: %s (from %s)", settings.models_dir, ", ".join(installed),
+                    shipped)
     store = Store(settings.models_dir, settings.data_dir)
     report = store.load()
     logger.info(
@@ -175,26 +182,39 @@ def open_store(settings: Settings) -> Store:
         "of interrupted writes removed", report.n_models, settings.models_dir, report.n_demonstrations,
         settings.data_dir, report.n_active, len(report.skipped), report.n_temporary_removed,
     )
+    if settings.default_active_model is not None:
+        _apply_default_model(store, settings)
+    active = store.active(settings.namespace)
+    if active is not None:
+        logger.info("active model of %r: %s v%d", settings.namespace, active.model_id, active.version)
+    else:
+        logger.warning(
+            "no task model is active in %r (%d models in %s; %s): the operator's commands pass through unassisted "
+            "until one is activated (PUT /api/v1/robots/%s/active-model or --default-active-model)",
+            settings.namespace, len(store.model_ids()), settings.models_dir,
+            "shipped ones are installed only into a new models folder" if any(shipped.glob("*/v*.json"))
+            else f"none shipped in {shipped}", settings.namespace,
+        )
+    return store
+
+
+def _apply_default_model(store: Store, settings: Settings) -> None:
     default = settings.default_active_model
-    if default is None:
-        return store
     try:
         wanted = store.model(default).model
     except NotFoundError:
         logger.error("--default-active-model %r: no such model in %s; the active model of %r is unchanged",
                      default, settings.models_dir, settings.namespace)
-        return store
+        return
     current = store.active(settings.namespace)
     if current is not None:
         if (current.model.space, current.model.frame_names) == (wanted.space, wanted.frame_names):
-            return store
+            return
         logger.warning("the active model of %r, %s v%d (%s space, frames %s), is for another task setup than "
                        "--default-active-model %r (%s, frames %s): activating the default", settings.namespace,
                        current.model_id, current.version, current.model.space.name, list(current.model.frame_names),
                        default, wanted.space.name, list(wanted.frame_names))
-    record = store.set_active(settings.namespace, default)
-    logger.info("default active model of %r: %s v%d", settings.namespace, record.model_id, record.version)
-    return store
+    store.set_active(settings.namespace, default)
 
 
 @contextmanager

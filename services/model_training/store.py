@@ -67,6 +67,7 @@ __all__ = [
     "NotFoundError",
     "Store",
     "StoreError",
+    "install_shipped_models",
 ]
 
 logger = logging.getLogger(__name__)
@@ -159,6 +160,36 @@ def _sha256(data: bytes) -> str:
 
 def _is_model_id(value: str) -> bool:
     return bool(MODEL_ID_PATTERN.fullmatch(value)) and not value.startswith(".")
+
+
+def install_shipped_models(models_dir: Path, shipped_dir: Path) -> list[str]:
+    """Copy the shipped models (and their ``active.json``) into ``models_dir`` if it has no model yet.
+
+    Nothing is written when ``models_dir`` is ``shipped_dir`` itself or already holds a model folder or an
+    ``active.json``; a shipped file is copied only once its digest and contents are checked. Returns what was
+    installed, as ``"<model_id> v<version>"``.
+    """
+    models_dir, shipped_dir = Path(models_dir), Path(shipped_dir)
+    if not shipped_dir.is_dir() or (models_dir.is_dir() and (models_dir.samefile(shipped_dir) or any(
+            p.name == ACTIVE_FILE or (p.is_dir() and _is_model_id(p.name)) for p in models_dir.iterdir()))):
+        return []
+    installed = []
+    for path in sorted(shipped_dir.glob("*/v*.json")):
+        try:
+            data = path.read_bytes()
+            model = task_model_from_json(data)
+        except (ModelFormatError, OSError) as exc:
+            logger.error("shipped model %s is damaged, not installed: %s", path, exc)
+            continue
+        if path.relative_to(shipped_dir).as_posix() != f"{model.model_id}/v{model.version}.json":
+            logger.error("shipped model %s holds %s v%d, not installed", path, model.model_id, model.version)
+            continue
+        (models_dir / model.model_id).mkdir(parents=True, exist_ok=True)
+        write_atomically(models_dir / model.model_id / path.name, data)
+        installed.append(f"{model.model_id} v{model.version}")
+    if installed and (shipped_dir / ACTIVE_FILE).is_file():
+        write_atomically(models_dir / ACTIVE_FILE, (shipped_dir / ACTIVE_FILE).read_bytes())  # checked by load()
+    return installed
 
 
 class Store:

@@ -22,6 +22,7 @@ import logging
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -54,7 +55,7 @@ from services.model_training.job_records import (
 )
 from services.model_training.runner import JobRunner
 from services.model_training.service import open_store
-from services.model_training.store import JOB_RECORDS_DIR, Store
+from services.model_training.store import JOB_RECORDS_DIR, Store, install_shipped_models
 from teleassist.demonstration_io import (
     demonstration_from_dict,
     demonstration_to_csv,
@@ -801,6 +802,46 @@ def test_default_active_model_applies_when_none_or_another_setup_is_recorded(
         store = open_store(settings(default_active_model="missing"))
     assert store.active("robot") is None
     assert "--default-active-model 'missing': no such model" in caplog.text
+
+
+def test_a_new_store_gets_the_shipped_models_wherever_the_service_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.chdir(tmp_path)  # nothing is relative to the working directory
+    monkeypatch.setenv("TELEASSIST_DATA_DIR", str(tmp_path / "home"))
+    shipped = snapshot(SHIPPED_DIR)
+    settings = Settings(api_token=TOKEN, namespace="robot", default_active_model="plug")
+    assert (settings.models_dir, settings.data_dir) == (tmp_path / "home" / "models",
+                                                        tmp_path / "home" / "demonstrations")
+    with caplog.at_level(logging.INFO):
+        store = open_store(settings)
+    assert store.model_ids() == ["baxter-ndt", "planar-ndt", "plug"] and store.active("robot").model_id == "plug"
+    for model_id in store.model_ids():
+        assert store.model(model_id).path.read_bytes() == (SHIPPED_DIR / model_id / "v1.json").read_bytes()
+    assert "installed the shipped models into" in caplog.text and "active model of 'robot': plug v1" in caplog.text
+    assert snapshot(SHIPPED_DIR) == shipped  # never written back
+    assert list(tmp_path.iterdir()) == [tmp_path / "home"]
+    # A store with models of its own gets none: a deleted shipped model stays deleted.
+    store.delete_model("planar-ndt")
+    assert open_store(settings).model_ids() == ["baxter-ndt", "plug"]
+    assert install_shipped_models(SHIPPED_DIR, SHIPPED_DIR) == []  # the shipped folder as the store, as it is
+
+
+def test_a_damaged_shipped_model_is_not_installed_and_no_active_model_is_a_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    shipped = tmp_path / "shipped"
+    shutil.copytree(SHIPPED_DIR, shipped)
+    path = shipped / "plug" / "v1.json"
+    path.write_bytes(path.read_bytes().replace(b'"plug"', b'"pluh"', 1))
+    with caplog.at_level(logging.ERROR):
+        assert install_shipped_models(tmp_path / "models", shipped) == ["baxter-ndt v1", "planar-ndt v1"]
+    assert "shipped model" in caplog.text and "sha256: mismatch" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        store = open_store(Settings(api_token=TOKEN, models_dir=tmp_path / "models", data_dir=tmp_path / "data"))
+    assert store.active("default") is None
+    assert "no task model is active in 'default' (2 models in" in caplog.text
 
 
 # ---- the shipped models -------------------------------------------------------------------------------------------
