@@ -249,6 +249,19 @@ def planar_demos() -> list[Demonstration]:
     return planar_ndt_demonstrations(np.random.default_rng(0), 8)
 
 
+@pytest.mark.parametrize("page", ["/docs", "/redoc"])
+def test_the_api_docs_work_offline(api: Api, page: str) -> None:
+    html = api.client.get(page).text
+    assert not re.search(r"https?://|//[A-Za-z0-9]", html), html  # no other host, not even scheme-relative
+    urls = set(re.findall(r'(?:src|href|spec-url)="([^"]+)"', html)) | set(re.findall(r"url: '([^']+)'", html))
+    assert "/openapi.json" in urls and any(url.endswith(".js") for url in urls), urls
+    for url in urls:
+        response = api.get(url)
+        assert response.status_code == 200 and response.content, url
+    if page == "/docs":
+        assert '"validatorUrl": null' in html  # Swagger UI would fetch a badge from its online validator
+
+
 def test_upload_list_fetch_delete_in_three_formats(api: Api, planar_demos: list[Demonstration]) -> None:
     uploaded = [api.upload(demo, fmt) for demo, fmt in zip(planar_demos[:3], ("json", "msgpack", "csv"), strict=True)]
     for demo, summary in zip(planar_demos, uploaded, strict=False):

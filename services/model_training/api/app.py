@@ -1,4 +1,6 @@
-"""The FastAPI application of the model-training service (OpenAPI at ``/openapi.json``, docs at ``/docs``)."""
+"""The FastAPI application of the model-training service: OpenAPI at ``/openapi.json``, Swagger UI at ``/docs``
+and ReDoc at ``/redoc``, their assets served locally (``fastapi-offline``), so the docs work offline.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +8,7 @@ from fastapi import APIRouter, FastAPI, Request, status
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 
 from ..config import Settings
 from ..jobs import library_version
@@ -55,10 +58,11 @@ def create_app(settings: Settings, store: Store, jobs_runner: JobRunner) -> Fast
     -------
     app : FastAPI
     """
-    app = FastAPI(
+    app = FastAPIOffline(  # /docs and /redoc with their assets served from the package, no CDN
         title="teleassist model-training",
         version=library_version(),
         description=DESCRIPTION,
+        swagger_ui_parameters={"validatorUrl": None},  # no badge from Swagger's online validator
         max_body_size=settings.max_body_size,
     )
     app.add_exception_handler(RequestValidationError, _validation_error)
