@@ -1,12 +1,7 @@
 """Settings of the model-training service: one pydantic-settings class, validated at start-up.
 
-Every setting has an environment fallback ``TELEASSIST_<NAME>`` (``TELEASSIST_PORT``, ``TELEASSIST_MODELS_DIR``,
-...); values given explicitly (the command line) win over the environment. The API token comes from
-``TELEASSIST_API_TOKEN`` or from the file named by ``TELEASSIST_API_TOKEN_FILE`` (a Docker or Kubernetes secret),
-never from the command line (it would show in the process list). An optional read-only token, for clients that only
-read (``GET``), comes from ``TELEASSIST_API_READ_TOKEN`` or ``TELEASSIST_API_READ_TOKEN_FILE``. The service refuses
-to start without an API token, with a token shorter than :data:`MIN_TOKEN_LENGTH` characters, with a well-known
-placeholder, or with a read-only token equal to the API token.
+Every setting falls back to ``TELEASSIST_<NAME>``; the API token comes from the environment or a file, never the
+command line, and a weak or well-known one is refused (docs/rest.md).
 """
 
 from __future__ import annotations

@@ -1,10 +1,7 @@
 """REST schemas of the model-training service: what the API accepts, what it returns, and what it stores.
 
-Every schema is strict and closed (``ConfigDict(extra="forbid", strict=True)``): an unknown field, ``true``
-where a number is expected or ``"2"`` where an integer is expected is a 422 naming the field. The names follow
-the FastAPI template: ``...Create`` / ``...Update`` are accepted, ``...Public`` are returned, ``...Record`` are
-stored. The demonstration and task-model documents themselves are the library's file formats
-(``teleassist.demonstration_io``, ``docs/model-format.md``); their schemas here describe them for OpenAPI.
+Every schema is strict and closed: an unknown field or a value of the wrong type is a 422 naming the field.
+``...Create`` / ``...Update`` are accepted, ``...Public`` returned, ``...Record`` stored (docs/rest.md).
 """
 
 from __future__ import annotations

@@ -1,17 +1,7 @@
 """The model-training service: the REST API on uvicorn, and the Zenoh side of the active models.
 
-Wiring, in order:
-
-1. :func:`open_store` reads and validates every stored file, then applies ``--default-active-model``;
-2. a Zenoh session; :class:`ActiveModelChannel` registers with the store, so that every change of an active
-   model is put as an ``ActiveModel`` on ``Keys(namespace).active_model`` (a reliable, BLOCK publisher per
-   namespace), and it answers queries on the active-model key of any namespace with that namespace's current
-   ``ActiveModel`` (an empty document when none);
-3. the liveliness token and health queryable (``declare_health``);
-4. the training worker (:class:`~services.model_training.runner.JobRunner`) and uvicorn, in their own threads.
-
-The main thread waits for SIGINT/SIGTERM (or ``--duration-s``, or the server dying), then stops uvicorn, the
-worker and the Zenoh declarations, closes the session and returns 0.
+:func:`main` opens the store, the Zenoh session (:class:`ActiveModelChannel` announces and answers the active
+models), the health queryable, the training worker and uvicorn, in this order (docs/rest.md), until a signal.
 """
 
 from __future__ import annotations

@@ -1,20 +1,7 @@
 """Storage of demonstrations, task models and the active-model mapping: atomic writes, validated reads.
 
-Layout::
-
-    <models_dir>/<model_id>/v<version>.json   task-model files (docs/model-format.md), written by save_task_model
-    <models_dir>/active.json                  {namespace: {"model_id": ..., "version": ...}}
-    <data_dir>/<id>.json                      demonstration documents (teleassist-demonstration JSON)
-    <data_dir>/training-jobs/<job id>.json    training-job records (:mod:`.job_records`; not the store's)
-
-Every file is validated when the store opens (:meth:`Store.load`); a damaged one is logged, listed in the
-:class:`LoadReport` and skipped, never trusted, and never overwritten by a later write: a damaged ``v3.json``
-keeps version 3 reserved. Every write goes to a temporary file in the same directory, is flushed and fsynced,
-and renamed over the target, so a reader (or a crash) sees the old file or the new one; the temporary files a
-killed process left behind are removed when the store opens (the store's directories have one writer).
-
-The store is thread-safe: one lock serialises every change, and the in-memory index is only updated after the
-file operation succeeded, so a failed write changes nothing.
+Every file is validated when the store opens and a damaged one is skipped, never trusted; writes are atomic; one
+lock serialises every change. The layout, the shipped models' installation and the policy are in docs/rest.md.
 """
 
 from __future__ import annotations

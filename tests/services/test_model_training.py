@@ -1018,6 +1018,8 @@ def test_service_end_to_end_over_http_and_zenoh(
     assert len(list(session.liveliness().get(robot_a.alive("model-training"), timeout=5.0))) == 1
 
     http = service.client
+    shipped = ["baxter-ndt", "planar-ndt", "plug"]  # installed into the new models folder, none active
+    assert [m["model_id"] for m in http.get("/api/v1/models").json()["data"]] == shipped
     ids = []
     for demo in planar_demos:
         response = http.post("/api/v1/demonstrations", content=demonstration_to_json(demo), headers={**AUTH, **JSON})
@@ -1031,7 +1033,7 @@ def test_service_end_to_end_over_http_and_zenoh(
     job = wait_for(lambda: (j := http.get(job_url).json())["status"] in ("succeeded", "failed") and j, "training")
     assert job["status"] == "succeeded", job
     document = http.get("/api/v1/models/planar-ndt").content
-    assert task_model_from_json(document).version == 1
+    assert task_model_from_json(document).version == 2  # after the shipped v1
     assert http.put(ACTIVE, json={"model_id": "planar-ndt"}, headers={"Authorization": "Bearer wrong"}
                     ).status_code == 403
     assert collector.messages == []
@@ -1041,7 +1043,7 @@ def test_service_end_to_end_over_http_and_zenoh(
                         headers=AUTH)
     assert response.status_code == 200, response.text
     [announced] = collector.wait(1)
-    assert (announced.model_id, announced.model_version, announced.seq) == ("planar-ndt", 1, 1)
+    assert (announced.model_id, announced.model_version, announced.seq) == ("planar-ndt", 2, 1)
     assert announced.document == document
     assert announced.sha256 == hashlib.sha256(document).hexdigest() == response.json()["sha256"]
     # a query returns the same message; another namespace has none; a wildcard finds the one active
@@ -1071,9 +1073,9 @@ def test_service_end_to_end_over_http_and_zenoh(
                               "planar-ndt", name="restarted")
     session = zenoh_session_factory(connect=[zenoh_port])
     http = service.client
-    assert [m["model_id"] for m in http.get("/api/v1/models").json()["data"]] == ["planar-ndt"]
+    assert [m["model_id"] for m in http.get("/api/v1/models").json()["data"]] == shipped
     assert http.get("/api/v1/demonstrations").json()["count"] == len(planar_demos)
-    assert http.get("/api/v1/robots/robot-a/active-model").json()["version"] == 1
+    assert http.get("/api/v1/robots/robot-a/active-model").json()["version"] == 2
     [(_, restored)] = _query(session, robot_a.active_model)
     assert (restored.document, restored.seq) == (document, 0)  # the start-up state of the stream
     [(_, default)] = _query(session, Keys("robot-c").active_model)
