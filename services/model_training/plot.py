@@ -13,6 +13,7 @@ import numpy as np
 from matplotlib.patches import Ellipse
 
 from teleassist.demonstrations import Demonstration, local_data
+from teleassist.fusion import fuse
 from teleassist.model_file import TaskModel
 
 #: The operator's variance per degree of freedom the authority is shown against (the console's default weight).
@@ -40,14 +41,13 @@ def _ellipse(mean: np.ndarray, cov: np.ndarray, colour: str, dashed: bool) -> El
 def authority_along(model: TaskModel, demo: Demonstration) -> np.ndarray:
     """The model's share of each output degree of freedom at every sample of ``demo`` (its own frames), against an
     operator of variance :data:`OPERATOR_VARIANCE`; shape (n_samples, n_tangent_out)."""
-    ai = model.space.ambient_indices(model.input_parts)
+    space, ai = model.space.subspace(model.output_parts), model.space.ambient_indices(model.input_parts)
     out = []
     for n in range(demo.n_samples):
         poses = np.stack([demo.frames[f][n] for f in model.frame_names])
-        _, cov = model.predict(poses, demo.X[n, ai])
-        precision = np.linalg.inv(cov[0])
-        fused = np.linalg.inv(precision + np.eye(len(precision)) / OPERATOR_VARIANCE)
-        out.append(np.clip(np.diag(fused @ precision), 0.0, 1.0))
+        mean, cov = model.predict(poses, demo.X[n, ai])
+        operator = OPERATOR_VARIANCE * np.eye(len(cov[0]))  # commanding what the model predicts
+        out.append(fuse(space, mean[0], cov[0], mean[0], operator).authority)
     return np.array(out)
 
 
