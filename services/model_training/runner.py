@@ -6,6 +6,7 @@ finishes. :meth:`JobRunner.stop` abandons the running fit at its next progress r
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -153,24 +154,16 @@ class JobRunner:
             self.records.write(snapshot)
 
     def _work(self) -> None:
-        while True:
-            job = self._queue.get()
-            if job is None:
-                break
-            if self._stop.is_set():
-                self._update(job, record=True, status="failed", message="the service stopped before the job ran",
-                             finished_at=utc_now())
-                continue
+        job = self._queue.get()
+        while job is not None and not self._stop.is_set():
             self._run(job)
-        # fail whatever is still queued
-        while True:
-            try:
+            job = self._queue.get()
+        with contextlib.suppress(queue.Empty):  # stopped: fail the job taken and whatever is still queued
+            while True:
+                if job is not None:
+                    self._update(job, record=True, status="failed", message="the service stopped before the job "
+                                 "ran", finished_at=utc_now())
                 job = self._queue.get_nowait()
-            except queue.Empty:
-                break
-            if job is not None:
-                self._update(job, record=True, status="failed", message="the service stopped before the job ran",
-                             finished_at=utc_now())
 
     def _run(self, job: Job) -> None:
         plan = job.plan

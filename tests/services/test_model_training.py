@@ -53,6 +53,7 @@ from services.model_training.job_records import (
     job_document,
     job_from_document,
 )
+from services.model_training.jobs import TrainingParams, TrainingPlan
 from services.model_training.runner import JobRunner
 from services.model_training.service import open_store
 from services.model_training.store import JOB_RECORDS_DIR, Store, install_shipped_models
@@ -424,6 +425,20 @@ def test_a_job_record_is_checked_field_by_field(api: Api, planar_demos: list[Dem
     document = {**json.loads(job_document(stored)), **change}
     with pytest.raises(RecordError, match=match):
         job_from_document(json.dumps(document).encode())
+
+
+def test_stopping_fails_the_queued_jobs(tmp_path: Path) -> None:
+    store = Store(tmp_path / "models", tmp_path / "data")
+    store.load()
+    runner = JobRunner(store, records=JobRecords(tmp_path / "records"))
+    plan = TrainingPlan("m", ("0" * 32,), TrainingParams(("surface",), ("position",), ("angle",)), "planar", 10)
+    queued = [runner.submit(plan) for _ in range(2)]
+    runner.stop()  # before the worker took any
+    assert runner.start().stop()
+    for job in queued:
+        back = runner.get(job.id)
+        assert (back.status, back.message) == ("failed", "the service stopped before the job ran")
+        assert job_from_document(runner.records.path(job.id).read_bytes()) == back
 
 
 def test_forgotten_jobs_lose_their_records(tmp_path: Path, planar_demos: list[Demonstration]) -> None:
