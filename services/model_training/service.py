@@ -176,7 +176,8 @@ def open_store(settings: Settings) -> Store:
         _apply_default_model(store, settings)
     active = store.active(settings.namespace)
     if active is not None:
-        logger.info("active model of %r: %s v%d", settings.namespace, active.model_id, active.version)
+        logger.info("serving %d models from %s; the active model of %r is %s v%d", len(store.model_ids()),
+                    settings.models_dir, settings.namespace, active.model_id, active.version)
     else:
         logger.warning(
             "no task model is active in %r (%d models in %s; %s): the operator's commands pass through unassisted "

@@ -846,7 +846,8 @@ def test_a_new_store_gets_the_shipped_models_wherever_the_service_runs(
     assert store.model_ids() == ["baxter-ndt", "planar-ndt", "plug"] and store.active("robot").model_id == "plug"
     for model_id in store.model_ids():
         assert store.model(model_id).path.read_bytes() == (SHIPPED_DIR / model_id / "v1.json").read_bytes()
-    assert "installed the shipped models into" in caplog.text and "active model of 'robot': plug v1" in caplog.text
+    assert "installed the shipped models into" in caplog.text
+    assert "serving 3 models from" in caplog.text and "the active model of 'robot' is plug v1" in caplog.text
     assert snapshot(SHIPPED_DIR) == shipped  # never written back
     assert list(tmp_path.iterdir()) == [tmp_path / "home"]
     # A store with models of its own gets none: a deleted shipped model stays deleted.
