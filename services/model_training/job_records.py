@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Literal
 
-from pydantic import ConfigDict, TypeAdapter, ValidationError
+from pydantic import ConfigDict, TypeAdapter, ValidationError, with_config
 
 from teleassist.model_file import write_atomically
 
@@ -30,11 +30,10 @@ class RecordError(ValueError):
     """A file that is not a valid training-job record; the message says why."""
 
 
+@with_config(ConfigDict(strict=True, extra="forbid"))
 @dataclass
 class _Record(Job):
     """The stored document: a :class:`Job` and the format's name and version."""
-
-    __pydantic_config__ = ConfigDict(strict=True, extra="forbid")
 
     format: Literal["teleassist-training-job"] = field(kw_only=True)
     format_version: Literal[2] = field(kw_only=True)
