@@ -22,6 +22,7 @@ import logging
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -52,9 +53,10 @@ from services.model_training.job_records import (
     job_document,
     job_from_document,
 )
-from services.model_training.jobs import JobRunner
+from services.model_training.jobs import TrainingParams, TrainingPlan
+from services.model_training.runner import JobRunner
 from services.model_training.service import open_store
-from services.model_training.store import JOB_RECORDS_DIR, Store
+from services.model_training.store import JOB_RECORDS_DIR, Store, install_shipped_models
 from teleassist.demonstration_io import (
     demonstration_from_dict,
     demonstration_to_csv,
@@ -248,6 +250,19 @@ def planar_demos() -> list[Demonstration]:
     return planar_ndt_demonstrations(np.random.default_rng(0), 8)
 
 
+@pytest.mark.parametrize("page", ["/docs", "/redoc"])
+def test_the_api_docs_work_offline(api: Api, page: str) -> None:
+    html = api.client.get(page).text
+    assert not re.search(r"https?://|//[A-Za-z0-9]", html), html  # no other host, not even scheme-relative
+    urls = set(re.findall(r'(?:src|href|spec-url)="([^"]+)"', html)) | set(re.findall(r"url: '([^']+)'", html))
+    assert "/openapi.json" in urls and any(url.endswith(".js") for url in urls), urls
+    for url in urls:
+        response = api.get(url)
+        assert response.status_code == 200 and response.content, url
+    if page == "/docs":
+        assert '"validatorUrl": null' in html  # Swagger UI would fetch a badge from its online validator
+
+
 def test_upload_list_fetch_delete_in_three_formats(api: Api, planar_demos: list[Demonstration]) -> None:
     uploaded = [api.upload(demo, fmt) for demo, fmt in zip(planar_demos[:3], ("json", "msgpack", "csv"), strict=True)]
     for demo, summary in zip(planar_demos, uploaded, strict=False):
@@ -392,12 +407,13 @@ def test_training_jobs_outlive_a_restart_and_unfinished_ones_come_back_failed(
 @pytest.mark.parametrize(
     ("change", "match"),
     [
-        ({"status": "paused"}, r"field 'status' must be one of"),
-        ({"progress": 1.5}, r"field 'progress' must be in \[0, 1\]"),
-        ({"id": "XYZ"}, r"field 'id' must be 32 lowercase hex digits"),
-        ({"model_version": True}, r"field 'model_version' must be int"),  # no bool for an int
-        ({"message": None}, r"field 'message' must be str"),
-        ({"plan": {"model_id": "m"}}, r"missing field 'params'"),
+        ({"status": "paused"}, r"field 'status': Input should be 'queued', 'running', 'succeeded' or 'failed'"),
+        ({"progress": 1.5}, r"field 'progress': Input should be less than or equal to 1"),
+        ({"id": "XYZ"}, r"field 'id': String should match pattern '\^\[0-9a-f\]\{32\}\$'"),
+        ({"model_version": True}, r"field 'model_version': Input should be a valid integer"),  # no bool for an int
+        ({"message": None}, r"field 'message': Input should be a valid string"),
+        ({"plan": {"model_id": "m"}}, r"field 'plan.params': Field required"),
+        ({"surprise": 1}, r"field 'surprise': Unexpected keyword argument"),  # a closed format
     ],
 )
 def test_a_job_record_is_checked_field_by_field(api: Api, planar_demos: list[Demonstration], change, match) -> None:
@@ -409,6 +425,20 @@ def test_a_job_record_is_checked_field_by_field(api: Api, planar_demos: list[Dem
     document = {**json.loads(job_document(stored)), **change}
     with pytest.raises(RecordError, match=match):
         job_from_document(json.dumps(document).encode())
+
+
+def test_stopping_fails_the_queued_jobs(tmp_path: Path) -> None:
+    store = Store(tmp_path / "models", tmp_path / "data")
+    store.load()
+    runner = JobRunner(store, records=JobRecords(tmp_path / "records"))
+    plan = TrainingPlan("m", ("0" * 32,), TrainingParams(("surface",), ("position",), ("angle",)), "planar", 10)
+    queued = [runner.submit(plan) for _ in range(2)]
+    runner.stop()  # before the worker took any
+    assert runner.start().stop()
+    for job in queued:
+        back = runner.get(job.id)
+        assert (back.status, back.message) == ("failed", "the service stopped before the job ran")
+        assert job_from_document(runner.records.path(job.id).read_bytes()) == back
 
 
 def test_forgotten_jobs_lose_their_records(tmp_path: Path, planar_demos: list[Demonstration]) -> None:
@@ -802,6 +832,47 @@ def test_default_active_model_applies_when_none_or_another_setup_is_recorded(
     assert "--default-active-model 'missing': no such model" in caplog.text
 
 
+def test_a_new_store_gets_the_shipped_models_wherever_the_service_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.chdir(tmp_path)  # nothing is relative to the working directory
+    monkeypatch.setenv("TELEASSIST_DATA_DIR", str(tmp_path / "home"))
+    shipped = snapshot(SHIPPED_DIR)
+    settings = Settings(api_token=TOKEN, namespace="robot", default_active_model="plug")
+    assert (settings.models_dir, settings.data_dir) == (tmp_path / "home" / "models",
+                                                        tmp_path / "home" / "demonstrations")
+    with caplog.at_level(logging.INFO):
+        store = open_store(settings)
+    assert store.model_ids() == ["baxter-ndt", "planar-ndt", "plug"] and store.active("robot").model_id == "plug"
+    for model_id in store.model_ids():
+        assert store.model(model_id).path.read_bytes() == (SHIPPED_DIR / model_id / "v1.json").read_bytes()
+    assert "installed the shipped models into" in caplog.text
+    assert "serving 3 models from" in caplog.text and "the active model of 'robot' is plug v1" in caplog.text
+    assert snapshot(SHIPPED_DIR) == shipped  # never written back
+    assert list(tmp_path.iterdir()) == [tmp_path / "home"]
+    # A store with models of its own gets none: a deleted shipped model stays deleted.
+    store.delete_model("planar-ndt")
+    assert open_store(settings).model_ids() == ["baxter-ndt", "plug"]
+    assert install_shipped_models(SHIPPED_DIR, SHIPPED_DIR) == []  # the shipped folder as the store, as it is
+
+
+def test_a_damaged_shipped_model_is_not_installed_and_no_active_model_is_a_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    shipped = tmp_path / "shipped"
+    shutil.copytree(SHIPPED_DIR, shipped)
+    path = shipped / "plug" / "v1.json"
+    path.write_bytes(path.read_bytes().replace(b'"plug"', b'"pluh"', 1))
+    with caplog.at_level(logging.ERROR):
+        assert install_shipped_models(tmp_path / "models", shipped) == ["baxter-ndt v1", "planar-ndt v1"]
+    assert "shipped model" in caplog.text and "sha256: mismatch" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        store = open_store(Settings(api_token=TOKEN, models_dir=tmp_path / "models", data_dir=tmp_path / "data"))
+    assert store.active("default") is None
+    assert "no task model is active in 'default' (2 models in" in caplog.text
+
+
 # ---- the shipped models -------------------------------------------------------------------------------------------
 def _script_module() -> Any:
     spec = importlib.util.spec_from_file_location("train_shipped_models", REPO / "scripts" / "train_shipped_models.py")
@@ -963,6 +1034,8 @@ def test_service_end_to_end_over_http_and_zenoh(
     assert len(list(session.liveliness().get(robot_a.alive("model-training"), timeout=5.0))) == 1
 
     http = service.client
+    shipped = ["baxter-ndt", "planar-ndt", "plug"]  # installed into the new models folder, none active
+    assert [m["model_id"] for m in http.get("/api/v1/models").json()["data"]] == shipped
     ids = []
     for demo in planar_demos:
         response = http.post("/api/v1/demonstrations", content=demonstration_to_json(demo), headers={**AUTH, **JSON})
@@ -976,7 +1049,7 @@ def test_service_end_to_end_over_http_and_zenoh(
     job = wait_for(lambda: (j := http.get(job_url).json())["status"] in ("succeeded", "failed") and j, "training")
     assert job["status"] == "succeeded", job
     document = http.get("/api/v1/models/planar-ndt").content
-    assert task_model_from_json(document).version == 1
+    assert task_model_from_json(document).version == 2  # after the shipped v1
     assert http.put(ACTIVE, json={"model_id": "planar-ndt"}, headers={"Authorization": "Bearer wrong"}
                     ).status_code == 403
     assert collector.messages == []
@@ -986,7 +1059,7 @@ def test_service_end_to_end_over_http_and_zenoh(
                         headers=AUTH)
     assert response.status_code == 200, response.text
     [announced] = collector.wait(1)
-    assert (announced.model_id, announced.model_version, announced.seq) == ("planar-ndt", 1, 1)
+    assert (announced.model_id, announced.model_version, announced.seq) == ("planar-ndt", 2, 1)
     assert announced.document == document
     assert announced.sha256 == hashlib.sha256(document).hexdigest() == response.json()["sha256"]
     # a query returns the same message; another namespace has none; a wildcard finds the one active
@@ -1016,9 +1089,9 @@ def test_service_end_to_end_over_http_and_zenoh(
                               "planar-ndt", name="restarted")
     session = zenoh_session_factory(connect=[zenoh_port])
     http = service.client
-    assert [m["model_id"] for m in http.get("/api/v1/models").json()["data"]] == ["planar-ndt"]
+    assert [m["model_id"] for m in http.get("/api/v1/models").json()["data"]] == shipped
     assert http.get("/api/v1/demonstrations").json()["count"] == len(planar_demos)
-    assert http.get("/api/v1/robots/robot-a/active-model").json()["version"] == 1
+    assert http.get("/api/v1/robots/robot-a/active-model").json()["version"] == 2
     [(_, restored)] = _query(session, robot_a.active_model)
     assert (restored.document, restored.seq) == (document, 0)  # the start-up state of the stream
     [(_, default)] = _query(session, Keys("robot-c").active_model)
