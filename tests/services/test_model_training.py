@@ -897,10 +897,23 @@ def test_shipped_models_are_reproduced_by_the_script(tmp_path: Path) -> None:
         for key, value in shipped.training.items():
             if key in ("created_at", "library_version"):
                 continue
-            if isinstance(value, float):
-                assert fresh.training[key] == pytest.approx(value, rel=1e-9), key
-            else:
-                assert fresh.training[key] == value, key
+            _assert_close_tree(fresh.training[key], value, key)
+
+
+def _assert_close_tree(fresh: Any, shipped: Any, where: str) -> None:
+    """Equal structure, equal strings and ints, floats to 1e-9 (the last digits differ between CPUs)."""
+    if isinstance(shipped, dict):
+        assert isinstance(fresh, dict) and set(fresh) == set(shipped), where
+        for key, value in shipped.items():
+            _assert_close_tree(fresh[key], value, f"{where}.{key}")
+    elif isinstance(shipped, list):
+        assert isinstance(fresh, list) and len(fresh) == len(shipped), where
+        for i, (a, b) in enumerate(zip(fresh, shipped, strict=True)):
+            _assert_close_tree(a, b, f"{where}[{i}]")
+    elif isinstance(shipped, float):
+        assert fresh == pytest.approx(shipped, rel=1e-9, abs=1e-12), where
+    else:
+        assert fresh == shipped, where
 
 
 def test_shipped_planar_model_points_at_the_line() -> None:
