@@ -338,7 +338,7 @@ class Up:
         self.popen = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "up", "--router-port", str(self.router_port),
              "--api-port", str(self.api_port), "--web-port", str(self.web_port), "--workdir", str(self.workdir),
-             "--models-dir", str(REPO / "models"), *extra],
+             "--models-dir", str(tmp_path / "models"), "--data-dir", str(tmp_path / "demonstrations"), *extra],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             env={**os.environ, "OPENBLAS_NUM_THREADS": "1", "TELEASSIST_API_TOKEN": "k3Zp9qLx2vR7tYw4mN8bC6dF0gH5jS1u"},
         )
