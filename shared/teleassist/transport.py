@@ -170,71 +170,14 @@ class ZenohOptions:
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the Zenoh flags shared by all services to ``parser``.
+    """Add the Zenoh flags of :class:`teleassist.service_kit.ZenohSettings` to ``parser`` (dests ``zenoh_*``).
 
-    ``--mode``, ``--connect ENDPOINT`` (repeatable), ``--listen ENDPOINT`` (repeatable), ``--config FILE`` and
-    ``--no-multicast-scouting``. Their destinations are prefixed ``zenoh_`` so they never collide with a
-    service's own flags. Unset flags fall back to the environment (see :func:`zenoh_options_from_args`).
-
-    Returns
-    -------
-    parser : argparse.ArgumentParser
-        The same parser.
+    ``--mode``, ``--connect ENDPOINT`` (repeatable), ``--listen ENDPOINT`` (repeatable), ``--config FILE``,
+    ``--no-multicast-scouting``, ``--credentials FILE`` and the TLS files; returns ``parser``.
     """
-    group = parser.add_argument_group("zenoh")
-    group.add_argument(
-        "--mode", dest="zenoh_mode", choices=MODES, default=None, help=f"Zenoh mode (env {ENV_MODE}; peer)"
-    )
-    group.add_argument(
-        "--connect",
-        dest="zenoh_connect",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help=f"endpoint to connect to, e.g. tcp/127.0.0.1:7447; repeatable (env {ENV_CONNECT}, comma-separated)",
-    )
-    group.add_argument(
-        "--listen",
-        dest="zenoh_listen",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help=f"endpoint to listen on; repeatable (env {ENV_LISTEN}, comma-separated)",
-    )
-    group.add_argument(
-        "--config",
-        dest="zenoh_config",
-        default=None,
-        metavar="FILE",
-        help=f"Zenoh json5 configuration file, applied before the flags above (env {ENV_CONFIG})",
-    )
-    group.add_argument(
-        "--no-multicast-scouting",
-        dest="zenoh_multicast_scouting",
-        action="store_false",
-        default=None,
-        help="do not discover peers by UDP multicast (use explicit --connect/--listen endpoints)",
-    )
-    group.add_argument(
-        "--credentials",
-        dest="zenoh_credentials",
-        default=None,
-        metavar="FILE",
-        help=f"file holding one 'user:password' line to log in to the router (env {ENV_CREDENTIALS}, or "
-        f"{ENV_USER} and {ENV_PASSWORD}); never pass the password itself on the command line",
-    )
-    group.add_argument(
-        "--tls-root-ca", dest="zenoh_tls_root_ca", default=None, metavar="FILE",
-        help=f"CA certificate that signed the router's TLS certificate, for tls/ endpoints (env {ENV_TLS_ROOT_CA})",
-    )
-    group.add_argument(
-        "--tls-cert", dest="zenoh_tls_cert", default=None, metavar="FILE",
-        help=f"this service's certificate for mutual TLS, with --tls-key (env {ENV_TLS_CERT})",
-    )
-    group.add_argument(
-        "--tls-key", dest="zenoh_tls_key", default=None, metavar="FILE",
-        help=f"the private key of --tls-cert (env {ENV_TLS_KEY})",
-    )
+    from teleassist.service_kit import ZenohSettings, add_arguments
+
+    add_arguments(parser.add_argument_group("zenoh"), ZenohSettings)
     return parser
 
 
@@ -261,55 +204,17 @@ def read_credentials(path: str | os.PathLike[str]) -> tuple[str, str]:
     return user, password
 
 
-def _split_endpoints(text: str) -> tuple[str, ...]:
-    return tuple(part.strip() for part in text.split(",") if part.strip())
-
-
 def zenoh_options_from_args(namespace: argparse.Namespace, environ: Mapping[str, str] | None = None) -> ZenohOptions:
-    """Options from parsed :func:`add_zenoh_arguments` flags, falling back to the environment.
+    """Options from parsed :func:`add_zenoh_arguments` flags over ``environ`` (default ``os.environ``).
 
-    Flags win over ``TELEASSIST_ZENOH_MODE``, ``TELEASSIST_ZENOH_CONNECT``, ``TELEASSIST_ZENOH_LISTEN``
-    (comma-separated) and ``ZENOH_CONFIG``. Without a configuration file the mode defaults to peer with
-    multicast scouting on; with one, what the flags and environment leave unset is left to the file.
-
-    Parameters
-    ----------
-    namespace : argparse.Namespace
-        Parsed arguments.
-    environ : mapping, optional
-        The environment (default ``os.environ``).
-
-    Returns
-    -------
-    options : ZenohOptions
+    Raises
+    ------
+    ValueError
+        A ``pydantic.ValidationError`` naming what is wrong.
     """
-    env = os.environ if environ is None else environ
-    config_file = getattr(namespace, "zenoh_config", None) or env.get(ENV_CONFIG) or None
-    mode = getattr(namespace, "zenoh_mode", None) or env.get(ENV_MODE) or None
-    if mode is None and config_file is None:
-        mode = "peer"
-    connect = getattr(namespace, "zenoh_connect", None) or _split_endpoints(env.get(ENV_CONNECT, ""))
-    listen = getattr(namespace, "zenoh_listen", None) or _split_endpoints(env.get(ENV_LISTEN, ""))
-    multicast = getattr(namespace, "zenoh_multicast_scouting", None)
-    if multicast is None and config_file is None:
-        multicast = True
-    credentials = getattr(namespace, "zenoh_credentials", None) or env.get(ENV_CREDENTIALS) or None
-    if credentials is not None:
-        user, password = read_credentials(credentials)
-    else:
-        user, password = env.get(ENV_USER) or None, env.get(ENV_PASSWORD) or None
-    return ZenohOptions(
-        mode=mode,
-        connect=tuple(connect),
-        listen=tuple(listen),
-        multicast_scouting=multicast,
-        config_file=config_file,
-        user=user,
-        password=password,
-        tls_root_ca=getattr(namespace, "zenoh_tls_root_ca", None) or env.get(ENV_TLS_ROOT_CA) or None,
-        tls_certificate=getattr(namespace, "zenoh_tls_cert", None) or env.get(ENV_TLS_CERT) or None,
-        tls_private_key=getattr(namespace, "zenoh_tls_key", None) or env.get(ENV_TLS_KEY) or None,
-    )
+    from teleassist.service_kit import ZenohSettings, settings_from_namespace
+
+    return settings_from_namespace(ZenohSettings, namespace, environ).options
 
 
 def zenoh_settings(options: ZenohOptions) -> dict[str, Any]:
