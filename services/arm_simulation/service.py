@@ -1,68 +1,8 @@
 """arm-simulation: steps a simulated robot at a fixed rate and publishes its state and task frames.
 
-One loop owns the robot. Every tick (``rate_hz``, paced by deadlines, whatever the network does) it
-
-1. takes the newest :class:`~teleassist.messages.ArmModeCommand` (``"track"``, ``"hold"``, ``"free"``) and
-   :class:`~teleassist.messages.FrameCommand` (moves a carried task frame, ``robot.set_frame_target``) from their
-   one-slot hand-overs;
-2. in ``"track"`` mode looks at the newest :class:`~teleassist.messages.Reference` (a
-   :class:`~teleassist.transport.LatestSlot` on ``keys.reference``): fresh while younger than
-   ``reference_timeout_s`` on this process's monotonic clock at arrival. A fresh reference is applied with its
-   gains (unit-mass LQR gains in the world frame, which the robot scales by its own inertia:
-   ``docs/conventions.md``); without one the robot holds: ``robot.hold()`` latches the pose at the transition,
-   then ``step(mode="hold")`` damps it to rest there;
-3. steps the robot by one period (:mod:`teleassist.robots`) and derives the status code from the mode, the
-   reference's freshness and the robot's step report;
-4. publishes :class:`~teleassist.messages.ArmState` (every ``state_every`` ticks) and
-   :class:`~teleassist.messages.TaskFrames` (every ``frames_every`` ticks, and at once after a frame moved).
-
-A loop that wakes late (a loaded machine, a slow publish) steps the ticks it owes back to back and publishes once
-after them (``catch_up_ticks``), so simulated time keeps to the wall clock as long as a step costs less than a
-period on average; more than ``OVERRUN_PERIODS`` behind, it skips ahead and that simulated time is lost
-(``overruns``, ``skipped_ticks``).
-
-A reference that arrives between two ticks is applied by the next one, and the ``ArmState`` put right after that
-step (the first of its ticks) is the first to name it in ``reference_seq``: the state that reflects it. The physics
-never waits for the network nor ticks early for it, so a reference waits up to one period for its tick; the counters
-``reference_wait_us_total`` (arrival to the start of that tick) and ``reference_to_state_us_total`` (arrival to the
-put of that state) time both on this process's clock.
-
-Every reference is checked once, when it arrives (on the subscriber's thread, never in the tick): its space, its
-stiffness and damping (finite, symmetric, positive semi-definite within ``GainBounds.rtol``, diagonal entries
-within ``max_*_stiffness`` / ``max_*_damping``) and its target (no further than ``max_target_distance_m`` from the
-tool pose of the last tick). A refused reference is counted by reason (``references_refused_*``), named in the
-status text, and the arm holds for ``reference_timeout_s`` after it (``REFERENCE_REFUSED``), as if the stream had
-gone stale: a refused message stops the arm, it never steers it.
-
-Nothing non-finite enters the simulated state: a robot step whose force or new state is not finite is undone by the
-robot (:class:`~teleassist.robots.StepReport` ``undone``); the arm then holds where it was, the reference that gave
-it is not applied again, and the status says why (``REFERENCE_REFUSED``, ``steps_undone``).
-
-Leaving a hold ramps: on the first tracking tick after any hold (stale, refused or undone reference, mode
-``"hold"``, start-up) the pose the controller tracks starts at the tool pose and approaches the reference by at most
-``resume_speed_m_s`` and ``resume_angular_speed_rad_s`` (:func:`~teleassist.robots.impedance.approach_pose`),
-until it has caught up with it (``ramp_ticks``); a reference that moves meanwhile carries the ramp along
-(:func:`~teleassist.robots.impedance.carry_pose`), so only the offset closes at the bounded speed. The arm
-therefore resumes at a bounded speed, never at its speed limit, however far the reference moved meanwhile. The
-same ramp starts again whenever a new reference lies further from the pose being tracked than the resume speeds
-cover in ``REFERENCE_JUMP_S`` (``reference_jumps``): a reference stream that leaves the fusion's own hold (the
-hold's reference sits at the tool, the next one where the operator is) is approached at the resume speed too.
-
-Status codes (in this order of precedence):
-
-- ``REFERENCE_REFUSED``: mode ``"track"``, a reference was refused (or its step undone) less than
-  ``reference_timeout_s`` ago: holding;
-- ``STALE_REFERENCE``: mode ``"track"``, a reference was received once but none is fresh: holding;
-- ``HOLDING``: mode ``"hold"``, or mode ``"track"`` before any valid reference arrived;
-- ``HALT_FOR_SINGULARITY``: the tool Jacobian's condition number reached ``halt_condition`` (the damped
-  least-squares task inertia of the robot then all but removes the weakest direction);
-- ``JOINT_BOUND``: a joint of the tool arm reached a position or velocity limit;
-- ``EFFORT_LIMIT``: a commanded effort was clipped;
-- ``DECELERATE_FOR_APPROACHING_SINGULARITY``: the robot reports ``near_singular``;
-- ``NO_WARNING``.
-
-The published ``mode`` is the commanded one: a ``"track"`` arm holding for want of a reference says
-``mode="track"`` with ``status=STALE_REFERENCE``. Limits met while holding are named in ``status_text``.
+One loop owns the robot: each tick takes the newest mode, frame and reference commands, steps the robot by one
+period (holding without a fresh, accepted reference) and publishes ArmState and TaskFrames. The tick, the checks
+of a reference, the resume ramp and the status codes: docs/design/services.md.
 """
 
 from __future__ import annotations
@@ -70,14 +10,14 @@ from __future__ import annotations
 import logging
 import math
 import secrets
-import signal
 import threading
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from typing import Any, Literal
 
 import numpy as np
 import zenoh
+from pydantic import Field, field_validator, model_validator
 
 from teleassist.keys import DEFAULT_NAMESPACE, Keys
 from teleassist.messages import (
@@ -93,6 +33,7 @@ from teleassist.messages import (
 )
 from teleassist.robots import ROBOT_NAMES, Robot, StepReport, make_robot
 from teleassist.robots.impedance import GainBounds, approach_pose, carry_pose, gain_problem, n_linear
+from teleassist.service_kit import ServiceRuntime, ServiceSettings, setting
 from teleassist.spaces import pose_distances, space_from_name
 from teleassist.transport import (
     Counters,
@@ -101,7 +42,6 @@ from teleassist.transport import (
     declare_health,
     publisher_latest,
     subscribe_latest,
-    zenoh_config,
 )
 
 __all__ = [
@@ -184,103 +124,82 @@ COUNTER_NAMES = (
 )
 
 
-@dataclass(frozen=True)
-class Config:
-    """Settings of the arm simulation (see ``python -m services.arm_simulation --help``).
+_POSITIVE = {"gt": 0.0, "allow_inf_nan": False}
 
-    Parameters
-    ----------
-    zenoh : ZenohOptions
-        How to join the Zenoh network.
-    namespace : str, default="default"
-        Robot namespace of every key (:class:`~teleassist.keys.Keys`).
-    robot : {"planar", "baxter"}, default="planar"
-        Which simulated robot (:func:`teleassist.robots.make_robot`).
-    rate_hz : float, default=1000.0
-        Simulation rate: one robot step of ``1 / rate_hz`` s per tick.
-    state_rate_hz : float or None, default=None
-        ``ArmState`` rate; None publishes every tick. Published every ``round(rate_hz / state_rate_hz)`` ticks.
-    frames_rate_hz : float, default=100.0
-        ``TaskFrames`` rate (rounded to a whole number of ticks, as above).
-    reference_timeout_s : float, default=0.1
-        A reference older than this (receiver's monotonic clock at arrival) is stale: the arm holds.
-    surface : tuple of float or None, default=None
-        Initial pose of the ``"surface"`` frame: ``(x, y, angle)`` for the planar probe (None: ``(0, 0, 0)``),
-        ``(x, y, z, qw, qx, qy, qz)`` for Baxter (None: where the left arm's home puts it). The robot reaches
-        it before the loop starts.
-    random_surface : bool, default=False
-        Draw the initial surface pose with ``robot.random_reachable_surface_pose`` seeded by ``seed`` instead.
-    seed : int, default=0
-        Seed of the random surface pose.
-    initial_mode : {"track", "hold", "free"}, default="track"
-        Mode before the first ``ArmModeCommand``.
-    halt_condition : float, default=1000.0
-        Tool-Jacobian condition number from which the state reports ``HALT_FOR_SINGULARITY``.
-    max_linear_stiffness, max_angular_stiffness : float, default=2e4
-        Largest diagonal entry of a reference's unit-mass stiffness accepted, translational / rotational
-        coordinates, in 1/s^2 (the fusion's LQR gains stay below ~3e3 at its default ``min_variance``).
-    max_linear_damping, max_angular_damping : float, default=500.0
-        The same for the damping, in 1/s (``D dt`` stays below 1 at 1 kHz).
-    max_target_distance_m : float, default=0.5
-        A reference whose position is further than this from the tool is refused, in m.
-    resume_speed_m_s : float, default=0.05
-        Speed at which the tracked pose approaches the reference after a hold, in m/s.
-    resume_angular_speed_rad_s : float, default=0.5
-        The same for the orientation, in rad/s.
-    duration_s : float or None, default=None
-        Run this long, then exit 0; None runs until SIGINT/SIGTERM (or the ``stop`` event of :func:`main`).
+
+def _bound(default: float, text: str) -> Any:
+    return setting(default, text, **_POSITIVE)
+
+
+class Config(ServiceSettings):
+    """Settings of the arm simulation: ``python -m services.arm_simulation --help`` lists them with their help.
+
+    ``surface`` is ``(x, y, angle)`` for the planar probe, ``(x, y, z, qw, qx, qy, qz)`` for Baxter (None: the
+    robot's default); ``--surface random`` sets ``random_surface`` instead. ``state_rate_hz`` and
+    ``frames_rate_hz`` are rounded to a whole number of ticks.
     """
 
-    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
-    namespace: str = DEFAULT_NAMESPACE
-    robot: str = "planar"
-    rate_hz: float = 1000.0  # in Hz
-    state_rate_hz: float | None = None  # in Hz; None: every tick
-    frames_rate_hz: float = 100.0  # in Hz
-    reference_timeout_s: float = 0.1  # in s
-    surface: tuple[float, ...] | None = None  # planar: (m, m, rad); baxter: (m, m, m, w, x, y, z)
-    random_surface: bool = False
-    seed: int = 0
-    initial_mode: str = "track"
-    halt_condition: float = 1000.0
-    max_linear_stiffness: float = 2e4  # in 1/s^2
-    max_angular_stiffness: float = 2e4  # in 1/s^2
-    max_linear_damping: float = 500.0  # in 1/s
-    max_angular_damping: float = 500.0  # in 1/s
-    max_target_distance_m: float = 0.5  # in m
-    resume_speed_m_s: float = 0.05  # in m/s
-    resume_angular_speed_rad_s: float = 0.5  # in rad/s
-    duration_s: float | None = None  # in s
+    zenoh: ZenohOptions = Field(default_factory=ZenohOptions)
+    namespace: str = setting(DEFAULT_NAMESPACE, "robot namespace of every key")
+    robot: Literal[ROBOT_NAMES] = setting("planar", "simulated robot")
+    rate_hz: float = setting(1000.0, "simulation rate, one robot step per tick, in Hz", **_POSITIVE)
+    state_rate_hz: float | None = setting(None, "ArmState rate, a whole number of ticks apart, in Hz",
+                                          default_text="every tick", **_POSITIVE)
+    frames_rate_hz: float = setting(100.0, "TaskFrames rate, in Hz", **_POSITIVE)
+    reference_timeout_s: float = setting(0.1, "a reference older than this is stale and the arm holds, in s",
+                                         **_POSITIVE)
+    surface: tuple[float, ...] | None = setting(
+        None, "initial surface frame: planar X,Y,ANGLE (m, m, rad; default 0,0,0), baxter X,Y,Z,QW,QX,QY,QZ "
+        "(default: the left arm's home), or 'random' (seeded by --seed); write --surface=-0.1,0,0 for a "
+        "leading minus", metavar="POSE")
+    random_surface: bool = setting(False, flag=False, env=False)
+    seed: int = setting(0, "seed of --surface random")
+    initial_mode: Literal[ARM_MODES] = setting("track", "mode before the first ArmModeCommand")
+    halt_condition: float = setting(1000.0, "tool-Jacobian condition number reported as HALT_FOR_SINGULARITY",
+                                    **_POSITIVE)
+    max_linear_stiffness: float = _bound(2e4, "largest translational stiffness of a reference accepted, in 1/s^2")
+    max_angular_stiffness: float = _bound(2e4, "largest rotational stiffness of a reference accepted, in 1/s^2")
+    max_linear_damping: float = _bound(500, "largest translational damping of a reference accepted, in 1/s")
+    max_angular_damping: float = _bound(500, "largest rotational damping of a reference accepted, in 1/s")
+    max_target_distance_m: float = _bound(0.5, "a reference further than this from the tool is refused, in m")
+    resume_speed_m_s: float = _bound(0.05, "speed of the approach to the reference after a hold, in m/s")
+    resume_angular_speed_rad_s: float = _bound(0.5, "angular speed of that approach, in rad/s")
+    duration_s: float | None = setting(None, "run this long, then exit 0, in s", default_text="until SIGINT/SIGTERM",
+                                       ge=0.0, allow_inf_nan=False)
 
-    def __post_init__(self) -> None:
-        Keys(self.namespace)  # validates the namespace
-        if self.robot not in ROBOT_NAMES:
-            raise ValueError(f"robot must be one of {', '.join(map(repr, ROBOT_NAMES))}, got {self.robot!r}")
-        for name in (
-            "rate_hz", "frames_rate_hz", "reference_timeout_s", "halt_condition", "max_linear_stiffness",
-            "max_angular_stiffness", "max_linear_damping", "max_angular_damping", "max_target_distance_m",
-            "resume_speed_m_s", "resume_angular_speed_rad_s",
-        ):
-            _check_positive(name, getattr(self, name))
-        if self.state_rate_hz is not None:
-            _check_positive("state_rate_hz", self.state_rate_hz)
+    @field_validator("namespace")
+    @classmethod
+    def _namespace(cls, value: str) -> str:
+        Keys(value)  # raises ValueError naming the problem
+        return value
+
+    @model_validator(mode="before")
+    @classmethod
+    def _random(cls, data: Any) -> Any:
+        surface = data.get("surface") if isinstance(data, dict) else None
+        if not isinstance(surface, str):
+            return data
+        if surface.strip() == "random":
+            return {**data, "surface": None, "random_surface": True}
+        try:
+            return {**data, "surface": tuple(float(part) for part in surface.split(","))}
+        except ValueError:
+            raise ValueError(f"surface: expected 'random' or comma-separated numbers such as 0.3,0,1.57, got "
+                             f"{surface!r}") from None
+
+    @model_validator(mode="after")
+    def _check(self) -> Config:
         for name in ("state_rate_hz", "frames_rate_hz"):
             value = getattr(self, name)
             if value is not None and value > self.rate_hz:
                 raise ValueError(
                     f"{name} must not exceed rate_hz = {self.rate_hz:g} (one message per tick at most), got {value:g}"
                 )
-        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s >= 0):
-            raise ValueError(f"duration_s must be a non-negative finite number or None, got {self.duration_s!r}")
-        if self.initial_mode not in ARM_MODES:
-            raise ValueError(
-                f"initial_mode must be one of {', '.join(map(repr, ARM_MODES))}, got {self.initial_mode!r}"
-            )
         if self.surface is not None:
             if self.random_surface:
                 raise ValueError("give either surface or random_surface, not both")
             n_values = 3 if self.robot == "planar" else 7
-            values = tuple(float(v) for v in self.surface)
+            values = self.surface
             if len(values) != n_values or not all(math.isfinite(v) for v in values):
                 what = "x, y, angle" if self.robot == "planar" else "x, y, z, qw, qx, qy, qz"
                 raise ValueError(
@@ -291,18 +210,13 @@ class Config:
                 raise ValueError(
                     f"surface quaternion (qw, qx, qy, qz) must have unit norm (within 1e-3), got {values[3:]!r}"
                 )
-            object.__setattr__(self, "surface", values)
+        return self
 
     @property
     def gain_bounds(self) -> GainBounds:
         """The bounds on a reference's gains."""
         return GainBounds(self.max_linear_stiffness, self.max_angular_stiffness, self.max_linear_damping,
                           self.max_angular_damping)
-
-
-def _check_positive(name: str, value: object) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
 
 def _every(rate_hz: float, stream_rate_hz: float | None) -> int:
@@ -932,32 +846,13 @@ class ArmSimulation:
 def main(config: Config, stop: threading.Event | None = None) -> int:
     """Run the arm simulation until ``stop`` is set, ``config.duration_s`` elapsed, or SIGINT/SIGTERM.
 
-    Parameters
-    ----------
-    config : Config
-    stop : threading.Event, optional
-        Set it to stop the service (for callers that run it in a thread, where no signal handler can be
-        installed).
-
-    Returns
-    -------
-    exit_code : int
-        0 after a clean stop, 1 if the robot refused the initial surface pose.
+    Returns 0 after a clean stop, 1 if the robot refused the initial surface pose. Set ``stop`` to stop it from
+    another thread (no signal handler is installed there).
     """
-    stop = threading.Event() if stop is None else stop
-    in_main_thread = threading.current_thread() is threading.main_thread()
-    signals: Sequence[signal.Signals] = (signal.SIGINT, signal.SIGTERM)
-    previous = {s: signal.getsignal(s) for s in signals} if in_main_thread else {}
-    for s in previous:
-        signal.signal(s, lambda signum, frame: stop.set())
     try:
-        try:
-            robot = build_robot(config)
-        except ValueError as exc:
-            logger.error("%s", exc)
-            return 1
-        with zenoh.open(zenoh_config(config.zenoh)) as session:
-            return ArmSimulation(config, robot).run(session, stop, config.duration_s)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        robot = build_robot(config)
+    except ValueError as exc:
+        logger.error("%s", exc)
+        return 1
+    with ServiceRuntime(config.zenoh, stop) as runtime:
+        return ArmSimulation(config, robot).run(runtime.session, runtime.stop, config.duration_s)

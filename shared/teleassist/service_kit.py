@@ -198,7 +198,9 @@ def add_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls
             continue
         envs = env_names(cls, name)
         is_bool = field.annotation in (bool, bool | None)
-        default = _extra(field, "default_text") or ("" if is_bool or field.default in (None, ()) else field.default)
+        default = _extra(field, "default_text") or ("" if is_bool or field.default in (None, ()) else
+                                                     f"{field.default:g}" if isinstance(field.default, float) else
+                                                     field.default)
         where = "; ".join(part for part in (f"env {', else '.join(envs)}" if envs else "", str(default)) if part)
         text = f"{field.description} ({where})" if where else field.description
         kwargs: dict[str, Any] = {"dest": name, "default": None, "help": text.replace("%", "%%")}

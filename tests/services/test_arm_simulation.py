@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from services.arm_simulation.__main__ import build_parser, config_from_args, parse_args
+from services.arm_simulation.__main__ import parse_args
 from services.arm_simulation.service import (
     OVERRUN_PERIODS,
     SERVICE,
@@ -258,12 +258,12 @@ def speed(state: ArmState) -> float:
 @pytest.mark.parametrize(
     ("settings", "match"),
     [
-        ({"robot": "ur5"}, r"robot must be one of 'planar', 'baxter'(, '[a-z-]+')*, got 'ur5'"),  # unknown robot
-        ({"rate_hz": 0.0}, r"rate_hz must be a positive finite number, got 0.0"),  # no rate
+        ({"robot": "ur5"}, r"robot\s+Input should be 'planar', 'baxter'"),  # unknown robot
+        ({"rate_hz": 0.0}, r"rate_hz\s+Input should be greater than 0"),  # no rate
         ({"state_rate_hz": 2000.0}, r"state_rate_hz must not exceed rate_hz = 1000"),  # faster than the loop
-        ({"reference_timeout_s": -1.0}, r"reference_timeout_s must be a positive finite number"),  # negative timeout
-        ({"duration_s": math.inf}, r"duration_s must be a non-negative finite number or None"),  # endless duration
-        ({"initial_mode": "servo"}, r"initial_mode must be one of 'track', 'free', 'hold', got 'servo'"),  # bad mode
+        ({"reference_timeout_s": -1.0}, r"reference_timeout_s\s+Input should be greater than 0"),  # negative timeout
+        ({"duration_s": math.inf}, r"duration_s\s+Input should be a finite number"),  # endless duration
+        ({"initial_mode": "servo"}, r"initial_mode\s+Input should be 'track', 'free' or 'hold'"),  # bad mode
         ({"surface": (0.1, 0.2)}, r"surface for the planar robot must be 3 finite numbers \(x, y, angle\)"),  # short
         ({"surface": (0.1, 0.2, math.nan)}, r"surface for the planar robot must be 3 finite numbers"),  # NaN
         (
@@ -280,7 +280,7 @@ def test_config_rejects_invalid_settings(settings, match):
 
 
 def test_command_line_flags_and_environment_fallbacks():
-    config, log_level = parse_args(
+    config = parse_args(
         [
             "--robot",
             "planar",
@@ -300,7 +300,7 @@ def test_command_line_flags_and_environment_fallbacks():
     assert (config.robot, config.rate_hz, config.state_rate_hz, config.frames_rate_hz) == ("planar", 500, 250, 100)
     assert config.surface == (-0.1, 0.2, 0.3) and not config.random_surface
     assert config.zenoh.connect == ("tcp/127.0.0.1:7447",) and config.zenoh.multicast_scouting is False
-    assert (config.reference_timeout_s, config.duration_s, config.seed, log_level) == (0.1, None, 0, "DEBUG")
+    assert (config.reference_timeout_s, config.duration_s, config.seed, config.log_level) == (0.1, None, 0, "DEBUG")
 
     environ = {
         "TELEASSIST_NAMESPACE": "left-arm",
@@ -310,28 +310,34 @@ def test_command_line_flags_and_environment_fallbacks():
         "TELEASSIST_SEED": "7",
         "TELEASSIST_DURATION_S": "2.5",
         "TELEASSIST_ZENOH_MODE": "client",
+        "TELEASSIST_RANDOM_SURFACE": "0",  # not a setting of its own: --surface random sets it
     }
-    config, log_level = parse_args([], environ=environ)
+    config = parse_args([], environ=environ)
     assert (config.namespace, config.rate_hz, config.reference_timeout_s) == ("left-arm", 250, 0.05)
     assert (config.surface, config.random_surface, config.seed, config.duration_s) == (None, True, 7, 2.5)
-    assert (config.zenoh.mode, log_level) == ("client", "INFO")
+    assert (config.zenoh.mode, config.log_level) == ("client", "INFO")
     # A flag wins over the environment.
-    config, _ = parse_args(["--rate-hz", "100"], environ=environ)
+    config = parse_args(["--rate-hz", "100"], environ=environ)
     assert config.rate_hz == 100
+    # The defaults are Config's own (nothing to keep in sync).
+    assert parse_args([], environ={}) == Config()
 
 
 @pytest.mark.parametrize(
-    ("argv", "match"),
+    ("argv", "environ", "match"),
     [
-        (["--rate-hz", "-5"], r"argument --rate-hz: expected a positive number, got '-5'"),  # negative rate
-        (["--surface", "0,zero,0"], r"expected 'random' or comma-separated numbers"),  # not numbers
-        (["--surface", "1,2"], r"surface for the planar robot must be 3 finite numbers"),  # wrong length
-        (["--robot", "ur5"], r"argument --robot: invalid choice: 'ur5'"),  # unknown robot
+        (["--rate-hz", "-5"], {}, r"argument --rate-hz: Input should be greater than 0, got '-5'"),  # negative rate
+        (["--rate-hz", "fast"], {}, r"argument --rate-hz: Input should be a valid number"),  # not a number
+        ([], {"TELEASSIST_RATE_HZ": "0"}, r"TELEASSIST_RATE_HZ: Input should be greater than 0, got '0'"),  # env
+        (["--surface", "0,zero,0"], {}, r"expected 'random' or comma-separated numbers"),  # not numbers
+        (["--surface", "1,2"], {}, r"surface for the planar robot must be 3 finite numbers"),  # wrong length
+        (["--robot", "ur5"], {}, r"argument --robot: invalid choice: 'ur5'"),  # unknown robot
+        (["--mode", "client", "--listen", "tcp/0.0.0.0:1"], {}, r"a Zenoh client only connects"),  # Zenoh flags
     ],
 )
-def test_command_line_errors_exit_with_a_usage_message(argv, match, capsys):
+def test_command_line_errors_exit_with_a_usage_message(argv, environ, match, capsys):
     with pytest.raises(SystemExit, match="2"):
-        parse_args(argv, environ={})
+        parse_args(argv, environ=environ)
     assert _search(match, capsys.readouterr().err)
 
 
@@ -341,12 +347,6 @@ def _search(pattern: str, text: str) -> bool:
     if re.search(pattern, text) is None:
         pytest.fail(f"{pattern!r} not found in {text!r}")
     return True
-
-
-def test_config_from_args_matches_the_config_defaults():
-    args = build_parser({}).parse_args([])
-    config = config_from_args(args, {})
-    assert config == Config(zenoh=config.zenoh)
 
 
 def test_random_surface_is_the_robots_seeded_draw():
