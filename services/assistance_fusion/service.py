@@ -1,56 +1,8 @@
 """The assistance-fusion service: operator command + arm state + task frames + task model -> reference.
 
-One tick as soon as a new ``OperatorCommand`` has been handed over, and otherwise every ``1 / rate_hz`` s, so that
-stale inputs and holds are still detected on time and a slower command stream is still re-fused with the newest arm
-state (:class:`FusionLoop`):
-
-1. take the newest ``OperatorCommand``, ``ArmState`` and ``TaskFrames`` from their one-slot subscribers (decoded,
-   validated and put in order by :class:`~teleassist.transport.LatestSlot` on Zenoh's threads), and swap in a
-   model the loader thread has made ready;
-2. decide what the arm may do, with the receiver's monotonic clock:
-
-   - no arm state, or one older than ``state_timeout_s``: publish nothing (``STALE_STATE``; the arm holds by its
-     own watchdog);
-   - an arm state that does not follow the previous one (another ``boot_id``: a restarted arm; or a jump of more
-     than ``state_jump_m``): hold where the arm is now (``STATE_DISCONTINUITY``) until the operator lets go (the
-     dead-man switch released, or no fresh command) and engages again;
-   - no operator command, one older than ``command_timeout_s``, or the dead-man switch released: hold the arm
-     pose latched when the command went stale, with the LQR gains of a fixed hold covariance and authority 0
-     (``STALE_COMMAND`` / ``OPERATOR_PAUSED``);
-   - no model, or a model that cannot be used now (state space, missing or stale task frame): the operator's
-     command with the gains of its own covariance (``NO_MODEL`` / ``MODEL_ERROR``);
-   - otherwise :func:`teleassist.assist.assist_tick`: the frames' product, GMR on the measured position (paper
-     eqs. (3)-(7)), the product with the operator's Gaussian (eqs. (8)-(9), the minimiser of eq. (10)) and the
-     discrete LQR gains of the result (``NO_WARNING``);
-3. publish the ``Reference`` (``keys.reference``), and a ``FusionStatus`` (``keys.fusion_status``) at
-   ``status_rate_hz``.
-
-The subscriber callbacks only hand the newest message over. The command's also raises a :class:`~.state.Wakeup`
-that the loop waits on, with its next deadline as the timeout: a command is fused within the time it takes to wake
-a thread, not up to a period later. Arm states (1 kHz) and task frames only refresh their slots, for the next tick to
-use: they never start a tick of their own that a command arriving meanwhile would wait behind. A tick started by a
-command moves the next deadline :data:`INPUT_DEADLINE_PERIODS` periods after it, so that a command stream at
-``rate_hz`` with some jitter is fused by its own ticks, not preceded by a deadline tick that re-fuses the previous
-command. Command-driven ticks are bounded by a token bucket (:class:`~.state.RateBound`,
-``max_rate_factor * rate_hz`` on average, bursts of :data:`WAKE_BURST`): commands arriving faster are coalesced (the
-newest wins), so a flood of commands cannot starve the loop or the machine.
-
-A tick allocates little beyond the published payload: the ``Reference`` wraps the tick buffers
-(:class:`~teleassist.assist.AssistData`) without copying them, is encoded once and put with the publisher declared
-at start-up; the status text of an assisted tick is built once per model, not per tick. A deadline tick that finds
-the very inputs (the same messages, model and frames) of the last reference does not compute it again: it puts it
-again, but not within :data:`REPEAT_MIN_PERIODS` periods of the last put, so that the ticks a late loop catches up
-with, back to back, neither recompute nor flood the arm with copies.
-
-Model announcements (``ActiveModel`` on ``keys.active_model``) are hints: :class:`ModelLoader`, on its own thread,
-checks them with model-training's REST API (``config.api_url``), fetches the model file from there, checks its digest,
-validates and builds it; a model carried in an announcement is never used. It also asks model-training for the
-active model at start-up until it has an answer, so that a restarted fusion recovers the model.
-
-References
-----------
-Havoutis, I. and Calinon, S. "Learning assistive teleoperation behaviors from demonstration", SSRR 2016,
-doi:10.1109/SSRR.2016.7784298, eqs. (8)-(10).
+One tick per new ``OperatorCommand`` (bounded) and otherwise every ``1 / rate_hz`` s (:class:`FusionLoop`): take the
+newest inputs, decide what the arm may do (hold, passthrough or :func:`teleassist.assist.assist_tick`, paper eqs.
+(3)-(10)) and publish a ``Reference``; :class:`ModelLoader` fetches announced models. Details: docs/design/services.md.
 """
 
 from __future__ import annotations
@@ -58,16 +10,16 @@ from __future__ import annotations
 import logging
 import math
 import re
-import signal
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
 import zenoh
+from pydantic import Field, field_validator, model_validator
 
 from services.assistance_fusion.model_source import (
     ActiveRecord,
@@ -106,15 +58,14 @@ from teleassist.messages import (
     status_text,
 )
 from teleassist.model_file import MAX_DIMENSION
+from teleassist.service_kit import ServiceRuntime, ServiceSettings, setting
 from teleassist.spaces import space_from_name
 from teleassist.transport import (
     Counters,
     LatestSlot,
     ZenohOptions,
-    declare_health,
     publisher_latest,
     subscribe_latest,
-    zenoh_config,
 )
 
 __all__ = ["SERVICE", "Config", "FusionLoop", "ModelLoader", "main"]
@@ -182,116 +133,80 @@ LOOP_COUNTERS = (
 )
 
 
-@dataclass(frozen=True)
-class Config:
-    """Settings of the assistance-fusion service.
+_POSITIVE = {"gt": 0.0, "allow_inf_nan": False}
 
-    Attributes
-    ----------
-    namespace : str
-        Robot namespace of the keys (:class:`teleassist.keys.Keys`).
-    zenoh : ZenohOptions
-        How to join the Zenoh network.
-    rate_hz : float
-        Tick rate, in Hz.
-    state_timeout_s, command_timeout_s, frames_timeout_s : float
-        Age (receiver's clock, in s) beyond which the arm state, the operator command and the task frames are
-        stale.
-    state_jump_m : float
-        Largest distance between two consecutive arm states (position in m, orientation in rad) beyond what the
-        arm's reported speed covers between their arrivals: a larger jump, or a change of ``ArmState.boot_id``, is a
-        discontinuity (a restarted arm), and the fusion holds (``STATE_DISCONTINUITY``) until the operator lets go
-        and engages again. Default 0.25: a restarted simulator announces itself by its boot id; the jump catches
-        an arm without one that reappears elsewhere.
-    hold_variance : float
-        Variance of the hold covariance ``hold_variance * I`` whose LQR gains hold the arm, in m^2 / rad^2.
-    control_dt_s : float
-        Period of the arm's controller that applies the gains, in s.
-    control_cost : float
-        ``r`` of the LQR's ``R = r I`` (:class:`teleassist.assist.AssistConfig`).
-    min_variance : float
-        Floor of the reference covariance's eigenvalues, in m^2 / rad^2.
-    api_url : str or None
-        model-training's base URL (``http://127.0.0.1:8000``), where announced task models are fetched from; None:
-        every model is refused.
-    api_token : str or None
-        Bearer token of the requests to model-training (never shown in ``repr`` or logs).
-    model_query_period_s : float
-        Period of the active-model request to model-training while it has not answered, in s.
-    model_query_timeout_s : float
-        Timeout of one request to model-training, in s.
-    model_error_display_s : float
-        How long a rejected model shows as ``MODEL_ERROR`` in the status, in s.
-    status_rate_hz : float
-        Rate of ``FusionStatus`` messages, in Hz.
-    wake_on_input : bool
-        Tick as soon as a new operator command arrives (True), or only every ``1 / rate_hz`` s. Arm states and task
-        frames never start a tick: the next one uses the newest.
-    max_rate_factor : float
-        Input-driven ticks run at most at ``max_rate_factor * rate_hz`` on average (>= 1).
-    duration_s : float or None
-        Run for this long, then stop; None runs until stopped.
+
+class Config(ServiceSettings):
+    """Settings of the assistance-fusion service: ``python -m services.assistance_fusion --help`` lists them.
+
+    ``state_jump_m``: a larger step between consecutive arm states (position in m, orientation in rad) than the
+    arm's reported speed covers, or a new ``ArmState.boot_id``, is a restarted arm: the fusion holds
+    (``STATE_DISCONTINUITY``) until the operator lets go and engages again. Default 0.25: at 0.05 a fast move
+    whose states arrived late counted as one (0.074). ``api_token`` is never shown in ``repr`` or logs.
     """
 
-    namespace: str = "default"
-    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
-    rate_hz: float = 1000.0
-    state_timeout_s: float = 0.1
-    command_timeout_s: float = 0.1
-    frames_timeout_s: float = 0.5
-    state_jump_m: float = 0.25  # at 0.05, a fast move whose states arrived late counted as one (0.074)
-    hold_variance: float = 1e-3
-    control_dt_s: float = 1e-3
-    control_cost: float = 1e-2
-    min_variance: float = 1e-5
-    api_url: str | None = None
-    api_token: str | None = field(default=None, repr=False)
-    model_query_period_s: float = 1.0
-    model_query_timeout_s: float = 5.0
-    model_error_display_s: float = 2.0
-    status_rate_hz: float = 10.0
-    wake_on_input: bool = True
-    max_rate_factor: float = 2.0
-    duration_s: float | None = None
+    namespace: str = setting("default", "robot namespace of the keys")
+    zenoh: ZenohOptions = Field(default_factory=ZenohOptions)
+    rate_hz: float = setting(1000.0, "tick rate, in Hz", **_POSITIVE)
+    state_timeout_s: float = setting(0.1, "arm state age beyond which no reference is sent, in s", **_POSITIVE)
+    command_timeout_s: float = setting(0.1, "operator command age beyond which the arm holds, in s", **_POSITIVE)
+    frames_timeout_s: float = setting(0.5, "task frames age beyond which the model is not used, in s", **_POSITIVE)
+    state_jump_m: float = setting(0.25, "largest step between consecutive arm states (m, rad): beyond, hold",
+                                  **_POSITIVE)
+    hold_variance: float = setting(1e-3, "variance of the hold covariance, in m^2 / rad^2", **_POSITIVE)
+    control_dt_s: float = setting(1e-3, "period of the arm's controller that applies the gains, in s", **_POSITIVE)
+    control_cost: float = setting(1e-2, "r of the LQR's R = r I", **_POSITIVE)
+    min_variance: float = setting(1e-5, "floor of the reference covariance's eigenvalues, in m^2 / rad^2",
+                                  **_POSITIVE)
+    api_url: str | None = setting(
+        None, "model-training's base URL, where announced task models are fetched from, e.g. http://127.0.0.1:8000 "
+        "(without it every model is refused); the bearer token comes from TELEASSIST_API_READ_TOKEN, else "
+        "TELEASSIST_API_TOKEN")
+    api_token: str | None = setting(None, flag=False, env=("TELEASSIST_API_READ_TOKEN", "TELEASSIST_API_TOKEN"),
+                                    repr=False)
+    model_query_period_s: float = setting(1.0, "period of the request to model-training till it answers, s",
+                                          **_POSITIVE)
+    model_query_timeout_s: float = setting(5.0, "timeout of one request to model-training, in s", **_POSITIVE)
+    model_error_display_s: float = setting(2.0, "how long a rejected model shows as MODEL_ERROR, in s", ge=0.0,
+                                           allow_inf_nan=False)
+    status_rate_hz: float = setting(10.0, "rate of FusionStatus messages, in Hz", **_POSITIVE)
+    wake_on_input: bool = setting(True, "tick only every 1 / --rate-hz s, not as soon as an operator command "
+                                  "arrives (an environment value of 0 does the same)")
+    max_rate_factor: float = setting(2.0, "bound of the input-driven tick rate, as a multiple of --rate-hz (>= 1)",
+                                     ge=1.0, allow_inf_nan=False)
+    duration_s: float | None = setting(None, "run for this long, then exit 0, in s",
+                                       default_text="until SIGINT/SIGTERM", ge=0.0, allow_inf_nan=False)
 
-    def __post_init__(self) -> None:
-        Keys(self.namespace)  # raises ValueError for a namespace that is not a key chunk
-        if not isinstance(self.zenoh, ZenohOptions):
-            raise ValueError(f"zenoh must be a ZenohOptions, got {type(self.zenoh).__name__}")
-        for name in (
-            "rate_hz", "state_timeout_s", "command_timeout_s", "frames_timeout_s", "state_jump_m", "hold_variance",
-            "control_dt_s",
-            "control_cost", "min_variance", "model_query_period_s", "model_query_timeout_s", "status_rate_hz",
-            "max_rate_factor",
-        ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
-                    or value <= 0:
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-        if self.api_url is not None:
-            parts = urlsplit(self.api_url) if isinstance(self.api_url, str) else None
-            if parts is None or parts.scheme not in ("http", "https") or not parts.hostname or parts.query \
-                    or parts.fragment:
-                raise ValueError(f"api_url must be an http(s) base URL such as http://127.0.0.1:8000, got "
-                                 f"{self.api_url!r}")
-        if self.api_token is not None and not (isinstance(self.api_token, str)
-                                               and _TOKEN_CHARS.fullmatch(self.api_token)):
+    @field_validator("namespace")
+    @classmethod
+    def _namespace(cls, value: str) -> str:
+        Keys(value)  # raises ValueError for a namespace that is not a key chunk
+        return value
+
+    @field_validator("api_url")
+    @classmethod
+    def _api_url(cls, value: str | None) -> str | None:
+        parts = urlsplit(value) if value is not None else None
+        if parts is not None and (parts.scheme not in ("http", "https") or not parts.hostname or parts.query
+                                  or parts.fragment):
+            raise ValueError(f"api_url must be an http(s) base URL such as http://127.0.0.1:8000, got {value!r}")
+        return value
+
+    @field_validator("api_token")
+    @classmethod
+    def _api_token(cls, value: str | None) -> str | None:
+        if value is not None and not _TOKEN_CHARS.fullmatch(value):
             raise ValueError("api_token must be visible ASCII characters without spaces (the token is not shown)")
-        if not isinstance(self.wake_on_input, bool):
-            raise ValueError(f"wake_on_input must be a bool, got {self.wake_on_input!r}")
-        if self.max_rate_factor < 1:
-            raise ValueError(
-                f"max_rate_factor must be >= 1 (the deadline ticks alone run at rate_hz), got {self.max_rate_factor!r}"
-            )
-        if not math.isfinite(self.model_error_display_s) or self.model_error_display_s < 0:
-            raise ValueError(f"model_error_display_s must be >= 0, got {self.model_error_display_s!r}")
-        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s >= 0):
-            raise ValueError(f"duration_s must be None or a finite number >= 0, got {self.duration_s!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _check(self) -> Config:
         if self.hold_variance < self.min_variance:
             raise ValueError(
                 f"hold_variance ({self.hold_variance}) is below min_variance ({self.min_variance}): the hold would "
                 "ask for more stiffness than any reference; raise hold_variance or lower min_variance"
             )
+        return self
 
     @property
     def assist_config(self) -> AssistConfig:
@@ -1059,42 +974,16 @@ class FusionLoop:
 def main(config: Config, stop: threading.Event | None = None) -> int:
     """Run the service until ``stop`` is set, ``config.duration_s`` passes, or SIGINT/SIGTERM (main thread).
 
-    Parameters
-    ----------
-    config : Config
-    stop : threading.Event, optional
-        Set it to stop the service (e.g. from a test running ``main`` in a thread).
-
-    Returns
-    -------
-    exit_code : int
-        0 after a clean stop.
+    Returns 0 after a clean stop. Set ``stop`` to stop it from another thread (e.g. a test running ``main``).
     """
-    stop = stop if stop is not None else threading.Event()
-    keys = Keys(config.namespace)
-    previous_handlers = _install_signal_handlers(stop)
-    try:
-        with zenoh.open(zenoh_config(config.zenoh)) as session:
-            _serve(session, keys, config, stop)
-    finally:
-        for signum, handler in previous_handlers.items():
-            signal.signal(signum, handler)
+    with ServiceRuntime(config.zenoh, stop) as runtime:
+        _serve(runtime, Keys(config.namespace), config)
     logger.info("%s stopped", SERVICE)
     return 0
 
 
-def _install_signal_handlers(stop: threading.Event) -> dict[int, Any]:
-    if threading.current_thread() is not threading.main_thread():
-        return {}
-
-    def on_signal(signum: int, _frame: object) -> None:
-        logger.info("received %s, stopping", signal.Signals(signum).name)
-        stop.set()
-
-    return {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
-
-
-def _serve(session: zenoh.Session, keys: Keys, config: Config, stop: threading.Event) -> None:
+def _serve(runtime: ServiceRuntime, keys: Keys, config: Config) -> None:
+    session, stop = runtime.session, runtime.stop
     counters = Counters(LOOP_COUNTERS)
     wakeup = Wakeup() if config.wake_on_input else None
     if wakeup is not None:
@@ -1129,8 +1018,8 @@ def _serve(session: zenoh.Session, keys: Keys, config: Config, stop: threading.E
     loader.start()
     deadline = None if config.duration_s is None else time.monotonic() + config.duration_s
     try:
-        with declare_health(session, keys, SERVICE, loop.health):
-            loop.run(stop, deadline)
+        runtime.declare_health(keys, SERVICE, loop.health)
+        loop.run(stop, deadline)
     finally:
         loader.stop(timeout_s=2 * config.model_query_timeout_s + 5.0)
         for subscriber in subscribers:

@@ -81,7 +81,8 @@ class _MappingEnvSource(EnvSettingsSource):
 
 class _Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="TELEASSIST_", extra="forbid", frozen=True, validate_by_name=True,
-                                      arbitrary_types_allowed=True, env_ignore_empty=True)
+                                      arbitrary_types_allowed=True, env_ignore_empty=True,
+                                      hide_input_in_errors=True)
 
     @classmethod
     def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
@@ -239,10 +240,11 @@ def _describe(cls: type[ServiceSettings], error: Mapping[str, Any], given: Mappi
     if not error["loc"]:
         return message
     name = str(error["loc"][0])
+    name = next((n for n in cls.model_fields if name in (n, *env_names(cls, n))), name)
     field = cls.model_fields.get(name)
     if field is None:
         return f"{name}: {message}"
-    secret = field.annotation in (SecretStr, SecretStr | None)
+    secret = field.annotation in (SecretStr, SecretStr | None) or not field.repr
     got = "" if secret else f", got {error['input']!r}"
     flags = _flags(name, field)
     if name in given and flags:

@@ -13,6 +13,7 @@ import dataclasses
 import hashlib
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -29,7 +30,7 @@ import scipy.linalg
 import zenoh
 
 from services.assistance_fusion import SERVICE, Config, main
-from services.assistance_fusion.__main__ import build_parser, config_from_args
+from services.assistance_fusion.__main__ import parse_args
 from services.assistance_fusion.model_source import ActiveRecord, check_announcement, check_document
 from services.assistance_fusion.service import LOOP_COUNTERS, MAX_LAG_PERIODS, WAKE_BURST, FusionLoop
 from services.assistance_fusion.state import (
@@ -1005,54 +1006,57 @@ def test_default_rate_bound_is_twice_the_rate():
 @pytest.mark.parametrize(
     ("argv", "match"),
     [
-        (["--rate-hz", "0"], "rate_hz must be a positive finite number"),  # no rate
+        (["--rate-hz", "0"], "argument --rate-hz: Input should be greater than 0, got '0'"),  # no rate
         (["--hold-variance", "1e-7"], "hold_variance .* is below min_variance"),  # a hold stiffer than any reference
         (["--namespace", "a/b"], "namespace 'a/b' contains '/'"),  # not a key chunk
-        (["--max-rate-factor", "0.5"], r"max_rate_factor must be >= 1 \(the deadline ticks"),  # below the tick rate
+        (["--max-rate-factor", "0.5"], r"--max-rate-factor: Input should be greater than or equal to 1"),  # too slow
         (["--api-url", "ftp://host"], "api_url must be an http"),  # not HTTP
         (["--api-url", "http://"], "api_url must be an http"),  # no host
-        (["--state-jump-m", "0"], "state_jump_m must be a positive finite number"),
+        (["--state-jump-m", "0"], "argument --state-jump-m: Input should be greater than 0"),  # no jump allowed
+        (["--duration-s", "inf"], "argument --duration-s: Input should be a finite number"),  # endless
     ],
 )
-def test_invalid_settings_are_refused(argv, match):
-    args = build_parser(environ={}).parse_args(argv)
-    with pytest.raises(ValueError, match=match):
-        config_from_args(args, environ={})
+def test_invalid_settings_are_refused(argv, match, capsys):
+    with pytest.raises(SystemExit, match="2"):
+        parse_args(argv, environ={})
+    assert re.search(match, capsys.readouterr().err)
 
 
-def test_invalid_wake_on_input_environment_is_refused():
-    env = {"TELEASSIST_WAKE_ON_INPUT": "maybe"}
-    args = build_parser(environ=env).parse_args([])
-    with pytest.raises(ValueError, match=r"TELEASSIST_WAKE_ON_INPUT must be one of 1, true, .* got 'maybe'"):
-        config_from_args(args, environ=env)
+def test_invalid_wake_on_input_environment_is_refused(capsys):
+    with pytest.raises(SystemExit, match="2"):
+        parse_args([], environ={"TELEASSIST_WAKE_ON_INPUT": "maybe"})
+    assert "TELEASSIST_WAKE_ON_INPUT: Input should be a valid boolean" in capsys.readouterr().err
 
 
 def test_environment_fallbacks():
     env = {"TELEASSIST_RATE_HZ": "250", "TELEASSIST_NAMESPACE": "left-arm", "TELEASSIST_ZENOH_MODE": "client"}
-    config = config_from_args(build_parser(environ=env).parse_args(["--command-timeout-s", "0.05"]), environ=env)
+    config = parse_args(["--command-timeout-s", "0.05"], environ=env)
     assert (config.rate_hz, config.namespace, config.command_timeout_s, config.zenoh.mode) == (
         250.0, "left-arm", 0.05, "client",
     )
     assert config.duration_s is None and config.state_timeout_s == 0.1
     assert config.wake_on_input and config.max_rate_factor == 2.0
 
-    env = {"TELEASSIST_WAKE_ON_INPUT": "0", "TELEASSIST_MAX_RATE_FACTOR": "3"}
-    config = config_from_args(build_parser(environ=env).parse_args([]), environ=env)
+    config = parse_args([], environ={"TELEASSIST_WAKE_ON_INPUT": "0", "TELEASSIST_MAX_RATE_FACTOR": "3"})
     assert (config.wake_on_input, config.max_rate_factor) == (False, 3.0)
-    config = config_from_args(build_parser(environ={}).parse_args(["--no-wake-on-input"]), environ={})
-    assert not config.wake_on_input
+    assert not parse_args(["--no-wake-on-input"], environ={}).wake_on_input
+    assert parse_args([], environ={}) == Config()  # the defaults are Config's own
 
 
-def test_model_training_url_and_token_from_the_environment():
+def test_model_training_url_and_token_from_the_environment(capsys):
     env = {"TELEASSIST_API_URL": "http://training:8000", "TELEASSIST_API_TOKEN": "write-token-0123456789"}
-    config = config_from_args(build_parser(environ=env).parse_args([]), environ=env)
+    config = parse_args([], environ=env)
     assert (config.api_url, config.api_token) == ("http://training:8000", "write-token-0123456789")
     assert "write-token" not in repr(config)
     env["TELEASSIST_API_READ_TOKEN"] = "read-token-0123456789"  # a read token wins
-    config = config_from_args(build_parser(environ=env).parse_args(["--api-url", "https://x:1"]), environ=env)
+    config = parse_args(["--api-url", "https://x:1"], environ=env)
     assert (config.api_url, config.api_token) == ("https://x:1", "read-token-0123456789")
-    config = config_from_args(build_parser(environ={}).parse_args([]), environ={})
+    config = parse_args([], environ={})
     assert (config.api_url, config.api_token) == (None, None)
+    with pytest.raises(SystemExit, match="2"):
+        parse_args([], environ={"TELEASSIST_API_TOKEN": "has a secret space"})
+    err = capsys.readouterr().err
+    assert "api_token must be visible ASCII" in err and "secret" not in err
     with pytest.raises(ValueError, match=r"api_token must be visible ASCII") as info:
         Config(api_token="has a secret space")
     assert "secret" not in str(info.value)
