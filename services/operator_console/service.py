@@ -1,30 +1,23 @@
 """operator-console: publishes the operator's command at a fixed rate and records teleoperation sessions.
 
-Two modes:
-
-- scripted (the default): the command comes from a scripted operator (:mod:`teleassist.operator_scripts`:
-  ``expert`` or ``paper``) or a trajectory file. The console waits for the arm's state and task frames, moves
-  smoothly from the arm's pose to the script's start, plays the script, and releases the dead-man switch
-  (``enabled=False``) at the end so that the fusion holds the arm. With ``record`` it records what the arm did
-  (tool states and frame poses) as a demonstration and uploads it to model-training over REST.
-- web (``web=True``): a person teleoperates from a web page (:mod:`services.operator_console.web`): a live 3D view,
-  keyboard / gamepad / on-screen jogging with a dead-man switch, the assistance made visible, and models and
-  demonstrations managed through model-training's REST API.
+Scripted (the default): a scripted operator or a trajectory file drives the arm, optionally recorded as a
+demonstration and uploaded over REST. Web (``web=True``): a person teleoperates from a web page
+(:mod:`services.operator_console.web`). The two modes in detail: docs/design/services.md.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import signal
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Literal
 
 import httpx
 import numpy as np
 import zenoh
+from pydantic import Field, field_validator, model_validator
 
 from services.operator_console.ingress import watching
 from teleassist import operator_scripts
@@ -32,6 +25,7 @@ from teleassist.demonstration_io import demonstration_from_json, demonstration_t
 from teleassist.demonstrations import make_demonstration
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, FusionStatus, Health, OperatorCommand, Reference, TaskFrames
+from teleassist.service_kit import ServiceRuntime, ServiceSettings, setting
 from teleassist.spaces import StateSpace, space_from_name
 from teleassist.transport import (
     Counters,
@@ -40,48 +34,77 @@ from teleassist.transport import (
     declare_health,
     publisher_latest,
     subscribe_latest,
-    zenoh_config,
 )
 
 logger = logging.getLogger("teleassist.operator_console")
 SERVICE = "operator-console"
 
 
-@dataclass(frozen=True)
-class Config:
-    """Settings of the operator console (see ``python -m services.operator_console --help``)."""
+_POSITIVE = {"gt": 0.0, "allow_inf_nan": False}
+_MAGNITUDE = {"ge": 0.0, "allow_inf_nan": False}
 
-    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
-    namespace: str = "default"
-    script: str = "paper"  # expert | paper | file
-    trajectory: str | None = None  # JSON file {"t": [...], "commands": [[...]...]} for script "file"
-    frame: str = "surface"  # the task frame the scripts are relative to
-    rate_hz: float = 100.0  # command rate
-    position_variance: float = 1e-2  # m^2; the operator's Gaussian (the inverse weight of the operator's input)
-    orientation_variance: float = 1e-2  # rad^2
-    script_duration_s: float = 8.0  # for the paper script
-    transition_s: float = 1.5  # smooth move from the arm's pose to the script's start
-    settle_s: float = 0.5  # the last command is held this long before the dead-man is released
-    seed: int = 0
-    record: str | None = None  # name of the demonstration to record
-    record_rate_hz: float = 100.0
-    upload_url: str | None = None  # model-training base URL, e.g. http://127.0.0.1:8000
-    api_token: str | None = None
-    output: str | None = None  # also write the recorded demonstration (JSON) here
-    wait_s: float = 10.0  # how long to wait for the arm's state and frames
-    repeat: bool = False  # play the script again and again (interactive stacks)
-    status_period_s: float = 1.0
-    duration_s: float | None = None  # run this long, then exit 0; None: until the script ends (web: until SIGTERM)
+
+def _flag(default: Any, help: str = "", **kwargs: Any) -> Any:
+    """A setting with a flag and no environment variable."""
+    return setting(default, help, env=False, **kwargs)
+
+
+class Config(ServiceSettings):
+    """Settings of the operator console: ``python -m services.operator_console --help`` lists them."""
+
+    zenoh: ZenohOptions = Field(default_factory=ZenohOptions)
+    namespace: str = setting("default", "robot namespace of the keys")
+    script: Literal[(*operator_scripts.SCRIPTS, "file")] = _flag("paper", "scripted operator (not with --web)")
+    trajectory: str | None = _flag(None, 'JSON file {"t": [...], "commands": [[...], ...]} (script "file")')
+    frame: str = _flag("surface", "task frame the scripts are relative to")
+    rate_hz: float = _flag(100.0, "command rate, in Hz", **_POSITIVE)
+    position_variance: float = _flag(1e-2, "the operator's Gaussian (inverse weight of the input), in m^2",
+                                     **_POSITIVE)
+    orientation_variance: float = _flag(1e-2, "the same for the orientation, in rad^2", **_POSITIVE)
+    script_duration_s: float = _flag(8.0, "duration of the paper script, in s", **_POSITIVE)
+    transition_s: float = _flag(1.5, "smooth move from the arm's pose to the script's start, in s", **_MAGNITUDE)
+    settle_s: float = _flag(0.5, "the last command is held this long before the dead-man is released, in s",
+                            **_MAGNITUDE)
+    seed: int = _flag(0, "seed of the scripts")
+    record: str | None = _flag(None, "record the session as a demonstration named NAME", metavar="NAME")
+    record_rate_hz: float = _flag(100.0, "recording rate, in Hz", **_POSITIVE)
+    upload_url: str | None = setting(None, "model-training base URL, e.g. http://127.0.0.1:8000; the API token "
+                                     "comes from TELEASSIST_API_TOKEN", flag=("--upload-url", "--api-url"),
+                                     env="TELEASSIST_API_URL")
+    api_token: str | None = setting(None, flag=False, env="TELEASSIST_API_TOKEN", repr=False)
+    output: str | None = _flag(None, "also write the recorded demonstration to this JSON file")
+    wait_s: float = _flag(10.0, "how long to wait for the arm's state and frames, in s", **_MAGNITUDE)
+    repeat: bool = _flag(False, "play the script again and again")
+    status_period_s: float = _flag(1.0, flag=False, **_POSITIVE)
+    duration_s: float | None = setting(None, "run this long, then exit 0, in s", default_text="until the script "
+                                       "ends (web: until SIGTERM)", **_MAGNITUDE)
     # -- web mode ---------------------------------------------------------------------------------------------------
-    web: bool = False  # serve the operator's page instead of playing a script
-    web_host: str = "127.0.0.1"
-    web_port: int = 8080
-    robot: str = "auto"  # 3D view: auto | planar | baxter
-    linear_speed: float = 0.1  # in m/s, jog speed at full deflection
-    angular_speed: float = 0.5  # in rad/s
-    max_lead: float | None = 0.25  # in m; the command's position stays this close to the arm's
-    state_timeout_s: float = 0.5  # an older arm state: the operator cannot be engaged
-    input_timeout_s: float = 0.5  # a browser's input older than this counts as a released dead-man
+    web: bool = setting(False, "serve the operator's page (3D view, jogging, assistance, models, recording) instead "
+                        "of playing a script")
+    web_host: str = setting("127.0.0.1", "address the page is served on")
+    web_port: int = setting(8080, "port of the page", ge=0, le=65535)
+    robot: Literal["auto", "planar", "baxter"] = setting("auto", "3D view: auto picks it from the arm's state")
+    linear_speed: float = _flag(0.1, "jog speed at full deflection, in m/s", **_MAGNITUDE)
+    angular_speed: float = _flag(0.5, "jog speed at full deflection, in rad/s", **_MAGNITUDE)
+    max_lead: float | None = _flag(0.25, "largest distance of the command's position from the arm's, in m (0: no "
+                                   "leash)", **_MAGNITUDE)
+    state_timeout_s: float = _flag(0.5, "an older arm state is stale: the dead-man is ignored, in s", **_POSITIVE)
+    input_timeout_s: float = _flag(0.5, "a page's input older than this counts as a released dead-man, in s",
+                                   **_POSITIVE)
+
+    @field_validator("max_lead")
+    @classmethod
+    def _no_leash(cls, value: float | None) -> float | None:
+        return value or None
+
+    @model_validator(mode="after")
+    def _check(self) -> Config:
+        Keys(self.namespace)
+        if self.web and "script" in self.model_fields_set:
+            raise ValueError("--web and --script exclude each other: the page's operator is a person")
+        if self.web and self.record:
+            raise ValueError("--record is for scripted runs; on the page, record with its Record button")
+        return self
 
 
 def operator_covariance(space: StateSpace, config: Config) -> np.ndarray:
@@ -308,41 +331,17 @@ def upload_demonstration(url: str, token: str | None, document: bytes) -> int:
 def main(config: Config, *, stop: threading.Event | None = None) -> int:
     """Run the console until its script ends (web mode: until stopped), SIGINT/SIGTERM or ``config.duration_s``.
 
-    Parameters
-    ----------
-    config : Config
-    stop : threading.Event, optional
-        Set it to stop the console (for embedding, e.g. in a thread).
-
-    Returns
-    -------
-    exit_code : int
-        0 on success; 2 no arm state or frames / bad script, 3 invalid recording, 4 upload refused (scripted);
-        1 the web server could not start (web).
+    Returns 0 on success; 2 no arm state or frames / bad script, 3 invalid recording, 4 upload refused (scripted);
+    1 the web server could not start (web). Set ``stop`` to stop it from another thread.
     """
-    stop = stop if stop is not None else threading.Event()
-    in_main = threading.current_thread() is threading.main_thread()
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
-    for s in previous:
-        signal.signal(s, lambda *_: stop.set())
-    timer = None
-    if config.duration_s is not None and not config.web:
-        timer = threading.Timer(config.duration_s, stop.set)
-        timer.daemon = True
-        timer.start()
-    try:
-        if config.web:
+    if config.web:
+        with ServiceRuntime(stop=stop) as runtime:
             from services.operator_console.web import run_web  # viser, uvicorn: only for the web mode
 
-            return run_web(config, stop)
-        options = watching(config.zenoh, Keys(config.namespace), config.record_rate_hz)
-        with zenoh.open(zenoh_config(options)) as session:
-            return Console(config, stop).run(session)
-    finally:
-        if timer is not None:
-            timer.cancel()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+            return run_web(config, runtime.stop)
+    options = watching(config.zenoh, Keys(config.namespace), config.record_rate_hz)
+    with ServiceRuntime(options, stop, duration_s=config.duration_s) as runtime:
+        return Console(config, runtime.stop).run(runtime.session)
 
 
 __all__ = ["SERVICE", "Config", "Recorder", "demonstration_from_json", "main", "operator_covariance",

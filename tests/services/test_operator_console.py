@@ -262,12 +262,13 @@ def test_no_arm_state_is_exit_code_2(zenoh_hub, run_console, caplog):
 @pytest.mark.parametrize(("argv", "match"), [
     (["--web", "--script", "paper"], "--web and --script exclude each other"),  # a person or a script, not both
     (["--web", "--record", "x"], "--record is for scripted runs"),  # the page records with its own button
-    (["--web-port", "70000"], r"--web-port must be in 0\.\.65535"),  # not a port
-    (["--linear-speed", "-1"], "--linear-speed must be non-negative"),  # speeds are magnitudes
-    (["--input-timeout-s", "0"], "--input-timeout-s must be positive"),  # a zero timeout would never engage
+    (["--web-port", "70000"], r"argument --web-port: Input should be less than or equal to 65535"),  # not a port
+    (["--linear-speed", "-1"], "argument --linear-speed: Input should be greater than or equal to 0"),  # magnitude
+    (["--input-timeout-s", "0"], "argument --input-timeout-s: Input should be greater than 0"),  # never engages
+    (["--script", "dance"], "argument --script: invalid choice: 'dance'"),  # no such script
 ])
 def test_command_line_errors(argv, match, capsys):
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit, match="2"):
         parse(argv)
     assert __import__("re").search(match, capsys.readouterr().err)
 
