@@ -1,31 +1,38 @@
-"""``python -m services.zenoh_router``: a Zenoh router in a plain Python process.
+"""``python -m services.zenoh_router``: a Zenoh router in a plain Python process (eclipse-zenoh's own router).
 
-No ``zenohd`` binary is installable on every machine; the router built into eclipse-zenoh routes pub/sub,
-queries and liveliness for peers and clients (no plugins). Deployments use the ``eclipse/zenoh`` image instead
-(docker-compose.yml); local runs and tests use this. ``--config FILE`` takes the same JSON5 file as ``zenohd -c``
+No ``zenohd`` binary installs on every machine, so local runs and tests use this; deployments use the
+``eclipse/zenoh`` image (docker-compose.yml). ``--config FILE`` takes the JSON5 file of ``zenohd -c``
 (``teleassist certs`` writes one: user/password logins, TLS, the access-control list; see docs/security.md).
 """
 
 from __future__ import annotations
 
-import argparse
+import contextlib
 import json
 import logging
 import os
-import signal
 import sys
 import threading
+from collections.abc import Sequence
 
 import zenoh
 
+from teleassist.service_kit import ServiceRuntime, ServiceSettings, run_cli, setting
 from teleassist.transport import ZenohOptions, zenoh_config
 
 logger = logging.getLogger("teleassist.zenoh_router")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
-
-
 CLOSE_TIMEOUT_S = 3.0  # longest wait for the session to close on stop, in s
+
+
+class Settings(ServiceSettings):
+    """The router's command line."""
+
+    listen: tuple[str, ...] = setting((), "endpoint to listen on (repeatable)", env=False, metavar="ENDPOINT",
+                                      default_text=f"the file's, else {DEFAULT_LISTEN}")
+    config_file: str | None = setting(None, "JSON5 router configuration (as `teleassist certs` writes: logins, TLS, "
+                                      "ACL)", flag="--config", env=False, metavar="FILE")
 
 
 def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_file: str | None = None) -> int:
@@ -33,10 +40,6 @@ def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_fi
 
     Returns 2, with the reason logged, if the configuration file cannot be used.
     """
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for s in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(s, lambda *_: stop.set())
     if config_file is None and not listen:
         listen = (DEFAULT_LISTEN,)
     options = ZenohOptions(mode="router", listen=listen, multicast_scouting=False, config_file=config_file)
@@ -55,22 +58,19 @@ def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_fi
         logger.warning("no user/password dictionary and no mutual TLS: sessions are not authenticated")
     endpoints = json.loads(config.get_json("listen/endpoints") or "[]")
     endpoints = tuple(endpoints.get("router", []) if isinstance(endpoints, dict) else endpoints)
-    try:
-        session = zenoh.open(config)
-    except zenoh.ZError as exc:
-        logger.error("cannot start the router on %s: %s", ", ".join(endpoints), exc)
-        return 2
-    logger.info("zenoh router %s listening on %s (access control %s, %d rules; login %s)", session.info.zid(),
-                ", ".join(endpoints), "on" if acl.get("enabled") else "OFF", len(acl.get("rules") or []), logins)
-    # A timed wait: SIGTERM often lands on one of zenoh's threads, and a plain wait() in the main thread would
-    # then never see the handler run (it runs only when the main thread wakes).
-    while not stop.wait(0.2):
-        pass
     # Closing can hang while every client drops at once (the launcher and its services killed together): bounded.
-    closer = threading.Thread(target=session.close, name="router-close", daemon=True)
-    closer.start()
-    closer.join(CLOSE_TIMEOUT_S)
-    if closer.is_alive():
+    runtime = ServiceRuntime(config, stop, close_timeout_s=CLOSE_TIMEOUT_S)
+    with contextlib.ExitStack() as stack:
+        try:
+            stack.enter_context(runtime)
+        except zenoh.ZError as exc:
+            logger.error("cannot start the router on %s: %s", ", ".join(endpoints), exc)
+            return 2
+        logger.info("zenoh router %s listening on %s (access control %s, %d rules; login %s)",
+                    runtime.session.info.zid(), ", ".join(endpoints), "on" if acl.get("enabled") else "OFF",
+                    len(acl.get("rules") or []), logins)
+        runtime.wait()
+    if runtime.close_timed_out:
         logger.warning("the router's session did not close within %.0f s: exiting without it", CLOSE_TIMEOUT_S)
         logging.shutdown()
         os._exit(0)
@@ -78,16 +78,9 @@ def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_fi
     return 0
 
 
-def run(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="teleassist serve zenoh-router", description=__doc__)
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
-                        help=f"endpoint to listen on (repeatable; default the file's, else {DEFAULT_LISTEN})")
-    parser.add_argument("--config", metavar="FILE", default=None,
-                        help="JSON5 router configuration (as `teleassist certs` writes: logins, TLS, ACL)")
-    parser.add_argument("--log-level", default=os.environ.get("TELEASSIST_LOG_LEVEL", "INFO"))
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return main(tuple(args.listen or ()), config_file=args.config)
+def run(argv: Sequence[str] | None = None) -> int:
+    return run_cli(Settings, lambda s: main(s.listen, config_file=s.config_file), argv,
+                   prog="teleassist serve zenoh-router", description=__doc__)
 
 
 if __name__ == "__main__":
