@@ -1,21 +1,8 @@
 """The thin Zenoh shell shared by every service: options, sessions, hand-over slots, QoS, health.
 
-Services follow the same pattern (see ``docs/protocol.md``)::
-
-    parser = argparse.ArgumentParser()
-    add_zenoh_arguments(parser)
-    options = zenoh_options_from_args(parser.parse_args())
-    keys = Keys()
-    with zenoh.open(zenoh_config(options)) as session:
-        commands = LatestSlot(OperatorCommand)
-        subscriber = subscribe_latest(session, keys.operator_command, OperatorCommand, commands)
-        publisher = publisher_latest(session, keys.reference)
-        with declare_health(session, keys, "assistance-fusion", health):
-            ...  # the loop: commands.take(), compute, publisher.put(reference.encode())
-
-Zenoh runs subscriber and queryable callbacks on its own threads, and prints and swallows what they raise. The
-callbacks here therefore only decode, validate and hand the newest message over under a lock; every reject is
-counted in :class:`Counters`, never raised.
+Zenoh runs subscriber and queryable callbacks on its own threads, and prints and swallows what they raise: the
+callbacks here only decode, validate and hand the newest message over under a lock, and count every reject in
+:class:`Counters`. The pattern a service follows: docs/design/services.md.
 """
 
 from __future__ import annotations
