@@ -53,7 +53,7 @@ def setting(default: Any = ..., help: str = "", *, flag: str | Sequence[str] | b
     env : str, sequence of str or False, optional
         The environment variable(s), first set wins; default ``TELEASSIST_<NAME>``; False: none.
     metavar, default_text : str, optional
-        The flag's metavar, and the default as the help shows it (default ``str(default)``).
+        The flag's metavar, and the default as the help shows it (default: the default itself).
     **constraints
         Passed to :func:`pydantic.Field` (``gt``, ``ge``, ``le``, ``allow_inf_nan``, ...).
     """
@@ -211,7 +211,7 @@ def add_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls
             choices = _choices(field.annotation)
             upper = choices is not None and all(isinstance(c, str) and c.isupper() for c in choices)
             kwargs.update(choices=choices, type=str.upper if upper else None, metavar=_extra(field, "metavar"))
-            if typing.get_origin(field.annotation) in (tuple, typing.Annotated):
+            if typing.get_origin(field.annotation) is tuple:
                 kwargs["action"] = "append"
         parser.add_argument(*flags, **kwargs)
 
@@ -254,11 +254,11 @@ def _describe(cls: type[ServiceSettings], error: Mapping[str, Any], given: Mappi
 
 
 def parse_settings(cls: type[S], argv: Sequence[str] | None = None, *, prog: str | None = None,
-                   description: str | None = None, environ: Mapping[str, str] | None = None,
-                   check: Callable[[S, argparse.ArgumentParser], None] | None = None) -> S:
-    """Parse ``argv`` (default ``sys.argv[1:]``) into a validated ``cls``; exit 2 with a usage message on errors.
+                   description: str | None = None, environ: Mapping[str, str] | None = None) -> S:
+    """Parse ``argv`` (default ``sys.argv[1:]``) over ``environ`` (default ``os.environ``) into a validated ``cls``.
 
-    ``check(settings, parser)`` may refuse combinations with ``parser.error``.
+    A bad value exits 2 with the usage and a message naming the flag or the variable, what it expects and what it
+    got (a secret's value is never shown).
     """
     parser = argparse.ArgumentParser(prog=prog, description=description)
     add_arguments(parser, cls)
@@ -266,16 +266,11 @@ def parse_settings(cls: type[S], argv: Sequence[str] | None = None, *, prog: str
         add_arguments(parser.add_argument_group("zenoh"), ZenohSettings)
     namespace = parser.parse_args(argv)
     try:
-        settings = settings_from_namespace(cls, namespace, environ)
+        return settings_from_namespace(cls, namespace, environ)
     except ValidationError as exc:
-        failed = exc.title == ZenohSettings.__name__
+        failed = ZenohSettings if exc.title == ZenohSettings.__name__ else cls
         given = {k: v for k, v in vars(namespace).items() if v is not None}
-        parser.error("; ".join(_describe(ZenohSettings if failed else cls, e, given) for e in exc.errors()))
-    except ValueError as exc:  # raised while building a value (a credentials file that cannot be read)
-        parser.error(str(exc))
-    if check is not None:
-        check(settings, parser)
-    return settings
+        parser.error("; ".join(_describe(failed, e, given) for e in exc.errors()))
 
 
 def configure_logging(level: str) -> None:
