@@ -1,8 +1,10 @@
 """Per-call cost of the LQR tracking gains vs scipy's discrete Riccati solver on the same problem.
 
-Claim: ``tracking_gains`` (one eigh + table lookup) is fast enough for a 1 kHz loop, far below
-``scipy.linalg.solve_discrete_are`` on the full ``2 n_dofs``-state system. Medians of many single-call timings
-(``time.perf_counter``), measured in this run; the machine is noisy, so compare ratios, not absolute figures.
+Claim: the closed-form gains (one eigh, three square roots and two divisions per degree of freedom) are fast enough
+for a 1 kHz loop, far below ``scipy.linalg.solve_discrete_are`` on the full ``2 n_dofs``-state system: the
+compiled ``gains_kernel`` that runs every tick and its checked NumPy reference ``tracking_gains``. Medians of
+many single-call timings (``time.perf_counter``), measured in this run in interleaved rounds; the machine is noisy,
+so compare ratios, not absolute figures.
 BLAS is limited to one thread, as in a control loop: with OpenBLAS's default threads on a busy 2-core machine the
 scipy solver was measured ~9x slower still (thread contention), which would flatter the ratio.
 
@@ -18,8 +20,8 @@ import numpy as np
 import scipy.linalg
 from threadpoolctl import threadpool_limits
 
-from teleassist import lqr
-from teleassist.lqr import GainTable, double_integrator, tracking_gains, tracking_gains_exact
+from teleassist import _tick_kernels, lqr
+from teleassist.lqr import double_integrator, tracking_gains, tracking_gains_exact
 
 DT = 1e-3  # controller period, in s
 R = 1e-2  # control cost weight of the reference demonstration
@@ -54,7 +56,6 @@ def random_precision(rng: np.random.Generator, n_dofs: int) -> np.ndarray:
 
 def main() -> None:
     rng = np.random.default_rng(0)
-    table = GainTable(DT)
     print(f"LQR tracking gains, dt = {DT} s, r = {R}, one BLAS thread; median per call in us")
     for n_dofs in (3, 6):
         P = random_precision(rng, n_dofs)
@@ -66,26 +67,24 @@ def main() -> None:
         t = time_interleaved(
             {
                 "dare": (lambda A=A, B=B, Q=Q, Rm=Rm: scipy.linalg.solve_discrete_are(A, B, Q, Rm), N_SLOW),
-                "checked": (lambda P=P: tracking_gains(P, R, table), N_FAST),
-                "inner": (lambda P=P, o1=out_kp, o2=out_kd: lqr._tracking_gains(P, R, table, o1, o2), N_FAST),
+                "checked": (lambda P=P: tracking_gains(P, R, DT), N_FAST),
+                "kernel": (lambda P=P, o1=out_kp, o2=out_kd: _tick_kernels.gains_kernel(P, R, DT, np.inf, o1, o2),
+                           N_FAST),
                 "eigh": (lambda P=P: np.linalg.eigh(P), N_FAST),
-                "lookup": (lambda s=s: table._lookup(s), N_FAST),
                 "closed": (lambda s=s: lqr._scalar_gains(s, DT), N_FAST),
             }
         )
         ref_kp, ref_kd = tracking_gains_exact(P, R, DT)
-        lqr._tracking_gains(P, R, table, out_kp, out_kd)
+        _tick_kernels.gains_kernel(P, R, DT, np.inf, out_kp, out_kd)
         err_kp = np.linalg.norm(out_kp - ref_kp) / np.linalg.norm(ref_kp)
         err_kd = np.linalg.norm(out_kd - ref_kd) / np.linalg.norm(ref_kd)
         print(f"\nn_dofs = {n_dofs}: cond(P) = {np.linalg.cond(P):.1e}, relative difference to scipy: "
               f"Kp {err_kp:.1e}, Kd {err_kd:.1e}")
         print(f"  scipy solve_discrete_are, {2 * n_dofs:2d} states       {t['dare']:8.1f}")
-        for key, label in (("checked", "tracking_gains (checked)"), ("inner", "_tracking_gains (unchecked, out=)")):
+        for key, label in (("checked", "tracking_gains (checked, NumPy)"), ("kernel", "gains_kernel (compiled, out=)")):
             print(f"  {label:<40}{t[key]:8.1f}   scipy / this {t['dare'] / t[key]:6.1f}")
         print(f"    np.linalg.eigh alone                  {t['eigh']:8.1f}")
-        print(f"    GainTable._lookup alone               {t['lookup']:8.1f}")
-        print(f"    closed-form _scalar_gains alone       {t['closed']:8.1f}   lookup / closed form "
-              f"{t['lookup'] / t['closed']:4.2f}")
+        print(f"    closed-form _scalar_gains alone       {t['closed']:8.1f}")
 
 
 if __name__ == "__main__":

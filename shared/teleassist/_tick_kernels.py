@@ -6,7 +6,7 @@ reference (the tests hold the two together to ~1e-10):
 - :func:`predict_kernel` - :func:`teleassist.gmr.condition` for one query, Euclidean inputs, one output part or a
   whole pose (paper eqs. (3)-(7), spread-of-means term included; virtual fixtures too);
 - :func:`fuse_kernel` - :func:`teleassist.fusion.fuse` (eqs. (8)-(9));
-- :func:`gains_kernel` - :func:`teleassist.lqr.tracking_gains` with a :class:`~teleassist.lqr.GainTable`.
+- :func:`gains_kernel` - :func:`teleassist.lqr.tracking_gains` (the closed form, eigenvalues clipped by the floor).
 
 A tick of small matrices costs numpy a few microseconds per call in overhead alone; compiled, the whole tick is a
 few microseconds. Nothing here validates its inputs: :mod:`teleassist.assist` checks them once at model load and
@@ -559,34 +559,21 @@ def fuse_kernel(
 
 
 @njit(cache=True)
-def gains_kernel(
-    precision, r: float, coef, s_min: float, s_max: float, inv_step: float, offset: float, dt: float,
-    out_kp, out_kd,
-) -> None:
-    """Discrete LQR stiffness and damping from a precision (eigenbasis + GainTable lookup, as lqr._lookup)."""
+def gains_kernel(precision, r: float, dt: float, max_precision: float, out_kp, out_kd) -> None:
+    """:func:`teleassist.lqr.tracking_gains`: eigenbasis, the closed-form scalar gains, reassembly; the precision's
+    eigenvalues clipped to ``[0, max_precision]`` (``docs/design/lqr.md``)."""
     lam, V = np.linalg.eigh(precision)
     n = lam.shape[0]
     kp = np.empty(n)
     kd = np.empty(n)
-    n_int = coef.shape[0]
     half_dt2 = 0.5 * dt * dt
     for i in range(n):
-        s = max(lam[i], 0.0) / r
-        if s < s_min:
-            sqrt_s = math.sqrt(s)
-            rt = math.sqrt(sqrt_s * half_dt2)
-            kp[i] = sqrt_s * (1.0 - rt + 0.5 * rt * rt)
-            kd[i] = (2.0 / dt) * rt * (1.0 - 0.5 * rt + 0.125 * rt * rt)
-            continue
-        z = math.log(min(s, s_max)) * inv_step - offset
-        j = min(int(z), n_int - 1)
-        u = z - j
-        for c in range(2):
-            y = ((coef[j, 3, c] * u + coef[j, 2, c]) * u + coef[j, 1, c]) * u + coef[j, 0, c]
-            if c == 0:
-                kp[i] = math.exp(y)
-            else:
-                kd[i] = math.exp(y)
+        sqrt_s = math.sqrt(min(max(lam[i], 0.0), max_precision) / r)
+        t = sqrt_s * half_dt2
+        root = math.sqrt(t) * math.sqrt(t + 4.0)  # sqrt(t (t + 4)) without overflow of t^2
+        den = (t + 2.0) + root
+        kp[i] = 2.0 * sqrt_s / den
+        kd[i] = (2.0 / dt) * (t + root) / den
     for a in range(n):
         for b in range(a, n):
             sp = 0.0

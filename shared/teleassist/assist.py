@@ -29,7 +29,6 @@ from numpy.typing import NDArray
 from teleassist import _tick_kernels as _k
 from teleassist.fusion import fuse, fuse_mixture
 from teleassist.gmr import FRAMES_PRODUCT_ITER, MEAN_TOL, Regression, condition, global_mixture, regression
-from teleassist.lqr import GainTable
 from teleassist.spaces import StateSpace
 
 Array = NDArray[np.float64]
@@ -80,7 +79,6 @@ class AssistModel:
 
     task: TaskModelLike
     config: AssistConfig
-    table: GainTable
     out_space: StateSpace
     in_ambient: Array
     out_ambient: Array
@@ -106,7 +104,6 @@ class AssistModel:
         space = task.space
         out_tangent = space.tangent_indices(task.output_parts)
         others = np.setdiff1d(np.arange(space.n_tangent), out_tangent)
-        table = GainTable(config.dt_s, s_max=1.0 / (config.min_variance * config.control_cost))
         rotations = tuple(
             (space.ambient_slice(p.name), space.tangent_slice(p.name)) for p in space.parts if p.kind == "S3"
         )
@@ -124,7 +121,6 @@ class AssistModel:
         return cls(
             task=task,
             config=config,
-            table=table,
             out_space=out_space,
             in_ambient=space.ambient_indices(task.input_parts),
             out_ambient=space.ambient_indices(task.output_parts),
@@ -336,11 +332,8 @@ def _operator_precision(model: AssistModel, data: AssistData, command_covariance
 
 def _gains(model: AssistModel, data: AssistData) -> None:
     """LQR gains of ``data.precision`` (body frame of the reference), then rotated into the world frame."""
-    t = model.table
-    _k.gains_kernel(
-        data.precision, model.config.control_cost, t.coef_, t._s_min, t._s_max, t._inv_step, t._offset, t._dt,
-        data.stiffness, data.damping,
-    )
+    c = model.config
+    _k.gains_kernel(data.precision, c.control_cost, c.dt_s, 1.0 / c.min_variance, data.stiffness, data.damping)
     for sa, st in model.rotation_slices:
         _k.rotate_block_kernel(data.reference[sa], st.start, data.stiffness, data.damping)
 

@@ -1,66 +1,8 @@
-"""Infinite-horizon discrete LQR tracking gains for unit-mass double integrators.
+"""Discrete infinite-horizon LQR tracking gains for unit-mass double integrators (AURO 2019, eqs. (6)-(7)).
 
-Every tangent degree of freedom is a unit-mass double integrator, state ``x = [position; velocity]``, input
-``u = acceleration``, sampled with a zero-order hold at the controller period ``dt`` (in s):
-
-.. math::
-
-    A = \\begin{bmatrix} I & \\Delta t\\, I \\\\ 0 & I \\end{bmatrix}, \\quad
-    B = \\begin{bmatrix} \\tfrac{\\Delta t^2}{2} I \\\\ \\Delta t\\, I \\end{bmatrix}, \\quad
-    Q = \\begin{bmatrix} \\Lambda & 0 \\\\ 0 & 0 \\end{bmatrix}, \\quad R = r I,
-
-with ``Lambda`` (``precision``) the inverse of the fused covariance of the paper's eq. (8). The infinite-horizon
-controller tracks the fused mean of eq. (9), ``u = Kp (mu - x) - Kd xdot`` (AURO 2019, eqs. (6)-(7) and
-Appendix III), with ``[Kp, Kd] = (R + B^T X B)^{-1} B^T X A`` and ``X`` the stabilising solution of the discrete
-algebraic Riccati equation (DARE).
-
-The discrete equation matters: continuous-time gains (:func:`continuous_gains`) applied at ``dt`` destabilise the
-sampled loop once a variance drops below ``dt^4 / (4 r)`` (2.5e-7 at ``dt = 1e-2``, 2.5e-11 at ``dt = 1e-3``, with
-``r = 1e-2``; spectral radius 7.26 at a variance of 1e-8 and ``dt = 1e-2``), while the discrete gains are
-stabilising for every precision (0.38 there).
-
-Decoupling. ``A`` and ``B`` act identically on every degree of freedom and ``R = r I``, so in the eigenbasis of the
-precision, ``Lambda = V diag(lam) V^T``, the problem splits into scalar problems with
-``A2 = [[1, dt], [0, 1]]``, ``B2 = [[dt^2/2], [dt]]``, ``Q2 = diag(s, 0)``, ``R2 = 1`` and ``s = lam / r``:
-
-.. math::
-
-    K_p = V \\operatorname{diag}(k_p(\\lambda / r)) V^T, \\qquad K_d = V \\operatorname{diag}(k_d(\\lambda / r)) V^T.
-
-Scalar closed form (derived here, checked against scipy and a 50-digit Riccati solver in the tests). The LQ
-closed-loop poles are the stable roots of the return-difference equation ``a(z) a(1/z) + s b(z) b(1/z) = 0``
-with ``b(z) / a(z) = dt^2/2 (z + 1) / (z - 1)^2`` the position transfer function. Writing the closed-loop
-characteristic polynomial ``z^2 + a1 z + a0`` and ``g = sqrt(a0)``, evaluating the spectral factorisation at
-``z = 1, -1, i`` gives ``g + 1/g = 2 + t`` with the single dimensionless variable
-
-.. math::
-
-    t = \\sqrt{s}\\, \\Delta t^2 / 2, \\qquad g = \\frac{2}{2 + t + \\sqrt{t (t + 4)}}, \\qquad
-    k_p = \\sqrt{s}\\, g, \\qquad k_d = \\frac{2 (1 - g)}{\\Delta t}
-        = \\frac{2}{\\Delta t} \\frac{t + \\sqrt{t (t + 4)}}{2 + t + \\sqrt{t (t + 4)}},
-
-and the closed-loop poles are the roots of ``z^2 - (4 g - 1 - g^2) z + g^2``. Every operation adds positive
-numbers, so the formula is accurate to a few ulps for all ``s >= 0`` (no cancellation). Limits:
-
-- ``s -> 0`` (``t -> 0``): ``g = 1 - sqrt(t) + t/2 - O(t^{3/2})``, so ``kp -> sqrt(s)`` and
-  ``kd -> sqrt(2 sqrt(s))``: the continuous-time gains, with relative corrections ``-s^{1/4} dt / sqrt(2)``
-  (``kp``) and half of it (``kd``).
-- ``s -> inf`` (``t -> inf``): ``g ~ 1 / (t + 2)``, so ``kp -> 2 / dt^2`` and ``kd -> 2 / dt``: the discrete
-  deadbeat limit for the position (the next position is the target), with closed-loop poles ``{0, -1}``: the velocity
-  then rings at the Nyquist frequency. The spectral radius is smallest, ``3 - 2 sqrt(2) = 0.172`` (critical
-  damping), at ``t = 4`` (a variance of ``dt^4 / (64 r)``, 1.6e-8 at ``dt = 1e-2``, ``r = 1e-2``) and tends to 1
-  from below as ``t`` grows (0.92 at a variance of 1e-10 there): very small variances make a ringing loop.
-
-Notation: ``n_dofs`` is the number of tangent degrees of freedom. Gains are in 1/s^2 (``Kp``) and 1/s (``Kd``), an
-acceleration per unit of error (``docs/conventions.md``), expressed in the frame of ``precision``.
-
-References
-----------
-Havoutis, I. and Calinon, S. "Learning assistive teleoperation behaviors from demonstration", SSRR 2016, Sec. IV.
-Havoutis, I. and Calinon, S. "Learning from demonstration for semi-autonomous teleoperation", Autonomous Robots
-43(3), 2019, doi:10.1007/s10514-018-9745-2, eqs. (6)-(7) and Appendix III.
-Åström, K. J. and Wittenmark, B. "Computer-Controlled Systems", 3rd ed., Prentice Hall, 1997 (sampled double
-integrator, LQ control and spectral factorisation).
+In the precision's eigenbasis the DARE splits into scalar problems with a closed form (:func:`scalar_gains`);
+the model, the derivation and the limits are in ``docs/design/lqr.md``. Gains are in 1/s^2 and 1/s, in the frame
+of the precision. :func:`tracking_gains_exact` (scipy's DARE) is the reference for tests and benchmarks.
 """
 
 from __future__ import annotations
@@ -75,9 +17,6 @@ Array = NDArray[np.float64]
 
 SYMMETRY_RTOL = 1e-6  # largest accepted max|P - P^T| / max|P| for a precision
 NEGATIVE_EIGENVALUE_RTOL = 1e-8  # largest accepted -min(eig) / max|eig| (round-off), clipped to 0 afterwards
-SMALL_S_MAX_T = 1e-4  # largest t = sqrt(s_min) dt^2 / 2 at which the table's small-s series is used
-SATURATION_T = 1e8  # default top of the table: t at which kp, kd are within 2 / t of their limits
-_POWERS = np.arange(4.0)
 
 
 # ---- validation (public entry points only) -------------------------------------------------------------------
@@ -167,7 +106,7 @@ def scalar_gains(s: ArrayLike, dt: float) -> tuple[Array, Array]:
         t = \\sqrt{s}\\, \\Delta t^2 / 2, \\quad g = \\frac{2}{2 + t + \\sqrt{t (t + 4)}}, \\quad
         k_p = \\sqrt{s}\\, g, \\quad k_d = \\frac{2 (1 - g)}{\\Delta t}.
 
-    The derivation (spectral factorisation of the return-difference equation) is in the module docstring.
+    The derivation (spectral factorisation of the return-difference equation) is in ``docs/design/lqr.md``.
     The closed-loop poles are the roots of ``z^2 - (4 g - 1 - g^2) z + g^2``.
 
     Parameters
@@ -217,203 +156,19 @@ def continuous_gains(s: ArrayLike) -> tuple[Array, Array]:
     return kp, np.sqrt(2.0 * kp)
 
 
-# ---- the gain table ------------------------------------------------------------------------------------------
-class GainTable:
-    """Scalar gains ``kp(s), kd(s)`` at one ``dt``, interpolated in ``log s`` for the per-tick path.
-
-    Built once (the model part of the Model/Data split) and never modified; its arrays are read-only and the
-    table can be shared by every consumer. Between ``s_min`` and ``s_max`` the log-gains are interpolated by a
-    cubic Hermite polynomial on uniform knots in ``x = ln s``, with the exact values and the exact slopes
-
-    .. math::
-
-        \\frac{d \\ln k_p}{d \\ln s} = \\frac{1}{2}\\left(1 - \\sqrt{\\frac{t}{t + 4}}\\right), \\qquad
-        \\frac{d \\ln k_d}{d \\ln s} = \\frac{1}{4 + t + \\sqrt{t (t + 4)}},
-
-    so the relative error is about 5e-9 with the default 16 knots per decade (7e-8 with 8; the tests check 1e-6).
-
-    - Below ``s_min`` the small-``s`` series of the closed form is used (``r = sqrt(t)``):
-      ``kp = sqrt(s) (1 - r + r^2 / 2)``, ``kd = (2 / dt) r (1 - r / 2 + r^2 / 8)``, i.e. ``kp ~ sqrt(s)`` and
-      ``kd ~ sqrt(2 sqrt(s))`` (the continuous-time gains) with relative errors ``r^3 / 8`` and ``O(r^4)``. It is
-      exact at ``s = 0`` (zero gains). The table requires ``t(s_min) <= SMALL_S_MAX_T`` (1e-4).
-    - Above ``s_max`` the gains are clamped to their values at ``s_max``: they saturate towards the discrete deadbeat
-      limit ``kp -> 2 / dt^2``, ``kd -> 2 / dt`` (relative distance about ``2 / t`` and ``1 / t``). With the
-      default ``s_max`` (``t = SATURATION_T = 1e8``) the clamp is within 2e-8 of the exact gains for every larger
-      ``s``; with a smaller ``s_max`` the clamped gains are those of ``s_max``: stabilising, but below the exact ones.
-
-    Parameters
-    ----------
-    dt : float
-        Controller period, in s.
-    s_min : float, default=1e-12
-        Bottom of the interpolated range (``s = lam / r`` in 1/s^4).
-    s_max : float or None, default=None
-        Top of the interpolated range; ``None`` chooses ``s`` at ``t = 1e8``, i.e. ``(2e8 / dt^2)^2``.
-    knots_per_decade : int, default=16
-        Density of the interpolation knots.
-
-    Attributes
-    ----------
-    log_s_min_, log_s_max_ : float
-        Ends of the interpolated range in ``ln s``.
-    n_knots_ : int
-        Number of knots.
-    coef_ : ndarray of shape (n_knots_ - 1, 4, 2)
-        Per-interval polynomial coefficients (constant to cubic, middle index) in the local coordinate
-        ``u = z - floor(z) in [0, 1]``, ``z = (ln s - log_s_min_) / step``, for ``ln kp`` (last index 0) and
-        ``ln kd`` (last index 1); read-only.
-    kp_max_, kd_max_ : float
-        The interpolated gains at ``s_max``, returned for every larger ``s`` (in 1/s^2 and 1/s).
-    """
-
-    def __init__(
-        self,
-        dt: float,
-        s_min: float = 1e-12,
-        s_max: float | None = None,
-        knots_per_decade: int = 16,
-    ) -> None:
-        self.dt = dt
-        self.s_min = s_min
-        self.s_max = s_max
-        self.knots_per_decade = knots_per_decade
-
-        dt = _check_dt(dt)
-        if not (isinstance(s_min, int | float | np.floating) and math.isfinite(s_min) and s_min > 0):
-            raise ValueError(f"s_min must be positive and finite, got {s_min!r}.")
-        t_min = math.sqrt(s_min) * 0.5 * dt * dt
-        if t_min > SMALL_S_MAX_T:
-            raise ValueError(
-                f"s_min={s_min:g} is too large for dt={dt:g}: the small-s series below the table needs "
-                f"sqrt(s_min) dt^2 / 2 <= {SMALL_S_MAX_T:g}, got {t_min:.3g}. Decrease s_min."
-            )
-        top = (2.0 * SATURATION_T / (dt * dt)) ** 2 if s_max is None else s_max
-        if not (isinstance(top, int | float | np.floating) and math.isfinite(top) and top > s_min):
-            raise ValueError(f"s_max must be finite and larger than s_min={s_min:g}, got {s_max!r}.")
-        if not (isinstance(knots_per_decade, int | np.integer) and knots_per_decade >= 1):
-            raise ValueError(f"knots_per_decade must be a positive integer, got {knots_per_decade!r}.")
-
-        self._dt = dt
-        self._s_min = float(s_min)
-        self._s_max = float(top)
-        self.log_s_min_ = math.log(self._s_min)
-        self.log_s_max_ = math.log(self._s_max)
-        decades = (self.log_s_max_ - self.log_s_min_) / math.log(10.0)
-        self.n_knots_ = max(2, math.ceil(decades * knots_per_decade) + 1)
-        step = (self.log_s_max_ - self.log_s_min_) / (self.n_knots_ - 1)
-        self._inv_step = 1.0 / step
-        self._offset = self.log_s_min_ * self._inv_step
-
-        x = np.linspace(self.log_s_min_, self.log_s_max_, self.n_knots_)
-        x[-1] = self.log_s_max_
-        s = np.exp(x)
-        s[0], s[-1] = self._s_min, self._s_max
-        kp, kd = _scalar_gains(s, dt)
-        t = np.sqrt(s) * (0.5 * dt * dt)
-        root = np.sqrt(t) * np.sqrt(t + 4.0)
-        y = np.stack([np.log(kp), np.log(kd)], axis=-1)  # (n_knots, 2)
-        m = np.stack([0.5 * (1.0 - np.sqrt(t / (t + 4.0))), 1.0 / (4.0 + t + root)], axis=-1) * step
-        y0, y1, m0, m1 = y[:-1], y[1:], m[:-1], m[1:]
-        coef = np.stack([y0, m0, 3.0 * (y1 - y0) - 2.0 * m0 - m1, 2.0 * (y0 - y1) + m0 + m1], axis=1)
-        coef.setflags(write=False)
-        self.coef_ = coef  # (n_knots - 1, 4, 2)
-        self._coef_by_gain = np.ascontiguousarray(coef.transpose(0, 2, 1))  # (n_knots - 1, 2, 4), for matmul
-        self._coef_by_gain.setflags(write=False)
-        self._half_dt2 = 0.5 * dt * dt
-        kp_max, kd_max = self._lookup(np.array([self._s_max]))  # what every s >= s_max returns
-        self.kp_max_ = float(kp_max[0])
-        self.kd_max_ = float(kd_max[0])
-
-    def __repr__(self) -> str:
-        return (
-            f"GainTable(dt={self.dt!r}, s_min={self.s_min!r}, s_max={self.s_max!r}, "
-            f"knots_per_decade={self.knots_per_decade!r})"
-        )
-
-    def lookup(self, s: ArrayLike) -> tuple[Array, Array]:
-        """Interpolated ``kp(s), kd(s)``.
-
-        Parameters
-        ----------
-        s : array-like of shape (n_dofs,)
-            ``lam / r`` (in 1/s^4), ``>= 0``.
-
-        Returns
-        -------
-        kp, kd : ndarray of shape (n_dofs,)
-            In 1/s^2 and 1/s; relative error vs :func:`scalar_gains` below 1e-6 up to ``s_max``.
-        """
-        s = _check_s(s)
-        if s.size == 0:
-            return np.empty(s.shape), np.empty(s.shape)
-        kp, kd = self._lookup(np.atleast_1d(s).ravel())
-        return kp.reshape(s.shape), kd.reshape(s.shape)
-
-    def _lookup(self, s: Array) -> tuple[Array, Array]:
-        """Unchecked :meth:`lookup` of a 1-D ``s`` (finite, ``>= 0``)."""
-        # few, in-place ufunc calls: on arrays of n_dofs elements the call overhead (~1 us each) dominates
-        z = np.maximum(s, self._s_min)
-        np.minimum(z, self._s_max, out=z)
-        np.log(z, out=z)
-        z *= self._inv_step
-        z -= self._offset  # z = (ln s - ln s_min) / step, the knot coordinate
-        i = z.astype(np.intp)
-        np.minimum(i, self.n_knots_ - 2, out=i)
-        z -= i  # local coordinate u in [0, 1]
-        powers = z[:, None] ** _POWERS  # (n, 4): 1, u, u^2, u^3
-        y = np.matmul(self._coef_by_gain.take(i, axis=0), powers[:, :, None])  # (n, 2, 1)
-        np.exp(y, out=y)
-        kp, kd = y[:, 0, 0], y[:, 1, 0]
-        if s.min() < self._s_min:
-            low = s < self._s_min
-            sl = s[low]
-            sqrt_s = np.sqrt(sl)
-            rt = np.sqrt(sqrt_s * self._half_dt2)
-            kp[low] = sqrt_s * (1.0 - rt + 0.5 * rt * rt)
-            kd[low] = (2.0 / self._dt) * rt * (1.0 - 0.5 * rt + 0.125 * rt * rt)
-        return kp, kd
-
-
 # ---- full tracking gains -------------------------------------------------------------------------------------
-def _tracking_gains(
-    precision: Array, r: float, table: GainTable, out_kp: Array, out_kd: Array
-) -> tuple[Array, Array]:
-    """Unchecked :func:`tracking_gains` for the per-tick path.
-
-    ``precision`` finite and symmetric (only its lower triangle is read), ``r > 0``, ``out_kp`` and ``out_kd``
-    distinct float64 ``(n_dofs, n_dofs)`` arrays. Negative eigenvalues are clipped to 0 without a check.
-    """
-    lam, V = np.linalg.eigh(precision)
-    return _gains_from_eigh(lam, V, r, table, out_kp, out_kd)
-
-
-def _gains_from_eigh(
-    lam: Array, V: Array, r: float, table: GainTable, out_kp: Array, out_kd: Array
-) -> tuple[Array, Array]:
-    """Gains from ``precision = V diag(lam) V^T``; ``lam`` and ``V`` are overwritten."""
-    np.maximum(lam, 0.0, out=lam)
-    lam *= 1.0 / r
-    kp, kd = table._lookup(lam)
-    # V diag(k) V^T = W W^T with W = V diag(sqrt(k)): a W @ W.T product is exactly symmetric.
-    np.sqrt(kp, out=kp)
-    np.sqrt(kd, out=kd)
-    W = V * kp
-    np.matmul(W, W.T, out=out_kp)
-    np.multiply(V, kd, out=V)
-    np.matmul(V, V.T, out=out_kd)
-    return out_kp, out_kd
-
-
 def tracking_gains(
     precision: ArrayLike,
     r: float,
-    table: GainTable,
+    dt: float,
+    *,
+    min_variance: float = 0.0,
     out_kp: Array | None = None,
     out_kd: Array | None = None,
 ) -> tuple[Array, Array]:
     """Discrete infinite-horizon LQR stiffness and damping for tracking a Gaussian (AURO eqs. (6)-(7)).
 
-    One symmetric eigendecomposition of the precision, a table lookup of the scalar gains and a reassembly:
+    One symmetric eigendecomposition of the precision, the closed-form scalar gains and a reassembly:
 
     .. math::
 
@@ -421,11 +176,8 @@ def tracking_gains(
         K_p = V \\operatorname{diag}(k_p(\\lambda / r)) V^T, \\quad K_d = V \\operatorname{diag}(k_d(\\lambda / r)) V^T,
 
     equal to the gains of the DARE of the full ``2 n_dofs``-state system (:func:`tracking_gains_exact`). The
-    control is ``u = Kp (mu - x) - Kd xdot``, an acceleration.
-
-    Accuracy: the table adds a relative error of about 5e-9. A backward-stable ``eigh`` perturbs every eigenvalue
-    by up to ``eps ||P||``; as ``kd ~ lam^{1/4}`` for small ``lam``, the norm-wise error of ``Kd`` grows like
-    ``eps cond(P)^{3/4}``: about 1e-7 at ``cond(P) = 1e12`` (variances 1e-10 to 1e2), 4e-6 at 1e14.
+    control is ``u = Kp (mu - x) - Kd xdot``, an acceleration. The compiled twin that runs every tick is
+    ``teleassist._tick_kernels.gains_kernel``.
 
     Parameters
     ----------
@@ -436,8 +188,12 @@ def tracking_gains(
         times the largest) are clipped to 0.
     r : float
         Control cost weight, ``R = r I`` (the reference demonstration uses 1e-2).
-    table : GainTable
-        Built for the controller period.
+    dt : float
+        Controller period, in s.
+    min_variance : float, default=0.0
+        Floor of the covariance's eigenvalues, in squared tangent units: eigenvalues of ``precision`` above
+        ``1 / min_variance`` are clipped to it, which bounds the stiffness by ``kp(1 / (min_variance r))``.
+        0 clips nothing.
     out_kp, out_kd : ndarray of shape (n_dofs, n_dofs), optional
         Float64 output arrays, written in place and returned.
 
@@ -452,17 +208,15 @@ def tracking_gains(
     ------
     ValueError
         If ``precision`` is not square, not finite, not symmetric within ``SYMMETRY_RTOL`` or not positive
-        semidefinite; if ``r`` is not positive and finite; if ``table`` is not a :class:`GainTable`; or if an
-        output array has the wrong shape, dtype or aliases the other.
-
-    See Also
-    --------
-    _tracking_gains : the unchecked version for the per-tick path, once inputs are validated.
+        semidefinite; if ``r`` or ``dt`` is not positive and finite; if ``min_variance`` is negative or not
+        finite; or if an output array has the wrong shape, dtype or aliases the other.
     """
     P = _check_precision(precision)
     r = _check_r(r)
-    if not isinstance(table, GainTable):
-        raise ValueError(f"table must be a GainTable built for the controller period, got {type(table).__name__}.")
+    dt = _check_dt(dt)
+    if not (isinstance(min_variance, int | float | np.floating | np.integer) and math.isfinite(min_variance)
+            and min_variance >= 0):
+        raise ValueError(f"min_variance must be >= 0 and finite (in squared tangent units), got {min_variance!r}.")
     n = P.shape[0]
     out_kp = _check_out(out_kp, n, "out_kp")
     out_kd = _check_out(out_kd, n, "out_kd")
@@ -470,7 +224,14 @@ def tracking_gains(
         raise ValueError("out_kp and out_kd must not share memory.")
     lam, V = np.linalg.eigh(P)
     _check_psd(lam)
-    return _gains_from_eigh(lam, V, r, table, out_kp, out_kd)
+    np.clip(lam, 0.0, 1.0 / min_variance if min_variance > 0 else np.inf, out=lam)
+    kp, kd = _scalar_gains(lam / r, dt)
+    # V diag(k) V^T = W W^T with W = V diag(sqrt(k)): a W @ W.T product is exactly symmetric.
+    W = V * np.sqrt(kp)
+    np.matmul(W, W.T, out=out_kp)
+    W = V * np.sqrt(kd)
+    np.matmul(W, W.T, out=out_kd)
+    return out_kp, out_kd
 
 
 def double_integrator(n_dofs: int, dt: float) -> tuple[Array, Array]:

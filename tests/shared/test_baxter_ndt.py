@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
 from teleassist.demonstrations import local_data, make_demonstration
-from teleassist.lqr import GainTable, tracking_gains
+from teleassist.lqr import tracking_gains
 from teleassist.model_file import TaskModel
 from teleassist.operator_scripts import (
     DOWNWARD_ORIENTATION,
@@ -344,8 +344,8 @@ def run_scenario(baxter_model: BaxterModel) -> Scenario:
     training_surfaces, test_surface = surfaces[:N_DEMOS], surfaces[N_DEMOS]
 
     # Demonstrations: no model, the reference is the operator's command, gains from the operator's covariance.
-    table = GainTable(DT, s_max=1.0 / (AssistConfig().min_variance * CONTROL_COST))
-    stiffness, damping = tracking_gains(np.linalg.inv(OPERATOR_COVARIANCE), CONTROL_COST, table)
+    stiffness, damping = tracking_gains(np.linalg.inv(OPERATOR_COVARIANCE), CONTROL_COST, DT,
+                                        min_variance=AssistConfig().min_variance)
     demos, recorded = [], []
     for i, surface in enumerate(training_surfaces):
         assert baxter.place_frame("surface", surface).success

@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
 from teleassist.demonstrations import local_data, make_demonstration
-from teleassist.lqr import GainTable, tracking_gains
+from teleassist.lqr import tracking_gains
 from teleassist.metrics import plug_comparison, plug_metrics
 from teleassist.model_file import TaskModel
 from teleassist.operator_scripts import (
@@ -89,8 +89,8 @@ def scenario() -> Scenario:
     baxter = make_robot("baxter-plug")
     rng = np.random.default_rng(0)
     sockets = [baxter.random_reachable_surface_pose(rng) for _ in range(N_DEMOS + N_TEST)]
-    table = GainTable(DT, s_max=1.0 / (AssistConfig().min_variance * CONTROL_COST))
-    kp, kd = tracking_gains(np.linalg.inv(OPERATOR_COVARIANCE), CONTROL_COST, table)
+    kp, kd = tracking_gains(np.linalg.inv(OPERATOR_COVARIANCE), CONTROL_COST, DT,
+                            min_variance=AssistConfig().min_variance)
     demos = []
     for i, socket in enumerate(sockets[:N_DEMOS]):
         assert baxter.place_frame("socket", socket).success

@@ -1,4 +1,5 @@
-"""Tests of teleassist.lqr against scipy's DARE solver, a 50-digit Riccati solver and analytic cases."""
+"""Tests of teleassist.lqr (and its compiled twin) against scipy's DARE solver, a 50-digit Riccati solver and analytic
+cases."""
 
 from __future__ import annotations
 
@@ -8,9 +9,8 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from teleassist import lqr
+from teleassist import _tick_kernels
 from teleassist.lqr import (
-    GainTable,
     closed_loop_spectral_radius,
     continuous_gains,
     double_integrator,
@@ -219,21 +219,20 @@ def test_fastest_closed_loop_is_critically_damped_at_t_4():
 # ---- stability and the continuous-gain trap ------------------------------------------------------------------
 @pytest.mark.parametrize("dt", DTS)
 def test_discrete_gains_are_stabilising_for_variances_1e_10_to_1e2(dt, rng):
-    table = GainTable(dt)
     for variance in np.logspace(-10, 2, 25):
-        Kp, Kd = tracking_gains([[1.0 / variance]], R_DEMO, table)
+        Kp, Kd = tracking_gains([[1.0 / variance]], R_DEMO, dt)
         assert closed_loop_spectral_radius(Kp, Kd, dt) < 1
     # mixed variances along random directions
     for _ in range(20):
         variances = 10.0 ** rng.uniform(-10, 2, size=3)
-        Kp, Kd = tracking_gains(random_precision(rng, 1.0 / variances), R_DEMO, table)
+        Kp, Kd = tracking_gains(random_precision(rng, 1.0 / variances), R_DEMO, dt)
         assert closed_loop_spectral_radius(Kp, Kd, dt) < 1
 
 
 def test_discrete_gains_at_variance_1e_8_and_dt_1e_2_match_the_measured_radius():
     # method notes: the discrete Riccati solution stays stable at 0.38; the closed form gives (3 - sqrt(5)) / 2
     dt = 1e-2
-    Kp, Kd = tracking_gains([[1e8]], R_DEMO, GainTable(dt))
+    Kp, Kd = tracking_gains([[1e8]], R_DEMO, dt)
     assert closed_loop_spectral_radius(Kp, Kd, dt) == pytest.approx((3 - np.sqrt(5)) / 2, rel=1e-8)
 
 
@@ -247,7 +246,7 @@ def test_discrete_gains_at_variance_1e_8_and_dt_1e_2_match_the_measured_radius()
 def test_continuous_gains_are_a_trap_at_small_variance(dt, variance):
     kp, kd = continuous_gains(1.0 / (variance * R_DEMO))
     assert closed_loop_spectral_radius([[kp]], [[kd]], dt) > 1
-    Kp, Kd = tracking_gains([[1.0 / variance]], R_DEMO, GainTable(dt))
+    Kp, Kd = tracking_gains([[1.0 / variance]], R_DEMO, dt)
     assert closed_loop_spectral_radius(Kp, Kd, dt) < 1
 
 
@@ -267,90 +266,6 @@ def test_continuous_gain_trap_radius_at_variance_1e_8():
     assert closed_loop_spectral_radius([[kp]], [[kd]], 1e-2) == pytest.approx(7.2617, abs=1e-3)
 
 
-# ---- the gain table ------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("dt", [1e-4, 1e-3, 1e-2, 1e-1, 1.0])
-def test_table_matches_scalar_gains_on_random_s_including_ends_and_beyond(dt, rng):
-    table = GainTable(dt)
-    s = np.concatenate(
-        [
-            10.0 ** rng.uniform(-20, np.log10(table._s_max) + 10, size=5000),
-            10.0 ** rng.uniform(-12, -11, size=500),  # bottom end of the table
-            [0.0, 1e-300, table._s_min, np.nextafter(table._s_min, 0), np.nextafter(table._s_min, 1)],
-            [table._s_max, np.nextafter(table._s_max, 0), table._s_max * 2, 1e300],
-        ]
-    )
-    kp, kd = table.lookup(s)
-    ref_kp, ref_kd = scalar_gains(s, dt)
-    np.testing.assert_allclose(kp, ref_kp, rtol=1e-6, atol=0)
-    np.testing.assert_allclose(kd, ref_kd, rtol=1e-6, atol=0)
-
-
-def test_table_below_range_follows_the_small_s_asymptote():
-    dt = 1e-2
-    table = GainTable(dt, s_min=1e-6)
-    s = np.logspace(-30, -6.01, 50)
-    kp, kd = table.lookup(s)
-    ckp, ckd = continuous_gains(s)
-    np.testing.assert_allclose(kp, scalar_gains(s, dt)[0], rtol=1e-10)
-    np.testing.assert_allclose(kd, scalar_gains(s, dt)[1], rtol=1e-10)
-    # kp ~ sqrt(s), kd ~ sqrt(2 sqrt(s)) with relative corrections below s_min^(1/4) dt / sqrt(2) = 2.2e-4
-    assert np.all(np.abs(kp / ckp - 1) < 2.3e-4)
-    assert np.all(np.abs(kd / ckd - 1) < 1.2e-4)
-    assert np.abs(kp[0] / ckp[0] - 1) < 1e-9
-
-
-def test_table_above_a_custom_range_is_clamped_to_its_top_value():
-    dt = 1e-3
-    table = GainTable(dt, s_max=1e14)
-    s_in = 10.0 ** np.linspace(-12, 14, 2000)
-    kp, kd = table.lookup(s_in)
-    np.testing.assert_allclose(kp, scalar_gains(s_in, dt)[0], rtol=1e-6)
-    np.testing.assert_allclose(kd, scalar_gains(s_in, dt)[1], rtol=1e-6)
-    s_out = np.array([2e14, 1e18, 1e30])
-    kp, kd = table.lookup(s_out)
-    np.testing.assert_array_equal(kp, table.kp_max_)
-    np.testing.assert_array_equal(kd, table.kd_max_)
-    assert table.kp_max_ == pytest.approx(scalar_gains(1e14, dt)[0], rel=1e-12)
-    exact_kp, exact_kd = scalar_gains(s_out, dt)
-    assert np.all(kp < exact_kp)  # saturating below the exact gains...
-    assert np.all(kd < exact_kd)
-    assert exact_kp.max() < 2 / dt**2  # ...which themselves saturate at the deadbeat limit
-    Kp, Kd = tracking_gains([[1e30]], 1.0, table)
-    assert closed_loop_spectral_radius(Kp, Kd, dt) < 1  # the clamped gains still stabilise
-
-
-def test_default_table_top_is_within_2e_8_of_the_deadbeat_limit():
-    dt = 1e-2
-    table = GainTable(dt)
-    assert 1 - table.kp_max_ / (2 / dt**2) == pytest.approx(2 / lqr.SATURATION_T, rel=1e-3)
-    assert 1 - table.kd_max_ / (2 / dt) == pytest.approx(1 / lqr.SATURATION_T, rel=1e-3)
-
-
-def test_table_keeps_the_shape_of_s_and_is_read_only():
-    table = GainTable(1e-3, knots_per_decade=8)
-    kp, kd = table.lookup(np.full((2, 2), 3.0))
-    assert kp.shape == (2, 2)
-    assert kd.shape == (2, 2)
-    assert float(table.lookup(3.0)[0]) == pytest.approx(float(scalar_gains(3.0, 1e-3)[0]), rel=1e-6)
-    with pytest.raises(ValueError, match="read-only"):
-        table.coef_[0, 0, 0] = 1.0
-    assert "GainTable(dt=0.001" in repr(table)
-
-
-def test_table_coefficients_follow_their_documented_layout(rng):
-    # coef_[j, k, c]: coefficient of u^k of ln kp (c = 0) / ln kd (c = 1) on interval j, u = z - floor(z)
-    table = GainTable(1e-3)
-    s = 10.0 ** rng.uniform(-12, 20, size=100)
-    z = (np.log(s) - table.log_s_min_) / (table.log_s_max_ - table.log_s_min_) * (table.n_knots_ - 1)
-    j = np.floor(z).astype(int)
-    u = z - j
-    y = sum(table.coef_[j, k, :] * u[:, None] ** k for k in range(4))
-    kp, kd = table.lookup(s)
-    np.testing.assert_allclose(np.exp(y[:, 0]), kp, rtol=1e-12)
-    np.testing.assert_allclose(np.exp(y[:, 1]), kd, rtol=1e-12)
-    assert table.coef_.shape == (table.n_knots_ - 1, 4, 2)
-
-
 # ---- full tracking gains -------------------------------------------------------------------------------------
 @pytest.mark.parametrize("dt", DTS)
 @pytest.mark.parametrize("n_dofs", [1, 3, 6])
@@ -363,12 +278,11 @@ def test_table_coefficients_follow_their_documented_layout(rng):
     ],
 )
 def test_tracking_gains_match_scipy_on_the_full_system(dt, n_dofs, log10_min, log10_max, rng):
-    table = GainTable(dt)
     for _ in range(3):
         lam = 10.0 ** rng.uniform(log10_min, log10_max, size=n_dofs)
         lam[0], lam[-1] = 10.0**log10_min, 10.0**log10_max
         P = random_precision(rng, lam)
-        Kp, Kd = tracking_gains(P, R_DEMO, table)
+        Kp, Kd = tracking_gains(P, R_DEMO, dt)
         ref_kp, ref_kd = tracking_gains_exact(P, R_DEMO, dt)
         # norm-wise: a backward-stable eigh perturbs small eigenvalues by eps ||P||, so the error grows like
         # eps cond(P)^(3/4) in Kd (1e-7 at cond 1e12)
@@ -378,30 +292,28 @@ def test_tracking_gains_match_scipy_on_the_full_system(dt, n_dofs, log10_min, lo
 
 def test_tracking_gains_match_a_50_digit_solution_of_the_full_system(rng):
     dt = 1e-2
-    table = GainTable(dt)
     for lam, rtol in (
-        ([1.0, 3.0, 10.0], 1e-8),  # well conditioned: the table's interpolation error, about 5e-9
+        ([1.0, 3.0, 10.0], 1e-8),  # well conditioned
         ([1e-2, 1e4, 1e10], 1e-6),  # condition number 1e12: eigh's eps ||P|| on the smallest eigenvalue
     ):
         P = random_precision(rng, lam)
         ref_kp, ref_kd, residual = dare_gains_decimal(P, R_DEMO, dt)
         assert residual < 1e-30
-        Kp, Kd = tracking_gains(P, R_DEMO, table)
+        Kp, Kd = tracking_gains(P, R_DEMO, dt)
         assert rel_fro(Kp, ref_kp) < rtol
         assert rel_fro(Kd, ref_kd) < rtol
 
 
 def test_tracking_gains_are_exactly_symmetric_and_equivariant_under_rotation(rng):
-    table = GainTable(1e-3)
     for n_dofs in (2, 3, 6):
         P = random_precision(rng, 10.0 ** rng.uniform(-2, 10, size=n_dofs))
-        Kp, Kd = tracking_gains(P, R_DEMO, table)
+        Kp, Kd = tracking_gains(P, R_DEMO, 1e-3)
         np.testing.assert_array_equal(Kp, Kp.T)
         np.testing.assert_array_equal(Kd, Kd.T)
         P = random_precision(rng, 10.0 ** rng.uniform(-2, 4, size=n_dofs))
-        Kp, Kd = tracking_gains(P, R_DEMO, table)
+        Kp, Kd = tracking_gains(P, R_DEMO, 1e-3)
         Rot = random_rotation(rng, n_dofs)
-        Kp_rot, Kd_rot = tracking_gains(Rot @ P @ Rot.T, R_DEMO, table)
+        Kp_rot, Kd_rot = tracking_gains(Rot @ P @ Rot.T, R_DEMO, 1e-3)
         np.testing.assert_allclose(Kp_rot, Rot @ Kp @ Rot.T, atol=1e-9 * np.abs(Kp).max())
         np.testing.assert_allclose(Kd_rot, Rot @ Kd @ Rot.T, atol=1e-9 * np.abs(Kd).max())
 
@@ -409,15 +321,43 @@ def test_tracking_gains_are_exactly_symmetric_and_equivariant_under_rotation(rng
 def test_tracking_gains_of_diagonal_precision_are_the_scalar_gains():
     dt = 1e-3
     lam = np.array([0.0, 1e-2, 1.0, 1e4, 1e10])
-    Kp, Kd = tracking_gains(np.diag(lam), R_DEMO, GainTable(dt))
+    Kp, Kd = tracking_gains(np.diag(lam), R_DEMO, dt)
     kp, kd = scalar_gains(lam / R_DEMO, dt)
-    np.testing.assert_allclose(np.diag(Kp), kp, rtol=1e-6)
-    np.testing.assert_allclose(np.diag(Kd), kd, rtol=1e-6)
+    np.testing.assert_allclose(np.diag(Kp), kp, rtol=1e-14)
+    np.testing.assert_allclose(np.diag(Kd), kd, rtol=1e-14)
     assert np.count_nonzero(Kp - np.diag(np.diag(Kp))) == 0
 
 
+def test_the_variance_floor_clips_the_precision_and_bounds_the_stiffness(rng):
+    dt, min_variance = 1e-3, 1e-5
+    V = random_rotation(rng, 3)
+    P = random_precision(rng, [1e2, 1e6, 1e12], V)  # the last two beyond 1 / min_variance = 1e5
+    Kp, Kd = tracking_gains(P, R_DEMO, dt, min_variance=min_variance)
+    kp, kd = scalar_gains(np.array([1e2, 1e5, 1e5]) / R_DEMO, dt)
+    np.testing.assert_allclose(Kp, (V * kp) @ V.T, atol=1e-9 * kp.max())
+    np.testing.assert_allclose(Kd, (V * kd) @ V.T, atol=1e-9 * kd.max())
+    assert np.linalg.eigvalsh(Kp).max() <= kp.max() * (1 + 1e-12)
+    assert closed_loop_spectral_radius(Kp, Kd, dt) < 1  # the clipped gains still stabilise
+    unclipped = tracking_gains(P, R_DEMO, dt, min_variance=1e-13)[0]  # a floor below every variance: no change
+    np.testing.assert_array_equal(unclipped, tracking_gains(P, R_DEMO, dt)[0])
+
+
+@pytest.mark.parametrize("max_precision", [np.inf, 1e5])  # no floor; the variance floor of AssistConfig
+def test_the_compiled_gains_equal_tracking_gains(max_precision, rng):
+    dt = 1e-3
+    for n_dofs in (1, 3, 6):
+        P = random_precision(rng, 10.0 ** rng.uniform(-2, 10, size=n_dofs))
+        kp, kd = np.empty((n_dofs, n_dofs)), np.empty((n_dofs, n_dofs))
+        _tick_kernels.gains_kernel(P, R_DEMO, dt, max_precision, kp, kd)
+        ref_kp, ref_kd = tracking_gains(P, R_DEMO, dt, min_variance=1.0 / max_precision)
+        np.testing.assert_allclose(kp, ref_kp, rtol=1e-12, atol=1e-12 * np.abs(ref_kp).max())
+        np.testing.assert_allclose(kd, ref_kd, rtol=1e-12, atol=1e-12 * np.abs(ref_kd).max())
+    _tick_kernels.gains_kernel(np.zeros((n_dofs, n_dofs)), R_DEMO, dt, max_precision, kp, kd)
+    assert not kp.any() and not kd.any()  # no precision: no gain
+
+
 def test_zero_precision_gives_zero_gains():
-    Kp, Kd = tracking_gains(np.zeros((3, 3)), R_DEMO, GainTable(1e-3))
+    Kp, Kd = tracking_gains(np.zeros((3, 3)), R_DEMO, 1e-3)
     np.testing.assert_array_equal(Kp, 0.0)
     np.testing.assert_array_equal(Kd, 0.0)
 
@@ -426,25 +366,21 @@ def test_round_off_negative_eigenvalues_are_clipped_to_zero(rng):
     dt = 1e-3
     V = random_rotation(rng, 3)
     P = random_precision(rng, [-1e-12, 1.0, 2.0], V)  # -1e-12 relative to the largest: round-off
-    Kp, Kd = tracking_gains(P, R_DEMO, GainTable(dt))
+    Kp, Kd = tracking_gains(P, R_DEMO, dt)
     kp, kd = scalar_gains(np.array([0.0, 1.0, 2.0]) / R_DEMO, dt)
     np.testing.assert_allclose(Kp, (V * kp) @ V.T, atol=1e-9 * kp.max())
     np.testing.assert_allclose(Kd, (V * kd) @ V.T, atol=1e-9 * kd.max())
 
 
 def test_tracking_gains_write_into_out_arrays(rng):
-    table = GainTable(1e-3)
     P = random_precision(rng, [1.0, 1e3, 1e6])
     out_kp, out_kd = np.empty((3, 3)), np.empty((3, 3))
-    Kp, Kd = tracking_gains(P, R_DEMO, table, out_kp=out_kp, out_kd=out_kd)
+    Kp, Kd = tracking_gains(P, R_DEMO, 1e-3, out_kp=out_kp, out_kd=out_kd)
     assert Kp is out_kp
     assert Kd is out_kd
-    ref_kp, ref_kd = tracking_gains(P, R_DEMO, table)
+    ref_kp, ref_kd = tracking_gains(P, R_DEMO, 1e-3)
     np.testing.assert_array_equal(out_kp, ref_kp)
     np.testing.assert_array_equal(out_kd, ref_kd)
-    # the unchecked inner function gives the same numbers
-    lqr._tracking_gains(P, R_DEMO, table, out_kp, out_kd)
-    np.testing.assert_array_equal(out_kp, ref_kp)
 
 
 def test_tracking_gains_exact_returns_the_scipy_gains():
@@ -481,12 +417,12 @@ def test_double_integrator_is_the_exact_discretisation():
 )
 def test_tracking_gains_reject_bad_precision(precision, match):
     with pytest.raises(ValueError, match=match):
-        tracking_gains(precision, R_DEMO, GainTable(1e-3))
+        tracking_gains(precision, R_DEMO, 1e-3)
 
 
 def test_tracking_gains_accept_asymmetry_within_tolerance_and_read_the_lower_triangle():
     P = np.array([[2.0, 0.5 + 1e-9], [0.5, 1.0]])
-    Kp, Kd = tracking_gains(P, R_DEMO, GainTable(1e-3))  # 5e-10 relative asymmetry: round-off of an inverse
+    Kp, Kd = tracking_gains(P, R_DEMO, 1e-3)  # 5e-10 relative asymmetry: round-off of an inverse
     np.testing.assert_array_equal(Kp, Kp.T)
     ref_kp, ref_kd = tracking_gains_exact(np.array([[2.0, 0.5], [0.5, 1.0]]), R_DEMO, 1e-3)
     assert rel_fro(Kp, ref_kp) < 1e-8
@@ -495,15 +431,8 @@ def test_tracking_gains_accept_asymmetry_within_tolerance_and_read_the_lower_tri
 
 
 def test_tracking_gains_accept_nested_lists():
-    table = GainTable(1e-3)
     P = [[2.0, 0.5], [0.5, 1.0]]
-    np.testing.assert_array_equal(tracking_gains(P, R_DEMO, table)[0], tracking_gains(np.array(P), R_DEMO, table)[0])
-
-
-def test_table_lookup_of_nothing_is_empty():
-    kp, kd = GainTable(1e-3).lookup(np.empty(0))
-    assert kp.shape == (0,)
-    assert kd.shape == (0,)
+    np.testing.assert_array_equal(tracking_gains(P, R_DEMO, 1e-3)[0], tracking_gains(np.array(P), R_DEMO, 1e-3)[0])
 
 
 @pytest.mark.parametrize(
@@ -518,29 +447,26 @@ def test_table_lookup_of_nothing_is_empty():
 )
 def test_tracking_gains_reject_bad_r(r):
     with pytest.raises(ValueError, match=r"r \(the control cost weight, R = r I\) must be positive and finite"):
-        tracking_gains(np.eye(2), r, GainTable(1e-3))
+        tracking_gains(np.eye(2), r, 1e-3)
     with pytest.raises(ValueError, match=r"r \(the control cost weight"):
         tracking_gains_exact(np.eye(2), r, 1e-3)
 
 
-def test_tracking_gains_reject_bad_table_and_out():
+def test_tracking_gains_reject_bad_out():
     P = np.eye(2)
-    table = GainTable(1e-3)
-    with pytest.raises(ValueError, match="table must be a GainTable built for the controller period, got float"):
-        tracking_gains(P, R_DEMO, 1e-3)
     with pytest.raises(ValueError, match=r"out_kp must be a float64 array of shape \(2, 2\), got float64 array"):
-        tracking_gains(P, R_DEMO, table, out_kp=np.empty((3, 3)))
+        tracking_gains(P, R_DEMO, 1e-3, out_kp=np.empty((3, 3)))
     with pytest.raises(ValueError, match=r"out_kd must be a float64 array of shape \(2, 2\), got float32"):
-        tracking_gains(P, R_DEMO, table, out_kd=np.empty((2, 2), dtype=np.float32))
+        tracking_gains(P, R_DEMO, 1e-3, out_kd=np.empty((2, 2), dtype=np.float32))
     with pytest.raises(ValueError, match=r"out_kp must be a float64 array .* got list"):
-        tracking_gains(P, R_DEMO, table, out_kp=[[0.0, 0.0], [0.0, 0.0]])
+        tracking_gains(P, R_DEMO, 1e-3, out_kp=[[0.0, 0.0], [0.0, 0.0]])
     buf = np.empty((2, 2))
     with pytest.raises(ValueError, match="out_kp and out_kd must not share memory"):
-        tracking_gains(P, R_DEMO, table, out_kp=buf, out_kd=buf)
+        tracking_gains(P, R_DEMO, 1e-3, out_kp=buf, out_kd=buf)
     frozen = np.empty((2, 2))
     frozen.setflags(write=False)
     with pytest.raises(ValueError, match="out_kd must be writeable"):
-        tracking_gains(P, R_DEMO, table, out_kd=frozen)
+        tracking_gains(P, R_DEMO, 1e-3, out_kd=frozen)
 
 
 @pytest.mark.parametrize(
@@ -558,7 +484,7 @@ def test_bad_dt_is_rejected_everywhere(dt):
     with pytest.raises(ValueError, match=match):
         scalar_gains(1.0, dt)
     with pytest.raises(ValueError, match=match):
-        GainTable(dt)
+        tracking_gains(np.eye(2), R_DEMO, dt)
     with pytest.raises(ValueError, match=match):
         tracking_gains_exact(np.eye(2), R_DEMO, dt)
     with pytest.raises(ValueError, match=match):
@@ -580,25 +506,20 @@ def test_bad_s_is_rejected(s, match):
         scalar_gains(s, 1e-3)
     with pytest.raises(ValueError, match=match):
         continuous_gains(s)
-    with pytest.raises(ValueError, match=match):
-        GainTable(1e-3).lookup(s)
 
 
 @pytest.mark.parametrize(
-    ("kwargs", "match"),
+    "min_variance",
     [
-        ({"s_min": 0.0}, "s_min must be positive and finite, got 0.0"),  # zero bottom
-        ({"s_min": 1e4, "dt": 1.0}, r"s_min=10000 is too large for dt=1.*Decrease s_min"),  # series inaccurate
-        ({"s_max": 1e-13}, "s_max must be finite and larger than s_min=1e-12, got 1e-13"),  # empty range
-        ({"s_max": float("inf")}, "s_max must be finite and larger than s_min"),  # infinite top
-        ({"knots_per_decade": 0}, "knots_per_decade must be a positive integer, got 0"),  # no knots
-        ({"knots_per_decade": 2.5}, "knots_per_decade must be a positive integer, got 2.5"),  # not an integer
+        -1e-5,  # negative
+        float("nan"),  # NaN
+        float("inf"),  # infinite
+        "1e-5",  # not a number
     ],
 )
-def test_gain_table_rejects_bad_parameters(kwargs, match):
-    kwargs = {"dt": 1e-3, **kwargs}
-    with pytest.raises(ValueError, match=match):
-        GainTable(**kwargs)
+def test_tracking_gains_reject_bad_min_variance(min_variance):
+    with pytest.raises(ValueError, match="min_variance must be >= 0 and finite"):
+        tracking_gains(np.eye(2), R_DEMO, 1e-3, min_variance=min_variance)
 
 
 def test_tracking_gains_exact_rejects_singular_precision():
