@@ -3,9 +3,9 @@
 Run: python bench/bench_assist_tick.py
 
 Prints medians in microseconds and the ratio to ``gmr.GMM.predict`` for one sample on the same mixture,
-measured in the same run (the machine is shared and noisy: compare ratios, not absolute numbers). The last line is
-the plug task's virtual fixture (K = 3, frames base and socket, position -> the whole pose: the operator fused with
-the whole mixture, :func:`teleassist.fusion.fuse_mixture`).
+measured in the same run (the machine is shared and noisy: compare ratios, not absolute numbers), and the tick's
+``fuse`` step that :meth:`AssistModel.build` chose. The last line is the plug task's virtual fixture (K = 3, frames
+base and socket, position -> the whole pose: the operator fused with the whole mixture, compiled).
 """
 
 from __future__ import annotations
@@ -84,10 +84,11 @@ def bench(space: StateSpace, n_components: int, n_frames: int, output_parts: tup
     x = np.zeros((1, n_in))
     ref = median_us(lambda: g.predict(np.arange(n_in), x), n=500)
     kind = "fixture" if output_parts else space.name
+    path = getattr(model.fuse, "func", model.fuse).__name__
     print(
         f"{kind:7s} K={n_components} P={n_frames}: tick {static:8.1f} us (frames static), "
         f"{moved:8.1f} us (frames moving) | gmr.GMM.predict {ref:8.1f} us | "
-        f"speed-up {ref / static:5.1f}x static, {ref / moved:5.1f}x moving"
+        f"speed-up {ref / static:5.1f}x static, {ref / moved:5.1f}x moving | {path}"
     )
 
 

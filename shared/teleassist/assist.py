@@ -1,26 +1,15 @@
-"""One assistance tick: task frames -> GMR -> fusion with the operator -> LQR gains.
+"""One assistance tick: task frames -> GMR -> fusion with the operator -> LQR gains (Pinocchio's Model/Data split).
 
-Pinocchio's Model/Data split: :class:`AssistModel` holds everything that depends only on the learned task model
-and the controller settings (built once when a model loads, never modified, shared by every consumer);
-:class:`AssistData` holds what one consumer's ticks compute (its own copy each). :func:`assist_tick` reads the
-first and writes the second:
-
-1. the frames' product (ICRA 2017 eqs. (8)-(9)) gives a world mixture, recomputed only when a frame moves;
-2. GMR (paper eqs. (3)-(7)) predicts the output parts (e.g. the orientation) from the input parts of the
-   *measured* tool state (e.g. its position);
-3. the product with the operator's Gaussian (8)-(9) gives the reference for the output parts; the other parts
-   follow the operator's command. A *virtual fixture* (output parts that include the input parts, e.g. position
-   -> position and orientation) skips step 2: the operator's Gaussian is fused with the whole world mixture
-   (:func:`teleassist.fusion.fuse_mixture`, the components weighed by the command's input parts);
-4. the discrete infinite-horizon LQR of :mod:`teleassist.lqr` turns the reference's precision into full
-   stiffness and damping matrices, expressed in the world frame (``docs/conventions.md``).
-
-Inputs are validated where they enter the process (message decoding, model loading), not here.
+:class:`AssistModel` is built once per task model and chooses the tick's functions for its kind; each consumer
+owns an :class:`AssistData`. :func:`assist_tick` reads the first and writes the second. Which function runs each
+step at run time, and its NumPy reference, is in ``docs/design/tick.md``. Inputs are validated where they enter.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Protocol
 
 import numpy as np
@@ -33,6 +22,7 @@ from teleassist.spaces import StateSpace
 
 Array = NDArray[np.float64]
 FUSE_TOL = 1e-24  # squared norm (rad^2) of the Gauss-Newton step at which the S^3 fusion has converged
+_KIND_OF = {"R": _k.KIND_R, "S1": _k.KIND_S1, "S3": _k.KIND_S3}  # of a single output part
 
 
 class TaskModelLike(Protocol):
@@ -75,7 +65,19 @@ class AssistConfig:
 
 @dataclass(frozen=True)
 class AssistModel:
-    """Everything a tick needs that depends only on the task model and the settings."""
+    """Everything a tick needs that depends only on the task model and the settings.
+
+    The three steps that differ between model kinds are chosen once, by :meth:`build`:
+
+    - ``world_mixture(model, frame_poses) -> (means, covariances)``: the frames' product, compiled in the pose
+      space, :func:`teleassist.gmr.global_mixture` otherwise;
+    - ``prepare(model, data, means, covariances)``: when a frame moved, the world mixture's factors (GMR's
+      regression, or a virtual fixture's output marginals);
+    - ``fuse(model, data, state, command, command_covariance)``: every tick, GMR and the product with the
+      operator into ``data``'s ``model_*`` and ``fused_*``; compiled for Euclidean inputs and an R^n, S^1, S^3 or
+      whole-pose output (a fixture: a whole pose), :func:`~teleassist.gmr.condition` and
+      :func:`~teleassist.fusion.fuse` (:func:`~teleassist.fusion.fuse_mixture`) otherwise.
+    """
 
     task: TaskModelLike
     config: AssistConfig
@@ -84,59 +86,49 @@ class AssistModel:
     out_ambient: Array
     out_tangent: Array
     other_tangent: Array
-    rotation_slices: tuple[tuple[slice, slice], ...]
-    fast: bool
-    kind: int
-    fixture: bool
-    pose_frames: bool  # the frames' product is compiled (the pose space)
-    local_means: Array
-    local_covariances: Array
-    gate_parts: tuple[str, ...]  # a fixture's parts that weigh its components: the input parts
-    gate: Array  # their tangent indices in the output parts
     out_block: tuple[Array, Array]
     other_block: tuple[Array, Array]
+    rotation_slices: tuple[tuple[slice, slice], ...]
+    world_mixture: Callable[..., tuple[Array, Array]]
+    prepare: Callable[..., None]
+    fuse: Callable[..., None]
     n_mean_iter: int = 20
     n_fuse_iter: int = 20
 
     @classmethod
     def build(cls, task: TaskModelLike, config: AssistConfig | None = None) -> AssistModel:
-        config = config or AssistConfig()
         space = task.space
         out_tangent = space.tangent_indices(task.output_parts)
         others = np.setdiff1d(np.arange(space.n_tangent), out_tangent)
-        rotations = tuple(
-            (space.ambient_slice(p.name), space.tangent_slice(p.name)) for p in space.parts if p.kind == "S3"
-        )
         out_space = space.subspace(task.output_parts)
-        out_kinds = tuple((p.kind, p.n_ambient) for p in out_space.parts)
-        euclidean_in = all(space.parts[space.part_names.index(p)].kind == "R" for p in task.input_parts)
-        fixture = bool(set(task.input_parts) & set(task.output_parts))
+        parts = tuple((p.kind, p.n_ambient) for p in out_space.parts)
+        kind = _KIND_OF[parts[0][0]] if len(parts) == 1 else _k.KIND_POSE if parts == (("R", 3), ("S3", 4)) else None
+        compiled = kind is not None and all(space.parts[space.part_names.index(p)].kind == "R"
+                                            for p in task.input_parts)
         gate_parts = tuple(p for p in task.input_parts if p in task.output_parts)
-        if len(out_kinds) == 1:
-            kind = {"R": _k.KIND_R, "S1": _k.KIND_S1, "S3": _k.KIND_S3}[out_kinds[0][0]]
-        elif out_kinds == (("R", 3), ("S3", 4)):
-            kind = _k.KIND_POSE  # a whole pose, e.g. the plug task's fixture
+        if not gate_parts:
+            prepare, fuse_step = _prepare_regression, partial(_fuse_gmr_compiled, kind) if compiled else _fuse_gmr
+        elif compiled and kind == _k.KIND_POSE:
+            gate = out_space.tangent_indices(gate_parts)
+            prepare, fuse_step = _prepare_fixture, partial(_fuse_fixture_compiled, gate)
         else:
-            kind = -1
+            prepare, fuse_step = _prepare_fixture, partial(_fuse_fixture, gate_parts)
         return cls(
             task=task,
-            config=config,
+            config=config or AssistConfig(),
             out_space=out_space,
             in_ambient=space.ambient_indices(task.input_parts),
             out_ambient=space.ambient_indices(task.output_parts),
             out_tangent=out_tangent,
             other_tangent=others,
-            rotation_slices=rotations,
-            fast=euclidean_in and kind >= 0 and (kind == _k.KIND_POSE or not fixture),
-            kind=kind,
-            fixture=fixture,
-            pose_frames=space.name == "pose",
-            local_means=np.ascontiguousarray(task.means, dtype=float),
-            local_covariances=np.ascontiguousarray(task.covariances, dtype=float),
-            gate_parts=gate_parts,
-            gate=out_space.tangent_indices(gate_parts) if fixture else np.zeros(0, dtype=np.int64),
             out_block=np.ix_(out_tangent, out_tangent),
             other_block=np.ix_(others, others),
+            rotation_slices=tuple(
+                (space.ambient_slice(p.name), space.tangent_slice(p.name)) for p in space.parts if p.kind == "S3"
+            ),
+            world_mixture=_world_mixture_compiled if space.name == "pose" else _world_mixture,
+            prepare=prepare,
+            fuse=fuse_step,
         )
 
 
@@ -195,29 +187,35 @@ class AssistData:
 
 
 def update_mixture(model: AssistModel, data: AssistData, frame_poses: Array) -> None:
-    """Recompute the world mixture and its regression factors when a frame moved (eqs. (4)-(6) precomputed)."""
-    space = model.task.space
-    if data.frame_poses is not None and (data.reg is not None or data.mixture is not None):
+    """Recompute the world mixture and its factors when a frame moved (``model.world_mixture``, ``model.prepare``)."""
+    if data.frame_poses is not None:
         if np.array_equal(data.frame_poses, frame_poses):
             return
-        moved = np.max(np.abs(space.log(data.frame_poses, frame_poses)))
-        if moved <= model.config.frame_tolerance:
+        if np.max(np.abs(model.task.space.log(data.frame_poses, frame_poses))) <= model.config.frame_tolerance:
             return
-    if model.pose_frames:
-        means, covs = np.empty(model.task.means.shape[1:]), np.empty(model.task.covariances.shape[1:])
-        _k.frames_product_kernel(model.local_means, model.local_covariances, np.ascontiguousarray(frame_poses),
-                                 FRAMES_PRODUCT_ITER, MEAN_TOL, means, covs)
-    else:
-        means, covs = global_mixture(space, model.task.means, model.task.covariances, frame_poses)
+    means, covs = model.world_mixture(model, frame_poses)
+    model.prepare(model, data, means, covs)
     data.frame_poses = np.array(frame_poses, dtype=float)
     data.n_mixture_updates += 1
-    if model.fixture:
-        oi, ot = model.out_ambient, model.out_tangent
-        out_covs = np.ascontiguousarray(covs[:, ot[:, None], ot])
-        data.mixture = (np.log(model.task.weights), np.ascontiguousarray(means[:, oi]), out_covs,
-                        np.linalg.inv(out_covs))
-        return
-    reg = regression(space, model.task.weights, means, covs, model.task.input_parts, model.task.output_parts)
+
+
+def _world_mixture(model: AssistModel, frame_poses: Array) -> tuple[Array, Array]:
+    return global_mixture(model.task.space, model.task.means, model.task.covariances, frame_poses)
+
+
+def _world_mixture_compiled(model: AssistModel, frame_poses: Array) -> tuple[Array, Array]:
+    task = model.task
+    means, covs = np.empty(task.means.shape[1:]), np.empty(task.covariances.shape[1:])
+    _k.frames_product_kernel(np.ascontiguousarray(task.means, dtype=float),
+                             np.ascontiguousarray(task.covariances, dtype=float), np.ascontiguousarray(frame_poses),
+                             FRAMES_PRODUCT_ITER, MEAN_TOL, means, covs)
+    return means, covs
+
+
+def _prepare_regression(model: AssistModel, data: AssistData, means: Array, covs: Array) -> None:
+    """GMR's fixed factors for the world mixture (eqs. (4)-(6)) and the responsibilities' log normalisers."""
+    task = model.task
+    reg = regression(task.space, task.weights, means, covs, task.input_parts, task.output_parts)
     data.reg = reg
     d_in = reg.prec_chol_in.shape[-1]
     data.log_norm = (
@@ -228,24 +226,12 @@ def update_mixture(model: AssistModel, data: AssistData, frame_poses: Array) -> 
     data.coef = np.ascontiguousarray(reg.coef)
 
 
-def predict(model: AssistModel, data: AssistData, x_in: Array) -> tuple[Array, Array]:
-    """GMR, eqs. (3)-(7), for one input on the cached world mixture: the output mean and covariance.
-
-    The compiled twin of :func:`teleassist.gmr.condition` (a test holds them together) for Euclidean inputs and one
-    output part or a whole ``(position, orientation)`` pose; :func:`~teleassist.gmr.condition` itself for other
-    splits.
-    """
-    reg = data.reg
-    if not model.fast:
-        g = condition(reg, x_in[None, :], n_mean_iter=model.n_mean_iter)
-        return g.mean[0], g.covariance[0]
-    mean = np.empty(model.out_space.n_ambient)
-    cov = np.empty((model.out_space.n_tangent,) * 2)
-    _k.predict_kernel(
-        model.kind, x_in, reg.mean_in, reg.prec_chol_in, data.log_norm, data.coef, reg.mean_out, reg.cov_out,
-        model.n_mean_iter, mean, cov,
-    )
-    return mean, cov
+def _prepare_fixture(model: AssistModel, data: AssistData, means: Array, covs: Array) -> None:
+    """A fixture's world mixture over the output parts: log weights, means, covariances and their inverses."""
+    ot = model.out_tangent
+    out_covs = np.ascontiguousarray(covs[:, ot[:, None], ot])
+    data.mixture = (np.log(model.task.weights), np.ascontiguousarray(means[:, model.out_ambient]), out_covs,
+                    np.linalg.inv(out_covs))
 
 
 def assist_tick(
@@ -271,26 +257,8 @@ def assist_tick(
     """
     update_mixture(model, data, frame_poses)
     _operator_precision(model, data, command_covariance)
+    model.fuse(model, data, state, command, command_covariance)
     oi, ot = model.out_ambient, model.out_tangent
-    reg = data.reg
-    if model.fixture:
-        _fixture(model, data, command[oi], command_covariance[model.out_block])
-    elif model.fast:
-        _k.predict_kernel(
-            model.kind, state[model.in_ambient], reg.mean_in, reg.prec_chol_in, data.log_norm, data.coef,
-            reg.mean_out, reg.cov_out, model.n_mean_iter, data.model_mean, data.model_covariance,
-        )
-        _k.fuse_kernel(
-            model.kind, data.model_mean, data.model_covariance, command[oi], data.operator_out_precision,
-            model.n_fuse_iter, FUSE_TOL, data.fused_mean, data.fused_precision, data.fused_authority,
-        )
-    else:
-        g = condition(reg, state[model.in_ambient][None, :], n_mean_iter=model.n_mean_iter)
-        data.model_mean[:], data.model_covariance[:] = g.mean[0], g.covariance[0]
-        fused = fuse(model.out_space, g.mean[0], g.covariance[0], command[oi], command_covariance[model.out_block])
-        data.fused_mean[:] = fused.mean
-        data.fused_precision[:] = np.linalg.inv(fused.covariance)
-        data.fused_authority[:] = fused.authority
     data.reference[:] = command
     data.reference[oi] = data.fused_mean
     data.authority[:] = 0.0
@@ -302,18 +270,49 @@ def assist_tick(
     _gains(model, data)
 
 
-def _fixture(model: AssistModel, data: AssistData, command: Array, command_covariance: Array) -> None:
-    """The operator's Gaussian fused with the whole world mixture (:func:`teleassist.fusion.fuse_mixture`)."""
+def _fuse_gmr_compiled(kind: int, model: AssistModel, data: AssistData, state: Array, command: Array,
+                       command_covariance: Array) -> None:
+    """GMR (eqs. (3)-(7)) and the product with the operator (8)-(9), compiled (twins of :func:`_fuse_gmr`)."""
+    reg = data.reg
+    _k.predict_kernel(
+        kind, state[model.in_ambient], reg.mean_in, reg.prec_chol_in, data.log_norm, data.coef, reg.mean_out,
+        reg.cov_out, model.n_mean_iter, data.model_mean, data.model_covariance,
+    )
+    _k.fuse_kernel(
+        kind, data.model_mean, data.model_covariance, command[model.out_ambient], data.operator_out_precision,
+        model.n_fuse_iter, FUSE_TOL, data.fused_mean, data.fused_precision, data.fused_authority,
+    )
+
+
+def _fuse_gmr(model: AssistModel, data: AssistData, state: Array, command: Array, command_covariance: Array) -> None:
+    """GMR (:func:`teleassist.gmr.condition`) and the product with the operator (:func:`teleassist.fusion.fuse`)."""
+    g = condition(data.reg, state[model.in_ambient][None, :], n_mean_iter=model.n_mean_iter)
+    data.model_mean[:], data.model_covariance[:] = g.mean[0], g.covariance[0]
+    fused = fuse(model.out_space, g.mean[0], g.covariance[0], command[model.out_ambient],
+                 command_covariance[model.out_block])
+    data.fused_mean[:] = fused.mean
+    data.fused_precision[:] = np.linalg.inv(fused.covariance)
+    data.fused_authority[:] = fused.authority
+
+
+def _fuse_fixture_compiled(gate: Array, model: AssistModel, data: AssistData, state: Array, command: Array,
+                           command_covariance: Array) -> None:
+    """The operator's Gaussian fused with a whole pose mixture, its components weighed on the tangent coordinates
+    ``gate`` (the compiled twin of :func:`_fuse_fixture`)."""
     log_weights, means, covs, precs = data.mixture
-    if model.fast:
-        _k.fixture_kernel(
-            model.gate, log_weights, means, covs, precs, command, command_covariance, data.operator_out_precision,
-            model.n_mean_iter, model.n_fuse_iter, FUSE_TOL, data.fused_mean, data.fused_precision,
-            data.fused_authority, data.model_mean, data.model_covariance,
-        )
-        return
-    fused = fuse_mixture(model.out_space, np.exp(log_weights), means, covs, model.gate_parts, command,
-                         command_covariance, n_mean_iter=model.n_mean_iter)
+    _k.fixture_kernel(
+        gate, log_weights, means, covs, precs, command[model.out_ambient], command_covariance[model.out_block],
+        data.operator_out_precision, model.n_mean_iter, model.n_fuse_iter, FUSE_TOL, data.fused_mean,
+        data.fused_precision, data.fused_authority, data.model_mean, data.model_covariance,
+    )
+
+
+def _fuse_fixture(gate_parts: tuple[str, ...], model: AssistModel, data: AssistData, state: Array, command: Array,
+                  command_covariance: Array) -> None:
+    """The operator's Gaussian fused with the whole world mixture (:func:`teleassist.fusion.fuse_mixture`)."""
+    log_weights, means, covs, _ = data.mixture
+    fused = fuse_mixture(model.out_space, np.exp(log_weights), means, covs, gate_parts, command[model.out_ambient],
+                         command_covariance[model.out_block], n_mean_iter=model.n_mean_iter)
     data.model_mean[:], data.model_covariance[:] = fused.model_mean, fused.model_covariance
     data.fused_mean[:] = fused.mean
     data.fused_precision[:] = np.linalg.inv(fused.covariance)

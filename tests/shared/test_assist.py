@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import types
 
 import numpy as np
 import pytest
 
+from teleassist import assist
 from teleassist import quaternion as quat
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
 from teleassist.fusion import fuse, fuse_mixture
@@ -51,11 +53,14 @@ CASE_IDS = ["planar", "pose", "pose-2-frames", "plug-fixture", "fixture-4"]
 
 @pytest.mark.parametrize(("space", "n_components", "n_frames", "outputs"), CASES, ids=CASE_IDS)
 def test_compiled_tick_equals_the_numpy_twin(space, n_components, n_frames, outputs, rng) -> None:
+    """The compiled path chosen for every shipped kind against the NumPy reference (gmr.py, fusion.py)."""
     task = random_task(space, n_components, n_frames, rng, outputs)
     gain_tol = 1e-7
     fast = AssistModel.build(task)
-    slow = dataclasses.replace(fast, fast=False, pose_frames=False)
-    assert fast.fast
+    numpy_fuse = functools.partial(assist._fuse_fixture, ("position",)) if outputs else assist._fuse_gmr
+    slow = dataclasses.replace(fast, world_mixture=assist._world_mixture, fuse=numpy_fuse)
+    assert fast.fuse.func in (assist._fuse_gmr_compiled, assist._fuse_fixture_compiled)
+    assert fast.world_mixture is (assist._world_mixture_compiled if space is POSE else assist._world_mixture)
     d_fast, d_slow = AssistData.for_model(fast), AssistData.for_model(slow)
     frames = random_pose(space, rng, n_frames)
     for _ in range(5):
@@ -70,7 +75,9 @@ def test_compiled_tick_equals_the_numpy_twin(space, n_components, n_frames, outp
         np.testing.assert_allclose(d_fast.authority, d_slow.authority, atol=1e-8)
 
 
-@pytest.mark.parametrize(("space", "n_components", "n_frames", "outputs"), CASES, ids=CASE_IDS)
+@pytest.mark.parametrize(("space", "n_components", "n_frames", "outputs"),
+                         [*CASES, (PLANAR, 3, 1, ("position", "angle"))],  # a planar fixture: the NumPy path
+                         ids=[*CASE_IDS, "planar-fixture"])
 def test_tick_equals_an_independent_composition(space, n_components, n_frames, outputs, rng) -> None:
     """frames product -> GMR -> fusion -> scipy's DARE -> world frame, composed here step by step."""
     task = random_task(space, n_components, n_frames, rng, outputs)

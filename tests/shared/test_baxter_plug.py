@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from teleassist import assist
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
 from teleassist.demonstrations import local_data, make_demonstration
 from teleassist.lqr import tracking_gains
@@ -102,7 +103,7 @@ def scenario() -> Scenario:
     task = TaskModel("plug-test", 1, POSE, ("base", "socket"), ("position",), FIXTURE, gmm.weights_, gmm.means_,
                      gmm.covariances_)
     model = AssistModel.build(task, AssistConfig(dt_s=DT, control_cost=CONTROL_COST))
-    assert model.fast  # the compiled pose fixture
+    assert model.fuse.func is assist._fuse_fixture_compiled  # the compiled pose fixture
     data = AssistData.for_model(model)
     runs = []
     for socket in sockets[N_DEMOS:]:
