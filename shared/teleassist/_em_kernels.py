@@ -1,46 +1,8 @@
 """Compiled passes over the samples for TP-GMM EM (:class:`teleassist.tpgmm.TPGMM`; numba, ``cache=True``).
 
-One EM iteration (AURO 2019, Appendix I) reads the data twice and keeps nothing per sample and component but the
-responsibilities:
-
-- :func:`e_step_kernel`: the residuals ``r = log_mu(X^(j))`` at every component and frame, their Mahalanobis
-  norms through the precision Cholesky factors, the log-sum-exp over components (responsibilities ``h``) and the
-  first moments ``sum_n h_{n,i} r_{n,i}^(j)``, which are the Gauss-Newton step of the Karcher mean;
-- :func:`second_moments_kernel`: after the mean update, the residuals at the new means and their weighted
-  scatter ``sum_n h_{n,i} r r^T``, the covariance update.
-
-:func:`weighted_log_prob_kernel` is the E-step alone (for scoring) and :func:`first_moments_kernel` the mean step
-alone (initialisation, and ``n_mean_iter > 1``).
-
-The samples are processed in blocks of :data:`BLOCK_SIZE`. Within a block the residuals of one component and frame
-are a small tangent-major buffer ``(n_tangent, BLOCK_SIZE)``, so that every step is a loop over contiguous
-samples that compiles to vector instructions, and nothing of size ``n_samples x n_components x n_frames x
-n_tangent`` is ever allocated: the second pass recomputes the residuals rather than storing them (at ``n_samples
-= 1e5``, 2 frames, 5 components and 6 tangent dimensions a stored copy would be 48 MB). Sums over samples run
-in ``BLOCK_SIZE`` lanes, sample ``n`` going to lane ``n mod BLOCK_SIZE``, and the lanes are added up at the end:
-a vector addition per block instead of a chain of dependent scalar ones, in a fixed order (so the result is
-deterministic), with a rounding error that grows with ``n_samples / BLOCK_SIZE + BLOCK_SIZE`` rather than with
-``n_samples``. Mahalanobis norms of up to 8 tangent dimensions are written out (:func:`_quad_form_8`) so that
-their partial sums stay in registers.
-
-A state space enters as a table of segments (:func:`part_table`), one row ``(kind, ambient start, tangent start,
-tangent size)`` per run of parts; ``kind`` is ``0`` = R^n, ``1`` = S^1, ``2`` = S^3 (quaternion ``(w, x, y, z)``).
-The tangent coordinates are those of :meth:`teleassist.spaces.StateSpace.log`; the S^3 logarithm is the one of
-``teleassist._tick_kernels.s3_log_many_kernel``, copied into :func:`_residual_block` with two changes that leave
-the numbers equal up to rounding: its arctangent is :func:`_atan2_nonneg` (a rational approximation within 2 ulp
-instead of the C library's ``atan2``, which a compiled loop can only call one sample at a time), and its
-small-angle case is a selection rather than a branch.
-
-The data enter tangent-major, ``XT`` of shape (n_frames, n_ambient, n_samples), and the responsibilities
-component-major, (n_components, n_samples), so that the samples are contiguous. Nothing here validates its
-inputs; :class:`teleassist.tpgmm.TPGMM` passes C-contiguous float64 arrays of the documented shapes.
-
-References
-----------
-Havoutis, I. and Calinon, S. "Learning from demonstration for semi-autonomous teleoperation", Autonomous Robots
-43(3), 2019, doi:10.1007/s10514-018-9745-2 (Appendix I: the EM updates).
-Moshier, S. L. "Methods and programs for mathematical functions", Ellis Horwood, 1989 (the Cephes library's
-``atan``: range reduction at tan(3 pi / 8) and 0.66, then a degree 4/5 rational function of ``t^2``).
+The E-step with the first moments, then the second moments, each one pass over the samples in blocks of
+:data:`BLOCK_SIZE`, nothing per sample kept but the responsibilities. Residuals are :meth:`StateSpace.log`'s, the
+S^3 ones from :mod:`teleassist._rotation_kernels`. Layout, lanes and accuracy: ``docs/design/tick.md``.
 """
 
 from __future__ import annotations
@@ -51,20 +13,15 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from teleassist import _rotation_kernels as _r
 from teleassist.spaces import StateSpace
 
 KIND_R, KIND_S1, KIND_S3 = 0, 1, 2
 BLOCK_SIZE = 128  # samples per block: residual buffers stay in cache, and sums are blocked
 _KINDS = {"R": KIND_R, "S1": KIND_S1, "S3": KIND_S3}
-_TWO_PI = 2.0 * math.pi
-_HALF_PI = 0.5 * math.pi
-_QUARTER_PI = 0.25 * math.pi
-_TAN_3PI_8 = 2.41421356237309504880
-_HALF_PI_LOW = 6.123233995736765886130e-17  # pi / 2 - float(pi / 2)
 _UNROLLED = 8  # tangent sizes up to this use the written-out quadratic form (_quad_form_8)
 _TINY = 2.2250738585072014e-308  # the smallest normal double; smaller responsibilities are set to 0
 _EXP_TINY = -709.0  # exp(x) < _TINY below this, so the responsibility would be set to 0 anyway
-_SMALL_ANGLE = 1e-8  # below this |vector part|, log uses 2 v / |w| (as _tick_kernels.s3_log_many_kernel)
 
 
 def part_table(space: StateSpace) -> NDArray[np.int64]:
@@ -92,42 +49,12 @@ def part_table(space: StateSpace) -> NDArray[np.int64]:
     return np.array(rows, dtype=np.int64)
 
 
-@njit(cache=True, fastmath=False, error_model="numpy", inline="always")
-def _atan2_nonneg(y: float, x: float) -> float:
-    """``atan2(y, x)`` in ``[0, pi/2]`` for ``y, x >= 0``, not both zero (Cephes ``atan``, within 2 ulp).
-
-    The ratio is reduced to ``|t| <= tan(pi/8)``: ``atan(y/x)`` up to 0.66, ``pi/4 + atan((y - x)/(y + x))`` up to
-    tan(3 pi / 8), ``pi/2 - atan(x/y)`` above, each one division of the inputs; then ``atan(t) = t + t z P(z) /
-    Q(z)`` with ``z = t^2``, and the low-order bits of pi/2 that a double drops are added back. The three cases
-    are selections, not branches, so that a loop over samples compiles to vector instructions.
-    """
-    hi = y > _TAN_3PI_8 * x
-    lo = y <= 0.66 * x
-    num = -x if hi else (y if lo else y - x)
-    den = y if hi else (x if lo else y + x)
-    base = _HALF_PI if hi else (0.0 if lo else _QUARTER_PI)
-    low = _HALF_PI_LOW if hi else (0.0 if lo else 0.5 * _HALF_PI_LOW)
-    t = num / den
-    z = t * t
-    p = (
-        (((-8.750608600031904122785e-1 * z - 1.615753718733365076637e1) * z - 7.500855792314704667340e1) * z
-         - 1.228866684490136173410e2) * z
-        - 6.485021904942025371773e1
-    )
-    q = (
-        ((((z + 2.485846490142306297962e1) * z + 1.650270098316988542046e2) * z + 4.328810604912902668951e2) * z
-         + 4.853903996359136964868e2) * z
-        + 1.945506571482613964425e2
-    )
-    return base + ((t * (z * p / q) + t) + low)
-
-
 @njit(cache=True, fastmath=False, error_model="numpy")
 def _residual_block(XT, p, start, nb, mean, parts, rb) -> None:
     """``rb[:, m] = log_mean(X^(p)_{start + m})`` for ``m < nb``; ``rb`` (n_tangent, BLOCK_SIZE), tangent-major.
 
     R^n: ``x - mean``; S^1: ``wrap(x - mean)`` in ``[-pi, pi)``; S^3: the rotation vector of ``conj(mean) * x``,
-    sign-aware: ``2 atan2(|v|, |w|) / |v|`` times the vector part ``v``, negated when ``w < 0``.
+    sign-aware (:func:`teleassist._rotation_kernels.log_rel`).
     """
     for s in range(parts.shape[0]):
         kind, a, t, size = parts[s, 0], parts[s, 1], parts[s, 2], parts[s, 3]
@@ -144,32 +71,16 @@ def _residual_block(XT, p, start, nb, mean, parts, rb) -> None:
                 dst = rb[t + i]
                 mu = mean[a + i]
                 for m in range(nb):
-                    dst[m] = (src[m] - mu + math.pi) % _TWO_PI - math.pi
+                    dst[m] = _r.wrap(src[m] - mu)
         else:
-            bw, bx, by, bz = mean[a], -mean[a + 1], -mean[a + 2], -mean[a + 3]
+            bw, bx, by, bz = mean[a], mean[a + 1], mean[a + 2], mean[a + 3]
             Qw = XT[p, a, start : start + nb]
             Qx = XT[p, a + 1, start : start + nb]
             Qy = XT[p, a + 2, start : start + nb]
             Qz = XT[p, a + 3, start : start + nb]
             Rx, Ry, Rz = rb[t], rb[t + 1], rb[t + 2]
             for m in range(nb):
-                qw, qx, qy, qz = Qw[m], Qx[m], Qy[m], Qz[m]
-                w = bw * qw - bx * qx - by * qy - bz * qz
-                vx = bw * qx + bx * qw + by * qz - bz * qy
-                vy = bw * qy - bx * qz + by * qw + bz * qx
-                vz = bw * qz + bx * qy - by * qx + bz * qw
-                sv = math.sqrt(vx * vx + vy * vy + vz * vz)
-                aw = abs(w)
-                big = sv >= _SMALL_ANGLE
-                scale = (
-                    2.0 * _atan2_nonneg(sv, aw) / (sv if big else 1.0)
-                    if big
-                    else 2.0 / (aw if aw != 0.0 else 1.0)
-                )
-                scale = -scale if w < 0.0 else scale
-                Rx[m] = scale * vx
-                Ry[m] = scale * vy
-                Rz[m] = scale * vz
+                Rx[m], Ry[m], Rz[m] = _r.log_rel(bw, bx, by, bz, Qw[m], Qx[m], Qy[m], Qz[m])
 
 
 @njit(cache=True, fastmath=False, error_model="numpy")
@@ -319,7 +230,7 @@ def e_step_kernel(XT, means, prec_chol, log_const, log_weights, parts, resp, log
     Terms more than 709 below the largest are therefore zero without a call to ``exp`` (most terms, for
     well-separated components).
 
-    The first moments are sums over samples in lanes (module docstring; :func:`_lane_sums`): a single running
+    The first moments are sums over samples in lanes (``docs/design/tick.md``; :func:`_lane_sums`): a single running
     sum would be one chain of dependent additions, which compiled code without reassociation (``fastmath``)
     cannot spread over vector lanes.
     """

@@ -1,17 +1,8 @@
-"""Compiled twins of the per-tick math in :mod:`teleassist.assist` (numba, ``cache=True``).
+"""Compiled twins of the per-tick math (numba, ``cache=True``), chosen by :meth:`teleassist.assist.AssistModel.build`.
 
-Each function here computes the same numbers as a readable numpy function elsewhere in the library, which is its
-reference (the tests hold the two together to ~1e-10):
-
-- :func:`predict_kernel` - :func:`teleassist.gmr.condition` for one query, Euclidean inputs, one output part or a
-  whole pose (paper eqs. (3)-(7), spread-of-means term included; virtual fixtures too);
-- :func:`fuse_kernel` - :func:`teleassist.fusion.fuse` (eqs. (8)-(9));
-- :func:`gains_kernel` - :func:`teleassist.lqr.tracking_gains` (the closed form, eigenvalues clipped by the floor).
-
-A tick of small matrices costs numpy a few microseconds per call in overhead alone; compiled, the whole tick is a
-few microseconds. Nothing here validates its inputs: :mod:`teleassist.assist` checks them once at model load and
-message decoding. Output part kinds: ``0`` = R^n, ``1`` = S^1, ``2`` = S^3 (quaternion ``(w, x, y, z)``), ``3`` =
-a pose R^3 x S^3 (``(p, q)``, tangent ``(v, w)``: the ``pose`` space's conventions, :mod:`teleassist.spaces`).
+Each kernel computes the numbers of a NumPy reference (frames' product, GMR, fusion, fixture, LQR gains) and the
+tests hold the two together; the table and the output kinds (``KIND_*``) are in ``docs/design/tick.md``. Rotation
+maths comes from :mod:`teleassist._rotation_kernels`. Nothing here validates its inputs.
 """
 
 from __future__ import annotations
@@ -21,89 +12,9 @@ import math
 import numpy as np
 from numba import njit
 
+from teleassist import _rotation_kernels as _r
+
 KIND_R, KIND_S1, KIND_S3, KIND_POSE = 0, 1, 2, 3
-_TWO_PI = 2.0 * math.pi
-
-
-@njit(cache=True)
-def _wrap(a: float) -> float:
-    return (a + math.pi) % _TWO_PI - math.pi
-
-
-@njit(cache=True)
-def _qmul(a, b, out) -> None:
-    w1, x1, y1, z1 = a[0], a[1], a[2], a[3]
-    w2, x2, y2, z2 = b[0], b[1], b[2], b[3]
-    out[0] = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-    out[1] = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
-    out[2] = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
-    out[3] = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
-
-
-@njit(cache=True)
-def _log_rel(base, q, out) -> None:
-    """Rotation vector of conj(base) * q, sign-aware (as quaternion.to_rotvec)."""
-    bw, bx, by, bz = base[0], -base[1], -base[2], -base[3]
-    w = bw * q[0] - bx * q[1] - by * q[2] - bz * q[3]
-    x = bw * q[1] + bx * q[0] + by * q[3] - bz * q[2]
-    y = bw * q[2] - bx * q[3] + by * q[0] + bz * q[1]
-    z = bw * q[3] + bx * q[2] - by * q[1] + bz * q[0]
-    s = math.sqrt(x * x + y * y + z * z)
-    aw = abs(w)
-    if s < 1e-8:
-        scale = 2.0 / aw if aw != 0.0 else 2.0
-    else:
-        scale = 2.0 * math.atan2(s, aw) / s
-    if w < 0.0:
-        scale = -scale
-    out[0] = scale * x
-    out[1] = scale * y
-    out[2] = scale * z
-
-
-@njit(cache=True)
-def _exp(v, out) -> None:
-    theta = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    if theta < 1e-8:
-        scale = 0.5 - theta * theta / 48.0
-    else:
-        scale = math.sin(0.5 * theta) / theta
-    out[0] = math.cos(0.5 * theta)
-    out[1] = scale * v[0]
-    out[2] = scale * v[1]
-    out[3] = scale * v[2]
-
-
-@njit(cache=True)
-def _jr(v, inverse: bool, out) -> None:
-    """Right Jacobian of SO(3) (or its inverse), as quaternion.right_jacobian(_inverse): ``I - a K + b K^2`` with
-    ``K = [v]_x``, written out entry by entry (no temporaries: this runs several times per tick)."""
-    x, y, z = v[0], v[1], v[2]
-    theta2 = x * x + y * y + z * z
-    theta = math.sqrt(theta2)
-    if inverse:
-        a = -0.5  # J^-1 = I + K/2 + b K^2
-        if theta < 1e-4:
-            b = 1.0 / 12.0 + theta2 / 720.0
-        else:
-            b = 1.0 / theta2 - (1.0 + math.cos(theta)) / (2.0 * theta * math.sin(theta))
-    else:
-        if theta < 1e-4:
-            a = 0.5 - theta2 / 24.0
-            b = 1.0 / 6.0 - theta2 / 120.0
-        else:
-            a = (1.0 - math.cos(theta)) / theta2
-            b = (theta - math.sin(theta)) / (theta2 * theta)
-    # K = [[0, -z, y], [z, 0, -x], [-y, x, 0]]; K^2 = v v^T - theta^2 I
-    out[0, 0] = 1.0 + b * (x * x - theta2)
-    out[1, 1] = 1.0 + b * (y * y - theta2)
-    out[2, 2] = 1.0 + b * (z * z - theta2)
-    out[0, 1] = a * z + b * x * y
-    out[1, 0] = -a * z + b * x * y
-    out[0, 2] = -a * y + b * x * z
-    out[2, 0] = a * y + b * x * z
-    out[1, 2] = a * x + b * y * z
-    out[2, 1] = -a * x + b * y * z
 
 
 @njit(cache=True)
@@ -167,7 +78,7 @@ def _pose_log(base, x, out) -> None:
     """``StateSpace.log`` of the pose space: position difference, then the body rotation vector."""
     for i in range(3):
         out[i] = x[i] - base[i]
-    _log_rel(base[3:], x[3:], out[3:])
+    _r.log_into(base[3:], x[3:], out[3:])
 
 
 @njit(cache=True)
@@ -175,8 +86,8 @@ def _pose_exp(base, v, out) -> None:
     e = np.empty(4)
     for i in range(3):
         out[i] = base[i] + v[i]
-    _exp(v[3:], e)
-    _qmul(base[3:], e, out[3:])
+    _r.exp_into(v[3:], e)
+    _r.multiply(base[3:], e, out[3:])
 
 
 @njit(cache=True)
@@ -186,7 +97,7 @@ def _pose_jr(v, inverse: bool, out) -> None:
     for i in range(3):
         out[i, i] = 1.0
     J = np.empty((3, 3))
-    _jr(v[3:], inverse, J)
+    _r.right_jacobian_into(v[3:], inverse, J)
     out[3:, 3:] = J
 
 
@@ -220,7 +131,7 @@ def _pose_collapse(h, means, covs, n_mean_iter: int, out_mean, out_cov) -> None:
         dbar += h[k] * d[k]
     out_cov[:] = 0.0
     for k in range(K):
-        _jr(d[k, 3:], True, J)
+        _r.right_jacobian_into(d[k, 3:], True, J)
         _pose_sandwich(J, covs[k], moved)
         for i in range(6):
             di = d[k, i] - dbar[i]
@@ -252,7 +163,7 @@ def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) 
         eta[:] = 0.0
         for j in range(P):
             _pose_log(base, means[j], d)
-            _jr(d[3:], True, J)
+            _r.right_jacobian_into(d[3:], True, J)
             _pose_sandwich(J, lams[j], lj)
             for a in range(6):
                 acc = 0.0
@@ -291,12 +202,7 @@ def frames_product_kernel(means, covs, frames, n_iter: int, tol: float, out_mean
     P, K = means.shape[0], means.shape[1]
     R = np.empty((P, 3, 3))
     for j in range(P):
-        w, x, y, z = frames[j, 3], frames[j, 4], frames[j, 5], frames[j, 6]
-        n = math.sqrt(w * w + x * x + y * y + z * z)
-        w, x, y, z = w / n, x / n, y / n, z / n
-        R[j, 0, 0], R[j, 0, 1], R[j, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
-        R[j, 1, 0], R[j, 1, 1], R[j, 1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
-        R[j, 2, 0], R[j, 2, 1], R[j, 2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+        _r.matrix_into(frames[j, 3:] / math.sqrt(frames[j, 3:] @ frames[j, 3:]), R[j], 0)
     world = np.empty((P, 7))
     lams = np.empty((P, 6, 6))
     T = np.eye(6)
@@ -305,7 +211,7 @@ def frames_product_kernel(means, covs, frames, n_iter: int, tol: float, out_mean
     for k in range(K):
         for j in range(P):
             world[j, :3] = R[j] @ means[j, k, :3] + frames[j, :3]
-            _qmul(frames[j, 3:], means[j, k, 3:], q)
+            _r.multiply(frames[j, 3:], means[j, k, 3:], q)
             n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
             s = -1.0 / n if q[0] < 0.0 else 1.0 / n
             world[j, 3:] = s * q
@@ -347,7 +253,7 @@ def fixture_kernel(
         log_det = 0.0
         for a in range(g):
             log_det += 2.0 * math.log(L[a, a])
-        lw[k] = log_weights[k] - 0.5 * (y @ y + log_det + g * math.log(_TWO_PI))
+        lw[k] = log_weights[k] - 0.5 * (y @ y + log_det + g * math.log(_r.TWO_PI))
     w = np.exp(lw - lw.max())
     w /= w.sum()
     fused_means = np.empty((K, 7))
@@ -424,9 +330,9 @@ def predict_kernel(
         e = np.empty(4)
         J = np.empty((3, 3))
         for k in range(K):
-            _exp(v[k], e)
-            _qmul(mean_out[k], e, means[k])
-            _jr(v[k], False, J)
+            _r.exp_into(v[k], e)
+            _r.multiply(mean_out[k], e, means[k])
+            _r.right_jacobian_into(v[k], False, J)
             _sandwich3(J, cov_out[k], covs[k])
         m = means[best].copy()
         tmp = np.empty(4)
@@ -434,17 +340,17 @@ def predict_kernel(
         for _ in range(n_mean_iter):
             step[:] = 0.0
             for k in range(K):
-                _log_rel(m, means[k], d[k])
+                _r.log_into(m, means[k], d[k])
                 step += h[k] * d[k]
-            _exp(step, e)
-            _qmul(m, e, tmp)
+            _r.exp_into(step, e)
+            _r.multiply(m, e, tmp)
             m[:] = tmp
             if step[0] * step[0] + step[1] * step[1] + step[2] * step[2] < 1e-24:  # gmr.MEAN_TOL
                 break
         moved = np.empty((3, 3))
         for k in range(K):
-            _log_rel(m, means[k], d[k])
-            _jr(d[k], True, J)
+            _r.log_into(m, means[k], d[k])
+            _r.right_jacobian_into(d[k], True, J)
             _sandwich3(J, covs[k], moved)
             covs[k] = moved
         if m[0] < 0.0:
@@ -465,12 +371,12 @@ def predict_kernel(
             for o in range(d_out):
                 d[k, o] = mean_out[k, o] + v[k, o] - (mean_out[best, o] + v[best, o])
                 if kind == KIND_S1:
-                    d[k, o] = _wrap(d[k, o])
+                    d[k, o] = _r.wrap(d[k, o])
         for o in range(n_amb):
             acc = mean_out[best, o] + v[best, o]
             for k in range(K):
                 acc += h[k] * d[k, o]
-            out_mean[o] = _wrap(acc) if kind == KIND_S1 else acc
+            out_mean[o] = _r.wrap(acc) if kind == KIND_S1 else acc
     dbar = np.zeros(d_out)
     for k in range(K):
         dbar += h[k] * d[k]
@@ -508,11 +414,11 @@ def fuse_kernel(
         e = np.empty(4)
         tmp = np.empty(4)
         for it in range(n_iter + 1):
-            _log_rel(base, op_mean, d_o)
-            _log_rel(base, mean, d_m)
+            _r.log_into(base, op_mean, d_o)
+            _r.log_into(base, mean, d_m)
             # Gauss-Newton as gaussian.product: H_m = T Lambda_m T^T with T = J_r(d_m)^-1
-            _jr(d_o, True, J_o)
-            _jr(d_m, True, J_m)
+            _r.right_jacobian_into(d_o, True, J_o)
+            _r.right_jacobian_into(d_m, True, J_m)
             _sandwich3(J_m, lam_m, lm)
             _sandwich3(J_o, op_prec, lo)
             for i in range(3):
@@ -525,8 +431,8 @@ def fuse_kernel(
             _inv3(lam, cov_f)
             for i in range(3):
                 step[i] = cov_f[i, 0] * eta[0] + cov_f[i, 1] * eta[1] + cov_f[i, 2] * eta[2]
-            _exp(step, e)
-            _qmul(base, e, tmp)
+            _r.exp_into(step, e)
+            _r.multiply(base, e, tmp)
             base[:] = tmp
             if step[0] * step[0] + step[1] * step[1] + step[2] * step[2] < tol:
                 n_iter = it + 1
@@ -547,10 +453,10 @@ def fuse_kernel(
         diff = op_mean - mean
         if kind == KIND_S1:
             for i in range(diff.shape[0]):
-                diff[i] = _wrap(diff[i])
+                diff[i] = _r.wrap(diff[i])
         step = np.linalg.solve(lam, op_prec @ diff)
         for i in range(mean.shape[0]):
-            out_mean[i] = _wrap(mean[i] + step[i]) if kind == KIND_S1 else mean[i] + step[i]
+            out_mean[i] = _r.wrap(mean[i] + step[i]) if kind == KIND_S1 else mean[i] + step[i]
     share = np.linalg.solve(lam, lm)
     for i in range(lam.shape[0]):
         out_authority[i] = min(1.0, max(0.0, share[i, i]))
@@ -590,13 +496,8 @@ def gains_kernel(precision, r: float, dt: float, max_precision: float, out_kp, o
 @njit(cache=True)
 def rotate_block_kernel(q, start: int, stiffness, damping) -> None:
     """``M <- Rb M Rb^T`` with ``Rb`` the identity but for ``R(q)`` at rows/columns ``start:start+3``."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    n = stiffness.shape[0]
-    Rb = np.eye(n)
-    s = start
-    Rb[s, s], Rb[s, s + 1], Rb[s, s + 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
-    Rb[s + 1, s], Rb[s + 1, s + 1], Rb[s + 1, s + 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
-    Rb[s + 2, s], Rb[s + 2, s + 1], Rb[s + 2, s + 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    Rb = np.eye(stiffness.shape[0])
+    _r.matrix_into(q, Rb, start)
     stiffness[:] = Rb @ stiffness @ Rb.T
     damping[:] = Rb @ damping @ Rb.T
 
@@ -611,21 +512,9 @@ def s3_log_many_kernel(bases, X, out, offset: int) -> None:
     N = X.shape[1]
     for b in range(B):
         for m in range(M):
-            bw, bx, by, bz = bases[b, m, 0], -bases[b, m, 1], -bases[b, m, 2], -bases[b, m, 3]
+            bw, bx, by, bz = bases[b, m, 0], bases[b, m, 1], bases[b, m, 2], bases[b, m, 3]
             for n in range(N):
-                qw, qx, qy, qz = X[b, n, 0], X[b, n, 1], X[b, n, 2], X[b, n, 3]
-                w = bw * qw - bx * qx - by * qy - bz * qz
-                x = bw * qx + bx * qw + by * qz - bz * qy
-                y = bw * qy - bx * qz + by * qw + bz * qx
-                z = bw * qz + bx * qy - by * qx + bz * qw
-                s = math.sqrt(x * x + y * y + z * z)
-                aw = abs(w)
-                if s < 1e-8:
-                    scale = 2.0 / aw if aw != 0.0 else 2.0
-                else:
-                    scale = 2.0 * math.atan2(s, aw) / s
-                if w < 0.0:
-                    scale = -scale
-                out[b, m, offset, n] = scale * x
-                out[b, m, offset + 1, n] = scale * y
-                out[b, m, offset + 2, n] = scale * z
+                x, y, z = _r.log_rel(bw, bx, by, bz, X[b, n, 0], X[b, n, 1], X[b, n, 2], X[b, n, 3])
+                out[b, m, offset, n] = x
+                out[b, m, offset + 1, n] = y
+                out[b, m, offset + 2, n] = z

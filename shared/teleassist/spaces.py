@@ -40,11 +40,17 @@ Kind = Literal["R", "S1", "S3"]
 _AMBIENT = {"S1": 1, "S3": 4}
 _TANGENT = {"S1": 1, "S3": 3}
 UNIT_TOLERANCE = 1e-6  # largest accepted | |q| - 1 | in a validated state
+_TWO_PI = 2.0 * math.pi
 
 
-def wrap_angle(a: ArrayLike) -> Array:
-    """Wrap angles (rad) into ``[-pi, pi)``."""
-    return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+def wrap_angle(a: float | Array) -> float | Array:
+    """Wrap angles (rad) into ``[-pi, pi)``: a float for a float, elementwise for an array.
+
+    Just below ``-pi`` the modulo rounds up to ``2 pi``, which would give ``pi``: it is moved to ``-pi``, so the
+    interval stays half-open (the S^1 tangent convention of ``docs/conventions.md``).
+    """
+    w = (a + math.pi) % _TWO_PI - math.pi
+    return w - _TWO_PI * (w >= math.pi)
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""Tests of teleassist.quaternion against scipy's Rotation, pytransform3d and finite differences."""
+"""Tests of teleassist.quaternion against scipy's Rotation, pytransform3d and finite differences, and of its compiled
+twins (teleassist._rotation_kernels) against it."""
 
 from __future__ import annotations
 
@@ -8,7 +9,9 @@ import pytransform3d.rotations as pr
 from helpers import assert_quaternion_equal, random_quaternions, rotation, wxyz
 from scipy.spatial.transform import Rotation, Slerp
 
+from teleassist import _rotation_kernels as _r
 from teleassist import quaternion as quat
+from teleassist.spaces import wrap_angle
 
 AXIS = np.array([2.0, -1.0, 2.0]) / 3.0  # a unit axis not aligned with any coordinate axis
 
@@ -318,3 +321,65 @@ def test_markley_mean_of_two_is_the_slerp_midpoint(rng):
     q2 = wxyz(rotation(q1) * Rotation.from_rotvec([0.0, 1.2, 0.0]))
     mid = wxyz(Slerp([0.0, 1.0], rotation(np.stack([q1, q2])))([0.5])[0])
     assert_quaternion_equal(quat.mean(np.stack([q1, -q2])), mid, atol=1e-12)
+
+
+# ---- the compiled twins (teleassist._rotation_kernels) -------------------------------------------------------
+@pytest.mark.parametrize("rotvec", ROTVEC_CASES, ids=ROTVEC_IDS)
+@pytest.mark.parametrize("sign", [1.0, -1.0], ids=["q", "-q"])
+def test_compiled_rotation_maths_equal_quaternion_py(rotvec, sign, rng):
+    base = quat.from_rotvec(rng.normal(size=3))
+    q = sign * quat.multiply(base, quat.from_rotvec(rotvec))
+    got = np.empty(3)
+    _r.log_into(base, q, got)
+    np.testing.assert_allclose(got, quat.to_rotvec(quat.multiply(quat.conjugate(base), q)), rtol=1e-12, atol=1e-15)
+    e, m = np.empty(4), np.empty(4)
+    _r.exp_into(rotvec, e)
+    np.testing.assert_allclose(e, quat.from_rotvec(rotvec), rtol=0, atol=1e-15)
+    _r.multiply(base, q, m)
+    np.testing.assert_allclose(m, quat.multiply(base, q), rtol=0, atol=1e-15)
+    J = np.empty((3, 3))
+    for inverse, ref in ((False, quat.right_jacobian), (True, quat.right_jacobian_inverse)):
+        if inverse and np.linalg.norm(rotvec) > 3.0:
+            continue  # J_r^-1 is singular at pi
+        _r.right_jacobian_into(rotvec, inverse, J)
+        np.testing.assert_allclose(J, ref(rotvec), rtol=1e-12, atol=1e-14)
+    R = np.full((5, 5), 7.0)
+    _r.matrix_into(q, R, 1)
+    np.testing.assert_allclose(R[1:4, 1:4], quat.matrix_from_quaternion(q), rtol=0, atol=1e-15)
+    assert np.all(np.delete(np.delete(R, [1, 2, 3], 0), [1, 2, 3], 1) == 7.0)  # the rest left alone
+
+
+@pytest.mark.parametrize(
+    "angle",
+    [
+        0.0,  # unchanged
+        np.pi,  # the interval is half-open: pi maps to -pi
+        -np.pi,  # lower end kept
+        -np.pi - 4e-16,  # the modulo rounds up to 2 pi: mapped to -pi, not pi
+        3 * np.pi / 2,  # one turn down
+        -7.0,  # one turn up
+        -1e-17,  # a tiny negative angle stays near 0
+        100.0,  # many turns
+    ],
+)
+def test_compiled_wrap_equals_wrap_angle(angle):
+    assert _r.wrap(angle) == float(wrap_angle(angle))
+    assert -np.pi <= _r.wrap(angle) < np.pi
+
+
+def test_atan2_nonneg_against_numpy(rng):
+    """The rational arctangent of the S^3 logarithm, within 2 ulp of numpy's (in extended precision where the
+    platform has it), over every range-reduction case and its boundaries."""
+    y = np.concatenate(
+        (
+            np.abs(rng.normal(size=2000)),
+            rng.uniform(0.0, 1e-6, 200),  # tiny angles
+            [0.0, 1.0, 0.66, np.nextafter(0.66, 1.0), 2.41421356237309504880, 2.4142135623730954, 1.0, 1e-300],
+        )
+    )
+    x = np.concatenate((np.abs(rng.normal(size=2000)), np.ones(200), [1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]))
+    got = np.array([_r.atan2_nonneg(a, b) for a, b in zip(y, x, strict=True)])
+    ref = np.arctan2(y.astype(np.longdouble), x.astype(np.longdouble))
+    err_ulp = np.abs(got - ref) / np.spacing(np.maximum(ref.astype(float), np.finfo(float).tiny))
+    assert np.max(err_ulp) <= 2.0, np.max(err_ulp)
+    assert got[-8] == 0.0 and got[-7] == np.float64(np.pi / 2)

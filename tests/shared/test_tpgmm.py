@@ -319,24 +319,6 @@ def test_part_table(space, expected):
     np.testing.assert_array_equal(_em_kernels.part_table(space), expected)
 
 
-def test_atan2_nonneg_against_numpy(rng):
-    """The rational arctangent of the S^3 logarithm, within 2 ulp of numpy's (in extended precision where the
-    platform has it), over every range-reduction case and its boundaries."""
-    y = np.concatenate(
-        (
-            np.abs(rng.normal(size=2000)),
-            rng.uniform(0.0, 1e-6, 200),  # tiny angles
-            [0.0, 1.0, 0.66, np.nextafter(0.66, 1.0), 2.41421356237309504880, 2.4142135623730954, 1.0, 1e-300],
-        )
-    )
-    x = np.concatenate((np.abs(rng.normal(size=2000)), np.ones(200), [1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]))
-    got = np.array([_em_kernels._atan2_nonneg(a, b) for a, b in zip(y, x, strict=True)])
-    ref = np.arctan2(y.astype(np.longdouble), x.astype(np.longdouble))
-    err_ulp = np.abs(got - ref) / np.spacing(np.maximum(ref.astype(float), np.finfo(float).tiny))
-    assert np.max(err_ulp) <= 2.0, np.max(err_ulp)
-    assert got[-8] == 0.0 and got[-7] == np.float64(np.pi / 2)
-
-
 def test_two_frame_pose_em_against_hand_written_em(rng):
     """Three EM iterations on poses seen from two frames, with two Gauss-Newton steps of the means per M-step,
     written out with scipy rotations and densities (N spans several blocks of the compiled passes)."""

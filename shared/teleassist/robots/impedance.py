@@ -35,6 +35,7 @@ import numpy as np
 from scipy.linalg.lapack import dposv
 
 from teleassist import quaternion as quat
+from teleassist.spaces import wrap_angle
 
 __all__ = [
     "GainBounds",
@@ -45,26 +46,8 @@ __all__ = [
     "gain_problem",
     "impedance_acceleration",
     "n_linear",
-    "wrap_angle",
+    "wrap_angle",  # teleassist.spaces.wrap_angle, re-exported for the robots
 ]
-
-
-def wrap_angle(angle: float) -> float:
-    """Wrap an angle to ``[-pi, pi)``.
-
-    Parameters
-    ----------
-    angle : float
-        Angle in rad.
-
-    Returns
-    -------
-    wrapped : float
-        ``angle + 2 pi k`` in ``[-pi, pi)``, the S^1 tangent convention of ``docs/conventions.md``.
-    """
-    wrapped = (angle + math.pi) % (2.0 * math.pi) - math.pi
-    # The modulo of a tiny negative number rounds up to 2 pi: keep the interval half-open.
-    return wrapped - 2.0 * math.pi if wrapped >= math.pi else wrapped
 
 
 def impedance_acceleration(
