@@ -1,16 +1,8 @@
-"""Unit quaternions and the rotation group, scalar first.
+"""Unit quaternions ``(w, x, y, z)``, Hamilton product, ``q`` rotating body into parent (``docs/conventions.md``).
 
-Conventions (see ``docs/conventions.md``): a quaternion is ``(w, x, y, z)``, the product is Hamilton's and
-``q`` rotates body coordinates into the parent frame. ``q`` and ``-q`` are the same rotation; every function
-here that returns a rotation vector or compares rotations is sign-aware.
-
-All functions broadcast over leading dimensions: ``q`` has shape ``(..., 4)``, rotation vectors ``(..., 3)``.
-
-References
-----------
-Sola, J., Deray, J. and Atchuthan, D. "A micro Lie theory for state estimation in robotics", arXiv:1812.01537.
-Zeestraten, M. J. A. et al. "An approach for imitation learning on Riemannian manifolds", RA-L 2(3), 2017,
-doi:10.1109/LRA.2017.2657001.
+``q`` and ``-q`` are the same rotation: functions returning rotation vectors or comparing rotations are sign-aware.
+All broadcast over leading dimensions; the compiled twins are :mod:`teleassist._rotation_kernels`. Jacobians: Sola
+et al., "A micro Lie theory for state estimation in robotics", arXiv:1812.01537.
 """
 
 from __future__ import annotations
@@ -130,42 +122,53 @@ def rotvec_rows(w: Array, u: Array) -> Array:
     return u * scale[..., None, :]
 
 
-def matrix_from_quaternion(q: ArrayLike) -> Array:
-    """Rotation matrix ``R(q)`` of shape ``(..., 3, 3)``; ``q`` need not be canonical."""
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
-    return np.stack(
-        (
-            np.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)), axis=-1),
-            np.stack((2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)), axis=-1),
-            np.stack((2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), axis=-1),
-        ),
-        axis=-2,
-    )
+def matrix_from_quaternion(q: ArrayLike, out: Array | None = None) -> Array:
+    """Rotation matrix ``R(q)`` of shape ``(..., 3, 3)``, into ``out`` if given; ``q`` is normalised here.
+
+    ``q`` need not be canonical (``q`` and ``-q`` give the same matrix) nor of unit norm, but must not be zero.
+    """
+    q = np.asarray(q, dtype=float)
+    out = np.empty((*q.shape[:-1], 3, 3)) if out is None else out
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    out[..., 0, 0] = 1.0 - s * (y * y + z * z)
+    out[..., 0, 1] = s * (x * y - w * z)
+    out[..., 0, 2] = s * (x * z + w * y)
+    out[..., 1, 0] = s * (x * y + w * z)
+    out[..., 1, 1] = 1.0 - s * (x * x + z * z)
+    out[..., 1, 2] = s * (y * z - w * x)
+    out[..., 2, 0] = s * (x * z - w * y)
+    out[..., 2, 1] = s * (y * z + w * x)
+    out[..., 2, 2] = 1.0 - s * (x * x + y * y)
+    return out
 
 
-def quaternion_from_matrix(R: ArrayLike) -> Array:
-    """Canonical unit quaternion of rotation matrices ``(..., 3, 3)`` (Shepperd's method, numerically safe)."""
+def quaternion_from_matrix(R: ArrayLike, out: Array | None = None) -> Array:
+    """Canonical unit quaternion (``w >= 0``) of rotation matrices ``(..., 3, 3)``, into ``out`` if given.
+
+    Shepperd's method: ``4 q q^T`` is linear in the entries of ``R``; its row with the largest diagonal entry (one
+    of ``4 w^2 = 1 + trace``, ``4 x^2 = 1 + 2 R_00 - trace``, ...) is ``4 q_i q`` with ``|q_i| >= 1/2``, which
+    normalised is ``+-q``, well conditioned.
+    """
     R = np.asarray(R, dtype=float)
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    trace = m00 + m11 + m22
-    # Four candidate solutions; pick the one with the largest pivot for each matrix.
-    cands = np.stack(
-        (
-            np.stack((1 + trace, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
-                      R[..., 1, 0] - R[..., 0, 1]), axis=-1),
-            np.stack((R[..., 2, 1] - R[..., 1, 2], 1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0],
-                      R[..., 0, 2] + R[..., 2, 0]), axis=-1),
-            np.stack((R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22,
-                      R[..., 1, 2] + R[..., 2, 1]), axis=-1),
-            np.stack((R[..., 1, 0] - R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1],
-                      1 - m00 - m11 + m22), axis=-1),
-        ),
-        axis=-2,
-    )
-    pivots = np.stack((1 + trace, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22), axis=-1)
-    best = np.argmax(pivots, axis=-1)
-    q = np.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
-    return canonical(normalize(q))
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.moveaxis(R, (-2, -1), (0, 1))
+    trace = r00 + r11 + r22
+    M = np.empty((*R.shape[:-2], 4, 4))  # 4 q q^T
+    M[..., 0, 0], M[..., 1, 1] = 1.0 + trace, 1.0 + 2.0 * r00 - trace
+    M[..., 2, 2], M[..., 3, 3] = 1.0 + 2.0 * r11 - trace, 1.0 + 2.0 * r22 - trace
+    M[..., 0, 1] = M[..., 1, 0] = r21 - r12
+    M[..., 0, 2] = M[..., 2, 0] = r02 - r20
+    M[..., 0, 3] = M[..., 3, 0] = r10 - r01
+    M[..., 1, 2] = M[..., 2, 1] = r01 + r10
+    M[..., 1, 3] = M[..., 3, 1] = r02 + r20
+    M[..., 2, 3] = M[..., 3, 2] = r12 + r21
+    best = np.argmax(np.diagonal(M, axis1=-2, axis2=-1), axis=-1)
+    q = np.take_along_axis(M, best[..., None, None], axis=-2)[..., 0, :]
+    q /= np.copysign(np.sqrt(np.sum(q * q, axis=-1, keepdims=True)), q[..., :1])  # unit norm, w >= 0
+    if out is None:
+        return q
+    out[...] = q
+    return out
 
 
 def wxyz_from_xyzw(q: ArrayLike) -> Array:

@@ -763,7 +763,7 @@ class Baxter:
         """Probe pose in the world, shape (7,): position (m) then quaternion (w, x, y, z), ``w >= 0``."""
         pose = np.empty(7)
         pose[:3] = self._position
-        _quaternion_from_matrix(self._rotation, out=pose[3:])
+        quat.quaternion_from_matrix(self._rotation, out=pose[3:])
         return pose
 
     def tool_velocity(self) -> np.ndarray:
@@ -815,7 +815,7 @@ class Baxter:
         placement = self._data.oMf[self.model.surface_frame_id]
         pose = np.empty(7)
         pose[:3] = placement.translation
-        _quaternion_from_matrix(placement.rotation, out=pose[3:])
+        quat.quaternion_from_matrix(placement.rotation, out=pose[3:])
         if self.task == "plug":
             return {"base": BASE_POSE.copy(), "socket": pose}
         return {"surface": pose}
@@ -858,7 +858,7 @@ class Baxter:
         pose = np.asarray(pose, dtype=float)
         if pose.shape != (7,) or not np.all(np.isfinite(pose)) or np.linalg.norm(pose[3:]) < 1e-9:
             raise ValueError(f"pose must be a finite (p, q) of shape (7,) with a non-zero quaternion, got {pose!r}")
-        target_rotation = _matrix_from_quaternion(pose[3:], out=np.empty((3, 3)))
+        target_rotation = quat.matrix_from_quaternion(pose[3:], out=np.empty((3, 3)))
         q, n_iter, position_error, orientation_error = self._solve_left_ik(pose[:3], target_rotation)
         if position_error <= self.ik_position_tolerance and orientation_error <= self.ik_orientation_tolerance:
             self._left_goal[:] = q[_LEFT]
@@ -912,7 +912,7 @@ class Baxter:
         pose = np.asarray(pose, dtype=float)
         if pose.shape != (7,) or not np.all(np.isfinite(pose)) or np.linalg.norm(pose[3:]) < 1e-9:
             raise ValueError(f"pose must be a finite (p, q) of shape (7,) with a non-zero quaternion, got {pose!r}")
-        rotation = _matrix_from_quaternion(pose[3:], out=np.empty((3, 3)))
+        rotation = quat.matrix_from_quaternion(pose[3:], out=np.empty((3, 3)))
         q, n_iter, position_error, orientation_error = self._solve_ik(
             self.model.probe_frame_id, _RIGHT, pose[:3], rotation, self._q.copy()
         )
@@ -968,7 +968,7 @@ class Baxter:
             axis = rng.standard_normal(3)
             tilt = rng.uniform(0.0, max_tilt)
             tilt_rotation = pin.exp3(axis / np.linalg.norm(axis) * tilt)
-            rotation[:] = _matrix_from_quaternion(NOMINAL_SURFACE_ORIENTATION, out=np.empty((3, 3))) @ tilt_rotation
+            rotation[:] = quat.matrix_from_quaternion(NOMINAL_SURFACE_ORIENTATION, out=np.empty((3, 3))) @ tilt_rotation
             q, _, position_error, orientation_error = self._solve_ik(
                 m.surface_frame_id, _LEFT, position, rotation, m.q_home.copy(), margin=_REACH_MARGIN
             )
@@ -980,7 +980,7 @@ class Baxter:
                 continue
             pose = np.empty(7)
             pose[:3] = position
-            _quaternion_from_matrix(rotation, out=pose[3:])
+            quat.quaternion_from_matrix(rotation, out=pose[3:])
             if self.probe_reach(pose, q[_LEFT]).success:
                 return pose
         raise RuntimeError(
@@ -1018,7 +1018,7 @@ class Baxter:
         surface_pose = np.asarray(surface_pose, dtype=float)
         q = m.q_home.copy()
         if left_joints is None:
-            rotation = _matrix_from_quaternion(surface_pose[3:], out=np.empty((3, 3)))
+            rotation = quat.matrix_from_quaternion(surface_pose[3:], out=np.empty((3, 3)))
             q, _, _, _ = self._solve_ik(m.surface_frame_id, _LEFT, surface_pose[:3], rotation, q, margin=_REACH_MARGIN)
         else:
             q[_LEFT] = left_joints
@@ -1027,7 +1027,7 @@ class Baxter:
         worst_condition, worst_clearance = 0.0, math.inf
         start = q.copy()
         for pose, label in zip(poses, labels, strict=True):
-            _matrix_from_quaternion(pose[3:], out=rotation)
+            quat.matrix_from_quaternion(pose[3:], out=rotation)
             for q_start in (start, q):  # warm start, then from home (q keeps the home right arm)
                 solution, _, position_error, orientation_error = self._solve_ik(
                     m.probe_frame_id, _RIGHT, pose[:3], rotation, q_start.copy(), margin=_REACH_MARGIN,
@@ -1190,7 +1190,7 @@ class Baxter:
                 K, D = self._hold_stiffness, self._hold_damping
             else:
                 target_position = reference_pose[:3]
-                target_rotation = _matrix_from_quaternion(reference_pose[3:], out=self._reference_rotation)
+                target_rotation = quat.matrix_from_quaternion(reference_pose[3:], out=self._reference_rotation)
                 K = self._hold_stiffness if stiffness is None else stiffness
                 D = self._hold_damping if damping is None else damping
             bounds = self._right_impedance(dt, target_position, target_rotation, K, D, inertia_matrix[_RIGHT, _RIGHT])
@@ -1476,58 +1476,3 @@ def _clip_arms(values: np.ndarray, bound: np.ndarray) -> bool:
     right_clipped = bool(np.any(np.abs(values[_RIGHT]) > bound[_RIGHT]))
     np.clip(values, -bound, bound, out=values)
     return right_clipped
-
-
-def _matrix_from_quaternion(quaternion: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a (w, x, y, z) quaternion (normalised here), Hamilton convention, into ``out`` (3, 3)."""
-    w, x, y, z = quaternion
-    s = 2.0 / (w * w + x * x + y * y + z * z)
-    out[0, 0] = 1.0 - s * (y * y + z * z)
-    out[0, 1] = s * (x * y - w * z)
-    out[0, 2] = s * (x * z + w * y)
-    out[1, 0] = s * (x * y + w * z)
-    out[1, 1] = 1.0 - s * (x * x + z * z)
-    out[1, 2] = s * (y * z - w * x)
-    out[2, 0] = s * (x * z - w * y)
-    out[2, 1] = s * (y * z + w * x)
-    out[2, 2] = 1.0 - s * (x * x + y * y)
-    return out
-
-
-def _quaternion_from_matrix(rotation: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) unit quaternion of a rotation matrix, with ``w >= 0``, into ``out`` (4,).
-
-    Shepperd's method: take the square root of the largest of ``1 + trace`` and ``1 + 2 R_ii - trace`` (all equal
-    to four times a squared component), so that the division that gives the other components is well conditioned.
-    """
-    r = rotation
-    trace = r[0, 0] + r[1, 1] + r[2, 2]
-    i = int(np.argmax((trace, r[0, 0], r[1, 1], r[2, 2])))
-    if i == 0:
-        s = 2.0 * math.sqrt(1.0 + trace)  # s = 4 w
-        out[0] = 0.25 * s
-        out[1] = (r[2, 1] - r[1, 2]) / s
-        out[2] = (r[0, 2] - r[2, 0]) / s
-        out[3] = (r[1, 0] - r[0, 1]) / s
-    elif i == 1:
-        s = 2.0 * math.sqrt(1.0 + 2.0 * r[0, 0] - trace)  # s = 4 x
-        out[0] = (r[2, 1] - r[1, 2]) / s
-        out[1] = 0.25 * s
-        out[2] = (r[0, 1] + r[1, 0]) / s
-        out[3] = (r[0, 2] + r[2, 0]) / s
-    elif i == 2:
-        s = 2.0 * math.sqrt(1.0 + 2.0 * r[1, 1] - trace)  # s = 4 y
-        out[0] = (r[0, 2] - r[2, 0]) / s
-        out[1] = (r[0, 1] + r[1, 0]) / s
-        out[2] = 0.25 * s
-        out[3] = (r[1, 2] + r[2, 1]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + 2.0 * r[2, 2] - trace)  # s = 4 z
-        out[0] = (r[1, 0] - r[0, 1]) / s
-        out[1] = (r[0, 2] + r[2, 0]) / s
-        out[2] = (r[1, 2] + r[2, 1]) / s
-        out[3] = 0.25 * s
-    out /= math.sqrt(float(out @ out))
-    if out[0] < 0.0:
-        out *= -1.0
-    return out
