@@ -1,29 +1,8 @@
 """Fusing the operator's command with the learned behaviour: the paper's eqs. (8)-(11).
 
-The operator's command is a Gaussian ``N(mu_T, Sigma_T)`` whose covariance is the (inverse) weight of the
-operator's input; GMR gives the learned behaviour ``N(mu_O, Sigma_O)``. Their product
-
-.. math::
-    \\hat\\Sigma = \\big(\\Sigma_O^{-1} + \\Sigma_T^{-1}\\big)^{-1}, \\quad
-    \\hat\\mu = \\hat\\Sigma \\big(\\Sigma_O^{-1} \\mu_O + \\Sigma_T^{-1} \\mu_T\\big)       \\qquad (8), (9)
-
-is the minimiser of the sum of the two squared Mahalanobis distances (10)-(11). Far from the task the model's
-covariance is large and the operator dominates; near it the model's covariance is small and the model dominates.
-
-:func:`fuse_mixture` extends the product to a learned *mixture* over the commanded parts, for virtual fixtures
-(tasks whose model predicts the position too, e.g. plugging in): the posterior of the operator's Gaussian and the
-mixture prior is again a mixture,
-
-.. math::
-    \\mathcal N(\\mu_T, \\Sigma_T) \\sum_k \\pi_k \\mathcal N(\\mu_k, \\Sigma_k) \\propto
-    \\sum_k w_k \\mathcal N(\\hat\\mu_k, \\hat\\Sigma_k), \\quad
-    w_k \\propto \\pi_k \\mathcal N(\\mu_T \\mid \\mu_k, \\Sigma_k + \\Sigma_T)
-
-with each ``(mu_hat_k, Sigma_hat_k)`` the product (8)-(9) of component ``k`` and the operator's Gaussian, collapsed
-into one Gaussian by moment matching (eq. 7). The evidence ``w_k`` is evaluated on the gating parts only (e.g. the
-position): a component is chosen by where the operator takes the tool, not by how it is turned. Far from the
-demonstrations' tight components the wide ones win and the operator commands; near a tight one it takes over,
-within the operator's own uncertainty.
+:func:`fuse` is the product of the learned and the operator's Gaussians; :func:`fuse_mixture` the posterior of the
+operator's Gaussian and a learned mixture (virtual fixtures), collapsed by eq. (7). The NumPy reference of the
+compiled tick; the derivation is in ``docs/design/tick.md``.
 """
 
 from __future__ import annotations
@@ -112,7 +91,7 @@ def fuse_mixture(
     *,
     n_mean_iter: int = 20,
 ) -> FusedMixture:
-    """Posterior of the operator's Gaussian and a learned mixture (module notes), collapsed by eq. (7).
+    """Posterior of the operator's Gaussian and a learned mixture (``docs/design/tick.md``), collapsed by eq. (7).
 
     Parameters
     ----------

@@ -1,21 +1,8 @@
-"""Task-frame products and Gaussian mixture regression (GMR), the paper's eqs. (2)-(7).
+"""Task-frame products and Gaussian mixture regression (GMR), the paper's eqs. (2)-(7), on manifolds.
 
-A TP-GMM reproduces in two steps:
-
-1. :func:`global_mixture`: every component's local Gaussians are mapped into the world by the current frames and
-   multiplied (ICRA 2017 eqs. (8)-(9)), giving a plain mixture on the state space.
-2. :func:`gmr`: that mixture is conditioned on the input parts (eqs. (3)-(6)) and, if wanted, collapsed into one
-   Gaussian (eq. (7)) by moment matching, *including* the spread of the component means:
-
-   .. math::
-       \\hat\\Sigma^O = \\sum_i h_i \\big(\\hat\\Sigma_i^O + d_i d_i^T\\big), \\quad
-       d_i = \\log_{\\hat\\mu^O}\\big(\\hat\\mu_i^O\\big), \\quad \\sum_i h_i d_i = 0
-
-   where the mean :math:`\\hat\\mu^O` is the responsibility-weighted Karcher mean of the conditional means.
-
-On manifolds the conditional mean of component ``i`` is ``exp(mu_i^O, Sigma_i^OI Sigma_i^I^-1 log(mu_i^I, x))``
-and its covariance is carried to the tangent space there with the right Jacobian (:meth:`StateSpace.transport_out`).
-On Euclidean spaces every step is the textbook formula.
+:func:`global_mixture` maps every component into the world by the current frames and multiplies across frames;
+:func:`regression` and :func:`condition` condition the mixture on the input parts and collapse it (eq. 7, with the
+spread of the means). The NumPy reference of the compiled tick; notes in ``docs/design/tick.md``.
 """
 
 from __future__ import annotations
