@@ -18,9 +18,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from teleassist import assist
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
 from teleassist.demonstrations import local_data, make_demonstration
-from teleassist.lqr import GainTable, tracking_gains
+from teleassist.lqr import tracking_gains
 from teleassist.metrics import plug_comparison, plug_metrics
 from teleassist.model_file import TaskModel
 from teleassist.operator_scripts import (
@@ -89,8 +90,8 @@ def scenario() -> Scenario:
     baxter = make_robot("baxter-plug")
     rng = np.random.default_rng(0)
     sockets = [baxter.random_reachable_surface_pose(rng) for _ in range(N_DEMOS + N_TEST)]
-    table = GainTable(DT, s_max=1.0 / (AssistConfig().min_variance * CONTROL_COST))
-    kp, kd = tracking_gains(np.linalg.inv(OPERATOR_COVARIANCE), CONTROL_COST, table)
+    kp, kd = tracking_gains(np.linalg.inv(OPERATOR_COVARIANCE), CONTROL_COST, DT,
+                            min_variance=AssistConfig().min_variance)
     demos = []
     for i, socket in enumerate(sockets[:N_DEMOS]):
         assert baxter.place_frame("socket", socket).success
@@ -102,7 +103,7 @@ def scenario() -> Scenario:
     task = TaskModel("plug-test", 1, POSE, ("base", "socket"), ("position",), FIXTURE, gmm.weights_, gmm.means_,
                      gmm.covariances_)
     model = AssistModel.build(task, AssistConfig(dt_s=DT, control_cost=CONTROL_COST))
-    assert model.fast  # the compiled pose fixture
+    assert model.fuse.func is assist._fuse_fixture_compiled  # the compiled pose fixture
     data = AssistData.for_model(model)
     runs = []
     for socket in sockets[N_DEMOS:]:
