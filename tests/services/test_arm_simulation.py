@@ -509,11 +509,15 @@ def test_another_session_cannot_capture_the_reference_stream(start_arm, zenoh_se
     arm.stop()
 
 
+MAX_CATCH_UP_STEPS = 25  # more than the arm's OVERRUN_PERIODS: beyond that it skips ahead instead
+
+
 def test_a_reference_is_applied_by_the_next_tick_and_named_by_the_state_after_it(start_arm):
     # References sent one at a time, each once a state named the one before. The first state naming reference k
-    # must be exactly one physics step, with reference k, from the state published just before it (an independent
-    # planar probe replays that step), and the arm counts one wait and one reflection per reference. The resume ramp
-    # (tested in test_control_path_safety.py) is made faster than any of these steps: the targets are tracked as sent.
+    # must be exactly one physics step (a few when the loop woke late and caught up), with reference k, from the
+    # state published just before it (an independent planar probe replays the steps), and the arm counts one wait
+    # and one reflection per reference. The resume ramp (tested in test_control_path_safety.py) is made faster than
+    # any of these steps: the targets are tracked as sent.
     arm = start_arm(resume_speed_m_s=1e3, resume_angular_speed_rad_s=1e3)
     dt = 1.0 / arm.config.rate_hz
     replay = make_robot("planar")
@@ -527,8 +531,12 @@ def test_a_reference_is_applied_by_the_next_tick_and_named_by_the_state_after_it
         before = [s for s in arm.states.since(0) if s.seq == first.seq - 1]
         assert all(s.reference_seq == k - 1 for s in before), f"the state just before the first naming {k}"
         if before:  # the state just before may have been dropped on the way (DROP congestion control)
+            # One step, or a few back to back if the loop woke late and caught up (all with reference k).
             replay.set_state(before[0].pose, before[0].velocity)
-            replay.step(dt, target, K_TRACK, D_TRACK, mode="track")
+            for _ in range(MAX_CATCH_UP_STEPS):
+                replay.step(dt, target, K_TRACK, D_TRACK, mode="track")
+                if np.array_equal(first.pose, replay.tool_pose()):
+                    break
             np.testing.assert_allclose(first.pose, replay.tool_pose(), rtol=0, atol=1e-15)
             np.testing.assert_allclose(first.velocity, replay.tool_velocity(), rtol=0, atol=1e-15)
             n_replayed += 1
