@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from teleassist.demonstrations import Demonstration, make_demonstration
-from teleassist.spaces import StateSpace, space_from_name
+from teleassist.spaces import MAX_EUCLIDEAN_DIM, StateSpace, space_from_name
 
 __all__ = [
     "DEFAULT_LIMITS",
@@ -110,7 +110,7 @@ class Limits:
     max_samples: int = 200_000
     max_frames: int = 8
     max_name_length: int = 256
-    max_dimension: int = 32
+    max_dimension: int = MAX_EUCLIDEAN_DIM
     max_bytes: int = 256 * 2**20
     max_metadata_bytes: int = 64 * 2**10
     max_duration_s: float = 86_400.0

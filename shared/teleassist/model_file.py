@@ -40,7 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from teleassist.demonstration_io import Limits, float_array, parse_space_name, strict_json_loads
 from teleassist.demonstrations import canonical_states, check_frame_name, check_json_object
-from teleassist.spaces import UNIT_TOLERANCE, StateSpace, space_from_name
+from teleassist.spaces import MAX_EUCLIDEAN_DIM, UNIT_TOLERANCE, StateSpace, space_from_name
 
 __all__ = [
     "FORMAT",
@@ -67,7 +67,7 @@ FORMAT = "teleassist-task-model"
 FORMAT_VERSION = 1
 MAX_COMPONENTS = 64
 MAX_FRAMES = 8
-MAX_DIMENSION = 32  # largest n of a euclidean-<n> space in a model
+MAX_DIMENSION = MAX_EUCLIDEAN_DIM  # largest n of a euclidean-<n> space in a model
 MAX_FILE_BYTES = 16 * 2**20
 MAX_TRAINING_BYTES = 2**20  # size of the training metadata once encoded
 MAX_VERSION = 2**31 - 1

@@ -40,6 +40,7 @@ Kind = Literal["R", "S1", "S3"]
 _AMBIENT = {"S1": 1, "S3": 4}
 _TANGENT = {"S1": 1, "S3": 3}
 UNIT_TOLERANCE = 1e-6  # largest accepted | |q| - 1 | in a validated state
+MAX_EUCLIDEAN_DIM = 32  # largest n of a euclidean-<n> space, in messages, models and demonstrations
 
 
 def wrap_angle(a: ArrayLike) -> Array:
@@ -364,13 +365,14 @@ def euclidean(n_features: int) -> StateSpace:
 
 
 def space_from_name(name: str) -> StateSpace:
-    """``"planar"``, ``"pose"`` or ``"euclidean-<n>"``."""
+    """``"planar"``, ``"pose"`` or ``"euclidean-<n>"`` (``n <= MAX_EUCLIDEAN_DIM``)."""
     if name == "planar":
         return PLANAR
     if name == "pose":
         return POSE
-    if name.startswith("euclidean-") and name[len("euclidean-"):].isdigit():
-        return euclidean(int(name[len("euclidean-"):]))
+    n = name.removeprefix("euclidean-")
+    if n != name and n.isdigit() and int(n) <= MAX_EUCLIDEAN_DIM:
+        return euclidean(int(n))
     raise ValueError(f"unknown state space {name!r}; expected 'planar', 'pose' or 'euclidean-<n>'")
 
 
