@@ -1,54 +1,28 @@
-"""Messages exchanged over Zenoh, one dataclass each, encoded with msgpack.
+"""Messages exchanged over Zenoh: one declaration per message, msgpack maps on the wire.
 
-Every message is a msgpack map. Its first four entries form the header:
-
-========== ============ ===========================================================================
-key        msgpack type meaning
-========== ============ ===========================================================================
-type       str          the message name (``"Reference"``); decode rejects any other
-schema     int          schema version, :data:`SCHEMA_VERSION`; decode rejects a newer one
-seq        int (uint64) sender-side sequence number, per stream, starting at 0, +1 per message
-stamp_ns   int (int64)  sender's wall clock in ns since the Unix epoch (informative only)
-========== ============ ===========================================================================
-
-The message's own fields follow, under their attribute names. Arrays are float64, sent as a msgpack
-``bin`` holding the little-endian IEEE 754 values in row-major (C) order; their shape is fixed by the message
-definition and its size fields (the state space, the number of names, ...), never sent. Unknown keys are
-ignored, so a newer sender may add fields without breaking older receivers. ``docs/protocol.md`` describes
-the same schema for clients in other languages.
-
-``decode`` validates everything (types, byte lengths, finiteness, shapes, unit quaternions, symmetric positive
-definite covariances, ranges) and raises one error type, :class:`MessageError`, naming the message, the field,
-what was expected and what arrived. ``encode`` only checks array shapes: the receiver is the one that must not
-trust its input. Both are on the path of every command, state and reference (1 kHz each), so the checks are
-vectorised and the text of an error is only built when a check fails: a message's arrays are decoded, checked for
-finiteness and copied in one NumPy pass, an exactly symmetric covariance is recognised by its bytes and factorised
-once by LAPACK, and each thread reuses one msgpack packer.
-
-Examples
---------
->>> msg = ArmModeCommand("hold", seq=3)
->>> ArmModeCommand.decode(msg.encode()).mode
-'hold'
+Each class lists its fields once, typed with a wire kind (``Annotated``); its encoder, its msgspec decoder and its
+error texts are built from that list. The wire format is ``docs/protocol.md``; how decoding validates (one compiled
+pass over the arrays, errors explained by a slower second pass) is its section 10.
 """
-
-from __future__ import annotations
 
 import functools
 import hashlib
+import inspect
 import math
-import re
 import sys
-import threading
 import time
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
-from typing import Any, NoReturn, Self
+from typing import Annotated, Any, ClassVar, Literal, NoReturn, Self, dataclass_transform
 
 import msgpack
+import msgspec
 import numpy as np
-from scipy.linalg import lapack
+from msgspec import Meta
+from numba import njit
+
+from teleassist.spaces import MAX_EUCLIDEAN_DIM, UNIT_TOLERANCE, space_from_name
 
 __all__ = [
     "ARM_MODES",
@@ -79,9 +53,6 @@ __all__ = [
 #: Schema version written by :meth:`Message.encode`; :meth:`Message.decode` rejects larger ones.
 SCHEMA_VERSION = 1
 
-#: Largest ``n`` accepted in an ``"euclidean-<n>"`` state space.
-MAX_EUCLIDEAN_DIM = 1024
-
 #: Longest accepted ``ArmState.boot_id``.
 MAX_BOOT_ID_LENGTH = 64
 
@@ -92,9 +63,8 @@ ARM_MODES: tuple[str, ...] = ("track", "free", "hold")
 #: Values of :attr:`Health.status`.
 HEALTH_STATUSES: tuple[str, ...] = ("ok", "degraded", "error")
 
-# A pose-space quaternion whose norm is within this of 1 is kept bit for bit; within the second bound it is
+# A pose-space quaternion whose norm is within UNIT_TOLERANCE of 1 is kept bit for bit; within this bound it is
 # renormalised on decode; beyond it the message is rejected.
-_QUATERNION_UNIT_TOL = 1e-6
 _QUATERNION_NORMALISE_TOL = 1e-3
 # Largest accepted asymmetry of an operator covariance, relative to its largest entry.
 _SYMMETRY_RTOL = 1e-8
@@ -104,9 +74,9 @@ _INT64_MIN = -(2**63)
 _INT64_MAX = 2**63 - 1
 _INT32_MAX = 2**31 - 1
 
-# The wire's float64 arrays are little-endian: on a little-endian host a C-contiguous float64 array's own bytes are
-# the wire bytes, and decoded arrays need no byte swap.
+# The wire's float64 arrays are little-endian: on a little-endian host decoded arrays need no byte swap.
 _F8 = np.dtype("<f8")
+_FLOAT64 = np.dtype(np.float64)  # the native one, a singleton
 _NATIVE_IS_WIRE = sys.byteorder == "little"
 
 
@@ -196,6 +166,10 @@ class MessageError(ValueError):
         self.field = field
 
 
+_MISSING = "nothing (missing field)"
+_ABSENT = object()
+
+
 def _fail(message: str, field_name: str | None, expected: str, got: str) -> NoReturn:
     where = f"{message}.{field_name}" if field_name else message
     raise MessageError(f"{where}: expected {expected}, got {got}", message=message, field=field_name)
@@ -203,6 +177,8 @@ def _fail(message: str, field_name: str | None, expected: str, got: str) -> NoRe
 
 def _describe(value: Any) -> str:
     """Type and short value of something that arrived, for error messages."""
+    if value is _ABSENT:
+        return _MISSING
     if isinstance(value, bytes | bytearray | memoryview):
         return f"bin of {len(value)} bytes"
     if isinstance(value, list | tuple):
@@ -216,24 +192,20 @@ def _describe(value: Any) -> str:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# State spaces
+# State spaces: the sizes and the quaternion's place come from teleassist.spaces
 # ----------------------------------------------------------------------------------------------------------
 
-_EUCLIDEAN = re.compile(r"euclidean-([1-9][0-9]{0,5})")
-_SPACES_FIXED = {"planar": (3, 3), "pose": (7, 6)}
 _SPACE_EXPECTED = f"'planar', 'pose' or 'euclidean-<n>' with 1 <= n <= {MAX_EUCLIDEAN_DIM}"
 
 
 @functools.lru_cache(maxsize=128)
-def _space_dims(space: str) -> tuple[int, int]:
-    dims = _SPACES_FIXED.get(space)
-    if dims is not None:
-        return dims
-    match = _EUCLIDEAN.fullmatch(space)
-    if match is not None and int(match.group(1)) <= MAX_EUCLIDEAN_DIM:
-        n = int(match.group(1))
-        return n, n
-    raise ValueError(f"state space: expected {_SPACE_EXPECTED}, got {space!r}")
+def _space_info(name: str) -> tuple[int, int, int]:
+    """``(n_ambient, n_tangent, start of the S^3 part or -1)`` of a canonically named space."""
+    space = space_from_name(name)
+    if space.name != name:  # "euclidean-07"
+        raise ValueError(name)
+    quaternions = [space.ambient_slice(p.name).start for p in space.parts if p.kind == "S3"]
+    return space.n_ambient, space.n_tangent, quaternions[0] if quaternions else -1
 
 
 def space_dims(space: str) -> tuple[int, int]:
@@ -256,168 +228,288 @@ def space_dims(space: str) -> tuple[int, int]:
     ValueError
         If ``space`` names no known state space.
     """
-    if not isinstance(space, str):
-        raise ValueError(f"state space: expected {_SPACE_EXPECTED}, got {_describe(space)}")
-    return _space_dims(space)
+    return _space_info_of(space)[:2]
+
+
+def _space_info_of(space: Any) -> tuple[int, int, int]:
+    try:
+        if type(space) is str:
+            return _space_info(space)
+    except ValueError:
+        pass
+    got = repr(space) if isinstance(space, str) else _describe(space)
+    raise ValueError(f"state space: expected {_SPACE_EXPECTED}, got {got}")
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Decoding helpers
+# The array checks, compiled: one pass over all of a message's float64 values
 # ----------------------------------------------------------------------------------------------------------
 
-_MISSING = "nothing (missing field)"
-_ABSENT = object()
+_OK, _NON_FINITE, _NOT_UNIT, _ASYMMETRIC, _INDEFINITE, _OUTSIDE_01 = range(6)
 
 
-class _Reader:
-    """Typed access to the fields of one decoded msgpack map, failing with :class:`MessageError`.
+@njit(cache=True)
+def _check_values(x: np.ndarray, args: np.ndarray) -> int:
+    """Check (and repair in place) the values of a message's arrays; the first failed check's code, or 0.
 
-    The expectation text of an error is only built when a check fails: decoding is on the hot path.
+    ``args`` is ``(q_start, n_rows, row_len, c_start, n, u_start, u_stop)``, one array (a call with fewer
+    arguments costs less). All values finite; the quaternions at ``x[q_start + r row_len:][:4]`` (``r < n_rows``)
+    of unit norm, renormalised within :data:`_QUATERNION_NORMALISE_TOL`; the ``n x n`` row-major matrix at ``c_start``
+    (``n > 0``) symmetric within :data:`_SYMMETRY_RTOL` (then symmetrised) and positive definite (its Cholesky
+    factorisation exists, the test LAPACK's ``dpotrf`` makes); ``x[u_start:u_stop]`` in [0, 1].
+    """
+    q_start, n_rows, row_len, c_start, n, u_start, u_stop = (
+        args[0], args[1], args[2], args[3], args[4], args[5], args[6]
+    )
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return _NON_FINITE
+    for r in range(n_rows):
+        i = q_start + r * row_len
+        norm = math.sqrt(x[i] * x[i] + x[i + 1] * x[i + 1] + x[i + 2] * x[i + 2] + x[i + 3] * x[i + 3])
+        deviation = abs(norm - 1.0)
+        if deviation > _QUATERNION_NORMALISE_TOL:
+            return _NOT_UNIT
+        if deviation > UNIT_TOLERANCE:
+            for k in range(i, i + 4):
+                x[k] /= norm
+    if n > 0:
+        scale = 0.0
+        for k in range(c_start, c_start + n * n):
+            scale = max(scale, abs(x[k]))
+        for i in range(n):
+            for j in range(i + 1, n):
+                a, b = x[c_start + i * n + j], x[c_start + j * n + i]
+                if abs(a - b) > _SYMMETRY_RTOL * scale:
+                    return _ASYMMETRIC
+                if a != b or a == 0.0:  # (C + C^T) / 2, which leaves C bit for bit unchanged if C = C^T
+                    x[c_start + i * n + j] = x[c_start + j * n + i] = (a + b) * 0.5
+        lower = np.empty((n, n))
+        for j in range(n):
+            s = x[c_start + j * n + j]
+            for k in range(j):
+                s -= lower[j, k] * lower[j, k]
+            if not s > 0.0:
+                return _INDEFINITE
+            lower[j, j] = math.sqrt(s)
+            for i in range(j + 1, n):
+                s = x[c_start + i * n + j]
+                for k in range(j):
+                    s -= lower[i, k] * lower[j, k]
+                lower[i, j] = s / lower[j, j]
+    for i in range(u_start, u_stop):
+        if not 0.0 <= x[i] <= 1.0:
+            return _OUTSIDE_01
+    return _OK
+
+
+def _explain_values(code: int, array: np.ndarray, q_start: int) -> tuple[str, str]:
+    """What was expected and what arrived, for a failed :func:`_check_values` code on one array."""
+    if code == _NON_FINITE:
+        index = tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])
+        return "finite values", f"{array[index]} at index {index}"
+    if code == _NOT_UNIT:
+        norms = np.linalg.norm(array.reshape(-1, array.shape[-1])[:, q_start:q_start + 4], axis=1)
+        i = int(np.argmax(np.abs(norms - 1.0) > _QUATERNION_NORMALISE_TOL))
+        return (
+            f"a unit quaternion (w, x, y, z) at indices {q_start}:{q_start + 4} "
+            f"(|norm - 1| <= {_QUATERNION_NORMALISE_TOL})",
+            f"norm {norms[i]:.9g}" + ("" if array.ndim == 1 else f" in row {i}"),
+        )
+    if code == _ASYMMETRIC:
+        asymmetry, scale = np.abs(array - array.T), float(np.abs(array).max())
+        index = tuple(int(i) for i in np.unravel_index(np.argmax(asymmetry), array.shape))
+        return (
+            f"a symmetric matrix (|C - C^T| <= {_SYMMETRY_RTOL:g} max|C|)",
+            f"asymmetry {asymmetry[index]:.6g} at {index} with max|C| = {scale:.6g}",
+        )
+    if code == _INDEFINITE:
+        return "a positive definite matrix", f"smallest eigenvalue {float(np.linalg.eigvalsh(array)[0]):.6g}"
+    i = int(np.argmax((array < 0.0) | (array > 1.0)))
+    return "values in [0, 1]", f"{array[i]:.6g} at index {i}"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Wire kinds: how one field travels
+# ----------------------------------------------------------------------------------------------------------
+
+
+class _Kind:
+    """One field's wire kind: its msgspec type, what decode expects (error text), how encode converts it.
+
+    ``wire`` is what msgspec checks in C on the fast path; :meth:`check` is the same test in Python, run only to
+    say what is wrong once msgspec refused a payload. ``optional`` fields (added after schema 1) may be missing.
     """
 
-    __slots__ = ("data", "message")
+    wire: Any = Any
+    expected = ""
+    optional = False
+    put: Callable[[Any], Any] | None = None  # conversion on encode (None: the value as it is)
 
-    def __init__(self, message: str, data: dict) -> None:
-        self.message = message
-        self.data = data
+    def valid(self, value: Any) -> bool:
+        return True
 
-    def fail(self, name: str, expected: str, value: Any) -> NoReturn:
-        got = _MISSING if value is _ABSENT else _describe(value)
-        _fail(self.message, name, expected, got)
-
-    def integer(self, name: str, low: int, high: int) -> int:
-        value = self.data.get(name, _ABSENT)
-        if type(value) is not int or not low <= value <= high:
-            self.fail(name, f"int in [{low}, {high}]", value)
+    def post(self, message: str, name: str, value: Any) -> Any:
+        """The decoded value the message holds (after msgspec's checks)."""
         return value
 
-    def status(self, name: str) -> int:
-        value = self.integer(name, 0, _INT32_MAX)
+    def check(self, message: str, name: str, value: Any) -> Any:
+        if value is _ABSENT or not self.valid(value):
+            _fail(message, name, self.expected, self.got(value))
+        return self.post(message, name, value)
+
+    def got(self, value: Any) -> str:
+        return _describe(value)
+
+
+class _Int(_Kind):
+    put = int
+
+    def __init__(self, low: int, high: int) -> None:
+        self.low, self.high, self.expected = low, high, f"int in [{low}, {high}]"
+        # msgspec takes int64 bounds only; msgpack ints stop at 2**64 - 1 anyway.
+        self.wire = Annotated[int, Meta(ge=low, **({"le": high} if high <= _INT64_MAX else {}))]
+
+    def valid(self, value: Any) -> bool:
+        return type(value) is int and self.low <= value <= self.high
+
+
+class _Status(_Int):
+    """A :class:`StatusCode`, kept as a plain ``int`` when this version does not know it."""
+
+    def __init__(self) -> None:
+        super().__init__(0, _INT32_MAX)
+
+    def post(self, message: str, name: str, value: Any) -> Any:
         return _STATUS_BY_VALUE.get(value, value)
 
-    def number(self, name: str, low: float = -math.inf) -> float:
-        value = self.data.get(name, _ABSENT)
-        if type(value) not in (float, int) or not (math.isfinite(value) and value >= low):
-            self.fail(name, f"finite float >= {low}" if low > -math.inf else "finite float", value)
+
+class _Float(_Kind):
+    wire, put = float, float
+
+    def __init__(self, low: float) -> None:
+        self.low, self.expected = low, f"finite float >= {low}"
+
+    def valid(self, value: Any) -> bool:
+        return type(value) in (float, int) and math.isfinite(value) and value >= self.low
+
+    def post(self, message: str, name: str, value: Any) -> Any:
+        if not self.valid(value):  # msgspec lets inf through
+            _fail(message, name, self.expected, self.got(value))
         return float(value)
 
-    def boolean(self, name: str) -> bool:
-        value = self.data.get(name, _ABSENT)
-        if type(value) is not bool:
-            self.fail(name, "bool", value)
-        return value
 
-    def text(self, name: str, *, nonempty: bool = False) -> str:
-        value = self.data.get(name, _ABSENT)
-        if type(value) is not str or (nonempty and not value):
-            self.fail(name, "non-empty str" if nonempty else "str", value)
-        return value
+class _Type(_Kind):
+    """A value of one msgpack type: bool, str, bin; str bounded in length."""
 
-    def short_text(self, name: str, max_length: int) -> str:
-        value = self.data.get(name, _ABSENT)
-        if type(value) is not str or len(value) > max_length:
-            self.fail(name, f"str of at most {max_length} characters", value)
-        return value
+    def __init__(self, kind: type, expected: str, *, min_length: int = 0, max_length: int | None = None,
+                 optional: bool = False) -> None:
+        self.kind, self.expected, self.optional = kind, expected, optional
+        self.min_length, self.max_length = min_length, max_length
+        self.wire = Annotated[kind, Meta(min_length=min_length, max_length=max_length)] if kind is str else kind
+        self.put = {bool: bool, bytes: bytes}.get(kind)
 
-    def choice(self, name: str, choices: tuple[str, ...]) -> str:
-        value = self.data.get(name, _ABSENT)
-        if type(value) is not str or value not in choices:
-            self.fail(name, "one of " + ", ".join(repr(c) for c in choices), value)
-        return value
+    def valid(self, value: Any) -> bool:
+        if type(value) is not self.kind:
+            return False
+        return self.kind is not str or self.min_length <= len(value) <= (self.max_length or len(value))
 
-    def binary(self, name: str) -> bytes:
-        value = self.data.get(name, _ABSENT)
-        if type(value) is not bytes:
-            self.fail(name, "bin", value)
-        return value
 
-    def counters(self, name: str) -> dict[str, int]:
-        expected = "map of str to int"
-        value = self.data.get(name, _ABSENT)
-        if type(value) is not dict:
-            self.fail(name, expected, value)
-        for key, count in value.items():
-            if type(key) is not str or type(count) is not int:
-                _fail(self.message, name, expected, f"entry {_describe(key)}: {_describe(count)}")
-        return value
+class _Choice(_Kind):
+    def __init__(self, choices: tuple[str, ...]) -> None:
+        self.choices, self.wire = choices, Literal[choices]
+        self.expected = "one of " + ", ".join(repr(c) for c in choices)
 
-    def names(self, name: str) -> list[str]:
-        expected = "non-empty array of unique non-empty str"
-        value = self.data.get(name, _ABSENT)
-        if type(value) is not list or not value:
-            self.fail(name, expected, value)
-        for i, item in enumerate(value):
-            if type(item) is not str or not item:
-                _fail(self.message, name, expected, f"item {i}: {_describe(item)}")
+    def valid(self, value: Any) -> bool:
+        return type(value) is str and value in self.choices
+
+
+class _Counters(_Kind):
+    wire, expected = dict[str, int], "map of str to int"
+
+    @staticmethod
+    def put(value: dict) -> dict[str, int]:
+        return {str(k): int(v) for k, v in value.items()}
+
+    def valid(self, value: Any) -> bool:
+        return type(value) is dict and all(type(k) is str and type(v) is int for k, v in value.items())
+
+    def got(self, value: Any) -> str:
+        if type(value) is dict:
+            key, count = next((k, v) for k, v in value.items() if type(k) is not str or type(v) is not int)
+            return f"entry {_describe(key)}: {_describe(count)}"
+        return _describe(value)
+
+
+class _Names(_Kind):
+    wire = Annotated[list[Annotated[str, Meta(min_length=1)]], Meta(min_length=1)]
+    expected, put = "non-empty array of unique non-empty str", list
+
+    def valid(self, value: Any) -> bool:
+        return type(value) is list and bool(value) and all(type(n) is str and n for n in value)
+
+    def got(self, value: Any) -> str:
+        if type(value) is list and value:
+            i = next(i for i, n in enumerate(value) if type(n) is not str or not n)
+            return f"item {i}: {_describe(value[i])}"
+        return _describe(value)
+
+    def post(self, message: str, name: str, value: Any) -> Any:
         if len(set(value)) != len(value):
-            duplicates = sorted({n for n in value if value.count(n) > 1})
-            _fail(self.message, name, expected, f"duplicates {duplicates}")
+            _fail(message, name, self.expected, f"duplicates {sorted({n for n in value if value.count(n) > 1})}")
         return value
 
-    def space(self, name: str = "space") -> tuple[str, int, int]:
-        value = self.data.get(name, _ABSENT)
-        if type(value) is not str:
-            self.fail(name, _SPACE_EXPECTED, value)
+
+class _Space(_Kind):
+    wire, expected = str, _SPACE_EXPECTED
+
+    def valid(self, value: Any) -> bool:
         try:
-            n_ambient, n_tangent = _space_dims(value)
+            return type(value) is str and _space_info(value) is not None
         except ValueError:
-            self.fail(name, _SPACE_EXPECTED, value)
-        return value, n_ambient, n_tangent
+            return False
 
-    def _bin_field(self, name: str, shape: tuple[int, ...] | None) -> tuple[bytes, tuple[int, ...]]:
-        """The bytes of a float64 array field after the type and length checks, and the array's shape."""
-        value = self.data.get(name, _ABSENT)
-        if type(value) is not bytes:
-            self.fail(name, f"bin of {_values_text(shape)}", value)
-        n_bytes = len(value)
-        if shape is None:
-            if n_bytes % 8:
-                _fail(self.message, name, _values_text(shape), f"{n_bytes} bytes")
-            return value, (n_bytes // 8,)
-        if n_bytes != 8 * math.prod(shape):
-            got = f"{n_bytes // 8} float64 values" if n_bytes % 8 == 0 else f"{n_bytes} bytes"
-            _fail(self.message, name, _values_text(shape), got)
-        return value, shape
 
-    def array(self, name: str, shape: tuple[int, ...] | None) -> np.ndarray:
-        """A float64 array of a fixed ``shape``, or of any length when ``shape`` is None."""
-        return self.arrays((name, shape))[0]
+class _Array(_Kind):
+    """Float64 values, sent as a bin; the shape comes from the space (``"A"``, ``"T"``) and the frame names
+    (``"names"``), or is any length (``shape=None``, last among the arrays). ``check``: what :func:`_check_values`
+    tests besides finiteness: ``"state"`` (unit quaternions in the pose space), ``"spd"``, ``"unit"``."""
 
-    def arrays(self, *specs: tuple[str, tuple[int, ...] | None]) -> list[np.ndarray]:
-        """Float64 arrays ``(name, shape)`` (shape None: any length), checked and copied in one vectorised pass.
+    wire = bytes
 
-        The fields' bytes are joined and go through one ``frombuffer``, one count of the finite values and one
-        copy, whatever the number and size of the arrays (per-call overhead dominates at these sizes); the field
-        and index of a non-finite value are only looked for when there is one. The arrays are writable, native
-        byte order views of that copy.
-        """
-        chunks, shapes = [], []
-        for name, shape in specs:
-            chunk, shape = self._bin_field(name, shape)
-            chunks.append(chunk)
-            shapes.append(shape)
-        flat = np.frombuffer(chunks[0] if len(chunks) == 1 else b"".join(chunks), dtype=_F8)
-        if np.count_nonzero(np.isfinite(flat)) != flat.shape[0]:
-            self._fail_non_finite(specs, chunks, shapes)
-        values = flat.astype(np.float64)  # a copy: writable, native byte order
-        arrays, start = [], 0
-        for chunk, shape in zip(chunks, shapes, strict=True):
-            stop = start + len(chunk) // 8
-            part = values[start:stop]
-            arrays.append(part if len(shape) == 1 else part.reshape(shape))
-            start = stop
-        return arrays
+    def __init__(self, *shape: str, check: str = "") -> None:
+        self.shape, self.check_kind = (shape or None), check
 
-    def _fail_non_finite(
-        self, specs: tuple[tuple[str, Any], ...], chunks: list[bytes], shapes: list[tuple[int, ...]]
-    ) -> NoReturn:
-        for (name, _), chunk, shape in zip(specs, chunks, shapes, strict=True):
-            array = np.frombuffer(chunk, dtype=_F8).reshape(shape)
-            bad = np.argwhere(~np.isfinite(array))
-            if len(bad):
-                index = tuple(int(i) for i in bad[0])
-                _fail(self.message, name, "finite values", f"{array[index]} at index {index}")
-        raise AssertionError("unreachable: a non-finite value was counted but not found")
+    def shape_in(self, info: tuple[int, int, int], n_names: int) -> tuple[int, ...] | None:
+        if self.shape is None:
+            return None
+        sizes = {"A": info[0], "T": info[1], "names": n_names}
+        return tuple(sizes[s] for s in self.shape)
+
+    def kernel_args(self, info: tuple[int, int, int], shape: tuple[int, ...], offset: int) -> dict[str, int]:
+        """The arguments of :func:`_check_values` for this array at ``offset`` of the values."""
+        if self.check_kind == "state" and info[2] >= 0:
+            n_rows = 1 if len(shape) == 1 else shape[0]
+            return {"q_start": offset + info[2], "n_rows": n_rows, "row_len": info[0]}
+        if self.check_kind == "spd":
+            return {"c_start": offset, "n": shape[0]}
+        if self.check_kind == "unit":
+            return {"u_start": offset, "u_stop": offset + math.prod(shape)}
+        return {}
+
+
+
+def _to_bytes(message: str, name: str, value: Any, shape: tuple[int, ...] | None) -> bytes:
+    """Little-endian float64 row-major bytes of ``value``, after checking its shape (None: any 1-D)."""
+    array = value if type(value) is np.ndarray and value.dtype is _FLOAT64 else np.asarray(value, np.float64)
+    if (shape is None and array.ndim != 1) or (shape is not None and array.shape != shape):
+        expected = "a 1-D array" if shape is None else f"shape {shape}"
+        raise MessageError(
+            f"{message}.{name}: expected {expected}, got shape {array.shape} (cannot encode)",
+            message=message,
+            field=name,
+        )
+    return array.tobytes() if _NATIVE_IS_WIRE else array.astype(_F8).tobytes()  # C order, whatever the layout
 
 
 def _values_text(shape: tuple[int, ...] | None) -> str:
@@ -426,112 +518,53 @@ def _values_text(shape: tuple[int, ...] | None) -> str:
     return f"{math.prod(shape)} float64 values for shape {shape}"
 
 
-def _check_quaternions(message: str, name: str, poses: np.ndarray) -> None:
-    """Check and, if slightly off, renormalise in place the quaternions of pose-space state vectors.
-
-    A plain Python loop: there are one to a few rows, where NumPy's per-call overhead dominates.
-
-    Parameters
-    ----------
-    poses : ndarray of shape (7,) or (n_frames, 7)
-        ``(x, y, z, qw, qx, qy, qz)`` rows.
-    """
-    rows = poses.reshape(-1, 7)
-    for i, (_, _, _, w, x, y, z) in enumerate(rows.tolist()):
-        norm = math.sqrt(w * w + x * x + y * y + z * z)
-        deviation = abs(norm - 1.0)
-        if deviation > _QUATERNION_NORMALISE_TOL:
-            row = "" if poses.ndim == 1 else f" in row {i}"
-            _fail(
-                message,
-                name,
-                f"a unit quaternion (w, x, y, z) at indices 3:7 (|norm - 1| <= {_QUATERNION_NORMALISE_TOL})",
-                f"norm {norm:.9g}{row}",
-            )
-        if deviation > _QUATERNION_UNIT_TOL:
-            rows[i, 3:7] /= norm
+def _length_error(n_bytes: int, shape: tuple[int, ...] | None) -> str | None:
+    """What arrived, if ``n_bytes`` do not hold an array of ``shape``; None if they do."""
+    if shape is None:
+        return f"{n_bytes} bytes" if n_bytes % 8 else None
+    if n_bytes == 8 * math.prod(shape):
+        return None
+    return f"{n_bytes // 8} float64 values" if n_bytes % 8 == 0 else f"{n_bytes} bytes"
 
 
-def _check_spd(message: str, name: str, matrix: np.ndarray, wire: bytes) -> None:
-    """Check that a covariance is symmetric positive definite; symmetrise it in place.
-
-    Parameters
-    ----------
-    matrix : ndarray of shape (n, n)
-        The decoded (finite) matrix.
-    wire : bytes
-        Its bytes as received: the matrix is exactly symmetric when its transpose has the same bytes, the common
-        case, which then skips the tolerance check and the symmetrisation (both leave it unchanged).
-    """
-    if matrix.T.tobytes() != wire:
-        asymmetry = np.abs(matrix - matrix.T)
-        scale = float(np.abs(matrix).max())
-        if asymmetry.max() > _SYMMETRY_RTOL * scale:
-            index = tuple(int(i) for i in np.unravel_index(np.argmax(asymmetry), matrix.shape))
-            _fail(
-                message,
-                name,
-                f"a symmetric matrix (|C - C^T| <= {_SYMMETRY_RTOL:g} max|C|)",
-                f"asymmetry {asymmetry[index]:.6g} at {index} with max|C| = {scale:.6g}",
-            )
-        # (C + C^T) / 2 leaves an exactly symmetric matrix bit for bit unchanged.
-        matrix += matrix.T
-        matrix *= 0.5
-    # LAPACK's Cholesky factorisation (what np.linalg.cholesky calls, without its per-call overhead) succeeds
-    # (info == 0) exactly when the symmetric matrix is positive definite; info > 0 names the first leading minor
-    # that is not. The C-order matrix is passed as its Fortran-order transpose, the same symmetric matrix.
-    _, info = lapack.dpotrf(matrix.T, lower=1, clean=0)
-    if info != 0:
-        smallest = float(np.linalg.eigvalsh(matrix)[0])
-        _fail(message, name, "a positive definite matrix", f"smallest eigenvalue {smallest:.6g}")
+_NO_CHECKS = {"q_start": 0, "n_rows": 0, "row_len": 0, "c_start": 0, "n": 0, "u_start": 0, "u_stop": 0}
 
 
-def _check_unit_interval(message: str, name: str, values: np.ndarray) -> None:
-    items = values.tolist()
-    if items and (min(items) < 0.0 or max(items) > 1.0):
-        for i, value in enumerate(items):
-            if not 0.0 <= value <= 1.0:
-                _fail(message, name, "values in [0, 1]", f"{value:.6g} at index {i}")
+def _kernel_args(args: dict[str, int]) -> np.ndarray:
+    return np.array(list((_NO_CHECKS | args).values()), dtype=np.int64)
 
 
-def _bin(message: str, name: str, value: Any, shape: tuple[int, ...] | None) -> bytes:
-    """Little-endian float64 row-major bytes of ``value``, after checking its shape (None: any 1-D)."""
-    if type(value) is np.ndarray and value.dtype == np.float64:
-        array = value  # the usual case: no conversion
-    else:
-        array = np.asarray(value, dtype=np.float64)
-    if (shape is None and array.ndim != 1) or (shape is not None and array.shape != shape):
-        expected = "a 1-D array" if shape is None else f"shape {shape}"
-        raise MessageError(
-            f"{message}.{name}: expected {expected}, got shape {array.shape} (cannot encode)",
-            message=message,
-            field=name,
-        )
-    if _NATIVE_IS_WIRE:
-        return array.tobytes()  # C order, whatever the array's layout
-    return array.astype(_F8).tobytes()
+_check_values(np.zeros(1), _kernel_args({}))  # compiled, or loaded from numba's cache, at import: not on a message
 
+# The kinds the messages are declared with.
+Space = Annotated[str, _Space()]
+State = Annotated[np.ndarray, _Array("A", check="state")]  # a tool state or frame pose, (n_ambient,)
+Tangent = Annotated[np.ndarray, _Array("T")]  # a tangent vector, (n_tangent,)
+Gain = Annotated[np.ndarray, _Array("T", "T")]  # (n_tangent, n_tangent)
+Covariance = Annotated[np.ndarray, _Array("T", "T", check="spd")]
+Authority = Annotated[np.ndarray, _Array("T", check="unit")]
+Floats = Annotated[np.ndarray, _Array()]  # any length
+FramePoses = Annotated[np.ndarray, _Array("names", "A", check="state")]
+Names = Annotated[list[str], _Names()]
+Text = Annotated[str, _Type(str, "str")]
+Name = Annotated[str, _Type(str, "non-empty str", min_length=1)]
+Flag = Annotated[bool, _Type(bool, "bool")]
+Document = Annotated[bytes, _Type(bytes, "bin", optional=True)]
+BootId = Annotated[
+    str, _Type(str, f"str of at most {MAX_BOOT_ID_LENGTH} characters", max_length=MAX_BOOT_ID_LENGTH, optional=True)
+]
+Version = Annotated[int, _Int(0, _INT64_MAX)]
+SeqOrNone = Annotated[int, _Int(-1, _UINT64_MAX)]  # the seq of another message, -1 if none
+Status = Annotated[int, _Status()]
+Counters = Annotated[dict[str, int], _Counters()]
+Mode = Annotated[str, _Choice(ARM_MODES)]
+HealthStatus = Annotated[str, _Choice(HEALTH_STATUSES)]
+Uptime = Annotated[float, _Float(0.0)]
 
-_packers = threading.local()
-
-
-def _pack(data: dict) -> bytes:
-    """``msgpack.packb(data, use_bin_type=True)`` with one reused packer per thread (building one costs more
-    than packing a small message)."""
-    packer = getattr(_packers, "packer", None)
-    if packer is None:
-        packer = _packers.packer = msgpack.Packer(use_bin_type=True)
-    return packer.pack(data)
-
-
-def _unpack(message: str, payload: Any) -> dict:
-    try:
-        data = msgpack.unpackb(payload, raw=False)
-    except (ValueError, TypeError) as exc:
-        _fail(message, None, "a msgpack map", f"undecodable bytes ({type(exc).__name__}: {exc})")
-    if type(data) is not dict:
-        _fail(message, None, "a msgpack map", _describe(data))
-    return data
+_HEADER: tuple[tuple[str, _Kind], ...] = (("seq", _Int(0, _UINT64_MAX)), ("stamp_ns", _Int(_INT64_MIN, _INT64_MAX)))
+_SCHEMA = Annotated[int, Meta(ge=1, le=SCHEMA_VERSION)]
+_encoder = msgspec.msgpack.Encoder()
+_decode_errors = (msgspec.DecodeError, msgspec.ValidationError, TypeError)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -539,9 +572,13 @@ def _unpack(message: str, payload: Any) -> dict:
 # ----------------------------------------------------------------------------------------------------------
 
 
+@dataclass_transform(eq_default=False, field_specifiers=(field,))
 @dataclass(eq=False)
 class Message:
     """Base of every message: the header fields and the msgpack round trip.
+
+    A subclass declares its fields with the wire kinds of this module; it becomes a dataclass and gets its
+    msgspec decoder.
 
     Parameters
     ----------
@@ -561,6 +598,31 @@ class Message:
     stamp_ns: int = field(default_factory=time.time_ns, kw_only=True)
     schema: int = field(default=SCHEMA_VERSION, kw_only=True)
 
+    _fields: ClassVar[tuple[tuple[str, _Kind], ...]] = ()
+    _arrays: ClassVar[tuple[tuple[str, _Array], ...]] = ()
+    _posts: ClassVar[tuple[tuple[str, _Kind], ...]] = ()
+    _wire_map: ClassVar[Callable[..., dict[str, Any]]]
+    _decoder: ClassVar[msgspec.msgpack.Decoder]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        dataclass(eq=False)(cls)
+        own = inspect.get_annotations(cls)
+        cls._fields = tuple((name, hint.__metadata__[0]) for name, hint in own.items())
+        cls._arrays = tuple((name, kind) for name, kind in cls._fields if isinstance(kind, _Array))
+        cls._wire_map = _wire_map_function(cls)
+        cls._posts = tuple(
+            (name, kind) for name, kind in cls._fields if type(kind).post is not _Kind.post
+        )
+        # The type is a required field, not a msgspec tag: a tag may be missing when one type is decoded.
+        wire = [("type", Literal[cls.__name__]), ("schema", _SCHEMA), *((n, kind.wire) for n, kind in _HEADER)]
+        for f in fields(cls):
+            kind = dict(cls._fields).get(f.name)
+            if kind is not None:
+                wire.append((f.name, kind.wire, f.default) if kind.optional else (f.name, kind.wire))
+        struct = msgspec.defstruct(f"_{cls.__name__}Wire", wire, kw_only=True)
+        cls._decoder = msgspec.msgpack.Decoder(struct)
+
     def encode(self) -> bytes:
         """Serialise to msgpack bytes (header first, then the fields in definition order).
 
@@ -572,15 +634,10 @@ class Message:
         ------
         MessageError
             If an array does not have the shape the message definition gives it.
+        ValueError
+            If ``space`` names no state space.
         """
-        data = {
-            "type": type(self).__name__,
-            "schema": int(self.schema),
-            "seq": int(self.seq),
-            "stamp_ns": int(self.stamp_ns),
-        }
-        self._put_fields(data)
-        return _pack(data)
+        return _encoder.encode(self._wire_map())
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
@@ -602,34 +659,84 @@ class Message:
             If the payload is not msgpack, not a map, of a newer schema, another message type, or if a field
             is missing, of the wrong type, size or range.
         """
+        try:
+            values = msgspec.structs.asdict(cls._decoder.decode(payload))
+        except _decode_errors as exc:
+            cls._explain(payload, exc)
+        del values["type"]
         name = cls.__name__
-        reader = _Reader(name, _unpack(name, payload))
-        schema = reader.data.get("schema", _ABSENT)
-        if type(schema) is not int or schema < 1:
-            reader.fail("schema", f"int in [1, {SCHEMA_VERSION}]", schema)
-        if schema > SCHEMA_VERSION:
-            _fail(
-                name,
-                "schema",
-                f"schema version <= {SCHEMA_VERSION}",
-                f"{schema} (the sender is newer: upgrade this receiver)",
-            )
-        kind = reader.data.get("type", _ABSENT)
-        if kind != name:
-            reader.fail("type", repr(name), kind)
-        header = {
-            "seq": reader.integer("seq", 0, _UINT64_MAX),
-            "stamp_ns": reader.integer("stamp_ns", _INT64_MIN, _INT64_MAX),
-            "schema": schema,
-        }
-        return cls._from_reader(reader, header)
-
-    def _put_fields(self, data: dict) -> None:
-        raise NotImplementedError
+        for key, kind in cls._posts:
+            values[key] = kind.post(name, key, values[key])
+        if cls._arrays:
+            try:
+                info = _space_info(values["space"])
+            except ValueError:
+                _fail(name, "space", _SPACE_EXPECTED, _describe(values["space"]))
+            n_bytes, args, slices, tail, _ = _layout(cls, info, len(values["names"]) if "names" in values else 0)
+            chunks = [values[key] for key, _ in cls._arrays]
+            lengths = [len(chunk) for chunk in chunks]
+            if lengths[:len(n_bytes)] != n_bytes or (tail is not None and lengths[-1] % 8):
+                cls._explain(payload, None)
+            joined = b"".join(chunks)
+            flat = np.frombuffer(bytearray(joined), _F8) if _NATIVE_IS_WIRE else np.frombuffer(joined, _F8) + 0.0
+            if _check_values(flat, args):
+                cls._explain(payload, None)
+            for key, start, stop, shape in slices:
+                values[key] = flat[start:stop] if shape is None else flat[start:stop].reshape(shape)
+            if tail is not None:
+                values[tail] = flat[len(flat) - lengths[-1] // 8:]
+        cls._validate(values)
+        message = object.__new__(cls)
+        message.__dict__ = values
+        return message
 
     @classmethod
-    def _from_reader(cls, reader: _Reader, header: dict) -> Self:
-        raise NotImplementedError
+    def _explain(cls, payload: Any, reason: Exception | None) -> NoReturn:
+        """Raise the :class:`MessageError` that says what is wrong with a payload the fast path refused.
+
+        The checks of the fast path, one field at a time, in Python, on the payload unpacked by msgpack.
+        """
+        name = cls.__name__
+        try:
+            data = msgpack.unpackb(payload, raw=False)
+        except (ValueError, TypeError) as exc:
+            _fail(name, None, "a msgpack map", f"undecodable bytes ({type(exc).__name__}: {exc})")
+        if type(data) is not dict:
+            _fail(name, None, "a msgpack map", _describe(data))
+        schema = data.get("schema", _ABSENT)
+        if type(schema) is not int or schema < 1:
+            _fail(name, "schema", f"int in [1, {SCHEMA_VERSION}]", _describe(schema))
+        if schema > SCHEMA_VERSION:
+            _fail(name, "schema", f"schema version <= {SCHEMA_VERSION}",
+                  f"{schema} (the sender is newer: upgrade this receiver)")
+        if data.get("type", _ABSENT) != name:
+            _fail(name, "type", repr(name), _describe(data.get("type", _ABSENT)))
+        info = (0, 0, -1)
+        for key, kind in (*_HEADER, *cls._fields):
+            value = data.get(key, _ABSENT)
+            if value is _ABSENT and kind.optional:
+                continue
+            if isinstance(kind, _Array):
+                shape = kind.shape_in(info, len(data.get("names", ())))
+                if type(value) is not bytes:
+                    _fail(name, key, f"bin of {_values_text(shape)}", _describe(value))
+                got = _length_error(len(value), shape)
+                if got is not None:
+                    _fail(name, key, _values_text(shape), got)
+                array = np.frombuffer(value, _F8).astype(np.float64)
+                code = _check_values(array, _kernel_args(kind.kernel_args(info, shape or array.shape, 0)))
+                if code:
+                    _fail(name, key, *_explain_values(code, array.reshape(shape or (-1,)), info[2]))
+            else:
+                kind.check(name, key, value)
+                if isinstance(kind, _Space):
+                    info = _space_info(value)
+        cls._validate(data)
+        raise MessageError(f"{name}: expected a valid message, got {reason}", message=name)
+
+    @classmethod
+    def _validate(cls, values: dict) -> None:
+        """Checks across fields, after those of each field."""
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
@@ -646,11 +753,51 @@ class Message:
     __hash__ = None  # type: ignore[assignment]  # mutable, compared by value
 
 
+@functools.lru_cache(maxsize=256)
+def _layout(cls: type[Message], info: tuple[int, int, int], n_names: int) -> tuple:
+    """A message's arrays in one space, ``(n_bytes, args, slices, tail, shapes)``: the byte lengths of the
+    fixed-size arrays, the arguments of :func:`_check_values` on all arrays joined, the ``(name, start, stop,
+    shape)`` of each fixed-size array in the joined values, the name of the array of any length (last) or None,
+    and the shape of each field (False: not an array; None: any length)."""
+    n_bytes, args, slices, tail, offset = [], {}, [], None, 0
+    for key, kind in cls._arrays:
+        shape = kind.shape_in(info, n_names)
+        if shape is None:
+            tail = key
+            continue
+        size = math.prod(shape)
+        args |= kind.kernel_args(info, shape, offset)
+        n_bytes.append(8 * size)
+        slices.append((key, offset, offset + size, shape if len(shape) > 1 else None))
+        offset += size
+    shapes = tuple(kind.shape_in(info, n_names) if isinstance(kind, _Array) else False for _, kind in cls._fields)
+    return n_bytes, _kernel_args(args), tuple(slices), tail, shapes
+
+
+def _wire_map_function(cls: type[Message]) -> Callable[[Message], dict[str, Any]]:
+    """The method that gives a message's msgpack map, header first, generated from its fields (as dataclasses
+    generates ``__init__``): a loop over the fields would cost the encoder most of its time."""
+    namespace: dict[str, Any] = {"_layout": _layout, "_space_info_of": _space_info_of, "_to_bytes": _to_bytes}
+    items = [f"'type': {cls.__name__!r}", "'schema': int(m.schema)", "'seq': int(m.seq)", "'stamp_ns': int(m.stamp_ns)"]
+    for i, (key, kind) in enumerate(cls._fields):
+        if isinstance(kind, _Array):
+            items.append(f"{key!r}: _to_bytes({cls.__name__!r}, {key!r}, m.{key}, shapes[{i}])")
+        elif kind.put is None:
+            items.append(f"{key!r}: m.{key}")
+        else:
+            namespace[f"put_{key}"] = kind.put
+            items.append(f"{key!r}: put_{key}(m.{key})")
+    names = "len(m.names)" if "names" in dict(cls._fields) else "0"
+    shapes = f"    shapes = _layout(cls, _space_info_of(m.space), {names})[4]\n" if cls._arrays else ""
+    namespace["cls"] = cls
+    exec(f"def _wire_map(m):\n{shapes}    return {{{', '.join(items)}}}\n", namespace)
+    return namespace["_wire_map"]
+
+
 def _empty() -> np.ndarray:
     return np.zeros(0)
 
 
-@dataclass(eq=False)
 class OperatorCommand(Message):
     """The operator's Gaussian: where the operator wants the tool, and how firmly.
 
@@ -669,32 +816,13 @@ class OperatorCommand(Message):
         Input device or client name (informative).
     """
 
-    space: str
-    pose: np.ndarray
-    covariance: np.ndarray
-    enabled: bool = True
-    source: str = ""
-
-    def _put_fields(self, data: dict) -> None:
-        n_ambient, n_tangent = space_dims(self.space)
-        name = type(self).__name__
-        data["space"] = self.space
-        data["pose"] = _bin(name, "pose", self.pose, (n_ambient,))
-        data["covariance"] = _bin(name, "covariance", self.covariance, (n_tangent, n_tangent))
-        data["enabled"] = bool(self.enabled)
-        data["source"] = self.source
-
-    @classmethod
-    def _from_reader(cls, r: _Reader, header: dict) -> Self:
-        space, n_ambient, n_tangent = r.space()
-        pose, covariance = r.arrays(("pose", (n_ambient,)), ("covariance", (n_tangent, n_tangent)))
-        if space == "pose":
-            _check_quaternions(r.message, "pose", pose)
-        _check_spd(r.message, "covariance", covariance, r.data["covariance"])
-        return cls(space, pose, covariance, enabled=r.boolean("enabled"), source=r.text("source"), **header)
+    space: Space
+    pose: State
+    covariance: Covariance
+    enabled: Flag = True
+    source: Text = ""
 
 
-@dataclass(eq=False)
 class ArmState(Message):
     """State of the arm's tool.
 
@@ -721,52 +849,17 @@ class ArmState(Message):
         if unknown, and when the field is missing): a receiver that sees it change knows the arm restarted.
     """
 
-    space: str
-    pose: np.ndarray
-    velocity: np.ndarray
-    mode: str = "track"
-    status: int = StatusCode.NO_WARNING
-    status_text: str = ""
-    reference_seq: int = -1
-    joint_positions: np.ndarray = field(default_factory=_empty)
-    boot_id: str = ""
-
-    def _put_fields(self, data: dict) -> None:
-        n_ambient, n_tangent = space_dims(self.space)
-        name = type(self).__name__
-        data["space"] = self.space
-        data["pose"] = _bin(name, "pose", self.pose, (n_ambient,))
-        data["velocity"] = _bin(name, "velocity", self.velocity, (n_tangent,))
-        data["mode"] = self.mode
-        data["status"] = int(self.status)
-        data["status_text"] = self.status_text
-        data["reference_seq"] = int(self.reference_seq)
-        data["joint_positions"] = _bin(name, "joint_positions", self.joint_positions, None)
-        data["boot_id"] = self.boot_id
-
-    @classmethod
-    def _from_reader(cls, r: _Reader, header: dict) -> Self:
-        space, n_ambient, n_tangent = r.space()
-        pose, velocity, joint_positions = r.arrays(
-            ("pose", (n_ambient,)), ("velocity", (n_tangent,)), ("joint_positions", None)
-        )
-        if space == "pose":
-            _check_quaternions(r.message, "pose", pose)
-        return cls(
-            space,
-            pose,
-            velocity,
-            mode=r.choice("mode", ARM_MODES),
-            status=r.status("status"),
-            status_text=r.text("status_text"),
-            reference_seq=r.integer("reference_seq", -1, _UINT64_MAX),
-            joint_positions=joint_positions,
-            boot_id=r.short_text("boot_id", MAX_BOOT_ID_LENGTH) if "boot_id" in r.data else "",
-            **header,
-        )
+    space: Space
+    pose: State
+    velocity: Tangent
+    mode: Mode = "track"
+    status: Status = StatusCode.NO_WARNING
+    status_text: Text = ""
+    reference_seq: SeqOrNone = -1
+    joint_positions: Floats = field(default_factory=_empty)
+    boot_id: BootId = ""
 
 
-@dataclass(eq=False)
 class TaskFrames(Message):
     """Current poses of the task frames (paper eq. 1), e.g. the start and the surface.
 
@@ -780,28 +873,11 @@ class TaskFrames(Message):
         Frame ``j``'s pose in the world frame in row ``j``.
     """
 
-    space: str
-    names: list[str]
-    poses: np.ndarray
-
-    def _put_fields(self, data: dict) -> None:
-        n_ambient, _ = space_dims(self.space)
-        name = type(self).__name__
-        data["space"] = self.space
-        data["names"] = list(self.names)
-        data["poses"] = _bin(name, "poses", self.poses, (len(self.names), n_ambient))
-
-    @classmethod
-    def _from_reader(cls, r: _Reader, header: dict) -> Self:
-        space, n_ambient, _ = r.space()
-        names = r.names("names")
-        poses = r.array("poses", (len(names), n_ambient))
-        if space == "pose":
-            _check_quaternions(r.message, "poses", poses)
-        return cls(space, names, poses, **header)
+    space: Space
+    names: Names
+    poses: FramePoses
 
 
-@dataclass(eq=False)
 class FrameCommand(Message):
     """Request to move one task frame (e.g. the surface) in the simulation.
 
@@ -815,27 +891,11 @@ class FrameCommand(Message):
         New pose of the frame in the world frame.
     """
 
-    space: str
-    name: str
-    pose: np.ndarray
-
-    def _put_fields(self, data: dict) -> None:
-        n_ambient, _ = space_dims(self.space)
-        data["space"] = self.space
-        data["name"] = self.name
-        data["pose"] = _bin(type(self).__name__, "pose", self.pose, (n_ambient,))
-
-    @classmethod
-    def _from_reader(cls, r: _Reader, header: dict) -> Self:
-        space, n_ambient, _ = r.space()
-        name = r.text("name", nonempty=True)
-        pose = r.array("pose", (n_ambient,))
-        if space == "pose":
-            _check_quaternions(r.message, "pose", pose)
-        return cls(space, name, pose, **header)
+    space: Space
+    name: Name
+    pose: State
 
 
-@dataclass(eq=False)
 class ArmModeCommand(Message):
     """Switch the arm's mode.
 
@@ -844,17 +904,9 @@ class ArmModeCommand(Message):
     mode : {"track", "free", "hold"}
     """
 
-    mode: str
-
-    def _put_fields(self, data: dict) -> None:
-        data["mode"] = self.mode
-
-    @classmethod
-    def _from_reader(cls, r: _Reader, header: dict) -> Self:
-        return cls(r.choice("mode", ARM_MODES), **header)
+    mode: Mode
 
 
-@dataclass(eq=False)
 class Reference(Message):
     """The fused reference and its tracking gains, for the arm's controller.
 
@@ -885,59 +937,18 @@ class Reference(Message):
         ``seq`` of the ``ArmState`` used, -1 if none.
     """
 
-    space: str
-    pose: np.ndarray
-    stiffness: np.ndarray
-    damping: np.ndarray
-    authority: np.ndarray
-    model_id: str = ""
-    model_version: int = 0
-    status: int = StatusCode.NO_WARNING
-    command_seq: int = -1
-    state_seq: int = -1
-
-    def _put_fields(self, data: dict) -> None:
-        n_ambient, n_tangent = space_dims(self.space)
-        name = type(self).__name__
-        data["space"] = self.space
-        data["pose"] = _bin(name, "pose", self.pose, (n_ambient,))
-        data["stiffness"] = _bin(name, "stiffness", self.stiffness, (n_tangent, n_tangent))
-        data["damping"] = _bin(name, "damping", self.damping, (n_tangent, n_tangent))
-        data["authority"] = _bin(name, "authority", self.authority, (n_tangent,))
-        data["model_id"] = self.model_id
-        data["model_version"] = int(self.model_version)
-        data["status"] = int(self.status)
-        data["command_seq"] = int(self.command_seq)
-        data["state_seq"] = int(self.state_seq)
-
-    @classmethod
-    def _from_reader(cls, r: _Reader, header: dict) -> Self:
-        space, n_ambient, n_tangent = r.space()
-        pose, stiffness, damping, authority = r.arrays(
-            ("pose", (n_ambient,)),
-            ("stiffness", (n_tangent, n_tangent)),
-            ("damping", (n_tangent, n_tangent)),
-            ("authority", (n_tangent,)),
-        )
-        if space == "pose":
-            _check_quaternions(r.message, "pose", pose)
-        _check_unit_interval(r.message, "authority", authority)
-        return cls(
-            space,
-            pose,
-            stiffness,
-            damping,
-            authority,
-            model_id=r.text("model_id"),
-            model_version=r.integer("model_version", 0, _INT64_MAX),
-            status=r.status("status"),
-            command_seq=r.integer("command_seq", -1, _UINT64_MAX),
-            state_seq=r.integer("state_seq", -1, _UINT64_MAX),
-            **header,
-        )
+    space: Space
+    pose: State
+    stiffness: Gain
+    damping: Gain
+    authority: Authority
+    model_id: Text = ""
+    model_version: Version = 0
+    status: Status = StatusCode.NO_WARNING
+    command_seq: SeqOrNone = -1
+    state_seq: SeqOrNone = -1
 
 
-@dataclass(eq=False)
 class FusionStatus(Message):
     """Status of the assistance-fusion loop.
 
@@ -955,35 +966,13 @@ class FusionStatus(Message):
         Loop counters (ticks, stale commands, rejected messages, ...).
     """
 
-    status: int
-    status_text: str = ""
-    model_id: str = ""
-    model_version: int = 0
-    counters: dict[str, int] = field(default_factory=dict)
-
-    def _put_fields(self, data: dict) -> None:
-        data["status"] = int(self.status)
-        data["status_text"] = self.status_text
-        data["model_id"] = self.model_id
-        data["model_version"] = int(self.model_version)
-        data["counters"] = {str(k): int(v) for k, v in self.counters.items()}
-
-    @classmethod
-    def _from_reader(cls, r: _Reader, header: dict) -> Self:
-        return cls(
-            r.status("status"),
-            status_text=r.text("status_text"),
-            model_id=r.text("model_id"),
-            model_version=r.integer("model_version", 0, _INT64_MAX),
-            counters=r.counters("counters"),
-            **header,
-        )
+    status: Status
+    status_text: Text = ""
+    model_id: Text = ""
+    model_version: Version = 0
+    counters: Counters = field(default_factory=dict)
 
 
-_SHA256_HEX = re.compile(r"[0-9a-fA-F]{64}")
-
-
-@dataclass(eq=False)
 class ActiveModel(Message):
     """Announcement of the active task model: which model, and the digest of its file.
 
@@ -1001,17 +990,18 @@ class ActiveModel(Message):
     sha256 : str, default=""
         Hex SHA-256 of the model file's bytes (64 characters), as model-training gives it; or "".
     document : bytes, default=b""
-        The model file's bytes, or empty. When both are given, decode verifies ``sha256`` against it.
+        The model file's bytes, or empty (also when the field is missing). When both are given, decode verifies
+        ``sha256`` against it.
 
     See Also
     --------
     ActiveModel.from_document : builds one with the hash filled in.
     """
 
-    model_id: str = ""
-    model_version: int = 0
-    sha256: str = ""
-    document: bytes = b""
+    model_id: Text = ""
+    model_version: Version = 0
+    sha256: Text = ""
+    document: Document = b""
 
     @classmethod
     def from_document(cls, model_id: str, model_version: int, document: bytes, **header: int) -> Self:
@@ -1019,33 +1009,21 @@ class ActiveModel(Message):
         sha256 = hashlib.sha256(document).hexdigest() if document else ""
         return cls(model_id, model_version, sha256, bytes(document), **header)
 
-    def _put_fields(self, data: dict) -> None:
-        data["model_id"] = self.model_id
-        data["model_version"] = int(self.model_version)
-        data["sha256"] = self.sha256
-        data["document"] = bytes(self.document)
-
     @classmethod
-    def _from_reader(cls, r: _Reader, header: dict) -> Self:
-        model_id = r.text("model_id")
-        model_version = r.integer("model_version", 0, _INT64_MAX)
-        sha256 = r.text("sha256")
-        document = r.binary("document") if "document" in r.data else b""
-        if sha256 and not _SHA256_HEX.fullmatch(sha256):
-            _fail(r.message, "sha256", "'' or 64 hex digits", _describe(sha256))
-        if sha256 and not model_id:
-            _fail(r.message, "sha256", "'' when model_id is empty (no active model)", _describe(sha256))
-        if sha256 and document and hashlib.sha256(document).hexdigest() != sha256.lower():
-            _fail(
-                r.message,
-                "document",
-                f"bytes whose SHA-256 is {sha256}",
-                f"{len(document)} bytes with SHA-256 {hashlib.sha256(document).hexdigest()}",
-            )
-        return cls(model_id, model_version, sha256, document, **header)
+    def _validate(cls, values: dict) -> None:
+        model_id, sha256, document = values["model_id"], values["sha256"], values.get("document", b"")
+        if not sha256:
+            return
+        if len(sha256) != 64 or not all(c in "0123456789abcdefABCDEF" for c in sha256):
+            _fail(cls.__name__, "sha256", "'' or 64 hex digits", _describe(sha256))
+        if not model_id:
+            _fail(cls.__name__, "sha256", "'' when model_id is empty (no active model)", _describe(sha256))
+        digest = hashlib.sha256(document).hexdigest()
+        if document and digest != sha256.lower():
+            _fail(cls.__name__, "document", f"bytes whose SHA-256 is {sha256}",
+                  f"{len(document)} bytes with SHA-256 {digest}")
 
 
-@dataclass(eq=False)
 class Health(Message):
     """A service's answer to a health query.
 
@@ -1062,29 +1040,11 @@ class Health(Message):
         Service counters.
     """
 
-    service: str
-    status: str = "ok"
-    detail: str = ""
-    uptime_s: float = 0.0
-    counters: dict[str, int] = field(default_factory=dict)
-
-    def _put_fields(self, data: dict) -> None:
-        data["service"] = self.service
-        data["status"] = self.status
-        data["detail"] = self.detail
-        data["uptime_s"] = float(self.uptime_s)
-        data["counters"] = {str(k): int(v) for k, v in self.counters.items()}
-
-    @classmethod
-    def _from_reader(cls, r: _Reader, header: dict) -> Self:
-        return cls(
-            r.text("service", nonempty=True),
-            status=r.choice("status", HEALTH_STATUSES),
-            detail=r.text("detail"),
-            uptime_s=r.number("uptime_s", 0.0),
-            counters=r.counters("counters"),
-            **header,
-        )
+    service: Name
+    status: HealthStatus = "ok"
+    detail: Text = ""
+    uptime_s: Uptime = 0.0
+    counters: Counters = field(default_factory=dict)
 
 
 #: Every message class, in the order of ``docs/protocol.md``.

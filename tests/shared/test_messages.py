@@ -559,7 +559,7 @@ MALFORMED = [
         "OperatorCommand",
         "pose",
         _set("space", "sphere"),
-        r"OperatorCommand\.space: expected 'planar', 'pose' or 'euclidean-<n>' with 1 <= n <= 1024, got str 'sphere'",
+        r"OperatorCommand\.space: expected 'planar', 'pose' or 'euclidean-<n>' with 1 <= n <= 32, got str 'sphere'",
     ),  # unknown space
     (
         "OperatorCommand",
@@ -570,8 +570,8 @@ MALFORMED = [
     (
         "OperatorCommand",
         "pose",
-        _set("space", "euclidean-1025"),
-        r"OperatorCommand\.space: expected .*, got str 'euclidean-1025'",
+        _set("space", "euclidean-33"),
+        r"OperatorCommand\.space: expected .*, got str 'euclidean-33'",
     ),  # too many dimensions
     (
         "OperatorCommand",
@@ -875,7 +875,7 @@ def test_a_failed_encode_leaves_the_next_one_intact(rng):
     message = build("OperatorCommand", "planar", rng)
     expected = msgpack.packb(payload_map(message), use_bin_type=True)
     broken = OperatorCommand("planar", message.pose, message.covariance, source=object())  # type: ignore[arg-type]
-    with pytest.raises(TypeError, match="can not serialize 'object' object"):
+    with pytest.raises(TypeError, match="Encoding objects of type object is unsupported"):
         broken.encode()
     assert message.encode() == expected
 
@@ -976,7 +976,7 @@ def test_scale_of_the_covariance_does_not_matter():
         ("pose", (7, 6)),  # p, quaternion
         ("euclidean-1", (1, 1)),  # smallest
         ("euclidean-19", (19, 19)),  # Baxter's joint space
-        ("euclidean-1024", (1024, 1024)),  # largest
+        ("euclidean-32", (32, 32)),  # largest (MAX_EUCLIDEAN_DIM)
     ],
 )
 def test_space_dims(space, dims):
@@ -987,7 +987,7 @@ def test_space_dims(space, dims):
     ("space", "got"),
     [
         ("euclidean-0", "'euclidean-0'"),  # no dimension
-        ("euclidean-1025", "'euclidean-1025'"),  # above the limit
+        ("euclidean-33", "'euclidean-33'"),  # above the limit
         ("euclidean--3", "'euclidean--3'"),  # negative
         ("euclidean-", "'euclidean-'"),  # no number
         ("Pose", "'Pose'"),  # case matters
@@ -997,7 +997,7 @@ def test_space_dims(space, dims):
 )
 def test_space_dims_rejects(space, got):
     with pytest.raises(
-        ValueError, match=rf"state space: expected 'planar', 'pose' or 'euclidean-<n>' with 1 <= n <= 1024, got {got}"
+        ValueError, match=rf"state space: expected 'planar', 'pose' or 'euclidean-<n>' with 1 <= n <= 32, got {got}"
     ):
         space_dims(space)
 
