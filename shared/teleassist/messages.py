@@ -600,8 +600,6 @@ class Message:
 
     _fields: ClassVar[tuple[tuple[str, _Kind], ...]] = ()
     _arrays: ClassVar[tuple[tuple[str, _Array], ...]] = ()
-    _posts: ClassVar[tuple[tuple[str, _Kind], ...]] = ()
-    _wire_map: ClassVar[Callable[..., dict[str, Any]]]
     _decoder: ClassVar[msgspec.msgpack.Decoder]
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
@@ -610,10 +608,6 @@ class Message:
         own = inspect.get_annotations(cls)
         cls._fields = tuple((name, hint.__metadata__[0]) for name, hint in own.items())
         cls._arrays = tuple((name, kind) for name, kind in cls._fields if isinstance(kind, _Array))
-        cls._wire_map = _wire_map_function(cls)
-        cls._posts = tuple(
-            (name, kind) for name, kind in cls._fields if type(kind).post is not _Kind.post
-        )
         # The type is a required field, not a msgspec tag: a tag may be missing when one type is decoded.
         wire = [("type", Literal[cls.__name__]), ("schema", _SCHEMA), *((n, kind.wire) for n, kind in _HEADER)]
         for f in fields(cls):
@@ -622,6 +616,7 @@ class Message:
                 wire.append((f.name, kind.wire, f.default) if kind.optional else (f.name, kind.wire))
         struct = msgspec.defstruct(f"_{cls.__name__}Wire", wire, kw_only=True)
         cls._decoder = msgspec.msgpack.Decoder(struct)
+        _generate_codec(cls)
 
     def encode(self) -> bytes:
         """Serialise to msgpack bytes (header first, then the fields in definition order).
@@ -637,7 +632,7 @@ class Message:
         ValueError
             If ``space`` names no state space.
         """
-        return _encoder.encode(self._wire_map())
+        raise NotImplementedError  # each message class has its own, made by _generate_codec
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
@@ -659,36 +654,7 @@ class Message:
             If the payload is not msgpack, not a map, of a newer schema, another message type, or if a field
             is missing, of the wrong type, size or range.
         """
-        try:
-            values = msgspec.structs.asdict(cls._decoder.decode(payload))
-        except _decode_errors as exc:
-            cls._explain(payload, exc)
-        del values["type"]
-        name = cls.__name__
-        for key, kind in cls._posts:
-            values[key] = kind.post(name, key, values[key])
-        if cls._arrays:
-            try:
-                info = _space_info(values["space"])
-            except ValueError:
-                _fail(name, "space", _SPACE_EXPECTED, _describe(values["space"]))
-            n_bytes, args, slices, tail, _ = _layout(cls, info, len(values["names"]) if "names" in values else 0)
-            chunks = [values[key] for key, _ in cls._arrays]
-            lengths = [len(chunk) for chunk in chunks]
-            if lengths[:len(n_bytes)] != n_bytes or (tail is not None and lengths[-1] % 8):
-                cls._explain(payload, None)
-            joined = b"".join(chunks)
-            flat = np.frombuffer(bytearray(joined), _F8) if _NATIVE_IS_WIRE else np.frombuffer(joined, _F8) + 0.0
-            if _check_values(flat, args):
-                cls._explain(payload, None)
-            for key, start, stop, shape in slices:
-                values[key] = flat[start:stop] if shape is None else flat[start:stop].reshape(shape)
-            if tail is not None:
-                values[tail] = flat[len(flat) - lengths[-1] // 8:]
-        cls._validate(values)
-        message = object.__new__(cls)
-        message.__dict__ = values
-        return message
+        raise NotImplementedError  # each message class has its own, made by _generate_codec
 
     @classmethod
     def _explain(cls, payload: Any, reason: Exception | None) -> NoReturn:
@@ -754,44 +720,98 @@ class Message:
 
 
 @functools.lru_cache(maxsize=256)
-def _layout(cls: type[Message], info: tuple[int, int, int], n_names: int) -> tuple:
-    """A message's arrays in one space, ``(n_bytes, args, slices, tail, shapes)``: the byte lengths of the
-    fixed-size arrays, the arguments of :func:`_check_values` on all arrays joined, the ``(name, start, stop,
-    shape)`` of each fixed-size array in the joined values, the name of the array of any length (last) or None,
-    and the shape of each field (False: not an array; None: any length)."""
-    n_bytes, args, slices, tail, offset = [], {}, [], None, 0
-    for key, kind in cls._arrays:
+def _layout(cls: type[Message], space: str, n_names: int) -> tuple:
+    """A message's arrays in one space, ``(n_bytes, args, starts, stops, shapes)``: the byte length of each
+    fixed-size array, the arguments of :func:`_check_values` on all arrays joined, where each array starts and
+    stops in the joined values, and each array's shape (None: any length, the last array)."""
+    info = _space_info_of(space)
+    n_bytes, args, starts, stops, shapes, offset = [], {}, [], [], [], 0
+    for _, kind in cls._arrays:
         shape = kind.shape_in(info, n_names)
-        if shape is None:
-            tail = key
-            continue
-        size = math.prod(shape)
-        args |= kind.kernel_args(info, shape, offset)
-        n_bytes.append(8 * size)
-        slices.append((key, offset, offset + size, shape if len(shape) > 1 else None))
-        offset += size
-    shapes = tuple(kind.shape_in(info, n_names) if isinstance(kind, _Array) else False for _, kind in cls._fields)
-    return n_bytes, _kernel_args(args), tuple(slices), tail, shapes
+        starts.append(offset)
+        shapes.append(shape)
+        if shape is not None:
+            args |= kind.kernel_args(info, shape, offset)
+            n_bytes.append(8 * math.prod(shape))
+            offset += math.prod(shape)
+        stops.append(offset)
+    return tuple(n_bytes), _kernel_args(args), tuple(starts), tuple(stops), tuple(shapes)
 
 
-def _wire_map_function(cls: type[Message]) -> Callable[[Message], dict[str, Any]]:
-    """The method that gives a message's msgpack map, header first, generated from its fields (as dataclasses
-    generates ``__init__``): a loop over the fields would cost the encoder most of its time."""
-    namespace: dict[str, Any] = {"_layout": _layout, "_space_info_of": _space_info_of, "_to_bytes": _to_bytes}
-    items = [f"'type': {cls.__name__!r}", "'schema': int(m.schema)", "'seq': int(m.seq)", "'stamp_ns': int(m.stamp_ns)"]
-    for i, (key, kind) in enumerate(cls._fields):
-        if isinstance(kind, _Array):
-            items.append(f"{key!r}: _to_bytes({cls.__name__!r}, {key!r}, m.{key}, shapes[{i}])")
-        elif kind.put is None:
-            items.append(f"{key!r}: m.{key}")
+def _generate_codec(cls: type[Message]) -> None:
+    """Give a message class its ``encode`` and ``decode``, generated from its fields as dataclasses generates
+    ``__init__``: straight-line code, where a loop over the fields would cost most of the time of a message.
+
+    ``encode`` builds the map, header first, and lets msgspec pack it. ``decode`` lets msgspec check every type
+    and range, then checks the array lengths, joins the arrays, checks their values in one :func:`_check_values`
+    call and cuts them apart; anything refused goes to :meth:`Message._explain` for the error text.
+    """
+    ns = {"cls": cls, "NAME": cls.__name__, "np": np, "_ndarray": np.ndarray, "_F8": _F8, "_FLOAT64": _FLOAT64}
+    ns |= {"_layout": _layout, "_to_bytes": _to_bytes}
+    ns |= {"_encode": _encoder.encode, "_wire": cls._decoder.decode, "_asdict": msgspec.structs.asdict}
+    ns |= {"_decode_errors": _decode_errors, "_check_values": _check_values, "_status": _STATUS_BY_VALUE}
+    ns |= {"_fail": _fail, "_describe": _describe, "_SPACE_EXPECTED": _SPACE_EXPECTED}
+    keys = dict(cls._fields)
+    n_names, n_rows = ("len(m.names)", "len(values['names'])") if "names" in keys else ("0", "0")
+    items = ["'type': NAME", "'schema': int(m.schema)", "'seq': int(m.seq)", "'stamp_ns': int(m.stamp_ns)"]
+    post, arrays = [], [key for key, _ in cls._arrays]
+    for key, kind in cls._fields:
+        if key in arrays:
+            j, fixed = arrays.index(key), kind.shape is not None
+            call = f"_to_bytes(NAME, {key!r}, m.{key}, shapes[{j}])"
+            if fixed and _NATIVE_IS_WIRE:  # the usual case inline: a float64 array of the right shape
+                call = (f"(v.tobytes() if type(v := m.{key}) is _ndarray and v.dtype is _FLOAT64 "
+                        f"and v.shape == shapes[{j}] else {call})")
+            items.append(f"{key!r}: {call}")
         else:
-            namespace[f"put_{key}"] = kind.put
-            items.append(f"{key!r}: put_{key}(m.{key})")
-    names = "len(m.names)" if "names" in dict(cls._fields) else "0"
-    shapes = f"    shapes = _layout(cls, _space_info_of(m.space), {names})[4]\n" if cls._arrays else ""
-    namespace["cls"] = cls
-    exec(f"def _wire_map(m):\n{shapes}    return {{{', '.join(items)}}}\n", namespace)
-    return namespace["_wire_map"]
+            items.append(f"{key!r}: m.{key}" if kind.put is None else f"{key!r}: put_{key}(m.{key})")
+            ns[f"put_{key}"] = kind.put
+        if isinstance(kind, _Status):
+            post.append(f"    values[{key!r}] = _status.get(values[{key!r}], values[{key!r}])")
+        elif type(kind).post is not _Kind.post:
+            ns[f"post_{key}"] = kind.post
+            post.append(f"    values[{key!r}] = post_{key}(NAME, {key!r}, values[{key!r}])")
+    shapes = f"    shapes = _layout(cls, m.space, {n_names})[4]\n" if arrays else ""
+    encode = f"def encode(m):\n{shapes}    return _encode({{{', '.join(items)}}})\n"
+    lines = [
+        "def decode(cls, payload):",
+        "    try:",
+        "        values = _asdict(_wire(payload))",
+        "    except _decode_errors as exc:",
+        "        cls._explain(payload, exc)",
+        "    del values['type']",
+        *post,
+    ]
+    if arrays:
+        chunks = [f"a{j}" for j in range(len(arrays))]
+        fixed = [f"len(a{j}) != n_bytes[{j}]" for j, (_, kind) in enumerate(cls._arrays) if kind.shape is not None]
+        if cls._arrays[-1][1].shape is None:
+            fixed.append(f"len(a{len(arrays) - 1}) % 8")
+        joined = " + ".join(chunks) if len(chunks) <= 2 else f"b''.join(({', '.join(chunks)}))"
+        flat = f"np.frombuffer(bytearray({joined}), _F8)" if _NATIVE_IS_WIRE else f"np.frombuffer({joined}, _F8) + 0.0"
+        lines += [
+            "    try:",
+            f"        n_bytes, args, starts, stops, shapes = _layout(cls, values['space'], {n_rows})",
+            "    except ValueError:",
+            "        _fail(NAME, 'space', _SPACE_EXPECTED, _describe(values['space']))",
+            *(f"    a{j} = values[{key!r}]" for j, key in enumerate(arrays)),
+            f"    if {' or '.join(fixed)}:",
+            "        cls._explain(payload, None)",
+            f"    flat = {flat}",
+            "    if _check_values(flat, args):",
+            "        cls._explain(payload, None)",
+        ]
+        for j, (key, kind) in enumerate(cls._arrays):
+            cut_ = f"flat[starts[{j}]:]" if kind.shape is None else f"flat[starts[{j}]:stops[{j}]]"
+            reshape = f".reshape(shapes[{j}])" if len(kind.shape or ()) > 1 else ""
+            lines.append(f"    values[{key!r}] = {cut_}{reshape}")
+    if cls._validate.__func__ is not Message._validate.__func__:
+        lines.append("    cls._validate(values)")
+    lines += ["    message = object.__new__(cls)", "    message.__dict__ = values", "    return message"]
+    exec(encode + "\n".join(lines) + "\n", ns)
+    ns["encode"].__doc__, ns["decode"].__doc__ = Message.encode.__doc__, Message.decode.__doc__
+    cls.encode, cls.decode = ns["encode"], classmethod(ns["decode"])
+    cls._source = encode + "\n".join(lines)  # for reading: print(Reference._source)
 
 
 def _empty() -> np.ndarray:
