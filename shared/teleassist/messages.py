@@ -309,8 +309,9 @@ def _explain_values(code: int, array: np.ndarray, q_start: int) -> tuple[str, st
         index = tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])
         return "finite values", f"{array[index]} at index {index}"
     if code == _NOT_UNIT:
-        norms = np.linalg.norm(array.reshape(-1, array.shape[-1])[:, q_start:q_start + 4], axis=1)
-        i = int(np.argmax(np.abs(norms - 1.0) > _QUATERNION_NORMALISE_TOL))
+        rows = array.reshape(-1, array.shape[-1])[:, q_start:q_start + 4].tolist()
+        norms = [math.sqrt(sum(v * v for v in row)) for row in rows]  # as the kernel adds them
+        i = next(i for i, norm in enumerate(norms) if abs(norm - 1.0) > _QUATERNION_NORMALISE_TOL)
         return (
             f"a unit quaternion (w, x, y, z) at indices {q_start}:{q_start + 4} "
             f"(|norm - 1| <= {_QUATERNION_NORMALISE_TOL})",

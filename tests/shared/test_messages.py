@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 from teleassist.messages import (
+    ARM_MODES,
+    HEALTH_STATUSES,
     MAX_SEQ_JUMP,
     MESSAGE_TYPES,
     SCHEMA_VERSION,
@@ -1136,3 +1138,124 @@ def test_arm_state_boot_id_is_optional_and_bounded():
     data["boot_id"] = "a" * 65
     with pytest.raises(MessageError, match=r"ArmState\.boot_id: expected str of at most 64 characters"):
         ArmState.decode(msgpack.packb(data))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Properties over random messages: round trips, msgpack's own bytes, every invalid field refused by name
+# ------------------------------------------------------------------------------------------------------------
+
+TEXTS = ("", "a", "spacemouse", "é" * 40, "x" * 300, "日本語", "\x00")
+INTS = (0, 1, 127, 128, 255, 256, 2**16, 2**32, 2**63 - 1)
+
+
+def pick(rng, values):
+    return values[int(rng.integers(len(values)))]  # not rng.choice, which would make 2**64 - 1 a float
+
+
+def random_message(cls, rng):
+    """A valid ``cls`` with random content: a random space (up to the largest), texts, ints at the range edges."""
+    space = pick(rng, ["planar", "pose", f"euclidean-{int(rng.integers(1, 33))}"])
+    n_tangent = space_dims(space)[1]
+    text = lambda: pick(rng, TEXTS)  # noqa: E731
+    count = lambda: pick(rng, INTS) * pick(rng, [1, -1])  # noqa: E731
+    seq_or_none = lambda: pick(rng, [-1, 2**64 - 1, *INTS])  # noqa: E731
+    header = {"seq": pick(rng, [2**64 - 1, *INTS]), "stamp_ns": pick(rng, [-(2**63), 2**63 - 1, *INTS])}
+    status = pick(rng, [*StatusCode, 4242])
+    counters = {f"c{i}": count() for i in range(int(rng.integers(0, 5)))}
+    if cls is OperatorCommand:
+        return cls(space, random_state(space, rng), random_spd(n_tangent, rng), enabled=bool(rng.integers(2)),
+                   source=text(), **header)
+    if cls is ArmState:
+        return cls(space, random_state(space, rng), rng.normal(size=n_tangent), mode=pick(rng, ARM_MODES),
+                   status=status, status_text=text(), reference_seq=seq_or_none(),
+                   joint_positions=rng.normal(size=int(rng.integers(0, 20))), boot_id=text()[:64], **header)
+    if cls is TaskFrames:
+        n_frames = int(rng.integers(1, 5))
+        return cls(space, [f"frame-{i}" for i in range(n_frames)], random_state(space, rng, n_rows=n_frames),
+                   **header)
+    if cls is FrameCommand:
+        return cls(space, text() or "surface", random_state(space, rng), **header)
+    if cls is ArmModeCommand:
+        return cls(pick(rng, ARM_MODES), **header)
+    if cls is Reference:
+        return cls(space, random_state(space, rng), rng.normal(size=(n_tangent, n_tangent)),
+                   rng.normal(size=(n_tangent, n_tangent)), rng.uniform(size=n_tangent), model_id=text(),
+                   model_version=pick(rng, INTS), status=status, command_seq=seq_or_none(),
+                   state_seq=seq_or_none(), **header)
+    if cls is FusionStatus:
+        return cls(status, text(), text(), pick(rng, INTS), counters, **header)
+    if cls is ActiveModel:
+        return cls.from_document(text() or "m", pick(rng, INTS), rng.bytes(int(rng.integers(0, 300))), **header)
+    if cls is Health:
+        return cls(text() or "arm-simulation", pick(rng, HEALTH_STATUSES), text(), float(rng.uniform(0, 1e6)),
+                   counters, **header)
+    raise AssertionError(cls)
+
+
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda cls: cls.__name__)
+def test_random_messages_round_trip_in_msgpacks_own_bytes(cls, rng):
+    for _ in range(200):
+        message = random_message(cls, rng)
+        payload = message.encode()
+        decoded = cls.decode(payload)
+        assert decoded == message
+        assert decoded.encode() == payload
+        # The bytes are those msgpack-python writes for the same map (the encoder before msgspec, and the format
+        # of docs/protocol.md): integers in their smallest width, floats as float64, bin for bytes.
+        assert msgpack.packb(msgpack.unpackb(payload, raw=False), use_bin_type=True) == payload
+
+
+# Wire values of every msgpack type; a field refuses all those not of its own type, and every bin field refuses
+# 12 bytes (no whole number of float64 values; not the document its hash names).
+WRONG_VALUES = (None, True, 7, -1, 1.5, "text", b"\x00" * 12, [1.0], {"k": 1})
+
+
+def _accepts_type(original, value):
+    """Whether ``value`` is of the wire type of the field that holds ``original`` (a float field takes ints)."""
+    if type(original) is float:
+        return type(value) in (float, int)
+    return type(value) is type(original)
+
+
+@pytest.mark.parametrize(("name", "space"), ALL_CASES)
+def test_every_field_refuses_every_other_type_by_name(name, space, rng):
+    message = build(name, space, rng)
+    for key, original in payload_map(message).items():
+        for value in WRONG_VALUES:
+            if _accepts_type(original, value) and type(value) is not bytes:
+                continue
+            data = payload_map(message)
+            data[key] = value
+            with pytest.raises(MessageError) as info:
+                type(message).decode(repack(data))
+            assert (info.value.message, info.value.field) == (name, key), (key, value, str(info.value))
+            assert re.fullmatch(rf"{name}\.{key}: expected .+, got .+", str(info.value)), str(info.value)
+
+
+@pytest.mark.parametrize(("name", "space"), ALL_CASES)
+def test_every_required_field_is_named_when_missing(name, space, rng):
+    message = build(name, space, rng)
+    optional = {"boot_id", "document"}  # added after schema 1: a missing one takes its default
+    for key in payload_map(message):
+        data = payload_map(message)
+        del data[key]
+        if key in optional:
+            assert type(message).decode(repack(data)) is not None
+            continue
+        with pytest.raises(MessageError, match=rf"^{name}\.{key}: expected .+, got nothing \(missing field\)$"):
+            type(message).decode(repack(data))
+
+
+def test_fuzzed_payloads_are_decoded_or_refused_with_a_field(rng):
+    # Random corruptions of valid payloads: each is either a valid message or refused by a MessageError that names
+    # the message, and a field unless the payload as a whole is broken; never the fast path's bare refusal.
+    for _ in range(3000):
+        message = build(str(rng.choice([n for n, _ in ALL_CASES])), str(rng.choice(SPACES)), rng)
+        payload = bytearray(message.encode())
+        for _ in range(int(rng.integers(1, 4))):
+            payload[int(rng.integers(len(payload)))] = int(rng.integers(256))
+        try:
+            type(message).decode(bytes(payload))
+        except MessageError as exc:
+            assert exc.message == type(message).__name__
+            assert "expected a valid message" not in str(exc), str(exc)
