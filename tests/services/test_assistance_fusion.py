@@ -608,8 +608,8 @@ def test_forged_announcements_and_bad_commands_are_counted_and_the_model_stays(f
     garbage = publisher_reliable(h.session, h.keys.operator_command)
     garbage.put(b"\xc1")  # never valid msgpack
     garbage.put(Reference("planar", np.zeros(3), np.eye(3), np.eye(3), np.zeros(3)).encode())  # the wrong message
-    big = 100  # a state space larger than any task model's
-    garbage.put(OperatorCommand(f"euclidean-{big}", np.zeros(big), np.eye(big)).encode())
+    big = OperatorCommand("euclidean-1", np.zeros(1), np.eye(1)).encode()  # then a space larger than any model's,
+    garbage.put(big.replace(b"\xabeuclidean-1", b"\xadeuclidean-100"))  # by hand: encode refuses it too
     late = dataclasses.replace(command([0.9, 0.9, 0.0]), seq=h.feeder.last_seq("command") - 3)  # out of order
     garbage.put(late.encode())
     h.status(lambda s: s.counters["commands_rejected"] == 3, "three rejected commands")
