@@ -79,6 +79,7 @@ from teleassist.messages import (
 from teleassist.model_file import TaskModel, task_model_to_json
 from teleassist.spaces import PLANAR, POSE, StateSpace
 from teleassist.synthetic import planar_ndt_demonstrations, pose_ndt_demonstrations
+from teleassist.timing import poll_until
 from teleassist.tpgmm import TPGMM
 from teleassist.transport import (
     ZenohOptions,
@@ -152,17 +153,6 @@ def stop_child(group: ProcessGroup, name: str) -> None:
             group.processes.remove(process)
 
 
-def wait_until(predicate: Callable[[], object], what: str, timeout_s: float = WAIT_S) -> object:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"timed out after {timeout_s:.0f} s waiting for {what}")
-        time.sleep(0.01)
-
-
 def health(session: zenoh.Session, keys: Keys, service: str) -> Health | None:
     return query_latest(session, keys.health(service), Health, timeout_s=1.0)
 
@@ -174,7 +164,7 @@ def wait_healthy(session: zenoh.Session, keys: Keys, service: str, group: Proces
             raise RuntimeError(f"{dead[0].name} exited with {dead[0].popen.returncode}:\n{group.tail(dead[0])}")
         return health(session, keys, service)
 
-    return wait_until(answer, f"{service}'s health reply", START_TIMEOUT_S)  # type: ignore[return-value]
+    return poll_until(answer, START_TIMEOUT_S, f"{service}'s health reply")  # type: ignore[return-value]
 
 
 def paced_put(publisher: zenoh.Publisher, payloads: Callable[[int], bytes], n: int,
@@ -359,7 +349,7 @@ def raw_round_trips(
             PING.pack_into(buffer, 0, i, time.time_ns(), pong_size)
             return bytes(buffer)
 
-        wait_until(lambda: publisher.matching_status.matching, "the echo's subscriber")
+        poll_until(lambda: publisher.matching_status.matching, WAIT_S, "the echo's subscriber")
         n_warm = 300
         for _ in range(50):  # until the echo's replies come through
             paced_put(publisher, ping, n_warm)
@@ -446,11 +436,11 @@ def activate(api_url: str, token: str, keys: Keys, task: TaskModel, statuses: li
         except httpx.HTTPError:
             return False
 
-    wait_until(up, "model-training's REST API")
+    poll_until(up, WAIT_S, "model-training's REST API")
     response = httpx.put(f"{api_url}/api/v1/robots/{keys.namespace}/active-model", timeout=10.0,
                          headers={"Authorization": f"Bearer {token}"}, json={"model_id": task.model_id})
     response.raise_for_status()
-    wait_until(lambda: any(s.model_id == task.model_id for s in statuses[-3:]), f"{task.model_id} to be active")
+    poll_until(lambda: any(s.model_id == task.model_id for s in statuses[-3:]), WAIT_S, f"{task.model_id} to be active")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -511,8 +501,8 @@ def services_run(
     subscribers = [references.subscribe(session, keys.reference), states.subscribe(session, keys.arm_state)]
     publisher = publisher_latest(session, keys.operator_command)
     try:
-        wait_until(lambda: publisher.matching_status.matching, "the fusion's command subscriber")
-        first = wait_until(lambda: states.items, "an arm state", START_TIMEOUT_S)[-1]  # type: ignore[index]
+        poll_until(lambda: publisher.matching_status.matching, WAIT_S, "the fusion's command subscriber")
+        first = poll_until(lambda: states.items, START_TIMEOUT_S, "an arm state")[-1]  # type: ignore[index]
         start_pose = ArmState.decode(first[2]).pose
         n_warm = 500
         warm = command_payloads(space, start_pose, n_warm, first_seq)

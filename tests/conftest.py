@@ -1,15 +1,8 @@
-"""Shared fixtures.
-
-- ``rng``: ``np.random.default_rng(0)``.
-- ``free_port``: a free TCP port on 127.0.0.1; ``free_port_factory()`` gives as many distinct ones as needed.
-- ``zenoh_config_factory(listen=(port, ...), connect=(port, ...), mode="peer")``: an isolated ``zenoh.Config``
-  (multicast scouting off, no scouting delay, explicit ``tcp/127.0.0.1:<port>`` endpoints only).
-- ``zenoh_session_factory(...)``: same arguments, opens the session and closes it at teardown.
-- ``zenoh_pair``: two connected peer sessions ``(listener, connector)`` on a fresh port.
-- ``listening_ports(pid)``: the TCP ports a process listens on, read from /proc.
-
-The configurations are built here with plain dictionaries, independently of ``teleassist.transport``, which
-has its own tests.
+"""Shared fixtures: ``rng`` (seeded), ``free_port`` / ``free_port_factory()``, ``zenoh_config_factory(listen,
+connect, mode)`` / ``zenoh_session_factory`` / ``zenoh_pair`` (isolated peers: explicit ``tcp/127.0.0.1:<port>``
+endpoints, no multicast, no scouting delay), ``listening_ports(pid)`` (read from /proc). Test modules take
+``poll_until`` (:func:`teleassist.timing.poll_until`) from here. The Zenoh configurations are plain dictionaries,
+independent of ``teleassist.transport``, which has its own tests.
 """
 
 from __future__ import annotations
@@ -17,13 +10,16 @@ from __future__ import annotations
 import json
 import os
 import socket
-import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
+
+from teleassist.timing import poll_until
+
+__all__ = ["poll_until"]
 
 CONNECT_TIMEOUT_S = 5.0
 
@@ -81,15 +77,9 @@ def zenoh_config_factory() -> Callable[..., zenoh.Config]:
 
 
 def wait_connected(session: zenoh.Session, n_remote: int = 1, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
-    """Wait until ``session`` has at least ``n_remote`` peers or routers; fail the test otherwise."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        n = len(session.info.peers_zid()) + len(session.info.routers_zid())
-        if n >= n_remote:
-            return
-        if time.monotonic() > deadline:
-            pytest.fail(f"Zenoh session connected to {n} remote(s) after {timeout_s} s, expected {n_remote}")
-        time.sleep(0.005)
+    """Wait until ``session`` has at least ``n_remote`` peers or routers; raise TimeoutError otherwise."""
+    poll_until(lambda: len(session.info.peers_zid()) + len(session.info.routers_zid()) >= n_remote, timeout_s,
+               f"the Zenoh session to connect to {n_remote} remote(s)", interval_s=0.005)
 
 
 @pytest.fixture

@@ -21,6 +21,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from conftest import poll_until
 
 from services.arm_simulation.__main__ import build_parser, config_from_args, parse_args
 from services.arm_simulation.service import (
@@ -64,17 +65,6 @@ except ImportError:  # the Baxter robot (Pinocchio, example-robot-data) is optio
 
 K_TRACK = 100.0 * np.eye(3)  # 1/s^2, critically damped with D_TRACK (omega = 10 rad/s)
 D_TRACK = 20.0 * np.eye(3)  # 1/s
-
-
-def wait_until(condition: Callable[[], object], what: str, timeout_s: float = WAIT_S):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.002)
 
 
 class Collector:
@@ -122,7 +112,7 @@ class Collector:
             position += len(new)
             return None
 
-        return wait_until(find, what, timeout_s)
+        return poll_until(find, timeout_s, what)
 
     def collect(self, duration_s: float) -> list:
         """The messages received during the next ``duration_s`` of wall time."""
@@ -171,7 +161,7 @@ class Harness:
             counters = self.health().counters
             return counters.get(name) == value
 
-        wait_until(reached, f"health counter {name} == {value} (last counters {counters})")
+        poll_until(reached, WAIT_S, f"health counter {name} == {value} (last counters {counters})")
         return counters
 
     def send_mode(self, mode: str) -> None:
@@ -712,7 +702,7 @@ def test_a_loop_that_cannot_keep_up_skips_ahead_and_counts_overruns(start_arm):
     # 500 kHz leaves 2 us per tick, less than one step costs here: catching up never ends, so the loop falls
     # behind by more than OVERRUN_PERIODS, skips ahead, and keeps publishing.
     arm = start_arm(rate_hz=500_000.0, state_rate_hz=1000.0)
-    counters = wait_until(lambda: (c := arm.health().counters)["overruns"] > 0 and c, "an overrun")
+    counters = poll_until(lambda: (c := arm.health().counters)["overruns"] > 0 and c, WAIT_S, "an overrun")
     assert counters["skipped_ticks"] >= OVERRUN_PERIODS * counters["overruns"], counters
     health = arm.health()
     assert health.status == "degraded" and "the loop fell behind less than 5 s ago" in health.detail
@@ -757,7 +747,7 @@ def test_python_dash_m_serves_until_sigterm(zenoh_session_factory, free_port):
     try:
         state = states.wait_for(lambda s: True, "a state from the subprocess", START_S, start=0)
         assert state.space == "planar" and state.status == StatusCode.HOLDING
-        wait_until(lambda: zenoh.SampleKind.PUT in alive, "the service's liveliness token")
+        poll_until(lambda: zenoh.SampleKind.PUT in alive, WAIT_S, "the service's liveliness token")
         process.send_signal(signal.SIGTERM)
         _, stderr = process.communicate(timeout=WAIT_S)
     finally:
@@ -765,7 +755,7 @@ def test_python_dash_m_serves_until_sigterm(zenoh_session_factory, free_port):
             process.kill()
             process.communicate()
     assert process.returncode == 0, stderr
-    wait_until(lambda: zenoh.SampleKind.DELETE in alive, "the liveliness token to vanish")
+    poll_until(lambda: zenoh.SampleKind.DELETE in alive, WAIT_S, "the liveliness token to vanish")
     assert f"publishing {keys.arm_state}" in stderr and "stopped after" in stderr
     liveliness.undeclare()
 

@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 import zenoh
+from conftest import poll_until
 
 from services.assistance_fusion import SERVICE, Config, main
 from services.assistance_fusion.__main__ import build_parser, config_from_args
@@ -146,17 +147,6 @@ def announcement(task: TaskModel, document: bytes) -> ActiveModel:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def wait_until(predicate: Callable[[], Any], what: str, timeout_s: float = WAIT_S) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.002)
-
-
 class Collector:
     """Decodes every message on a key into a list (Zenoh callback thread)."""
 
@@ -196,7 +186,7 @@ class Collector:
             checked[0] += len(items)
             return None
 
-        return wait_until(find, what, timeout_s)
+        return poll_until(find, timeout_s, what)
 
 
 class Feeder:
@@ -294,7 +284,7 @@ class Training:
             name="model-training", daemon=True,
         )
         self._thread.start()
-        wait_until(self._up, "model-training's REST API", START_WAIT_S)
+        poll_until(self._up, START_WAIT_S, "model-training's REST API")
 
     def _up(self) -> bool:
         try:
@@ -802,9 +792,10 @@ def test_arm_states_refresh_their_slot_but_only_commands_start_ticks(fusion):
     before = h.health()
     for n in range(1, n_states + 1):
         states.put(dataclasses.replace(arm_state([0.1, 0.2, 0.0]), seq=n).encode())
-    middle = wait_until(
+    middle = poll_until(
         lambda: (health := h.health()).counters["states_accepted"] == before.counters["states_accepted"] + n_states
         and health,
+        WAIT_S,
         f"the service to accept the {n_states} arm states",
     )
     index = len(h.references)
@@ -1069,8 +1060,8 @@ def test_runs_as_a_module_and_stops_cleanly_on_sigterm(zenoh_session_factory, fr
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )
     try:
-        wait_until(lambda: len(statuses) or process.poll() is not None, "the subprocess's first FusionStatus",
-                   START_WAIT_S)
+        poll_until(lambda: len(statuses) or process.poll() is not None,
+                   START_WAIT_S, "the subprocess's first FusionStatus")
         assert process.poll() is None, process.communicate()[1].decode(errors="replace")
         assert statuses.since(0)[0].status == StatusCode.STALE_STATE
         health = query_latest(session, keys.health(SERVICE), Health, timeout_s=2.0)

@@ -24,6 +24,7 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
+from conftest import poll_until
 from scipy.spatial.transform import Rotation
 
 from services.operator_console.__main__ import parse
@@ -45,17 +46,6 @@ REPO = Path(__file__).resolve().parents[2]
 SURFACE = np.array([0.05, 0.1, 0.3])  # planar surface line: x, y (m), angle (rad)
 ARM_START = np.array([-0.2, 0.5, 1.0])  # the arm's planar pose before the console moves it
 TOKEN = "test-operator-console-token-5f2c9a"
-
-
-def wait_until(predicate: Callable[[], Any], what: str, timeout_s: float = WAIT_S) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.005)
 
 
 class FollowerArm:
@@ -219,7 +209,7 @@ def test_expert_recording_is_uploaded_to_model_training(zenoh_hub, run_console, 
                 assert training.poll() is None, f"model-training exited: {training.stderr.read().decode()[-2000:]}"
                 return False
 
-        wait_until(up, "model-training's /healthz", timeout_s=60.0)
+        poll_until(up, 60.0, "model-training's /healthz")
         output = tmp_path / "demo.json"
         thread, result, _ = run_console(console_config(
             port, keys.namespace, script="expert", seed=3, transition_s=0.2, settle_s=0.1, record="expert-3",
@@ -303,7 +293,7 @@ def test_teleop_integrates_the_jog_clutches_leashes_and_releases(zenoh_hub):
         loop.start()
         try:
             # Not engaged: the command is the arm's pose, released.
-            first = wait_until(lambda: [c for c in arm.received() if c.source], "the first command")[0]
+            first = poll_until(lambda: [c for c in arm.received() if c.source], WAIT_S, "the first command")[0]
             assert not first.enabled
             np.testing.assert_array_equal(first.pose, ARM_START)
             np.testing.assert_array_equal(first.covariance, np.diag([1e-3, 1e-3, 1e-1]))
@@ -320,11 +310,11 @@ def test_teleop_integrates_the_jog_clutches_leashes_and_releases(zenoh_hub):
 
             feeder = threading.Thread(target=feed, daemon=True)
             feeder.start()
-            wait_until(lambda: any(c.enabled and c.pose[0] >= ARM_START[0] + 0.05 for c in arm.received()[start:]),
-                       "the command to reach the leash")
+            poll_until(lambda: any(c.enabled and c.pose[0] >= ARM_START[0] + 0.05 for c in arm.received()[start:]),
+                       WAIT_S, "the command to reach the leash")
             feeding.set()
             feeder.join()
-            wait_until(lambda: not arm.received()[-1].enabled, "the release after the input timeout")
+            poll_until(lambda: not arm.received()[-1].enabled, WAIT_S, "the release after the input timeout")
         finally:
             stop.set()
             loop.join(WAIT_S)
@@ -366,7 +356,7 @@ def test_teleop_records_a_demonstration_from_the_arms_states(zenoh_hub):
         loop = threading.Thread(target=teleop.run, args=(console_session, stop), daemon=True)
         loop.start()
         try:
-            wait_until(lambda: teleop.snapshot()["arm"] is not None, "the arm's state at the console")
+            poll_until(lambda: teleop.snapshot()["arm"] is not None, WAIT_S, "the arm's state at the console")
             with pytest.raises(ConsoleError, match="needs a name"):
                 teleop.start_recording("  ")
             with pytest.raises(ConsoleError, match="no recording is running"):
@@ -376,7 +366,7 @@ def test_teleop_records_a_demonstration_from_the_arms_states(zenoh_hub):
             teleop.start_recording("session-1")
             with pytest.raises(ConsoleError, match="still running"):
                 teleop.start_recording("session-2")
-            wait_until(lambda: teleop.recording_status()["n_samples"] >= 20, "20 recorded samples")
+            poll_until(lambda: teleop.recording_status()["n_samples"] >= 20, WAIT_S, "20 recorded samples")
             status = teleop.stop_recording()
         finally:
             stop.set()
@@ -608,10 +598,10 @@ def test_web_app_refuses_other_sites_hosts_and_bodies():
         assert {"type": "error", "text": "twist must be 6 finite numbers in [-1, 1], got [0, 0]"} in replies
         ws.send_text('{"type": "settings", "changes": {"linear_speed": 0.05}}')
         ws.send_text('{"type": "input", "twist": [0, 0, 0, 0, 0, 1], "deadman": true, "source": "keyboard"}')
-        wait_until(lambda: teleop.settings.jog.linear_speed == 0.05 and teleop.inputs.latest(hello["client"]),
-                   "the settings and the input to arrive")
+        poll_until(lambda: teleop.settings.jog.linear_speed == 0.05 and teleop.inputs.latest(hello["client"]),
+                   WAIT_S, "the settings and the input to arrive")
         item = teleop.inputs.latest(hello["client"])
         assert item.deadman and item.source == "keyboard" and item.twist.tolist() == [0, 0, 0, 0, 0, 1]
         assert teleop.inputs.effective()[1] == hello["client"]
-    wait_until(lambda: teleop.inputs.latest(hello["client"]) is None, "the closed page's input to be dropped")
+    poll_until(lambda: teleop.inputs.latest(hello["client"]) is None, WAIT_S, "the closed page's input to be dropped")
     assert teleop.inputs.effective() == (None, None)

@@ -30,6 +30,7 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
+from conftest import poll_until
 from PIL import Image
 
 from teleassist.keys import Keys
@@ -58,17 +59,6 @@ _T0 = [time.monotonic()]
 def phase(what: str) -> None:
     """Log the test's progress with the time since its start (shown by pytest when a test fails)."""
     logger.info("%6.1f s  %s", time.monotonic() - _T0[0], what)
-
-
-def wait_until(predicate: Callable[[], Any], what: str, timeout_s: float = WAIT_S) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.02)
 
 
 class Services:
@@ -289,7 +279,7 @@ def wait_http(url: str, services: Services, what: str) -> None:
         except httpx.HTTPError:
             return False
 
-    wait_until(up, what, timeout_s=START_S)
+    poll_until(up, START_S, what)
 
 
 def signed_in_client(web_port: int) -> httpx.Client:
@@ -385,7 +375,7 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
         phase("3D view and model shown")
         # Released: commands flow, disabled, at the arm's pose.
         start = len(commands)
-        wait_until(lambda: len(commands) >= start + 20, "20 commands from the console")
+        poll_until(lambda: len(commands) >= start + 20, WAIT_S, "20 commands from the console")
         assert not any(c.enabled for c in commands.since(start)), "no dead-man: every command is disabled"
         assert page.text("#engaged-pill") == "RELEASED"
 
@@ -394,15 +384,15 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
         start = len(commands)
         hold_keys(page, ["Space", "KeyD"])
         page.wait("document.getElementById('engaged-pill').textContent === 'ENGAGED'", "the page to say ENGAGED")
-        wait_until(lambda: any(c.enabled and c.pose[0] > x0 + 0.06 for c in commands.since(start)),
-                   "the jogged command to lead the arm's start by 6 cm")
-        wait_until(lambda: states.latest().pose[0] > x0 + 0.04, "the arm to follow the jog by 4 cm")
+        poll_until(lambda: any(c.enabled and c.pose[0] > x0 + 0.06 for c in commands.since(start)),
+                   WAIT_S, "the jogged command to lead the arm's start by 6 cm")
+        poll_until(lambda: states.latest().pose[0] > x0 + 0.04, WAIT_S, "the arm to follow the jog by 4 cm")
         release_keys(page, ["Space", "KeyD"])
         def released_at() -> int | None:
             jog = commands.since(start)
             return next((i for i in range(1, len(jog)) if jog[i - 1].enabled and not jog[i].enabled), None)
 
-        end = wait_until(released_at, "the release")
+        end = poll_until(released_at, WAIT_S, "the release")
         runs = engaged_runs(commands.since(start)[: end + 1])
         assert runs, "commands were enabled while the dead-man was held"
         for run in runs:
@@ -418,11 +408,11 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
         y0 = states.latest().pose[1]
         start = len(commands)
         page.page.evaluate("__pad.plugged = true; __pad.buttons[4] = {pressed: true, value: 1}; __pad.axes[1] = -1")
-        wait_until(lambda: any(c.enabled and c.pose[1] > y0 + 0.04 for c in commands.since(start)),
-                   "the gamepad's jog to lead the arm by 4 cm in y")
+        poll_until(lambda: any(c.enabled and c.pose[1] > y0 + 0.04 for c in commands.since(start)),
+                   WAIT_S, "the gamepad's jog to lead the arm by 4 cm in y")
         assert page.text("#input-source") == "gamepad" and "test pad" in page.text("#gamepad")
         page.page.evaluate("__pad.buttons[4] = {pressed: false, value: 0}; __pad.axes[1] = 0")
-        wait_until(lambda: not commands.latest().enabled, "the release of the gamepad's dead-man")
+        poll_until(lambda: not commands.latest().enabled, WAIT_S, "the release of the gamepad's dead-man")
         for run in engaged_runs(commands.since(start)):
             poses = np.array([c.pose for c in run])
             assert np.all(poses[:, [0, 2]] == poses[0, [0, 2]]) and np.all(np.diff(poses[:, 1]) >= 0.0)
@@ -451,8 +441,7 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
         status = f"http://127.0.0.1:{web_port}/api/status"
         assert httpx.get(status, timeout=2.0).status_code == 401, "the console's API without a session"
         console = signed_in_client(web_port)
-        wait_until(lambda: console.get(status).json()["recording"]["n_samples"] >= 60,
-                   "60 recorded samples")
+        poll_until(lambda: console.get(status).json()["recording"]["n_samples"] >= 60, WAIT_S, "60 recorded samples")
         release_keys(page, ["Space", "KeyW"])
         page.page.click("#record-stop")
         page.wait("document.getElementById('recording').textContent.includes('not uploaded')", "the stopped take")
@@ -552,10 +541,10 @@ def test_baxter_in_the_browser_jogs_down_and_shows_the_robot(browser, stack, tmp
         z0 = states.latest().pose[2]
         start = len(commands)
         hold_keys(page, ["Space", "KeyF"])
-        wait_until(lambda: any(c.enabled and c.pose[2] < z0 - 0.05 for c in commands.since(start)),
-                   "the jogged command 5 cm below the arm's start")
+        poll_until(lambda: any(c.enabled and c.pose[2] < z0 - 0.05 for c in commands.since(start)),
+                   WAIT_S, "the jogged command 5 cm below the arm's start")
         page.page.keyboard.up("KeyF")
-        wait_until(lambda: states.latest().pose[2] < z0 - 0.03, "the arm to follow down by 3 cm")
+        poll_until(lambda: states.latest().pose[2] < z0 - 0.03, WAIT_S, "the arm to follow down by 3 cm")
         phase("jogged")
 
         # Baxter is on the canvas, the dead-man still held: its red shells, among other colours (not blank).
@@ -568,7 +557,7 @@ def test_baxter_in_the_browser_jogs_down_and_shows_the_robot(browser, stack, tmp
         if screenshot_to:
             shutil.copyfile(tmp_path / "baxter.png", REPO / screenshot_to)
         page.page.keyboard.up("Space")
-        wait_until(lambda: not commands.latest().enabled, "the release")
+        poll_until(lambda: not commands.latest().enabled, WAIT_S, "the release")
         page.wait("document.getElementById('engaged-pill').textContent === 'RELEASED'", "the page to say RELEASED")
         runs = engaged_runs(commands.since(start))
         assert runs

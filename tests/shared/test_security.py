@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from conftest import poll_until
 
 from services.cli import main as cli_main
 from services.zenoh_router import __main__ as router_main
@@ -30,14 +31,6 @@ from teleassist.transport import ZenohOptions, read_credentials, zenoh_config
 ROOT = Path(__file__).resolve().parents[2]
 WAIT_S = 5.0  # bound of every wait for the network; reached only when something is broken
 SETTLE_S = 0.5  # after the legitimate samples arrived: time for forged ones to arrive too, if the router let them
-
-
-def wait_until(condition, what, timeout_s=WAIT_S):
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.005)
 
 
 def open_session(options: ZenohOptions, timeout_ms: int = 2000) -> zenoh.Session:
@@ -227,13 +220,14 @@ def test_only_each_keys_owner_can_put_on_it_and_only_its_readers_receive_it(secu
                       for s in SUBJECTS for attr in OWNERS}
         for (subject, attr), publisher in publishers.items():
             if subject in OWNERS[attr]:
-                wait_until(lambda p=publisher: p.matching_status.matching, f"{subject} to see a {attr} subscriber")
+                poll_until(lambda p=publisher: p.matching_status.matching,
+                           WAIT_S, f"{subject} to see a {attr} subscriber")
         for _ in range(3):  # a few rounds: a put before the declaration propagated may be lost
             for (subject, _attr), publisher in publishers.items():
                 publisher.put(subject.encode())
             time.sleep(0.05)
-        wait_until(lambda: all(received[r, a] for a, readers in READERS.items() for r in readers),
-                   "the owners' samples at every reader")
+        poll_until(lambda: all(received[r, a] for a, readers in READERS.items() for r in readers),
+                   WAIT_S, "the owners' samples at every reader")
         time.sleep(SETTLE_S)
         expected = {(s, a): OWNERS[a] if s in READERS[a] else set() for s, a in received}
         assert {k: set(got) for k, got in received.items()} == expected
@@ -295,14 +289,15 @@ def test_forged_commands_and_liveliness_reach_no_service(secured, keys, free_por
         forged = [(s.declare_publisher(getattr(keys, a)), a, seq) for s, seq, attrs in forgers for a in attrs]
         real = [(genuine[a].declare_publisher(getattr(keys, a)), a, GENUINE_SEQ) for a in messages]
         for publisher, attr, _ in real:
-            wait_until(lambda p=publisher: p.matching_status.matching, f"the genuine {attr} to see its subscriber")
+            poll_until(lambda p=publisher: p.matching_status.matching,
+                       WAIT_S, f"the genuine {attr} to see its subscriber")
         for _ in range(3):
             for publisher, attr, seq in [*forged, *real]:
                 message = messages[attr]
                 message.seq = seq
                 publisher.put(message.encode())
             time.sleep(0.05)
-        wait_until(lambda: all(got.values()), "the genuine messages")
+        poll_until(lambda: all(got.values()), WAIT_S, "the genuine messages")
         time.sleep(SETTLE_S)
         assert {a: set(seqs) for a, seqs in got.items()} == {a: {GENUINE_SEQ} for a in messages}
         assert [p.matching_status.matching for p, _, _ in forged] == [False] * len(forged)
@@ -310,7 +305,8 @@ def test_forged_commands_and_liveliness_reach_no_service(secured, keys, free_por
         assert tokens_seen == []
         assert [r.ok for r in launcher.liveliness().get(keys.alive_any, timeout=1.0) if r.ok] == []
         tokens.append(arm.liveliness().declare_token(keys.alive("arm-simulation")))
-        wait_until(lambda: tokens_seen == [f"{zenoh.SampleKind.PUT} {keys.alive('arm-simulation')}"], "the arm's token")
+        poll_until(lambda: tokens_seen == [f"{zenoh.SampleKind.PUT} {keys.alive('arm-simulation')}"],
+                   WAIT_S, "the arm's token")
         del subscribers, watcher, tokens
     finally:
         for session in sessions:
@@ -333,7 +329,7 @@ def test_a_service_cannot_take_another_ones_liveliness_token_or_answer_its_healt
         def alive() -> list[str]:
             return [str(r.ok.key_expr) for r in launcher.liveliness().get(keys.alive_any, timeout=1.0) if r.ok]
 
-        wait_until(lambda: alive() == [keys.alive("arm-simulation")], "the arm's token")
+        poll_until(lambda: alive() == [keys.alive("arm-simulation")], WAIT_S, "the arm's token")
         replies = [r.ok.payload.to_bytes() for r in launcher.get(keys.health_any, timeout=1.0) if r.ok]
         assert replies == [b"arm"]
         # The launcher may look, not talk.
@@ -361,7 +357,7 @@ def test_fusion_queries_the_active_model_and_others_cannot(secured, keys):
         def answers(session: zenoh.Session) -> list[bytes]:
             return [r.ok.payload.to_bytes() for r in session.get(keys.active_model, timeout=1.0) if r.ok]
 
-        wait_until(lambda: answers(fusion) == [b"model"], "model-training's reply to the fusion")
+        poll_until(lambda: answers(fusion) == [b"model"], WAIT_S, "model-training's reply to the fusion")
         assert answers(console) == []
         del queryable
     finally:

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from conftest import poll_until
 
 from teleassist.keys import Keys
 from teleassist.messages import ArmModeCommand, Health, OperatorCommand, Reference, StatusCode
@@ -45,14 +46,6 @@ from teleassist.transport import (
 
 ROOT = Path(__file__).resolve().parents[2]
 WAIT_S = 5.0  # bound of every wait for the network; reached only when something is broken
-
-
-def wait_until(condition, what, timeout_s=WAIT_S):
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.002)
 
 
 def command(seq, x=0.0):
@@ -326,7 +319,7 @@ def test_ingress_limits_drop_samples_before_the_callback(free_port_factory):
                 publisher.put(b"x" * 200)
             time.sleep(max(0.0, start + (i + 1) * 1e-3 - time.monotonic()))
         elapsed = time.monotonic() - start
-        wait_until(lambda: counts["test/free"] >= 450, "the samples of the free key")
+        poll_until(lambda: counts["test/free"] >= 450, WAIT_S, "the samples of the free key")
         for subscriber in subscribers:
             subscriber.undeclare()
     assert 2 <= counts["test/limited"] <= 50.0 * elapsed + 2, (counts, elapsed)
@@ -337,7 +330,8 @@ def test_config_opens_an_isolated_session(free_port_factory):
     a = ZenohOptions(listen=[f"tcp/127.0.0.1:{port_a}"], multicast_scouting=False)
     b = ZenohOptions(connect=[f"tcp/127.0.0.1:{port_a}"], listen=[f"tcp/127.0.0.1:{port_b}"], multicast_scouting=False)
     with zenoh.open(zenoh_config(a)) as session_a, zenoh.open(zenoh_config(b)) as session_b:
-        wait_until(lambda: session_a.info.peers_zid() and session_b.info.peers_zid(), "the two peers to connect")
+        poll_until(lambda: session_a.info.peers_zid() and session_b.info.peers_zid(),
+                   WAIT_S, "the two peers to connect")
         assert str(session_b.info.peers_zid()[0]) == str(session_a.info.zid())
 
 
@@ -476,7 +470,7 @@ def test_reliable_publisher_delivers_exactly_n(zenoh_pair, keys):
     assert wait_for_subscribers(publisher, WAIT_S), "the subscriber never matched the publisher"
     for seq in range(n):
         publisher.put(ArmModeCommand(("track", "free", "hold")[seq % 3], seq=seq).encode())
-    wait_until(lambda: len(received) >= n, f"{n} messages (got {len(received)})")
+    poll_until(lambda: len(received) >= n, WAIT_S, f"{n} messages (got {len(received)})")
     time.sleep(0.1)  # a grace period in which duplicates would show up
     assert received == list(range(n))
     subscriber.undeclare()
@@ -497,10 +491,8 @@ def test_latest_slot_over_zenoh(zenoh_pair, keys):
     publisher.put(command(3).encode())  # late
     publisher.delete()  # a delete sample is ignored
     expected = {"received": n + 5 + 1 + 1, "ignored": 1}
-    wait_until(
-        lambda: slot.counters["received"] == expected["received"] and slot.counters["ignored"] == 1,
-        f"{expected} samples (got {slot.counters.snapshot()})",
-    )
+    poll_until(lambda: slot.counters["received"] == expected["received"] and slot.counters["ignored"] == 1,
+               WAIT_S, f"{expected} samples (got {slot.counters.snapshot()})")
     counts = slot.counters.snapshot()
     assert counts == {
         "received": n + 7,
@@ -538,7 +530,7 @@ def test_health_queryable_and_liveliness(zenoh_pair, keys):
     watcher = connector.liveliness().declare_subscriber(keys.alive_any, on_liveliness, history=True)
     handle = declare_health(listener, keys, "arm-simulation", health)
     alive = keys.alive("arm-simulation")
-    wait_until(lambda: (alive, zenoh.SampleKind.PUT) in events, "the liveliness token")
+    poll_until(lambda: (alive, zenoh.SampleKind.PUT) in events, WAIT_S, "the liveliness token")
 
     first = query_latest(connector, keys.health("arm-simulation"), Health, timeout_s=WAIT_S)
     second = query_latest(connector, keys.health("arm-simulation"), Health, timeout_s=WAIT_S)
@@ -559,11 +551,11 @@ def test_health_queryable_and_liveliness(zenoh_pair, keys):
     late_watcher = connector.liveliness().declare_subscriber(
         keys.alive_any, lambda s: late.append(str(s.key_expr)), history=True
     )
-    wait_until(lambda: late == [alive], "the token in a late subscriber's history")
+    poll_until(lambda: late == [alive], WAIT_S, "the token in a late subscriber's history")
 
     handle.undeclare()
     handle.undeclare()  # idempotent
-    wait_until(lambda: (alive, zenoh.SampleKind.DELETE) in events, "the token to vanish after undeclare")
+    poll_until(lambda: (alive, zenoh.SampleKind.DELETE) in events, WAIT_S, "the token to vanish after undeclare")
     assert query_latest(connector, keys.health("arm-simulation"), Health, timeout_s=WAIT_S) is None
     late_watcher.undeclare()
     watcher.undeclare()
@@ -578,9 +570,9 @@ def test_liveliness_token_vanishes_when_its_session_closes(zenoh_pair, zenoh_ses
     third = zenoh_session_factory(connect=[free_port])
     with declare_health(third, keys, "operator-console", lambda: Health("operator-console")):
         alive = keys.alive("operator-console")
-        wait_until(lambda: (alive, zenoh.SampleKind.PUT) in events, "the liveliness token")
+        poll_until(lambda: (alive, zenoh.SampleKind.PUT) in events, WAIT_S, "the liveliness token")
         third.close()  # the process goes away without undeclaring
-        wait_until(lambda: (alive, zenoh.SampleKind.DELETE) in events, "the token to vanish after close")
+        poll_until(lambda: (alive, zenoh.SampleKind.DELETE) in events, WAIT_S, "the token to vanish after close")
     watcher.undeclare()
 
 
@@ -648,7 +640,7 @@ def test_latest_slot_hands_over_across_threads(zenoh_pair, keys):
                 "planar", [0.0, 0.0, 0.0], np.eye(3), np.eye(3), [1.0, 1.0, 1.0], status=StatusCode.NO_MODEL, seq=seq
             ).encode()
         )
-    wait_until(lambda: taken and taken[-1] == n - 1, "the loop to take the last reference")
+    poll_until(lambda: taken and taken[-1] == n - 1, WAIT_S, "the loop to take the last reference")
     done.set()
     thread.join()
     assert taken == sorted(set(taken))
@@ -699,15 +691,15 @@ def test_a_second_session_cannot_capture_a_stream_over_zenoh(zenoh_session_facto
     for publisher in (owner, intruder, bare):
         assert wait_for_subscribers(publisher, WAIT_S)
     owner.put(command(0, x=1.0).encode())
-    wait_until(lambda: slot.peek() is not None, "the owner's first message")
+    poll_until(lambda: slot.peek() is not None, WAIT_S, "the owner's first message")
     n = 40
     for seq in range(1, n):
         intruder.put(command(10**12 + seq, x=-1.0).encode())
         bare.put(command(10**12 + seq, x=-2.0).encode())
         owner.put(command(seq, x=1.0).encode())
-        wait_until(lambda s=seq: slot.peek()[0].seq == s, f"the owner's seq {seq}")
+        poll_until(lambda s=seq: slot.peek()[0].seq == s, WAIT_S, f"the owner's seq {seq}")
         assert slot.peek()[0].pose[0] == 1.0
-    wait_until(lambda: slot.counters["received"] == 3 * n - 2, "every sample")
+    poll_until(lambda: slot.counters["received"] == 3 * n - 2, WAIT_S, "every sample")
     counts = slot.counters.snapshot()
     assert (counts["accepted"], counts["foreign"], counts["takeovers"]) == (n, 2 * (n - 1), 0), counts
     subscriber.undeclare()

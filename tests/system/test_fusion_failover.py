@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from conftest import poll_until
 
 from services.launcher import ProcessGroup, wait_ready
 from services.stack import MODULES, StackSettings, service_commands
@@ -26,15 +27,6 @@ from teleassist.transport import LatestSlot, ZenohOptions, publisher_latest, sub
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def wait_until(predicate, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def test_killed_fusion_means_the_arm_holds_and_a_restart_recovers_the_model(tmp_path, free_port_factory) -> None:
@@ -58,7 +50,7 @@ def test_killed_fusion_means_the_arm_holds_and_a_restart_recovers_the_model(tmp_
             subs = [subscribe_latest(session, keys.arm_state, ArmState, states),
                     subscribe_latest(session, keys.reference, Reference, references)]
             publisher = publisher_latest(session, keys.operator_command)
-            wait_until(lambda: states.peek() is not None, 20, "the arm's state")
+            poll_until(lambda: states.peek() is not None, 20, "the arm's state")
             start = np.array(states.peek()[0].pose)
             stop = threading.Event()
 
@@ -74,16 +66,16 @@ def test_killed_fusion_means_the_arm_holds_and_a_restart_recovers_the_model(tmp_
             operator = threading.Thread(target=operate, daemon=True)
             operator.start()
             try:
-                wait_until(lambda: references.peek() is not None and references.peek()[0].model_id == "planar-ndt",
+                poll_until(lambda: references.peek() is not None and references.peek()[0].model_id == "planar-ndt",
                            30, "assisted references with the shipped model")
-                wait_until(lambda: np.linalg.norm(states.peek()[0].velocity[:2]) > 0.02, 10, "the arm moving")
+                poll_until(lambda: np.linalg.norm(states.peek()[0].velocity[:2]) > 0.02, 10, "the arm moving")
 
                 # Kill the fusion: no reference arrives; the arm's watchdog holds within the timeout.
                 os.killpg(processes["assistance-fusion"].popen.pid, signal.SIGKILL)
                 processes["assistance-fusion"].popen.wait(timeout=10)
                 killed_at = time.monotonic()
-                wait_until(lambda: states.peek()[0].status == StatusCode.STALE_REFERENCE, 2.0,
-                           "the arm to report a stale reference")
+                poll_until(lambda: states.peek()[0].status == StatusCode.STALE_REFERENCE,
+                           2.0, "the arm to report a stale reference")
                 assert time.monotonic() - killed_at < 0.5
                 time.sleep(1.5)  # decelerate to rest
                 resting = np.array(states.peek()[0].pose)
@@ -97,9 +89,9 @@ def test_killed_fusion_means_the_arm_holds_and_a_restart_recovers_the_model(tmp_
                 references.clear()
                 group.processes.remove(processes["assistance-fusion"])
                 group.start("assistance-fusion", MODULES["assistance-fusion"], commands["assistance-fusion"])
-                wait_until(lambda: references.peek() is not None and references.peek()[0].model_id == "planar-ndt",
+                poll_until(lambda: references.peek() is not None and references.peek()[0].model_id == "planar-ndt",
                            60, "references with the recovered model after the restart")
-                wait_until(lambda: states.peek()[0].status != StatusCode.STALE_REFERENCE, 5, "tracking again")
+                poll_until(lambda: states.peek()[0].status != StatusCode.STALE_REFERENCE, 5, "tracking again")
             finally:
                 stop.set()
                 operator.join(timeout=2)

@@ -14,7 +14,6 @@ import math
 import secrets
 import shutil
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +21,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from conftest import poll_until
 
 from services.launcher import ProcessGroup, wait_ready
 from services.stack import MODULES, StackSettings, service_commands
@@ -58,16 +58,6 @@ _NAMES = [cls.__name__ for cls in (OperatorCommand, ArmState, TaskFrames, FrameC
                                    FusionStatus, ActiveModel, Health)]
 _ABSURD_FLOATS = [math.nan, math.inf, -math.inf, 1e300, -1e300, 1e12, 5e-324, -0.0]
 _ABSURD_INTS = [-1, -(2**63), 2**63 - 1, 2**64 - 1, 10**12, 2**31]
-
-
-def wait_until(predicate: Callable[[], Any], timeout_s: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 # ---- the fuzzer -----------------------------------------------------------------------------------------------
@@ -211,9 +201,9 @@ def test_random_payloads_on_every_subscribed_key_change_nothing(tmp_path, free_p
                 assert reply is not None, f"{service} did not answer its health query"
                 return reply
 
-            before = wait_until(lambda: statuses.peek() is not None and statuses.peek()[0].model_id == "planar-ndt"
+            before = poll_until(lambda: statuses.peek() is not None and statuses.peek()[0].model_id == "planar-ndt"
                                 and statuses.peek()[0], 60, "the fusion with the shipped model")
-            wait_until(lambda: states.peek() is not None, 20, "the arm's state")
+            poll_until(lambda: states.peek() is not None, 20, "the arm's state")
             start_pose = np.array(states.peek()[0].pose)
             models_loaded = health("assistance-fusion").counters["models_loaded"]
 
@@ -247,11 +237,11 @@ def test_random_payloads_on_every_subscribed_key_change_nothing(tmp_path, free_p
 
             assert not group.dead(), f"{group.dead()[0].name} died after the fuzzing"
             last_seq = states.peek()[0].seq
-            wait_until(lambda: states.peek()[0].seq > last_seq + 10, 10, "the arm to go on publishing")
+            poll_until(lambda: states.peek()[0].seq > last_seq + 10, 10, "the arm to go on publishing")
             moved = max(moved, check_state())
             assert moved < STILL_M, f"the arm moved by {moved} while fuzzed"
 
-            after = wait_until(lambda: statuses.peek() is not None and statuses.peek()[0].seq > before.seq + 5
+            after = poll_until(lambda: statuses.peek() is not None and statuses.peek()[0].seq > before.seq + 5
                                and statuses.peek()[0], 10, "fresh fusion statuses")
             assert (after.model_id, after.model_version) == (before.model_id, before.model_version)
             healths = {service: health(service) for service in services}

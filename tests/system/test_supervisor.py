@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from conftest import poll_until
 
 from services.arm_simulation.service import Config as ArmConfig
 from services.launcher import ProcessGroup, RestartPolicy, Supervisor, check_ports_free, describe_exit
@@ -67,14 +68,6 @@ def alive(pid: int) -> bool:
     except OSError:
         return False
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.01)
 
 
 def wait_for_line(log: Path, pattern: str, timeout_s: float = 20.0) -> re.Match:
@@ -256,7 +249,7 @@ def test_a_service_is_given_up_on_at_max_failures_and_the_rest_keeps_running(
         steady = group.start("steady", "stub_service", ["sleep"])
         group.start("crasher", "stub_service", ["crash", "3"])
         supervisor = Supervisor(group, policy)
-        wait_until(lambda: (supervisor.poll(), "crasher" in supervisor.given_up)[1], 60, "the supervisor to give up")
+        poll_until(lambda: (supervisor.poll(), "crasher" in supervisor.given_up)[1], 60, "the supervisor to give up")
         for _ in range(10):  # it stays given up on
             supervisor.poll()
             time.sleep(0.02)
@@ -290,7 +283,7 @@ def test_a_second_signal_while_stopping_kills_what_ignores_the_first(
     assert stubborn.popen.returncode == -signal.SIGKILL
     assert any("SIGINT while stopping: killing stubborn" in r.getMessage() for r in caplog.records)
     assert not any("ignored SIGTERM" in r.getMessage() for r in caplog.records)  # killed by the signal, not the timeout
-    wait_until(lambda: not alive(grandchild), 10, "the service's own child to be killed with its group")
+    poll_until(lambda: not alive(grandchild), 10, "the service's own child to be killed with its group")
     assert signal.getsignal(signal.SIGINT) is before
 
 
@@ -319,7 +312,7 @@ def test_the_children_stop_when_the_launcher_is_killed(tmp_path: Path, stub_env:
         assert all(alive(pid) for pid in pids)
         launcher.kill()
         launcher.wait(timeout=10)
-        wait_until(lambda: not any(alive(pid) for pid in pids), 10, f"the children {pids} to stop")
+        poll_until(lambda: not any(alive(pid) for pid in pids), 10, f"the children {pids} to stop")
     finally:
         launcher.kill()
         for pid in pids:
@@ -353,8 +346,8 @@ class Up:
         return "".join(self.lines)
 
     def wait_up(self, timeout_s: float = 180.0) -> None:
-        wait_until(lambda: "teleassist is up" in self.output() or self.popen.poll() is not None, timeout_s,
-                   "teleassist is up")
+        poll_until(lambda: "teleassist is up" in self.output() or self.popen.poll() is not None,
+                   timeout_s, "teleassist is up")
         assert "teleassist is up" in self.output(), self.output()[-3000:]
 
     def pids(self) -> dict[str, int]:
@@ -461,19 +454,19 @@ def test_up_restarts_every_killed_service_within_seconds_and_the_arm_holds_meanw
     back_s, restarted_s = {}, {}
     with client_session(up) as session:
         watch = Watch(session)
-        wait_until(lambda: all(watch.is_alive(s) for s in SERVICES), 10, "every service's token")
-        wait_until(lambda: len(watch.states_since(time.monotonic() - 0.5)) > 10, 10, "the arm's state")
+        poll_until(lambda: all(watch.is_alive(s) for s in SERVICES), 10, "every service's token")
+        poll_until(lambda: len(watch.states_since(time.monotonic() - 0.5)) > 10, 10, "the arm's state")
         for victim in [*SERVICES, "zenoh-router"]:
             old = up.pids()[victim]
             killed_at, killed_wall = time.monotonic(), time.time()
             os.kill(old, signal.SIGKILL)
             if victim == "zenoh-router":  # every token goes with it; the restarted router routes them again
-                wait_until(lambda: not watch.is_alive("arm-simulation"), 5, "the tokens to vanish with the router")
-                wait_until(lambda: all(watch.is_alive(s) for s in SERVICES), BACK_TIMEOUT_S,
-                           "every token back through the restarted router")
+                poll_until(lambda: not watch.is_alive("arm-simulation"), 5, "the tokens to vanish with the router")
+                poll_until(lambda: all(watch.is_alive(s) for s in SERVICES),
+                           BACK_TIMEOUT_S, "every token back through the restarted router")
             else:
-                wait_until(lambda v=victim: not watch.is_alive(v), 5, f"{victim}'s token to vanish")
-                wait_until(lambda v=victim: watch.is_alive(v), BACK_TIMEOUT_S, f"{victim}'s token back")
+                poll_until(lambda v=victim: not watch.is_alive(v), 5, f"{victim}'s token to vanish")
+                poll_until(lambda v=victim: watch.is_alive(v), BACK_TIMEOUT_S, f"{victim}'s token back")
             back_s[victim] = time.monotonic() - killed_at
             restarted_s[victim] = up.restarted_at(victim, 1) - killed_wall
             assert restarted_s[victim] < RESTART_WITHIN_S, f"{victim} restarted {restarted_s[victim]:.1f} s after kill"
@@ -498,13 +491,13 @@ def test_up_restarts_every_killed_service_within_seconds_and_the_arm_holds_meanw
     print(f"token back after kill -9 (s): {json.dumps({k: round(v, 2) for k, v in back_s.items()})}")
     assert "Traceback" not in up.output()
     up.popen.send_signal(signal.SIGINT)  # a double Ctrl-C, the second one while stopping: no service is left behind
-    wait_until(lambda: "stopping (a second Ctrl-C kills what is left)" in up.output(), 30, "the stop to begin")
+    poll_until(lambda: "stopping (a second Ctrl-C kills what is left)" in up.output(), 30, "the stop to begin")
     up.popen.send_signal(signal.SIGINT)
     assert up.popen.wait(timeout=60) == 0
     up.reader.join(timeout=10)
     print("the second SIGINT", "killed" if "SIGINT while stopping: killing" in up.output() else "was logged")
     assert "Traceback" not in up.output() and "KeyboardInterrupt" not in up.output()
-    wait_until(lambda: not any(alive(pid) for pid in up.all_pids()), 10, "every service to stop")
+    poll_until(lambda: not any(alive(pid) for pid in up.all_pids()), 10, "every service to stop")
 
 
 def resume_speed_m_s() -> float:
@@ -534,7 +527,7 @@ def settled(watch: Watch, what: str, timeout_s: float = 30.0) -> None:
         recent = watch.states_since(time.monotonic() - 0.5)
         return len(recent) > 50 and all(np.linalg.norm(state.velocity[:2]) < 2e-3 for _, state in recent)
 
-    wait_until(still, timeout_s, what)
+    poll_until(still, timeout_s, what)
 
 
 def speed_profile(states: list[tuple[float, ArmState]]) -> str:
@@ -563,7 +556,7 @@ def test_up_the_arm_resumes_at_its_bounded_speed_after_a_restart(up_factory: Cal
     bound = resume_speed_m_s()
     with client_session(up, OPERATOR) as session:  # it commands the arm, as the console would
         watch = Watch(session)
-        wait_until(lambda: len(watch.states_since(time.monotonic() - 0.5)) > 10, 10, "the arm's state")
+        poll_until(lambda: len(watch.states_since(time.monotonic() - 0.5)) > 10, 10, "the arm's state")
         start = np.array(watch.states_since(0.0)[-1][1].pose)
         publisher = publisher_latest(session, KEYS.operator_command)
         offset = np.zeros(3)
@@ -586,16 +579,16 @@ def test_up_the_arm_resumes_at_its_bounded_speed_after_a_restart(up_factory: Cal
             settled(watch, "the arm to rest under the operator's command")
             if victim == "arm-simulation":
                 offset[0] = 0.05
-                wait_until(lambda: watch.states_since(0.0)[-1][1].pose[0] - start[0] > 0.03, 20,
-                           "the arm to follow the operator")
+                poll_until(lambda: watch.states_since(0.0)[-1][1].pose[0] - start[0] > 0.03,
+                           20, "the arm to follow the operator")
                 settled(watch, "the arm to rest where the operator moved it")
             old = up.pids()[victim]
             killed_at = time.monotonic()
             os.kill(old, signal.SIGKILL)
-            wait_until(lambda: not watch.is_alive(victim), 5, f"{victim}'s token to vanish")
+            poll_until(lambda: not watch.is_alive(victim), 5, f"{victim}'s token to vanish")
             if victim == "assistance-fusion":
                 offset[0] = 0.05  # the operator moves on while the fusion is down
-            wait_until(lambda: watch.is_alive(victim), BACK_TIMEOUT_S, f"{victim}'s token back")
+            poll_until(lambda: watch.is_alive(victim), BACK_TIMEOUT_S, f"{victim}'s token back")
             back_at = time.monotonic()
             time.sleep(1.0)
             if victim == "arm-simulation":  # held where the new arm is until the operator engages again
@@ -606,8 +599,8 @@ def test_up_the_arm_resumes_at_its_bounded_speed_after_a_restart(up_factory: Cal
                 time.sleep(0.3)
                 engaged.set()
                 held_x = held[-1][1].pose[0]
-                wait_until(lambda: abs(watch.states_since(0.0)[-1][1].pose[0] - held_x) > 0.01, 20,
-                           "the arm to resume toward the operator once engaged again")
+                poll_until(lambda: abs(watch.states_since(0.0)[-1][1].pose[0] - held_x) > 0.01,
+                           20, "the arm to resume toward the operator once engaged again")
             settled(watch, f"the arm to rest after {victim} restarted")
             if victim == "assistance-fusion":
                 during = watch.states_since(killed_at)
@@ -640,15 +633,15 @@ def test_up_a_service_that_keeps_dying_is_retried_with_a_growing_delay_and_the_o
     before = up.pids()
     with client_session(up) as session:
         watch = Watch(session)
-        wait_until(lambda: all(watch.is_alive(s) for s in SERVICES), 10, "every service's token")
+        poll_until(lambda: all(watch.is_alive(s) for s in SERVICES), 10, "every service's token")
         port_holder = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         try:
             os.kill(before["operator-console"], signal.SIGKILL)
-            wait_until(lambda: not watch.is_alive("operator-console"), 10, "the console's token to vanish")
+            poll_until(lambda: not watch.is_alive("operator-console"), 10, "the console's token to vanish")
             port_holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             port_holder.bind(("127.0.0.1", up.web_port))  # before the restart, 0.5 s after the exit
             port_holder.listen()
-            wait_until(lambda: "crash loop: exit 3 in a row" in up.output(), 180, "three exits in a row")
+            poll_until(lambda: "crash loop: exit 3 in a row" in up.output(), 180, "three exits in a row")
             for name in ("arm-simulation", "assistance-fusion", "model-training", "zenoh-router"):  # untouched
                 assert up.pids()[name] == before[name] and alive(before[name]), name
                 assert f"{name} exited" not in up.output()
@@ -656,7 +649,7 @@ def test_up_a_service_that_keeps_dying_is_retried_with_a_growing_delay_and_the_o
             assert len(watch.states_since(time.monotonic() - 0.5)) > 10  # the arm runs on
         finally:
             port_holder.close()
-        wait_until(lambda: watch.is_alive("operator-console"), BACK_TIMEOUT_S, "the console back on its free port")
+        poll_until(lambda: watch.is_alive("operator-console"), BACK_TIMEOUT_S, "the console back on its free port")
         for s in watch.subscribers:
             s.undeclare()
     exits = [line for line in up.output().splitlines() if "operator-console exited" in line]
@@ -679,8 +672,8 @@ def test_sigkill_of_up_stops_every_service(up_factory: Callable[..., Up]) -> Non
     names = {int(pid): name for name, pid in re.findall(r"started (\S+) \(pid (\d+)\)", up.output())}
     up.popen.kill()
     try:
-        wait_until(lambda: not any(alive(pid) for pid in pids), 15, f"the services {pids} to stop with the launcher")
-    except AssertionError as exc:
+        poll_until(lambda: not any(alive(pid) for pid in pids), 15, f"the services {pids} to stop with the launcher")
+    except TimeoutError as exc:
         left = {names.get(pid, pid): Path(f"/proc/{pid}/status").read_text().split("\n")[2] for pid in pids
                 if alive(pid)}
         raise AssertionError(f"{exc}; still running: {left}") from None
