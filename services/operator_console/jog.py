@@ -1,17 +1,8 @@
 """Velocity-style jogging of the operator's pose command: pure functions, no I/O.
 
-The web console's input devices (keyboard, gamepad, on-screen pad) give a *jog twist*: six numbers in
-``[-1, 1]``, ``(vx, vy, vz, wx, wy, wz)``, the deflection of each world axis. Each tick of the console's loop
-turns it into a velocity with the operator's speed scales and integrates the command pose by one period:
-
-- position (R parts): ``p <- p + v dt``, world axes;
-- planar angle (S1): ``angle <- wrap(angle + w_z dt)``;
-- orientation (S3): ``q <- Exp(w dt) * q`` (rotation about world axes, ``rotation_frame="world"``) or
-  ``q <- q * Exp(w dt)`` (about the tool's own axes, ``"tool"``); Hamilton product, ``(w, x, y, z)``.
-
-A *leash* keeps the commanded position within ``max_lead`` of the arm's, so that holding a key for a long time
-does not park the command far from where the arm can be. Orientation is not leashed: a learned model may
-legitimately hold the arm's orientation away from the operator's (the paper's Fig. 5).
+A jog twist (six deflections in ``[-1, 1]`` of the world axes) becomes a velocity and moves the command pose by one
+period, on each part's manifold; a leash keeps the commanded position within ``max_lead`` of the arm's. The
+integration rules: ``docs/design/operator-console.md``.
 """
 
 from __future__ import annotations
