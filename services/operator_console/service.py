@@ -29,9 +29,9 @@ import zenoh
 from services.operator_console.ingress import watching
 from teleassist import operator_scripts
 from teleassist.demonstration_io import demonstration_from_json, demonstration_to_json
-from teleassist.demonstrations import make_demonstration
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, FusionStatus, Health, OperatorCommand, Reference, TaskFrames
+from teleassist.recorder import DemonstrationRecorder
 from teleassist.spaces import StateSpace, space_from_name
 from teleassist.transport import (
     Counters,
@@ -166,7 +166,7 @@ class Console:
         logger.info("playing the %r script (%.1f s) on %s, %s space, frame %r at %s",
                     cfg.script, t_script[-1], self.keys.operator_command, space.name, cfg.frame,
                     np.round(surface, 3).tolist())
-        recorder = Recorder(space, cfg.record_rate_hz) if cfg.record else None
+        recorder = DemonstrationRecorder(cfg.record, space, cfg.record_rate_hz) if cfg.record else None
         dt = 1.0 / cfg.rate_hz
         total = cfg.transition_s + t_script[-1] + cfg.settle_s
         seq = 0
@@ -187,7 +187,8 @@ class Console:
                 script_t = elapsed - cfg.transition_s
                 command = operator_scripts.sample(t_script, commands, space, script_t)
                 if recorder is not None and script_t <= t_script[-1]:
-                    recorder.offer(script_t, self.states.peek(), self.frames.peek())
+                    state_item, frames_item = self.states.peek(), self.frames.peek()
+                    recorder.offer(script_t, state_item and state_item[0], frames_item and frames_item[0])
             publisher.put(OperatorCommand(
                 seq=seq, space=space.name, pose=command, covariance=covariance, enabled=True, source=cfg.script,
             ).encode())
@@ -235,10 +236,10 @@ class Console:
         logger.info("t=%5.1fs %-10s command=%s arm=%s model=%s authority=%s fusion=%s", elapsed, self.phase,
                     np.round(command, 3).tolist(), arm, model, authority, status)
 
-    def _finish_recording(self, recorder: Recorder, space: StateSpace) -> int:
+    def _finish_recording(self, recorder: DemonstrationRecorder, space: StateSpace) -> int:
         cfg = self.config
         try:
-            demo = recorder.demonstration(cfg.record or "recording", cfg.frame, cfg.script)
+            demo = recorder.demonstration({"recorded_by": SERVICE, "script": cfg.script, "task_frame": cfg.frame})
         except ValueError as exc:
             logger.error("the recording is not a valid demonstration: %s", exc)
             return 3
@@ -250,41 +251,6 @@ class Console:
         if cfg.upload_url:
             return upload_demonstration(cfg.upload_url, cfg.api_token, document)
         return 0
-
-
-class Recorder:
-    """Collects (t, tool state, frame poses) at a fixed rate from the newest messages (scripted mode)."""
-
-    def __init__(self, space: StateSpace, rate_hz: float) -> None:
-        self.space = space
-        self.period = 1.0 / rate_hz
-        self.next_t = 0.0
-        self.t: list[float] = []
-        self.X: list[np.ndarray] = []
-        self.frames: list[tuple[list[str], np.ndarray]] = []
-        self.last_state_seq = -1
-
-    def offer(self, t: float, state, frames) -> None:
-        # Sample on a fixed grid; a tick that comes a little early (loop jitter) still takes its slot.
-        if t + 0.5 * self.period < self.next_t or state is None or frames is None:
-            return
-        if state[0].seq == self.last_state_seq:
-            return  # no new state since the last sample
-        self.last_state_seq = state[0].seq
-        self.next_t = max(self.next_t + self.period, t - 0.5 * self.period)
-        self.t.append(t)
-        self.X.append(np.array(state[0].pose))
-        self.frames.append((list(frames[0].names), np.array(frames[0].poses)))
-
-    def demonstration(self, name: str, frame: str, script: str):
-        if len(self.t) < 2:
-            raise ValueError(f"only {len(self.t)} samples were recorded: did the arm publish its state?")
-        names = self.frames[0][0]
-        poses = {n: np.stack([p[fn.index(n)] for fn, p in self.frames]) for n in names}
-        return make_demonstration(
-            self.space, np.array(self.t), np.stack(self.X), poses, name,
-            {"recorded_by": SERVICE, "script": script, "task_frame": frame},
-        )
 
 
 def upload_demonstration(url: str, token: str | None, document: bytes) -> int:
@@ -345,5 +311,5 @@ def main(config: Config, *, stop: threading.Event | None = None) -> int:
             signal.signal(s, handler)
 
 
-__all__ = ["SERVICE", "Config", "Recorder", "demonstration_from_json", "main", "operator_covariance",
+__all__ = ["SERVICE", "Config", "demonstration_from_json", "main", "operator_covariance",
            "upload_demonstration"]

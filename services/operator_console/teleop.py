@@ -1,20 +1,8 @@
 """The web console's teleoperation loop: the browser's jog input in, ``OperatorCommand`` out, at a fixed rate.
 
-One loop (:meth:`Teleop.run`) owns the command. Every ``1 / rate_hz`` s it
-
-1. reads the newest ``ArmState`` (a :class:`~teleassist.transport.LatestSlot`, timed by this process's monotonic
-   clock at arrival) and the operator's input (:class:`InputBoard`, fed by the page's websocket);
-2. decides whether the operator is *engaged*: the dead-man is held in a browser whose input is fresher than
-   ``input_timeout_s``, and the arm's state is fresher than ``state_timeout_s``. On engaging, the command is put
-   at the arm's pose (the clutch); while engaged it is integrated from the jog twist (:mod:`.jog`); while not
-   engaged it follows the arm;
-3. publishes ``OperatorCommand`` (pose, the operator's covariance from the variance settings, ``enabled`` = engaged):
-   a released dead-man makes the fusion hold the arm (``OPERATOR_PAUSED``), and no command is published before
-   the first arm state (the space is not known yet: the fusion reports ``STALE_COMMAND``);
-4. while a recording runs, samples the arm's state and the task frames for a demonstration.
-
-The page reads :meth:`Teleop.snapshot` (the honest state: ages, stale flags, liveliness of the other services) and
-the 3D view reads :meth:`Teleop.scene_view`; both only copy what the loop and the Zenoh callbacks left.
+:class:`Teleop` owns the command (the dead-man and clutch, jogging, recordings); :class:`InputBoard` holds each
+browser's input and who has control; :class:`OperatorSettings` what the operator tunes. How the loop decides and
+what the page reads: ``docs/design/operator-console.md``.
 """
 
 from __future__ import annotations
@@ -33,7 +21,7 @@ import zenoh
 from services.operator_console.display import ContinuousOrientation, dof_labels
 from services.operator_console.jog import ROTATION_FRAMES, JogIntegrator, JogSettings
 from teleassist.demonstration_io import demonstration_to_json
-from teleassist.demonstrations import Demonstration, make_demonstration
+from teleassist.demonstrations import Demonstration
 from teleassist.keys import SERVICES, Keys
 from teleassist.messages import (
     ArmState,
@@ -45,6 +33,7 @@ from teleassist.messages import (
     TaskFrames,
     status_text,
 )
+from teleassist.recorder import DemonstrationRecorder
 from teleassist.spaces import StateSpace, space_from_name
 from teleassist.transport import Counters, LatestSlot, declare_health, publisher_latest, subscribe_latest
 
@@ -266,49 +255,6 @@ class SceneView:
     reference_pose: np.ndarray | None
 
 
-class _Recording:
-    """Samples (t, tool state, frame poses) at a fixed rate from the newest messages, for one demonstration."""
-
-    def __init__(self, name: str, space: StateSpace, rate_hz: float, started: float) -> None:
-        self.name = name
-        self.space = space
-        self.period = 1.0 / rate_hz
-        self.started = started
-        self.next_t = 0.0
-        self.t: list[float] = []
-        self.X: list[np.ndarray] = []
-        self.frames: list[tuple[list[str], np.ndarray]] = []
-        self.last_state_seq = -1
-
-    def offer(self, now: float, state: ArmState, frames: TaskFrames | None) -> bool:
-        t = now - self.started
-        # Sample on a fixed grid (as the scripted recorder does): a tick a little early (loop jitter) takes its slot.
-        if (t + 0.5 * self.period < self.next_t or frames is None or state.space != self.space.name
-                or state.seq == self.last_state_seq):
-            return False
-        if self.frames and list(frames.names) != self.frames[0][0]:
-            return False  # the frames changed: keep the ones the recording started with
-        self.last_state_seq = state.seq
-        # The grid starts at the first sample; after a gap it restarts instead of sampling a burst to catch up.
-        self.next_t = t + self.period if not self.t else max(self.next_t + self.period, t - 0.5 * self.period)
-        self.t.append(t)
-        self.X.append(np.array(state.pose))
-        self.frames.append((list(frames.names), np.array(frames.poses)))
-        return True
-
-    def demonstration(self, frame: str) -> Demonstration:
-        if len(self.t) < 2:
-            raise ConsoleError(
-                f"only {len(self.t)} samples were recorded: the arm published no state (or no task frames) meanwhile"
-            )
-        names = self.frames[0][0]
-        poses = {n: np.stack([p[names.index(n)] for _, p in self.frames]) for n in names}
-        return make_demonstration(
-            self.space, np.array(self.t), np.stack(self.X), poses, self.name,
-            {"recorded_by": "operator-console", "source": "teleoperation", "task_frame": frame},
-        )
-
-
 class Teleop:
     """The web console's Zenoh side and its command loop.
 
@@ -362,7 +308,8 @@ class Teleop:
         self._command_seq = -1
         self._engaged = False
         self._reason = "waiting for the arm's state"
-        self._recording: _Recording | None = None
+        self._recording: DemonstrationRecorder | None = None
+        self._recording_started = 0.0  # monotonic, in s
         self._last_demo: Demonstration | None = None
         self._last_demo_document: bytes | None = None
         self._uploaded: dict | None = None
@@ -399,7 +346,8 @@ class Teleop:
         with self._lock:
             if self._recording is not None:
                 raise ConsoleError(f"the recording {self._recording.name!r} is still running: stop it first")
-            self._recording = _Recording(name, space_from_name(state.space), self.record_rate_hz, time.monotonic())
+            self._recording = DemonstrationRecorder(name, space_from_name(state.space), self.record_rate_hz)
+            self._recording_started = time.monotonic()
         logger.info("recording %r started", name)
         return self.recording_status()
 
@@ -416,7 +364,8 @@ class Teleop:
         if recording is None:
             raise ConsoleError("no recording is running")
         try:
-            demo = recording.demonstration(self.frame)
+            demo = recording.demonstration({"recorded_by": SERVICE_NAME, "source": "teleoperation",
+                                            "task_frame": self.frame})
         except ValueError as exc:
             raise ConsoleError(f"the recording {recording.name!r} is not a valid demonstration: {exc}") from None
         document = demonstration_to_json(demo)
@@ -443,8 +392,8 @@ class Teleop:
             return {
                 "active": rec is not None,
                 "name": rec.name if rec else None,
-                "n_samples": len(rec.t) if rec else 0,
-                "duration_s": (now - rec.started) if rec else 0.0,
+                "n_samples": rec.n_samples if rec else 0,
+                "duration_s": (now - self._recording_started) if rec else 0.0,
                 "last": None if demo is None else {
                     "name": demo.name, "space": demo.space.name, "n_samples": demo.n_samples,
                     "duration_s": demo.duration, "frames": list(demo.frame_names),
@@ -540,7 +489,8 @@ class Teleop:
                 # Under the lock: stop_recording() must not build the demonstration in the middle of a sample.
                 if self._recording is not None and state is not None:
                     frames = self.task_frames.peek()
-                    if self._recording.offer(now, state, None if frames is None else frames[0]):
+                    if self._recording.offer(now - self._recording_started, state,
+                                             None if frames is None else frames[0]):
                         self.counters.increment("recorded_samples")
             self.counters.increment("ticks")
             next_t += dt
