@@ -1,11 +1,8 @@
 """Where the fusion gets task models from: model-training's REST API, never the announcement on Zenoh.
 
-An ``ActiveModel`` announcement only says *which* model changed (``model_id``, ``version``, ``sha256``); whoever
-can put on the key could otherwise hand the arm's controller a crafted model. :class:`ModelSource` asks
-model-training which model is active for the namespace (``GET /api/v1/robots/{namespace}/active-model``) and
-fetches that version's file (``GET /api/v1/models/{id}/versions/{v}``), with ``Authorization: Bearer <token>``;
-:func:`check_announcement` and :func:`check_document` are the pure checks of what arrives against the
-announcement (the digest is model-training's: the SHA-256 of the file's bytes, ``ModelRecord.sha256``).
+:class:`ModelSource` reads the namespace's active model and its file (over
+:class:`~teleassist.training_client.TrainingClient`); :func:`check_announcement` and :func:`check_document` are the
+pure checks of what arrives against an announcement (why and how: ``docs/protocol.md``, ActiveModel).
 """
 
 from __future__ import annotations
@@ -17,14 +14,11 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-import httpx
-
 from teleassist.messages import ActiveModel
 from teleassist.model_file import MODEL_ID_PATTERN
+from teleassist.training_client import TrainingApiError, TrainingClient
 
 __all__ = [
-    "API_PREFIX",
-    "MAX_MODEL_BYTES",
     "ActiveRecord",
     "ModelFetchError",
     "ModelSource",
@@ -32,11 +26,6 @@ __all__ = [
     "check_document",
     "document_sha256",
 ]
-
-API_PREFIX = "/api/v1"
-
-#: Largest model file accepted from REST, in bytes (model-training's own request limit).
-MAX_MODEL_BYTES = 32 * 2**20
 
 _SHA256_HEX = re.compile(r"[0-9a-f]{64}")
 
@@ -80,7 +69,7 @@ def check_document(document: bytes, expected_sha256: str) -> str | None:
 
 
 class ModelSource:
-    """A small client of model-training's REST reads, for the loader thread.
+    """The loader thread's reads of model-training: the active model and its file (a :class:`TrainingClient`).
 
     Parameters
     ----------
@@ -95,33 +84,16 @@ class ModelSource:
     """
 
     def __init__(self, base_url: str, token: str | None, namespace: str, timeout_s: float) -> None:
-        self.base_url = base_url.rstrip("/")
-        self.namespace = namespace
-        headers = {"Accept": "application/json"}
-        if token:
-            headers["Authorization"] = f"Bearer {token}"
-        self._client = httpx.Client(base_url=self.base_url + API_PREFIX, headers=headers, timeout=timeout_s,
-                                    follow_redirects=False)
+        self._client = TrainingClient(base_url, token, namespace, timeout_s)
 
     def close(self) -> None:
         self._client.close()
 
     def _get(self, path: str) -> bytes:
         try:
-            with self._client.stream("GET", path) as response:
-                if response.status_code != 200:
-                    response.read()
-                    raise ModelFetchError(f"GET {API_PREFIX}{path}: HTTP {response.status_code} "
-                                          f"{response.text[:200]!r}")
-                chunks, size = [], 0
-                for chunk in response.iter_bytes():
-                    size += len(chunk)
-                    if size > MAX_MODEL_BYTES:
-                        raise ModelFetchError(f"GET {API_PREFIX}{path}: more than {MAX_MODEL_BYTES} bytes")
-                    chunks.append(chunk)
-                return b"".join(chunks)
-        except httpx.HTTPError as exc:
-            raise ModelFetchError(f"GET {self.base_url}{API_PREFIX}{path}: {type(exc).__name__}: {exc}") from None
+            return self._client.send("GET", path)[0]
+        except TrainingApiError as exc:
+            raise ModelFetchError(str(exc)) from None
 
     def active(self) -> ActiveRecord:
         """The namespace's active model according to model-training.
@@ -131,7 +103,7 @@ class ModelSource:
         ModelFetchError
             If model-training cannot be reached, refuses, or answers something malformed.
         """
-        body = self._get(f"/robots/{self.namespace}/active-model")
+        body = self._get(f"/robots/{self._client.namespace}/active-model")
         try:
             data: Any = json.loads(body)
         except (json.JSONDecodeError, UnicodeDecodeError):

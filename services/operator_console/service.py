@@ -22,7 +22,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import httpx
 import numpy as np
 import zenoh
 
@@ -33,6 +32,7 @@ from teleassist.keys import Keys
 from teleassist.messages import ArmState, FusionStatus, Health, OperatorCommand, Reference, TaskFrames
 from teleassist.recorder import DemonstrationRecorder
 from teleassist.spaces import StateSpace, space_from_name
+from teleassist.training_client import TrainingApiError, TrainingClient
 from teleassist.transport import (
     Counters,
     LatestSlot,
@@ -255,19 +255,13 @@ class Console:
 
 def upload_demonstration(url: str, token: str | None, document: bytes) -> int:
     """POST a demonstration (JSON) to model-training; 0 on success."""
-    headers = {"Content-Type": "application/json"}
-    if token:
-        headers["Authorization"] = f"Bearer {token}"
-    try:
-        response = httpx.post(f"{url.rstrip('/')}/api/v1/demonstrations", content=document, headers=headers,
-                              timeout=30.0)
-    except httpx.HTTPError as exc:
-        logger.error("upload to %s failed: %s", url, exc)
-        return 4
-    if response.status_code != 201:
-        logger.error("upload to %s refused: HTTP %d %s", url, response.status_code, response.text[:500])
-        return 4
-    logger.info("uploaded the demonstration: %s", response.json())
+    with TrainingClient(url, token, timeout_s=30.0) as client:
+        try:
+            public = client.upload_demonstration(document)
+        except TrainingApiError as exc:
+            logger.error("upload to %s refused: %s", url, exc)
+            return 4
+    logger.info("uploaded the demonstration: %s", public)
     return 0
 
 

@@ -1,47 +1,8 @@
 """The operator console's web mode: the page, its websocket, the 3D view and the calls to model-training.
 
-One HTTP port (``--web-host``, ``--web-port``) serves everything the browser needs, from this machine only (no
-CDN, no outside request):
-
-=================================  ==========================================================================
-``GET /``                          the page (``static/index.html``, ``console.js``, ``console.css``)
-``GET|POST|DELETE /api/session``   whether the page is signed in; sign in (``{"token"}``); sign out
-``WS  /ws``                        the page's channel: state out at ``ui_rate_hz``, the operator's input in
-``GET /viewer/``                   viser's client (the 3D view, in an iframe of the page)
-``WS  /viewer/ws``                 relayed to the viser server, which listens on 127.0.0.1 on a port of its own
-``GET /api/status``                the state the page shows, as JSON
-``GET /api/models``                model-training's models and the namespace's active model
-``PUT|DELETE /api/active-model``   switch (``{"model_id", "version"}``) or clear the active model
-``GET /api/demonstrations``        model-training's demonstrations
-``POST /api/recording/start``      start recording a demonstration ``{"name"}``
-``POST /api/recording/stop``       stop it (kept in the console until uploaded)
-``POST /api/recording/upload``     upload the stopped recording to model-training
-``POST /api/training-jobs``        train ``{"model_id", "demonstrations", "n_components"}``
-``GET /api/training-jobs/{id}``    follow a training
-``GET /api/models/{id}/versions/{v}/plot.png``  the figure of a trained version (model-training draws it)
-``GET /healthz``                   liveness
-=================================  ==========================================================================
-
-The API token of model-training stays in the console (TELEASSIST_API_TOKEN); the browser never sees it back.
-Everything but the page's static files, ``/viewer/`` and ``/healthz`` needs a signed-in session: the operator
-types the API token once into the page's sign-in form (``POST /api/session``, compared in constant time), and the
-console answers with a signed session cookie (HttpOnly, SameSite=Strict, 12 h; see :class:`Sessions`), which
-survives a restart of the console and is revoked by signing out. Without it the API answers 401 and the page's
-websocket is refused; a signed-out or expired session's websocket is closed (code 4401). The page's requests are
-also guarded against other web sites: the ``Host`` header must be one of ``allowed_hosts``, the page's websocket
-and mutating requests must come from the page's own origin, and bodies must be JSON (so that a cross-site form
-cannot post them). The 3D view's websocket carries a per-instance token instead, handed to the page in its
-``hello`` (so only to a signed-in page): its iframe is loaded from the other loopback name (127.0.0.1 and
-localhost are two sites to the browser, so the view gets a renderer process of its own, and its
-software-rendered WebGL frames, where there is no GPU, cannot stall the page's input; see ``static/console.js``).
-
-Messages on ``/ws`` (JSON):
-
-- server to page: ``{"type": "hello", "client", "instance", "viewer_token"}`` once, then ``{"type": "state", ...}``
-  (:meth:`~services.operator_console.teleop.Teleop.snapshot`), and ``{"type": "error", "text"}``;
-- page to server: ``{"type": "input", "twist": [6 numbers in -1..1], "deadman": bool, "fine": bool, "source"}``
-  (at least every ``input_timeout_s / 2`` while the page is open), ``{"type": "settings", "changes": {...}}``,
-  ``{"type": "pause"}``.
+:func:`create_app` serves the page's routes from one HTTP port (signed-in sessions, same-origin checks, JSON
+bodies) and :func:`run_web` runs it with the loop and the viser server. The routes, the sign-in and the messages
+on ``/ws``: ``docs/design/operator-console.md``.
 """
 
 from __future__ import annotations
@@ -81,10 +42,12 @@ from services.operator_console.ingress import watching
 from services.operator_console.jog import JogSettings
 from services.operator_console.scene import SceneUpdater
 from services.operator_console.teleop import ConsoleError, OperatorSettings, Teleop
-from services.operator_console.training_client import TrainingApiError, TrainingClient
+from services.operator_console.training_client import training_request
 from teleassist.http_server import HttpLimits, uvicorn_options
 from teleassist.keys import Keys
 from teleassist.model_file import MODEL_ID_PATTERN
+from teleassist.timing import poll_until
+from teleassist.training_client import TrainingApiError, TrainingClient
 from teleassist.transport import zenoh_config
 
 __all__ = ["SESSION_MAX_AGE_S", "STATIC_DIR", "Sessions", "WebOptions", "allowed_hosts_for", "create_app", "run_web"]
@@ -435,9 +398,10 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
         if space is None:
             raise _RefusedError(409, "no arm state yet: the console does not know the task's state space")
         try:
-            return await run_in_threadpool(api.train, model_id, demos, space, [options.frame], n_components)
+            request = training_request(model_id, demos, space, [options.frame], n_components)
         except ValueError as exc:
             raise _RefusedError(422, str(exc)) from None
+        return await run_in_threadpool(api.train, request)
 
     async def ws_page(ws: WebSocket) -> None:
         if not _same_origin(ws.headers):
@@ -667,9 +631,8 @@ def run_web(config: Any, stop: threading.Event) -> int:
             for thread in threads:
                 thread.start()
             http = threads[2]
-            deadline = time.monotonic() + SERVER_START_TIMEOUT_S
-            while not server.started and http.is_alive() and time.monotonic() < deadline:
-                time.sleep(0.01)
+            with contextlib.suppress(TimeoutError):
+                poll_until(lambda: server.started or not http.is_alive(), SERVER_START_TIMEOUT_S, "the HTTP server")
             if not server.started:
                 logger.error("the web console could not listen on %s:%d (is the port taken?)", config.web_host,
                              config.web_port)
