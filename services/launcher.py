@@ -1,18 +1,8 @@
 """Start the services as separate local processes, watch them, restart them, and stop them cleanly.
 
-Each service runs as ``python -m <module> <flags>`` (:mod:`services.stack`), with its output in a log file, in a
-process group of its own (so that stopping it stops its descendants too). A child never outlives the launcher, even
-one killed by SIGKILL: on Linux the kernel sends it SIGTERM when the launcher dies (``PR_SET_PDEATHSIG``); elsewhere,
-or when the group is used from another thread than the main one, a thread in the child watches its parent
-(``python -m services.launcher --watch-parent PID MODULE ...``).
-
-:class:`Supervisor` restarts a service that exits, like compose's ``restart: unless-stopped``: after 0.5 s
-following a long run, after a delay that doubles up to a cap (:class:`RestartPolicy`) while it keeps dying soon
-after its start (a crash loop, logged as such); the other services are left alone. :meth:`ProcessGroup.stop_all`
-stops every child on the first signal and kills what is left on the second. :func:`check_ports_free` finds taken
-ports before anything starts.
-Readiness is what a user would check: every service's liveliness token on Zenoh and model-training's ``/healthz``
-over HTTP.
+:class:`ProcessGroup` runs each service in a process group of its own that never outlives the launcher,
+:class:`Supervisor` restarts one that exits (backing off on a crash loop), and :func:`wait_ready` waits for every
+liveliness token and ``/healthz``. How: ``docs/design/demo-and-launcher.md``.
 """
 
 from __future__ import annotations
@@ -33,10 +23,11 @@ from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import httpx
 import zenoh
 
 from teleassist.keys import Keys
+from teleassist.timing import poll_until
+from teleassist.training_client import TrainingClient
 from teleassist.transport import ZenohOptions, zenoh_config
 
 logger = logging.getLogger("teleassist.launcher")
@@ -186,10 +177,10 @@ class ProcessGroup:
             for process in processes:
                 if process.popen.poll() is None:
                     _signal_group(process, signal.SIGTERM)
-            deadline = time.monotonic() + timeout_s
+            with suppress(TimeoutError):
+                poll_until(lambda: all(p.popen.poll() is not None for p in processes), timeout_s,
+                           "the services to stop", interval_s=0.02)
             for process in processes:
-                while process.popen.poll() is None and time.monotonic() < deadline:
-                    time.sleep(0.02)
                 if process.popen.poll() is None:
                     logger.warning("%s ignored SIGTERM for %.0f s: killing it", process.name, timeout_s)
                     _signal_group(process, signal.SIGKILL)
@@ -405,33 +396,34 @@ def wait_ready(
     options = zenoh_options or ZenohOptions(mode="client", connect=(router_endpoint,), multicast_scouting=False)
     deadline = time.monotonic() + timeout_s
     missing = set(services)
-    with open_when_up(options, deadline) as session:
-        while True:
-            dead = group.dead()
-            if dead:
-                p = dead[0]
-                raise RuntimeError(f"{p.name} exited with code {p.popen.returncode}:\n{group.tail(p)}")
-            alive = {keys.service_from_key(str(reply.ok.key_expr))
-                     for reply in session.liveliness().get(keys.alive_any, timeout=1.0) if reply.ok is not None}
-            missing = set(services) - alive
-            if not missing:
-                break
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"services not up after {timeout_s:.0f} s: {sorted(missing)}")
-            time.sleep(0.2)
-    while api_url is not None:
+
+    def running() -> bool:  # what answers when a service died would not be ours
         dead = group.dead()
-        if dead:  # what answers would not be ours
+        if dead:
             raise RuntimeError(f"{dead[0].name} exited ({describe_exit(dead[0].popen.returncode)}):\n"
                                f"{group.tail(dead[0])}")
+        return True
+
+    def alive(session: zenoh.Session) -> bool:
+        running()
+        replies = session.liveliness().get(keys.alive_any, timeout=1.0)
+        missing.clear()
+        missing.update(set(services) - {keys.service_from_key(str(r.ok.key_expr)) for r in replies if r.ok is not None})
+        return not missing
+
+    with open_when_up(options, deadline) as session:
         try:
-            if httpx.get(f"{api_url}/healthz", timeout=2.0).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"model-training's REST endpoint {api_url} is not up after {timeout_s:.0f} s")
-        time.sleep(0.2)
+            poll_until(lambda: alive(session), deadline - time.monotonic(), "every service", interval_s=0.2)
+        except TimeoutError:
+            raise RuntimeError(f"services not up after {timeout_s:.0f} s: {sorted(missing)}") from None
+    if api_url is not None:
+        with TrainingClient(api_url, None, timeout_s=2.0) as client:
+            try:
+                poll_until(lambda: running() and client.healthy(), deadline - time.monotonic(), "/healthz",
+                           interval_s=0.2)
+            except TimeoutError:
+                raise RuntimeError(f"model-training's REST endpoint {api_url} is not up after {timeout_s:.0f} s") \
+                    from None
 
 
 def _run_watched(argv: list[str]) -> int:

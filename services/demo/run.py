@@ -1,17 +1,8 @@
 """``teleassist demo``: the paper's experiment end to end, through the real services.
 
-1. start the Zenoh router and the four services as separate local processes;
-2. collect demonstrations as the paper did, by teleoperation: for each, move the surface frame to a random pose and
-   let a scripted expert operator (operator-console ``--script expert --record``) drive the arm; the console
-   records what the arm did and uploads it to model-training over REST;
-3. train a TP-GMM from the demonstrations over REST and make it the active model;
-4. move the surface to a pose not seen in training and run the paper's scripted operator twice, with the model
-   switched off and on, recording the operator's commands, the fused references and the arm's states over Zenoh
-   (the plug task: an imprecise operator on two sockets not seen in training, each without and with assistance);
-5. write the report (figures, ``metrics.json``) and print a summary.
-
-Every stage that fails stops the demo with a non-zero exit code and the reason. The demo is a client of the
-services like any user tool: it talks to them over Zenoh and REST only.
+It starts the stack, records demonstrations by scripted teleoperation, trains over REST, runs the operator without
+and with assistance, and writes the report; a failed stage is a non-zero exit code and the reason. The stages:
+``docs/design/demo-and-launcher.md``.
 """
 
 from __future__ import annotations
@@ -26,7 +17,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import httpx
 import numpy as np
 import zenoh
 
@@ -45,6 +35,8 @@ from teleassist.messages import (
 )
 from teleassist.robots import make_robot
 from teleassist.security import LAUNCHER, RECORDER
+from teleassist.timing import poll_until
+from teleassist.training_client import TrainingClient
 from teleassist.transport import (
     LatestSlot,
     publisher_reliable,
@@ -201,7 +193,7 @@ class Demo:
         )
         self.api = f"http://127.0.0.1:{api_port}"
         self.keys = Keys(self.settings.namespace)
-        self.headers = {"Authorization": f"Bearer {self.token}"}
+        self.training = TrainingClient(self.api, self.token, self.settings.namespace, timeout_s=60.0)
         self.robot = make_robot(SCENARIOS[scenario][0])  # only to draw reachable surface poses
 
     # ---- stages ---------------------------------------------------------------------------------------------
@@ -212,7 +204,7 @@ class Demo:
         self.security = Path(self.settings.security_dir)  # logins for every service, the ACL on the router
         ensure_credentials(self.security, self.keys, [self.settings.router_endpoint])
         commands = service_commands(self.settings)
-        with ProcessGroup(self.work / "logs", env=env) as group:
+        with self.training, ProcessGroup(self.work / "logs", env=env) as group:
             self.group = group
             self._stage("start the services", lambda: self._start(group, commands))
             # A client of the router like the services, logged in as the recorder (it reads every stream and
@@ -280,30 +272,27 @@ class Demo:
 
     def _move_surface(self, pose: np.ndarray, timeout_s: float = 15.0) -> np.ndarray:
         """Command the carried frame (surface or socket) to ``pose`` and wait until the arm shows it there, still."""
-        deadline = time.monotonic() + timeout_s
         self.frame_seq += 1  # receivers drop repeated sequence numbers
         name = self.task.moved_frame
-        command = FrameCommand(seq=self.frame_seq, space=self.space, name=name, pose=pose)
-        last_put = 0.0
-        previous = None
-        while time.monotonic() < deadline:
-            if time.monotonic() - last_put > 1.0:  # a put may be lost before the subscriber is known
-                self.frame_publisher.put(command.encode())
-                last_put = time.monotonic()
-            time.sleep(0.1)
+        command = FrameCommand(seq=self.frame_seq, space=self.space, name=name, pose=pose).encode()
+        seen = {"put": 0.0, "pose": None}
+
+        def there() -> bool:
+            if time.monotonic() - seen["put"] > 1.0:  # a put may be lost before the subscriber is known
+                self.frame_publisher.put(command)
+                seen["put"] = time.monotonic()
             got = self.frames.peek()
             if got is None:
-                continue
+                return False
             msg = got[0]
             if name not in msg.names:
                 raise DemoError(f"the arm publishes no {name!r} frame (frames: {msg.names})")
-            current = np.array(msg.poses[msg.names.index(name)])
-            close = np.max(np.abs(current[:3] - pose[:3])) < 5e-3
-            still = previous is not None and np.max(np.abs(current - previous)) < 1e-5
-            previous = current
-            if close and still:
-                return current
-        raise DemoError(f"the {name} frame did not reach {np.round(pose, 3).tolist()} within {timeout_s:.0f} s")
+            previous, seen["pose"] = seen["pose"], np.array(msg.poses[msg.names.index(name)])
+            close = np.max(np.abs(seen["pose"][:3] - pose[:3])) < 5e-3
+            return close and previous is not None and np.max(np.abs(seen["pose"] - previous)) < 1e-5
+
+        poll_until(there, timeout_s, f"the {name} frame to rest at {np.round(pose, 3).tolist()}", interval_s=0.1)
+        return seen["pose"]
 
     def _console(self, name: str, argv: list[str], timeout_s: float = 120.0) -> None:
         common = ["--namespace", self.settings.namespace, "--mode", "client", "--connect",
@@ -327,49 +316,35 @@ class Demo:
             logger.info("   demonstration %d/%d recorded with the %s at %s", i + 1, self.n_demos,
                         self.task.moved_frame, np.round(surface, 3).tolist())
 
-    def _request(self, method: str, path: str, **kwargs) -> httpx.Response:
-        response = httpx.request(method, f"{self.api}/api/v1{path}", headers=self.headers, timeout=60.0, **kwargs)
-        if response.status_code >= 400:
-            raise DemoError(f"{method} {path} failed: HTTP {response.status_code} {response.text[:500]}")
-        return response
-
     def _train(self) -> str:
-        demos = self._request("GET", "/demonstrations").json()
-        ids = [d["id"] for d in demos["data"]]
+        ids = [d["id"] for d in self.training.demonstrations()]
         if len(ids) != self.n_demos:
             raise DemoError(f"model-training holds {len(ids)} demonstrations, expected {self.n_demos}")
         model_id = f"{self.scenario}-demo"
-        job = self._request("POST", "/training-jobs", json={
+        job = self.training.train({
             "model_id": model_id, "demonstrations": ids, "frames": list(self.task.frames),
             "input_parts": list(self.task.input_parts), "output_parts": list(self.task.output_parts),
             "n_components": self.task.n_components, "init_params": "time", "random_state": self.seed,
-        }).json()
-        deadline = time.monotonic() + 300.0
-        while True:
-            status = self._request("GET", f"/training-jobs/{job['id']}").json()
-            if status["status"] == "succeeded":
-                break
-            if status["status"] == "failed" or time.monotonic() > deadline:
+        })
+
+        def finished() -> dict | None:
+            status = self.training.job(job["id"])
+            if status["status"] == "failed":
                 raise DemoError(f"training did not succeed: {status}")
-            time.sleep(0.5)
-        document = self._request("GET", f"/models/{model_id}").content
-        (self.out / "model.json").write_bytes(document)
+            return status if status["status"] == "succeeded" else None
+
+        status = poll_until(finished, 300.0, f"the training job {job['id']}", interval_s=0.5)
+        (self.out / "model.json").write_bytes(self.training.model_document(model_id))
         logger.info("   trained %s: %s", model_id, json.dumps(status.get("result", {})))
         return model_id
 
     def _set_active_model(self, model_id: str | None) -> None:
-        path = f"/robots/{self.settings.namespace}/active-model"
         if model_id is None:
-            self._request("DELETE", path)
+            self.training.clear_active_model()
         else:
-            self._request("PUT", path, json={"model_id": model_id, "version": None})
-        deadline = time.monotonic() + 15.0
-        while time.monotonic() < deadline:  # wait until the fusion uses it
-            got = self.fusion.peek()
-            if got is not None and (got[0].model_id or None) == model_id:
-                return
-            time.sleep(0.1)
-        raise DemoError(f"assistance-fusion did not switch to model {model_id!r} within 15 s")
+            self.training.set_active_model(model_id)
+        poll_until(lambda: (got := self.fusion.peek()) is not None and (got[0].model_id or None) == model_id, 15.0,
+                   f"assistance-fusion to switch to model {model_id!r}", interval_s=0.1)
 
     def _reproduce(self, name: str, surface: np.ndarray, model_id: str | None) -> None:
         self._set_active_model(model_id)
@@ -389,9 +364,6 @@ def run_demo(scenario: str, out: Path, *, n_demos: int | None = None, seed: int 
     n_demos = TASK[scenario].n_demos if n_demos is None else n_demos
     try:
         return Demo(scenario, out, n_demos, seed).run()
-    except DemoError as exc:
-        logger.error("demo failed: %s", exc)
-        return 1
-    except RuntimeError as exc:  # the launcher's readiness errors
+    except (RuntimeError, TimeoutError) as exc:  # DemoError, TrainingApiError, the launcher's readiness errors
         logger.error("demo failed: %s", exc)
         return 1
