@@ -181,7 +181,7 @@ class UrdfArm:
         self._data = model.createData()  # controller and kinematics
         # The plant's viscous damping is implicit (semi-implicit Euler with damping explicit is unstable once
         # dt B > 2 M_ii, as on light wrists): (M + dt B) (v' - v) / dt = tau - h - B v, i.e. ABA on a copy of the
-        # model whose armature holds dt B (docs/design/urdf-arm.md).
+        # model whose armature holds dt B; the controller inverts the same dynamics (docs/design/urdf-arm.md).
         self._plant_model = model.copy()
         self._plant_dt = 0.0
         self._plant_data = self._plant_model.createData()  # forward dynamics
@@ -450,6 +450,8 @@ class UrdfArm:
         """
         applied = self._applied_mode(mode, reference_pose)
         self._previous_q[:] = self._q
+        if dt != self._plant_dt:
+            self._set_dt(dt)
         try:
             with np.errstate(all="ignore"):  # overflows end in a non-finite state, undone below
                 report = self._step(dt, applied, reference_pose, stiffness, damping)
@@ -462,7 +464,13 @@ class UrdfArm:
     def step_torque(self, dt: float, tau: np.ndarray) -> StepReport:
         """Advance the plant alone under joint torques ``tau`` of shape (nv,) (N m; clipped to the effort limits)."""
         self._tau[:] = tau
+        if dt != self._plant_dt:
+            self._set_dt(dt)
         return self._integrate(dt, "torque", self.jacobian_condition(), False)
+
+    def _set_dt(self, dt: float) -> None:
+        self._plant_model.armature = self.model.armature + dt * self.joint_damping
+        self._plant_dt = dt
 
     def _undo(self, applied: str) -> StepReport:
         self._q[:] = self._previous_q
@@ -480,7 +488,7 @@ class UrdfArm:
         damping: np.ndarray | None,
     ) -> StepReport:
         condition = self.jacobian_condition()
-        model, data, q, v, tau = self.model, self._data, self._q, self._v, self._tau
+        model, data, q, v, tau = self._plant_model, self._data, self._q, self._v, self._tau
         if applied == "free":
             tau[:] = pin.computeGeneralizedGravity(model, data, q)
             return self._integrate(dt, applied, condition, False)
@@ -530,9 +538,6 @@ class UrdfArm:
         np.subtract(tau, tau_plant, out=tau_plant)
         if self._wrench.any():
             tau_plant += self._jacobian.T @ self._wrench
-        if dt != self._plant_dt:
-            self._plant_model.armature = model.armature + dt * self.joint_damping
-            self._plant_dt = dt
         v += dt * pin.aba(self._plant_model, self._plant_data, q, v, tau_plant)
         velocity_limited = not bool(np.all(np.abs(v) <= self.velocity_limit))
         if velocity_limited:
