@@ -14,11 +14,11 @@ from os.path import join
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg.lapack import dsyevd
+from numba import njit
 
 from teleassist.robots import MODES, FrameTargetResult, StepReport
 from teleassist.robots.baxter import _apply_velocity_impulse, _scale_into_limits
-from teleassist.robots.impedance import critically_damped_gains, damped_task_inertia, impedance_acceleration
+from teleassist.robots.impedance import critically_damped_gains
 
 __all__ = ["ARMS", "ArmSpec", "UrdfArm", "builtin_urdf_path"]
 
@@ -191,28 +191,22 @@ class UrdfArm:
         self._q = self.q_home.copy()
         self._v = np.zeros(nv)
         self._previous_q = np.empty(model.nq)
-        self._hold_position = np.empty(3)
-        self._hold_rotation = np.empty((3, 3))
+        self._hold_pose = np.empty(7)
         self._hold_latched = False
         self._wrench = np.zeros(6)  # external wrench at the tool, world: force (N) then torque (N m)
         self._surface = np.empty(7)
         # Kinematics at the current state, refreshed after every change of q.
-        self._jacobian = np.zeros((6, nv))  # tool, LOCAL_WORLD_ALIGNED
-        self._position = np.empty(3)
-        self._rotation = np.empty((3, 3))
+        self._jacobian = np.zeros((6, nv))  # tool, LOCAL_WORLD_ALIGNED (the binding's array, replaced each tick)
+        self._placement = np.eye(4)  # tool2world, homogeneous
         self._tool_velocity = np.empty(6)
         # Per-tick buffers.
         self._tau = np.zeros(nv)
         self._tau_plant = np.empty(nv)
-        self._error = np.empty(6)
-        self._accel = np.empty(6)
-        self._force = np.empty(6)
-        self._inertia = np.empty((6, 6))
         self._jjt = np.empty((6, 6))
         self._jminv = np.empty((6, nv))
-        self._posture = np.empty(nv)
+        self._square = np.empty((2, 6, 6))
+        self._q_delta = np.empty(nv)
         self._qdd = np.empty(nv)
-        self._reference_rotation = np.empty((3, 3))
         self.reset()
         home_pose = self.tool_pose()
         self.default_surface_pose = np.array([*(home_pose[:3] - [0.0, 0.0, 0.15]), 1.0, 0.0, 0.0, 0.0])
@@ -294,7 +288,7 @@ class UrdfArm:
 
     def tool_pose(self) -> np.ndarray:
         """Tool pose in the world, shape (7,): position (m) then quaternion (w, x, y, z), ``w >= 0``."""
-        return _pose(self._position, self._rotation)
+        return _pose(self._placement[:3, 3], self._placement[:3, :3])
 
     def tool_velocity(self) -> np.ndarray:
         """Tool velocity, shape (6,): linear velocity of its origin (m/s) then angular velocity (rad/s), world."""
@@ -327,11 +321,7 @@ class UrdfArm:
 
     def jacobian_condition(self) -> float:
         """Condition number of the tool's 6 x nv world-aligned Jacobian, ``sqrt(eig_max / eig_min)`` of ``J J^T``."""
-        np.matmul(self._jacobian, self._jacobian.T, out=self._jjt)
-        eigenvalues, _, info = dsyevd(self._jjt, compute_v=0)
-        if info != 0 or eigenvalues[0] <= 0.0:
-            return math.inf
-        return math.sqrt(eigenvalues[-1] / eigenvalues[0])
+        return _condition(self._jacobian, self._jjt)
 
     # -- task frames -----------------------------------------------------------------------------------------
     def frame_poses(self) -> dict[str, np.ndarray]:
@@ -415,8 +405,7 @@ class UrdfArm:
     # -- control ---------------------------------------------------------------------------------------------
     def hold(self) -> None:
         """Latch the current tool pose as the ``"hold"`` target (kept until a tick in another mode)."""
-        self._hold_position[:] = self._position
-        self._hold_rotation[:] = self._rotation
+        self._hold_pose[:] = self.tool_pose()
         self._hold_latched = True
 
     def step(
@@ -453,11 +442,10 @@ class UrdfArm:
         if dt != self._plant_dt:
             self._set_dt(dt)
         try:
-            with np.errstate(all="ignore"):  # overflows end in a non-finite state, undone below
-                report = self._step(dt, applied, reference_pose, stiffness, damping)
+            report = self._step(dt, applied, reference_pose, stiffness, damping)
         except (FloatingPointError, np.linalg.LinAlgError, ValueError):
             return self._undo(applied)
-        if not (np.isfinite(self._q).all() and np.isfinite(self._v).all() and np.isfinite(self._position).all()):
+        if not self._finite:
             return self._undo(applied)
         return report
 
@@ -487,39 +475,27 @@ class UrdfArm:
         stiffness: np.ndarray | None,
         damping: np.ndarray | None,
     ) -> StepReport:
-        condition = self.jacobian_condition()
         model, data, q, v, tau = self._plant_model, self._data, self._q, self._v, self._tau
         if applied == "free":
             tau[:] = pin.computeGeneralizedGravity(model, data, q)
-            return self._integrate(dt, applied, condition, False)
+            return self._integrate(dt, applied, self.jacobian_condition(), False)
         if applied == "hold":
-            target_position, target_rotation = self._hold_position, self._hold_rotation
-            K, D = self._hold_stiffness, self._hold_damping
+            target, K, D = self._hold_pose, self._hold_stiffness, self._hold_damping
         else:
-            target_position = reference_pose[:3]
-            target_rotation = _matrix(reference_pose[3:], out=self._reference_rotation)
+            target = reference_pose
             K = self._hold_stiffness if stiffness is None else stiffness
             D = self._hold_damping if damping is None else damping
-        J, error = self._jacobian, self._error
-        np.subtract(target_position, self._position, out=error[:3])
-        error[3:] = pin.log3(target_rotation @ self._rotation.T)  # world rotation vector of q_ref * conj(q)
-        accel = impedance_acceleration(error, self._tool_velocity, K, D, out=self._accel)
         minv = pin.computeMinverse(model, data, q)
-        np.matmul(J, minv, out=self._jminv)
-        damped_task_inertia(self._jminv @ J.T, self.inertia_damping, out=self._inertia)
-        posture = self._posture  # a0 = k_p0 (q_home - q) - k_d0 v, in rad/s^2
-        posture[:] = pin.difference(model, q, self.q_home)
-        posture *= self.null_stiffness
-        posture -= self.null_damping * v
-        # qddot = a0 + M^-1 J^T Lambda (a - J a0), and tau = M qddot + C qdot + g by inverse dynamics.
-        np.matmul(self._inertia, accel - J @ posture, out=self._force)
+        if self._linear:
+            np.subtract(self.q_home, q, out=self._q_delta)
+        else:
+            self._q_delta[:] = pin.difference(model, q, self.q_home)
         qdd = self._qdd
-        np.matmul(self._force, self._jminv, out=qdd)  # (M^-1 J^T f)^T = f^T J M^-1, M^-1 symmetric
-        qdd += posture
-        tau[:] = pin.rnea(model, data, q, v, qdd)
-        tau += self.joint_damping * v  # the plant's viscous damping, compensated
-        scaled = False
-        if np.any(np.abs(tau) > self.effort_limit):
+        condition = _task_acceleration(self._jacobian, minv, self._placement, target, self._tool_velocity, K, D,
+                                       self._q_delta, v, self.null_stiffness, self.null_damping,
+                                       self.inertia_damping, self._jjt, self._jminv, self._square, qdd)
+        scaled = _add_damping(pin.rnea(model, data, q, v, qdd), self.joint_damping, v, self.effort_limit, tau)
+        if scaled:
             # Scale the control torque M qddot as a whole (keeping the direction of qddot) into the limits on top
             # of the compensation C qdot + g + B qdot, instead of the plant's joint-by-joint clipping.
             compensation = pin.nonLinearEffects(model, data, q, v) + self.joint_damping * v
@@ -530,37 +506,26 @@ class UrdfArm:
 
     def _integrate(self, dt: float, applied: str, condition: float, effort_scaled: bool) -> StepReport:
         """Effort limits, ABA, semi-implicit Euler, velocity limits, plastic stops at the position limits."""
-        model, q, v, tau, tau_plant = self.model, self._q, self._v, self._tau, self._tau_plant
-        effort_limited = effort_scaled or not bool(np.all(np.abs(tau) <= self.effort_limit))
-        if effort_limited:
-            np.clip(tau, -self.effort_limit, self.effort_limit, out=tau)
-        np.multiply(self.joint_damping, v, out=tau_plant)
-        np.subtract(tau, tau_plant, out=tau_plant)
-        if self._wrench.any():
-            tau_plant += self._jacobian.T @ self._wrench
-        v += dt * pin.aba(self._plant_model, self._plant_data, q, v, tau_plant)
-        velocity_limited = not bool(np.all(np.abs(v) <= self.velocity_limit))
-        if velocity_limited:
-            np.clip(v, -self.velocity_limit, self.velocity_limit, out=v)
-        stopped = self._land_on_joint_limits(dt)
-        if self._linear:
-            q += dt * v
-        else:
-            q[:] = pin.integrate(model, q, dt * v)
-        bq = self._bounded_q
-        q[bq] = np.clip(q[bq], self.lower, self.upper)  # round-off only: the crossing joints landed on the limit
+        model, q, v = self.model, self._q, self._v
+        effort_limited = _plant_torque(self._tau, self.effort_limit, self.joint_damping, v, self._jacobian,
+                                       self._wrench, self._tau_plant) or effort_scaled
+        ddq = pin.aba(self._plant_model, self._plant_data, q, v, self._tau_plant)
+        velocity_limited, crossing = _advance(v, ddq, dt, self.velocity_limit, q, self._bounded_q, self._bounded_v,
+                                              self.lower, self.upper, self._linear)
+        stopped = None
+        if crossing or not self._linear:  # else _advance has moved q already
+            stopped = self._land_on_joint_limits(dt) if crossing else None
+            if self._linear:
+                q += dt * v
+            else:
+                q[:] = pin.integrate(model, q, dt * v)
+            _clip_bounded(q, self._bounded_q, self.lower, self.upper)
         if stopped is not None:
             minv, active = stopped
             _apply_velocity_impulse(v, minv, active, np.zeros(active.size))  # plastic: they stay there
         self._update_kinematics()
-        return StepReport(
-            mode=applied,
-            effort_limited=effort_limited,
-            joint_limited=stopped is not None,
-            velocity_limited=velocity_limited,
-            near_singular=condition > self.singular_condition,
-            condition_number=condition,
-        )
+        return StepReport(applied, effort_limited, stopped is not None, velocity_limited,
+                          condition > self.singular_condition, condition)
 
     def _land_on_joint_limits(self, dt: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Joints whose step would leave their limits get the velocity that lands them there, by the impulse of
@@ -586,12 +551,9 @@ class UrdfArm:
     def _update_kinematics(self) -> None:
         model, data = self.model, self._data
         pin.computeJointJacobians(model, data, self._q)
-        pin.updateFramePlacements(model, data)
-        placement = data.oMf[self.tool_frame_id]
-        self._position[:] = placement.translation
-        self._rotation[:] = placement.rotation
-        self._jacobian[:] = pin.getFrameJacobian(model, data, self.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)
-        np.matmul(self._jacobian, self._v, out=self._tool_velocity)
+        self._placement[:] = pin.updateFramePlacement(model, data, self.tool_frame_id).homogeneous
+        self._jacobian = pin.getFrameJacobian(model, data, self.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)
+        self._finite = _tool_velocity(self._jacobian, self._v, self._tool_velocity, self._q, self._placement)
 
     def _applied_mode(self, mode: str, reference_pose: np.ndarray | None) -> str:
         if mode not in MODES:
@@ -626,3 +588,180 @@ def _matrix(quaternion: np.ndarray, out: np.ndarray | None = None) -> np.ndarray
     out = np.empty((3, 3)) if out is None else out
     out[:] = pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
     return out
+
+
+# -- compiled per-tick kernels (numba, ``cache=True``): unchecked, every output preallocated by the caller ------
+@njit(cache=True)
+def _dot(a, b) -> float:
+    """``a @ b`` of two 1-D arrays of any strides (numba's ``np.dot`` wants contiguous ones)."""
+    acc = 0.0
+    for k in range(a.size):
+        acc += a[k] * b[k]
+    return acc
+
+
+@njit(cache=True)
+def _condition(J: np.ndarray, jjt: np.ndarray) -> float:
+    """``sqrt(eig_max / eig_min)`` of ``J J^T`` (``jjt`` is scratch, (6, 6)); inf when ``J`` loses rank."""
+    for i in range(6):
+        for j in range(6):
+            jjt[i, j] = _dot(J[i], J[j])
+    eigenvalues = np.linalg.eigvalsh(jjt)
+    if not eigenvalues[0] > 0.0:
+        return math.inf
+    return math.sqrt(eigenvalues[-1] / eigenvalues[0])
+
+
+@njit(cache=True)
+def _task_acceleration(J, minv, placement, target, tool_velocity, K, D, q_delta, v, kp, kd, lam, jjt, jminv, square,
+                       qdd) -> float:
+    """The commanded joint acceleration (docs/design/urdf-arm.md, eqs. 1-4), into ``qdd`` (nv,); returns the tool
+    Jacobian's condition number (:func:`_condition`, ``jjt`` its scratch), computed first.
+
+    ``e = (p_ref - p, log(q_ref conj(q)))``, ``a = K e - D J v``, ``a0 = k_p0 (q_home - q) - k_d0 v``,
+    ``f = (A^2 + lambda^2 I)^{-1} A (a - J a0)`` with ``A = J M^{-1} J^T`` (:func:`impedance.damped_task_inertia`),
+    ``qdd = a0 + M^{-1} J^T f``. ``jminv`` (6, nv) and ``square`` (2, 6, 6) are scratch.
+    """
+    condition = _condition(J, jjt)
+    n = J.shape[1]
+    e = np.empty(6)  # three 6-vectors: numba's own small allocations, no Python objects
+    for i in range(3):
+        e[i] = target[i] - placement[i, 3]
+    tw, tx, ty, tz = _quaternion_of(placement)
+    norm = math.sqrt(target[3] ** 2 + target[4] ** 2 + target[5] ** 2 + target[6] ** 2)
+    rw, rx, ry, rz = target[3] / norm, target[4] / norm, target[5] / norm, target[6] / norm
+    # q_ref * conj(q_tool), Hamilton, (w, x, y, z); its rotation vector the short way round.
+    w = rw * tw + rx * tx + ry * ty + rz * tz
+    x = -rw * tx + rx * tw - ry * tz + rz * ty
+    y = -rw * ty + rx * tz + ry * tw - rz * tx
+    z = -rw * tz - rx * ty + ry * tx + rz * tw
+    s = math.sqrt(x * x + y * y + z * z)
+    scale = 2.0 / abs(w) if s < 1e-12 else 2.0 * math.atan2(s, abs(w)) / s
+    if w < 0.0:
+        scale = -scale
+    e[3], e[4], e[5] = scale * x, scale * y, scale * z
+    r = np.empty(6)  # the task acceleration a, then a - J a0
+    for i in range(6):
+        r[i] = _dot(K[i], e) - _dot(D[i], tool_velocity)
+    for k in range(n):
+        qdd[k] = kp * q_delta[k] - kd * v[k]  # a0
+    for i in range(6):
+        r[i] -= _dot(J[i], qdd)
+        for k in range(n):
+            jminv[i, k] = _dot(J[i], minv[:, k])
+    A, A2 = square[0], square[1]
+    for i in range(6):
+        for j in range(6):
+            A[i, j] = _dot(jminv[i], J[j])
+    for i in range(6):
+        for j in range(6):
+            A2[i, j] = _dot(A[i], A[:, j]) + (lam * lam if i == j else 0.0)
+    f = np.empty(6)
+    for i in range(6):
+        f[i] = _dot(A[i], r)
+    _cholesky_solve(A2, f)
+    for k in range(n):
+        qdd[k] += _dot(jminv[:, k], f)
+    return condition
+
+
+@njit(cache=True)
+def _cholesky_solve(A, b):
+    """Solve ``A x = b`` in place (``b`` becomes ``x``, ``A`` its Cholesky factor) for symmetric positive definite A."""
+    n = A.shape[0]
+    for j in range(n):
+        d = A[j, j] - _dot(A[j, :j], A[j, :j])
+        if not d > 0.0:  # also NaN
+            raise FloatingPointError("damped task inertia: Cholesky failed, the inverse inertia is not finite")
+        A[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            A[i, j] = (A[i, j] - _dot(A[i, :j], A[j, :j])) / A[j, j]
+    for i in range(n):
+        b[i] = (b[i] - _dot(A[i, :i], b[:i])) / A[i, i]
+    for i in range(n - 1, -1, -1):
+        acc = b[i]
+        for k in range(i + 1, n):
+            acc -= A[k, i] * b[k]
+        b[i] = acc / A[i, i]
+
+
+@njit(cache=True)
+def _quaternion_of(placement):
+    """(w, x, y, z), ``w >= 0``, of the rotation block of a 4x4 placement (Shepperd's method)."""
+    r = placement
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    if trace >= max(r[0, 0], r[1, 1], r[2, 2]):
+        s = 2.0 * math.sqrt(1.0 + trace)
+        w, x, y, z = 0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
+    elif r[0, 0] >= r[1, 1] and r[0, 0] >= r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + 2.0 * r[0, 0] - trace)
+        w, x, y, z = (r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
+    elif r[1, 1] >= r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + 2.0 * r[1, 1] - trace)
+        w, x, y, z = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + 2.0 * r[2, 2] - trace)
+        w, x, y, z = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s
+    norm = math.sqrt(w * w + x * x + y * y + z * z) * (1.0 if w >= 0.0 else -1.0)
+    return w / norm, x / norm, y / norm, z / norm
+
+
+@njit(cache=True)
+def _add_damping(tau_id, damping, v, limit, tau) -> bool:
+    """``tau = tau_id + B v`` (the plant's damping compensated); whether a joint is over its effort limit."""
+    over = False
+    for k in range(tau.size):
+        tau[k] = tau_id[k] + damping[k] * v[k]
+        if not math.isfinite(tau[k]):
+            raise FloatingPointError("the commanded torque is not finite")
+        over |= abs(tau[k]) > limit[k]
+    return over
+
+
+@njit(cache=True)
+def _plant_torque(tau, limit, damping, v, J, wrench, tau_plant) -> bool:
+    """Clip ``tau`` into the effort limits; ``tau_plant = tau - B v + J^T w``. Whether a torque was clipped."""
+    clipped = False
+    for k in range(tau.size):
+        if not abs(tau[k]) <= limit[k]:
+            clipped = True
+            tau[k] = min(max(tau[k], -limit[k]), limit[k])
+        tau_plant[k] = tau[k] - damping[k] * v[k] + _dot(J[:, k], wrench)
+    return clipped
+
+
+@njit(cache=True)
+def _advance(v, ddq, dt, limit, q, bounded_q, bounded_v, lower, upper, linear):
+    """``v += dt ddq``, clipped into the velocity limits; then, unless a bounded joint would cross a position limit
+    or the configuration has continuous joints, ``q += dt v``. Returns whether clipped, and whether crossing."""
+    clipped = False
+    for k in range(v.size):
+        v[k] += dt * ddq[k]
+        if not abs(v[k]) <= limit[k]:
+            clipped = True
+            v[k] = min(max(v[k], -limit[k]), limit[k])
+    crossing = False
+    for i in range(bounded_q.size):
+        predicted = q[bounded_q[i]] + dt * v[bounded_v[i]]
+        crossing |= predicted < lower[i] or predicted > upper[i]
+    if linear and not crossing:
+        q += dt * v
+        _clip_bounded(q, bounded_q, lower, upper)
+    return clipped, crossing
+
+
+@njit(cache=True)
+def _clip_bounded(q, bounded_q, lower, upper) -> None:
+    """Bounded joints into their limits (round-off only: the crossing joints landed on their limits)."""
+    for i in range(bounded_q.size):
+        k = bounded_q[i]
+        q[k] = min(max(q[k], lower[i]), upper[i])
+
+
+@njit(cache=True)
+def _tool_velocity(J, v, out, q, placement) -> bool:
+    """``out = J v``; whether the state (``q``, ``v``, the placement and ``J``) is finite."""
+    for i in range(6):
+        out[i] = _dot(J[i], v)
+    finite = np.isfinite(q).all() and np.isfinite(v).all() and np.isfinite(out).all()
+    return bool(finite and np.isfinite(placement).all())

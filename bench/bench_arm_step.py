@@ -1,0 +1,97 @@
+"""Per-step cost of UrdfArm.step (panda, ur5) and Baxter.step, against a bare Pinocchio step on the same model.
+
+Claim: a UrdfArm tick (impedance, posture, limits, ABA, kinematics) costs at most 40 us median and at most 3x the
+bare step ``pin.aba`` + ``pin.computeJointJacobians`` + ``pin.updateFramePlacements`` on the same model. Every
+candidate is timed in the same loop, one call of each per iteration, so that machine noise hits them alike; the
+tool tracks a reference circling 5 cm around its home. BLAS is limited to one thread, as in the service.
+
+Run: ``python bench/bench_arm_step.py [--n 20000]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+import pinocchio as pin
+from threadpoolctl import threadpool_limits
+
+from teleassist.robots.baxter import Baxter
+from teleassist.robots.urdf_arm import UrdfArm
+
+DT = 1e-3  # in s
+K, D = 400.0 * np.eye(6), 40.0 * np.eye(6)  # in 1/s^2, 1/s
+MAX_MEDIAN_US = 40.0
+MAX_RATIO = 3.0
+
+
+def tracker(robot: UrdfArm | Baxter) -> Callable[[int], None]:
+    """One tick of ``robot`` tracking a reference on a 5 cm circle (period 2 s) around its home pose."""
+    home = robot.tool_pose()
+    reference = home.copy()
+
+    def tick(i: int) -> None:
+        angle = 2.0 * math.pi * i * DT / 2.0
+        reference[0] = home[0] + 0.05 * math.cos(angle) - 0.05
+        reference[1] = home[1] + 0.05 * math.sin(angle)
+        robot.step(DT, reference, K, D, "track")
+
+    return tick
+
+
+def bare(model: pin.Model, q: np.ndarray) -> Callable[[int], None]:
+    """The reference step: forward dynamics, joint Jacobians and frame placements, nothing else."""
+    data = model.createData()
+    v, tau = np.zeros(model.nv), np.zeros(model.nv)
+    return lambda i: (pin.aba(model, data, q, v, tau), pin.computeJointJacobians(model, data, q),
+                      pin.updateFramePlacements(model, data))
+
+
+def main(n: int) -> bool:
+    candidates: dict[str, Callable[[int], None]] = {}
+    for name in ("panda", "ur5"):
+        arm = UrdfArm.from_name(name)
+        candidates[f"UrdfArm.step {name}"] = tracker(arm)
+        candidates[f"bare step {name}"] = bare(arm.model, arm.q_home)
+    baxter = Baxter()
+    candidates["Baxter.step (right arm, 14 DOF)"] = tracker(baxter)
+    candidates["bare step Baxter"] = bare(baxter.model.model, baxter.model.q_home)
+    samples = {name: np.empty(n) for name in candidates}
+    for i in range(200):  # warm-up
+        for fn in candidates.values():
+            fn(i)
+    for i in range(n):
+        for name, fn in candidates.items():
+            t0 = time.perf_counter()
+            fn(i)
+            samples[name][i] = time.perf_counter() - t0
+    stats = {name: np.percentile(s, [50, 99, 100]) * 1e6 for name, s in samples.items()}
+    print(f"one step, dt = {DT} s, one BLAS thread, {n} interleaved calls each; in us")
+    print(f"{'step':36s} {'median':>8s} {'p99':>8s} {'max':>9s} {'x bare':>7s}")
+    passed = True
+    for name, (median, p99, worst) in stats.items():
+        if name.startswith("bare"):
+            print(f"{name:36s} {median:8.1f} {p99:8.1f} {worst:9.1f}")
+            continue
+        key = name.split()[-1] if name.startswith("UrdfArm") else "Baxter"
+        ratio = median / stats[f"bare step {key}"][0]
+        verdict = ""
+        if name.startswith("UrdfArm"):
+            ok = median <= MAX_MEDIAN_US and ratio <= MAX_RATIO
+            passed &= ok
+            verdict = "PASS" if ok else "FAIL"
+        print(f"{name:36s} {median:8.1f} {p99:8.1f} {worst:9.1f} {ratio:7.1f} {verdict}")
+    print(f"goal: UrdfArm.step median <= {MAX_MEDIAN_US:g} us and <= {MAX_RATIO:g}x the bare step: "
+          f"{'PASS' if passed else 'FAIL'}")
+    return passed
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=20000, help="timed calls per candidate")
+    args = parser.parse_args()
+    with threadpool_limits(limits=1):
+        main(args.n)
