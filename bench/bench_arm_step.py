@@ -50,12 +50,23 @@ def bare(model: pin.Model, q: np.ndarray) -> Callable[[int], None]:
                       pin.updateFramePlacements(model, data))
 
 
+def floor(arm: UrdfArm) -> Callable[[int], None]:
+    """The Pinocchio calls a UrdfArm tick makes, alone: the part of its cost no Python or kernel work can remove."""
+    model, data, q, fid = arm._plant_model, arm.model.createData(), arm.q_home, arm.tool_frame_id
+    v, tau = np.zeros(model.nv), np.zeros(model.nv)
+    return lambda i: (pin.computeMinverse(model, data, q), pin.rnea(model, data, q, v, tau),
+                      pin.aba(model, data, q, v, tau), pin.computeJointJacobians(model, data, q),
+                      pin.updateFramePlacement(model, data, fid).homogeneous,
+                      pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED))
+
+
 def main(n: int) -> bool:
     candidates: dict[str, Callable[[int], None]] = {}
     for name in ("panda", "ur5"):
         arm = UrdfArm.from_name(name)
         candidates[f"UrdfArm.step {name}"] = tracker(arm)
         candidates[f"bare step {name}"] = bare(arm.model, arm.q_home)
+        candidates[f"its Pinocchio calls alone {name}"] = floor(arm)
     baxter = Baxter()
     candidates["Baxter.step (right arm, 14 DOF)"] = tracker(baxter)
     candidates["bare step Baxter"] = bare(baxter.model.model, baxter.model.q_home)
@@ -76,7 +87,7 @@ def main(n: int) -> bool:
         if name.startswith("bare"):
             print(f"{name:36s} {median:8.1f} {p99:8.1f} {worst:9.1f}")
             continue
-        key = name.split()[-1] if name.startswith("UrdfArm") else "Baxter"
+        key = name.split()[-1] if name.startswith(("UrdfArm", "its")) else "Baxter"
         ratio = median / stats[f"bare step {key}"][0]
         verdict = ""
         if name.startswith("UrdfArm"):
