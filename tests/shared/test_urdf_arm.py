@@ -9,7 +9,8 @@ import pinocchio as pin
 import pytest
 
 from teleassist.robots import Robot
-from teleassist.robots.urdf_arm import ARMS, UrdfArm, builtin_urdf_path
+from teleassist.robots.impedance import damped_task_inertia, impedance_acceleration
+from teleassist.robots.urdf_arm import ARMS, UrdfArm, _task_acceleration, builtin_urdf_path
 
 DT = 1e-3  # in s
 K_TRACK, D_TRACK = 400.0 * np.eye(6), 40.0 * np.eye(6)  # omega = 20 rad/s, critically damped (unit mass)
@@ -50,7 +51,7 @@ def test_free_mode_compensates_gravity_and_the_arm_stays_still(arms, name):
     assert all(r.mode == "free" and not (r.effort_limited or r.joint_limited or r.undone) for r in reports)
 
 
-@pytest.mark.parametrize("name", ["panda", "ur5", "xarm7"])
+@pytest.mark.parametrize("name", ["panda", "ur5", "xarm7", "kinova"])  # kinova: continuous joints
 def test_the_impedance_converges_to_a_target_5_cm_away(arms, name):
     arm = arms[name]
     arm.reset()
@@ -86,6 +87,36 @@ def test_the_steady_wrench_against_an_external_force_is_hookes(arms, name):
     assert np.linalg.norm(error[:3]) > 1e-3  # the force moved the tool
     wrench = task_inertia @ (K_TRACK @ error)
     assert np.linalg.norm(wrench + force) < 0.01 * np.linalg.norm(force)
+
+
+@pytest.mark.parametrize("name", ["panda", "kinova"])  # 7 joints; 6 joints, 3 of them continuous
+def test_the_compiled_task_acceleration_matches_its_numpy_reference(arms, name, rng):
+    arm = arms[name]
+    model, data = arm.model, arm.model.createData()
+    q = pin.randomConfiguration(model, pin.neutral(model) - 1.0, pin.neutral(model) + 1.0)
+    v = rng.normal(size=model.nv)
+    pin.computeJointJacobians(model, data, q)
+    placement = pin.updateFramePlacement(model, data, arm.tool_frame_id)
+    J = pin.getFrameJacobian(model, data, arm.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)
+    minv = pin.computeMinverse(model, data, q)
+    target_rotation = placement.rotation @ pin.exp3(rng.normal(size=3) * 0.3)
+    quaternion = pin.Quaternion(target_rotation)
+    target = np.r_[placement.translation + rng.normal(size=3) * 0.05, quaternion.w, quaternion.x, quaternion.y,
+                   quaternion.z]
+    A = rng.normal(size=(6, 6))
+    K, D = A @ A.T, np.diag(rng.uniform(1.0, 40.0, 6))
+    q_delta = pin.difference(model, q, arm.q_home)
+    qdd = np.empty(model.nv)
+    condition = _task_acceleration(J, minv, placement.homogeneous, target, J @ v, K, D, q_delta, v, 25.0, 10.0,
+                                   0.01, np.empty((6, 6)), np.empty((6, model.nv)), np.empty((2, 6, 6)),
+                                   np.empty((3, 6)), qdd)
+    error = np.r_[target[:3] - placement.translation, pin.log3(target_rotation @ placement.rotation.T)]
+    accel = impedance_acceleration(error, J @ v, K, D, out=np.empty(6))
+    posture = 25.0 * q_delta - 10.0 * v
+    inertia = damped_task_inertia(J @ minv @ J.T, 0.01, out=np.empty((6, 6)))
+    # A^2 + lambda^2 I has a condition number up to ~1e8 here: two Cholesky solves agree to ~1e-8 relative.
+    np.testing.assert_allclose(qdd, posture + minv @ J.T @ inertia @ (accel - J @ posture), rtol=1e-7, atol=1e-9)
+    assert condition == pytest.approx(np.linalg.cond(J), rel=1e-9)
 
 
 def test_torques_never_exceed_the_effort_limits(arms):

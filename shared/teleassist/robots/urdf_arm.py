@@ -205,6 +205,7 @@ class UrdfArm:
         self._jjt = np.empty((6, 6))
         self._jminv = np.empty((6, nv))
         self._square = np.empty((2, 6, 6))
+        self._vectors = np.empty((3, 6))
         self._q_delta = np.empty(nv)
         self._qdd = np.empty(nv)
         self.reset()
@@ -493,7 +494,8 @@ class UrdfArm:
         qdd = self._qdd
         condition = _task_acceleration(self._jacobian, minv, self._placement, target, self._tool_velocity, K, D,
                                        self._q_delta, v, self.null_stiffness, self.null_damping,
-                                       self.inertia_damping, self._jjt, self._jminv, self._square, qdd)
+                                       self.inertia_damping, self._jjt, self._jminv, self._square, self._vectors,
+                                       qdd)
         scaled = _add_damping(pin.rnea(model, data, q, v, qdd), self.joint_damping, v, self.effort_limit, tau)
         if scaled:
             # Scale the control torque M qddot as a whole (keeping the direction of qddot) into the limits on top
@@ -614,17 +616,17 @@ def _condition(J: np.ndarray, jjt: np.ndarray) -> float:
 
 @njit(cache=True)
 def _task_acceleration(J, minv, placement, target, tool_velocity, K, D, q_delta, v, kp, kd, lam, jjt, jminv, square,
-                       qdd) -> float:
+                       vectors, qdd) -> float:
     """The commanded joint acceleration (docs/design/urdf-arm.md, eqs. 1-4), into ``qdd`` (nv,); returns the tool
     Jacobian's condition number (:func:`_condition`, ``jjt`` its scratch), computed first.
 
     ``e = (p_ref - p, log(q_ref conj(q)))``, ``a = K e - D J v``, ``a0 = k_p0 (q_home - q) - k_d0 v``,
     ``f = (A^2 + lambda^2 I)^{-1} A (a - J a0)`` with ``A = J M^{-1} J^T`` (:func:`impedance.damped_task_inertia`),
-    ``qdd = a0 + M^{-1} J^T f``. ``jminv`` (6, nv) and ``square`` (2, 6, 6) are scratch.
+    ``qdd = a0 + M^{-1} J^T f``. ``jminv`` (6, nv), ``square`` (2, 6, 6) and ``vectors`` (3, 6) are scratch.
     """
     condition = _condition(J, jjt)
     n = J.shape[1]
-    e = np.empty(6)  # three 6-vectors: numba's own small allocations, no Python objects
+    e, r, f = vectors[0], vectors[1], vectors[2]
     for i in range(3):
         e[i] = target[i] - placement[i, 3]
     tw, tx, ty, tz = _quaternion_of(placement)
@@ -640,8 +642,7 @@ def _task_acceleration(J, minv, placement, target, tool_velocity, K, D, q_delta,
     if w < 0.0:
         scale = -scale
     e[3], e[4], e[5] = scale * x, scale * y, scale * z
-    r = np.empty(6)  # the task acceleration a, then a - J a0
-    for i in range(6):
+    for i in range(6):  # r: the task acceleration a, then a - J a0
         r[i] = _dot(K[i], e) - _dot(D[i], tool_velocity)
     for k in range(n):
         qdd[k] = kp * q_delta[k] - kd * v[k]  # a0
@@ -656,7 +657,6 @@ def _task_acceleration(J, minv, placement, target, tool_velocity, K, D, q_delta,
     for i in range(6):
         for j in range(6):
             A2[i, j] = _dot(A[i], A[:, j]) + (lam * lam if i == j else 0.0)
-    f = np.empty(6)
     for i in range(6):
         f[i] = _dot(A[i], r)
     _cholesky_solve(A2, f)
