@@ -208,10 +208,10 @@ class UrdfArm:
         self._vectors = np.empty((3, 6))
         self._q_delta = np.empty(nv)
         self._qdd = np.empty(nv)
+        self._update_kinematics()
+        #: Default pose of the ``"surface"`` frame: world-aligned, 0.15 m below the tool at home.
+        self.default_surface_pose = np.array([*(self._placement[:3, 3] - [0.0, 0.0, 0.15]), 1.0, 0.0, 0.0, 0.0])
         self.reset()
-        home_pose = self.tool_pose()
-        self.default_surface_pose = np.array([*(home_pose[:3] - [0.0, 0.0, 0.15]), 1.0, 0.0, 0.0, 0.0])
-        self._surface[:] = self.default_surface_pose
 
     @classmethod
     def from_urdf(
@@ -265,8 +265,7 @@ class UrdfArm:
         """Return to home at rest, with no external wrench and the surface at its default pose."""
         self.set_state(self.q_home)
         self._wrench[:] = 0.0
-        if hasattr(self, "default_surface_pose"):
-            self._surface[:] = self.default_surface_pose
+        self._surface[:] = self.default_surface_pose
 
     def set_state(self, q: np.ndarray, v: np.ndarray | None = None) -> None:
         """Place the arm: ``q`` of shape (nq,) (clipped into the limits), ``v`` of shape (nv,) (zero if omitted)."""
@@ -537,7 +536,7 @@ class UrdfArm:
         crossing = (predicted < self.lower) | (predicted > self.upper)
         if not crossing.any():
             return None
-        minv = pin.computeMinverse(self.model, self._ik_data, self._q)
+        minv = pin.computeMinverse(self._plant_model, self._ik_data, self._q)  # the plant's M + dt B
         limit = np.where(predicted < self.lower, self.lower, self.upper)
         for _ in range(bv.size):
             active = np.flatnonzero(crossing)
