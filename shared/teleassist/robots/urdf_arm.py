@@ -495,8 +495,8 @@ class UrdfArm:
                                        self._q_delta, v, self.null_stiffness, self.null_damping,
                                        self.inertia_damping, self._jjt, self._jminv, self._square, self._vectors,
                                        qdd)
-        scaled = _add_damping(pin.rnea(model, data, q, v, qdd), self.joint_damping, v, self.effort_limit, tau)
-        if scaled:
+        scaled = False
+        if _add_damping(pin.rnea(model, data, q, v, qdd), self.joint_damping, v, self.effort_limit, tau):
             # Scale the control torque M qddot as a whole (keeping the direction of qddot) into the limits on top
             # of the compensation C qdot + g + B qdot, instead of the plant's joint-by-joint clipping.
             compensation = pin.nonLinearEffects(model, data, q, v) + self.joint_damping * v
