@@ -1,9 +1,10 @@
 """Per-step cost of UrdfArm.step (panda, ur5) and Baxter.step, against a bare Pinocchio step on the same model.
 
 Claim: a UrdfArm tick (impedance, posture, limits, ABA, kinematics) costs at most 40 us median and at most 3x the
-bare step ``pin.aba`` + ``pin.computeJointJacobians`` + ``pin.updateFramePlacements`` on the same model. Every
-candidate is timed in the same loop, one call of each per iteration, so that machine noise hits them alike; the
-tool tracks a reference circling 5 cm around its home. BLAS is limited to one thread, as in the service.
+bare step ``pin.aba`` + ``pin.computeJointJacobians`` + ``pin.updateFramePlacements`` on the same model. Each
+robot's step is timed in one loop with its bare step (and, for UrdfArm, the Pinocchio calls its tick makes), one
+call of each per iteration, so that machine noise hits them alike; the tool tracks a reference circling 5 cm
+around its home. BLAS is limited to one thread, as in the service.
 
 Run: ``python bench/bench_arm_step.py [--n 20000]``
 """
@@ -60,16 +61,8 @@ def floor(arm: UrdfArm) -> Callable[[int], None]:
                       pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED))
 
 
-def main(n: int) -> bool:
-    candidates: dict[str, Callable[[int], None]] = {}
-    for name in ("panda", "ur5"):
-        arm = UrdfArm.from_name(name)
-        candidates[f"UrdfArm.step {name}"] = tracker(arm)
-        candidates[f"bare step {name}"] = bare(arm.model, arm.q_home)
-        candidates[f"its Pinocchio calls alone {name}"] = floor(arm)
-    baxter = Baxter()
-    candidates["Baxter.step (right arm, 14 DOF)"] = tracker(baxter)
-    candidates["bare step Baxter"] = bare(baxter.model.model, baxter.model.q_home)
+def interleaved(candidates: dict[str, Callable[[int], None]], n: int) -> dict[str, np.ndarray]:
+    """Median, p99 and max (us) of each candidate, one call of each per iteration of the same loop."""
     samples = {name: np.empty(n) for name in candidates}
     for i in range(200):  # warm-up
         for fn in candidates.values():
@@ -79,7 +72,18 @@ def main(n: int) -> bool:
             t0 = time.perf_counter()
             fn(i)
             samples[name][i] = time.perf_counter() - t0
-    stats = {name: np.percentile(s, [50, 99, 100]) * 1e6 for name, s in samples.items()}
+    return {name: np.percentile(s, [50, 99, 100]) * 1e6 for name, s in samples.items()}
+
+
+def main(n: int) -> bool:
+    stats: dict[str, np.ndarray] = {}
+    for name in ("panda", "ur5"):  # one loop per robot: a 14-DOF Baxter tick in between would evict the caches
+        arm = UrdfArm.from_name(name)
+        stats |= interleaved({f"UrdfArm.step {name}": tracker(arm), f"bare step {name}": bare(arm.model, arm.q_home),
+                              f"its Pinocchio calls alone {name}": floor(arm)}, n)
+    baxter = Baxter()
+    stats |= interleaved({"Baxter.step (right arm, 14 DOF)": tracker(baxter),
+                          "bare step Baxter": bare(baxter.model.model, baxter.model.q_home)}, n)
     print(f"one step, dt = {DT} s, one BLAS thread, {n} interleaved calls each; in us")
     print(f"{'step':36s} {'median':>8s} {'p99':>8s} {'max':>9s} {'x bare':>7s}")
     passed = True
