@@ -7,7 +7,6 @@ Euler. Equations, frames, limits, singularity handling and the built-ins: docs/d
 
 from __future__ import annotations
 
-import logging
 import math
 from dataclasses import dataclass
 from os.path import join
@@ -21,8 +20,6 @@ from teleassist.robots.baxter import _apply_velocity_impulse, _scale_into_limits
 from teleassist.robots.impedance import critically_damped_gains
 
 __all__ = ["ARMS", "ArmSpec", "UrdfArm", "builtin_urdf_path"]
-
-logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
