@@ -715,8 +715,7 @@ def test_a_loop_that_cannot_keep_up_skips_ahead_and_counts_overruns(start_arm):
     health = arm.health()
     assert health.status == "degraded" and "the loop fell behind less than 5 s ago" in health.detail
     before = len(arm.states)
-    arm.states.collect(0.1)
-    assert len(arm.states) > before, "the loop stopped publishing"
+    poll_until(lambda: len(arm.states) >= before + 2, WAIT_S, "states after the overrun (the loop kept publishing)")
     arm.stop()
 
 
