@@ -23,6 +23,7 @@ __all__ = [
     "ActiveModelRecord",
     "ActiveModelUpdate",
     "DemonstrationDocument",
+    "DemonstrationFileForm",
     "DemonstrationPublic",
     "DemonstrationsPublic",
     "ErrorMessage",
@@ -148,6 +149,32 @@ class TrainingJobCreate(Schema):
     @classmethod
     def _unique_candidates(cls, value: list[int]) -> list[int]:
         return _unique(value, "candidates")
+
+
+class DemonstrationFileForm(BaseModel):
+    """The fields beside the file of a ``multipart/form-data`` upload (form values arrive as text).
+
+    A CSV table takes ``space`` and ``name``; a recording takes ``tool``, one ``frame.<name>`` field per task frame
+    (not listed here: the route collects them) and the rest, which are the arguments of
+    ``teleassist.recordings.demonstrations_from_recording``; a JSON or msgpack document takes none.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    space: Annotated[str, Field(pattern=r"^(planar|pose|euclidean-[1-9][0-9]?)$")] | None = Field(
+        default=None, description="CSV: the table's state space; recording: 'pose' (default) or 'planar'")
+    name: Annotated[str, Field(max_length=256)] | None = Field(
+        default=None, description="CSV: the demonstration's name; recording: the names' prefix (default the file's)")
+    tool: Annotated[str, Field(min_length=1, max_length=256)] | None = Field(
+        default=None, description="recording: the tool's PoseStamped / TransformStamped topic or tf frame")
+    parent: Annotated[str, Field(min_length=1, max_length=256)] | None = Field(
+        default=None, description="recording: the frame every pose is expressed in (default 'world')")
+    start: FiniteFloat | None = Field(default=None, description="recording: s from the tool's first stamp")
+    end: FiniteFloat | None = Field(default=None, description="recording: s from the tool's first stamp")
+    rate_hz: Annotated[float, Field(gt=0.0, allow_inf_nan=False)] | None = Field(
+        default=None, description="recording: resample at this rate in Hz (default: the tool's stamps)")
+    split_gap_s: Annotated[float, Field(gt=0.0, allow_inf_nan=False)] | None = Field(
+        default=None, description="recording: a longer gap (s) ends a demonstration (default 0.5)")
 
 
 class ActiveModelUpdate(Schema):

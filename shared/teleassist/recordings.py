@@ -1,4 +1,4 @@
-"""Demonstrations from ROS recordings: ROS 1 bags, rosbag2 folders (sqlite3 or MCAP storage) and plain MCAP files.
+"""Demonstrations from ROS recordings: ROS 1 bags, rosbag2 folders or storage files (sqlite3, MCAP), MCAP files.
 
 :func:`demonstrations_from_recording` reads the tool's and the task frames' poses (PoseStamped or TransformStamped
 topics, or tf frames), resamples them onto one clock and splits them into demonstrations. Reading is a thin shell
@@ -67,7 +67,8 @@ def demonstrations_from_recording(
     Parameters
     ----------
     path : str or Path
-        A ROS 1 ``.bag``, a rosbag2 folder (sqlite3 or MCAP storage) or a plain ROS 2 ``.mcap`` file.
+        A ROS 1 ``.bag``, a rosbag2 folder (sqlite3 or MCAP storage), a rosbag2 sqlite3 file (``.db3``, read
+        without its folder's metadata.yaml) or a ROS 2 ``.mcap`` file (plain, or a rosbag2 folder's storage file).
     space : {"pose", "planar"}
         ``pose``: ``(p, q)`` with q scalar first; ``planar``: ``(x, y, yaw)`` of the same poses (yaw about z).
     tool : str
@@ -159,13 +160,13 @@ def _read(path: Path, wanted: list[str]) -> tuple[dict[str, str], dict[str, list
     try:
         if path.is_file() and path.suffix == ".mcap":
             return _read_mcap(path, wanted)
-        if path.is_dir() or path.suffix == ".bag":
+        if path.is_dir() or path.suffix in (".bag", ".db3"):
             return _read_rosbags(path, wanted)
     except RecordingError:
         raise
     except (OSError, EOFError, IndexError, ValueError, struct.error, SerdeError) as exc:  # a corrupt payload, say
         raise RecordingError(f"{path}: cannot be read ({type(exc).__name__}: {exc}); is it complete?") from None
-    raise RecordingError(f"{path}: expected a ROS 1 .bag, a rosbag2 folder or a .mcap file")
+    raise RecordingError(f"{path}: expected a ROS 1 .bag, a rosbag2 folder or a .mcap file (or a rosbag2 .db3 file)")
 
 
 def _read_rosbags(path: Path, wanted: list[str]) -> tuple[dict[str, str], dict[str, list[Any]]]:
