@@ -4,6 +4,7 @@
     teleassist demo [--scenario S]       record demonstrations by teleoperation, train, assist; write a report
     teleassist certs --out DIR           a CA, per-service certificates and logins, the router's configuration
     teleassist import RECORDING [flags]  demonstrations from a ROS bag / MCAP file (teleassist import -h)
+    teleassist record --out FILE.mcap    the session's streams to an MCAP file (teleassist record -h)
     teleassist link --upstream HOST:PORT a TCP relay that emulates a slow, lossy link (teleassist link -h)"""
 
 from __future__ import annotations
@@ -151,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
         return _serve(argv[1], argv[2:])
     if argv[:1] == ["import"]:
         return importlib.import_module("services.recording_import").run(argv[1:])
+    if argv[:1] == ["record"]:
+        return importlib.import_module("services.session_recorder").run(argv[1:])
     if argv[:1] == ["link"]:
         return importlib.import_module("services.link_emulator").run(argv[1:])
     parser = argparse.ArgumentParser(prog="teleassist", description=__doc__,
@@ -158,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("serve", help="run one service (teleassist serve <service> -h)")
     sub.add_parser("import", help="demonstrations from a ROS recording (teleassist import -h)")
+    sub.add_parser("record", help="the session's streams to an MCAP file (teleassist record -h)")
     sub.add_parser("link", help="a TCP relay that emulates a slow, lossy link (teleassist link -h)")
     up = sub.add_parser("up", help="start every service locally until Ctrl-C")
     up.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")

@@ -1,0 +1,164 @@
+"""``teleassist record``: a session's teleassist streams to an MCAP file, JSON-encoded, that opens in Foxglove.
+
+    teleassist record --out FILE.mcap [--namespace NS] [--duration-s S] [Zenoh flags, e.g. --credentials FILE]
+
+Operator commands, references, arm states, task frames and fusion status, each decoded by teleassist.messages and
+written on a channel named by its key with a JSON schema; docs/recording.md has the file's layout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+from mcap.writer import Writer
+
+from teleassist.keys import DEFAULT_NAMESPACE, DEFAULT_PREFIX, Keys
+from teleassist.messages import ArmState, FusionStatus, Message, MessageError, OperatorCommand, Reference, TaskFrames
+from teleassist.transport import Counters, ZenohOptions, add_zenoh_arguments, zenoh_config, zenoh_options_from_args
+
+__all__ = ["json_document", "json_schema", "record", "run", "streams"]
+
+logger = logging.getLogger("teleassist.record")
+
+EXIT_ZENOH = 1  # the Zenoh session could not be opened
+_POLL_S = 0.1
+
+
+def streams(keys: Keys) -> dict[str, type[Message]]:
+    """The recorded keys and their message types (what the ``demo-recorder`` subject may subscribe to)."""
+    return {keys.operator_command: OperatorCommand, keys.reference: Reference, keys.arm_state: ArmState,
+            keys.task_frames: TaskFrames, keys.fusion_status: FusionStatus}
+
+
+def json_document(message: Message) -> dict[str, Any]:
+    """The message's fields by name, arrays as nested lists (row-major), as written to the file."""
+    values = {f.name: getattr(message, f.name) for f in fields(message)}
+    return {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in values.items()}
+
+
+def _schema_of(value: Any) -> dict[str, Any]:
+    if isinstance(value, np.ndarray):
+        schema: dict[str, Any] = {"type": "number"}
+        for _ in range(value.ndim):
+            schema = {"type": "array", "items": schema}
+        return schema
+    if isinstance(value, dict):  # FusionStatus.counters
+        return {"type": "object", "additionalProperties": {"type": "integer"}}
+    if isinstance(value, list):  # TaskFrames.names
+        return {"type": "array", "items": {"type": "string"}}
+    kind = {bool: "boolean", str: "string", float: "number"}.get(type(value), "integer")
+    return {"type": kind}
+
+
+def json_schema(message: Message) -> dict[str, Any]:
+    """The JSON schema of the message's documents (array nesting as in ``message``, which fixes its space)."""
+    properties = {f.name: _schema_of(getattr(message, f.name)) for f in fields(message)}
+    return {"title": f"teleassist.{type(message).__name__}", "type": "object", "properties": properties,
+            "required": list(properties)}
+
+
+def record(out: str | Path, keys: Keys, options: ZenohOptions, *, duration_s: float | None = None,
+           stop: threading.Event | None = None, counters: Counters | None = None) -> dict[str, int]:
+    """Write every message on :func:`streams` to ``out`` until ``stop`` is set or ``duration_s`` has passed.
+
+    A message's log time is when it arrived (ns since the epoch, this clock), its publish time its ``stamp_ns``
+    and its sequence its ``seq``. Zenoh's threads only hand the payloads over; this thread decodes and writes.
+    A payload that does not decode is counted (``rejected``) and logged, never written.
+
+    Returns
+    -------
+    counts : dict of str to int
+        ``received``, ``written`` and ``rejected``.
+    """
+    stop = stop if stop is not None else threading.Event()
+    counters = counters if counters is not None else Counters(("received", "written", "rejected"))
+    types = streams(keys)
+    inbox: queue.SimpleQueue[tuple[str, int, bytes]] = queue.SimpleQueue()
+
+    def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread: hand over, nothing else
+        inbox.put((str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
+        counters.increment("received")
+
+    channels: dict[str, int] = {}
+    end = None if duration_s is None else time.monotonic() + duration_s
+    with zenoh.open(zenoh_config(options)) as session, Path(out).open("wb") as f:
+        writer = Writer(f)
+        writer.start(profile="", library="teleassist")
+        subscribers = [session.declare_subscriber(key, on_sample) for key in types]
+        logger.info("recording %s to %s", ", ".join(types), out)
+
+        def write(key: str, log_time: int, payload: bytes) -> None:
+            try:
+                message = types[key].decode(payload)
+            except MessageError as exc:
+                counters.increment("rejected")
+                logger.warning("%s: %s (not written)", key, exc)
+                return
+            if key not in channels:
+                schema_id = writer.register_schema(type(message).__name__, "jsonschema",
+                                                   json.dumps(json_schema(message)).encode())
+                channels[key] = writer.register_channel(key, "json", schema_id)
+            writer.add_message(channels[key], log_time, json.dumps(json_document(message)).encode(),
+                               publish_time=message.stamp_ns, sequence=message.seq % 2**32)
+            counters.increment("written")
+
+        while not stop.is_set() and (end is None or time.monotonic() < end):
+            with contextlib.suppress(queue.Empty):  # at most _POLL_S late to see stop or the end
+                write(*inbox.get(timeout=_POLL_S))
+        for subscriber in subscribers:
+            subscriber.undeclare()
+        while not inbox.empty():
+            write(*inbox.get())
+        writer.finish()
+    counts = counters.snapshot()
+    logger.info("wrote %s: %d messages (%d rejected)", out, counts["written"], counts["rejected"])
+    return counts
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="teleassist record", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="the MCAP file to write")
+    p.add_argument("--namespace", default=DEFAULT_NAMESPACE, help=f"robot namespace (default {DEFAULT_NAMESPACE})")
+    p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix (default {DEFAULT_PREFIX})")
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: SIGINT/SIGTERM)")
+    return add_zenoh_arguments(p)
+
+
+def run(argv: list[str]) -> int:
+    """Parse ``argv`` and record until ``--duration-s`` has passed or SIGINT/SIGTERM."""
+    args = parser().parse_args(argv)
+    try:
+        keys, options = Keys(args.namespace, args.prefix), zenoh_options_from_args(args)
+    except ValueError as exc:
+        logger.error("%s", exc)
+        return 2
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        record(args.out, keys, options, duration_s=args.duration_s, stop=stop)
+    except (ValueError, zenoh.ZError) as exc:
+        logger.error("cannot open the Zenoh session: %s", exc)
+        return EXIT_ZENOH
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+    return 0
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    sys.exit(run(sys.argv[1:]))
