@@ -1,6 +1,7 @@
-"""``teleassist record``: a real Zenoh peer puts a few of each stream, the recorder writes them to MCAP, and the
-file is read back with mcap's own reader: every message rebuilt from its JSON equals the one put, every document
-validates against its channel's JSON schema (jsonschema), and the log times are the arrival times.
+"""``teleassist record``: through a real router with the generated logins and ACL, each stream's owner puts a few
+messages and the recorder, logged in as ``demo-recorder``, writes them to MCAP; the file is read back with mcap's
+own reader: every message rebuilt from its JSON equals the one put, every document validates against its channel's
+JSON schema (jsonschema), and the log times are the arrival times.
 """
 
 from __future__ import annotations
@@ -8,7 +9,6 @@ from __future__ import annotations
 import json
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import jsonschema
@@ -19,9 +19,11 @@ from mcap.reader import make_reader
 
 from services import cli
 from services.session_recorder import record, streams
+from services.zenoh_router.credentials import client_options, write_security
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, FusionStatus, Message, OperatorCommand, Reference, StatusCode, TaskFrames
-from teleassist.transport import Counters, ZenohOptions, wait_for_subscribers
+from teleassist.security import RECORDER, grants
+from teleassist.transport import Counters, wait_for_subscribers, zenoh_config
 
 N_EACH = 3  # messages per stream
 WAIT_S = 10.0
@@ -56,19 +58,22 @@ def _messages(keys: Keys, rng: np.random.Generator) -> list[tuple[str, Message]]
     return out
 
 
-def test_every_stream_is_written_and_reads_back_equal(
-    tmp_path: Path, zenoh_session_factory: Callable[..., zenoh.Session], free_port: int, rng: np.random.Generator
-) -> None:
+def test_every_stream_is_written_and_reads_back_equal(tmp_path: Path, free_port: int,
+                                                      rng: np.random.Generator) -> None:
     keys = Keys("left-arm")
-    session = zenoh_session_factory(listen=[free_port])
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    folder = tmp_path / "security"
+    router = zenoh.open(zenoh.Config.from_file(str(write_security(folder, keys, [endpoint], certificates=False))))
+    owners = {key: next(s for s, g in grants(keys).items() if key in g.put) for key in streams(keys)}
+    sessions = {s: zenoh.open(zenoh_config(client_options(folder, s, endpoint))) for s in set(owners.values())}
     out, stop = tmp_path / "session.mcap", threading.Event()
     counters = Counters(("received", "written", "rejected"))
-    options = ZenohOptions(mode="peer", connect=(f"tcp/127.0.0.1:{free_port}",), multicast_scouting=False)
-    recorder = threading.Thread(target=record, args=(out, keys, options), kwargs={"stop": stop, "counters": counters})
+    recorder = threading.Thread(target=record, args=(out, keys, client_options(folder, RECORDER, endpoint)),
+                                kwargs={"stop": stop, "counters": counters})
     recorder.start()
     try:
-        publishers = {key: session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-                      for key in streams(keys)}
+        publishers = {key: sessions[owner].declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                      for key, owner in owners.items()}
         assert all(wait_for_subscribers(p, timeout_s=WAIT_S) for p in publishers.values())
         sent = _messages(keys, rng)
         put_times = []
@@ -83,6 +88,8 @@ def test_every_stream_is_written_and_reads_back_equal(
     finally:
         stop.set()
         recorder.join(WAIT_S)
+        for session in [*sessions.values(), router]:
+            session.close()
     assert not recorder.is_alive()
     assert counters.snapshot() == {"received": len(sent) + 1, "written": len(sent), "rejected": 1}
 
