@@ -8,6 +8,7 @@ stores nothing and leaves no temporary file.
 
 from __future__ import annotations
 
+import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -222,7 +223,7 @@ def _bag(tmp_path: Path, source) -> bytes:
 
 
 REFUSED = [
-    # (case, file name, content(tmp_path, source), fields, status, regex on the response text)
+    # (file name, content(tmp_path, source), form fields, status, regex on the response text); id: the case
     pytest.param("x.bag", _bag, {"frame.surface": "/surface_pose"}, 422,
                  r'"loc":\["body","tool"\],"msg":"tool: give a topic or a tf frame', id="no-tool"),
     pytest.param("x.bag", _bag, {"tool": "/tool_pose"}, 422, r'"loc":\["body","frames"\].*at least one task frame',
@@ -233,7 +234,8 @@ REFUSED = [
     pytest.param("x.bag", _bag, {**MAPPING, "rate_hz": "-1"}, 422, r'"loc":\["body","rate_hz"\]', id="bad-rate"),
     pytest.param("x.bag", _bag, {**MAPPING, "space": "euclidean-2"}, 422,
                  r"space: expected 'pose' or 'planar'", id="recording-space"),
-    pytest.param("x.bag", _bag, {**MAPPING, "frame.a b": "/x"}, 422, r"frame\.a b", id="bad-frame-name"),
+    pytest.param("x.bag", _bag, {**MAPPING, "frame.a b": "/x"}, 422, r'"loc":\["body","frame.a b"\]',
+                 id="bad-frame-name"),
     pytest.param("x.bag", _bag, {**MAPPING, "colour": "red"}, 422, r'"loc":\["body","colour"\]', id="unknown-field"),
     pytest.param("x.bag", lambda tmp_path, source: b"#ROSBAG V2.0\n" + b"\0" * 100, MAPPING, 422,
                  r"x\.bag: cannot be read", id="truncated-bag"),
@@ -254,7 +256,7 @@ def test_refused_uploads_store_nothing(api: Api, tmp_path: Path, source, name, c
                                        match) -> None:
     response = api.post(name, content(tmp_path, source), fields)
     assert response.status_code == status, response.text
-    assert __import__("re").search(match, response.text), response.text
+    assert re.search(match, response.text), response.text
     assert list(api.settings.data_dir.glob("*.json")) == []
 
 

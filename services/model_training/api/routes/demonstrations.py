@@ -192,8 +192,8 @@ def _file_kind(upload: UploadFile, head: bytes) -> str:
         f"recording ({', '.join(RECORDING_MAGIC)})")
 
 
-def _refuse_fields(form: DemonstrationFileForm, frames: dict[str, str], allowed: set[str], kind: str) -> None:
-    extra = sorted(form.model_fields_set - allowed) + [_FRAME_FIELD + k for k in frames] * ("frames" not in allowed)
+def _refuse_fields(given: list[str], allowed: set[str], kind: str) -> None:
+    extra = [name for name in given if name not in allowed]
     if extra:
         raise unprocessable(("body", extra[0]), f"a {kind} file takes {sorted(allowed) or 'no other fields'}; "
                             f"got {extra}")
@@ -246,24 +246,25 @@ async def upload_demonstration_file(request: Request, store: StoreDep, settings:
         if not isinstance(upload, UploadFile):
             raise unprocessable(("body", "file"), "expected a file in the field 'file'")
         values = {k: v for k, v in fields.multi_items() if k != "file"}
+        frames = {k[len(_FRAME_FIELD):]: v for k, v in values.items() if k.startswith(_FRAME_FIELD)}
+        for frame in frames:
+            try:
+                check_frame_name(frame, _FRAME_FIELD + frame)
+            except ValueError as exc:
+                raise unprocessable(("body", _FRAME_FIELD + frame), str(exc)) from None
         try:
-            frames = {check_frame_name(k[len(_FRAME_FIELD):], k): v for k, v in values.items()
-                      if k.startswith(_FRAME_FIELD)}
             form = DemonstrationFileForm.model_validate({k: v for k, v in values.items()
                                                          if not k.startswith(_FRAME_FIELD)})
         except ValidationError as exc:
             raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]) from None
-        except ValueError as exc:
-            raise unprocessable(("body",), str(exc)) from None
         kind = _file_kind(upload, await upload.read(16))
         await upload.seek(0)
         try:
             if kind in RECORDING_MAGIC:
-                _refuse_fields(form, frames, set(DemonstrationFileForm.model_fields) | {"frames"}, "recording")
                 demos = await run_in_threadpool(_from_recording, upload.file, upload.filename or "", kind, frames,
                                                 form)
             else:
-                _refuse_fields(form, frames, {"space", "name"} if kind == "csv" else set(), kind)
+                _refuse_fields(sorted(values), {"space", "name"} if kind == "csv" else set(), kind)
                 data = await upload.read()  # no larger than max_body_size
                 demos = await run_in_threadpool(_from_document, kind, data, form,
                                                 Limits(max_bytes=settings.max_body_size))
