@@ -2,7 +2,7 @@
 
 :func:`demonstrations_from_recording` reads the tool's and the task frames' poses (PoseStamped or TransformStamped
 topics, or tf frames), resamples them onto one clock and splits them into demonstrations. Reading is a thin shell
-over rosbags' AnyReader and mcap-ros2-support; the rest is pure numpy. docs/ros2.md gives the rules.
+over rosbags' AnyReader; the rest is pure numpy. docs/ros2.md gives the rules.
 """
 
 from __future__ import annotations
@@ -158,9 +158,7 @@ def _read(path: Path, wanted: list[str]) -> tuple[dict[str, str], dict[str, list
     if not path.exists():
         raise RecordingError(f"{path}: no such file or folder")
     try:
-        if path.is_file() and path.suffix == ".mcap":
-            return _read_mcap(path, wanted)
-        if path.is_dir() or path.suffix in (".bag", ".db3"):
+        if path.is_dir() or path.suffix in (".bag", ".db3", ".mcap"):
             return _read_rosbags(path, wanted)
     except RecordingError:
         raise
@@ -182,29 +180,6 @@ def _read_rosbags(path: Path, wanted: list[str]) -> tuple[dict[str, str], dict[s
                 messages[connection.topic].append(reader.deserialize(raw, connection.msgtype))
     except AnyReaderError as exc:
         raise RecordingError(f"{path}: cannot be read ({exc}); is it a complete ROS 1 bag or rosbag2 folder?") from None
-    return topics, messages
-
-
-def _read_mcap(path: Path, wanted: list[str]) -> tuple[dict[str, str], dict[str, list[Any]]]:
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    try:
-        with path.open("rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            summary = reader.get_summary()
-            if summary is None:
-                raise RecordingError(f"{path}: the MCAP file has no summary section; is it complete?")
-            topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()
-                      if c.schema_id in summary.schemas}
-            keep = _keep(topics, wanted)
-            messages: dict[str, list[Any]] = {t: [] for t in keep}
-            if keep:
-                for _, channel, _, decoded in reader.iter_decoded_messages(topics=sorted(keep)):
-                    messages[channel.topic].append(decoded)
-    except McapError as exc:
-        raise RecordingError(f"{path}: cannot be read as MCAP ({type(exc).__name__}: {exc}); is it complete?") from None
     return topics, messages
 
 
