@@ -179,7 +179,8 @@ def _read_rosbags(path: Path, wanted: list[str]) -> tuple[dict[str, str], dict[s
             for connection, _, raw in reader.messages(connections=connections):
                 messages[connection.topic].append(reader.deserialize(raw, connection.msgtype))
     except AnyReaderError as exc:
-        raise RecordingError(f"{path}: cannot be read ({exc}); is it a complete ROS 1 bag or rosbag2 folder?") from None
+        raise RecordingError(f"{path}: cannot be read ({exc}); is it a complete ROS 1 bag, rosbag2 folder or "
+                             "storage file?") from None
     return topics, messages
 
 

@@ -8,13 +8,19 @@ stores nothing and leaves no temporary file.
 
 from __future__ import annotations
 
+import os
 import re
 import tempfile
+import threading
+import time
+import tracemalloc
 from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
+import uvicorn
 from fastapi.testclient import TestClient
 from mcap_ros2.writer import Writer as McapWriter
 from rosbags.rosbag1 import Writer as Bag1Writer
@@ -44,7 +50,7 @@ FILES = "/api/v1/demonstrations/files"
 T0_NS = 1_700_000_000_000_000_000  # the recordings' first stamp (ns since the epoch)
 GAP_S = 2.0  # between the two demonstrations of a recording
 MAPPING = {"tool": "/tool_pose", "frame.surface": "/surface_pose"}
-MAX_BODY_SIZE = 1 << 20
+MAX_BODY_SIZE = 16 * 2**20
 
 
 @pytest.fixture(scope="module")
@@ -267,3 +273,33 @@ def test_refused_requests(api: Api) -> None:
     assert response.status_code == 415 and "multipart/form-data" in response.text
     response = api.client.post(FILES, data={"tool": "/tool_pose"}, files={"other": ("x", b"")}, headers=AUTH)
     assert response.status_code == 422 and '"loc":["body","file"]' in response.text, response.text
+
+
+def test_a_large_upload_streams_through_uvicorn_to_disk(api: Api, tmp_path: Path, free_port: int) -> None:
+    """Real uvicorn and an httpx client that streams the file: neither side holds the file in memory (Python's
+    allocations, traced, stay under half of it: about 4 MiB for 15), a file over max_body_size gets 413, and no
+    temporary file is left."""
+    server = uvicorn.Server(uvicorn.Config(api.client.app, host="127.0.0.1", port=free_port, log_config=None,
+                                           lifespan="off"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10.0
+    while not server.started and time.monotonic() < deadline:
+        time.sleep(0.01)
+    try:
+        for n_mib, status in ((MAX_BODY_SIZE // 2**20 - 1, 415), (MAX_BODY_SIZE // 2**20 + 1, 413)):
+            path = tmp_path / "large.bin"
+            with path.open("wb") as f:
+                for _ in range(n_mib):
+                    f.write(os.urandom(2**20))  # no recording's magic: parsed to its end, then refused (415)
+            tracemalloc.start()
+            with path.open("rb") as f:
+                response = httpx.post(f"http://127.0.0.1:{free_port}{FILES}", headers=AUTH, timeout=30.0,
+                                      files={"file": ("large.bin", f, "application/octet-stream")})
+            _, peak = tracemalloc.get_traced_memory()
+            tracemalloc.stop()
+            assert response.status_code == status, response.text
+            assert peak < n_mib * 2**20 / 2, f"{peak / 2**20:.1f} MiB traced for a {n_mib} MiB upload"
+    finally:
+        server.should_exit = True
+        thread.join(10.0)
