@@ -1,8 +1,8 @@
-"""Demonstrations from ROS recordings: ROS 1 bags, rosbag2 folders (sqlite3 or MCAP storage) and plain MCAP files.
+"""Demonstrations from ROS recordings: ROS 1 bags, rosbag2 folders or storage files (sqlite3, MCAP), MCAP files.
 
 :func:`demonstrations_from_recording` reads the tool's and the task frames' poses (PoseStamped or TransformStamped
 topics, or tf frames), resamples them onto one clock and splits them into demonstrations. Reading is a thin shell
-over rosbags' AnyReader and mcap-ros2-support; the rest is pure numpy. docs/ros2.md gives the rules.
+over rosbags' AnyReader; the rest is pure numpy. docs/ros2.md gives the rules.
 """
 
 from __future__ import annotations
@@ -67,7 +67,8 @@ def demonstrations_from_recording(
     Parameters
     ----------
     path : str or Path
-        A ROS 1 ``.bag``, a rosbag2 folder (sqlite3 or MCAP storage) or a plain ROS 2 ``.mcap`` file.
+        A ROS 1 ``.bag``, a rosbag2 folder (sqlite3 or MCAP storage), a rosbag2 sqlite3 file (``.db3``, read
+        without its folder's metadata.yaml) or a ROS 2 ``.mcap`` file (plain, or a rosbag2 folder's storage file).
     space : {"pose", "planar"}
         ``pose``: ``(p, q)`` with q scalar first; ``planar``: ``(x, y, yaw)`` of the same poses (yaw about z).
     tool : str
@@ -157,15 +158,13 @@ def _read(path: Path, wanted: list[str]) -> tuple[dict[str, str], dict[str, list
     if not path.exists():
         raise RecordingError(f"{path}: no such file or folder")
     try:
-        if path.is_file() and path.suffix == ".mcap":
-            return _read_mcap(path, wanted)
-        if path.is_dir() or path.suffix == ".bag":
+        if path.is_dir() or path.suffix in (".bag", ".db3", ".mcap"):
             return _read_rosbags(path, wanted)
     except RecordingError:
         raise
     except (OSError, EOFError, IndexError, ValueError, struct.error, SerdeError) as exc:  # a corrupt payload, say
         raise RecordingError(f"{path}: cannot be read ({type(exc).__name__}: {exc}); is it complete?") from None
-    raise RecordingError(f"{path}: expected a ROS 1 .bag, a rosbag2 folder or a .mcap file")
+    raise RecordingError(f"{path}: expected a ROS 1 .bag, a rosbag2 folder or a .mcap file (or a rosbag2 .db3 file)")
 
 
 def _read_rosbags(path: Path, wanted: list[str]) -> tuple[dict[str, str], dict[str, list[Any]]]:
@@ -180,30 +179,8 @@ def _read_rosbags(path: Path, wanted: list[str]) -> tuple[dict[str, str], dict[s
             for connection, _, raw in reader.messages(connections=connections):
                 messages[connection.topic].append(reader.deserialize(raw, connection.msgtype))
     except AnyReaderError as exc:
-        raise RecordingError(f"{path}: cannot be read ({exc}); is it a complete ROS 1 bag or rosbag2 folder?") from None
-    return topics, messages
-
-
-def _read_mcap(path: Path, wanted: list[str]) -> tuple[dict[str, str], dict[str, list[Any]]]:
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    try:
-        with path.open("rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            summary = reader.get_summary()
-            if summary is None:
-                raise RecordingError(f"{path}: the MCAP file has no summary section; is it complete?")
-            topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()
-                      if c.schema_id in summary.schemas}
-            keep = _keep(topics, wanted)
-            messages: dict[str, list[Any]] = {t: [] for t in keep}
-            if keep:
-                for _, channel, _, decoded in reader.iter_decoded_messages(topics=sorted(keep)):
-                    messages[channel.topic].append(decoded)
-    except McapError as exc:
-        raise RecordingError(f"{path}: cannot be read as MCAP ({type(exc).__name__}: {exc}); is it complete?") from None
+        raise RecordingError(f"{path}: cannot be read ({exc}); is it a complete ROS 1 bag, rosbag2 folder or "
+                             "storage file?") from None
     return topics, messages
 
 
