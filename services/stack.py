@@ -22,6 +22,7 @@ MODULES = {
     "assistance-fusion": "services.assistance_fusion",
     "model-training": "services.model_training",
     "operator-console": "services.operator_console",
+    "ros2-bridge": "services.ros2_bridge",
 }
 
 

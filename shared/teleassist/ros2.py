@@ -28,6 +28,7 @@ __all__ = [
     "QoS",
     "attachment_from_bytes",
     "bytes_from_attachment",
+    "checked_pose",
     "dds_type_name",
     "decode",
     "encode",
@@ -50,6 +51,7 @@ __all__ = [
     "topic_key",
     "transform_stamped",
     "twist_stamped",
+    "twist_step",
     "type_hash",
     "typestore",
 ]
@@ -318,3 +320,41 @@ def float64_multi_array(values: ArrayLike) -> Any:
 def status_string(text: str) -> Any:
     """std_msgs/msg/String (status travels as JSON text)."""
     return _msg("std_msgs/msg/String", data=text)
+
+
+# ---- checks and integration at the edge ---------------------------------------------------------------------------
+def checked_pose(pose: ArrayLike, tolerance: float = 1e-3) -> Array:
+    """``pose`` ``(px, py, pz, qw, qx, qy, qz)`` with its quaternion normalised.
+
+    Raises
+    ------
+    ValueError
+        If a value is not finite, or the quaternion's norm is further than ``tolerance`` from 1.
+    """
+    p = np.array(pose, dtype=float).reshape(7)
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"pose: expected finite numbers, got {p.tolist()}")
+    norm = float(np.linalg.norm(p[3:]))
+    if abs(norm - 1.0) > tolerance:
+        raise ValueError(f"pose: the quaternion's norm is {norm:.6g}, expected 1 within {tolerance:g}")
+    p[3:] /= norm
+    return p
+
+
+def twist_step(pose: ArrayLike, linear: ArrayLike, angular: ArrayLike, dt: float, tool_axes: bool = False) -> Array:
+    """``pose`` moved by a constant twist for ``dt`` s: ``p + v dt`` and ``Exp(w dt) q`` (Hamilton, scalar first).
+
+    ``linear`` (m/s) and ``angular`` (rad/s) are along the world axes, or with ``tool_axes`` along the tool's own
+    (``p + R(q) v dt`` and ``q Exp(w dt)``), MoveIt Servo's planning-frame and end-effector-frame commands.
+    """
+    p = np.array(pose, dtype=float)
+    v, w = (np.asarray(a, dtype=float) * dt for a in (linear, angular))
+    rotation = quat.from_rotvec(w)
+    if tool_axes:
+        p[:3] += quat.matrix_from_quaternion(p[3:]) @ v
+        q = quat.multiply(p[3:], rotation)
+    else:
+        p[:3] += v
+        q = quat.multiply(rotation, p[3:])
+    p[3:] = q / np.linalg.norm(q)
+    return p
