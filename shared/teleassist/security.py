@@ -14,6 +14,7 @@ from typing import Any
 from teleassist.keys import SERVICES, Keys, active_model_any, validate_chunk
 
 __all__ = [
+    "BRIDGE",
     "LAUNCHER",
     "RECORDER",
     "SUBJECTS",
@@ -28,8 +29,10 @@ __all__ = [
 LAUNCHER = "launcher"
 #: The demo's recorder: it reads every stream; it also moves the task frames (the experimenter's hand).
 RECORDER = "demo-recorder"
+#: The ROS 2 bridge (services/ros2_bridge): teleassist's keys and, in its ROS domain, ROS 2's.
+BRIDGE = "ros2-bridge"
 #: Every subject of the ACL, in the order of :func:`acl_table`.
-SUBJECTS: tuple[str, ...] = (*SERVICES, LAUNCHER, RECORDER)
+SUBJECTS: tuple[str, ...] = (*SERVICES, LAUNCHER, RECORDER, BRIDGE)
 
 
 @dataclass(frozen=True)
@@ -77,8 +80,8 @@ _MESSAGES: dict[str, list[tuple[list[str], list[str]]]] = {
 }
 
 
-def grants(keys: Keys) -> dict[str, Grants]:
-    """What each subject may do in the namespace of ``keys``: one entry per :data:`SUBJECTS`.
+def grants(keys: Keys, ros_domain_id: int = 0) -> dict[str, Grants]:
+    """What each subject may do in the namespace of ``keys`` (and ROS domain): one entry per :data:`SUBJECTS`.
 
     ============================  ==========================================================================
     subject                       puts
@@ -89,6 +92,8 @@ def grants(keys: Keys) -> dict[str, Grants]:
     model-training                active-model announcements (every namespace), replies to active-model queries
     launcher                      nothing (liveliness and health queries only)
     demo-recorder                 frame commands (moves the task surface between demonstrations)
+    ros2-bridge                   operator commands, arm states and task frames (a real robot's, from ROS);
+                                  every ROS topic and graph token of domain ``ros_domain_id``
     ============================  ==========================================================================
 
     Every service also declares its own liveliness token and health queryable, and nothing else's.
@@ -118,6 +123,12 @@ def grants(keys: Keys) -> dict[str, Grants]:
         RECORDER: Grants(
             put=(keys.frame_command,), subscribe=(keys.operator_command, *streams), watch=(keys.alive_any,),
             query=(keys.health_any,),
+        ),
+        BRIDGE: Grants(
+            put=(keys.operator_command, keys.arm_state, keys.task_frames, f"{ros_domain_id}/**"),
+            subscribe=(keys.reference, keys.arm_state, f"{ros_domain_id}/**"),
+            token=(keys.alive(BRIDGE), f"@ros2_lv/{ros_domain_id}/**"), serve=(keys.health(BRIDGE),),
+            queried=(keys.health_any,),
         ),
     }
     return {subject: table[subject] for subject in SUBJECTS}
