@@ -74,6 +74,7 @@ def _up(args: argparse.Namespace) -> int:
         router_endpoint=router_endpoint, api_port=args.api_port,
         models_dir=args.models_dir, data_dir=args.data_dir,
         console=None if args.no_console else "web", web_port=args.web_port, security_dir=str(security.resolve()),
+        ros2=args.ros2,
     )
     token = api_token(workdir)
     commands = service_commands(settings)
@@ -169,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     up.add_argument("--workdir", default=None, help=f"logs, API token, logins (default {user_data_dir() / 'up'})")
     up.add_argument("--web-port", type=int, default=8080, help="the operator's page")
     up.add_argument("--no-console", action="store_true", help="do not start the operator console")
+    up.add_argument("--ros2", action="store_true", help="also start ros2-bridge: ROS 2 over rmw_zenoh (docs/ros2.md)")
     demo = sub.add_parser("demo", help="the end-to-end demonstration: record, train, assist, report")
     demo.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
     demo.add_argument("--out", default=None, help=f"report folder (default {user_data_dir() / 'reports'}/<scenario>)")

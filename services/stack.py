@@ -43,6 +43,7 @@ class StackSettings:
     web_port: int = 8080
     api_url: str | None = None  # how the console and the fusion reach model-training (http://127.0.0.1:<api_port>)
     seed: int = 0
+    ros2: bool = False  # also start ros2-bridge (ROS 2 over rmw_zenoh, docs/ros2.md)
     # Folder of `teleassist certs` as the services see it: each service logs in with <dir>/<name>/credentials,
     # checks a tls/ router against <dir>/<name>/ca.pem; the router reads <router_config>. None: no login (tests).
     security_dir: str | None = None
@@ -81,6 +82,8 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
                                         "--web-port", str(settings.web_port), "--api-url", api_url]
     elif settings.console is not None:
         commands["operator-console"] = [*console, "--script", settings.console, "--repeat"]
+    if settings.ros2:
+        commands["ros2-bridge"] = commons["ros2-bridge"]
     return commands
 
 

@@ -258,9 +258,9 @@ class Bridge:
     def command_message(self, now: float, dt: float) -> OperatorCommand | None:
         """The OperatorCommand of this tick (``enabled`` False once the ROS stream stopped), None before any."""
         cfg = self.config
-        pose_item, twist_item = self.peek("pose"), self.peek("twist")
-        fresh = [(t, kind, value) for kind, item in (("pose", pose_item), ("twist", twist_item))
-                 if item is not None for value, t in [item] if now - t <= cfg.input_timeout_s]
+        items = {kind: self.peek(kind) for kind in ("pose", "twist")}
+        fresh = [(item[1], kind, item[0]) for kind, item in items.items()
+                 if item is not None and now - item[1] <= cfg.input_timeout_s]
         kind, stamp_ns = None, time.time_ns()
         if fresh:
             _, kind, value = max(fresh, key=lambda f: f[0])  # the newer stream drives

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from services.ros2_bridge.service import QOS, SERVICE, Config, main
 from teleassist import ros2
 from teleassist.keys import Keys
-from teleassist.messages import ArmState, Health, OperatorCommand, Reference
+from teleassist.messages import ArmState, Health, OperatorCommand, Reference, TaskFrames
 from teleassist.transport import LatestSlot, ZenohOptions, query_latest, subscribe_latest
 
 KEYS = Keys()
@@ -269,3 +269,35 @@ def test_invalid_inputs_are_counted_and_dropped(bridge) -> None:
     assert counters()["received_pose"] == 4
     time.sleep(0.05)
     assert slot.peek() is None  # nothing valid came in: no command was published
+
+
+@pytest.mark.parametrize("bridge", [{"robot_state_from_ros": True, "frame": ("surface=surface", "start=/start_pose")}],
+                         indirect=True)
+def test_the_robot_state_comes_from_tf_pose_topics_and_joint_states(bridge) -> None:
+    _, session = bridge
+    states: LatestSlot[ArmState] = LatestSlot(ArmState)
+    frames: LatestSlot[TaskFrames] = LatestSlot(TaskFrames)
+    subscribe_latest(session, KEYS.arm_state, ArmState, states)
+    subscribe_latest(session, KEYS.task_frames, TaskFrames, frames)
+    time.sleep(0.2)
+    q = Rotation.from_rotvec([0.0, 0.4, 0.0]).as_quat()
+    tool = np.array([0.5, 0.1, 0.7, q[3], *q[:3]])
+    surface = np.array([0.6, 0.0, 0.2, 1.0, 0.0, 0.0, 0.0])
+    start = np.array([0.3, 0.3, 0.5, 0.0, 1.0, 0.0, 0.0])
+    for _ in range(10):
+        now = time.time_ns()
+        ros_put(session, "/tf", ros2.tf_message([
+            ros2.transform_stamped(tool, now, "world", "tool0"),
+            ros2.transform_stamped(surface, now, "world", "surface"),
+            ros2.transform_stamped(start, now, "base_link", "tool0"),  # another parent: ignored
+        ]))
+        ros_put(session, "/start_pose", ros2.pose_stamped(start, now, "world"))
+        ros_put(session, "/joint_states", ros2.joint_state(["a", "b"], [0.1, -0.2], [0, 0], [0, 0], now))
+        time.sleep(0.02)
+    wait_until(lambda: frames.peek() is not None and states.peek() is not None, 2, "ArmState and TaskFrames")
+    state = states.peek()[0]
+    np.testing.assert_allclose(state.pose, tool, atol=1e-12)
+    np.testing.assert_array_equal(state.joint_positions, [0.1, -0.2])
+    got = frames.peek()[0]
+    assert got.names == ["surface", "start"]
+    np.testing.assert_allclose(got.poses, [surface, start], atol=1e-12)

@@ -24,7 +24,7 @@ from services.zenoh_router import __main__ as router_main
 from services.zenoh_router.credentials import client_options, write_security
 from teleassist.keys import SERVICES, Keys
 from teleassist.messages import ActiveModel, ArmModeCommand, FrameCommand, Message, Reference
-from teleassist.security import BRIDGE, LAUNCHER, RECORDER, SUBJECTS, Grants, acl_config, acl_table, grants, router_config
+from teleassist.security import LAUNCHER, RECORDER, SUBJECTS, Grants, acl_config, acl_table, grants, router_config
 from teleassist.transport import ZenohOptions, read_credentials, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -54,12 +54,12 @@ def keys(free_port):
 
 # Who may put on each key, written out by hand (the table of docs/security.md), independently of grants().
 OWNERS = {
-    "operator_command": {"operator-console", BRIDGE},
+    "operator_command": {"operator-console", "ros2-bridge"},
     "arm_mode": {"operator-console"},
     "reference": {"assistance-fusion"},
     "fusion_status": {"assistance-fusion"},
-    "arm_state": {"arm-simulation", BRIDGE},  # the bridge: a real robot's state, from ROS
-    "task_frames": {"arm-simulation", BRIDGE},
+    "arm_state": {"arm-simulation", "ros2-bridge"},  # the bridge: a real robot's state, from ROS
+    "task_frames": {"arm-simulation", "ros2-bridge"},
     "active_model": {"model-training"},
     "frame_command": {RECORDER},
 }
@@ -67,9 +67,9 @@ OWNERS = {
 READERS = {
     "operator_command": {"assistance-fusion", RECORDER},
     "arm_mode": {"arm-simulation"},
-    "reference": {"arm-simulation", "operator-console", RECORDER, BRIDGE},
+    "reference": {"arm-simulation", "operator-console", RECORDER, "ros2-bridge"},
     "fusion_status": {"operator-console", RECORDER},
-    "arm_state": {"assistance-fusion", "operator-console", RECORDER, BRIDGE},
+    "arm_state": {"assistance-fusion", "operator-console", RECORDER, "ros2-bridge"},
     "task_frames": {"assistance-fusion", "operator-console", RECORDER},
     "active_model": {"assistance-fusion"},
     "frame_command": {"arm-simulation"},
@@ -113,7 +113,7 @@ def test_every_key_is_put_by_its_owner_only(keys):
         assert table[service].token == (keys.alive(service),)
         assert keys.health(service) in table[service].serve
     assert all(not table[s].token for s in (LAUNCHER, RECORDER))
-    assert table[BRIDGE].token == (keys.alive(BRIDGE), "@ros2_lv/0/**")
+    assert table["ros2-bridge"].token == (keys.alive("ros2-bridge"), "@ros2_lv/0/**")
 
 
 # Service package -> subject; the demo's recorder is the only other Zenoh client in services/.
