@@ -195,6 +195,8 @@ class Bridge:
                 return
             if value is not None:
                 with self._lock:
+                    if isinstance(value, dict) and kind in self._inputs:  # tf links of several messages
+                        value = {**self._inputs[kind][0], **value}
                     self._inputs[kind] = (value, now)
         return callback
 
@@ -295,18 +297,20 @@ class Bridge:
         """Fold the newest ROS tool pose, task frames and joints into the bridge's robot state."""
         cfg = self.config
         sources = {cfg.tool_source: "tool", **{s: n for n, s in cfg.frame_sources.items()}}
+        found: dict[str, tuple[np.ndarray, float]] = {}
         tf = self.take("tf")
-        found = dict(tf[0]) if tf is not None else {}
+        if tf is not None:
+            found.update((source, (pose, tf[1])) for source, pose in tf[0].items())
         for source in sources:
             item = self.take(f"pose:{source}")
             if item is not None:
-                found[source] = item[0][0]
-        t = tf[1] if tf is not None else self.clock()
-        for source, pose in found.items():
-            if sources.get(source) == "tool":
+                found[source] = (item[0][0], item[1])
+        for source, (pose, t) in found.items():
+            name = sources.get(source)
+            if name == "tool":
                 self._tool = (pose, t)
-            if source in sources and sources[source] != "tool":
-                self._frames[sources[source]] = pose
+            elif name is not None:
+                self._frames[name] = pose
         joints = self.take("joints")
         if joints is not None:
             self._joints = joints[0]
@@ -383,7 +387,7 @@ class Bridge:
         cfg, dt = self.config, 1.0 / self.config.rate_hz
         next_t = next_status = self.clock()
         seq = frames_seq = state_seq = 0
-        last_reference = -1
+        last_reference: Reference | None = None
         while not stop.is_set():
             now = self.clock()
             if cfg.robot_state_from_ros:
@@ -405,8 +409,8 @@ class Bridge:
                 self.counters.increment("commands")
                 seq += 1
             item = self.references.peek()
-            if item is not None and item[0].seq != last_reference:
-                last_reference = item[0].seq
+            if item is not None and item[0] is not last_reference:
+                last_reference = item[0]
                 if item[0].space != "pose":
                     self.reject("reference", f"space {item[0].space!r}: the bridge carries 'pose' only")
                 else:
