@@ -6,6 +6,7 @@ decoded with mcap-ros2-support's decoder (hand-written schemas), independently o
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -17,10 +18,11 @@ from mcap_ros2._dynamic import generate_dynamic
 from scipy.spatial.transform import Rotation
 
 from services.ros2_bridge.service import QOS, SERVICE, Config, main
+from services.zenoh_router.credentials import client_options, write_security
 from teleassist import ros2
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, Health, OperatorCommand, Reference, TaskFrames
-from teleassist.transport import LatestSlot, ZenohOptions, query_latest, subscribe_latest
+from teleassist.transport import LatestSlot, ZenohOptions, query_latest, subscribe_latest, zenoh_config
 
 KEYS = Keys()
 POSE_STAMPED = """std_msgs/Header header
@@ -58,7 +60,8 @@ uint32 size
 uint32 stride
 """
 DECODE = {**generate_dynamic("geometry_msgs/msg/PoseStamped", POSE_STAMPED),
-          **generate_dynamic("std_msgs/msg/Float64MultiArray", FLOAT64_MULTI_ARRAY)}
+          **generate_dynamic("std_msgs/msg/Float64MultiArray", FLOAT64_MULTI_ARRAY),
+          **generate_dynamic("std_msgs/msg/String", "string data\n")}
 
 
 def wait_until(predicate: Callable[[], object], timeout_s: float, what: str) -> None:
@@ -171,6 +174,16 @@ def test_liveliness_tokens_list_the_node_and_every_endpoint(bridge) -> None:
         expected.add(ros2.entity_token(kind, 0, zid, 0, entity_id, "teleassist_bridge", topic, msgtype, QOS))
     assert tokens == expected
     assert "@ros2_lv/0/" + zid + "/0/1/MS/%/%/teleassist_bridge/%teleassist%command_pose/" in "".join(tokens)
+
+
+def test_the_status_is_json_on_a_string_topic(bridge) -> None:
+    config, session = bridge
+    received: list[zenoh.Sample] = []
+    session.declare_subscriber(ros2.topic_key(config.status_topic, "std_msgs/msg/String"), received.append)
+    wait_until(lambda: received, 2, "a status")
+    status = json.loads(DECODE["std_msgs/msg/String"](bytes(received[-1].payload)).data)
+    assert status == {"engaged": False, "reason": "no ROS command received yet", "reference_seq": -1,
+                      "reference_status": None, "counters": {}}
 
 
 def arm_state_publisher(session: zenoh.Session, pose: np.ndarray, stop: threading.Event) -> threading.Thread:
@@ -301,3 +314,32 @@ def test_the_robot_state_comes_from_tf_pose_topics_and_joint_states(bridge) -> N
     got = frames.peek()[0]
     assert got.names == ["surface", "start"]
     np.testing.assert_allclose(got.poses, [surface, start], atol=1e-12)
+
+
+def test_under_the_routers_acl_the_bridge_logs_in_and_carries_ros_traffic(tmp_path, free_port) -> None:
+    """A router with logins and the access-control list: the bridge's grants cover its teleassist and ROS keys."""
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    router = zenoh.open(zenoh.Config.from_file(str(write_security(tmp_path, KEYS, [endpoint], certificates=False))))
+    stop = threading.Event()
+    config = Config(zenoh=client_options(tmp_path, "ros2-bridge", endpoint))
+    thread = threading.Thread(target=main, args=(config, stop), daemon=True)
+    # The ROS node: the ACL has no subject for the robot's nodes; this one borrows the bridge's login.
+    ros_node = zenoh.open(zenoh_config(client_options(tmp_path, "ros2-bridge", endpoint)))
+    fusion = zenoh.open(zenoh_config(client_options(tmp_path, "assistance-fusion", endpoint)))
+    try:
+        slot = commands(fusion)
+        thread.start()
+        pose = np.array([0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0])
+        wait_until(lambda: len([r for r in router.liveliness().get("@ros2_lv/0/**", timeout=0.5)
+                                if r.ok is not None]) == 8, 5, "the bridge's 8 tokens at the router")
+        deadline = time.monotonic() + 5
+        while slot.peek() is None and time.monotonic() < deadline:
+            ros_put(ros_node, config.command_pose_topic, ros2.pose_stamped(pose, time.time_ns(), "world"))
+            time.sleep(0.01)
+        assert slot.peek() is not None, "no OperatorCommand reached the fusion's login"
+        np.testing.assert_array_equal(slot.peek()[0].pose, pose)
+    finally:
+        stop.set()
+        thread.join(5)
+        for session in (ros_node, fusion, router):
+            session.close()
