@@ -104,7 +104,7 @@ class Config(ServiceSettings):
     def _frames(cls, value: tuple[str, ...]) -> tuple[str, ...]:
         parts = [item.partition("=") for item in value]
         if any(not name or not sep or not source for name, sep, source in parts):
-            raise ValueError(f"frame: expected NAME=SOURCE such as surface=surface_link, got {list(value)}")
+            raise ValueError("expected NAME=SOURCE such as surface=surface_link")
         return value
 
     @property

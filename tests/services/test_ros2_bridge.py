@@ -7,6 +7,7 @@ decoded with mcap-ros2-support's decoder (hand-written schemas), independently o
 from __future__ import annotations
 
 import json
+import re
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -22,6 +23,7 @@ from services.zenoh_router.credentials import client_options, write_security
 from teleassist import ros2
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, Health, OperatorCommand, Reference, TaskFrames
+from teleassist.service_kit import parse_settings
 from teleassist.transport import LatestSlot, ZenohOptions, query_latest, subscribe_latest, zenoh_config
 
 KEYS = Keys()
@@ -343,3 +345,18 @@ def test_under_the_routers_acl_the_bridge_logs_in_and_carries_ros_traffic(tmp_pa
         thread.join(5)
         for session in (ros_node, fusion, router):
             session.close()
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--frame", "surface"], r"argument --frame: expected NAME=SOURCE"),  # no source
+    (["--domain-id", "300"], r"argument --domain-id: Input should be less than or equal to 232"),  # out of range
+    (["--rate-hz", "5000"], r"argument --rate-hz: Input should be less than or equal to 1000"),  # too fast
+])
+def test_bad_settings_exit_with_the_flag_named(argv: list[str], match: str, capsys) -> None:
+    with pytest.raises(SystemExit):
+        parse_settings(Config, argv, environ={})
+    assert re.search(match, capsys.readouterr().err)
+
+
+def test_the_domain_comes_from_ros_domain_id() -> None:
+    assert parse_settings(Config, [], environ={"ROS_DOMAIN_ID": "7"}).domain_id == 7
