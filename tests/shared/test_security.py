@@ -47,12 +47,12 @@ def keys(free_port):
 
 # Who may put on each key, written out by hand (the table of docs/security.md), independently of grants().
 OWNERS = {
-    "operator_command": {"operator-console"},
+    "operator_command": {"operator-console", "ros2-bridge"},
     "arm_mode": {"operator-console"},
     "reference": {"assistance-fusion"},
     "fusion_status": {"assistance-fusion"},
-    "arm_state": {"arm-simulation"},
-    "task_frames": {"arm-simulation"},
+    "arm_state": {"arm-simulation", "ros2-bridge"},  # the bridge: a real robot's state, from ROS
+    "task_frames": {"arm-simulation", "ros2-bridge"},
     "active_model": {"model-training"},
     "frame_command": {RECORDER},
 }
@@ -60,9 +60,9 @@ OWNERS = {
 READERS = {
     "operator_command": {"assistance-fusion", RECORDER},
     "arm_mode": {"arm-simulation"},
-    "reference": {"arm-simulation", "operator-console", RECORDER},
+    "reference": {"arm-simulation", "operator-console", RECORDER, "ros2-bridge"},
     "fusion_status": {"operator-console", RECORDER},
-    "arm_state": {"assistance-fusion", "operator-console", RECORDER},
+    "arm_state": {"assistance-fusion", "operator-console", RECORDER, "ros2-bridge"},
     "task_frames": {"assistance-fusion", "operator-console", RECORDER},
     "active_model": {"assistance-fusion"},
     "frame_command": {"arm-simulation"},
@@ -106,6 +106,7 @@ def test_every_key_is_put_by_its_owner_only(keys):
         assert table[service].token == (keys.alive(service),)
         assert keys.health(service) in table[service].serve
     assert all(not table[s].token for s in (LAUNCHER, RECORDER))
+    assert table["ros2-bridge"].token == (keys.alive("ros2-bridge"), "@ros2_lv/0/**")
 
 
 # Service package -> subject; the demo's recorder is the only other Zenoh client in services/.
