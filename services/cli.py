@@ -1,6 +1,6 @@
 """The ``teleassist`` command (what it writes goes to the per-user data directory unless a flag names a folder):
     teleassist serve <service> [flags]   one service in the foreground (flags: teleassist serve <service> -h)
-    teleassist up [--scenario S]         every service as a local process, until Ctrl-C
+    teleassist up [--scenario S]         every service as a local process, until Ctrl-C (--site: one site's)
     teleassist demo [--scenario S]       record demonstrations by teleoperation, train, assist; write a report
     teleassist certs --out DIR           a CA, per-service certificates and logins, the router's configuration
     teleassist import RECORDING [flags]  demonstrations from a ROS bag / MCAP file (teleassist import -h)
@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from services.stack import MODULES, SCENARIOS, StackSettings, service_commands
+from services.stack import MODULES, SCENARIOS, SITES, StackSettings, service_commands
 from teleassist.paths import user_data_dir
 
 logger = logging.getLogger("teleassist")
@@ -30,11 +30,14 @@ def _serve(name: str, argv: list[str]) -> int:
     return importlib.import_module(f"{MODULES[name]}.__main__").run(argv)
 
 
-def api_token(workdir: Path) -> str:
-    """The REST token from TELEASSIST_API_TOKEN, else a new random one saved (mode 600) in ``workdir``."""
+def api_token(workdir: Path, reuse: bool = False) -> str:
+    """The REST token from TELEASSIST_API_TOKEN, else (``reuse``) the one saved in ``workdir``, else a new random one
+    saved there (mode 600)."""
     token = os.environ.get("TELEASSIST_API_TOKEN")
     if token:
         return token
+    if reuse and (workdir / "api-token").is_file():
+        return (workdir / "api-token").read_text().strip()
     token = secrets.token_urlsafe(24)
     workdir.mkdir(parents=True, exist_ok=True)
     path = workdir / "api-token"
@@ -57,8 +60,14 @@ def _up(args: argparse.Namespace) -> int:
     from teleassist.security import LAUNCHER
 
     interrupt_on_sigterm()
-    ports = {"--router-port": args.router_port, "--api-port": args.api_port}
-    if not args.no_console:
+    site = SITES[args.site]
+    if args.site == "operator" and args.peer_router is None:
+        logger.error("--site operator needs --peer-router ENDPOINT: the robot site's router (or a link to it)")
+        return 2
+    ports = {"--router-port": args.router_port}
+    if "model-training" in site:
+        ports["--api-port"] = args.api_port
+    if not args.no_console and "operator-console" in site:
         ports["--web-port"] = args.web_port
     try:
         check_ports_free(ports)  # before anything starts: a readiness check could see another stack
@@ -67,21 +76,25 @@ def _up(args: argparse.Namespace) -> int:
         return 1
     workdir = Path(args.workdir) if args.workdir else user_data_dir() / "up"
     router_endpoint = f"tcp/127.0.0.1:{args.router_port}"  # loopback only: no TLS needed, logins still are
-    security = workdir / "security"
-    ensure_credentials(security, Keys(args.namespace), [router_endpoint])
+    security = workdir / "security"  # one folder for both sites when they share a machine (and a --workdir)
+    sites = {} if args.site == "all" else {"operator_site": SITES["operator"],
+                                           "peer_router": args.peer_router if args.site == "operator" else None}
+    ensure_credentials(security, Keys(args.namespace), [router_endpoint], **sites)
+    api_url = args.api_url or f"http://127.0.0.1:{args.api_port}"
     settings = StackSettings(
         scenario=args.scenario, namespace=args.namespace,
         router_endpoint=router_endpoint, api_port=args.api_port,
-        models_dir=args.models_dir, data_dir=args.data_dir,
+        models_dir=args.models_dir, data_dir=args.data_dir, api_url=api_url,
         console=None if args.no_console else "web", web_port=args.web_port, security_dir=str(security.resolve()),
+        site=args.site,
     )
-    token = api_token(workdir)
+    token = api_token(workdir, reuse=args.site == "operator")  # the robot site's model-training checks it
     commands = service_commands(settings)
-    api_url = f"http://127.0.0.1:{args.api_port}"
     with ProcessGroup(workdir / "logs", env={"TELEASSIST_API_TOKEN": token, "TELEASSIST_API_URL": api_url}) as group:
         try:
-            for name, argv in commands.items():
-                group.start(name, MODULES[name], argv)
+            for name, argv in commands.items():  # the operator's router logs apart from the robot's
+                group.start("operator-router" if args.site == "operator" and name == "zenoh-router" else name,
+                            MODULES[name], argv)
             wait_ready(group, settings.router_endpoint, Keys(args.namespace),
                        [n for n in commands if n != "zenoh-router"], api_url,
                        zenoh_options=client_options(security, LAUNCHER, settings.router_endpoint))
@@ -94,10 +107,11 @@ def _up(args: argparse.Namespace) -> int:
             keep_stopping()
             logger.info("stopping before the services were up")
             return 130
-        console = "" if args.no_console else f"operator console http://127.0.0.1:{args.web_port}/ , "
+        console = f"operator console http://127.0.0.1:{args.web_port}/ , " if "operator-console" in commands else ""
         (logger.info if is_active else logger.warning)(  # not "up" while nothing can assist the operator
-            "teleassist %s (%s): %s; %sREST %s/docs (token in %s or $TELEASSIST_API_TOKEN), Zenoh router %s, logs in "
-            "%s. Ctrl-C (or SIGTERM) stops everything.", "is up" if is_active else "started", args.scenario, active,
+            "teleassist %s (%s%s): %s; %sREST %s/docs (token in %s or $TELEASSIST_API_TOKEN), Zenoh router %s, logs in "
+            "%s. Ctrl-C (or SIGTERM) stops everything.", "is up" if is_active else "started", args.scenario,
+            "" if args.site == "all" else f", {args.site} site", active,
             console, api_url, workdir / "api-token", settings.router_endpoint, workdir / "logs")
         supervisor = Supervisor(group)  # a service that exits is started again, with backoff
         try:
@@ -169,6 +183,12 @@ def main(argv: list[str] | None = None) -> int:
     up.add_argument("--workdir", default=None, help=f"logs, API token, logins (default {user_data_dir() / 'up'})")
     up.add_argument("--web-port", type=int, default=8080, help="the operator's page")
     up.add_argument("--no-console", action="store_true", help="do not start the operator console")
+    up.add_argument("--site", choices=sorted(SITES), default="all",
+                    help="one site's router and services (docs/sites.md; default all: one router, every service)")
+    up.add_argument("--peer-router", default=None, metavar="ENDPOINT",
+                    help="--site operator: the robot site's router, e.g. tcp/127.0.0.1:7448 (a link to it)")
+    up.add_argument("--api-url", default=None,
+                    help="model-training's REST as the operator site reaches it (default http://127.0.0.1:API_PORT)")
     demo = sub.add_parser("demo", help="the end-to-end demonstration: record, train, assist, report")
     demo.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
     demo.add_argument("--out", default=None, help=f"report folder (default {user_data_dir() / 'reports'}/<scenario>)")

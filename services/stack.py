@@ -2,7 +2,8 @@
 
 :func:`service_commands` gives each service's command line (module and flags). The local launcher
 (:mod:`services.launcher`) runs exactly these as processes; ``docker-compose.yml`` runs the same modules with the
-same flags in containers, and a test holds the two together.
+same flags in containers, and a test holds the two together. :data:`SITES` splits them between the operator's
+site and the robot's, each with its own router (docs/sites.md).
 """
 
 from __future__ import annotations
@@ -22,6 +23,13 @@ MODULES = {
     "assistance-fusion": "services.assistance_fusion",
     "model-training": "services.model_training",
     "operator-console": "services.operator_console",
+}
+
+#: Site -> its services (each site also runs a router; "all" is the single stack, one router).
+SITES = {
+    "operator": ("operator-console",),
+    "robot": ("arm-simulation", "assistance-fusion", "model-training"),
+    "all": tuple(name for name in MODULES if name != "zenoh-router"),
 }
 
 
@@ -45,13 +53,16 @@ class StackSettings:
     # Folder of `teleassist certs` as the services see it: each service logs in with <dir>/<name>/credentials,
     # checks a tls/ router against <dir>/<name>/ca.pem; the router reads <router_config>. None: no login (tests).
     security_dir: str | None = None
-    router_config: str | None = None  # the router's JSON5 file (default <security_dir>/router/router.json5)
+    router_config: str | None = None  # the router's JSON5 file (default <security_dir>/<router>/router.json5)
+    site: str = "all"  # which services (SITES); the operator's router reads <security_dir>/operator-router/
 
 
 def service_commands(settings: StackSettings) -> dict[str, list[str]]:
-    """Service name -> argv after ``python -m <module>`` (see :data:`MODULES`), router first."""
+    """Service name -> argv after ``python -m <module>`` (see :data:`MODULES`), router first, for ``settings.site``."""
     if settings.scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {settings.scenario!r}; expected one of {sorted(SCENARIOS)}")
+    if settings.site not in SITES:
+        raise ValueError(f"unknown site {settings.site!r}; expected one of {sorted(SITES)}")
     robot, model = SCENARIOS[settings.scenario]
     base = ["--namespace", settings.namespace, "--mode", "client", "--connect", settings.router_endpoint,
             "--no-multicast-scouting"]
@@ -64,8 +75,9 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
         training += ["--default-active-model", model]
     api_url = settings.api_url or f"http://127.0.0.1:{settings.api_port}"
     router = ["--listen", settings.router_endpoint]
+    folder = "operator-router" if settings.site == "operator" else "router"
     router_config = settings.router_config or (
-        f"{settings.security_dir}/router/router.json5" if settings.security_dir is not None else None)
+        f"{settings.security_dir}/{folder}/router.json5" if settings.security_dir is not None else None)
     if router_config is not None:
         router += ["--config", router_config]
     commands = {
@@ -80,7 +92,7 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
                                         "--web-port", str(settings.web_port), "--api-url", api_url]
     elif settings.console is not None:
         commands["operator-console"] = [*console, "--script", settings.console, "--repeat"]
-    return commands
+    return {name: argv for name, argv in commands.items() if name == "zenoh-router" or name in SITES[settings.site]}
 
 
 def _security_flags(settings: StackSettings, subject: str) -> list[str]:

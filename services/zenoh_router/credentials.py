@@ -16,7 +16,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from teleassist.keys import Keys
-from teleassist.security import SUBJECTS, acl_config, router_config
+from teleassist.security import (
+    OPERATOR_ROUTER,
+    ROBOT_ROUTER,
+    ROBOT_ROUTER_ZID,
+    SUBJECTS,
+    acl_config,
+    router_config,
+    site_tables,
+)
 from teleassist.transport import ZenohOptions, read_credentials
 
 __all__ = [
@@ -93,8 +101,12 @@ def _issue(ca: Path, folder: Path, common_name: str, names: Sequence[str]) -> No
 def write_security(
     out: str | os.PathLike[str], keys: Keys, listen: Sequence[str], hosts: Sequence[str] = (),
     mount_dir: str | None = None, mtls: bool = False, certificates: bool = True, rotate: bool = False,
+    operator_site: Sequence[str] = (), peer_router: str | None = None,
 ) -> Path:
     """Make (or complete) the credentials of every subject and write the router's configuration.
+
+    With ``operator_site``, the robot's router (``router/``) also admits the operator's router, and with
+    ``peer_router`` too, the configuration written is instead the operator's router's (``operator-router/``).
 
     Parameters
     ----------
@@ -115,6 +127,10 @@ def write_security(
         Make the CA and the certificates (needs ``openssl``); loopback-only routers need none.
     rotate : bool, default=False
         New passwords and new certificates for every subject and the router (the CA is kept).
+    operator_site : sequence of str, default=()
+        The services at the operator's site (services/stack.py ``SITES``), whose grants its router gets.
+    peer_router : str, optional
+        The robot's router as the operator's router connects to it, e.g. ``tls/robot.example:7447``.
 
     Returns
     -------
@@ -126,35 +142,53 @@ def write_security(
     ca = out / "ca"
     if certificates and not (ca / "ca.pem").exists():
         _make_ca(ca)
-    lines = []
-    for subject in SUBJECTS:
+    lines = {}
+    for subject in (*SUBJECTS, OPERATOR_ROUTER) if operator_site else SUBJECTS:
         folder = _private_dir(subject_dir(out, subject))
         cred = folder / CREDENTIALS
         if rotate or not cred.exists():
             _write_private(cred, f"{subject}:{secrets.token_urlsafe(24)}\n")
-        user, password = read_credentials(cred)
-        lines.append(f"{user}:{password}")
+        lines[subject] = ":".join(read_credentials(cred))
         if certificates and (rotate or not (folder / "cert.pem").exists()):
-            _issue(ca, folder, subject, ())
-    _write_private(router / "users.txt", "\n".join(lines) + "\n")
+            names = ["localhost", "127.0.0.1", "zenoh-operator", *hosts] if subject == OPERATOR_ROUTER else ()
+            _issue(ca, folder, subject, names)  # the operator's router listens with its own certificate
     if certificates and (rotate or not (router / "cert.pem").exists()):
         _issue(ca, router, "localhost", ["127.0.0.1", "zenoh", *hosts])
+    kind = "cert_common_names" if mtls else "usernames"
+    robot_table, operator_table = site_tables(keys, operator_site) if operator_site else (None, {})
+    if peer_router is not None:
+        router = subject_dir(out, OPERATOR_ROUTER)
+        admitted = [s for s in operator_table if s != ROBOT_ROUTER]
+        acl = acl_config(keys, kind, table=operator_table, zids={ROBOT_ROUTER: ROBOT_ROUTER_ZID})
+        login = None if mtls else read_credentials(router / CREDENTIALS)
+    else:
+        admitted = list(lines)
+        acl = acl_config(keys, kind, table=robot_table)
+        login = None
+    _write_private(router / "users.txt", "\n".join(lines[s] for s in admitted) + "\n")
     seen = Path(mount_dir) if mount_dir is not None else router.resolve()
-    tls = None
+    tls: dict[str, str | bool] | None = None
     if (router / "cert.pem").exists():
         tls = {"listen_certificate": str(seen / "cert.pem"), "listen_private_key": str(seen / "key.pem"),
                "root_ca_certificate": str(seen / "ca.pem"), "enable_mtls": bool(mtls)}
-    acl = acl_config(keys, "cert_common_names" if mtls else "usernames")
-    config = router_config(listen, acl, None if mtls else str(seen / "users.txt"), tls)
+        if peer_router is not None and mtls:  # the robot's router knows this one by its certificate
+            tls.update(connect_certificate=str(seen / "cert.pem"), connect_private_key=str(seen / "key.pem"))
+    config = router_config(listen, acl, None if mtls else str(seen / "users.txt"), tls,
+                           connect=[peer_router] if peer_router else (),
+                           zid=None if peer_router else ROBOT_ROUTER_ZID if operator_site else None, login=login)
     path = router / ROUTER_CONFIG
     _write_private(path, "// Made by `teleassist certs`: the router's endpoints, logins and access-control list.\n"
                    + json.dumps(config, indent=2) + "\n")
     return path
 
 
-def ensure_credentials(out: str | os.PathLike[str], keys: Keys, listen: Sequence[str]) -> Path:
-    """What ``teleassist up`` needs on loopback: passwords (kept if present) and a router configuration."""
-    return write_security(out, keys, listen, certificates=(Path(out) / "ca" / "ca.pem").exists())
+def ensure_credentials(out: str | os.PathLike[str], keys: Keys, listen: Sequence[str], **kwargs: object) -> Path:
+    """What ``teleassist up`` needs on loopback: passwords (kept if present) and a router configuration.
+
+    ``kwargs`` (``operator_site``, ``peer_router``) go to :func:`write_security`.
+    """
+    return write_security(out, keys, listen, certificates=(Path(out) / "ca" / "ca.pem").exists(),
+                          **kwargs)  # type: ignore[arg-type]
 
 
 def client_options(out: str | os.PathLike[str], subject: str, endpoint: str, **kwargs: object) -> ZenohOptions:

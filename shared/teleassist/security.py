@@ -7,21 +7,26 @@ table and the threat model are in docs/security.md.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, fields
 from typing import Any
 
 from teleassist.keys import SERVICES, Keys, active_model_any, validate_chunk
 
 __all__ = [
     "LAUNCHER",
+    "OPERATOR_ROUTER",
     "RECORDER",
+    "ROBOT_ROUTER",
+    "ROBOT_ROUTER_ZID",
     "SUBJECTS",
     "Grants",
     "acl_config",
     "acl_table",
     "grants",
     "router_config",
+    "site_tables",
+    "union",
 ]
 
 #: The launcher's subject (``teleassist up``, ``teleassist demo``): it only watches liveliness and health.
@@ -30,6 +35,11 @@ LAUNCHER = "launcher"
 RECORDER = "demo-recorder"
 #: Every subject of the ACL, in the order of :func:`acl_table`.
 SUBJECTS: tuple[str, ...] = (*SERVICES, LAUNCHER, RECORDER)
+#: Two sites (docs/sites.md): the operator's router logs in to the robot's as this subject ...
+OPERATOR_ROUTER = "operator-router"
+#: ... and admits the robot's router, which it connects to (so which presents no login), by its Zenoh id.
+ROBOT_ROUTER = "robot-router"
+ROBOT_ROUTER_ZID = "7e1ea551"
 
 
 @dataclass(frozen=True)
@@ -123,9 +133,30 @@ def grants(keys: Keys) -> dict[str, Grants]:
     return {subject: table[subject] for subject in SUBJECTS}
 
 
+def union(items: Iterable[Grants]) -> Grants:
+    """The grants of a subject that may do what each of ``items`` may (a router carrying their traffic)."""
+    items = list(items)
+    return Grants(**{f.name: tuple(dict.fromkeys(k for g in items for k in getattr(g, f.name)))
+                     for f in fields(Grants)})
+
+
+def site_tables(keys: Keys, operator_site: Sequence[str]) -> tuple[dict[str, Grants], dict[str, Grants]]:
+    """The ACL tables of the robot's router and of the operator's, for the services ``operator_site`` at the latter.
+
+    The robot's router admits every subject and :data:`OPERATOR_ROUTER`, which may do what the operator site's
+    services may; the operator's router admits those services, the launcher and :data:`ROBOT_ROUTER`, which may do
+    what the other services may.
+    """
+    table = grants(keys)
+    robot = {**table, OPERATOR_ROUTER: union(table[s] for s in operator_site)}
+    operator = {**{s: table[s] for s in (*operator_site, LAUNCHER)},
+                ROBOT_ROUTER: union(table[s] for s in SERVICES if s not in operator_site)}
+    return robot, operator
+
+
 def acl_config(
     keys: Keys, subject_kind: str = "usernames", subjects: Mapping[str, str] | None = None,
-    table: Mapping[str, Grants] | None = None,
+    table: Mapping[str, Grants] | None = None, zids: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
     """The router's ``access_control`` section: deny by default, each subject allowed only its grants.
 
@@ -141,6 +172,8 @@ def acl_config(
         ``teleassist certs`` issues them).
     table : mapping of str to Grants, optional
         The grants (default :func:`grants` of ``keys``).
+    zids : mapping of str to str, optional
+        Subject -> the Zenoh id it is recognised by instead (a router this one connects to presents no login).
 
     Returns
     -------
@@ -172,7 +205,8 @@ def acl_config(
                 rules.append({"id": rule_id, "messages": list(messages), "flows": list(flows),
                               "permission": "allow", "key_exprs": key_exprs})
                 rule_ids.append(rule_id)
-        zsubjects.append({"id": subject, subject_kind: [login]})
+        zid = (zids or {}).get(subject)
+        zsubjects.append({"id": subject, "zids": [zid]} if zid else {"id": subject, subject_kind: [login]})
         if rule_ids:
             policies.append({"id": f"{subject}-policy", "rules": rule_ids, "subjects": [subject]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": zsubjects,
@@ -197,9 +231,10 @@ def acl_table(keys: Keys) -> str:
 
 def router_config(
     listen: Sequence[str], access_control: Mapping[str, Any] | None, dictionary_file: str | None = None,
-    tls: Mapping[str, str | bool] | None = None,
+    tls: Mapping[str, str | bool] | None = None, connect: Sequence[str] = (), zid: str | None = None,
+    login: tuple[str, str] | None = None,
 ) -> dict[str, Any]:
-    """A router's configuration: where it listens, who may log in, what each may do.
+    """A router's configuration: where it listens (and connects), who may log in, what each may do.
 
     Parameters
     ----------
@@ -213,6 +248,12 @@ def router_config(
     tls : mapping, optional
         ``transport/link/tls`` settings, e.g. ``{"listen_certificate": ..., "listen_private_key": ...,
         "root_ca_certificate": ..., "enable_mtls": True}``.
+    connect : sequence of str, default=()
+        Routers to connect to (the other site's); the same rule as ``listen`` applies.
+    zid : str, optional
+        The router's Zenoh id (hex), fixed so that a router it is connected by can name it in its ACL.
+    login : (str, str), optional
+        User and password this router logs in to the ``connect`` routers with.
 
     Returns
     -------
@@ -227,7 +268,7 @@ def router_config(
     listen = list(listen)
     if not listen:
         raise ValueError("a router needs at least one listen endpoint, e.g. 'tcp/127.0.0.1:7447'")
-    for endpoint in listen:
+    for endpoint in (*listen, *connect):
         protocol, _, address = endpoint.partition("/")
         if protocol in ("tls", "quic"):
             if not tls:
@@ -242,9 +283,16 @@ def router_config(
         "listen": {"endpoints": listen},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
     }
+    if connect:
+        config["connect"] = {"endpoints": list(connect)}
+    if zid is not None:
+        config["id"] = zid
     transport: dict[str, Any] = {}
-    if dictionary_file is not None:
-        transport["auth"] = {"usrpwd": {"dictionary_file": str(dictionary_file)}}
+    usrpwd = {"dictionary_file": str(dictionary_file)} if dictionary_file is not None else {}
+    if login is not None:
+        usrpwd.update(user=login[0], password=login[1])
+    if usrpwd:
+        transport["auth"] = {"usrpwd": usrpwd}
     if tls:
         transport["link"] = {"tls": dict(tls)}
     if transport:

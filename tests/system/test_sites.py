@@ -1,0 +1,207 @@
+"""Two sites over one slow link: `teleassist up --site robot`, a link of 0.3 s each way, `up --site operator`.
+
+The operator's router logs in to the robot's through the link (the console's grants); this test is the console
+(the web console, idle, would publish its own released commands): it logs in at the operator's router as the
+console, and at the robot's as the recorder. It measures the arm state's delay, an
+operator command's round trip to the fusion and back as a reference, and a 2 s cut of the link: the fusion holds
+the arm on its command watchdog, and the routers reconnect after it. Figures are printed (``-s``; docs/sites.md).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from services.link_emulator import LinkEmulator
+from services.zenoh_router.credentials import client_options
+from teleassist.keys import Keys
+from teleassist.link import LinkProfile
+from teleassist.messages import ArmState, OperatorCommand, Reference, StatusCode
+from teleassist.security import RECORDER
+from teleassist.transport import zenoh_config
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[2]
+DELAY_S = 0.3  # each way
+CUT_AT_S, CUT_S = 30.0, 2.0  # link time (from the operator site's start), in s
+
+
+def wait_until(predicate, timeout_s: float, what: str) -> float:
+    """Wait for ``predicate``; return the monotonic time it held."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return time.monotonic()
+        time.sleep(0.005)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+@contextmanager
+def up(site: str, *flags: str) -> Iterator[subprocess.Popen]:
+    """``teleassist up --site SITE FLAGS`` until it says it is up; SIGTERM on exit."""
+    process = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--site", site, *flags], cwd=REPO,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
+    try:
+        lines = []
+        deadline = time.monotonic() + 180.0
+        while time.monotonic() < deadline and process.poll() is None:
+            lines.append(process.stdout.readline())
+            if f"{site} site)" in lines[-1]:
+                break
+        assert f"{site} site)" in lines[-1], "".join(lines[-30:])
+        threading.Thread(target=process.stdout.read, daemon=True).start()  # keep the pipe drained
+        yield process
+    finally:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout=60.0)
+        except subprocess.TimeoutExpired:
+            process.kill()
+
+
+@contextmanager
+def link(profile: LinkProfile, upstream_port: int) -> Iterator[LinkEmulator]:
+    """A :class:`LinkEmulator` to ``127.0.0.1:upstream_port`` on its own event loop, in a thread."""
+    started, ready, stop = threading.Event(), [], None
+
+    async def serve() -> None:
+        nonlocal stop
+        stop = asyncio.Event()
+        async with LinkEmulator(profile, upstream=("127.0.0.1", upstream_port)) as emulator:
+            ready.append(emulator)
+            started.set()
+            await stop.wait()
+
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_until_complete, args=(serve(),), daemon=True)
+    thread.start()
+    assert started.wait(10.0)
+    try:
+        yield ready[0]
+    finally:
+        loop.call_soon_threadsafe(stop.set)
+        thread.join(10.0)
+
+
+def session(options) -> zenoh.Session:
+    config = zenoh_config(options)
+    config.insert_json5("connect/timeout_ms", "5000")
+    return zenoh.open(config)
+
+
+def test_two_sites_over_a_slow_link(tmp_path: Path, free_port_factory) -> None:
+    models = tmp_path / "models"
+    shutil.copytree(REPO / "models", models, ignore=shutil.ignore_patterns("active.json"))
+    robot_port, api_port, operator_port = (free_port_factory() for _ in range(3))
+    workdir = tmp_path / "up"  # both sites on this machine: one folder of logins (docs/sites.md)
+    common = ["--namespace", "default", "--workdir", str(workdir)]
+    keys = Keys("default")
+    with up("robot", *common, "--router-port", str(robot_port), "--api-port", str(api_port),
+            "--models-dir", str(models), "--data-dir", str(tmp_path / "demonstrations")):
+        profile = LinkProfile(delay_s=DELAY_S, cuts=((CUT_AT_S, CUT_S),))
+        with link(profile, robot_port) as zenoh_link, link(LinkProfile(delay_s=DELAY_S), api_port) as rest_link, \
+                up("operator", *common, "--router-port", str(operator_port), "--no-console",
+                   "--peer-router", f"tcp/127.0.0.1:{zenoh_link.port}", "--api-url", f"http://127.0.0.1:{rest_link.port}"):
+            t_up = zenoh_link.now_s()
+            security = workdir / "security"
+            console = session(client_options(security, "operator-console", f"tcp/127.0.0.1:{operator_port}"))
+            recorder = session(client_options(security, RECORDER, f"tcp/127.0.0.1:{robot_port}"))
+            with console, recorder:
+                _measure(console, recorder, keys, zenoh_link, t_up)
+
+
+def _measure(console: zenoh.Session, recorder: zenoh.Session, keys: Keys, zenoh_link: LinkEmulator,
+             t_up: float) -> None:
+    lock = threading.Lock()
+    state_delays: list[float] = []  # arm state: stamped at the robot, received at the operator site, in s
+    states: list[ArmState] = []
+    returns: dict[int, float] = {}  # command seq -> when its reference came back to the operator site
+    robot_refs: list[tuple[float, Reference]] = []  # at the robot site: (link time, reference)
+
+    def on_state(sample: zenoh.Sample) -> None:
+        state = ArmState.decode(sample.payload.to_bytes())
+        with lock:
+            state_delays.append(time.time_ns() * 1e-9 - state.stamp_ns * 1e-9)
+            states.append(state)
+
+    def on_reference(sample: zenoh.Sample) -> None:
+        reference = Reference.decode(sample.payload.to_bytes())
+        with lock:
+            returns.setdefault(reference.command_seq, time.monotonic())
+
+    def on_robot_reference(sample: zenoh.Sample) -> None:
+        reference = Reference.decode(sample.payload.to_bytes())
+        with lock:
+            robot_refs.append((zenoh_link.now_s(), reference))
+
+    subscribers = [console.declare_subscriber(keys.arm_state, on_state),
+                   console.declare_subscriber(keys.reference, on_reference),
+                   recorder.declare_subscriber(keys.reference, on_robot_reference)]
+    wait_until(lambda: len(states) > 50, 30.0, "the arm state at the operator site")
+    pose = states[-1].pose.copy()
+    sent: dict[int, float] = {}
+    stop = threading.Event()
+
+    def operate() -> None:  # the operator: a command every 20 ms, holding the arm where it is
+        publisher = console.declare_publisher(keys.operator_command)
+        seq = 0
+        while not stop.is_set():
+            seq += 1
+            with lock:
+                sent[seq] = time.monotonic()
+            publisher.put(OperatorCommand("planar", pose, np.eye(3) * 1e-2, seq=seq, source="test").encode())
+            time.sleep(0.02)
+
+    operator = threading.Thread(target=operate, daemon=True)
+    operator.start()
+    try:
+        wait_until(lambda: len(returns) > 100, 30.0, "references of the operator's commands")
+        time.sleep(2.0)
+        with lock:
+            delays = np.array(state_delays[-200:])
+            trips = np.array([returns[s] - sent[s] for s in sent if s in returns and s > 0][-100:])
+        print(f"\narm state, robot -> operator site: mean {delays.mean():.4f} s, "
+              f"min {delays.min():.4f} s, max {delays.max():.4f} s ({delays.size} states)")
+        print(f"operator command -> reference back at the operator site: mean {trips.mean():.4f} s, "
+              f"min {trips.min():.4f} s, max {trips.max():.4f} s ({trips.size} commands); up at link time "
+              f"{t_up:.1f} s")
+        assert DELAY_S - 0.02 < np.median(delays) < DELAY_S + 0.15
+        assert 2 * DELAY_S - 0.01 < np.median(trips) < 2 * DELAY_S + 0.3
+        assert zenoh_link.now_s() < CUT_AT_S - 1.0, "the stack came up too late for the cut: raise CUT_AT_S"
+        while zenoh_link.now_s() < CUT_AT_S:
+            time.sleep(0.01)
+        with lock:
+            seq_at_cut = max(sent)
+        wait_until(lambda: zenoh_link.now_s() > CUT_AT_S + CUT_S, CUT_S + 1.0, "the end of the cut")
+        end = CUT_AT_S + CUT_S
+        back = wait_until(lambda: any(s > seq_at_cut + 10 for s in returns), 30.0, "a reference after the cut")
+        t_back = zenoh_link.now_s() - (time.monotonic() - back)
+        time.sleep(1.0)
+    finally:
+        stop.set()
+        operator.join(2.0)
+        del subscribers
+    with lock:
+        during = [(t, r) for t, r in robot_refs if CUT_AT_S <= t <= end]
+        hold = next(t for t, r in during if r.status == StatusCode.STALE_COMMAND)
+        assert all(r.status == StatusCode.STALE_COMMAND for t, r in during if t > hold)  # it holds until the end
+        tracking = next(t for t, r in robot_refs if t > end and r.command_seq > seq_at_cut)
+    print(f"cut at {CUT_AT_S:.1f} s for {CUT_S:.1f} s: the fusion holds {hold - CUT_AT_S:.3f} s after it began "
+          f"(STALE_COMMAND); after it, commands reach the fusion {tracking - end:.3f} s and their references the "
+          f"operator site {t_back - end:.3f} s after the cut ended")
+    assert hold - CUT_AT_S < 0.5
+    assert tracking - end < 15.0
