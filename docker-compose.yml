@@ -5,12 +5,17 @@
 # The router speaks TLS only and admits only the logins in secrets/router/users.txt; every container mounts its own
 # folder of secrets/ and nothing else. Ports are published on 127.0.0.1 only: to reach them from another host, see
 # docs/security.md. Zenoh clients of your own connect to tls/localhost:7447 with a login and secrets/<name>/ca.pem.
+# Two sites (docs/sites.md; services/stack.py SITES): `docker compose --profile robot up` on the robot's host (its
+# router, arm-simulation, assistance-fusion, model-training) and `docker compose --profile operator up` on the
+# operator's (its router, which connects to the robot's, and the console). Without --profile, .env's
+# COMPOSE_PROFILES=all gives the single stack.
 name: teleassist
 
 x-service: &service
   build: .
   image: teleassist:0.1.0
   restart: unless-stopped
+  profiles: [all, robot]
   depends_on:
     - zenoh
   environment: &environment
@@ -21,6 +26,7 @@ services:
   zenoh:
     image: eclipse/zenoh:1.10.2
     restart: unless-stopped
+    profiles: [all, robot]
     command: ["-c", "/config/router.json5"]
     ports:
       - "127.0.0.1:7447:7447"
@@ -67,10 +73,41 @@ services:
 
   operator-console:
     <<: *service
+    profiles: [all]
     command: ["python", "-m", "services.operator_console", "--namespace", "default", "--mode", "client",
               "--connect", "tls/zenoh:7447", "--no-multicast-scouting", "--credentials",
               "/secrets/operator-console/credentials", "--tls-root-ca", "/secrets/operator-console/ca.pem", "--web",
               "--web-host", "0.0.0.0", "--web-port", "8080", "--api-url", "http://model-training:8000"]
+    environment:
+      <<: *environment
+      TELEASSIST_API_TOKEN: ${TELEASSIST_API_TOKEN:?set TELEASSIST_API_TOKEN to a secret of 16 characters or more}
+    ports:
+      - "127.0.0.1:8080:8080"  # the operator's page
+    volumes:
+      - ./secrets/operator-console:/secrets/operator-console:ro
+
+  zenoh-operator:  # the operator's router: connects to the robot's (`teleassist certs --peer-router ENDPOINT`)
+    image: eclipse/zenoh:1.10.2
+    restart: unless-stopped
+    profiles: [operator]
+    command: ["-c", "/config/router.json5"]
+    ports:
+      - "127.0.0.1:7448:7447"
+    environment:
+      RUST_LOG: info
+    volumes:
+      - ./secrets/operator-router:/config:ro
+
+  operator-site-console:  # the console at the operator's site: model-training's REST over the link
+    <<: *service
+    profiles: [operator]
+    depends_on:
+      - zenoh-operator
+    command: ["python", "-m", "services.operator_console", "--namespace", "default", "--mode", "client",
+              "--connect", "tls/zenoh-operator:7447", "--no-multicast-scouting", "--credentials",
+              "/secrets/operator-console/credentials", "--tls-root-ca", "/secrets/operator-console/ca.pem", "--web",
+              "--web-host", "0.0.0.0", "--web-port", "8080", "--api-url",
+              "${TELEASSIST_API_URL:-http://model-training:8000}"]
     environment:
       <<: *environment
       TELEASSIST_API_TOKEN: ${TELEASSIST_API_TOKEN:?set TELEASSIST_API_TOKEN to a secret of 16 characters or more}

@@ -145,13 +145,15 @@ def _certs(args: argparse.Namespace) -> int:
     from teleassist.keys import Keys
 
     try:
-        path = write_security(args.out, Keys(args.namespace), args.listen or ["tls/0.0.0.0:7447"], hosts=args.host,
-                              mount_dir=args.mount_dir, mtls=args.mtls, rotate=args.rotate)
+        paths = [write_security(args.out, Keys(args.namespace), args.listen or ["tls/0.0.0.0:7447"], hosts=args.host,
+                                mount_dir=args.mount_dir, mtls=args.mtls, rotate=args.rotate and not peer,
+                                operator_site=SITES["operator"], peer_router=peer)
+                 for peer in (None, args.peer_router)]  # the robot's (or single) router, then the operator's
     except (ValueError, RuntimeError) as exc:
         logger.error("%s", exc)
         return 2
-    logger.info("credentials and certificates in %s (mode 600; give each host only its own folder); router "
-                "configuration %s", args.out, path)
+    logger.info("credentials and certificates in %s (mode 600; give each host only its own folders); router "
+                "configurations %s (robot site or single stack), %s (operator site)", args.out, *paths)
     return 0
 
 
@@ -207,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     certs.add_argument("--mtls", action="store_true",
                        help="identify services by their certificate (mutual TLS) instead of user/password")
     certs.add_argument("--rotate", action="store_true", help="new passwords and certificates (the CA is kept)")
+    certs.add_argument("--peer-router", default="tls/zenoh:7447", metavar="ENDPOINT",
+                       help="the robot's router as the operator's router connects to it (default compose's "
+                            "tls/zenoh:7447; docs/sites.md)")
     args = parser.parse_args(argv)
     if args.command == "up":
         return _up(args)
