@@ -24,7 +24,21 @@ from services.zenoh_router import __main__ as router_main
 from services.zenoh_router.credentials import client_options, write_security
 from teleassist.keys import SERVICES, Keys
 from teleassist.messages import ActiveModel, ArmModeCommand, FrameCommand, Message, Reference
-from teleassist.security import LAUNCHER, RECORDER, SUBJECTS, Grants, acl_config, acl_table, grants, router_config
+from teleassist.security import (
+    LAUNCHER,
+    OPERATOR_ROUTER,
+    RECORDER,
+    ROBOT_ROUTER,
+    ROBOT_ROUTER_ZID,
+    SUBJECTS,
+    Grants,
+    acl_config,
+    acl_table,
+    grants,
+    router_config,
+    site_tables,
+    union,
+)
 from teleassist.transport import ZenohOptions, read_credentials, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -556,3 +570,48 @@ def test_the_documented_two_host_setup(tmp_path, free_port, keys):
         finally:
             arm.close()
             fusion.close()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Two sites: the operator's router a subject of the robot's (docs/sites.md)
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_the_site_routers_may_do_what_their_sites_services_may(keys):
+    robot, operator = site_tables(keys, ("operator-console",))
+    assert list(robot) == [*SUBJECTS, OPERATOR_ROUTER] and list(operator) == ["operator-console", LAUNCHER,
+                                                                             ROBOT_ROUTER]
+    for attr, owners in OWNERS.items():  # by the hand-written tables above
+        key = zenoh.KeyExpr(getattr(keys, attr))
+        puts = any(zenoh.KeyExpr(p).includes(key) for p in robot[OPERATOR_ROUTER].put)
+        reads = any(zenoh.KeyExpr(p).includes(key) for p in robot[OPERATOR_ROUTER].subscribe)
+        assert puts == ("operator-console" in owners) and reads == ("operator-console" in READERS[attr]), attr
+        robot_puts = any(zenoh.KeyExpr(p).includes(key) for p in operator[ROBOT_ROUTER].put)
+        assert robot_puts == bool(owners & {"assistance-fusion", "arm-simulation", "model-training"}), attr
+    assert robot[OPERATOR_ROUTER] == grants(keys)["operator-console"]  # one service: exactly its grants
+    assert union([Grants(put=("a", "b")), Grants(put=("b", "c"), watch=("w",))]) == Grants(put=("a", "b", "c"),
+                                                                                          watch=("w",))
+    acl = acl_config(keys, table=operator, zids={ROBOT_ROUTER: ROBOT_ROUTER_ZID})
+    assert {"id": ROBOT_ROUTER, "zids": [ROBOT_ROUTER_ZID]} in acl["subjects"]
+
+
+def test_two_routers_carry_the_operators_keys_only(tmp_path, free_port_factory, keys):
+    """The robot's router and the operator's, joined on loopback as ``teleassist up --site`` writes them."""
+    robot_endpoint, operator_endpoint = (f"tcp/127.0.0.1:{free_port_factory()}" for _ in range(2))
+    out = tmp_path / "sec"
+    robot_path = write_security(out, keys, [robot_endpoint], certificates=False, operator_site=("operator-console",))
+    operator_path = write_security(out, keys, [operator_endpoint], certificates=False,
+                                   operator_site=("operator-console",), peer_router=robot_endpoint)
+    assert operator_path.parent.name == OPERATOR_ROUTER
+    assert RECORDER not in operator_path.with_name("users.txt").read_text()  # it logs in at the robot site only
+    with zenoh.open(zenoh.Config.from_file(str(robot_path))), zenoh.open(zenoh.Config.from_file(str(operator_path))):
+        with pytest.raises(zenoh.ZError, match=r"Unable to connect"):
+            open_session(client_options(out, RECORDER, operator_endpoint))
+        console = open_session(client_options(out, "operator-console", operator_endpoint))
+        fusion = open_session(client_options(out, "assistance-fusion", robot_endpoint))
+        arm = open_session(client_options(out, "arm-simulation", robot_endpoint))
+        with console, fusion, arm:
+            wait_until(lambda: _put_arrives(console, fusion, keys.operator_command), "a command across", 15.0)
+            assert _put_arrives(arm, console, keys.arm_state)  # and the arm's state back
+            assert not _put_arrives(console, arm, keys.reference)  # the console may not forge a reference
+            assert not _put_arrives(console, arm, keys.frame_command)
