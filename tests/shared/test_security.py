@@ -595,12 +595,14 @@ def test_the_site_routers_may_do_what_their_sites_services_may(keys):
     assert {"id": ROBOT_ROUTER, "zids": [ROBOT_ROUTER_ZID]} in acl["subjects"]
 
 
-def test_two_routers_carry_the_operators_keys_only(tmp_path, free_port_factory, keys):
-    """The robot's router and the operator's, joined on loopback as ``teleassist up --site`` writes them."""
-    robot_endpoint, operator_endpoint = (f"tcp/127.0.0.1:{free_port_factory()}" for _ in range(2))
-    out = tmp_path / "sec"
-    robot_path = write_security(out, keys, [robot_endpoint], certificates=False, operator_site=("operator-console",))
-    operator_path = write_security(out, keys, [operator_endpoint], certificates=False,
+@pytest.mark.parametrize("protocol", ["tcp", "tls"])  # as `teleassist up --site` writes them; as `certs` does
+def test_two_routers_carry_the_operators_keys_only(tmp_path, free_port_factory, keys, protocol):
+    """The robot's router and the operator's, joined on loopback."""
+    host = "127.0.0.1" if protocol == "tcp" else "localhost"  # a name of both routers' certificates
+    robot_endpoint, operator_endpoint = (f"{protocol}/{host}:{free_port_factory()}" for _ in range(2))
+    out, tls = tmp_path / "sec", protocol == "tls"
+    robot_path = write_security(out, keys, [robot_endpoint], certificates=tls, operator_site=("operator-console",))
+    operator_path = write_security(out, keys, [operator_endpoint], certificates=tls,
                                    operator_site=("operator-console",), peer_router=robot_endpoint)
     assert operator_path.parent.name == OPERATOR_ROUTER
     assert RECORDER not in operator_path.with_name("users.txt").read_text()  # it logs in at the robot site only
