@@ -1,10 +1,10 @@
 """Two sites over one slow link: `teleassist up --site robot`, a link of 0.3 s each way, `up --site operator`.
 
-The operator's router logs in to the robot's through the link (the console's grants); this test is the console
-(the web console, idle, would publish its own released commands): it logs in at the operator's router as the
-console, and at the robot's as the recorder. It measures the arm state's delay, an
-operator command's round trip to the fusion and back as a reference, and a 2 s cut of the link: the fusion holds
-the arm on its command watchdog, and the routers reconnect after it. Figures are printed (``-s``; docs/sites.md).
+The operator's router logs in to the robot's through the link (the console's grants). This test is first the
+console (logged in at the operator's router as it; the web console, idle, would put its own released commands),
+with a recorder at the robot's: the arm state's delay, a command's round trip to the fusion and back as a
+reference, and a 2 s cut (the fusion holds on its command watchdog; the routers reconnect). Then the whole operator
+site, its web console included. Figures are printed (``-s``; docs/sites.md).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from services.link_emulator import LinkEmulator
 from services.zenoh_router.credentials import client_options
 from teleassist.keys import Keys
 from teleassist.link import LinkProfile
-from teleassist.messages import ArmState, OperatorCommand, Reference, StatusCode
+from teleassist.messages import ArmState, FusionStatus, OperatorCommand, Reference, StatusCode
 from teleassist.security import RECORDER
 from teleassist.transport import zenoh_config
 
@@ -114,14 +114,52 @@ def test_two_sites_over_a_slow_link(tmp_path: Path, free_port_factory) -> None:
             "--models-dir", str(models), "--data-dir", str(tmp_path / "demonstrations")):
         profile = LinkProfile(delay_s=DELAY_S, cuts=((CUT_AT_S, CUT_S),))
         with link(profile, robot_port) as zenoh_link, link(LinkProfile(delay_s=DELAY_S), api_port) as rest_link, \
-                up("operator", *common, "--router-port", str(operator_port), "--no-console",
-                   "--peer-router", f"tcp/127.0.0.1:{zenoh_link.port}", "--api-url", f"http://127.0.0.1:{rest_link.port}"):
-            t_up = zenoh_link.now_s()
-            security = workdir / "security"
-            console = session(client_options(security, "operator-console", f"tcp/127.0.0.1:{operator_port}"))
-            recorder = session(client_options(security, RECORDER, f"tcp/127.0.0.1:{robot_port}"))
-            with console, recorder:
-                _measure(console, recorder, keys, zenoh_link, t_up)
+                session(client_options(workdir / "security", RECORDER, f"tcp/127.0.0.1:{robot_port}")) as recorder:
+            through = ["--peer-router", f"tcp/127.0.0.1:{zenoh_link.port}", "--api-url",
+                       f"http://127.0.0.1:{rest_link.port}"]
+            with up("operator", *common, "--router-port", str(operator_port), "--no-console", *through), \
+                    session(client_options(workdir / "security", "operator-console",
+                                           f"tcp/127.0.0.1:{operator_port}")) as console:
+                _measure(console, recorder, keys, zenoh_link, zenoh_link.now_s())
+            operator_port = free_port_factory()  # the whole operator site now, its web console included
+            with up("operator", *common, "--router-port", str(operator_port), "--web-port", str(free_port_factory()),
+                    *through), \
+                    session(client_options(workdir / "security", "operator-console",
+                                           f"tcp/127.0.0.1:{operator_port}")) as console:
+                _web_console(console, recorder, keys)
+
+
+def _web_console(console: zenoh.Session, recorder: zenoh.Session, keys: Keys) -> None:
+    """The web console's own commands (released: nobody holds its dead-man) reach the fusion, and come back."""
+    lock = threading.Lock()
+    stamps: dict[int, int] = {}  # seq -> stamp_ns of the console's commands, as they reach the robot site
+    trips: list[float] = []  # stamp of a command -> its first reference back at the operator site, in s
+    statuses: list[FusionStatus] = []
+
+    def on_command(sample: zenoh.Sample) -> None:
+        command = OperatorCommand.decode(sample.payload.to_bytes())
+        with lock:
+            stamps[command.seq] = command.stamp_ns
+
+    def on_reference(sample: zenoh.Sample) -> None:
+        reference = Reference.decode(sample.payload.to_bytes())
+        now_ns = time.time_ns()
+        with lock:
+            if reference.command_seq in stamps:
+                trips.append((now_ns - stamps.pop(reference.command_seq)) * 1e-9)
+
+    subscribers = [recorder.declare_subscriber(keys.operator_command, on_command),
+                   recorder.declare_subscriber(keys.fusion_status, lambda sample: statuses.append(
+                       FusionStatus.decode(sample.payload.to_bytes()))),
+                   console.declare_subscriber(keys.reference, on_reference)]
+    wait_until(lambda: len(trips) >= 100, 60.0, "references of the web console's commands")
+    del subscribers
+    with lock:
+        median = float(np.median(trips))
+    print(f"web console: its command -> reference back at the operator site: median {median:.4f} s, "
+          f"min {min(trips):.4f} s, max {max(trips):.4f} s ({len(trips)} commands); fusion: {statuses[-1].status_text}")
+    assert 2 * DELAY_S - 0.01 < median < 2 * DELAY_S + 0.3
+    assert statuses[-1].status == StatusCode.OPERATOR_PAUSED
 
 
 def _measure(console: zenoh.Session, recorder: zenoh.Session, keys: Keys, zenoh_link: LinkEmulator,
