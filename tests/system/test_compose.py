@@ -31,7 +31,7 @@ def compose_settings(site: str = "all") -> StackSettings:
     )
 
 
-def compose_services(compose: dict) -> dict[str, tuple[str, list[str]]]:
+def compose_services() -> dict[str, tuple[str, list[str]]]:
     """Compose service -> (stack service, its argv after ``python -m <module>``), over every profile."""
     services = {}
     for site, (_, names) in PROFILES.items():
@@ -78,7 +78,7 @@ def test_the_routers_read_the_generated_configurations(compose: dict) -> None:
 
 
 def test_each_service_mounts_only_its_own_secrets_and_logs_in_over_tls(compose: dict) -> None:
-    for service, (name, argv) in compose_services(compose).items():
+    for service, (name, argv) in compose_services().items():
         volumes = compose["services"][service]["volumes"]
         secrets = [v for v in volumes if v.startswith("./secrets")]
         assert secrets == [f"./secrets/{name}:/secrets/{name}:ro"], name
@@ -126,6 +126,6 @@ def test_the_documented_certs_command_makes_the_router_configuration_compose_mou
         assert json.loads(config.get_json("access_control/default_permission")) == "deny"
         for name in ("users.txt", "cert.pem", "key.pem", "ca.pem"):
             assert (path.parent / name).is_file()
-    for service, (name, _) in compose_services({}).items():
+    for service, (name, _) in compose_services().items():
         assert (tmp_path / "secrets" / name / "credentials").is_file(), service
         assert (tmp_path / "secrets" / name / "ca.pem").is_file(), service
