@@ -10,11 +10,12 @@ import json
 import re
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 import zenoh
+from conftest import poll_until
 from mcap_ros2._dynamic import generate_dynamic
 from scipy.spatial.transform import Rotation
 
@@ -66,13 +67,6 @@ DECODE = {**generate_dynamic("geometry_msgs/msg/PoseStamped", POSE_STAMPED),
           **generate_dynamic("std_msgs/msg/String", "string data\n")}
 
 
-def wait_until(predicate: Callable[[], object], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.005)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 @pytest.fixture
@@ -85,7 +79,7 @@ def bridge(request, free_port: int, zenoh_session_factory) -> Iterator[tuple[Con
     thread.start()
     time.sleep(0.3)
     session = zenoh_session_factory(connect=[free_port])
-    wait_until(lambda: query_latest(session, KEYS.health(SERVICE), Health, 0.3) is not None, 5, "the bridge")
+    poll_until(lambda: query_latest(session, KEYS.health(SERVICE), Health, 0.3) is not None, 5, "the bridge")
     yield config, session
     stop.set()
     thread.join(5)
@@ -110,14 +104,14 @@ def test_a_pose_stamped_becomes_an_operator_command_with_its_pose_and_stamp(brid
     for _ in range(20):
         ros_put(session, config.command_pose_topic, ros2.pose_stamped(pose, stamp_ns, "world"))
         time.sleep(0.01)
-    wait_until(lambda: slot.peek() is not None and slot.peek()[0].enabled, 2, "an enabled OperatorCommand")
+    poll_until(lambda: slot.peek() is not None and slot.peek()[0].enabled, 2, "an enabled OperatorCommand")
     command = slot.peek()[0]
     np.testing.assert_allclose(command.pose, pose, atol=1e-12)
     assert command.stamp_ns == stamp_ns
     assert command.space == "pose"
     np.testing.assert_array_equal(command.covariance, np.eye(6) * 1e-2)  # the console's default
     # The stream stops: the dead-man is released (the fusion holds), the pose is kept.
-    wait_until(lambda: not slot.peek()[0].enabled, 1, "enabled=False after the stream stopped")
+    poll_until(lambda: not slot.peek()[0].enabled, 1, "enabled=False after the stream stopped")
     np.testing.assert_allclose(slot.peek()[0].pose, pose, atol=1e-12)
 
 
@@ -139,7 +133,7 @@ def test_a_reference_goes_out_as_pose_stamped_and_6x6_gains_with_the_attachment(
     reference = Reference("pose", pose, stiffness, damping, authority, seq=3, stamp_ns=1_700_000_001_000_000_000)
     before = time.time_ns()
     session.put(KEYS.reference, reference.encode())
-    wait_until(lambda: all(received.values()), 2, "the four ROS messages")
+    poll_until(lambda: all(received.values()), 2, "the four ROS messages")
     out = DECODE["geometry_msgs/msg/PoseStamped"](bytes(received[config.reference_topic][0].payload))
     assert out.header.frame_id == "world"
     assert (out.header.stamp.sec, out.header.stamp.nanosec) == (1_700_000_001, 0)
@@ -182,7 +176,7 @@ def test_the_status_is_json_on_a_string_topic(bridge) -> None:
     config, session = bridge
     received: list[zenoh.Sample] = []
     session.declare_subscriber(ros2.topic_key(config.status_topic, "std_msgs/msg/String"), received.append)
-    wait_until(lambda: received, 2, "a status")
+    poll_until(lambda: received, 2, "a status")
     status = json.loads(DECODE["std_msgs/msg/String"](bytes(received[-1].payload)).data)
     assert status == {"engaged": False, "reason": "no ROS command received yet", "reference_seq": -1,
                       "reference_status": None, "counters": {}}
@@ -215,7 +209,7 @@ def test_a_twist_is_integrated_from_the_arm_and_a_stopped_stream_releases_the_de
             time.sleep(0.01)
         moved = slot.peek()[0]
         assert moved.enabled
-        wait_until(lambda: not slot.peek()[0].enabled, 1, "enabled=False after the twists stopped")
+        poll_until(lambda: not slot.peek()[0].enabled, 1, "enabled=False after the twists stopped")
         held = slot.peek()[0].pose
         time.sleep(0.1)
         np.testing.assert_array_equal(slot.peek()[0].pose, held)  # nothing integrated after the stop
@@ -279,7 +273,7 @@ def test_invalid_inputs_are_counted_and_dropped(bridge) -> None:
         health = query_latest(session, KEYS.health(SERVICE), Health, 1.0)
         return {} if health is None else health.counters
 
-    wait_until(lambda: counters().get("rejected_pose") == 4 and counters().get("rejected_twist") == 3, 2,
+    poll_until(lambda: counters().get("rejected_pose") == 4 and counters().get("rejected_twist") == 3, 2,
                "the rejects counted")
     assert counters()["received_pose"] == 4
     time.sleep(0.05)
@@ -309,7 +303,7 @@ def test_the_robot_state_comes_from_tf_pose_topics_and_joint_states(bridge) -> N
         ros_put(session, "/start_pose", ros2.pose_stamped(start, now, "world"))
         ros_put(session, "/joint_states", ros2.joint_state(["a", "b"], [0.1, -0.2], [0, 0], [0, 0], now))
         time.sleep(0.02)
-    wait_until(lambda: frames.peek() is not None and states.peek() is not None, 2, "ArmState and TaskFrames")
+    poll_until(lambda: frames.peek() is not None and states.peek() is not None, 2, "ArmState and TaskFrames")
     state = states.peek()[0]
     np.testing.assert_allclose(state.pose, tool, atol=1e-12)
     np.testing.assert_array_equal(state.joint_positions, [0.1, -0.2])
@@ -332,7 +326,7 @@ def test_under_the_routers_acl_the_bridge_logs_in_and_carries_ros_traffic(tmp_pa
         slot = commands(fusion)
         thread.start()
         pose = np.array([0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0])
-        wait_until(lambda: len([r for r in router.liveliness().get("@ros2_lv/0/**", timeout=0.5)
+        poll_until(lambda: len([r for r in router.liveliness().get("@ros2_lv/0/**", timeout=0.5)
                                 if r.ok is not None]) == 8, 5, "the bridge's 8 tokens at the router")
         deadline = time.monotonic() + 5
         while slot.peek() is None and time.monotonic() < deadline:

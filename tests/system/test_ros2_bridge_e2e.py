@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from conftest import poll_until
 from rosbags.typesys import Stores, get_typestore
 
 from services.launcher import ProcessGroup, wait_ready
@@ -50,13 +51,6 @@ def write_message_definitions(folder: Path) -> None:
             path.write_text(text)
 
 
-def wait_until(predicate, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def test_a_ros2_client_drives_the_assisted_arm_through_the_bridge(tmp_path, free_port_factory, monkeypatch) -> None:
@@ -85,7 +79,7 @@ def test_a_ros2_client_drives_the_assisted_arm_through_the_bridge(tmp_path, free
         with zenoh.open(zenoh_config(options)) as session:  # the fusion has loaded the model: assistance can start
             status: LatestSlot[FusionStatus] = LatestSlot(FusionStatus)
             subscribe_latest(session, Keys(settings.namespace).fusion_status, FusionStatus, status)
-            wait_until(lambda: status.peek() is not None and status.peek()[0].model_id == "baxter-ndt", 60,
+            poll_until(lambda: status.peek() is not None and status.peek()[0].model_id == "baxter-ndt", 60,
                        "the fusion to load the shipped model")
         references, authorities = [], []
         lock = threading.Lock()
@@ -106,7 +100,7 @@ def test_a_ros2_client_drives_the_assisted_arm_through_the_bridge(tmp_path, free
                                       router_ip="127.0.0.1", router_port=port)
         types = publisher.session_mgr.store.types
         try:
-            wait_until(lambda: references, 10, "the fusion's hold references on the ROS topic")
+            poll_until(lambda: references, 10, "the fusion's hold references on the ROS topic")
             with lock:
                 start = references[-1].pose.position.x
 
