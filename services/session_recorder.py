@@ -29,7 +29,7 @@ from teleassist.keys import DEFAULT_NAMESPACE, DEFAULT_PREFIX, Keys
 from teleassist.messages import ArmState, FusionStatus, Message, MessageError, OperatorCommand, Reference, TaskFrames
 from teleassist.transport import Counters, ZenohOptions, add_zenoh_arguments, zenoh_config, zenoh_options_from_args
 
-__all__ = ["json_document", "json_schema", "record", "run", "streams"]
+__all__ = ["SessionRecorder", "json_document", "json_schema", "record", "run", "streams"]
 
 logger = logging.getLogger("teleassist.record")
 
@@ -70,61 +70,106 @@ def json_schema(message: Message) -> dict[str, Any]:
             "required": list(properties)}
 
 
-def record(out: str | Path, keys: Keys, options: ZenohOptions, *, duration_s: float | None = None,
-           stop: threading.Event | None = None, counters: Counters | None = None) -> dict[str, int]:
-    """Write every message on :func:`streams` to ``out`` until ``stop`` is set or ``duration_s`` has passed.
+class SessionRecorder:
+    """Writes every message on ``types`` heard by an open Zenoh session to an MCAP file, on a thread of its own.
 
     A message's log time is when it arrived (ns since the epoch, this clock), its publish time its ``stamp_ns``
-    and its sequence its ``seq``. Zenoh's threads only hand the payloads over; this thread decodes and writes.
-    A payload that does not decode is counted (``rejected``) and logged, never written.
+    and its sequence its ``seq``. Zenoh's threads only hand the payloads over; the recorder's thread decodes and
+    writes. A payload that does not decode is counted (``rejected``) and logged, never written.
 
-    Returns
-    -------
-    counts : dict of str to int
-        ``received``, ``written`` and ``rejected``.
+    Parameters
+    ----------
+    session : zenoh.Session
+        Open, and allowed to subscribe to ``types`` (the caller's; it stays open).
+    out : str or Path
+        The MCAP file to write (created or replaced).
+    types : dict of str to type
+        The keys to record and their message types (:func:`streams`, or part of it).
+    counters : Counters, optional
+        ``received``, ``written`` and ``rejected``; a fresh one by default.
     """
-    stop = stop if stop is not None else threading.Event()
-    counters = counters if counters is not None else Counters(("received", "written", "rejected"))
-    types = streams(keys)
-    inbox: queue.SimpleQueue[tuple[str, int, bytes]] = queue.SimpleQueue()
 
-    def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread: hand over, nothing else
-        inbox.put((str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
-        counters.increment("received")
+    def __init__(self, session: zenoh.Session, out: str | Path, types: dict[str, type[Message]],
+                 counters: Counters | None = None) -> None:
+        self.session, self.out, self.types = session, Path(out), dict(types)
+        self.counters = counters if counters is not None else Counters(("received", "written", "rejected"))
+        self._inbox: queue.SimpleQueue[tuple[str, int, bytes]] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._subscribers: list[Any] = []
 
-    channels: dict[str, int] = {}
-    end = None if duration_s is None else time.monotonic() + duration_s
-    with zenoh.open(zenoh_config(options)) as session, Path(out).open("wb") as f:
-        writer = Writer(f)
-        writer.start(profile="", library="teleassist")
-        subscribers = [session.declare_subscriber(key, on_sample) for key in types]
-        logger.info("recording %s to %s", ", ".join(types), out)
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # a Zenoh thread: hand over, nothing else
+        self._inbox.put((str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
+        self.counters.increment("received")
 
-        def write(key: str, log_time: int, payload: bytes) -> None:
-            try:
-                message = types[key].decode(payload)
-            except MessageError as exc:
-                counters.increment("rejected")
-                logger.warning("%s: %s (not written)", key, exc)
-                return
-            if key not in channels:
-                schema_id = writer.register_schema(type(message).__name__, "jsonschema",
-                                                   json.dumps(json_schema(message)).encode())
-                channels[key] = writer.register_channel(key, "json", schema_id)
-            writer.add_message(channels[key], log_time, json.dumps(json_document(message)).encode(),
-                               publish_time=message.stamp_ns, sequence=message.seq % 2**32)
-            counters.increment("written")
+    def start(self) -> SessionRecorder:
+        """Open the file, subscribe and start writing; returns ``self``."""
+        f = self.out.open("wb")
+        self._thread = threading.Thread(target=self._run, args=(f,), name="session-recorder", daemon=True)
+        self._subscribers = [self.session.declare_subscriber(key, self._on_sample) for key in self.types]
+        self._thread.start()
+        logger.info("recording %s to %s", ", ".join(self.types), self.out)
+        return self
 
-        while not stop.is_set() and (end is None or time.monotonic() < end):
-            with contextlib.suppress(queue.Empty):  # at most _POLL_S late to see stop or the end
-                write(*inbox.get(timeout=_POLL_S))
-        for subscriber in subscribers:
+    @property
+    def running(self) -> bool:
+        """Whether the file is still being written."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def stop(self) -> dict[str, int]:
+        """Unsubscribe, write what arrived, finish the file; the counts (``received``, ``written``, ``rejected``)."""
+        for subscriber in self._subscribers:
             subscriber.undeclare()
-        while not inbox.empty():
-            write(*inbox.get())
-        writer.finish()
-    counts = counters.snapshot()
-    logger.info("wrote %s: %d messages (%d rejected)", out, counts["written"], counts["rejected"])
+        self._subscribers = []
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        counts = self.counters.snapshot()
+        logger.info("wrote %s: %d messages (%d rejected)", self.out, counts["written"], counts["rejected"])
+        return counts
+
+    def _run(self, f: Any) -> None:
+        channels: dict[str, int] = {}
+        with f:
+            writer = Writer(f)
+            writer.start(profile="", library="teleassist")
+
+            def write(key: str, log_time: int, payload: bytes) -> None:
+                try:
+                    message = self.types[key].decode(payload)
+                except MessageError as exc:
+                    self.counters.increment("rejected")
+                    logger.warning("%s: %s (not written)", key, exc)
+                    return
+                if key not in channels:
+                    schema_id = writer.register_schema(type(message).__name__, "jsonschema",
+                                                       json.dumps(json_schema(message)).encode())
+                    channels[key] = writer.register_channel(key, "json", schema_id)
+                writer.add_message(channels[key], log_time, json.dumps(json_document(message)).encode(),
+                                   publish_time=message.stamp_ns, sequence=message.seq % 2**32)
+                self.counters.increment("written")
+
+            while not self._stop.is_set():
+                with contextlib.suppress(queue.Empty):  # at most _POLL_S late to see the stop
+                    write(*self._inbox.get(timeout=_POLL_S))
+            while not self._inbox.empty():
+                write(*self._inbox.get())
+            writer.finish()
+
+
+def record(out: str | Path, keys: Keys, options: ZenohOptions, *, duration_s: float | None = None,
+           stop: threading.Event | None = None, counters: Counters | None = None) -> dict[str, int]:
+    """Open a Zenoh session and record every stream of :func:`streams` to ``out`` (:class:`SessionRecorder`) until
+    ``stop`` is set or ``duration_s`` has passed; the counts."""
+    stop = stop if stop is not None else threading.Event()
+    end = None if duration_s is None else time.monotonic() + duration_s
+    with zenoh.open(zenoh_config(options)) as session:
+        recorder = SessionRecorder(session, out, streams(keys), counters).start()
+        try:
+            while not stop.is_set() and (end is None or time.monotonic() < end):
+                stop.wait(_POLL_S if end is None else max(0.0, min(_POLL_S, end - time.monotonic())))
+        finally:
+            counts = recorder.stop()
     return counts
 
 
