@@ -8,7 +8,7 @@ reached or answers nonsense, and model-training's own ``detail``). Routes: ``doc
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import IO, Any
 
 import httpx
 
@@ -170,6 +170,14 @@ class TrainingClient:
         """Upload a demonstration document (JSON bytes); its ``DemonstrationPublic``, with its ``id``."""
         return self._json("POST", "/demonstrations", (201,), content=document,
                           headers={"Content-Type": "application/json"})
+
+    def upload_file(self, file: IO[bytes], filename: str, fields: dict[str, str] | None = None,
+                    content_type: str = "application/octet-stream") -> dict:
+        """Upload a demonstration or ROS recording file (``POST /demonstrations/files``, multipart, read from
+        ``file`` in chunks) with its form ``fields`` (``tool``, ``frame.<name>``, ``space``, ...); ``{"data":
+        [DemonstrationPublic, ...], "count"}``."""
+        return self._json("POST", "/demonstrations/files", (201,), data=fields or {},
+                          files={"file": (filename, file, content_type)})
 
     def train(self, request: dict) -> dict:
         """Queue a training (a ``TrainingRequest``: model_id, demonstrations, frames, input_parts, output_parts,

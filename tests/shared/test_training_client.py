@@ -28,6 +28,15 @@ async def training_jobs(request: Request) -> Response:  # FastAPI's 422 shape
     return JSONResponse({"detail": [{"loc": ["body", "frames"], "msg": "Field required"}]}, status_code=422)
 
 
+async def files(request: Request) -> Response:  # echoes what arrived, as model-training's count
+    async with request.form() as form:
+        upload = form["file"]
+        content = await upload.read()
+        fields = {k: v for k, v in form.items() if k != "file"}
+    return JSONResponse({"data": [{"name": upload.filename, "size": len(content), "type": upload.content_type,
+                                   "fields": fields}], "count": 1}, status_code=201)
+
+
 async def huge(request: Request) -> Response:
     return Response(b"x" * (MAX_ANSWER_BYTES + 1), media_type="application/octet-stream")
 
@@ -40,6 +49,7 @@ async def not_json(request: Request) -> Response:
 def url() -> Iterator[str]:
     app = Starlette(routes=[
         Route("/api/v1/models", models), Route("/api/v1/training-jobs", training_jobs, methods=["POST"]),
+        Route("/api/v1/demonstrations/files", files, methods=["POST"]),
         Route("/api/v1/models/{model_id}", huge), Route("/api/v1/robots/{namespace}/active-model", not_json),
         Route("/api/v1/models/{model_id}/versions/{version}/plot.png", not_json),
         Route("/healthz", lambda request: JSONResponse({"status": "ok"})),
@@ -57,6 +67,15 @@ def test_the_token_is_sent_and_the_answer_decoded(url):
     with TrainingClient(url, TOKEN) as client:
         assert client.models() == [{"model_id": "m"}]
         assert client.healthy()
+
+
+def test_a_file_is_uploaded_as_multipart_with_its_fields(url, tmp_path):
+    path = tmp_path / "session.mcap"
+    path.write_bytes(bytes(range(256)) * 4096)  # 1 MiB, every byte value
+    with TrainingClient(url, TOKEN) as client, path.open("rb") as f:
+        answer = client.upload_file(f, "session.mcap", {"tool": "/tool_pose", "frame.surface": "/surface_pose"})
+    assert answer == {"data": [{"name": "session.mcap", "size": 2**20, "type": "application/octet-stream",
+                                "fields": {"tool": "/tool_pose", "frame.surface": "/surface_pose"}}], "count": 1}
 
 
 @pytest.mark.parametrize(("call", "status", "message"), [
