@@ -16,6 +16,7 @@ import io
 import ipaddress
 import json
 import logging
+import re
 import secrets
 import threading
 import time
@@ -30,6 +31,8 @@ import websockets
 import zenoh
 from starlette.applications import Starlette
 from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile
+from starlette.formparsers import MultiPartException
 from starlette.middleware import Middleware
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 from starlette.requests import Request
@@ -43,9 +46,12 @@ from services.operator_console.jog import JogSettings
 from services.operator_console.scene import SceneUpdater
 from services.operator_console.teleop import ConsoleError, OperatorSettings, Teleop
 from services.operator_console.training_client import training_request
+from services.session_recorder import SessionRecorder, streams
 from teleassist.http_server import HttpLimits, uvicorn_options
 from teleassist.keys import Keys
 from teleassist.model_file import MODEL_ID_PATTERN
+from teleassist.paths import user_data_dir
+from teleassist.security import grants
 from teleassist.timing import poll_until
 from teleassist.training_client import TrainingApiError, TrainingClient
 from teleassist.transport import zenoh_config
@@ -62,6 +68,8 @@ MAX_MESSAGE_BYTES = 64 * 1024  # largest message accepted from the page on /ws
 SESSION_MAX_AGE_S = 12 * 3600.0  # a sign-in lasts this long, in s
 SIGN_IN_FAILURE_DELAY_S = 0.5  # a wrong token is answered this late, in s (slows guessing; tokens are >= 16 chars)
 CLOSE_SIGNED_OUT = 4401  # websocket close code of a page whose session ended
+MAX_UPLOAD_BYTES = 32 * 2**20  # largest file upload passed on to model-training, in bytes (its default body limit)
+SESSION_FILE = re.compile(r"session-\d{8}T\d{6}Z(-\d+)?\.mcap")  # the names of the console's session recordings
 
 
 @dataclass(frozen=True)
@@ -80,6 +88,10 @@ class WebOptions:
         Rate of the state messages to each page.
     frame : str
         The task frame demonstrations and trainings use.
+    max_upload_bytes : int
+        Largest file upload (the whole multipart request), in bytes; larger ones get 413.
+    recordings_dir : Path or None
+        Where session recordings are written; None: ``recordings`` in the per-user data directory.
     """
 
     viser_port: int
@@ -87,6 +99,8 @@ class WebOptions:
     allowed_hosts: tuple[str, ...] = ("127.0.0.1", "localhost", "[::1]")
     ui_rate_hz: float = 20.0
     frame: str = "surface"
+    max_upload_bytes: int = MAX_UPLOAD_BYTES
+    recordings_dir: Path | None = None
 
 
 def allowed_hosts_for(web_host: str) -> tuple[str, ...]:
@@ -235,12 +249,75 @@ def session_cookie_name(port: int | None) -> str:
     return f"teleassist_console_{port or 0}"
 
 
+class SessionRecordings:
+    """The console's recordings of the session's streams to MCAP files in ``folder``, one at a time, on the
+    console's own Zenoh session (``session_recorder.SessionRecorder``).
+
+    Only the streams the ``operator-console`` subject may subscribe to are recorded (``teleassist.security``);
+    the others are listed in :meth:`status` as ``not_granted`` (the operator's commands: the console puts them).
+    """
+
+    def __init__(self, session: zenoh.Session | None, keys: Keys, folder: Path) -> None:
+        self.session, self.folder = session, folder
+        granted = set(grants(keys)["operator-console"].subscribe)
+        self.types = {key: kind for key, kind in streams(keys).items() if key in granted}
+        self.not_granted = [key for key in streams(keys) if key not in granted]
+        self._recorder: SessionRecorder | None = None
+        self._lock = threading.Lock()
+
+    def status(self) -> dict:
+        recorder = self._recorder
+        return {"active": recorder is not None and recorder.running,
+                "file": recorder.out.name if recorder else None,
+                "counts": recorder.counters.snapshot() if recorder else None,
+                "keys": list(self.types), "not_granted": self.not_granted}
+
+    def start(self) -> dict:
+        with self._lock:
+            if self.session is None:
+                raise _RefusedError(503, "session recording needs the console's Zenoh session (the web console)")
+            if self._recorder is not None and self._recorder.running:
+                raise ConsoleError(f"already recording the session to {self._recorder.out.name}")
+            self.folder.mkdir(parents=True, exist_ok=True)
+            stem = time.strftime("session-%Y%m%dT%H%M%SZ", time.gmtime())
+            out = self.folder / f"{stem}.mcap"
+            for i in range(1, 1000):
+                if not out.exists():
+                    break
+                out = self.folder / f"{stem}-{i}.mcap"
+            self._recorder = SessionRecorder(self.session, out, self.types).start()
+        return self.status()
+
+    def stop(self) -> dict:
+        with self._lock:
+            if self._recorder is None or not self._recorder.running:
+                raise ConsoleError("no session recording is running")
+            self._recorder.stop()
+        return self.status()
+
+    def close(self) -> None:
+        """Finish a running recording (the console stops)."""
+        with contextlib.suppress(ConsoleError):
+            self.stop()
+
+    def path(self, name: str) -> Path:
+        """The finished recording ``name``; 404 if there is none, 409 while it is being written."""
+        path = self.folder / name
+        if not SESSION_FILE.fullmatch(name) or not path.is_file():
+            raise _RefusedError(404, f"no session recording {name[:64]!r}")
+        recorder = self._recorder
+        if recorder is not None and recorder.running and recorder.out == path:
+            raise ConsoleError(f"{name} is still being written: stop the recording first")
+        return path
+
+
 # ------------------------------------------------------------------------------------------------------------------
 # The application
 # ------------------------------------------------------------------------------------------------------------------
 
 
-def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOptions) -> Starlette:
+def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOptions,
+               session: zenoh.Session | None = None) -> Starlette:
     """The console's Starlette application (see the module docstring for the routes).
 
     Parameters
@@ -250,8 +327,11 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
     client : TrainingClient or None
         model-training's REST client; None: the models and training panels say it is not configured.
     options : WebOptions
+    session : zenoh.Session or None
+        The console's Zenoh session, which session recordings subscribe on; None: they are refused (503).
     """
     instance = secrets.token_hex(8)
+    recordings = SessionRecordings(session, teleop.keys, options.recordings_dir or user_data_dir() / "recordings")
     # The 3D view's iframe may come from another origin than the page (the other loopback name, so that the
     # browser gives it a process of its own: see console.js); its websocket proves it was opened by this page with
     # a token that only the page's own (same-origin) /ws hands out.
@@ -381,6 +461,43 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
             return teleop.recording_status()
         raise _RefusedError(404, f"unknown recording action {action!r}; use start, stop or upload")
 
+    async def demonstration_files(request: Request) -> dict:
+        api = upstream()
+        content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if content_type != "multipart/form-data":
+            raise _RefusedError(415, "send the file as multipart/form-data (the field 'file')")
+        length = request.headers.get("content-length", "")
+        if not length.isdigit():
+            raise _RefusedError(411, "send the upload with a Content-Length")
+        if int(length) > options.max_upload_bytes:
+            raise _RefusedError(413, f"the upload is larger than {options.max_upload_bytes} bytes")
+        try:
+            async with request.form(max_files=1, max_fields=64) as form:
+                upload = form.get("file")
+                if not isinstance(upload, UploadFile):
+                    raise _RefusedError(422, "file: send the demonstration or recording in the form field 'file'")
+                fields = {k: v for k, v in form.multi_items() if k != "file" and isinstance(v, str)}
+                answer = await run_in_threadpool(api.upload_file, upload.file, upload.filename or "upload",
+                                                 fields, upload.content_type or "application/octet-stream")
+        except MultiPartException as exc:
+            raise _RefusedError(400, f"malformed multipart body: {exc.message}") from None
+        logger.info("uploaded %s: %d demonstrations", upload.filename, answer.get("count", 0))
+        return answer
+
+    async def session_recording(request: Request) -> dict:
+        action = request.path_params.get("action")
+        if action is None:
+            return recordings.status()
+        if action == "start":
+            return await run_in_threadpool(recordings.start)
+        if action == "stop":
+            return await run_in_threadpool(recordings.stop)
+        raise _RefusedError(404, f"unknown session recording action {action!r}; use start or stop")
+
+    async def session_recording_file(request: Request) -> Response:
+        name = request.path_params["name"]
+        return FileResponse(recordings.path(name), media_type="application/octet-stream", filename=name)
+
     async def training_jobs(request: Request) -> dict:
         api = upstream()
         if request.method == "GET":
@@ -457,13 +574,19 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
         Route("/api/active-model", guarded(active_model), methods=["PUT", "DELETE"]),
         Route("/api/models/{model_id}/versions/{version:int}/plot.png", guarded(model_plot)),
         Route("/api/demonstrations", guarded(demonstrations)),
+        Route("/api/demonstrations/files", guarded(demonstration_files), methods=["POST"]),
+        Route("/api/session-recording", guarded(session_recording)),
+        Route("/api/session-recording/{action}", guarded(session_recording), methods=["POST"]),
+        Route("/api/session-recordings/{name}", guarded(session_recording_file)),
         Route("/api/recording/{action}", guarded(recording), methods=["POST"]),
         Route("/api/training-jobs", guarded(training_jobs), methods=["POST"]),
         Route("/api/training-jobs/{job_id}", guarded(training_jobs)),
         Mount("/static", StaticFiles(directory=STATIC_DIR), name="static"),
     ]
     middleware = [Middleware(TrustedHostMiddleware, allowed_hosts=list(options.allowed_hosts))]
-    return Starlette(routes=routes, middleware=middleware)
+    app = Starlette(routes=routes, middleware=middleware)
+    app.state.recordings = recordings
+    return app
 
 
 def _handle_page_message(teleop: Teleop, client_id: str, text: str) -> dict | None:
@@ -613,16 +736,18 @@ def run_web(config: Any, stop: threading.Event) -> int:
     teleop.viewer_status = updater.status
     options = WebOptions(viser_port=viser_server.get_port(), sign_in_token=config.api_token.strip(),
                          allowed_hosts=allowed_hosts_for(config.web_host), frame=config.frame)
-    app = create_app(teleop, client, options)
-    server = uvicorn.Server(uvicorn.Config(
-        app, host=config.web_host, port=config.web_port, log_config=None, access_log=False, lifespan="off",
-        timeout_graceful_shutdown=2, ws_max_size=16 * 1024 * 1024, **uvicorn_options(HttpLimits()),
-    ))
     exit_code = 0
     threads: list[threading.Thread] = []
+    server: uvicorn.Server | None = None
     try:
         zenoh_options = watching(config.zenoh, keys, config.record_rate_hz)
         with zenoh.open(zenoh_config(zenoh_options)) as session:
+            app = create_app(teleop, client, options, session)
+            server = uvicorn.Server(uvicorn.Config(
+                app, host=config.web_host, port=config.web_port, log_config=None, access_log=False,
+                lifespan="off", timeout_graceful_shutdown=2, ws_max_size=16 * 1024 * 1024,
+                **uvicorn_options(HttpLimits()),
+            ))
             threads = [
                 threading.Thread(target=teleop.run, args=(session, stop), name="operator-console-loop", daemon=True),
                 threading.Thread(target=updater.run, args=(stop,), name="operator-console-scene", daemon=True),
@@ -662,9 +787,11 @@ def run_web(config: Any, stop: threading.Event) -> int:
             server.should_exit = True
             for thread in threads:
                 thread.join(SHUTDOWN_TIMEOUT_S)
+            app.state.recordings.close()
     finally:
         stop.set()
-        server.should_exit = True
+        if server is not None:
+            server.should_exit = True
         with contextlib.redirect_stdout(io.StringIO()):
             viser_server.stop()
         if client is not None:

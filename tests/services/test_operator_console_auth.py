@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from typing import Any
 
 import pytest
 from starlette.routing import Route
@@ -20,6 +21,7 @@ from services.operator_console.web import (
     session_cookie_name,
 )
 from teleassist.keys import Keys
+from teleassist.training_client import TrainingClient
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", DeprecationWarning)  # starlette's note on httpx2 (not installed here)
@@ -45,14 +47,19 @@ API_CALLS = [
     ("POST", "/api/recording/upload", {}),
     ("POST", "/api/training-jobs", {"model_id": "m", "demonstrations": ["d"]}),  # a training
     ("GET", "/api/training-jobs/abc", None),  # follow one
+    ("POST", "/api/demonstrations/files", {}),  # a file upload (multipart; refused before model-training here)
+    ("GET", "/api/session-recording", None),  # the session recording's state
+    ("POST", "/api/session-recording/start", {}),  # record the session to MCAP
+    ("POST", "/api/session-recording/stop", {}),
+    ("GET", "/api/session-recordings/session-20260101T000000Z.mcap", None),  # download a finished one
 ]
 
 
-def make_client(token: str | None = TOKEN, web_host: str = "127.0.0.1",
-                base_url: str = BASE) -> tuple[TestClient, Teleop]:
+def make_client(token: str | None = TOKEN, web_host: str = "127.0.0.1", base_url: str = BASE,
+                upstream: TrainingClient | None = None, **options: Any) -> tuple[TestClient, Teleop]:
     teleop = Teleop(Keys("console-auth"))
-    app = create_app(teleop, None, WebOptions(viser_port=9, sign_in_token=token,
-                                              allowed_hosts=allowed_hosts_for(web_host)))
+    app = create_app(teleop, upstream, WebOptions(viser_port=9, sign_in_token=token,
+                                                  allowed_hosts=allowed_hosts_for(web_host), **options))
     return TestClient(app, base_url=base_url), teleop
 
 
@@ -84,7 +91,7 @@ def test_bound_to_every_address_the_console_still_needs_the_session():
     assert client.post("/api/session", json={"token": TOKEN + "x"}, headers=origin).status_code == 401
     assert client.post("/api/session", json={"token": TOKEN}, headers=origin).status_code == 200
     for method, path, body in API_CALLS:
-        assert call(client, method, path, body, headers=origin).status_code in (200, 409, 503), (method, path)
+        assert call(client, method, path, body, headers=origin).status_code in (200, 404, 409, 503), (method, path)
 
 
 def call(client: TestClient, method: str, path: str, body: dict | None, **kwargs):
@@ -134,8 +141,8 @@ def test_a_signed_in_page_is_served_until_it_signs_out():
     assert client.get("/api/session").json()["signed_in"] is True
     for method, path, body in API_CALLS:
         response = call(client, method, path, body, headers=ORIGIN)
-        # Past the sign-in: what the console answers without model-training or an arm state.
-        assert response.status_code in (200, 409, 503), (method, path, response.text)
+        # Past the sign-in: what the console answers without model-training, an arm state or a recording.
+        assert response.status_code in (200, 404, 409, 503), (method, path, response.text)
     assert client.get("/api/status").json()["space"] is None
     with client.websocket_connect("ws://127.0.0.1:8080/ws", headers=ORIGIN) as ws:
         hello = ws.receive_json()
@@ -187,3 +194,34 @@ def test_without_a_token_nobody_can_sign_in():
     refused = client.post("/api/session", json={"token": TOKEN})
     assert refused.status_code == 401 and "started without TELEASSIST_API_TOKEN" in refused.json()["detail"]
     assert client.get("/api/status").status_code == 401
+
+
+def test_a_file_upload_is_guarded_and_capped(tmp_path):
+    """The upload route: 401 without a session, 403 from another site, 413 beyond the cap (before model-training,
+    here unreachable, is asked), 415 for a body that is not multipart; the session recordings likewise."""
+    upstream = TrainingClient("http://127.0.0.1:9", TOKEN, timeout_s=1.0)
+    client, _ = make_client(upstream=upstream, max_upload_bytes=4096, recordings_dir=tmp_path)
+    files = {"file": ("session.mcap", b"\x89MCAP0\r\n" + b"\0" * 8192, "application/octet-stream")}
+    assert client.post("/api/demonstrations/files", files=files, headers=ORIGIN).status_code == 401
+    assert client.post("/api/session-recording/start", headers=ORIGIN).status_code == 401
+    assert client.post("/api/session", json={"token": TOKEN}, headers=ORIGIN).status_code == 200
+    evil = {"Origin": "http://evil.example"}
+    for path in ("/api/demonstrations/files", "/api/session-recording/start"):
+        other = client.post(path, files=files, headers=evil)
+        assert other.status_code == 403 and other.json()["detail"] == "cross-origin request refused"
+    large = client.post("/api/demonstrations/files", files=files, headers=ORIGIN)
+    assert large.status_code == 413 and large.json()["detail"] == "the upload is larger than 4096 bytes"
+    json_body = client.post("/api/demonstrations/files", json={"file": "x"}, headers=ORIGIN)
+    assert json_body.status_code == 415 and "multipart/form-data" in json_body.json()["detail"]
+    no_file = client.post("/api/demonstrations/files", data={"tool": "/tool_pose"}, files={"x": ("a", b"1")},
+                          headers=ORIGIN)
+    assert no_file.status_code == 422 and no_file.json()["detail"].startswith("file: ")
+    unreachable = client.post("/api/demonstrations/files", files={"file": ("a.json", b"{}", "application/json")},
+                              headers=ORIGIN)
+    assert unreachable.status_code == 502 and "unreachable" in unreachable.json()["detail"]
+    # No Zenoh session in this app: recording is refused, nothing is written, names are checked.
+    refused = client.post("/api/session-recording/start", headers=ORIGIN)
+    assert refused.status_code == 503 and "Zenoh session" in refused.json()["detail"]
+    assert client.get("/api/session-recording").json()["not_granted"] == [Keys("console-auth").operator_command]
+    assert client.get("/api/session-recordings/..%2Fsecret.mcap").status_code == 404
+    assert list(tmp_path.iterdir()) == []

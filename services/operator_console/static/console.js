@@ -24,7 +24,7 @@ const $ = (id) => document.getElementById(id);
 const ui = {
   ws: null, hello: null, instance: null, last: null, space: null, history: [],
   keys: new Set(), padHeld: new Map(), deadmanButton: false, latched: false,
-  gamepad: null, lastInputSent: 0, settingsTimer: null, demos: [], models: [], job: null,
+  gamepad: null, lastInputSent: 0, settingsTimer: null, demos: [], models: [], job: null, uploadedFiles: new Set(),
 };
 
 // ---------------------------------------------------------------------------------------------------------------
@@ -358,6 +358,7 @@ function connect() {
         loadViewer();
         refreshModels();
         refreshDemos();
+        api("GET", "/api/session-recording").then(showSession, (err) => { $("session-error").textContent = err.message; });
       }
     } else if (message.type === "state") {
       showState(message);
@@ -554,6 +555,8 @@ async function refreshModels() {
     const data = await api("GET", "/api/models");
     ui.models = data.models;
     const active = data.active || {};
+    ui.activeModel = active.model_id;
+    showUploadMapping();
     const table = document.createElement("table");
     table.innerHTML = "<tr><th>model</th><th>version</th><th>space</th><th>K</th><th></th></tr>";
     for (const m of data.models) {
@@ -610,7 +613,7 @@ async function refreshDemos() {
       const tr = document.createElement("tr");
       const td0 = document.createElement("td");
       const box2 = document.createElement("input");
-      box2.type = "checkbox"; box2.value = d.id; box2.checked = fresh || checked.has(d.id) || d.id === ui.justUploaded;
+      box2.type = "checkbox"; box2.value = d.id; box2.checked = fresh || checked.has(d.id) || d.id === ui.justUploaded || ui.uploadedFiles.has(d.id);
       td0.append(box2); tr.append(td0);
       for (const text of [d.name || d.id.slice(0, 8), `${d.n_samples} samples`, `${d.duration_s.toFixed(1)} s`]) {
         const td = document.createElement("td"); td.textContent = text; tr.append(td);
@@ -657,6 +660,91 @@ $("record-upload").addEventListener("click", async () => {
   } catch (err) { $("demos-error").textContent = err.message; }
   refreshDemos();
 });
+
+// A file upload: a ROS recording takes the topics of the tool and of the active model's task frames.
+const RECORDING_FILE = /\.(bag|mcap|db3)$/i;
+function showUploadMapping() {
+  const file = $("upload-file").files[0];
+  const recording = !!file && RECORDING_FILE.test(file.name);
+  const mapping = $("upload-mapping");
+  mapping.classList.toggle("hidden", !recording && !(file && /\.csv$/i.test(file.name)));
+  mapping.classList.toggle("file", !recording);
+  const model = ui.models.find((m) => m.model_id === ui.activeModel);
+  const frames = (model && model.frames) || ["surface"];
+  const box = $("upload-frames");
+  if (box.dataset.frames !== frames.join(",")) {
+    box.dataset.frames = frames.join(",");
+    box.innerHTML = "";
+    for (const name of frames) {
+      const row = Object.assign(document.createElement("div"), { className: "row" });
+      const label = Object.assign(document.createElement("label"), { textContent: `frame "${name}" topic` });
+      const input = Object.assign(document.createElement("input"), { type: "text", name: `frame.${name}`,
+                                                                     id: `upload-frame-${name}`, placeholder: `/${name}_pose` });
+      label.htmlFor = input.id;
+      row.append(label, input); box.append(row);
+    }
+  }
+  if (ui.space && !mapping.dataset.touched) $("upload-space").value = ui.space;
+}
+$("upload-file").addEventListener("change", showUploadMapping);
+$("upload-space").addEventListener("change", () => { $("upload-mapping").dataset.touched = "1"; });
+$("upload-form").addEventListener("submit", async (event) => {
+  event.preventDefault();
+  const result = $("upload-result");
+  const file = $("upload-file").files[0];
+  delete result.dataset.count;
+  if (!file) { result.textContent = "choose a file first"; result.className = "small error"; return; }
+  const mapping = $("upload-mapping");
+  const form = new FormData();
+  form.append("file", file);
+  if (!mapping.classList.contains("hidden")) {
+    for (const input of mapping.querySelectorAll("input, select")) {
+      if (input.offsetParent !== null && input.value.trim()) form.append(input.name, input.value.trim());
+    }
+  }
+  $("upload-submit").disabled = true;
+  try {
+    const response = await fetch("/api/demonstrations/files", { method: "POST", body: form });
+    const data = await response.json().catch(() => ({}));
+    if (response.status === 401) showSignIn("the session ended: sign in again");
+    if (!response.ok) throw new Error(data.detail || `HTTP ${response.status}`);
+    for (const d of data.data) ui.uploadedFiles.add(d.id);
+    result.textContent = `stored ${data.count} demonstration${data.count === 1 ? "" : "s"}: ` +
+      data.data.map((d) => `${d.name || ""} (${d.id.slice(0, 8)})`).join(", ");
+    result.className = "small";
+    result.dataset.count = data.count;
+  } catch (err) {
+    result.textContent = err.message;
+    result.className = "small error";
+  } finally {
+    $("upload-submit").disabled = false;
+  }
+  refreshDemos();
+});
+
+// A session recording: the streams the console may read, to an MCAP file in the console's data folder.
+function showSession(r) {
+  $("session-start").disabled = r.active;
+  $("session-stop").disabled = !r.active;
+  const link = $("session-download");
+  link.classList.toggle("hidden", r.active || !r.file);
+  if (r.file) {
+    link.href = `/api/session-recordings/${encodeURIComponent(r.file)}`;
+    link.download = r.file;
+    link.textContent = `download ${r.file}`;
+  }
+  let text = r.active ? `● recording ${r.file}` : r.file ? `${r.file}: ${r.counts.written} messages` : "not recording";
+  if (r.not_granted.length) text += ` (not recorded, the console may not read them: ${r.not_granted.join(", ")})`;
+  $("session-status").textContent = text;
+  $("session-status").dataset.active = r.active;
+  $("session-error").textContent = "";
+}
+for (const action of ["start", "stop"]) {
+  $(`session-${action}`).addEventListener("click", async () => {
+    try { showSession(await api("POST", `/api/session-recording/${action}`, {})); }
+    catch (err) { $("session-error").textContent = err.message; }
+  });
+}
 
 $("train").addEventListener("click", async () => {
   const ids = Array.from($("demos").querySelectorAll("input:checked")).map((c) => c.value);
