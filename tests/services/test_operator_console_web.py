@@ -12,6 +12,7 @@ to the console and to model-training, left hanging meanwhile, are closed by the 
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
@@ -31,10 +32,15 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import poll_until
+from mcap.reader import make_reader
 from PIL import Image
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Bag2Writer
 
+from teleassist import ros2
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, MessageError, OperatorCommand
+from teleassist.synthetic import pose_ndt_demonstrations
 
 playwright_api = pytest.importorskip("playwright.sync_api")
 
@@ -566,6 +572,105 @@ def test_baxter_in_the_browser_jogs_down_and_shows_the_robot(browser, stack, tmp
             assert np.all(poses[:, [0, 1, 3, 4, 5, 6]] == poses[0, [0, 1, 3, 4, 5, 6]]), "only z is jogged"
             assert np.all(np.diff(poses[:, 2]) <= 0.0)
             assert all(c.space == "pose" and c.covariance.shape == (6, 6) for c in run)
+        services.check_alive()
+        page.check_local_only()
+    finally:
+        page.close()
+
+
+def write_rosbag2_mcap(folder: Path) -> Path:
+    """A rosbag2 bag (MCAP storage) of two demonstrations' tool and surface poses, 2 s apart; its .mcap file."""
+    demos = pose_ndt_demonstrations(np.random.default_rng(0), n_demos=2, rate_hz=20.0)
+    with Bag2Writer(folder, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {topic: writer.add_connection(topic, "geometry_msgs/msg/PoseStamped",
+                                                    typestore=ros2.typestore())
+                       for topic in ("/tool_pose", "/surface_pose")}
+        offset = 1_700_000_000_000_000_000
+        for demo in demos:
+            stamps = offset + np.round((demo.t - demo.t[0]) * 1e9).astype(np.int64)
+            for i, stamp in enumerate(stamps.tolist()):
+                for topic, pose in (("/tool_pose", demo.X[i]), ("/surface_pose", demo.frames["surface"][i])):
+                    writer.write(connections[topic], stamp, ros2.encode(ros2.pose_stamped(pose, stamp, "world")))
+            offset = int(stamps[-1]) + 2_000_000_000
+    (path,) = folder.glob("*.mcap")
+    return path
+
+
+def test_upload_a_ros_recording_and_record_the_session_to_mcap(browser, stack, tmp_path, free_port_factory):
+    """A rosbag2 .mcap uploaded through the page's file input with its topics: two demonstrations stored and listed;
+    without the tool's topic the page shows model-training's error naming the field. A session recorded from the
+    page and downloaded holds the arm's states."""
+    _, services = stack
+    _T0[0] = time.monotonic()
+    keys = Keys(services.namespace)
+    web_port, api_port = free_port_factory(), free_port_factory()
+    services.env["TELEASSIST_DATA_DIR"] = str(tmp_path / "home")  # the console's data folder
+    shutil.copytree(REPO / "models", tmp_path / "models")
+    services.start("arm-simulation", "services.arm_simulation", "--robot", "planar", *ARM_ARGS)
+    services.start("model-training", "services.model_training", "--port", str(api_port), "--models-dir",
+                   str(tmp_path / "models"), "--data-dir", str(tmp_path / "data"), "--default-active-model",
+                   "planar-ndt")
+    services.start("operator-console", "services.operator_console", "--web", "--web-port", str(web_port),
+                   "--api-url", f"http://127.0.0.1:{api_port}")
+    console_url = f"http://127.0.0.1:{web_port}/"
+    wait_http(console_url + "healthz", services, "the console's page")
+    wait_http(f"http://127.0.0.1:{api_port}/healthz", services, "model-training")
+    bag = write_rosbag2_mcap(tmp_path / "bag")
+    page = Page(browser, console_url)
+    try:
+        page.sign_in(TOKEN)
+        page.wait("document.body.dataset.ws === 'open' && document.body.dataset.arm === 'ok'",
+                  "the page to show a live arm", START_S)
+        page.wait("!!document.querySelector(\"#models tr[data-model='planar-ndt']\")", "the models table")
+        phase("page live")
+
+        # A recording without the tool's topic: model-training's 422, naming the field, and nothing stored.
+        page.page.set_input_files("#upload-file", str(bag))
+        page.wait("document.getElementById('upload-frame-surface')?.offsetParent !== null",
+                  "the topic fields of the active model's frame")
+        assert page.page.input_value("#upload-space") == "planar"
+        page.page.fill("#upload-frame-surface", "/surface_pose")
+        page.page.click("#upload-submit")
+        page.wait("document.getElementById('upload-result').classList.contains('error')", "the refused upload")
+        refused = page.text("#upload-result")
+        assert refused.startswith("model-training: ") and "tool" in refused, refused
+        stored_url = f"http://127.0.0.1:{api_port}/api/v1/demonstrations"
+        assert httpx.get(stored_url, headers=AUTH, timeout=5.0).json()["count"] == 0
+        # With it: two demonstrations (the 2 s gap splits them), listed and checked for training.
+        page.page.fill("#upload-tool", "/tool_pose")
+        page.page.click("#upload-submit")
+        page.wait("document.getElementById('upload-result').dataset.count === '2'", "the stored count")
+        stored = httpx.get(stored_url, headers=AUTH, timeout=5.0).json()["data"]
+        assert [d["space"] for d in stored] == ["planar", "planar"]
+        shown = page.text("#upload-result")
+        assert shown.startswith("stored 2 demonstrations") and all(d["id"][:8] in shown for d in stored), shown
+        page.wait("document.querySelectorAll('#demos input:checked').length === 2", "the uploads listed, checked")
+        checked = page.page.eval_on_selector_all("#demos input:checked", "boxes => boxes.map(b => b.value)")
+        assert sorted(checked) == sorted(d["id"] for d in stored)
+        phase("recording uploaded")
+
+        # A session recording: started, stopped after some arm states, downloaded, read back with mcap.
+        page.page.click("#session-start")
+        page.wait("document.getElementById('session-status').dataset.active === 'true'", "the session recording")
+        assert keys.operator_command in page.text("#session-status"), "the stream it may not read is named"
+        console = signed_in_client(web_port)
+        poll_until(lambda: console.get("/api/session-recording").json()["counts"]["written"] >= 50, WAIT_S,
+                   "50 recorded messages")
+        page.page.click("#session-stop")
+        page.wait("document.getElementById('session-status').dataset.active === 'false'", "the stopped recording")
+        name = console.get("/api/session-recording").json()["file"]
+        assert (tmp_path / "home" / "recordings" / name).is_file()
+        with page.page.expect_download() as download:
+            page.page.click("#session-download")
+        assert download.value.suggested_filename == name
+        with open(download.value.path(), "rb") as f:
+            reader = make_reader(f)
+            topics = {c.topic for c in reader.get_summary().channels.values()}
+            states = [ArmState(**json.loads(m.data))
+                      for _, c, m in reader.iter_messages(topics=[keys.arm_state])]
+        assert keys.arm_state in topics and keys.operator_command not in topics
+        assert len(states) > 10 and all(s.space == "planar" and np.shape(s.pose) == (3,) for s in states)
+        assert np.all(np.diff([s.seq for s in states]) > 0), "the arm's states in order, none twice"
         services.check_alive()
         page.check_local_only()
     finally:
