@@ -376,7 +376,8 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
                   "the page to show a live arm", START_S)
         phase("page live")
         page.wait("/^planar:none:[1-9]/.test(document.body.dataset.viewer)", "the 3D view to connect", START_S)
-        page.wait("document.getElementById('model').textContent.includes('planar-ndt v1')", "the active model")
+        page.wait("document.getElementById('model').textContent.includes('planar-ndt v1')", "the active model",
+                  START_S)
 
         phase("3D view and model shown")
         # Released: commands flow, disabled, at the arm's pose.
