@@ -18,7 +18,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from services import cli
-from services.session_recorder import record, streams
+from services.session_recorder import SessionRecorder, record, streams
 from services.zenoh_router.credentials import client_options, write_security
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, FusionStatus, Message, OperatorCommand, Reference, StatusCode, TaskFrames
@@ -117,6 +117,34 @@ def test_every_stream_is_written_and_reads_back_equal(tmp_path: Path, free_port:
             assert message_cls(**document) == message  # every field, arrays exactly (float64 through JSON)
             assert put_ns <= record_.log_time <= received_by  # the arrival time on the recorder's clock
             assert (record_.publish_time, record_.sequence) == (message.stamp_ns, message.seq)
+
+
+def test_a_recorder_on_the_callers_session_writes_only_its_keys(tmp_path: Path, zenoh_pair,
+                                                              rng: np.random.Generator) -> None:
+    """:class:`SessionRecorder` as the console uses it: on a session it did not open (still usable after), only the
+    keys it was given (the others are heard by nobody)."""
+    listener, connector = zenoh_pair
+    keys = Keys("left-arm")
+    out = tmp_path / "part.mcap"
+    recorder = SessionRecorder(listener, out, {keys.arm_state: ArmState}).start()
+    publishers = {key: connector.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                  for key in (keys.arm_state, keys.operator_command)}
+    assert wait_for_subscribers(publishers[keys.arm_state], timeout_s=WAIT_S)
+    sent = [(key, message) for key, message in _messages(keys, rng) if key in publishers]
+    for key, message in sent:
+        publishers[key].put(message.encode())
+    deadline = time.monotonic() + WAIT_S
+    while recorder.counters["written"] < N_EACH and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert recorder.running
+    assert recorder.stop() == {"received": N_EACH, "written": N_EACH, "rejected": 0}
+    assert not recorder.running
+    listener.put(keys.arm_state, b"after")  # the caller's session stays open
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        assert {c.topic for c in reader.get_summary().channels.values()} == {keys.arm_state}
+        got = [ArmState(**json.loads(m.data)) for _, _, m in reader.iter_messages()]
+    assert got == [m for k, m in sent if k == keys.arm_state]
 
 
 def test_the_command_records_for_its_duration(tmp_path: Path, free_port: int) -> None:
