@@ -46,12 +46,12 @@ from services.operator_console.jog import JogSettings
 from services.operator_console.scene import SceneUpdater
 from services.operator_console.teleop import ConsoleError, OperatorSettings, Teleop
 from services.operator_console.training_client import training_request
-from services.session_recorder import SessionRecorder, streams
 from teleassist.http_server import HttpLimits, uvicorn_options
 from teleassist.keys import Keys
 from teleassist.model_file import MODEL_ID_PATTERN
 from teleassist.paths import user_data_dir
 from teleassist.security import grants
+from teleassist.session_recording import SessionRecorder, streams
 from teleassist.timing import poll_until
 from teleassist.training_client import TrainingApiError, TrainingClient
 from teleassist.transport import zenoh_config
