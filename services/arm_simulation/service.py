@@ -33,6 +33,7 @@ from teleassist.messages import (
 )
 from teleassist.robots import ROBOT_NAMES, Robot, StepReport, make_robot
 from teleassist.robots.impedance import GainBounds, approach_pose, carry_pose, gain_problem, n_linear
+from teleassist.robots.registry import robot_entry
 from teleassist.service_kit import ServiceRuntime, ServiceSettings, setting
 from teleassist.spaces import pose_distances, space_from_name
 from teleassist.transport import (
@@ -134,9 +135,10 @@ def _bound(default: float, text: str) -> Any:
 class Config(ServiceSettings):
     """Settings of the arm simulation: ``python -m services.arm_simulation --help`` lists them with their help.
 
-    ``surface`` is ``(x, y, angle)`` for the planar probe, ``(x, y, z, qw, qx, qy, qz)`` for Baxter (None: the
-    robot's default); ``--surface random`` sets ``random_surface`` instead. ``state_rate_hz`` and
-    ``frames_rate_hz`` are rounded to a whole number of ticks.
+    ``surface`` is ``(x, y, angle)`` for a planar robot, ``(x, y, z, qw, qx, qy, qz)`` for a pose robot (None:
+    the robot's default); ``--surface random`` sets ``random_surface`` instead. ``state_rate_hz`` and
+    ``frames_rate_hz`` are rounded to a whole number of ticks. ``--robot urdf`` reads ``--urdf`` and
+    ``--tool-frame`` (and the optional ``--base-frame``, ``--locked-joints``, ``--home``).
     """
 
     zenoh: ZenohOptions = Field(default_factory=ZenohOptions)
@@ -150,10 +152,18 @@ class Config(ServiceSettings):
                                          **_POSITIVE)
     surface: tuple[float, ...] | None = setting(
         None, "initial surface frame: planar X,Y,ANGLE (m, m, rad; default 0,0,0), baxter X,Y,Z,QW,QX,QY,QZ "
-        "(default: the left arm's home), or 'random' (seeded by --seed); write --surface=-0.1,0,0 for a "
-        "leading minus", metavar="POSE")
+        "(default: the left arm's home; a URDF arm: 0.15 m below the tool at home), or 'random' (seeded by "
+        "--seed); write --surface=-0.1,0,0 for a leading minus", metavar="POSE")
     random_surface: bool = setting(False, flag=False, env=False)
     seed: int = setting(0, "seed of --surface random")
+    urdf: str | None = setting(None, "--robot urdf: the arm's URDF file (meshes are not read)", metavar="PATH")
+    tool_frame: str | None = setting(None, "--robot urdf: the link or joint the impedance acts on", metavar="NAME")
+    base_frame: str | None = setting(None, "--robot urdf: a link fixed to the root that becomes the world",
+                                     default_text="the URDF's root", metavar="NAME")
+    locked_joints: tuple[str, ...] = setting((), "--robot urdf: joints locked at zero (fingers); repeatable or "
+                                             "comma-separated", metavar="NAME")
+    home: tuple[float, ...] | None = setting(None, "--robot urdf: home joint angles Q1,Q2,... in rad",
+                                             default_text="the middle of the limits", metavar="Q")
     initial_mode: Literal[ARM_MODES] = setting("track", "mode before the first ArmModeCommand")
     halt_condition: float = setting(1000.0, "tool-Jacobian condition number reported as HALT_FOR_SINGULARITY",
                                     **_POSITIVE)
@@ -171,6 +181,15 @@ class Config(ServiceSettings):
     @classmethod
     def _namespace(cls, value: str) -> str:
         Keys(value)  # raises ValueError naming the problem
+        return value
+
+    @field_validator("locked_joints", "home", mode="before")
+    @classmethod
+    def _split(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            value = [value]
+        if isinstance(value, list | tuple) and all(isinstance(v, str) for v in value):
+            return tuple(p.strip() for v in value for p in v.split(",") if p.strip())
         return value
 
     @model_validator(mode="before")
@@ -195,21 +214,19 @@ class Config(ServiceSettings):
                 raise ValueError(
                     f"{name} must not exceed rate_hz = {self.rate_hz:g} (one message per tick at most), got {value:g}"
                 )
+        entry = robot_entry(self.robot)
+        if entry.needs_urdf and (self.urdf is None or self.tool_frame is None):
+            raise ValueError(f"--robot {self.robot} needs --urdf PATH and --tool-frame NAME")
+        if not entry.needs_urdf and self.model_fields_set & {"urdf", "tool_frame", "base_frame", "locked_joints",
+                                                             "home"}:
+            raise ValueError(f"--urdf, --tool-frame, --base-frame, --locked-joints and --home are for --robot urdf, "
+                             f"not {self.robot}")
         if self.surface is not None:
             if self.random_surface:
                 raise ValueError("give either surface or random_surface, not both")
-            n_values = 3 if self.robot == "planar" else 7
-            values = self.surface
-            if len(values) != n_values or not all(math.isfinite(v) for v in values):
-                what = "x, y, angle" if self.robot == "planar" else "x, y, z, qw, qx, qy, qz"
-                raise ValueError(
-                    f"surface for the {self.robot} robot must be {n_values} finite numbers ({what}), "
-                    f"got {self.surface!r}"
-                )
-            if self.robot == "baxter" and not abs(math.hypot(*values[3:]) - 1.0) <= 1e-3:
-                raise ValueError(
-                    f"surface quaternion (qw, qx, qy, qz) must have unit norm (within 1e-3), got {values[3:]!r}"
-                )
+            problem = entry.surface_problem(self.surface)
+            if problem is not None:
+                raise ValueError(problem)
         return self
 
     @property
@@ -248,22 +265,25 @@ def build_robot(config: Config) -> Robot:
     ValueError
         If the robot refuses the initial surface pose (e.g. out of the left arm's reach).
     """
-    if config.robot == "planar":
-        surface = config.surface if config.surface is not None else (0.0, 0.0, 0.0)
-        robot = make_robot("planar", surface_pose=surface)  # the robot's default: reset() keeps it
+    entry = robot_entry(config.robot)
+    kwargs: dict[str, Any] = {}
+    if entry.needs_urdf:
+        kwargs = {"path": config.urdf, "tool_frame": config.tool_frame, "base_frame": config.base_frame,
+                  "locked_joints": config.locked_joints, "home": config.home}
+    target = None if config.surface is None else np.array(config.surface)
+    if entry.surface_kwarg is not None:  # the robot's default: reset() keeps it
+        kwargs[entry.surface_kwarg] = entry.default_surface if target is None else target
         target = None
-    else:
-        robot = make_robot(config.robot)
-        target = None if config.surface is None else np.array(config.surface)
+    robot = make_robot(config.robot, **kwargs)
     if config.random_surface:
         target = robot.random_reachable_surface_pose(np.random.default_rng(config.seed))
     if target is not None:
-        result = robot.set_frame_target(SURFACE_FRAME, target)
+        result = robot.set_frame_target(entry.carried_frame, target)
         if not result.success:
             raise ValueError(
                 f"the {config.robot} robot refused the initial surface pose {target.tolist()}: {result.message}"
             )
-        _settle_frame(robot, SURFACE_FRAME, target, 1.0 / config.rate_hz)
+        _settle_frame(robot, entry.carried_frame, target, 1.0 / config.rate_hz)
     return robot
 
 

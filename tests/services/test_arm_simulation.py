@@ -248,7 +248,7 @@ def speed(state: ArmState) -> float:
 @pytest.mark.parametrize(
     ("settings", "match"),
     [
-        ({"robot": "ur5"}, r"robot\s+Input should be 'planar', 'baxter'"),  # unknown robot
+        ({"robot": "ur10"}, r"robot\s+Input should be 'planar', 'baxter'"),  # unknown robot
         ({"rate_hz": 0.0}, r"rate_hz\s+Input should be greater than 0"),  # no rate
         ({"state_rate_hz": 2000.0}, r"state_rate_hz must not exceed rate_hz = 1000"),  # faster than the loop
         ({"reference_timeout_s": -1.0}, r"reference_timeout_s\s+Input should be greater than 0"),  # negative timeout
@@ -321,7 +321,7 @@ def test_command_line_flags_and_environment_fallbacks():
         ([], {"TELEASSIST_RATE_HZ": "0"}, r"TELEASSIST_RATE_HZ: Input should be greater than 0, got '0'"),  # env
         (["--surface", "0,zero,0"], {}, r"expected 'random' or comma-separated numbers"),  # not numbers
         (["--surface", "1,2"], {}, r"surface for the planar robot must be 3 finite numbers"),  # wrong length
-        (["--robot", "ur5"], {}, r"argument --robot: invalid choice: 'ur5'"),  # unknown robot
+        (["--robot", "ur10"], {}, r"argument --robot: invalid choice: 'ur10'"),  # unknown robot
         (["--mode", "client", "--listen", "tcp/0.0.0.0:1"], {}, r"a Zenoh client only connects"),  # Zenoh flags
     ],
 )

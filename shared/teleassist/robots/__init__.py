@@ -1,13 +1,13 @@
 """Simulated robots stepped by the arm-simulation service (pure computation, no transport).
 
-:class:`Robot` is the interface both robots share, :class:`~teleassist.robots.planar_probe.PlanarProbe` and
-:class:`~teleassist.robots.baxter.Baxter`; its ``step`` and modes are described in docs/design/robots.md.
+:class:`Robot` is the interface every robot shares (the planar probe, Baxter, any URDF arm); its ``step`` and modes
+are described in docs/design/robots.md. :func:`make_robot` builds one by name from :mod:`teleassist.robots.registry`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -22,10 +22,6 @@ __all__ = [
 
 #: The control modes accepted by :meth:`Robot.step`.
 MODES = ("track", "hold", "free")
-
-#: The names accepted by :func:`make_robot`.
-ROBOT_NAMES = ("planar", "baxter", "baxter-plug")
-
 
 @dataclass(frozen=True, slots=True)
 class StepReport:
@@ -151,36 +147,4 @@ class Robot(Protocol):
         ...
 
 
-def make_robot(name: str, **kwargs: Any) -> Robot:
-    """Build a simulated robot by name.
-
-    Parameters
-    ----------
-    name : {"planar", "baxter", "baxter-plug"}
-        Which robot (``"baxter-plug"`` is ``Baxter(task="plug")``).
-    **kwargs
-        Passed to the robot's constructor.
-
-    Returns
-    -------
-    robot : Robot
-        A :class:`~teleassist.robots.planar_probe.PlanarProbe` or a :class:`~teleassist.robots.baxter.Baxter`.
-
-    Raises
-    ------
-    ValueError
-        If ``name`` is not one of :data:`ROBOT_NAMES`.
-    """
-    if name == "planar":
-        from teleassist.robots.planar_probe import PlanarProbe
-
-        return PlanarProbe(**kwargs)
-    if name == "baxter":
-        from teleassist.robots.baxter import Baxter  # imports Pinocchio only when asked for
-
-        return Baxter(**kwargs)
-    if name == "baxter-plug":
-        from teleassist.robots.baxter import Baxter
-
-        return Baxter(task="plug", **kwargs)
-    raise ValueError(f"unknown robot {name!r}: expected one of {', '.join(map(repr, ROBOT_NAMES))}")
+from teleassist.robots.registry import ROBOT_NAMES, make_robot  # noqa: E402  (the registry needs Robot)
