@@ -5,7 +5,8 @@
     teleassist certs --out DIR           a CA, per-service certificates and logins, the router's configuration
     teleassist import RECORDING [flags]  demonstrations from a ROS bag / MCAP file (teleassist import -h)
     teleassist record --out FILE.mcap    the session's streams to an MCAP file (teleassist record -h)
-    teleassist link --upstream HOST:PORT a TCP relay that emulates a slow, lossy link (teleassist link -h)"""
+    teleassist link --upstream HOST:PORT a TCP relay that emulates a slow, lossy link (teleassist link -h)
+    teleassist robots                    the simulated robots: space, frames, DOF, tool-Jacobian condition at home"""
 
 from __future__ import annotations
 
@@ -159,6 +160,18 @@ def _certs(args: argparse.Namespace) -> int:
     return 0
 
 
+def _robots() -> int:
+    from teleassist.robots.registry import REGISTRY
+
+    for entry in REGISTRY.values():
+        robot = None if entry.needs_urdf else entry.factory()
+        dof = "--urdf PATH --tool-frame NAME" if robot is None else (
+            f"{len(getattr(robot, 'joint_velocities', robot.tool_velocity)())} DOF, condition "
+            f"{getattr(robot, 'jacobian_condition', lambda: 1.0)():.1f} at home")
+        sys.stdout.write(f"{entry.name:12} {entry.space:7} frames {','.join(entry.frames):12} {dof}\n")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -180,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("import", help="demonstrations from a ROS recording (teleassist import -h)")
     sub.add_parser("record", help="the session's streams to an MCAP file (teleassist record -h)")
     sub.add_parser("link", help="a TCP relay that emulates a slow, lossy link (teleassist link -h)")
+    sub.add_parser("robots", help="list the simulated robots (--robot of arm-simulation)")
     up = sub.add_parser("up", help="start every service locally until Ctrl-C")
     up.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
     up.add_argument("--namespace", default="default")
@@ -223,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
         return _up(args)
     if args.command == "certs":
         return _certs(args)
+    if args.command == "robots":
+        return _robots()
     from services.demo.run import run_demo
     from services.launcher import interrupt_on_sigterm
 
