@@ -1,7 +1,8 @@
 """The console's 3D view: a viser scene drawn from the newest ``ArmState`` / ``TaskFrames`` / command / reference.
 
-:class:`PlanarScene` (the plane and three probes) or :class:`PoseScene` (Baxter's meshes, frames and axes), chosen
-by the arm's state space, redrawn at ``rate_hz`` by :class:`SceneUpdater`; see docs/design/console-scene.md.
+:class:`PlanarScene` (the plane and three probes) or :class:`PoseScene` (the arm's meshes, frames and axes), chosen
+by the robot's registry entry or the arm's state space, redrawn at ``rate_hz`` by :class:`SceneUpdater`; see
+docs/design/console-scene.md.
 """
 
 from __future__ import annotations
@@ -17,13 +18,15 @@ import numpy as np
 import viser
 
 from services.operator_console.teleop import SceneView
+from teleassist.robots import ROBOT_NAMES
+from teleassist.robots.registry import REGISTRY
 
-__all__ = ["ROBOTS", "PlanarScene", "PoseScene", "SceneUpdater", "baxter_visual_model"]
+__all__ = ["ROBOTS", "PlanarScene", "PoseScene", "SceneUpdater", "urdf_visual_model"]
 
 logger = logging.getLogger("teleassist.operator_console.scene")
 
-#: Values of the console's ``--robot`` option.
-ROBOTS = ("auto", "planar", "baxter")
+#: Values of the console's ``--robot`` option: ``auto`` or a robot of the registry.
+ROBOTS = ("auto", *ROBOT_NAMES)
 
 ARM_COLOR = (255, 140, 0)
 COMMAND_COLOR = (40, 110, 255)
@@ -125,12 +128,16 @@ class PlanarScene:
 
 
 class PoseScene:
-    """The pose-space task: Baxter's meshes (when available), frames, probe, command and reference."""
+    """The pose-space task: the arm's meshes (when available), frames, probe, command and reference.
+
+    ``meshes`` names the robot whose meshes are loaded (its registry entry draws ``"baxter"`` or ``"urdf"``);
+    None: frames and probes only.
+    """
 
     kind = "pose"
     probe_length = 0.10  # in m, the probe body behind its tip along -z
 
-    def __init__(self, server: viser.ViserServer, meshes: bool) -> None:
+    def __init__(self, server: viser.ViserServer, meshes: str | None) -> None:
         self.server = server
         scene = server.scene
         server.initial_camera.position = (1.6, -1.15, 0.5)
@@ -150,10 +157,13 @@ class PoseScene:
         self._q_shown: np.ndarray | None = None
         self._viz = None
         self._q_full: Callable[[np.ndarray], np.ndarray] | None = None
+        self._n_q = 0  # the joint count the meshes are drawn from
+        self._name = meshes
         self._lock = threading.Lock()
-        if meshes:
+        if meshes is not None:
             self._meshes_state = "loading"
-            threading.Thread(target=self._load_meshes, name="operator-console-meshes", daemon=True).start()
+            threading.Thread(target=self._load_meshes, args=(meshes,), name="operator-console-meshes",
+                             daemon=True).start()
 
     def _probe(self, name: str, color, opacity: float | None, axes: float) -> viser.FrameHandle:
         scene = self.server.scene
@@ -176,32 +186,38 @@ class PoseScene:
             self.frames[name] = handle
         return handle
 
-    def _load_meshes(self) -> None:
-        """Build Baxter's full model and visual geometry and load the meshes into the scene (seconds)."""
+    def _load_meshes(self, name: str) -> None:
+        """Build the robot's model and visual geometry and load the meshes into the scene (seconds)."""
         t0 = time.monotonic()
         try:
             import pinocchio as pin
             from pinocchio.visualize import ViserVisualizer
 
-            from teleassist.robots.baxter import build_baxter_model
+            if REGISTRY[name].drawing == "baxter":
+                from teleassist.robots.baxter import baxter_urdf_path, build_baxter_model
 
-            model = build_baxter_model()
-            visual = baxter_visual_model(model.full_model)
-            viz = ViserVisualizer(model.full_model, pin.GeometryModel(), visual)
+                baxter = build_baxter_model()
+                model, path, index = baxter.full_model, baxter_urdf_path(), baxter.full_index
+            else:
+                arm = REGISTRY[name].factory()
+                model, path, index = arm.model, arm.urdf_path, slice(None)
+            visual = urdf_visual_model(model, path)
+            viz = ViserVisualizer(model, pin.GeometryModel(), visual)
             viz.initViewer(viewer=self.server)
-            viz.loadViewerModel(rootNodeName="/pose/baxter")
-            q_neutral = pin.neutral(model.full_model)
+            viz.loadViewerModel(rootNodeName=f"/pose/{name}")
+            q_neutral = pin.neutral(model)
 
             def q_full(q: np.ndarray) -> np.ndarray:
                 full = q_neutral.copy()
-                full[model.full_index] = q
+                full[index] = q
                 return full
 
             with self._lock:
                 self._viz, self._q_full, self._meshes_state = viz, q_full, "ready"
-            logger.info("Baxter's meshes loaded (%d visuals) in %.1f s", visual.ngeoms, time.monotonic() - t0)
+                self._n_q = len(q_neutral[index])
+            logger.info("%s's meshes loaded (%d visuals) in %.1f s", name, visual.ngeoms, time.monotonic() - t0)
         except Exception:  # the view goes on without meshes; the page says so
-            logger.exception("could not load Baxter's meshes: the 3D view shows frames only")
+            logger.exception("could not load %s's meshes: the 3D view shows frames only", name)
             with self._lock:
                 self._meshes_state = "failed"
 
@@ -220,14 +236,14 @@ class PoseScene:
         with self._lock:
             viz, q_full = self._viz, self._q_full
         q = view.joint_positions
-        if viz is not None and q_full is not None and q is not None and q.shape == (14,) and (
+        if viz is not None and q_full is not None and q is not None and q.shape == (self._n_q,) and (
                 self._q_shown is None or np.max(np.abs(q - self._q_shown)) > JOINT_STEP):
             viz.display(q_full(q))
             self._q_shown = q.copy()
 
     def status(self) -> dict:
         with self._lock:
-            return {"scene": "baxter" if self._meshes_state != "none" else self.kind, "meshes": self._meshes_state}
+            return {"scene": self._name or self.kind, "meshes": self._meshes_state}
 
     def remove(self) -> None:
         self.server.scene.reset()
@@ -237,18 +253,36 @@ def _floats(text: str | None, default: str) -> np.ndarray:
     return np.array([float(v) for v in (text or default).split()])
 
 
-def baxter_visual_model(full_model):
-    """Baxter's visual geometry, read from its URDF, with the meshes referenced by path only.
+def _mesh_path(filename: str, urdf_path: str) -> str:
+    """A URDF mesh's file: ``package://<package>/<path>`` found in a folder above the URDF (as ROS resolves it when
+    the packages share a root), else relative to the URDF's folder; "" if there is none."""
+    here = Path(urdf_path).resolve().parent
+    relative = filename.removeprefix("package://").removeprefix("file://")
+    if not filename.startswith("package://"):
+        return str(here / relative)
+    package, _, inside = relative.partition("/")
+    for folder in (here, *here.parents):
+        for candidate in (folder / relative, folder / inside if folder.name == package else None):
+            if candidate is not None and candidate.is_file():
+                return str(candidate)
+    return ""
+
+
+def urdf_visual_model(model, urdf_path: str):
+    """A URDF's visual geometry for ``model`` (built from it), with the meshes referenced by path only.
 
     ``pin.buildGeomFromUrdf`` would also load every mesh into a collision structure (seconds, holding the
     interpreter lock, so that the command loop would stall meanwhile); the viewer only needs each visual's link,
     placement, mesh file, scale and colour, and loads the meshes itself (``ViserVisualizer``, through trimesh and
-    pycollada for Baxter's ``.DAE`` files). Boxes, cylinders and spheres become coal shapes.
+    pycollada for ``.DAE`` files). Boxes, cylinders and spheres become coal shapes. Links ``model`` lacks (e.g.
+    removed with their joints) are left out.
 
     Parameters
     ----------
-    full_model : pinocchio.Model
-        The URDF's 19-DOF model (:attr:`teleassist.robots.baxter.BaxterModel.full_model`).
+    model : pinocchio.Model
+        Built from ``urdf_path`` (Baxter's 19-DOF :attr:`~teleassist.robots.baxter.BaxterModel.full_model`, a
+        :class:`~teleassist.robots.urdf_arm.UrdfArm`'s reduced model).
+    urdf_path : str
 
     Returns
     -------
@@ -258,22 +292,17 @@ def baxter_visual_model(full_model):
 
     import coal
     import pinocchio as pin
-    from example_robot_data.robots_loader import BaxterLoader, getModelPath
 
-    from teleassist.robots.baxter import baxter_urdf_path
-
-    subpath = f"{BaxterLoader.path}/{BaxterLoader.urdf_subpath}/{BaxterLoader.urdf_filename}"
-    package_dir = Path(getModelPath(subpath)).parent.parent  # where package:// URIs point, as the loader does
-    root = ET.parse(baxter_urdf_path()).getroot()
+    root = ET.parse(urdf_path).getroot()
     colours = {m.get("name"): _floats(m.find("color").get("rgba"), "0.9 0.9 0.9 1")
                for m in root.findall("material") if m.find("color") is not None}
     geometry = pin.GeometryModel()
     for link in root.findall("link"):
         name = link.get("name")
-        if not full_model.existFrame(name):
+        if not model.existFrame(name):
             continue
-        frame_id = full_model.getFrameId(name)
-        frame = full_model.frames[frame_id]
+        frame_id = model.getFrameId(name)
+        frame = model.frames[frame_id]
         for i, visual in enumerate(link.findall("visual")):
             origin = visual.find("origin")
             xyz = _floats(None if origin is None else origin.get("xyz"), "0 0 0")
@@ -282,7 +311,7 @@ def baxter_visual_model(full_model):
             shape = visual.find("geometry")[0]
             path, scale = "", np.ones(3)
             if shape.tag == "mesh":
-                path = str(package_dir / shape.get("filename").removeprefix("package://"))
+                path = _mesh_path(shape.get("filename"), urdf_path)
                 scale = _floats(shape.get("scale"), "1 1 1")
                 geom = coal.BVHModelOBBRSS()  # empty: the viewer reads the mesh from path
             elif shape.tag == "box":
@@ -311,9 +340,10 @@ class SceneUpdater:
     server : viser.ViserServer
     view : callable
         ``view() -> SceneView`` (:meth:`Teleop.scene_view`).
-    robot : {"auto", "planar", "baxter"}, default="auto"
-        ``auto`` picks the scene from the first arm state (Baxter's meshes when it carries 14 joints);
-        ``planar`` / ``baxter`` build that scene at once (``baxter`` starts loading the meshes at start-up).
+    robot : {"auto"} or a name of :data:`ROBOTS`, default="auto"
+        ``auto`` picks the scene from the first arm state (Baxter's meshes when it carries 14 joints); a robot's
+        name builds the scene its registry entry draws at once (loading its meshes at start-up; ``urdf``, whose
+        file the console does not know, draws frames and probes only).
     rate_hz : float, default=30.0
     """
 
@@ -328,10 +358,11 @@ class SceneUpdater:
         self._scene: PlanarScene | PoseScene | None = None
         self._lock = threading.Lock()
         self.errors = 0
-        if robot == "planar":
+        drawing = None if robot == "auto" else REGISTRY[robot].drawing
+        if drawing == "planar":
             self._scene = PlanarScene(server)
-        elif robot == "baxter":
-            self._scene = PoseScene(server, meshes=True)
+        elif drawing is not None:
+            self._scene = PoseScene(server, meshes=None if REGISTRY[robot].needs_urdf else robot)
 
     def status(self) -> dict:
         with self._lock:
@@ -352,8 +383,8 @@ class SceneUpdater:
         logger.info("3D view: %s scene", wanted)
         if wanted == "planar":
             return PlanarScene(self.server)
-        meshes = view.joint_positions is not None and view.joint_positions.shape == (14,)
-        return PoseScene(self.server, meshes=meshes)
+        baxter = view.joint_positions is not None and view.joint_positions.shape == (14,)
+        return PoseScene(self.server, meshes="baxter" if baxter else None)
 
     def run(self, stop: threading.Event) -> None:
         """Redraw until ``stop`` is set (a thread's target)."""

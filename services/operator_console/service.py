@@ -24,6 +24,7 @@ from teleassist.demonstration_io import demonstration_from_json, demonstration_t
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, FusionStatus, Health, OperatorCommand, Reference, TaskFrames
 from teleassist.recorder import DemonstrationRecorder
+from teleassist.robots import ROBOT_NAMES
 from teleassist.service_kit import ServiceRuntime, ServiceSettings, setting
 from teleassist.spaces import StateSpace, space_from_name
 from teleassist.training_client import TrainingApiError, TrainingClient
@@ -83,7 +84,7 @@ class Config(ServiceSettings):
                         "of playing a script")
     web_host: str = setting("127.0.0.1", "address the page is served on")
     web_port: int = setting(8080, "port of the page", ge=0, le=65535)
-    robot: Literal["auto", "planar", "baxter"] = setting("auto", "3D view: auto picks it from the arm's state")
+    robot: Literal[("auto", *ROBOT_NAMES)] = setting("auto", "3D view: auto picks it from the arm's state")
     linear_speed: float = _flag(0.1, "jog speed at full deflection, in m/s", **_MAGNITUDE)
     angular_speed: float = _flag(0.5, "jog speed at full deflection, in rad/s", **_MAGNITUDE)
     max_lead: float | None = _flag(0.25, "largest distance of the command's position from the arm's, in m (0: no "

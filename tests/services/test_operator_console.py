@@ -520,18 +520,18 @@ def test_cli_help_runs_without_the_web_dependencies_loaded():
     assert json.loads(out.stdout) == [False, False], "the scripted mode must not import the web stack"
 
 
-def test_baxter_visual_model_matches_pinocchios_urdf_parser():
+@pytest.mark.parametrize("name", ["baxter", "panda"])  # Baxter's full model; a UrdfArm's, fingers locked
+def test_urdf_visual_model_matches_pinocchios_urdf_parser(name):
     pin = pytest.importorskip("pinocchio")
-    from example_robot_data.robots_loader import BaxterLoader, getModelPath
-
-    from services.operator_console.scene import baxter_visual_model
+    from services.operator_console.scene import urdf_visual_model
+    from teleassist.robots import make_robot
     from teleassist.robots.baxter import baxter_urdf_path, build_baxter_model
 
-    model = build_baxter_model()
-    ours = {g.name: g for g in baxter_visual_model(model.full_model).geometryObjects}
-    subpath = f"{BaxterLoader.path}/{BaxterLoader.urdf_subpath}/{BaxterLoader.urdf_filename}"
-    reference = pin.buildGeomFromUrdf(model.full_model, baxter_urdf_path(), pin.GeometryType.VISUAL,
-                                      package_dirs=[f"{getModelPath(subpath)}/../.."])
+    model, path = (build_baxter_model().full_model, baxter_urdf_path()) if name == "baxter" else (
+        make_robot(name).model, make_robot(name).urdf_path)
+    ours = {g.name: g for g in urdf_visual_model(model, path).geometryObjects}
+    share = next(str(p.parent) for p in Path(path).resolve().parents if p.name == "example-robot-data")
+    reference = pin.buildGeomFromUrdf(model, path, pin.GeometryType.VISUAL, package_dirs=[share])
     assert sorted(ours) == sorted(g.name for g in reference.geometryObjects)
     for theirs in reference.geometryObjects:
         mine = ours[theirs.name]
@@ -544,6 +544,32 @@ def test_baxter_visual_model_matches_pinocchios_urdf_parser():
             assert os.path.exists(mine.meshPath)
         else:
             assert type(mine.geometry) is type(theirs.geometry), theirs.name
+
+
+def test_the_3d_view_draws_a_urdf_arm_by_its_registry_name(free_port):
+    pytest.importorskip("pinocchio")
+    import viser
+
+    from services.operator_console.scene import SceneUpdater
+    from services.operator_console.teleop import SceneView
+    from teleassist.robots import make_robot
+
+    arm = make_robot("panda")
+    server = viser.ViserServer(host="127.0.0.1", port=free_port, verbose=False)
+    updater = SceneUpdater(server, lambda: SceneView("pose", arm.tool_pose(), arm.joint_positions(),
+                                                     arm.frame_poses(), None, False, None), robot="panda")
+    stop = threading.Event()
+    thread = threading.Thread(target=updater.run, args=(stop,))
+    thread.start()
+    try:
+        poll_until(lambda: updater.status()["meshes"] != "loading", 60.0, "panda's meshes loaded")
+        poll_until(lambda: updater._scene._q_shown is not None, 5.0, "the arm drawn at its joints")
+    finally:
+        stop.set()
+        thread.join(5.0)
+        server.stop()
+    assert updater.status()["scene"] == "panda" and updater.status()["meshes"] == "ready" and updater.errors == 0
+    np.testing.assert_array_equal(updater._scene._q_shown, arm.joint_positions())
 
 
 WEB_TOKEN = "test-console-sign-in-token-5c2a"

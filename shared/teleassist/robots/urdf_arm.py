@@ -115,6 +115,8 @@ class UrdfArm:
         Tool Jacobian condition number above which a tick reports ``near_singular``.
     ik_damping : float, default=0.02
         Damping of the inverse kinematics of :meth:`place_tool` (m and rad).
+    urdf_path : str, optional
+        The URDF ``model`` was read from (:meth:`from_urdf` sets it; the console draws its meshes).
     """
 
     space = "pose"
@@ -133,8 +135,10 @@ class UrdfArm:
         null_damping: float = 10.0,
         singular_condition: float = 40.0,
         ik_damping: float = 0.02,
+        urdf_path: str | None = None,
     ) -> None:
         self.model = model
+        self.urdf_path = urdf_path
         self.tool_frame = tool_frame
         self.inertia_damping = inertia_damping
         self.hold_frequency = hold_frequency
@@ -246,7 +250,7 @@ class UrdfArm:
             full = pin.buildReducedModel(full, [full.getJointId(name) for name in locked_joints], reference)
         if base_frame is not None:
             _rebase(full, base_frame)
-        return cls(full, tool_frame, home, **kwargs)
+        return cls(full, tool_frame, home, urdf_path=path, **kwargs)
 
     @classmethod
     def from_name(cls, name: str, **kwargs: float) -> UrdfArm:
