@@ -85,3 +85,16 @@ def test_teleassist_robots_lists_every_robot_with_its_condition_at_home(robots, 
         if hasattr(robot, "jacobian_condition") and not entry.needs_urdf:
             assert f"condition {robot.jacobian_condition():.1f} at home" in lines[name]
     assert lines["panda"].endswith("7 DOF, condition 8.2 at home")  # docs/design/urdf-arm.md, the built-ins
+
+
+@pytest.mark.parametrize("name", [n for n in ROBOT_NAMES if REGISTRY[n].drawing == "urdf"])
+def test_a_urdf_arms_default_surface_is_within_reach(robots, name):
+    # The tool reaches the point 0.1 m along the surface's normal with its home orientation (inverse kinematics).
+    arm = robots[name]
+    surface, home = arm.frame_poses()["surface"], arm.tool_pose()
+    assert surface[0] ** 2 + surface[1] ** 2 > 0.1**2  # in m: out in front of the base's axis, not on it
+    tool = np.concatenate((surface[:3] + np.array([0.0, 0.0, 0.1]), home[3:]))
+    try:
+        assert arm.place_tool(tool).success
+    finally:
+        arm.reset()
