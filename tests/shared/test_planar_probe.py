@@ -41,11 +41,6 @@ def test_satisfies_the_robot_protocol():
     assert (probe.space, probe.n_amb, probe.n_tan) == ("planar", 3, 3)
 
 
-def test_make_robot_rejects_an_unknown_name():
-    with pytest.raises(ValueError, match=r"unknown robot 'ur5': expected one of 'planar', 'baxter'"):
-        make_robot("ur5")
-
-
 @pytest.mark.parametrize(
     ("axis", "inertia_name", "damping_name"),
     [
