@@ -527,8 +527,11 @@ def test_urdf_visual_model_matches_pinocchios_urdf_parser(name):
     from teleassist.robots import make_robot
     from teleassist.robots.baxter import baxter_urdf_path, build_baxter_model
 
-    model, path = (build_baxter_model().full_model, baxter_urdf_path()) if name == "baxter" else (
-        make_robot(name).model, make_robot(name).urdf_path)
+    if name == "baxter":
+        model, path = build_baxter_model().full_model, baxter_urdf_path()
+    else:
+        arm = make_robot(name)
+        model, path = arm.model, arm.urdf_path
     ours = {g.name: g for g in urdf_visual_model(model, path).geometryObjects}
     share = next(str(p.parent) for p in Path(path).resolve().parents if p.name == "example-robot-data")
     reference = pin.buildGeomFromUrdf(model, path, pin.GeometryType.VISUAL, package_dirs=[share])
