@@ -49,7 +49,6 @@ __all__ = [
     "COUNTER_NAMES",
     "OVERRUN_PERIODS",
     "SERVICE",
-    "SURFACE_FRAME",
     "ArmSimulation",
     "Config",
     "arm_status",
@@ -60,9 +59,6 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 SERVICE = "arm-simulation"
-
-#: The task frame every simulated robot carries (the surface to scan).
-SURFACE_FRAME = "surface"
 
 #: A loop behind its deadline by up to this many periods steps the ticks it owes back to back; further behind, it
 #: skips ahead (and counts an overrun).
@@ -143,7 +139,7 @@ class Config(ServiceSettings):
 
     zenoh: ZenohOptions = Field(default_factory=ZenohOptions)
     namespace: str = setting(DEFAULT_NAMESPACE, "robot namespace of every key")
-    robot: Literal[ROBOT_NAMES] = setting("planar", "simulated robot")
+    robot: Literal[ROBOT_NAMES] = setting("planar", "simulated robot (teleassist robots lists them)")
     rate_hz: float = setting(1000.0, "simulation rate, one robot step per tick, in Hz", **_POSITIVE)
     state_rate_hz: float | None = setting(None, "ArmState rate, a whole number of ticks apart, in Hz",
                                           default_text="every tick", **_POSITIVE)
@@ -249,7 +245,8 @@ def _every(rate_hz: float, stream_rate_hz: float | None) -> int:
 
 
 def build_robot(config: Config) -> Robot:
-    """The configured robot, its ``"surface"`` frame at the initial pose (pre-rolled there in ``"hold"``).
+    """The configured robot (its registry entry's factory), its carried frame at the initial ``surface`` pose
+    (pre-rolled there in ``"hold"``).
 
     Parameters
     ----------
