@@ -84,7 +84,9 @@ def test_tracks_a_reference_3_cm_away_and_holds_on_a_stale_one(start_arm, settin
     assert rest and all(s.status == StatusCode.STALE_REFERENCE for s in rest), "the status must stay stale"
     drift = max(float(np.linalg.norm(s.pose[:3] - stale.pose[:3])) for s in rest)
     assert drift < 1e-3, f"the arm moved {drift} m while holding on a stale reference"
-    counters = arm.health().counters
+    health = arm.health()
+    assert health.detail.startswith(f"{settings['robot']} robot at 1000 Hz")
+    counters = health.counters
     assert counters["stale_ticks"] > 0 and counters["references_rejected"] == 0
     assert counters["effort_limited_ticks"] == counters["joint_bound_ticks"] == counters["steps_undone"] == 0
     arm.stop()
