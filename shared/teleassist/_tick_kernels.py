@@ -173,7 +173,8 @@ def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) 
                 eta[a] += acc
         if it == n_iter:
             break
-        step = np.linalg.solve(out_lam, eta)
+        step = np.empty(6)
+        _spd_solve(out_lam, eta, step)
         _pose_exp(base, step, tmp)
         base[:] = tmp
         if step[3] * step[3] + step[4] * step[4] + step[5] * step[5] < tol:
@@ -193,11 +194,153 @@ def _pose_product(mean, lam_m, op_mean, op_prec, n_iter: int, tol: float, out_me
 
 
 @njit(cache=True)
-def frames_product_kernel(means, covs, frames, n_iter: int, tol: float, out_means, out_covs) -> None:
-    """:func:`teleassist.gmr.global_mixture` in the pose space: every component's local Gaussians mapped by the
-    frames (``(R_j p + b_j, q_j q)``, covariance ``blkdiag(R_j, I) Sigma blkdiag(R_j, I)^T``) and multiplied.
+def _block_sandwich(M, A, start: int, tmp, out) -> None:
+    """``out = B A B^T`` with ``B`` the identity but for ``M`` (3x3) at rows/columns ``start:start+3`` (``A``
+    6x6, ``tmp`` a 6x6 buffer), written out."""
+    for i in range(6):
+        for j in range(6):
+            if start <= i < start + 3:
+                acc = 0.0
+                for m in range(3):
+                    acc += M[i - start, m] * A[start + m, j]
+                tmp[i, j] = acc
+            else:
+                tmp[i, j] = A[i, j]
+    for i in range(6):
+        for j in range(6):
+            if start <= j < start + 3:
+                acc = 0.0
+                for m in range(3):
+                    acc += tmp[i, start + m] * M[j - start, m]
+                out[i, j] = acc
+            else:
+                out[i, j] = tmp[i, j]
 
-    ``means`` (P, K, 7), ``covs`` (P, K, 6, 6), ``frames`` (P, 7); ``out_means`` (K, 7), ``out_covs`` (K, 6, 6).
+
+@njit(cache=True)
+def _cholesky(A, L) -> None:
+    """Lower ``L`` with ``L L^T = A`` (SPD ``A``), written out: no allocation, no LAPACK call per small matrix."""
+    n = A.shape[0]
+    for j in range(n):
+        s = A[j, j]
+        for m in range(j):
+            s -= L[j, m] * L[j, m]
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for m in range(j):
+                s -= L[i, m] * L[j, m]
+            L[i, j] = s / L[j, j]
+        for i in range(j):
+            L[i, j] = 0.0
+
+
+@njit(cache=True)
+def _lower_inverse(L, out) -> None:
+    """``out = L^-1`` of a lower triangular ``L`` (forward substitution)."""
+    n = L.shape[0]
+    for c in range(n):
+        for i in range(n):
+            s = 1.0 if i == c else 0.0
+            for m in range(c, i):
+                s -= L[i, m] * out[m, c]
+            out[i, c] = s / L[i, i] if i >= c else 0.0
+
+
+@njit(cache=True)
+def _spd_solve(A, b, out) -> None:
+    """``out = A^-1 b`` for an SPD ``A`` by its Cholesky factor."""
+    n = A.shape[0]
+    L = np.empty((n, n))
+    _cholesky(A, L)
+    for i in range(n):
+        s = b[i]
+        for m in range(i):
+            s -= L[i, m] * out[m]
+        out[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = out[i]
+        for m in range(i + 1, n):
+            s -= L[m, i] * out[m]
+        out[i] = s / L[i, i]
+
+
+@njit(cache=True)
+def _spd_inverse(A, out) -> None:
+    """``out = A^-1`` (symmetric) for an SPD ``A``: ``L^-T L^-1``."""
+    n = A.shape[0]
+    L = np.empty((n, n))
+    Li = np.empty((n, n))
+    _cholesky(A, L)
+    _lower_inverse(L, Li)
+    for i in range(n):
+        for j in range(i + 1):
+            s = 0.0
+            for m in range(i, n):
+                s += Li[m, i] * Li[m, j]
+            out[i, j] = s
+            out[j, i] = s
+
+
+@njit(cache=True)
+def _frames_residual(base, world, lams, out) -> None:
+    """``eta(b) = sum_j T_j Lambda_j d_j`` (``d_j = log_b(mu_j)``, ``T_j = blkdiag(I, J_r(d_j)^-1)``): the
+    Gauss-Newton right-hand side of the frames' product, zero at the product's mean."""
+    d = np.empty(6)
+    g = np.empty(6)
+    J = np.empty((3, 3))
+    out[:] = 0.0
+    for j in range(world.shape[0]):
+        _pose_log(base, world[j], d)
+        _r.right_jacobian_into(d[3:], True, J)
+        for a in range(6):
+            acc = 0.0
+            for b in range(6):
+                acc += lams[j, a, b] * d[b]
+            g[a] = acc
+        for a in range(3):
+            out[a] += g[a]
+            out[3 + a] += J[a, 0] * g[3] + J[a, 1] * g[4] + J[a, 2] * g[5]
+
+
+@njit(cache=True)
+def _newton_matrix(base, world, lams, h: float, out) -> None:
+    """``out = -(d eta / d delta)^-1`` at ``base`` by central differences (step ``h`` in m and rad)."""
+    Jac = np.empty((6, 6))
+    plus = np.empty(6)
+    minus = np.empty(6)
+    v = np.zeros(6)
+    b = np.empty(7)
+    for i in range(6):
+        v[i] = h
+        _pose_exp(base, v, b)
+        _frames_residual(b, world, lams, plus)
+        v[i] = -h
+        _pose_exp(base, v, b)
+        _frames_residual(b, world, lams, minus)
+        v[i] = 0.0
+        for a in range(6):
+            Jac[a, i] = (minus[a] - plus[a]) / (2.0 * h)
+    out[:] = np.linalg.inv(Jac)
+
+
+@njit(cache=True)
+def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n_warm_iter: int, warm: bool,
+                          bases, newton, out_means, out_covs) -> int:
+    """:func:`teleassist.gmr.global_mixture` in the pose space: every component's local Gaussians mapped by the
+    frames (``(R_j p + b_j, q_j q)``, precision ``T_j Lambda T_j^T`` with ``T_j = blkdiag(R_j, I)``: rotated,
+    not re-inverted) and multiplied. Returns how many components took the cold path.
+
+    The product's mean is the root of ``eta`` (:func:`_frames_residual`). ``warm``: Newton's iteration from the
+    previous tick's mean ``bases[k]`` with the previous tick's matrix ``newton[k]`` (at most ``n_warm_iter``
+    steps), stopped once the error left after a step, bounded by ``rho |step| / (1 - rho)`` with ``rho`` the
+    observed contraction (below 0.1), is below ``sqrt(tol)``; the matrix is refreshed at the root when ``rho`` was
+    above 1e-3. Otherwise, or if that did not converge, the reference's Gauss-Newton from the first frame's mean
+    (at most ``n_iter`` steps, until a step's squared norm is below ``tol``), then ``newton[k]`` at its root. The
+    covariance is the inverse Gauss-Newton precision at the mean.
+
+    ``means`` (P, K, 7), ``covs``, ``precs`` (P, K, 6, 6) local, ``frames`` (P, 7); ``bases`` (K, 7),
+    ``newton`` (K, 6, 6) in and out; ``out_means`` (K, 7), ``out_covs`` (K, 6, 6).
     """
     P, K = means.shape[0], means.shape[1]
     R = np.empty((P, 3, 3))
@@ -205,27 +348,134 @@ def frames_product_kernel(means, covs, frames, n_iter: int, tol: float, out_mean
         _r.matrix_into(frames[j, 3:] / math.sqrt(frames[j, 3:] @ frames[j, 3:]), R[j], 0)
     world = np.empty((P, 7))
     lams = np.empty((P, 6, 6))
-    T = np.eye(6)
     q = np.empty(4)
     lam = np.empty((6, 6))
+    lj = np.empty((6, 6))
+    lj2 = np.empty((6, 6))
+    eta = np.empty(6)
+    step = np.empty(6)
+    tmp = np.empty(7)
+    J = np.empty((3, 3))
+    d = np.empty(6)
+    n_cold = 0
     for k in range(K):
         for j in range(P):
-            world[j, :3] = R[j] @ means[j, k, :3] + frames[j, :3]
+            for a in range(3):
+                world[j, a] = frames[j, a] + R[j, a, 0] * means[j, k, 0] + R[j, a, 1] * means[j, k, 1] \
+                    + R[j, a, 2] * means[j, k, 2]
             _r.multiply(frames[j, 3:], means[j, k, 3:], q)
             n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
             s = -1.0 / n if q[0] < 0.0 else 1.0 / n
             world[j, 3:] = s * q
-            T[:3, :3] = R[j]
-            cov = T @ covs[j, k] @ T.T
             if P == 1:
+                _block_sandwich(R[j], covs[j, k], 0, lj, out_covs[k])
                 out_means[k] = world[0]
-                out_covs[k] = 0.5 * (cov + cov.T)
             else:
-                lams[j] = np.linalg.inv(cov)
-        if P > 1:
-            _pose_product_many(world, lams, n_iter, tol, out_means[k], lam)
-            cov = np.linalg.inv(lam)
-            out_covs[k] = 0.5 * (cov + cov.T)
+                _block_sandwich(R[j], precs[j, k], 0, lj, lams[j])
+        if P == 1:
+            continue
+        converged = False
+        base = bases[k]
+        if warm:
+            last = -1.0
+            for _ in range(n_warm_iter):
+                _frames_residual(base, world, lams, eta)
+                for a in range(6):
+                    acc = 0.0
+                    for b in range(6):
+                        acc += newton[k, a, b] * eta[b]
+                    step[a] = acc
+                _pose_exp(base, step, tmp)
+                base[:] = tmp
+                s2 = step @ step
+                ratio2 = s2 / last if last > 0.0 else 1.0  # squared contraction rho^2 of the last step
+                last = s2
+                if s2 < tol or (ratio2 < 1e-2 and s2 * ratio2 < tol):  # what is left: <= rho |step| / (1 - rho)
+                    converged = True
+                    if ratio2 > 1e-3:  # rho > 0.03: the matrix is stale
+                        _newton_matrix(base, world, lams, 1e-6, newton[k])
+                    break
+        if not converged:  # gaussian.product's Gauss-Newton from the first frame's mean
+            n_cold += 1
+            base[:] = world[0]
+            for _ in range(n_iter):
+                lam[:] = 0.0
+                eta[:] = 0.0
+                for j in range(P):
+                    _pose_log(base, world[j], d)
+                    _r.right_jacobian_into(d[3:], True, J)
+                    _block_sandwich(J, lams[j], 3, lj2, lj)
+                    for a in range(6):
+                        for b in range(6):
+                            lam[a, b] += lj[a, b]
+                            eta[a] += lj[a, b] * d[b]
+                _spd_solve(lam, eta, step)
+                _pose_exp(base, step, tmp)
+                base[:] = tmp
+                if step @ step < tol:
+                    break
+            _newton_matrix(base, world, lams, 1e-6, newton[k])
+        lam[:] = 0.0
+        for j in range(P):
+            _pose_log(base, world[j], d)
+            _r.right_jacobian_into(d[3:], True, J)
+            _block_sandwich(J, lams[j], 3, lj2, lj)
+            for a in range(6):
+                for b in range(6):
+                    lam[a, b] += lj[a, b]
+        _spd_inverse(lam, out_covs[k])
+        out_means[k] = base
+        if base[3] < 0.0:
+            out_means[k, 3:] = -base[3:]
+    return n_cold
+
+
+@njit(cache=True)
+def regression_kernel(log_weights, means, covs, ai, ti, ao, to, mean_in, mean_out, prec_chol_in, log_norm, coef,
+                      cov_out) -> None:
+    """:func:`teleassist.gmr.regression` (eqs. (4)-(6)'s fixed factors) for Euclidean inputs, and the
+    responsibilities' log normalisers ``log pi_k + sum log diag U_k - d_in log(2 pi) / 2``."""
+    K = means.shape[0]
+    d_in, d_out = ti.shape[0], to.shape[0]
+    s_ii = np.empty((d_in, d_in))
+    L = np.empty((d_in, d_in))
+    Li = np.empty((d_in, d_in))
+    x = np.empty((d_out, d_in))
+    for k in range(K):
+        for a in range(ai.shape[0]):
+            mean_in[k, a] = means[k, ai[a]]
+        for a in range(ao.shape[0]):
+            mean_out[k, a] = means[k, ao[a]]
+        for a in range(d_in):
+            for b in range(d_in):
+                s_ii[a, b] = covs[k, ti[a], ti[b]]
+        _cholesky(s_ii, L)
+        _lower_inverse(L, Li)
+        ld = 0.0
+        for a in range(d_in):
+            ld -= math.log(L[a, a])
+            for b in range(d_in):
+                prec_chol_in[k, a, b] = Li[b, a]
+        log_norm[k] = log_weights[k] + ld - 0.5 * d_in * math.log(_r.TWO_PI)
+        for o in range(d_out):  # x = S_OI L^-T, coef = x L^-1 = S_OI S_II^-1
+            for a in range(d_in):
+                acc = 0.0
+                for b in range(a + 1):
+                    acc += covs[k, to[o], ti[b]] * Li[a, b]
+                x[o, a] = acc
+        for o in range(d_out):
+            for a in range(d_in):
+                acc = 0.0
+                for b in range(d_in):
+                    acc += x[o, b] * Li[b, a]
+                coef[k, o, a] = acc
+        for o in range(d_out):
+            for p in range(o + 1):
+                acc = covs[k, to[o], to[p]]
+                for b in range(d_in):
+                    acc -= x[o, b] * x[p, b]
+                cov_out[k, o, p] = acc
+                cov_out[k, p, o] = acc
 
 
 @njit(cache=True)
@@ -242,18 +492,24 @@ def fixture_kernel(
     d = np.empty(6)
     r = np.empty(g)
     S = np.empty((g, g))
+    L = np.empty((g, g))
     for k in range(K):
         _pose_log(means[k], op_mean, d)
         for a in range(g):
             r[a] = d[gate[a]]
             for b in range(g):
                 S[a, b] = covs[k, gate[a], gate[b]] + op_cov[gate[a], gate[b]]
-        L = np.linalg.cholesky(S)
-        y = np.linalg.solve(L, r)
+        _cholesky(S, L)
         log_det = 0.0
+        yy = 0.0
         for a in range(g):
+            y = r[a]
+            for b in range(a):
+                y -= L[a, b] * r[b]
+            r[a] = y / L[a, a]
+            yy += r[a] * r[a]
             log_det += 2.0 * math.log(L[a, a])
-        lw[k] = log_weights[k] - 0.5 * (y @ y + log_det + g * math.log(_r.TWO_PI))
+        lw[k] = log_weights[k] - 0.5 * (yy + log_det + g * math.log(_r.TWO_PI))
     w = np.exp(lw - lw.max())
     w /= w.sum()
     fused_means = np.empty((K, 7))
@@ -261,11 +517,12 @@ def fixture_kernel(
     lam = np.empty((6, 6))
     for k in range(K):
         _pose_product(means[k], precs[k], op_mean, op_prec, n_fuse_iter, tol, fused_means[k], lam)
-        fused_covs[k] = np.linalg.inv(lam)
+        _spd_inverse(lam, fused_covs[k])
     cov = np.empty((6, 6))
     _pose_collapse(w, fused_means, fused_covs, n_mean_iter, out_mean, cov)
     _pose_collapse(w, means, covs, n_mean_iter, out_model_mean, out_model_cov)
-    prec = np.linalg.inv(cov)
+    prec = np.empty((6, 6))
+    _spd_inverse(cov, prec)
     J = np.empty((6, 6))
     _pose_log(out_mean, op_mean, d)
     _pose_jr(d, True, J)
@@ -398,7 +655,8 @@ def fuse_kernel(
     kind: int, mean, cov, op_mean, op_prec, n_iter: int, tol: float, out_mean, out_prec, out_authority
 ) -> None:
     """Product of the model's and the operator's Gaussians (eqs. (8)-(9)) and the model's authority."""
-    lam_m = np.linalg.inv(cov)
+    lam_m = np.empty_like(cov)
+    _spd_inverse(cov, lam_m)
     if kind == KIND_S3:
         base = mean.copy()
         d_o = np.empty(3)

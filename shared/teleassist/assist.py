@@ -21,6 +21,7 @@ from teleassist.gmr import FRAMES_PRODUCT_ITER, MEAN_TOL, Regression, condition,
 from teleassist.spaces import StateSpace
 
 Array = NDArray[np.float64]
+WARM_ITER = 8  # most Newton steps of a warm-started frames' product before it falls back to the full iteration
 FUSE_TOL = 1e-24  # squared norm (rad^2) of the Gauss-Newton step at which the S^3 fusion has converged
 _KIND_OF = {"R": _k.KIND_R, "S1": _k.KIND_S1, "S3": _k.KIND_S3}  # of a single output part
 
@@ -53,8 +54,8 @@ class AssistConfig:
         Floor of every eigenvalue of the reference covariance, in squared tangent units (m^2, rad^2); it bounds the
         stiffness the arm is ever asked for (``kp <= kp(1 / (min_variance r))``).
     frame_tolerance : float
-        A frame that moved less than this (in m and rad, largest tangent coordinate) since the world mixture was
-        last computed reuses it.
+        A frame that moved less than this (largest coordinate of the pose, in m, rad or quaternion units) since
+        the world mixture was last computed reuses it.
     """
 
     dt_s: float = 1e-3
@@ -69,8 +70,9 @@ class AssistModel:
 
     The three steps that differ between model kinds are chosen once, by :meth:`build`:
 
-    - ``world_mixture(model, frame_poses) -> (means, covariances)``: the frames' product, compiled in the pose
-      space, :func:`teleassist.gmr.global_mixture` otherwise;
+    - ``world_mixture(model, data, frame_poses) -> (means, covariances)``: the frames' product, compiled and
+      warm-started from ``data``'s previous product in the pose space, :func:`teleassist.gmr.global_mixture`
+      otherwise;
     - ``prepare(model, data, means, covariances)``: when a frame moved, the world mixture's factors (GMR's
       regression, or a virtual fixture's output marginals);
     - ``fuse(model, data, state, command, command_covariance)``: every tick, GMR and the product with the
@@ -83,6 +85,7 @@ class AssistModel:
     config: AssistConfig
     out_space: StateSpace
     in_ambient: Array
+    in_tangent: Array
     out_ambient: Array
     out_tangent: Array
     other_tangent: Array
@@ -92,6 +95,9 @@ class AssistModel:
     world_mixture: Callable[..., tuple[Array, Array]]
     prepare: Callable[..., None]
     fuse: Callable[..., None]
+    local_means: Array
+    local_covariances: Array
+    local_precisions: Array
     n_mean_iter: int = 20
     n_fuse_iter: int = 20
 
@@ -106,8 +112,10 @@ class AssistModel:
         compiled = kind is not None and all(space.parts[space.part_names.index(p)].kind == "R"
                                             for p in task.input_parts)
         gate_parts = tuple(p for p in task.input_parts if p in task.output_parts)
-        if not gate_parts:
-            prepare, fuse_step = _prepare_regression, partial(_fuse_gmr_compiled, kind) if compiled else _fuse_gmr
+        if not gate_parts and compiled:
+            prepare, fuse_step = _prepare_regression_compiled, partial(_fuse_gmr_compiled, kind)
+        elif not gate_parts:
+            prepare, fuse_step = _prepare_regression, _fuse_gmr
         elif compiled and kind == _k.KIND_POSE:
             gate = out_space.tangent_indices(gate_parts)
             prepare, fuse_step = _prepare_fixture, partial(_fuse_fixture_compiled, gate)
@@ -118,6 +126,7 @@ class AssistModel:
             config=config or AssistConfig(),
             out_space=out_space,
             in_ambient=space.ambient_indices(task.input_parts),
+            in_tangent=space.tangent_indices(task.input_parts),
             out_ambient=space.ambient_indices(task.output_parts),
             out_tangent=out_tangent,
             other_tangent=others,
@@ -129,6 +138,9 @@ class AssistModel:
             world_mixture=_world_mixture_compiled if space.name == "pose" else _world_mixture,
             prepare=prepare,
             fuse=fuse_step,
+            local_means=np.ascontiguousarray(task.means, dtype=float),
+            local_covariances=np.ascontiguousarray(task.covariances, dtype=float),
+            local_precisions=np.ascontiguousarray(np.linalg.inv(task.covariances)),
         )
 
 
@@ -166,7 +178,10 @@ class AssistData:
     operator_out_precision: Array | None = None
     operator_other_precision: Array | None = None
     coef: Array | None = None
+    bases: Array | None = None  # the pose frames' product: the last means, (n_components, 7), and the Newton
+    newton: Array | None = None  # matrices of their warm start, (n_components, 6, 6)
     n_mixture_updates: int = 0
+    n_cold_products: int = 0  # components whose frames' product ran the full Gauss-Newton (no warm start)
 
     @classmethod
     def for_model(cls, model: AssistModel) -> AssistData:
@@ -188,27 +203,28 @@ class AssistData:
 
 def update_mixture(model: AssistModel, data: AssistData, frame_poses: Array) -> None:
     """Recompute the world mixture and its factors when a frame moved (``model.world_mixture``, ``model.prepare``)."""
-    if data.frame_poses is not None:
-        if np.array_equal(data.frame_poses, frame_poses):
-            return
-        if np.max(np.abs(model.task.space.log(data.frame_poses, frame_poses))) <= model.config.frame_tolerance:
-            return
-    means, covs = model.world_mixture(model, frame_poses)
+    if data.frame_poses is not None and np.max(np.abs(data.frame_poses - frame_poses)) <= model.config.frame_tolerance:
+        return
+    means, covs = model.world_mixture(model, data, frame_poses)
     model.prepare(model, data, means, covs)
     data.frame_poses = np.array(frame_poses, dtype=float)
     data.n_mixture_updates += 1
 
 
-def _world_mixture(model: AssistModel, frame_poses: Array) -> tuple[Array, Array]:
+def _world_mixture(model: AssistModel, data: AssistData, frame_poses: Array) -> tuple[Array, Array]:
     return global_mixture(model.task.space, model.task.means, model.task.covariances, frame_poses)
 
 
-def _world_mixture_compiled(model: AssistModel, frame_poses: Array) -> tuple[Array, Array]:
-    task = model.task
-    means, covs = np.empty(task.means.shape[1:]), np.empty(task.covariances.shape[1:])
-    _k.frames_product_kernel(np.ascontiguousarray(task.means, dtype=float),
-                             np.ascontiguousarray(task.covariances, dtype=float), np.ascontiguousarray(frame_poses),
-                             FRAMES_PRODUCT_ITER, MEAN_TOL, means, covs)
+def _world_mixture_compiled(model: AssistModel, data: AssistData, frame_poses: Array) -> tuple[Array, Array]:
+    """The pose frames' product (:func:`teleassist._tick_kernels.frames_product_kernel`), warm-started from the
+    last one."""
+    warm = data.bases is not None
+    if not warm:
+        data.bases, data.newton = np.empty(model.local_means.shape[1:]), np.empty((model.local_means.shape[1], 6, 6))
+    means, covs = np.empty(model.local_means.shape[1:]), np.empty(model.local_covariances.shape[1:])
+    data.n_cold_products += _k.frames_product_kernel(
+        model.local_means, model.local_covariances, model.local_precisions, np.ascontiguousarray(frame_poses),
+        FRAMES_PRODUCT_ITER, MEAN_TOL, WARM_ITER, warm, data.bases, data.newton, means, covs)
     return means, covs
 
 
@@ -224,6 +240,18 @@ def _prepare_regression(model: AssistModel, data: AssistData, means: Array, covs
         - 0.5 * d_in * np.log(2.0 * np.pi)
     )
     data.coef = np.ascontiguousarray(reg.coef)
+
+
+def _prepare_regression_compiled(model: AssistModel, data: AssistData, means: Array, covs: Array) -> None:
+    """:func:`_prepare_regression` compiled (:func:`teleassist._tick_kernels.regression_kernel`), in place."""
+    if data.reg is None:
+        task = model.task
+        data.reg = regression(task.space, task.weights, means, covs, task.input_parts, task.output_parts)
+        data.log_norm, data.coef = np.empty(len(task.weights)), np.empty(data.reg.coef.shape)
+    reg = data.reg
+    _k.regression_kernel(reg.log_weights, means, covs, model.in_ambient, model.in_tangent, model.out_ambient,
+                         model.out_tangent, reg.mean_in, reg.mean_out, reg.prec_chol_in,
+                         data.log_norm, data.coef, reg.cov_out)
 
 
 def _prepare_fixture(model: AssistModel, data: AssistData, means: Array, covs: Array) -> None:

@@ -58,7 +58,8 @@ def test_compiled_tick_equals_the_numpy_twin(space, n_components, n_frames, outp
     gain_tol = 1e-7
     fast = AssistModel.build(task)
     numpy_fuse = functools.partial(assist._fuse_fixture, ("position",)) if outputs else assist._fuse_gmr
-    slow = dataclasses.replace(fast, world_mixture=assist._world_mixture, fuse=numpy_fuse)
+    numpy_prepare = assist._prepare_fixture if outputs else assist._prepare_regression
+    slow = dataclasses.replace(fast, world_mixture=assist._world_mixture, prepare=numpy_prepare, fuse=numpy_fuse)
     assert fast.fuse.func in (assist._fuse_gmr_compiled, assist._fuse_fixture_compiled)
     assert fast.world_mixture is (assist._world_mixture_compiled if space is POSE else assist._world_mixture)
     d_fast, d_slow = AssistData.for_model(fast), AssistData.for_model(slow)
@@ -127,7 +128,8 @@ def test_the_compiled_frames_product_is_global_mixture(n_frames, rng) -> None:
     frames[:, 3:] *= -1.0  # either sign of the frames' quaternions
     means, covs = np.empty((4, 7)), np.empty((4, 6, 6))
     _tick_kernels.frames_product_kernel(np.ascontiguousarray(task.means), np.ascontiguousarray(task.covariances),
-                                        frames, 100, 1e-24, means, covs)
+                                        np.linalg.inv(task.covariances), frames, 100, 1e-24, 8, False,
+                                        np.empty((4, 7)), np.empty((4, 6, 6)), means, covs)
     ref_means, ref_covs = global_mixture(POSE, task.means, task.covariances, frames)
     np.testing.assert_allclose(means[:, :3], ref_means[:, :3], atol=1e-10)
     for k in range(4):
