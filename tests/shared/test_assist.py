@@ -193,3 +193,64 @@ def test_rotating_the_whole_scene_rotates_the_reference_and_its_gains(rng) -> No
     rot = np.kron(np.eye(2), quat.matrix_from_quaternion(motion[3:]))
     np.testing.assert_allclose(b.stiffness, rot @ a.stiffness @ rot.T, rtol=1e-6, atol=1e-6 * a.stiffness.max())
     np.testing.assert_allclose(b.authority, a.authority, atol=1e-8)
+
+
+def consistent_task(n_components: int, n_frames: int, rng: np.random.Generator, output_parts=None):
+    """A pose task whose frames see the same world components (as a TP-GMM learned from data), up to 0.2 rad."""
+    task = random_task(POSE, n_components, n_frames, rng, output_parts)
+    world, frames = random_pose(POSE, rng, n_components), random_pose(POSE, rng, n_frames)
+    for j in range(n_frames):
+        A, b = POSE.frame_from_pose(frames[j])
+        task.means[j] = POSE.exp(POSE.to_local(world, A, b), rng.normal(size=(n_components, 6)) * 0.2)
+    return task, frames
+
+
+def trajectory(frames: np.ndarray, n_ticks: int, rng: np.random.Generator, step: float = 1e-3) -> list[np.ndarray]:
+    """Frames moving every tick by ``step`` (m and rad) in directions that turn slowly."""
+    out, velocity = [frames], rng.normal(size=(len(frames), 6))
+    for _ in range(n_ticks):
+        velocity += 0.3 * rng.normal(size=velocity.shape)
+        out.append(POSE.exp(out[-1], step * velocity / np.linalg.norm(velocity, axis=1, keepdims=True)))
+    return out
+
+
+@pytest.mark.parametrize(("n_components", "n_frames", "outputs"),
+                         [(5, 2, None),  # a two-frame pose task
+                          (20, 3, None),  # many components, three frames
+                          (3, 2, FIXTURE)],  # the plug task's fixture
+                         ids=["K5-P2", "K20-P3", "plug-fixture"])
+def test_the_tick_with_moving_frames_equals_the_numpy_twin(n_components, n_frames, outputs, rng) -> None:
+    """Every frame moves every tick (1 mm / 1 mrad): the warm-started frames' product agrees with
+    gmr.global_mixture's full iteration to 1e-9 at every tick, and the tick with its NumPy twin."""
+    task, frames = consistent_task(n_components, n_frames, rng, outputs)
+    fast = AssistModel.build(task)
+    numpy_fuse = functools.partial(assist._fuse_fixture, ("position",)) if outputs else assist._fuse_gmr
+    numpy_prepare = assist._prepare_fixture if outputs else assist._prepare_regression
+    slow = dataclasses.replace(fast, world_mixture=assist._world_mixture, prepare=numpy_prepare, fuse=numpy_fuse)
+    d_fast, d_slow = AssistData.for_model(fast), AssistData.for_model(slow)
+    state, command, cov = random_pose(POSE, rng), random_pose(POSE, rng), np.eye(6) * 1e-2
+    for poses in trajectory(frames, 60, rng):
+        assist_tick(fast, d_fast, poses, state, command, cov)
+        assist_tick(slow, d_slow, poses, state, command, cov)
+        means, covs = fast.world_mixture(fast, d_fast, poses)
+        ref_means, ref_covs = global_mixture(POSE, task.means, task.covariances, poses)
+        np.testing.assert_allclose(POSE.log(ref_means, means), 0.0, atol=1e-9)
+        np.testing.assert_allclose(covs, ref_covs, rtol=1e-9, atol=1e-9 * np.abs(ref_covs).max())
+        np.testing.assert_allclose(d_fast.reference, d_slow.reference, atol=1e-9)
+        np.testing.assert_allclose(d_fast.stiffness, d_slow.stiffness, rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(d_fast.authority, d_slow.authority, atol=1e-8)
+    assert d_fast.n_mixture_updates == 61
+    assert d_fast.n_cold_products == n_components  # the first tick only: every later one is warm-started
+
+
+def test_a_large_jump_of_the_frames_falls_back_to_the_full_iteration(rng) -> None:
+    task, frames = consistent_task(5, 2, rng)
+    model = AssistModel.build(task)
+    data = AssistData.for_model(model)
+    model.world_mixture(model, data, frames)
+    jumped = POSE.exp(frames, rng.normal(size=(2, 6)))  # about a radian and a metre
+    means, covs = model.world_mixture(model, data, jumped)
+    ref_means, ref_covs = global_mixture(POSE, task.means, task.covariances, jumped)
+    assert data.n_cold_products > 5
+    np.testing.assert_allclose(POSE.log(ref_means, means), 0.0, atol=1e-9)
+    np.testing.assert_allclose(covs, ref_covs, rtol=1e-9, atol=1e-9 * np.abs(ref_covs).max())
