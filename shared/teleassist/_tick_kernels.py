@@ -48,32 +48,6 @@ def _inv3(A, out) -> None:
 
 
 @njit(cache=True)
-def _pose_sandwich(J, A, out) -> None:
-    """``out = B A B^T`` with ``B = blkdiag(I_3, J)`` (``J`` 3x3, ``A`` 6x6): a pose tangent transport."""
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = A[i, j]
-    for i in range(3):
-        for j in range(3):
-            acc_r = 0.0  # (A_pr J^T)[i, j]
-            acc_l = 0.0  # (J A_rp)[i, j]
-            for m in range(3):
-                acc_r += A[i, 3 + m] * J[j, m]
-                acc_l += J[i, m] * A[3 + m, j]
-            out[i, 3 + j] = acc_r
-            out[3 + i, j] = acc_l
-    rr = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            rr[i, j] = A[3 + i, 3 + j]
-    tmp = np.empty((3, 3))
-    _sandwich3(J, rr, tmp)
-    for i in range(3):
-        for j in range(3):
-            out[3 + i, 3 + j] = tmp[i, j]
-
-
-@njit(cache=True)
 def _pose_log(base, x, out) -> None:
     """``StateSpace.log`` of the pose space: position difference, then the body rotation vector."""
     for i in range(3):
@@ -132,7 +106,7 @@ def _pose_collapse(h, means, covs, n_mean_iter: int, out_mean, out_cov) -> None:
     out_cov[:] = 0.0
     for k in range(K):
         _r.right_jacobian_into(d[k, 3:], True, J)
-        _pose_sandwich(J, covs[k], moved)
+        _block_sandwich(J, covs[k], 3, moved)
         for i in range(6):
             di = d[k, i] - dbar[i]
             for j in range(6):
@@ -157,6 +131,7 @@ def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) 
     J = np.empty((3, 3))
     lj = np.empty((6, 6))
     eta = np.empty(6)
+    step = np.empty(6)
     tmp = np.empty(7)
     for it in range(n_iter + 1):
         out_lam[:] = 0.0
@@ -164,7 +139,7 @@ def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) 
         for j in range(P):
             _pose_log(base, means[j], d)
             _r.right_jacobian_into(d[3:], True, J)
-            _pose_sandwich(J, lams[j], lj)
+            _block_sandwich(J, lams[j], 3, lj)
             for a in range(6):
                 acc = 0.0
                 for b in range(6):
@@ -173,7 +148,6 @@ def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) 
                 eta[a] += acc
         if it == n_iter:
             break
-        step = np.empty(6)
         _spd_solve(out_lam, eta, step)
         _pose_exp(base, step, tmp)
         base[:] = tmp
@@ -194,27 +168,28 @@ def _pose_product(mean, lam_m, op_mean, op_prec, n_iter: int, tol: float, out_me
 
 
 @njit(cache=True)
-def _block_sandwich(M, A, start: int, tmp, out) -> None:
-    """``out = B A B^T`` with ``B`` the identity but for ``M`` (3x3) at rows/columns ``start:start+3`` (``A``
-    6x6, ``tmp`` a 6x6 buffer), written out."""
-    for i in range(6):
-        for j in range(6):
-            if start <= i < start + 3:
-                acc = 0.0
+def _block_sandwich(M, A, start: int, out) -> None:
+    """``out = B A B^T`` with ``B`` the identity but for ``M`` (3x3) at rows/columns ``start:start+3``, written
+    out (``out`` must not be ``A``): a frame's rotation, or a pose tangent transport ``blkdiag(I_3, J)``."""
+    n = A.shape[0]
+    for i in range(n):
+        bi = start <= i < start + 3
+        for j in range(n):
+            bj = start <= j < start + 3
+            acc = 0.0
+            if bi and bj:
+                for m in range(3):
+                    for p in range(3):
+                        acc += M[i - start, m] * A[start + m, start + p] * M[j - start, p]
+            elif bi:
                 for m in range(3):
                     acc += M[i - start, m] * A[start + m, j]
-                tmp[i, j] = acc
+            elif bj:
+                for p in range(3):
+                    acc += A[i, start + p] * M[j - start, p]
             else:
-                tmp[i, j] = A[i, j]
-    for i in range(6):
-        for j in range(6):
-            if start <= j < start + 3:
-                acc = 0.0
-                for m in range(3):
-                    acc += tmp[i, start + m] * M[j - start, m]
-                out[i, j] = acc
-            else:
-                out[i, j] = tmp[i, j]
+                acc = A[i, j]
+            out[i, j] = acc
 
 
 @njit(cache=True)
@@ -325,8 +300,8 @@ def _newton_matrix(base, world, lams, h: float, out) -> None:
 
 
 @njit(cache=True)
-def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n_warm_iter: int, warm: bool,
-                          bases, newton, out_means, out_covs) -> int:
+def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n_warm_iter: int, warm_tol: float,
+                          warm: bool, bases, newton, out_means, out_covs) -> int:
     """:func:`teleassist.gmr.global_mixture` in the pose space: every component's local Gaussians mapped by the
     frames (``(R_j p + b_j, q_j q)``, precision ``T_j Lambda T_j^T`` with ``T_j = blkdiag(R_j, I)``: rotated,
     not re-inverted) and multiplied. Returns how many components took the cold path.
@@ -334,7 +309,7 @@ def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n
     The product's mean is the root of ``eta`` (:func:`_frames_residual`). ``warm``: Newton's iteration from the
     previous tick's mean ``bases[k]`` with the previous tick's matrix ``newton[k]`` (at most ``n_warm_iter``
     steps), stopped once the error left after a step, bounded by ``rho |step| / (1 - rho)`` with ``rho`` the
-    observed contraction (below 0.1), is below ``sqrt(tol)``; the matrix is refreshed at the root when ``rho`` was
+    observed contraction (below 0.1), is below ``sqrt(warm_tol)``; the matrix is refreshed at the root when ``rho`` was
     above 1e-3. Otherwise, or if that did not converge, the reference's Gauss-Newton from the first frame's mean
     (at most ``n_iter`` steps, until a step's squared norm is below ``tol``), then ``newton[k]`` at its root. The
     covariance is the inverse Gauss-Newton precision at the mean.
@@ -351,7 +326,6 @@ def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n
     q = np.empty(4)
     lam = np.empty((6, 6))
     lj = np.empty((6, 6))
-    lj2 = np.empty((6, 6))
     eta = np.empty(6)
     step = np.empty(6)
     tmp = np.empty(7)
@@ -368,10 +342,10 @@ def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n
             s = -1.0 / n if q[0] < 0.0 else 1.0 / n
             world[j, 3:] = s * q
             if P == 1:
-                _block_sandwich(R[j], covs[j, k], 0, lj, out_covs[k])
+                _block_sandwich(R[j], covs[j, k], 0, out_covs[k])
                 out_means[k] = world[0]
             else:
-                _block_sandwich(R[j], precs[j, k], 0, lj, lams[j])
+                _block_sandwich(R[j], precs[j, k], 0, lams[j])
         if P == 1:
             continue
         converged = False
@@ -390,7 +364,7 @@ def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n
                 s2 = step @ step
                 ratio2 = s2 / last if last > 0.0 else 1.0  # squared contraction rho^2 of the last step
                 last = s2
-                if s2 < tol or (ratio2 < 1e-2 and s2 * ratio2 < tol):  # what is left: <= rho |step| / (1 - rho)
+                if s2 < tol or (ratio2 < 1e-2 and s2 * ratio2 < warm_tol):  # left: <= rho |step| / (1 - rho)
                     converged = True
                     if ratio2 > 1e-3:  # rho > 0.03: the matrix is stale
                         _newton_matrix(base, world, lams, 1e-6, newton[k])
@@ -404,7 +378,7 @@ def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n
                 for j in range(P):
                     _pose_log(base, world[j], d)
                     _r.right_jacobian_into(d[3:], True, J)
-                    _block_sandwich(J, lams[j], 3, lj2, lj)
+                    _block_sandwich(J, lams[j], 3, lj)
                     for a in range(6):
                         for b in range(6):
                             lam[a, b] += lj[a, b]
@@ -419,7 +393,7 @@ def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n
         for j in range(P):
             _pose_log(base, world[j], d)
             _r.right_jacobian_into(d[3:], True, J)
-            _block_sandwich(J, lams[j], 3, lj2, lj)
+            _block_sandwich(J, lams[j], 3, lj)
             for a in range(6):
                 for b in range(6):
                     lam[a, b] += lj[a, b]
@@ -615,11 +589,11 @@ def predict_kernel(
         out_mean[:] = m
     elif kind == KIND_POSE:
         means = np.empty((K, 7))
-        J = np.empty((6, 6))
+        J = np.empty((3, 3))
         for k in range(K):
             _pose_exp(mean_out[k], v[k], means[k])
-            _pose_jr(v[k], False, J)
-            covs[k] = J @ cov_out[k] @ J.T
+            _r.right_jacobian_into(v[k, 3:], False, J)
+            _block_sandwich(J, cov_out[k], 3, covs[k])
         _pose_collapse(h, means, covs, n_mean_iter, out_mean, out_cov)
         return
     else:
@@ -723,6 +697,35 @@ def fuse_kernel(
 
 
 @njit(cache=True)
+def max_abs_difference(a, b) -> float:
+    """``max |a - b|`` over two arrays of one shape (the tick's "did it change" checks)."""
+    x, y = a.ravel(), b.ravel()
+    out = 0.0
+    for i in range(x.shape[0]):
+        out = max(out, abs(x[i] - y[i]))
+    return out
+
+
+@njit(cache=True)
+def assemble_kernel(command, oi, ot, others, fused_mean, fused_authority, fused_precision, other_precision,
+                    reference, authority, precision) -> None:
+    """The tick's outputs: the command with the fused output parts, the model's authority on them, and the
+    precision, block diagonal in the output parts ``ot`` (fused) and the ``others`` (the operator's)."""
+    reference[:] = command
+    authority[:] = 0.0
+    precision[:] = 0.0
+    for a in range(oi.shape[0]):
+        reference[oi[a]] = fused_mean[a]
+    for a in range(ot.shape[0]):
+        authority[ot[a]] = fused_authority[a]
+        for b in range(ot.shape[0]):
+            precision[ot[a], ot[b]] = fused_precision[a, b]
+    for a in range(others.shape[0]):
+        for b in range(others.shape[0]):
+            precision[others[a], others[b]] = other_precision[a, b]
+
+
+@njit(cache=True)
 def gains_kernel(precision, r: float, dt: float, max_precision: float, out_kp, out_kd) -> None:
     """:func:`teleassist.lqr.tracking_gains`: eigenbasis, the closed-form scalar gains, reassembly; the precision's
     eigenvalues clipped to ``[0, max_precision]`` (``docs/design/lqr.md``)."""
@@ -754,10 +757,12 @@ def gains_kernel(precision, r: float, dt: float, max_precision: float, out_kp, o
 @njit(cache=True)
 def rotate_block_kernel(q, start: int, stiffness, damping) -> None:
     """``M <- Rb M Rb^T`` with ``Rb`` the identity but for ``R(q)`` at rows/columns ``start:start+3``."""
-    Rb = np.eye(stiffness.shape[0])
-    _r.matrix_into(q, Rb, start)
-    stiffness[:] = Rb @ stiffness @ Rb.T
-    damping[:] = Rb @ damping @ Rb.T
+    R = np.empty((3, 3))
+    _r.matrix_into(q, R, 0)
+    tmp = stiffness.copy()
+    _block_sandwich(R, tmp, start, stiffness)
+    tmp[:] = damping
+    _block_sandwich(R, tmp, start, damping)
 
 
 @njit(cache=True)

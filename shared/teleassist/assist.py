@@ -22,6 +22,7 @@ from teleassist.spaces import StateSpace
 
 Array = NDArray[np.float64]
 WARM_ITER = 8  # most Newton steps of a warm-started frames' product before it falls back to the full iteration
+WARM_TOL = 1e-22  # squared bound (m^2, rad^2) on the error left by a warm-started frames' product (1e-11)
 FUSE_TOL = 1e-24  # squared norm (rad^2) of the Gauss-Newton step at which the S^3 fusion has converged
 _KIND_OF = {"R": _k.KIND_R, "S1": _k.KIND_S1, "S3": _k.KIND_S3}  # of a single output part
 
@@ -203,7 +204,8 @@ class AssistData:
 
 def update_mixture(model: AssistModel, data: AssistData, frame_poses: Array) -> None:
     """Recompute the world mixture and its factors when a frame moved (``model.world_mixture``, ``model.prepare``)."""
-    if data.frame_poses is not None and np.max(np.abs(data.frame_poses - frame_poses)) <= model.config.frame_tolerance:
+    if data.frame_poses is not None and _k.max_abs_difference(data.frame_poses, frame_poses) <= \
+            model.config.frame_tolerance:
         return
     means, covs = model.world_mixture(model, data, frame_poses)
     model.prepare(model, data, means, covs)
@@ -224,7 +226,7 @@ def _world_mixture_compiled(model: AssistModel, data: AssistData, frame_poses: A
     means, covs = np.empty(model.local_means.shape[1:]), np.empty(model.local_covariances.shape[1:])
     data.n_cold_products += _k.frames_product_kernel(
         model.local_means, model.local_covariances, model.local_precisions, np.ascontiguousarray(frame_poses),
-        FRAMES_PRODUCT_ITER, MEAN_TOL, WARM_ITER, warm, data.bases, data.newton, means, covs)
+        FRAMES_PRODUCT_ITER, MEAN_TOL, WARM_ITER, WARM_TOL, warm, data.bases, data.newton, means, covs)
     return means, covs
 
 
@@ -286,15 +288,9 @@ def assist_tick(
     update_mixture(model, data, frame_poses)
     _operator_precision(model, data, command_covariance)
     model.fuse(model, data, state, command, command_covariance)
-    oi, ot = model.out_ambient, model.out_tangent
-    data.reference[:] = command
-    data.reference[oi] = data.fused_mean
-    data.authority[:] = 0.0
-    data.authority[ot] = data.fused_authority
-    data.precision[:] = 0.0
-    data.precision[model.out_block] = data.fused_precision
-    if len(model.other_tangent):
-        data.precision[model.other_block] = data.operator_other_precision
+    _k.assemble_kernel(command, model.out_ambient, model.out_tangent, model.other_tangent, data.fused_mean,
+                       data.fused_authority, data.fused_precision, data.operator_other_precision, data.reference,
+                       data.authority, data.precision)
     _gains(model, data)
 
 
@@ -349,12 +345,13 @@ def _fuse_fixture(gate_parts: tuple[str, ...], model: AssistModel, data: AssistD
 
 def _operator_precision(model: AssistModel, data: AssistData, command_covariance: Array) -> None:
     """Inverses of the operator's covariance blocks, recomputed only when the covariance changes."""
-    if data.operator_covariance is not None and np.array_equal(data.operator_covariance, command_covariance):
+    if data.operator_covariance is not None and \
+            _k.max_abs_difference(data.operator_covariance, command_covariance) == 0.0:
         return
     data.operator_covariance = np.array(command_covariance, dtype=float)
     data.operator_out_precision = np.linalg.inv(command_covariance[model.out_block])
-    if len(model.other_tangent):
-        data.operator_other_precision = np.linalg.inv(command_covariance[model.other_block])
+    data.operator_other_precision = np.linalg.inv(command_covariance[model.other_block]) \
+        if len(model.other_tangent) else np.zeros((0, 0))
 
 
 def _gains(model: AssistModel, data: AssistData) -> None:
