@@ -93,8 +93,8 @@ def run(name: str, task, frames: np.ndarray, mode: str, rng: np.random.Generator
     model = AssistModel.build(task)
     data = AssistData.for_model(model)
     n_in = 3 if space is POSE else 2
-    state = frames[-1].copy()
-    state[:n_in] += 0.01  # near the last frame
+    state = model.world_mixture(model, AssistData.for_model(model), frames)[0][-1].copy()
+    state[:n_in] += 0.01  # 1 cm from the last component
     command = state.copy()
     cov = np.eye(space.n_tangent) * 1e-2
     poses = trajectory(space, frames, N_TICKS + 50, rng) if mode == "moving" else [frames] * (N_TICKS + 51)

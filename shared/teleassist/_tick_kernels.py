@@ -258,6 +258,13 @@ def _spd_inverse(A, out) -> None:
 
 
 @njit(cache=True)
+def spd_inverse_many(A, out) -> None:
+    """``out[k] = A[k]^-1`` for SPD matrices ``A`` (K, n, n) (:func:`_spd_inverse`)."""
+    for k in range(A.shape[0]):
+        _spd_inverse(A[k], out[k])
+
+
+@njit(cache=True)
 def _frames_residual(base, world, lams, out) -> None:
     """``eta(b) = sum_j T_j Lambda_j d_j`` (``d_j = log_b(mu_j)``, ``T_j = blkdiag(I, J_r(d_j)^-1)``): the
     Gauss-Newton right-hand side of the frames' product, zero at the product's mean."""

@@ -260,8 +260,10 @@ def _prepare_fixture(model: AssistModel, data: AssistData, means: Array, covs: A
     """A fixture's world mixture over the output parts: log weights, means, covariances and their inverses."""
     ot = model.out_tangent
     out_covs = np.ascontiguousarray(covs[:, ot[:, None], ot])
+    out_precs = np.empty_like(out_covs)
+    _k.spd_inverse_many(out_covs, out_precs)
     data.mixture = (np.log(model.task.weights), np.ascontiguousarray(means[:, model.out_ambient]), out_covs,
-                    np.linalg.inv(out_covs))
+                    out_precs)
 
 
 def assist_tick(
