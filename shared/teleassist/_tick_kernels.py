@@ -308,22 +308,21 @@ def _newton_matrix(base, world, lams, h: float, out) -> None:
 
 @njit(cache=True)
 def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n_warm_iter: int, warm_tol: float,
-                          warm: bool, bases, previous, newton, out_means, out_covs) -> int:
+                          warm: bool, bases, newton, out_means, out_covs) -> int:
     """:func:`teleassist.gmr.global_mixture` in the pose space: every component's local Gaussians mapped by the
     frames (``(R_j p + b_j, q_j q)``, precision ``T_j Lambda T_j^T`` with ``T_j = blkdiag(R_j, I)``: rotated,
     not re-inverted) and multiplied. Returns how many components took the cold path.
 
     The product's mean is the root of ``eta`` (:func:`_frames_residual`). ``warm``: Newton's iteration from the
-    previous tick's mean ``bases[k]`` moved on by its last motion (from ``previous[k]``, the mean before it), with
-    the previous tick's matrix ``newton[k]`` (at most ``n_warm_iter``
+    previous tick's mean ``bases[k]`` with the previous tick's matrix ``newton[k]`` (at most ``n_warm_iter``
     steps), stopped once the error left after a step, bounded by ``rho |step| / (1 - rho)`` with ``rho`` the
     observed contraction (below 0.1), is below ``sqrt(warm_tol)``; the matrix is refreshed at the root when ``rho`` was
     above 1e-3. Otherwise, or if that did not converge, the reference's Gauss-Newton from the first frame's mean
     (at most ``n_iter`` steps, until a step's squared norm is below ``tol``), then ``newton[k]`` at its root. The
     covariance is the inverse Gauss-Newton precision at the mean.
 
-    ``means`` (P, K, 7), ``covs``, ``precs`` (P, K, 6, 6) local, ``frames`` (P, 7); ``bases``, ``previous``
-    (K, 7), ``newton`` (K, 6, 6) in and out; ``out_means`` (K, 7), ``out_covs`` (K, 6, 6).
+    ``means`` (P, K, 7), ``covs``, ``precs`` (P, K, 6, 6) local, ``frames`` (P, 7); ``bases`` (K, 7),
+    ``newton`` (K, 6, 6) in and out; ``out_means`` (K, 7), ``out_covs`` (K, 6, 6).
     """
     P, K = means.shape[0], means.shape[1]
     R = np.empty((P, 3, 3))
@@ -358,11 +357,7 @@ def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n
             continue
         converged = False
         base = bases[k]
-        if warm:  # start from the last mean moved on as it moved in the last tick
-            _pose_log(previous[k], base, d)
-            previous[k] = base
-            _pose_exp(previous[k], d, tmp)
-            base[:] = tmp
+        if warm:
             last = -1.0
             for _ in range(n_warm_iter):
                 _frames_residual(base, world, lams, eta)
@@ -401,7 +396,6 @@ def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n
                 if step @ step < tol:
                     break
             _newton_matrix(base, world, lams, 1e-6, newton[k])
-            previous[k] = base
         lam[:] = 0.0
         for j in range(P):
             _pose_log(base, world[j], d)

@@ -179,9 +179,8 @@ class AssistData:
     operator_out_precision: Array | None = None
     operator_other_precision: Array | None = None
     coef: Array | None = None
-    bases: Array | None = None  # the pose frames' product: the last means, (n_components, 7), the ones before,
-    previous_bases: Array | None = None  # and the Newton matrices of their warm start, (n_components, 6, 6)
-    newton: Array | None = None
+    bases: Array | None = None  # the pose frames' product: the last means, (n_components, 7), and the Newton
+    newton: Array | None = None  # matrices of their warm start, (n_components, 6, 6)
     n_mixture_updates: int = 0
     n_cold_products: int = 0  # components whose frames' product ran the full Gauss-Newton (no warm start)
 
@@ -223,13 +222,11 @@ def _world_mixture_compiled(model: AssistModel, data: AssistData, frame_poses: A
     last one."""
     warm = data.bases is not None
     if not warm:
-        data.bases, data.previous_bases = np.empty(model.local_means.shape[1:]), np.empty(model.local_means.shape[1:])
-        data.newton = np.empty((model.local_means.shape[1], 6, 6))
+        data.bases, data.newton = np.empty(model.local_means.shape[1:]), np.empty((model.local_means.shape[1], 6, 6))
     means, covs = np.empty(model.local_means.shape[1:]), np.empty(model.local_covariances.shape[1:])
     data.n_cold_products += _k.frames_product_kernel(
         model.local_means, model.local_covariances, model.local_precisions, np.ascontiguousarray(frame_poses),
-        FRAMES_PRODUCT_ITER, MEAN_TOL, WARM_ITER, WARM_TOL, warm, data.bases, data.previous_bases, data.newton, means,
-        covs)
+        FRAMES_PRODUCT_ITER, MEAN_TOL, WARM_ITER, WARM_TOL, warm, data.bases, data.newton, means, covs)
     return means, covs
 
 

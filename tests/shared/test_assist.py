@@ -129,7 +129,7 @@ def test_the_compiled_frames_product_is_global_mixture(n_frames, rng) -> None:
     means, covs = np.empty((4, 7)), np.empty((4, 6, 6))
     _tick_kernels.frames_product_kernel(np.ascontiguousarray(task.means), np.ascontiguousarray(task.covariances),
                                         np.linalg.inv(task.covariances), frames, 100, 1e-24, 8, 1e-22, False,
-                                        np.empty((4, 7)), np.empty((4, 7)), np.empty((4, 6, 6)), means, covs)
+                                        np.empty((4, 7)), np.empty((4, 6, 6)), means, covs)
     ref_means, ref_covs = global_mixture(POSE, task.means, task.covariances, frames)
     np.testing.assert_allclose(means[:, :3], ref_means[:, :3], atol=1e-10)
     for k in range(4):
