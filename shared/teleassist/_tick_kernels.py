@@ -315,7 +315,7 @@ def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n
 
     The product's mean is the root of ``eta`` (:func:`_frames_residual`). ``warm``: Newton's iteration from the
     previous tick's mean ``bases[k]`` with the previous tick's matrix ``newton[k]`` (at most ``n_warm_iter``
-    steps), stopped once the error left after a step, bounded by ``rho |step| / (1 - rho)`` with ``rho`` the
+    steps), stopped once the error left after a step, estimated as ``rho |step| / (1 - rho)`` with ``rho`` the
     observed contraction (below 0.1), is below ``sqrt(warm_tol)``; the matrix is refreshed at the root when ``rho`` was
     above 1e-3. Otherwise, or if that did not converge, the reference's Gauss-Newton from the first frame's mean
     (at most ``n_iter`` steps, until a step's squared norm is below ``tol``), then ``newton[k]`` at its root. The
