@@ -204,6 +204,11 @@ def zenoh_options_from_args(namespace: argparse.Namespace, environ: Mapping[str,
     return settings_from_namespace(ZenohSettings, namespace, environ).options
 
 
+#: How long a client's session keeps trying to reach its router when it opens, in s (Zenoh's own default for a
+#: client is one attempt: a service started a moment before its router would exit).
+CLIENT_CONNECT_TIMEOUT_S = 30.0
+
+
 def zenoh_settings(options: ZenohOptions) -> dict[str, Any]:
     """The explicit settings of ``options`` as Zenoh configuration paths and values.
 
@@ -218,6 +223,9 @@ def zenoh_settings(options: ZenohOptions) -> dict[str, Any]:
         settings["mode"] = options.mode
     if options.connect:
         settings["connect/endpoints"] = list(options.connect)
+        if options.mode == "client":  # services start beside their router: wait for it rather than exit at once
+            settings["connect/timeout_ms"] = int(CLIENT_CONNECT_TIMEOUT_S * 1000)
+            settings["connect/retry"] = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
     if options.listen:
         settings["listen/endpoints"] = list(options.listen)
     if options.multicast_scouting is not None:
