@@ -26,11 +26,12 @@ MODULES = {
     "ros2-bridge": "services.ros2_bridge",
 }
 
-#: Site -> its services (each site also runs a router; "all" is the single stack, one router).
+#: Site -> its services (each site also runs a router; "all" is the single stack, one router). The optional
+#: ros2-bridge (``StackSettings.ros2``) runs beside the robot: at the robot site, or in the single stack.
 SITES = {
     "operator": ("operator-console",),
-    "robot": ("arm-simulation", "assistance-fusion", "model-training", "ros2-bridge"),
-    "all": tuple(name for name in MODULES if name != "zenoh-router"),
+    "robot": ("arm-simulation", "assistance-fusion", "model-training"),
+    "all": ("arm-simulation", "assistance-fusion", "model-training", "operator-console"),
 }
 
 
@@ -96,7 +97,8 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
         commands["operator-console"] = [*console, "--script", settings.console, "--repeat"]
     if settings.ros2:
         commands["ros2-bridge"] = commons["ros2-bridge"]
-    return {name: argv for name, argv in commands.items() if name == "zenoh-router" or name in SITES[settings.site]}
+    here = {"zenoh-router", *SITES[settings.site], *(("ros2-bridge",) if settings.site != "operator" else ())}
+    return {name: argv for name, argv in commands.items() if name in here}
 
 
 def _security_flags(settings: StackSettings, subject: str) -> list[str]:
