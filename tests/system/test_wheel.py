@@ -68,11 +68,28 @@ def venv(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[str]]:
     site = Path(subprocess.run([python, "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
                                check=True, capture_output=True, text=True).stdout.strip())
     deps = {sysconfig.get_path("purelib"), sysconfig.get_path("platlib")}
-    (site / "zz_dependencies.pth").write_text("".join(f"import site; site.addsitedir({d!r})\n" for d in deps))
+    (site / "zz_dependencies.pth").write_text(_dependencies_pth(deps))
     subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "-q", str(wheel)],
                    check=True, timeout=300)
     with zipfile.ZipFile(wheel) as archive:
         return env, archive.namelist()
+
+
+def _dependencies_pth(dirs: set[str]) -> str:
+    """A .pth that reaches ``dirs`` and runs their .pth files, except the checkout's editable install (its finder
+    would import teleassist and services from the checkout, not from the wheel)."""
+    lines = []
+    for d in sorted(dirs):
+        lines.append(f"import sys; sys.path.append({d!r})\n")
+        for pth in sorted(Path(d).glob("*.pth")):
+            if pth.name.startswith("__editable__"):
+                continue
+            for line in pth.read_text().splitlines():
+                if line.startswith(("import ", "import\t")):
+                    lines.append(line + "\n")
+                elif line.strip() and not line.startswith("#"):
+                    lines.append(f"import sys; sys.path.append({str(Path(d) / line.strip())!r})\n")
+    return "".join(lines)
 
 
 def _processes_naming(text: str) -> list[int]:
