@@ -27,7 +27,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator
 from datetime import datetime
 from pathlib import Path
@@ -38,6 +37,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from conftest import poll_until
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
@@ -92,15 +92,6 @@ def _clean_environment(monkeypatch: pytest.MonkeyPatch) -> None:
             monkeypatch.delenv(name)
 
 
-def wait_for(predicate: Callable[[], Any], what: str, timeout_s: float = WAIT_S, poll_s: float = 0.01) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(poll_s)
 
 
 def snapshot(*directories: Path) -> dict[str, str]:
@@ -231,7 +222,7 @@ class Api:
             job = self.get(f"/api/v1/training-jobs/{job_id}").json()
             return job if job["status"] in ("succeeded", "failed") else None
 
-        return wait_for(finished, f"training job {job_id}")
+        return poll_until(finished, WAIT_S, f"training job {job_id}")
 
     def close(self) -> None:
         self.client.close()
@@ -961,7 +952,7 @@ class ServiceProcess:
         with open(self.log_path, "wb") as log:
             self.process = subprocess.Popen(command, cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT)
         self.client = httpx.Client(base_url=self.base_url, timeout=10.0, headers=AUTH)
-        wait_for(self._ready, f"the service to answer /healthz (log: {self.log_path})", timeout_s=60.0, poll_s=0.05)
+        poll_until(self._ready, 60.0, f"the service to answer /healthz (log: {self.log_path})", interval_s=0.05)
 
     def _ready(self) -> bool:
         if self.process.poll() is not None:
@@ -1019,7 +1010,7 @@ class Collector:
             self.messages.append(message)
 
     def wait(self, n: int) -> list[ActiveModel]:
-        wait_for(lambda: len(self.messages) >= n, f"{n} ActiveModel messages (have {len(self.messages)})")
+        poll_until(lambda: len(self.messages) >= n, WAIT_S, f"{n} ActiveModel messages")
         with self._lock:
             return list(self.messages)
 
@@ -1059,7 +1050,8 @@ def test_service_end_to_end_over_http_and_zenoh(
         "output_parts": ["angle"], "n_components": 2})
     assert response.status_code == 202, response.text
     job_url = response.headers["location"]
-    job = wait_for(lambda: (j := http.get(job_url).json())["status"] in ("succeeded", "failed") and j, "training")
+    job = poll_until(lambda: (j := http.get(job_url).json())["status"] in ("succeeded", "failed") and j, WAIT_S,
+                     "training")
     assert job["status"] == "succeeded", job
     document = http.get("/api/v1/models/planar-ndt").content
     assert task_model_from_json(document).version == 2  # after the shipped v1
