@@ -144,3 +144,25 @@ def matrix_into(q, out, start: int) -> None:
     out[a, a], out[a, b], out[a, c] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
     out[b, a], out[b, b], out[b, c] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
     out[c, a], out[c, b], out[c, c] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+
+
+@njit(cache=True)
+def quaternion_of_matrix(placement):
+    """(w, x, y, z), ``w >= 0``, of the rotation in ``placement[:3, :3]`` (a 3x3 rotation or a 4x4 placement;
+    Shepperd's method)."""
+    r = placement
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    if trace >= max(r[0, 0], r[1, 1], r[2, 2]):
+        s = 2.0 * math.sqrt(1.0 + trace)
+        w, x, y, z = 0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
+    elif r[0, 0] >= r[1, 1] and r[0, 0] >= r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + 2.0 * r[0, 0] - trace)
+        w, x, y, z = (r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
+    elif r[1, 1] >= r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + 2.0 * r[1, 1] - trace)
+        w, x, y, z = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + 2.0 * r[2, 2] - trace)
+        w, x, y, z = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s
+    norm = math.sqrt(w * w + x * x + y * y + z * z) * (1.0 if w >= 0.0 else -1.0)
+    return w / norm, x / norm, y / norm, z / norm

@@ -15,6 +15,7 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
+from teleassist import _rotation_kernels as _rot
 from teleassist.robots import MODES, FrameTargetResult, StepReport
 from teleassist.robots.baxter import _apply_velocity_impulse, _scale_into_limits
 from teleassist.robots.impedance import critically_damped_gains
@@ -629,7 +630,7 @@ def _task_acceleration(J, minv, placement, target, tool_velocity, K, D, q_delta,
     e, r, f = vectors[0], vectors[1], vectors[2]
     for i in range(3):
         e[i] = target[i] - placement[i, 3]
-    tw, tx, ty, tz = _quaternion_of(placement)
+    tw, tx, ty, tz = _rot.quaternion_of_matrix(placement)
     norm = math.sqrt(target[3] ** 2 + target[4] ** 2 + target[5] ** 2 + target[6] ** 2)
     rw, rx, ry, rz = target[3] / norm, target[4] / norm, target[5] / norm, target[6] / norm
     # q_ref * conj(q_tool), Hamilton, (w, x, y, z); its rotation vector the short way round.
@@ -684,26 +685,6 @@ def _cholesky_solve(A, b):
             acc -= A[k, i] * b[k]
         b[i] = acc / A[i, i]
 
-
-@njit(cache=True)
-def _quaternion_of(placement):
-    """(w, x, y, z), ``w >= 0``, of the rotation block of a 4x4 placement (Shepperd's method)."""
-    r = placement
-    trace = r[0, 0] + r[1, 1] + r[2, 2]
-    if trace >= max(r[0, 0], r[1, 1], r[2, 2]):
-        s = 2.0 * math.sqrt(1.0 + trace)
-        w, x, y, z = 0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
-    elif r[0, 0] >= r[1, 1] and r[0, 0] >= r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + 2.0 * r[0, 0] - trace)
-        w, x, y, z = (r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
-    elif r[1, 1] >= r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + 2.0 * r[1, 1] - trace)
-        w, x, y, z = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + 2.0 * r[2, 2] - trace)
-        w, x, y, z = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s
-    norm = math.sqrt(w * w + x * x + y * y + z * z) * (1.0 if w >= 0.0 else -1.0)
-    return w / norm, x / norm, y / norm, z / norm
 
 
 @njit(cache=True)
