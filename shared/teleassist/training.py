@@ -32,7 +32,11 @@ EXTEND_BY = 2
 DEFAULT_MAX_COMPONENTS = 12
 #: Starts per K: the time-based split plus this many k-means++ seeds.
 DEFAULT_N_INIT = 2
+INIT_PARAMS = ("time", "time-end", "kmeans++")
 DEFAULT_INIT_PARAMS = ("time", "kmeans++")
+#: ``time-end`` moves the time split's boundaries this many parts towards the end: the first part is 1.5 parts
+#: long, the last one half a part (a component for how the demonstrations end: a goal, a hold).
+TIME_END_SHIFT = 0.5
 DEFAULT_REG_COVAR = 1e-6  # m^2, rad^2
 #: Prior of the non-assistive background component appended by default (:mod:`teleassist.background`).
 DEFAULT_BACKGROUND_WEIGHT = 1e-3
@@ -59,7 +63,7 @@ ProgressFn = Callable[[float, str], None]
 
 @dataclass(frozen=True)
 class Start:
-    """One EM initialisation: the time-based split, or k-means++ from ``seed``."""
+    """One EM initialisation: a time-based split (``time``, ``time-end``), or k-means++ from ``seed``."""
 
     init: str
     seed: int | None = None
@@ -71,13 +75,13 @@ class Start:
 
 def _starts(init_params: str | Sequence[str], n_init: int, random_state: int) -> list[Start]:
     inits = (init_params,) if isinstance(init_params, str) else tuple(init_params)
-    if not inits or any(i not in ("time", "kmeans++") for i in inits):
-        raise ValueError(f"init_params must be 'time', 'kmeans++' or a sequence of them, got {init_params!r}")
+    if not inits or any(i not in INIT_PARAMS for i in inits):
+        raise ValueError(f"init_params must be 'time', 'time-end', 'kmeans++' or a sequence of them, got "
+                         f"{init_params!r}")
     if not isinstance(n_init, int | np.integer) or n_init < 1:
         raise ValueError(f"n_init must be a positive integer, got {n_init!r}")
     starts: list[Start] = []
-    if "time" in inits:
-        starts.append(Start("time"))
+    starts.extend(Start(i) for i in ("time", "time-end") if i in inits)
     if "kmeans++" in inits:
         starts.extend(Start("kmeans++", int(random_state) + i) for i in range(n_init))
     return starts
@@ -118,11 +122,18 @@ def _fold_phase(phase: Array, folds: NDArray[np.int64], single: bool) -> Array:
     return out
 
 
+def _start_phase(start: Start, K: int, phase: Array) -> Array:
+    """The phase the time split of ``start`` cuts into K equal parts: ``time-end`` shifts it back by half a part
+    (clipped at 0), so that the first part is 1.5 parts long and the last one half a part."""
+    return np.clip(phase - TIME_END_SHIFT / K, 0.0, 1.0) if start.init == "time-end" else phase
+
+
 def _em(space: Any, K: int, start: Start, X: Array, phase: Array, reg_covar: float, tol: float = 1e-5) -> TPGMM:
+    init = "kmeans++" if start.init == "kmeans++" else "time"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        return TPGMM(space, K, reg_covar=reg_covar, init_params=start.init, random_state=start.seed,
-                     tol=tol).fit(X, phase)
+        return TPGMM(space, K, reg_covar=reg_covar, init_params=init, random_state=start.seed,
+                     tol=tol).fit(X, _start_phase(start, K, phase))
 
 
 def component_support(resp: Array, groups: NDArray[np.int64], n_demos: int) -> Array:
@@ -232,8 +243,10 @@ def fit(
         ``"heldout"``: mean log-likelihood per sample of left-out demonstrations (leave-one-out up to 10
         demonstrations, 10 folds beyond; three time blocks of a single demonstration), the best candidate chosen.
         ``"bic"``: lowest BIC of the fit on all samples.
-    init_params : "time", "kmeans++" or a sequence of them
-        The initialisations tried for every K: the time-based split (one start), k-means++ (``n_init`` seeds).
+    init_params : "time", "time-end", "kmeans++" or a sequence of them
+        The initialisations tried for every K: the equal time-based split (one start), the time split whose last
+        part is half as long (``time-end``, one start; not a default, docs/training.md), k-means++ (``n_init``
+        seeds).
     n_init : int
         k-means++ seeds per K.
     reg_covar : float
@@ -291,8 +304,9 @@ def fit(
     cap_hit = False
     while selection:
         todo = [k for k in ks if k not in tried and k <= Xs.shape[1]]
-        total = len(todo) * len(starts)
-        for i, (k, start) in enumerate((k, s) for k in todo for s in starts):
+        pairs = [(k, s) for k in todo for s in starts if not (k == 1 and s.init == "time-end")]  # K=1: as time
+        total = len(pairs)
+        for i, (k, start) in enumerate(pairs):
             report_progress(0.05 + 0.8 * i / max(total, 1), f"candidate {i + 1} of {total}: K={k}, {start.label}")
             if criterion == "heldout":
                 fold_scores = _score_heldout(space, k, start, Xs, phase_f, folds, reg_covar)
@@ -306,8 +320,8 @@ def fit(
                     model, Xs, groups_s, n_demos)
             scored.append(candidate)
         tried.update(todo)
-        best = max(scored, key=lambda c: c.score)
         top = max(tried)
+        best = max(scored, key=lambda c: c.score)
         if n_components is not None or best.n_components < top:
             break
         if top >= max_components:
@@ -345,8 +359,9 @@ def fit(
                 covariances_init=coarse.covariances_,
             ).fit(X, phase)
         else:
-            estimator = TPGMM(space, k_final, reg_covar=reg_covar, init_params=start_final.init,
-                              random_state=start_final.seed).fit(X, phase)
+            estimator = TPGMM(space, k_final, reg_covar=reg_covar,
+                              init_params="kmeans++" if start_final.init == "kmeans++" else "time",
+                              random_state=start_final.seed).fit(X, _start_phase(start_final, k_final, phase))
     numbers = [estimator.lower_bound_, estimator.bic(X)]
     if not all(math.isfinite(v) for v in numbers):
         raise ValueError(

@@ -16,6 +16,7 @@ from teleassist.demonstrations import make_demonstration
 from teleassist.gmr import global_mixture, gmr
 from teleassist.spaces import space_from_name
 from teleassist.synthetic import planar_ndt_demonstrations
+from teleassist.tpgmm import TPGMM
 
 REPO = Path(__file__).resolve().parents[2]
 E2 = space_from_name("euclidean-2")
@@ -189,11 +190,38 @@ def test_predict_of_a_virtual_fixture_weighs_the_output_marginals_at_the_input()
         np.testing.assert_allclose(cov[n], c, atol=1e-10)
 
 
+def test_the_time_end_split_starts_em_from_a_short_last_part():
+    # three dwells, the last one short (a goal held briefly): time-end's parts are 1.5, 1 and 0.5 thirds of the phase
+    rng = np.random.default_rng(12)
+    demos = []
+    for i in range(4):
+        durations = (rng.integers(90, 110), rng.integers(90, 110), rng.integers(40, 60))  # samples at 100 Hz
+        local = np.concatenate([c + 0.02 * rng.standard_normal((n, 2)) for c, n in zip(CENTRES_3, durations,
+                                                                                        strict=True)])
+        offset = rng.uniform(-0.3, 0.3, size=2)
+        demos.append(make_demonstration(E2, np.arange(len(local)) / 100.0, local + offset,
+                                        {"task": np.repeat(offset[None], len(local), axis=0)}, name=f"end-{i}"))
+    model = fit_e2(demos, n_components=3, init_params="time-end", n_init=1, background_weight=0.0)
+    # independently: label each sample by hand, start EM from those groups' weights, means and covariances
+    X = np.concatenate([d.X - d.frames["task"] for d in demos])  # the local data (a translation-only frame)
+    phase = np.concatenate([(d.t - d.t[0]) / (d.t[-1] - d.t[0]) for d in demos])
+    labels = np.select([phase < 1.5 / 3, phase < 2.5 / 3], [0, 1], 2)
+    weights = np.bincount(labels) / len(labels)
+    means = np.stack([X[labels == i].mean(axis=0) for i in range(3)])
+    covs = np.stack([np.cov(X[labels == i].T, bias=True) + 1e-6 * np.eye(2) for i in range(3)])
+    ref = TPGMM(E2, 3, weights_init=weights, means_init=means[None], covariances_init=covs[None]).fit(X[None], phase)
+    np.testing.assert_allclose(model.weights, ref.weights_, atol=1e-6)
+    np.testing.assert_allclose(model.means, ref.means_, atol=1e-6)
+    np.testing.assert_allclose(model.covariances, ref.covariances_, atol=1e-6)
+    # the short last part becomes the component of the end, centred on the last dwell
+    np.testing.assert_allclose(model.means[0, 2], CENTRES_3[2], atol=0.01)
+
+
 def test_bad_arguments_get_a_clear_error():
     demos = dwell_demonstrations(np.random.default_rng(9), CENTRES_3, 2)
     for kwargs, match in (
         ({"criterion": "aic"}, "criterion must be 'heldout' or 'bic'"),
-        ({"init_params": "random"}, "init_params must be 'time', 'kmeans\\+\\+'"),
+        ({"init_params": "random"}, "init_params must be 'time', 'time-end', 'kmeans\\+\\+'"),
         ({"n_init": 0}, "n_init must be a positive integer"),
         ({"background_weight": 1.0}, r"background_weight must be in \[0, 1\)"),
         ({"candidates": [0, 1]}, r"candidates must be integers in \[1, 12\]"),
