@@ -2,6 +2,7 @@
 
 Run: python bench/bench_training_heldout.py            (all tasks, 5 random states)
      python bench/bench_training_heldout.py --quick    (3 small tasks, 3 random states)
+     python bench/bench_training_heldout.py --variants (other demonstration counts and seeds: valve 6/8/14, slot 10)
 
 The tasks come from :mod:`teleassist.heldout_tasks` (surface constraints at 20/60/90 degrees, a two-frame valve,
 a three-frame slot insertion, a planar angle wrap; 3 to 20 demonstrations, two noise levels), and every model is
@@ -12,7 +13,7 @@ For every task:
 
 - **defaults**: ``teleassist.fit(demos, frames=..., inputs=..., outputs=..., random_state=s)`` for each state
   ``s``: the median error, the worst state and the spread (worst / best) between states;
-- **oracle**: every fixed candidate, K in 1..8 x {time-based split, k-means++ from seeds 0..n-1}, fitted with
+- **oracle**: every fixed candidate, K in 1..8 x {the two time-based splits, k-means++ from seeds 0..n-1}, fitted with
   ``teleassist.fit(..., n_components=K, init_params=init, n_init=1, random_state=seed)``, and the best of them by
   the ground truth (per metric);
 - how the held-out log-likelihood criterion ranks the candidates the defaults scored, against the ground truth:
@@ -73,7 +74,7 @@ def _fit(task: ht.HeldoutTask, **params) -> TaskModel:
 def run_task(task: ht.HeldoutTask, states: int, kmeans_seeds: int) -> TaskResult:
     result = TaskResult(task.name, task.goal is not None)
     for k in ORACLE_K:
-        starts = [("time", None)] + [("kmeans++", s) for s in range(kmeans_seeds)]
+        starts = [("time", None), ("time-end", None)] + [("kmeans++", s) for s in range(kmeans_seeds)]
         for init, seed in starts:
             model = _fit(task, n_components=k, init_params=init, n_init=1, random_state=seed or 0)
             result.oracle[(k, init, seed)] = _score(task, model)
@@ -162,12 +163,14 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="3 small tasks, 3 random states, 2 k-means++ seeds")
     parser.add_argument("--states", type=int, default=None, help="random states of the defaults (default 5)")
     parser.add_argument("--kmeans-seeds", type=int, default=None, help="k-means++ seeds per K in the oracle (3)")
+    parser.add_argument("--variants", action="store_true", help="the variant suite (heldout_tasks.variant_suite)")
     parser.add_argument("--tasks", default=None, help="comma-separated task names (default: the whole suite)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the task suite")
     args = parser.parse_args()
     states = args.states if args.states is not None else (3 if args.quick else 5)
     kmeans_seeds = args.kmeans_seeds if args.kmeans_seeds is not None else (2 if args.quick else 3)
-    specs = ht.quick_suite(args.seed) if args.quick else ht.default_suite(args.seed)
+    specs = (ht.quick_suite(args.seed) if args.quick else ht.variant_suite(args.seed) if args.variants
+             else ht.default_suite(args.seed))
     if args.tasks:
         wanted = set(args.tasks.split(","))
         unknown = wanted - {s.name for s in specs}
@@ -178,8 +181,8 @@ def main() -> None:
         raise SystemExit("--states must be >= 1 and --kmeans-seeds >= 0")
     print(f"goal: defaults' worst state <= {RATIO_GOAL}x the oracle's orientation error, spread (worst/best) < "
           f"{SPREAD_GOAL}x; goal tasks: worst goal error <= max({RATIO_GOAL}x oracle, {GOAL_FLOOR_MM} mm)")
-    print(f"{states} random states, oracle K in {ORACLE_K.start}..{ORACLE_K.stop - 1} x (time + {kmeans_seeds} "
-          f"k-means++ seeds); load average {os.getloadavg()[0]:.2f}")
+    print(f"{states} random states, oracle K in {ORACLE_K.start}..{ORACLE_K.stop - 1} x (time, time-end + "
+          f"{kmeans_seeds} k-means++ seeds); load average {os.getloadavg()[0]:.2f}")
     _fit(ht.make_task(ht.quick_suite()[0]), n_components=2, init_params="time", n_init=1)  # compile the kernels
     rows, times = [], []
     for spec in specs:

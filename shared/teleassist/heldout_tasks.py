@@ -36,6 +36,7 @@ __all__ = [
     "quick_suite",
     "score",
     "surface_tool_orientation",
+    "variant_suite",
 ]
 
 Array = NDArray[np.float64]
@@ -555,6 +556,18 @@ def default_suite(seed: int = 0) -> list[TaskSpec]:
         TaskSpec("valve-20", "valve", 20, "high", 60.0, seed + 4),
         TaskSpec("slot-14", "slot", 14, "low", 30.0, seed + 5),
         TaskSpec("planar-wrap-6", "planar-wrap", 6, "high", 0.0, seed + 6),
+    ]
+
+
+def variant_suite(seed: int = 0) -> list[TaskSpec]:
+    """Other demonstration counts, angles, noise levels and seeds than :func:`default_suite` (not used to choose
+    the defaults' parameters): valves with 6, 8 and 14 demonstrations, the slot with 10, a surface with 5."""
+    return [
+        TaskSpec("valve-6", "valve", 6, "low", 45.0, seed + 13),
+        TaskSpec("valve-8", "valve", 8, "high", 75.0, seed + 23),
+        TaskSpec("valve-14", "valve", 14, "low", 60.0, seed + 33),
+        TaskSpec("slot-10", "slot", 10, "high", 30.0, seed + 15),
+        TaskSpec("surface-45deg-5", "surface", 5, "low", 45.0, seed + 31),
     ]
 
 
