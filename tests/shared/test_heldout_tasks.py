@@ -134,6 +134,17 @@ def test_frames_move_between_demonstrations_and_tests_use_unseen_poses(kind: str
         assert np.min(np.max(np.abs(train - poses[None]), axis=(1, 2))) > 1e-3
 
 
+def test_the_variant_suite_differs_from_the_benchmark() -> None:
+    default = {(s.kind, s.n_demos, s.seed) for s in ht.default_suite()}
+    variants = ht.variant_suite()
+    assert not default & {(s.kind, s.n_demos, s.seed) for s in variants}
+    assert not {s.seed for s in ht.default_suite()} & {s.seed for s in variants}  # no demonstrations in common
+    assert len({s.name for s in variants}) == len(variants)
+    for spec in variants:
+        task = ht.make_task(dataclasses.replace(spec, n_tests=1, n_queries=2))
+        assert len(task.demos) == spec.n_demos
+
+
 def test_planar_wrap_crosses_pi(tasks: dict) -> None:
     task = tasks["planar-wrap"]
     local_near = []
