@@ -36,6 +36,7 @@ class DirectionCounters:
     bytes_out: int = 0  # written to the receiver
     chunks: int = 0
     queue_delay_s: float = 0.0  # how long a byte written now waits for the link (rate backlog, stall), in s
+    bytes_per_s: float = 0.0  # delivered over the last LOG_PERIOD_S, in B/s
 
 
 @dataclass
@@ -146,13 +147,20 @@ class LinkEmulator:
             logger.warning("link up again on port %d", self.port)
 
     async def _log(self) -> None:
+        """Every LOG_PERIOD_S: the bytes per second delivered in each direction since the last time, and a line."""
+        then_s, then = self.now_s(), (0, 0)
         while True:
             await asyncio.sleep(LOG_PERIOD_S)
+            now_s, forward, back = self.now_s(), self._counters.forward, self._counters.back
+            elapsed_s = max(now_s - then_s, 1e-9)
+            forward.bytes_per_s = (forward.bytes_out - then[0]) / elapsed_s
+            back.bytes_per_s = (back.bytes_out - then[1]) / elapsed_s
+            then_s, then = now_s, (forward.bytes_out, back.bytes_out)
             c = self.counters()
-            logger.info("link: -> %d B in %d chunks (queue %.3f s), <- %d B in %d chunks (queue %.3f s); "
-                        "%d connection(s) open, %d accepted, %d reset", c.forward.bytes_out, c.forward.chunks,
-                        c.forward.queue_delay_s, c.back.bytes_out, c.back.chunks, c.back.queue_delay_s,
-                        c.open, c.connections, c.reset)
+            logger.info("link: -> %d B in %d chunks, %.0f B/s (queue %.3f s), <- %d B in %d chunks, %.0f B/s "
+                        "(queue %.3f s); %d connection(s) open, %d accepted, %d reset", c.forward.bytes_out,
+                        c.forward.chunks, c.forward.bytes_per_s, c.forward.queue_delay_s, c.back.bytes_out,
+                        c.back.chunks, c.back.bytes_per_s, c.back.queue_delay_s, c.open, c.connections, c.reset)
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:

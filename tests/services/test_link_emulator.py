@@ -149,6 +149,45 @@ def test_rate_cap_is_measured_within_ten_percent(caplog: pytest.LogCaptureFixtur
     assert f"-> {n_bytes} B" in logged[-1], logged
 
 
+def test_bytes_per_second_are_counted_and_logged(caplog: pytest.LogCaptureFixture):
+    """A stream of 50 lines of 1000 B per second: the relay's figure, per direction, is 50 000 B/s."""
+    line_bytes, rate_hz, duration_s = 1000, 50.0, 3.5
+
+    async def body(link: LinkEmulator, stamper: Stamper) -> list[tuple[float, float]]:
+        reader, writer = await asyncio.open_connection("127.0.0.1", link.port)
+        figures = []
+
+        async def read_back() -> None:
+            while await reader.readline():
+                pass
+
+        reading = asyncio.create_task(read_back())
+        next_s = link.now_s()
+        n_lines = int(duration_s * rate_hz)
+        for i in range(n_lines):
+            await asyncio.sleep(max(0.0, next_s - link.now_s()))
+            writer.write(b"x" * (line_bytes - 1) + b"\n")
+            next_s += 1.0 / rate_hz
+            if i % int(rate_hz) == 0 and i >= 2 * rate_hz:  # after two log periods
+                counters = link.counters()
+                figures.append((counters.forward.bytes_per_s, counters.back.bytes_per_s))
+        writer.close()
+        reading.cancel()
+        return figures
+
+    with caplog.at_level(logging.INFO, logger="teleassist.link"):
+        figures = asyncio.run(_with_link(LinkProfile(delay_s=0.01), body))
+    expected = line_bytes * rate_hz
+    logger.info("bytes per second %s, %.0f B/s sent", figures, expected)
+    assert figures
+    for forward, back in figures:
+        assert forward == pytest.approx(expected, rel=0.2)
+        assert back == pytest.approx(expected, rel=0.2)  # the echo
+    logged = [r.getMessage() for r in caplog.records if r.getMessage().startswith("link: ->")]
+    rates = [float(m) for line in logged[1:3] for m in re.findall(r"([0-9]+) B/s", line)]
+    assert rates and all(r == pytest.approx(expected, rel=0.2) for r in rates), logged
+
+
 def test_stall_holds_the_bytes_then_releases_them():
     stall_at_s, stall_s, delay_s = 0.5, 1.0, 0.1
 
