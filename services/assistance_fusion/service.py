@@ -43,6 +43,7 @@ from services.assistance_fusion.state import (
     warm_kernels,
 )
 from teleassist.assist import AssistConfig, AssistData, assist_tick, passthrough_tick
+from teleassist.freshness import CommandInterpolator, Freshness, LatencyEstimate, judge, transit_s
 from teleassist.keys import Keys
 from teleassist.messages import (
     ActiveModel,
@@ -82,6 +83,7 @@ INPUT_DEADLINE_PERIODS = 1.5  # after a tick a command started, the next deadlin
 REPEAT_MIN_PERIODS = 0.5  # a reference computed from the same inputs is put again only this many periods after
 MAX_WAIT_S = 0.05  # longest single wait of the loop, in s: it looks at its stop event at least this often
 MAX_ANNOUNCEMENT_SKEW_S = 60.0  # an ActiveModel stamped further in the future than this (wall clock) is refused
+LATENCY_TIME_CONSTANT_S = 1.0  # time constant of the filter of the commands' transit times (the link's latency)
 
 _TOKEN_CHARS = re.compile(r"[\x21-\x7e]+")  # what an HTTP header carries unchanged
 
@@ -107,6 +109,8 @@ LOOP_COUNTERS = (
     "overruns",
     "stale_state_ticks",
     "stale_command_ticks",
+    "late_command_ticks",  # holds because the command is older than max_command_age_s at its source
+    "future_command_ticks",  # holds because the command is stamped further ahead than clock_skew_s
     "paused_ticks",
     "passthrough_ticks",
     "model_error_ticks",
@@ -149,7 +153,19 @@ class Config(ServiceSettings):
     zenoh: ZenohOptions = Field(default_factory=ZenohOptions)
     rate_hz: float = setting(1000.0, "tick rate, in Hz", **_POSITIVE)
     state_timeout_s: float = setting(0.1, "arm state age beyond which no reference is sent, in s", **_POSITIVE)
-    command_timeout_s: float = setting(0.1, "operator command age beyond which the arm holds, in s", **_POSITIVE)
+    command_timeout_s: float = setting(0.1, "T_rx: the arm holds when no operator command arrived for this long "
+                                       "(receiver's clock), in s", **_POSITIVE)
+    max_command_age_s: float = setting(
+        0.5, "T_age: the arm holds when the newest operator command left its source (its stamp_ns, plus "
+        "--clock-skew-s) longer ago than this, in s; set it above the link's one-way latency", **_POSITIVE)
+    clock_skew_s: float = setting(0.05, "bound of the skew between the operator site's clock and this one, in s "
+                                  "(a command stamped further ahead holds the arm)", ge=0.0, allow_inf_nan=False)
+    command_interval_max_s: float = setting(
+        0.1, "longest interval between two operator commands (source stamps) interpolated at the tick rate, "
+        "in s (0: commands are used as they arrive)", ge=0.0, allow_inf_nan=False)
+    command_extrapolation_s: float = setting(
+        0.0, "how long past the newest command its interpolation goes on along the last segment, in s",
+        ge=0.0, allow_inf_nan=False)
     frames_timeout_s: float = setting(0.5, "task frames age beyond which the model is not used, in s", **_POSITIVE)
     state_jump_m: float = setting(0.25, "largest step between consecutive arm states (m, rad): beyond, hold",
                                   **_POSITIVE)
@@ -508,9 +524,12 @@ class FusionLoop:
     put_reference, put_status : callable
         ``put(payload: bytes)`` of the reference and status publishers.
     clock : callable, default=time.monotonic
+        The receiver's clock of the slots' receive times, in s.
     wakeup : Wakeup, optional
         Raised by the input that starts a tick at once, the operator command (:class:`~.state.WakingSlot`); None
         ticks only every ``1 / config.rate_hz`` s.
+    wall_clock : callable, default=time.time_ns
+        This site's wall clock, in ns since the Unix epoch: the commands' ``stamp_ns`` are compared with it.
     """
 
     def __init__(
@@ -526,6 +545,7 @@ class FusionLoop:
         put_status: Callable[[bytes], Any],
         clock: Callable[[], float] = time.monotonic,
         wakeup: Wakeup | None = None,
+        wall_clock: Callable[[], int] = time.time_ns,
     ) -> None:
         self.config = config
         self.commands = commands
@@ -538,6 +558,10 @@ class FusionLoop:
         self.put_status = put_status
         self.clock = clock
         self.wakeup = wakeup
+        self.wall_clock = wall_clock
+        self._interpolator = CommandInterpolator(config.command_interval_max_s, config.command_extrapolation_s)
+        self._latency = LatencyEstimate(LATENCY_TIME_CONSTANT_S)
+        self._transit = 0.0  # the newest command's transit time (the link's latency plus the clock skew), in s
         self._assist_config = config.assist_config
         self._passthrough: dict[str, PassthroughPair] = {}
         self._hold_covariance: dict[str, np.ndarray] = {}
@@ -609,6 +633,7 @@ class FusionLoop:
             self._command = item
             self._unfused_command_t = item[1]
             self.counters.increment("commands_used")
+            self._took_command(*item)
         item = self.states.take()
         if item is not None:
             previous = self._state
@@ -618,6 +643,13 @@ class FusionLoop:
         item = self.frames.take()
         if item is not None:
             self._frames = item
+
+    def _took_command(self, command: OperatorCommand, received_t: float) -> None:
+        """Time a new command (its transit, the latency estimate) and start its interpolation segment."""
+        # the transit at its arrival: the wall clocks' difference now, less the time it waited in the slot
+        self._transit = transit_s(command.stamp_ns, self.wall_clock()) - (self.clock() - received_t)
+        self._latency.update(self._transit, received_t)
+        self._interpolator.command(space_from_name(command.space), command.pose, command.stamp_ns, received_t)
 
     def _swap_model(self) -> None:
         update = self.handover.take()
@@ -678,28 +710,36 @@ class FusionLoop:
             self._hold(state, StatusCode.STALE_COMMAND, "no operator command received yet", -1)
             return
         command, command_t = self._command
-        age = now - command_t
-        if age > cfg.command_timeout_s:
-            self._hold(state, StatusCode.STALE_COMMAND,
-                       f"operator command is {age:.3f} s old (timeout {cfg.command_timeout_s} s)", command.seq)
+        verdict = judge(self._transit, command_t, now, timeout_s=cfg.command_timeout_s,
+                        max_age_s=cfg.max_command_age_s, skew_bound_s=cfg.clock_skew_s)
+        if verdict != Freshness.FRESH:
+            self._hold(state, StatusCode.STALE_COMMAND, self._stale_text(verdict, command_t, now), command.seq)
+            if verdict == Freshness.LATE:
+                self.counters.increment("late_command_ticks")
+            elif verdict == Freshness.FUTURE:
+                self.counters.increment("future_command_ticks")
             return
         if not command.enabled:
             self._hold(state, StatusCode.OPERATOR_PAUSED, status_text(StatusCode.OPERATOR_PAUSED), command.seq)
             return
         self._latch = None
+        if self._interpolator.step(now):
+            self._published = None  # the commanded pose moved along its segment: a new reference
+        pose = self._interpolator.pose_
+        assert pose is not None  # a command was taken
         loaded = self._loaded
         if command.space != state.space:
             code = StatusCode.NO_MODEL if loaded is None else StatusCode.MODEL_ERROR
-            self._pass(command, state, code,
+            self._pass(command, pose, state, code,
                        f"operator command space {command.space!r} differs from the arm state space {state.space!r}: "
                        "operator input passed through")
             return
         if loaded is None:
-            self._pass(command, state, StatusCode.NO_MODEL, status_text(StatusCode.NO_MODEL))
+            self._pass(command, pose, state, StatusCode.NO_MODEL, status_text(StatusCode.NO_MODEL))
             return
         problem = self._model_problem(loaded, command, now)
         if problem is not None:
-            self._pass(command, state, StatusCode.MODEL_ERROR, problem + ": operator input passed through")
+            self._pass(command, pose, state, StatusCode.MODEL_ERROR, problem + ": operator input passed through")
             return
         data = loaded.data
         inputs = ("assist", loaded, self._command, self._state, self._frames)
@@ -708,7 +748,7 @@ class FusionLoop:
             # these inputs alone), so it is not computed again.
             self.counters.increment("unchanged_ticks")
         else:
-            assist_tick(loaded.model, data, loaded.frame_poses, state.pose, command.pose, command.covariance)
+            assist_tick(loaded.model, data, loaded.frame_poses, state.pose, pose, command.covariance)
             if not (_all_finite(data.reference) and _all_finite(data.stiffness) and _all_finite(data.damping)):
                 raise FloatingPointError(f"task model {loaded.model_id!r} gave a non-finite reference or gains")
         self.counters.increment("assist_ticks")
@@ -746,9 +786,20 @@ class FusionLoop:
         np.take(frames.poses, rows, axis=0, out=loaded.frame_poses)
         return None
 
-    def _pass(self, command: OperatorCommand, state: ArmState, code: StatusCode, text: str) -> None:
+    def _stale_text(self, verdict: Freshness, received_t: float, now: float) -> str:
+        cfg = self.config
+        if verdict == Freshness.SILENT:
+            return f"operator command is {now - received_t:.3f} s old (timeout {cfg.command_timeout_s} s)"
+        if verdict == Freshness.FUTURE:
+            return (f"operator command is stamped {-self._transit:.3f} s ahead of this site's clock, more than "
+                    f"clock_skew_s ({cfg.clock_skew_s} s): synchronise the sites' clocks")
+        age = self._transit + (now - received_t) + cfg.clock_skew_s
+        return (f"operator command left its source up to {age:.3f} s ago (max_command_age_s "
+                f"{cfg.max_command_age_s} s; link latency about {self._latency.latency_s_:.3f} s)")
+
+    def _pass(self, command: OperatorCommand, pose: np.ndarray, state: ArmState, code: StatusCode, text: str) -> None:
         pair = self._passthrough_pair(command.space)
-        passthrough_tick(pair.model, pair.data, command.pose, command.covariance)
+        passthrough_tick(pair.model, pair.data, pose, command.covariance)
         self.counters.increment("passthrough_ticks")
         if code == StatusCode.MODEL_ERROR:
             self.counters.increment("model_error_ticks")
@@ -847,6 +898,9 @@ class FusionLoop:
         counts["tick_us_max"] = self._tick_us_max
         counts["tick_us_total"] = self._tick_us_total
         counts["command_to_reference_us_total"] = self._command_to_reference_us
+        latency = self._latency.latency_s_
+        counts["command_latency_us"] = int(1e6 * latency) if latency is not None else -1
+        counts["command_transit_us"] = int(1e6 * self._transit)
         counts["models_replaced_before_use"] = self.handover.n_replaced_
         return counts
 
@@ -1008,11 +1062,13 @@ def _serve(runtime: ServiceRuntime, keys: Keys, config: Config) -> None:
     ]
     logger.info(
         "%s: zenoh mode %s, listen %s, connect %s; subscribes %s, %s, %s, %s; publishes %s, %s; %.0f Hz, %s, "
-        "timeouts state %.3f s, command %.3f s, frames %.3f s; task models from %s",
+        "timeouts state %.3f s, command %.3f s (silence) and %.3f s (age, clock skew up to %.3f s), frames %.3f s; "
+        "commands interpolated over intervals up to %.3f s; task models from %s",
         SERVICE, config.zenoh.mode, list(config.zenoh.listen), list(config.zenoh.connect), keys.operator_command,
         keys.arm_state, keys.task_frames, keys.active_model, keys.reference, keys.fusion_status, config.rate_hz,
         f"woken by commands up to {config.max_rate_factor:g}x" if config.wake_on_input
-        else "not woken by inputs", config.state_timeout_s, config.command_timeout_s, config.frames_timeout_s,
+        else "not woken by inputs", config.state_timeout_s, config.command_timeout_s, config.max_command_age_s,
+        config.clock_skew_s, config.frames_timeout_s, config.command_interval_max_s,
         config.api_url or "nowhere (no --api-url)",
     )
     loader.start()

@@ -26,6 +26,7 @@ __all__ = [
 ]
 
 Array = NDArray[np.float64]
+KNOT_TOLERANCE = 1e-9  # a step this close to a command (a fraction of its interval) is at the command
 
 
 class Freshness(enum.IntEnum):
@@ -194,6 +195,8 @@ class CommandInterpolator:
         if self.space_ is None or self._start is None or self._tangent is None:
             return False
         s = min(max(0.0, (now - self._t0) / self._interval), self._s_max)
+        if abs(s - 1.0) < KNOT_TOLERANCE:
+            s = 1.0  # the knot, up to the rounding of the clock's times
         if s == self._s:
             return False
         self._s = s

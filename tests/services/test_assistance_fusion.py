@@ -205,6 +205,7 @@ class Feeder:
         self._current: dict[str, Message | None] = dict.fromkeys(self.STREAMS)
         self._next_seq = dict.fromkeys(self.STREAMS, 0)
         self.sent: dict[str, dict[int, Message]] = {name: {} for name in self.STREAMS}
+        self.stamp_offset_ns = 0  # added to the commands' stamp_ns: a command stamped in the past or the future
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="test-feeder", daemon=True)
         self._thread.start()
@@ -227,7 +228,8 @@ class Feeder:
                     if template is None:
                         continue
                     seq = self._next_seq[stream]
-                    message = dataclasses.replace(template, seq=seq, stamp_ns=time.time_ns())
+                    offset = self.stamp_offset_ns if stream == "command" else 0
+                    message = dataclasses.replace(template, seq=seq, stamp_ns=time.time_ns() + offset)
                     self._publishers[stream].put(message.encode())
                     self.sent[stream][seq] = message
                     self._next_seq[stream] = seq + 1
@@ -331,8 +333,11 @@ def fusion(zenoh_session_factory, free_port_factory, tmp_path) -> Iterator[Calla
                                 active)
             trainings.append(training)
         # The feeder teleports the arm state between poses on purpose: the jump bound is lifted unless a test sets it.
+        # The tests compare each reference with the command it names: commands are used as they arrive (no
+        # interpolation), and judged by their arrival only (this process runs the service and its peers: on a loaded
+        # machine a command can take 0.4 s to reach the service's callback), unless a test sets these.
         settings = dict(rate_hz=RATE_HZ, control_dt_s=DT_S, control_cost=CONTROL_COST, min_variance=MIN_VARIANCE,
-                        state_jump_m=1e3)
+                        state_jump_m=1e3, command_interval_max_s=0.0, max_command_age_s=60.0)
         if training is not None:
             settings.update(api_url=training.url, api_token=TOKEN)
         settings.update(overrides)
@@ -477,6 +482,121 @@ def test_stale_or_paused_command_holds_the_latched_pose(fusion):
     first = h.feeder.set("command", command(pc))
     ref = h.reference(lambda r: r.status == StatusCode.NO_MODEL and r.command_seq >= first, "passthrough again")
     np.testing.assert_array_equal(ref.pose, pc)
+
+
+def test_a_command_older_than_max_age_is_not_executed_as_fresh(fusion):
+    """Commands arriving steadily (fresh by arrival, T_rx) but stamped 2 s in the past hold the arm (T_age);
+    stamped in the future beyond the skew bound they hold it too; stamped now they go through."""
+    h = fusion(max_command_age_s=0.5, clock_skew_s=0.05)
+    p0, pc = [0.1, 0.2, 0.3], [0.5, -0.5, -1.0]
+    h.feeder.set("state", arm_state(p0))
+    h.feeder.stamp_offset_ns = -2_000_000_000
+    first = h.feeder.set("command", command(pc))
+    ref = h.reference(lambda r: r.command_seq >= first + 5, "references while the commands are 2 s late")
+    assert ref.status == StatusCode.STALE_COMMAND
+    np.testing.assert_array_equal(ref.pose, p0)  # held where the arm is, not at the late command
+    np.testing.assert_array_equal(ref.authority, np.zeros(3))
+    status = h.status(lambda s: s.counters.get("late_command_ticks", 0) > 0, "late_command_ticks counted")
+    assert status.status == StatusCode.STALE_COMMAND
+    assert "left its source up to 2.0" in status.status_text, status.status_text
+    # the latency estimate: 2 s plus the few ms of the local path
+    assert 2.0e6 <= status.counters["command_latency_us"] < 2.2e6, status.counters
+    assert not [r for r in h.references.since(0) if r.command_seq >= first and r.status != StatusCode.STALE_COMMAND]
+
+    h.feeder.stamp_offset_ns = 0  # the link recovered: the commands are fresh again
+    resumed = h.feeder.last_seq("command") + 1
+    ref = h.reference(lambda r: r.command_seq >= resumed and r.status == StatusCode.NO_MODEL, "the resume")
+    np.testing.assert_array_equal(ref.pose, pc)
+
+    h.feeder.stamp_offset_ns = 200_000_000  # the operator's clock 0.2 s ahead: the age cannot be trusted
+    ahead = h.feeder.last_seq("command") + 1
+    ref = h.reference(lambda r: r.command_seq >= ahead + 2, "references of commands stamped ahead")
+    assert ref.status == StatusCode.STALE_COMMAND
+    status = h.status(lambda s: s.counters.get("future_command_ticks", 0) > 0, "future_command_ticks counted")
+    assert "ahead of this site's clock" in status.status_text, status.status_text
+
+
+def test_commands_at_50_hz_are_interpolated_at_the_tick_rate(fusion):
+    """A ramp of commands 20 ms apart: the references between them step by a fraction of a command's step, and
+    move on the straight line between the commands (passthrough: the reference is the interpolated command)."""
+    h = fusion(rate_hz=1000.0, command_interval_max_s=0.1)
+    h.feeder.set("state", arm_state([0.0, 0.0, 0.0]))
+    publisher = publisher_latest(h.session, h.keys.operator_command)
+    step_m, period_s, n = 1e-3, 0.02, 60  # 5 cm/s along x
+    start = len(h.references)
+    next_t = time.monotonic()
+    for k in range(n):
+        publisher.put(OperatorCommand("planar", np.array([k * step_m, 0.0, 0.0]), np.diag([1e-2] * 3), seq=k,
+                                      source="test").encode())
+        next_t += period_s
+        time.sleep(max(0.0, next_t - time.monotonic()))
+    h.reference(lambda r: r.command_seq == n - 1 and r.pose[0] == (n - 1) * step_m, "the last command's knot")
+    refs = [r for r in h.references.since(start) if r.status == StatusCode.NO_MODEL and r.command_seq >= 1]
+    x = np.array([r.pose[0] for r in refs])
+    np.testing.assert_array_equal(np.array([r.pose[1:] for r in refs]), 0.0)  # on the line between commands
+    assert np.all(np.diff(x) >= -1e-12), "the interpolation went backwards"
+    # Used as they arrive, every reference would be at a command; interpolated, they lie between commands too (at
+    # 1 kHz about 19 in 20; on a loaded machine the loop may tick only a few times per command: the bounded step is
+    # checked on a hand-driven clock, below).
+    off_knots = np.abs(x / step_m - np.round(x / step_m)) > 1e-6
+    assert np.count_nonzero(off_knots) >= n // 4, (np.count_nonzero(off_knots), x.size)
+    publisher.undeclare()
+
+
+def test_interpolation_and_age_on_a_hand_driven_clock():
+    """The loop itself (no network), at 1 kHz on a hand-driven clock, commands 20 ms apart (50 Hz) in
+    passthrough: the references step by a twentieth of a command's step and pass exactly through every command; a
+    command stamped 2 s before this site's clock holds, with its age in the status."""
+    config = Config(rate_hz=1000.0, command_interval_max_s=0.1, max_command_age_s=0.5, clock_skew_s=0.01)
+    t = [100.0]
+    wall0_ns = 1_800_000_000_000_000_000  # this site's wall clock at t = 0
+
+    def clock() -> float:
+        return t[0]
+
+    def wall_clock() -> int:
+        return wall0_ns + round(t[0] * 1e9)
+
+    commands, states, frames = (LatestSlot(cls, clock=clock) for cls in (OperatorCommand, ArmState, TaskFrames))
+    references: list[Reference] = []
+    loop = FusionLoop(config, commands, states, frames, ModelHandover(), RejectLog(), Counters(LOOP_COUNTERS),
+                      lambda payload: references.append(Reference.decode(payload)), lambda payload: None,
+                      clock=clock, wall_clock=wall_clock)
+    rng = np.random.default_rng(3)
+    n, latency_s = 10, 0.3
+    poses = np.cumsum(rng.uniform(-0.01, 0.01, (n, 3)), axis=0)
+    knots = []
+    for k in range(n):
+        t_k = 100.0 + 0.02 * k
+        t[0] = t_k
+        states.offer(dataclasses.replace(arm_state([0.0, 0.0, 0.0]), seq=k).encode())
+        stamp_ns = wall_clock() - round(latency_s * 1e9)  # made 0.3 s ago at the operator site, same clock
+        commands.offer(dataclasses.replace(command(poses[k]), seq=k, stamp_ns=stamp_ns).encode())
+        for i in range(20):
+            t[0] = t_k + i * 1e-3
+            loop.tick(t[0])
+        t[0] = t_k + 0.02
+        loop.tick(t[0])  # the knot: just before the next command
+        knots.append(references[-1].pose)
+    assert all(r.status == StatusCode.NO_MODEL for r in references)
+    np.testing.assert_array_equal(knots, poses)
+    x = np.array([r.pose for r in references])
+    steps = np.abs(np.diff(x, axis=0))
+    assert np.all(steps <= np.abs(np.diff(poses, axis=0)).max(axis=0) / 20 + 1e-12)
+    counts = loop.counter_snapshot()
+    assert abs(counts["command_latency_us"] - 300_000) <= 1, counts
+
+    # Stamped 2 s ago: held at the arm, with the age in the status (2 s + 5 ms in the slot + 10 ms of skew bound).
+    t[0] += 0.005
+    commands.offer(dataclasses.replace(command(poses[-1]), seq=n, stamp_ns=wall_clock() - 2_000_000_000).encode())
+    t[0] += 0.005
+    loop.tick(t[0])
+    assert references[-1].status == StatusCode.STALE_COMMAND
+    np.testing.assert_array_equal(references[-1].pose, [0.0, 0.0, 0.0])
+    code, text = loop.display_status(t[0])
+    assert code == StatusCode.STALE_COMMAND
+    assert "left its source up to 2.015 s ago (max_command_age_s 0.5 s" in text, text
+    assert loop.counter_snapshot()["late_command_ticks"] == 1
 
 
 def test_a_model_assists_near_the_line_and_the_operator_leads_far_from_it(fusion, line_model):

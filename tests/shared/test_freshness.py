@@ -102,7 +102,7 @@ def test_planar_50hz_at_1khz_smooth_and_exact_at_knots(rng: np.random.Generator)
     interp = CommandInterpolator(max_interval_s=0.1)
     poses, knots = _play(interp, PLANAR, commands, 0.02, 1000.0)
     # one interval late, through every command
-    np.testing.assert_allclose(knots[1:], commands[1:], rtol=0.0, atol=1e-15)
+    np.testing.assert_array_equal(knots[1:], commands[1:])
     np.testing.assert_array_equal(knots[0], commands[0])  # the first is taken as it is
     # between knots: the straight line, 20 equal steps of 1/20 of the command step
     steps = np.abs(np.diff(poses, axis=0))
