@@ -43,7 +43,7 @@ from services.assistance_fusion.state import (
     warm_kernels,
 )
 from teleassist.assist import AssistConfig, AssistData, assist_tick, passthrough_tick
-from teleassist.freshness import CommandInterpolator, Freshness, LatencyEstimate, judge, transit_s
+from teleassist.freshness import CommandInterpolator, Freshness, LatencyEstimate, command_age_s, judge, transit_s
 from teleassist.keys import Keys
 from teleassist.messages import (
     ActiveModel,
@@ -793,7 +793,7 @@ class FusionLoop:
         if verdict == Freshness.FUTURE:
             return (f"operator command is stamped {-self._transit:.3f} s ahead of this site's clock, more than "
                     f"clock_skew_s ({cfg.clock_skew_s} s): synchronise the sites' clocks")
-        age = self._transit + (now - received_t) + cfg.clock_skew_s
+        age = command_age_s(self._transit, received_t, now, cfg.clock_skew_s)
         return (f"operator command left its source up to {age:.3f} s ago (max_command_age_s "
                 f"{cfg.max_command_age_s} s; link latency about {self._latency.latency_s_:.3f} s)")
 

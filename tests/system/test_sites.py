@@ -162,6 +162,7 @@ def _measure(console: zenoh.Session, recorder: zenoh.Session, keys: Keys, zenoh_
     states: list[ArmState] = []
     returns: dict[int, float] = {}  # command seq -> when its reference came back to the operator site
     robot_refs: list[tuple[float, Reference]] = []  # at the robot site: (link time, reference)
+    fusion_statuses: list[FusionStatus] = []  # at the robot site
 
     def on_state(sample: zenoh.Sample) -> None:
         state = ArmState.decode(sample.payload.to_bytes())
@@ -181,7 +182,9 @@ def _measure(console: zenoh.Session, recorder: zenoh.Session, keys: Keys, zenoh_
 
     subscribers = [console.declare_subscriber(keys.arm_state, on_state),
                    console.declare_subscriber(keys.reference, on_reference),
-                   recorder.declare_subscriber(keys.reference, on_robot_reference)]
+                   recorder.declare_subscriber(keys.reference, on_robot_reference),
+                   recorder.declare_subscriber(keys.fusion_status, lambda sample: fusion_statuses.append(
+                       FusionStatus.decode(sample.payload.to_bytes())))]
     poll_until(lambda: len(states) > 50, 30.0, "the arm state at the operator site")
     pose = states[-1].pose.copy()
     sent: dict[int, float] = {}
@@ -211,6 +214,18 @@ def _measure(console: zenoh.Session, recorder: zenoh.Session, keys: Keys, zenoh_
               f"min {trips.min():.4f} s, max {trips.max():.4f} s ({trips.size} commands); up at link time "
               f"{t_up:.1f} s")
         assert DELAY_S - 0.02 < np.median(delays) < DELAY_S + 0.15
+        # the fusion's estimate of the link's latency, from the commands' stamps (same clock: no skew here)
+        latency_s = fusion_statuses[-1].counters["command_latency_us"] * 1e-6
+        counters = zenoh_link.counters()
+        print(f"fusion: link latency estimated {latency_s:.4f} s; link bytes per second: operator -> robot "
+              f"{counters.forward.bytes_per_s:.0f} B/s, robot -> operator {counters.back.bytes_per_s:.0f} B/s "
+              f"(totals {counters.forward.bytes_out} B, {counters.back.bytes_out} B)")
+        assert DELAY_S - 0.01 < latency_s < DELAY_S + 0.15
+        late = fusion_statuses[-1].counters["late_command_ticks"]
+        ticks = fusion_statuses[-1].counters["ticks"]
+        print(f"fusion: {late} of {ticks} ticks held on a late command (0.3 s is within max_command_age_s)")
+        assert late < 0.01 * ticks
+        assert 0 < counters.forward.bytes_per_s < counters.back.bytes_per_s  # 50 commands vs 1000 arm states
         assert 2 * DELAY_S - 0.01 < np.median(trips) < 2 * DELAY_S + 0.3
         assert zenoh_link.now_s() < CUT_AT_S - 1.0, "the stack came up too late for the cut: raise CUT_AT_S"
         while zenoh_link.now_s() < CUT_AT_S:
