@@ -715,7 +715,8 @@ def main(args: argparse.Namespace) -> int:
             status_sub = session.declare_subscriber(
                 keys.fusion_status, lambda s: statuses.append(FusionStatus.decode(s.payload.to_bytes())))
             flags = child_flags(namespace, endpoint, args.mode)
-            fusion_flags = [*flags, "--api-url", api_url]
+            # The commands are encoded before the run (stamp_ns: the encode time): judge them by arrival only.
+            fusion_flags = [*flags, "--api-url", api_url, "--max-command-age-s", "3600"]
             group.start("assistance-fusion", "services.assistance_fusion", fusion_flags)
             group.start("arm-simulation", "services.arm_simulation", [*flags, "--robot", "planar"])
             wait_healthy(session, keys, "assistance-fusion", group)
