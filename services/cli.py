@@ -2,6 +2,7 @@
     teleassist serve <service> [flags]   one service in the foreground (flags: teleassist serve <service> -h)
     teleassist up [--scenario S]         every service as a local process, until Ctrl-C (--site: one site's)
     teleassist demo [--scenario S]       record demonstrations by teleoperation, train, assist; write a report
+                    [--robot R]          ... on another robot that runs S (teleassist robots; --robot urdf --urdf PATH)
     teleassist certs --out DIR           a CA, per-service certificates and logins, the router's configuration
     teleassist import RECORDING [flags]  demonstrations from a ROS bag / MCAP file (teleassist import -h)
     teleassist record --out FILE.mcap    the session's streams to an MCAP file (teleassist record -h)
@@ -19,7 +20,16 @@ import sys
 import time
 from pathlib import Path
 
-from services.stack import MODULES, SCENARIOS, SITES, StackSettings, service_commands
+from services.stack import (
+    MODULES,
+    SCENARIOS,
+    SITES,
+    StackSettings,
+    UrdfSource,
+    scenario_robot,
+    scenario_robots,
+    service_commands,
+)
 from teleassist.paths import user_data_dir
 
 logger = logging.getLogger("teleassist")
@@ -48,6 +58,37 @@ def api_token(workdir: Path, reuse: bool = False) -> str:
     return token
 
 
+def _add_robot_flags(parser: argparse.ArgumentParser) -> None:
+    """``--robot`` and, for ``--robot urdf``, the arm's file and frames (arm-simulation's flags of the same names)."""
+    parser.add_argument("--robot", default=None, help="the simulated robot (teleassist robots lists which runs which "
+                        "scenario; default: the scenario's)")
+    parser.add_argument("--urdf", default=None, metavar="PATH", help="--robot urdf: the arm's URDF file")
+    parser.add_argument("--tool-frame", default=None, metavar="NAME", help="--robot urdf: the tool's link or joint")
+    parser.add_argument("--base-frame", default=None, metavar="NAME", help="--robot urdf: the world's link")
+    parser.add_argument("--locked-joints", default="", metavar="A,B", help="--robot urdf: joints locked at zero")
+    parser.add_argument("--home", default=None, metavar="Q1,Q2,...", help="--robot urdf: home joint angles, in rad "
+                        "(write --home=-0.1,... for a leading minus)")
+
+
+def _robot(args: argparse.Namespace) -> tuple[str | None, UrdfSource | None]:
+    """The ``--robot`` flags as the stack takes them; raises ValueError naming the flag that is wrong."""
+    scenario_robot(args.scenario, args.robot)
+    urdf_flags = [f for f in ("urdf", "tool_frame", "base_frame", "home") if getattr(args, f) is not None]
+    urdf_flags += ["locked_joints"] if args.locked_joints else []
+    if args.robot != "urdf":
+        if urdf_flags:
+            raise ValueError(f"--{urdf_flags[0].replace('_', '-')} is for --robot urdf, not {args.robot}")
+        return args.robot, None
+    if args.urdf is None or args.tool_frame is None:
+        raise ValueError("--robot urdf needs --urdf PATH and --tool-frame NAME")
+    try:
+        home = None if args.home is None else tuple(float(v) for v in args.home.split(","))
+    except ValueError:
+        raise ValueError(f"--home must be joint angles Q1,Q2,... in rad, got {args.home!r}") from None
+    locked = tuple(j.strip() for j in args.locked_joints.split(",") if j.strip())
+    return "urdf", UrdfSource(str(Path(args.urdf).resolve()), args.tool_frame, args.base_frame, locked, home)
+
+
 def _up(args: argparse.Namespace) -> int:
     from services.launcher import (
         ProcessGroup,
@@ -61,6 +102,11 @@ def _up(args: argparse.Namespace) -> int:
     from teleassist.keys import Keys
     from teleassist.security import LAUNCHER
 
+    try:
+        robot, urdf = _robot(args)
+    except ValueError as exc:
+        logger.error("%s", exc)
+        return 2
     interrupt_on_sigterm()
     site = SITES[args.site]
     if args.site == "operator" and args.peer_router is None:
@@ -84,7 +130,7 @@ def _up(args: argparse.Namespace) -> int:
     ensure_credentials(security, Keys(args.namespace), [router_endpoint], **sites)
     api_url = args.api_url or f"http://127.0.0.1:{args.api_port}"
     settings = StackSettings(
-        scenario=args.scenario, namespace=args.namespace,
+        scenario=args.scenario, robot=robot, urdf=urdf, namespace=args.namespace,
         router_endpoint=router_endpoint, api_port=args.api_port,
         models_dir=args.models_dir, data_dir=args.data_dir, api_url=api_url,
         console=None if args.no_console else "web", web_port=args.web_port, security_dir=str(security.resolve()),
@@ -163,12 +209,14 @@ def _certs(args: argparse.Namespace) -> int:
 def _robots() -> int:
     from teleassist.robots.registry import REGISTRY
 
+    runs = {name: [s for s in SCENARIOS if s != "baxter-ndt" and name in scenario_robots(s)] for name in REGISTRY}
     for entry in REGISTRY.values():
         robot = None if entry.needs_urdf else entry.factory()
         dof = "--urdf PATH --tool-frame NAME" if robot is None else (
             f"{len(getattr(robot, 'joint_velocities', robot.tool_velocity)())} DOF, condition "
             f"{getattr(robot, 'jacobian_condition', lambda: 1.0)():.1f} at home")
-        sys.stdout.write(f"{entry.name:12} {entry.space:7} frames {','.join(entry.frames):12} {dof}\n")
+        sys.stdout.write(f"{entry.name:12} {entry.space:7} frames {','.join(entry.frames):12} scenarios "
+                         f"{','.join(runs[entry.name]):11} {dof}\n")
     return 0
 
 
@@ -196,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("robots", help="list the simulated robots (--robot of arm-simulation)")
     up = sub.add_parser("up", help="start every service locally until Ctrl-C")
     up.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
+    _add_robot_flags(up)
     up.add_argument("--namespace", default="default")
     up.add_argument("--router-port", type=int, default=7447)
     up.add_argument("--api-port", type=int, default=8000)
@@ -213,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="model-training's REST as the operator site reaches it (default http://127.0.0.1:API_PORT)")
     demo = sub.add_parser("demo", help="the end-to-end demonstration: record, train, assist, report")
     demo.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
+    _add_robot_flags(demo)
     demo.add_argument("--out", default=None, help=f"report folder (default {user_data_dir() / 'reports'}/<scenario>)")
     demo.add_argument("--n-demos", type=int, default=None,
                       help="demonstrations to record (default 6; 8 for the plug task, whose sockets vary more)")
@@ -242,9 +292,15 @@ def main(argv: list[str] | None = None) -> int:
     from services.demo.run import run_demo
     from services.launcher import interrupt_on_sigterm
 
+    try:
+        robot, urdf = _robot(args)
+    except ValueError as exc:
+        logger.error("%s", exc)
+        return 2
     interrupt_on_sigterm()  # a stopped demo stops its services too
-    out = Path(args.out) if args.out else user_data_dir() / "reports" / args.scenario
-    return run_demo(args.scenario, out, n_demos=args.n_demos, seed=args.seed)
+    name = args.scenario if robot is None else f"{args.scenario}-{robot}"
+    out = Path(args.out) if args.out else user_data_dir() / "reports" / name
+    return run_demo(args.scenario, out, n_demos=args.n_demos, seed=args.seed, robot=robot, urdf=urdf)
 
 
 if __name__ == "__main__":

@@ -11,11 +11,62 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 SCENARIOS = {
-    # scenario: (robot, default shipped model)
+    # scenario: (default robot, default shipped model); the model lives in the task frames, so it fits any robot
+    # that runs the scenario
     "planar-ndt": ("planar", "planar-ndt"),
-    "baxter-ndt": ("baxter", "baxter-ndt"),
+    "ndt": ("baxter", "baxter-ndt"),
+    "baxter-ndt": ("baxter", "baxter-ndt"),  # the first name of "ndt" on Baxter, kept
     "plug": ("baxter-plug", "plug"),
 }
+
+#: A scenario's name for what it does, the same on every robot (``baxter-ndt`` is ``ndt``).
+TASK_OF_SCENARIO = {"planar-ndt": "planar-ndt", "ndt": "ndt", "baxter-ndt": "ndt", "plug": "plug"}
+
+
+def scenario_robots(scenario: str) -> tuple[str, ...]:
+    """The registered robots that run ``scenario``: those with its default robot's space and task frames."""
+    from teleassist.robots.registry import REGISTRY
+
+    default = REGISTRY[SCENARIOS[scenario][0]]
+    return tuple(name for name, entry in REGISTRY.items()
+                 if (entry.space, entry.frames) == (default.space, default.frames))
+
+
+def scenario_robot(scenario: str, robot: str | None) -> str:
+    """The robot ``scenario`` runs on: ``robot``, checked against :func:`scenario_robots`, or its default."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; expected one of {sorted(SCENARIOS)}")
+    if robot is None:
+        return SCENARIOS[scenario][0]
+    if scenario == "baxter-ndt" and robot != "baxter":
+        raise ValueError(f"scenario 'baxter-ndt' is 'ndt' on Baxter: use --scenario ndt --robot {robot}")
+    from teleassist.robots.registry import robot_entry
+
+    robot_entry(robot)  # a name that is not registered: the error lists the names
+    robots = scenario_robots(scenario)
+    if robot not in robots:
+        raise ValueError(f"robot {robot!r} does not run scenario {scenario!r} (its task frames differ); robots that "
+                         f"do: {', '.join(robots)}")
+    return robot
+
+
+@dataclass(frozen=True)
+class UrdfSource:
+    """``--robot urdf``'s arm: arm-simulation steps it, the console draws its meshes from the same file."""
+
+    path: str
+    tool_frame: str
+    base_frame: str | None = None
+    locked_joints: tuple[str, ...] = ()
+    home: tuple[float, ...] | None = None  # in rad
+
+    def flags(self) -> list[str]:
+        """The services' ``--urdf ... --tool-frame ...`` flags."""
+        flags = ["--urdf", self.path, "--tool-frame", self.tool_frame]
+        flags += ["--base-frame", self.base_frame] if self.base_frame is not None else []
+        flags += ["--locked-joints", ",".join(self.locked_joints)] if self.locked_joints else []
+        flags += [f"--home={','.join(map(repr, self.home))}"] if self.home is not None else []  # may start with -
+        return flags
 
 MODULES = {
     "zenoh-router": "services.zenoh_router",
@@ -40,6 +91,8 @@ class StackSettings:
     """Where the services find each other and their files."""
 
     scenario: str = "planar-ndt"
+    robot: str | None = None  # arm-simulation's robot (scenario_robots); None: the scenario's default
+    urdf: UrdfSource | None = None  # the arm of robot "urdf"
     namespace: str = "default"
     router_endpoint: str = "tcp/127.0.0.1:7447"  # the router listens here; every service connects to it
     api_host: str = "127.0.0.1"
@@ -62,11 +115,14 @@ class StackSettings:
 
 def service_commands(settings: StackSettings) -> dict[str, list[str]]:
     """Service name -> argv after ``python -m <module>`` (see :data:`MODULES`), router first, for ``settings.site``."""
-    if settings.scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario {settings.scenario!r}; expected one of {sorted(SCENARIOS)}")
+    robot = scenario_robot(settings.scenario, settings.robot)
+    if (robot == "urdf") != (settings.urdf is not None):
+        raise ValueError("robot 'urdf' needs the arm's URDF (and only it takes one): give --urdf PATH --tool-frame "
+                         "NAME with --robot urdf")
+    robot_flags = ["--robot", robot, *(settings.urdf.flags() if settings.urdf is not None else [])]
     if settings.site not in SITES:
         raise ValueError(f"unknown site {settings.site!r}; expected one of {sorted(SITES)}")
-    robot, model = SCENARIOS[settings.scenario]
+    model = SCENARIOS[settings.scenario][1]
     base = ["--namespace", settings.namespace, "--mode", "client", "--connect", settings.router_endpoint,
             "--no-multicast-scouting"]
     commons = {name: [*base, *_security_flags(settings, name)] for name in MODULES}
@@ -85,7 +141,7 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
         router += ["--config", router_config]
     commands = {
         "zenoh-router": router,
-        "arm-simulation": [*common, "--robot", robot, "--seed", str(settings.seed)],
+        "arm-simulation": [*common, *robot_flags, "--seed", str(settings.seed)],
         "assistance-fusion": [*commons["assistance-fusion"], "--api-url", api_url],
         "model-training": training,
     }
@@ -93,6 +149,8 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
     if settings.console == "web":
         commands["operator-console"] = [*console, "--web", "--web-host", settings.web_host,
                                         "--web-port", str(settings.web_port), "--api-url", api_url]
+        # a named robot is drawn as such (a URDF from its file); otherwise the view picks it from the arm's state
+        commands["operator-console"] += robot_flags if settings.robot is not None else []
     elif settings.console is not None:
         commands["operator-console"] = [*console, "--script", settings.console, "--repeat"]
     if settings.ros2:

@@ -13,7 +13,8 @@ returns the metrics and a short summary. The figures follow the paper:
 
 - planar (``planar-ndt``, Section IV): ``fig2_demonstrations.png``, ``fig2_model.png``, ``fig2_assisted_run.png``
   (Fig. 2 left, middle, right) and ``fig3_state.png`` (Fig. 3);
-- pose (``baxter-ndt``, Section V): ``fig4_training_data.png`` (Fig. 4(b)), ``fig4_model.png`` (Fig. 4(c), (d)),
+- pose (``ndt`` on any arm, ``baxter-ndt`` its first name on Baxter; Section V): ``fig4_training_data.png``
+  (Fig. 4(b)), ``fig4_model.png`` (Fig. 4(c), (d)),
   ``fig5_orientation.png`` and ``fig5_position.png`` (Fig. 5).
 
 Figures are drawn with matplotlib's Agg canvas on :class:`matplotlib.figure.Figure` objects (no pyplot, no global
@@ -69,7 +70,7 @@ logger = logging.getLogger("teleassist.demo.report")
 
 Array = NDArray[np.float64]
 
-SCENARIOS: dict[str, StateSpace] = {"planar-ndt": PLANAR, "baxter-ndt": POSE}
+SCENARIOS: dict[str, StateSpace] = {"planar-ndt": PLANAR, "ndt": POSE, "baxter-ndt": POSE}
 FIGURES: dict[str, tuple[str, ...]] = {
     "planar": ("fig2_demonstrations.png", "fig2_model.png", "fig2_assisted_run.png", "fig3_state.png"),
     "pose": ("fig4_training_data.png", "fig4_model.png", "fig5_orientation.png", "fig5_position.png"),
@@ -223,19 +224,22 @@ def _load_model(path: Path) -> TaskModel:
 
 
 # ---- the report ---------------------------------------------------------------------------------------------------
-def build_report(out_dir: Path, scenario: str) -> tuple[dict, str]:
+def build_report(out_dir: Path, scenario: str, robot: str | None = None) -> tuple[dict, str]:
     """Compute the metrics of a demo's output folder, write ``metrics.json`` and the figures into it.
 
     Parameters
     ----------
     out_dir : Path
         The folder written by ``teleassist demo --out``.
-    scenario : {"planar-ndt", "baxter-ndt"}
+    scenario : {"planar-ndt", "ndt", "baxter-ndt"}
+    robot : str, optional
+        The robot the runs were made on (``metrics.json``'s ``robot``; None: not said).
 
     Returns
     -------
     metrics : dict
-        What ``metrics.json`` holds: ``scenario``, ``space``, ``n_demonstrations``, ``n_demonstration_samples``,
+        What ``metrics.json`` holds: ``scenario``, ``robot``, ``space``, ``n_demonstrations``,
+        ``n_demonstration_samples``,
         ``model`` (id, version, sha256, n_components, frames, parts, weights, training metadata), ``unassisted``
         and ``assisted`` (each: the NDT metrics of :mod:`teleassist.metrics` with their ``near`` and ``far``
         parts, ``tracking`` (the error to the fused reference), ``n_states``, ``n_commands``, ``n_references``,
@@ -289,6 +293,7 @@ def build_report(out_dir: Path, scenario: str) -> tuple[dict, str]:
         _fig5_position(runs, out_dir / figures[3])
     doc = {
         "scenario": scenario,
+        "robot": robot,
         "space": space.name,
         "n_demonstrations": len(demos),
         "n_demonstration_samples": int(sum(d.n_samples for d in demos)),
@@ -344,7 +349,8 @@ def _summary(doc: dict, out_dir: Path) -> str:
     target = "pointing at the line" if doc["space"] == "planar" else "45 deg to the surface"
     deg = 180.0 / math.pi
     lines = [
-        f"teleassist demo report: {doc['scenario']} ({doc['space']}), {doc['n_demonstrations']} demonstrations "
+        f"teleassist demo report: {doc['scenario']} ({doc['space']}{', ' + doc['robot'] if doc['robot'] else ''}), "
+        f"{doc['n_demonstrations']} demonstrations "
         f"({doc['n_demonstration_samples']} samples)",
         f"model {m['model_id']} v{m['version']} ({m['sha256'][:12]}): K={m['n_components']}, frame "
         f"{', '.join(m['frame_names'])}, {'+'.join(m['input_parts'])} -> {'+'.join(m['output_parts'])}",

@@ -21,7 +21,14 @@ import numpy as np
 import zenoh
 
 from services.launcher import ProcessGroup, wait_ready
-from services.stack import MODULES, SCENARIOS, StackSettings, service_commands
+from services.stack import (
+    MODULES,
+    TASK_OF_SCENARIO,
+    StackSettings,
+    UrdfSource,
+    scenario_robot,
+    service_commands,
+)
 from services.zenoh_router.credentials import client_options, ensure_credentials
 from teleassist.keys import Keys
 from teleassist.messages import (
@@ -75,9 +82,10 @@ class Task:
 #: Arm states and references recorded per second during a run (both come at 1 kHz).
 RECORD_RATE_HZ = 250.0
 
+#: The task of each scenario (:data:`services.stack.TASK_OF_SCENARIO`), the same on every robot that runs it.
 TASK = {
     "planar-ndt": Task("planar", ("surface",), ("position",), ("angle",), "expert", "paper"),
-    "baxter-ndt": Task("pose", ("surface",), ("position",), ("orientation",), "expert", "paper"),
+    "ndt": Task("pose", ("surface",), ("position",), ("orientation",), "expert", "paper"),
     # The plug task's operator is stiffer in position (2 cm standard deviation) than the NDT default (10 cm):
     # demonstrations track the expert closely, and the fixture takes over where it is tighter than that.
     "plug": Task("pose", ("base", "socket"), ("position",), ("position", "orientation"), "plug-expert",
@@ -175,26 +183,32 @@ class StreamRecorder:
 class Demo:
     """The running stack and the client side of the demo."""
 
-    def __init__(self, scenario: str, out: Path, n_demos: int, seed: int) -> None:
+    def __init__(self, scenario: str, out: Path, n_demos: int, seed: int, robot: str | None = None,
+                 urdf: UrdfSource | None = None) -> None:
         self.scenario = scenario
+        self.task_name = TASK_OF_SCENARIO[scenario]
+        self.robot_name = scenario_robot(scenario, robot)
         self.out = out
         self.work = out / "work"
         self.n_demos = n_demos
         self.rng = np.random.default_rng(seed)
         self.seed = seed
-        self.task = TASK[scenario]
+        self.task = TASK[self.task_name]
         self.space = self.task.space
         self.token = secrets.token_urlsafe(24)
         api_port = free_port()
         self.settings = StackSettings(
-            scenario=scenario, router_endpoint=f"tcp/127.0.0.1:{free_port()}", api_port=api_port,
+            scenario=scenario, robot=robot, urdf=urdf, router_endpoint=f"tcp/127.0.0.1:{free_port()}",
+            api_port=api_port,
             models_dir=str(self.work / "models"), data_dir=str(self.work / "demonstrations"),
             default_model=False, console=None, seed=seed, security_dir=str((self.work / "security").resolve()),
         )
         self.api = f"http://127.0.0.1:{api_port}"
         self.keys = Keys(self.settings.namespace)
         self.training = TrainingClient(self.api, self.token, self.settings.namespace, timeout_s=60.0)
-        self.robot = make_robot(SCENARIOS[scenario][0])  # only to draw reachable surface poses
+        kwargs = {} if urdf is None else {"path": urdf.path, "tool_frame": urdf.tool_frame, "base_frame":
+                                          urdf.base_frame, "locked_joints": urdf.locked_joints, "home": urdf.home}
+        self.robot = make_robot(self.robot_name, **kwargs)  # only to draw reachable surface poses
 
     # ---- stages ---------------------------------------------------------------------------------------------
     def run(self) -> int:
@@ -228,12 +242,12 @@ class Demo:
         from services.demo.plug_report import build_plug_report
         from services.demo.report import build_report
 
-        metrics, summary = self._stage("write the report", lambda: build_plug_report(self.out) if self.scenario
-                                       == "plug" else build_report(self.out, self.scenario))
+        metrics, summary = self._stage("write the report", lambda: build_plug_report(self.out) if self.task_name
+                                       == "plug" else build_report(self.out, self.scenario, self.robot_name))
         (self.out / "summary.txt").write_text(summary + "\n")
         logger.info("report in %s\n%s", self.out, summary)
         comparison = metrics["comparison"]
-        verdicts = ("assistance_helps_final", "approach_free") if self.scenario == "plug" else (
+        verdicts = ("assistance_helps_final", "approach_free") if self.task_name == "plug" else (
             "assistance_helps_near", "operator_followed_far")
         if not all(comparison[v] for v in verdicts):
             logger.error("the assisted run did not behave as learned (see %s/metrics.json): %s", self.out, comparison)
@@ -355,15 +369,22 @@ class Demo:
         self.recorder.save(self.out / "runs" / f"{name}.npz", self.space, surface, self.task.transition_s)
 
 
-def run_demo(scenario: str, out: Path, *, n_demos: int | None = None, seed: int = 0) -> int:
-    """Run the demo (``n_demos`` by default the task's :attr:`Task.n_demos`); 0 on success, 1 with the reason
-    logged if a stage failed."""
-    if scenario not in TASK:
-        logger.error("unknown scenario %r; expected one of %s", scenario, sorted(TASK))
-        return 2
-    n_demos = TASK[scenario].n_demos if n_demos is None else n_demos
+def run_demo(scenario: str, out: Path, *, n_demos: int | None = None, seed: int = 0, robot: str | None = None,
+             urdf: UrdfSource | None = None) -> int:
+    """Run the demo of ``scenario`` on ``robot`` (None: the scenario's; ``"urdf"`` takes ``urdf``), ``n_demos`` by
+    default the task's :attr:`Task.n_demos`; 0 on success, 2 for a scenario the robot does not run, 1 with the
+    reason logged if a stage failed."""
     try:
-        return Demo(scenario, out, n_demos, seed).run()
+        if (robot == "urdf") != (urdf is not None):
+            raise ValueError("--robot urdf needs --urdf PATH and --tool-frame NAME (and only it takes them)")
+        scenario_robot(scenario, robot)
+        n_demos = TASK[TASK_OF_SCENARIO[scenario]].n_demos if n_demos is None else n_demos
+        demo = Demo(scenario, out, n_demos, seed, robot, urdf)  # builds the robot: a URDF that does not load
+    except ValueError as exc:
+        logger.error("%s", exc)
+        return 2
+    try:
+        return demo.run()
     except (RuntimeError, TimeoutError) as exc:  # DemoError, TrainingApiError, the launcher's readiness errors
         logger.error("demo failed: %s", exc)
         return 1

@@ -185,6 +185,14 @@ def test_pose_numbers_match_the_script(reports):
     assert "probe axis to the surface normal" in summary and "(target 45 deg)" in summary
 
 
+def test_the_ndt_report_names_the_robot_it_ran_on(reports, tmp_path):
+    metrics, summary = build_report(make_demo_dir(tmp_path, "ndt"), "ndt", "panda")
+    assert (metrics["scenario"], metrics["robot"], metrics["space"]) == ("ndt", "panda", "pose")
+    assert summary.splitlines()[0].startswith("teleassist demo report: ndt (pose, panda), 4 demonstrations")
+    baxter = reports["baxter-ndt"][1]  # the same task under its first name: the same numbers
+    assert baxter["robot"] is None and metrics["comparison"] == baxter["comparison"]
+
+
 def test_load_run_round_trip(tmp_path):
     arrays = planar_run(True)
     np.savez(tmp_path / "run.npz", **arrays)
@@ -229,7 +237,8 @@ def test_load_run_refuses_a_missing_or_unreadable_file(tmp_path):
 
 
 def test_build_report_refuses_bad_folders(tmp_path):
-    with pytest.raises(ReportInputError, match=r"scenario: 'mars-ndt' is not one of \['planar-ndt', 'baxter-ndt'\]"):
+    with pytest.raises(ReportInputError,
+                       match=r"scenario: 'mars-ndt' is not one of \['planar-ndt', 'ndt', 'baxter-ndt'\]"):
         build_report(tmp_path, "mars-ndt")
     with pytest.raises(ReportInputError, match=r"no demonstrations \(\*\.json\)"):
         build_report(tmp_path, "planar-ndt")
