@@ -131,14 +131,16 @@ class PoseScene:
     """The pose-space task: the arm's meshes (when available), frames, probe, command and reference.
 
     ``meshes`` names the robot whose meshes are loaded (its registry entry draws ``"baxter"`` or ``"urdf"``);
-    None: frames and probes only.
+    None: frames and probes only. ``robot_kwargs`` go to its factory (``"urdf"``: the file and frames of
+    :meth:`~teleassist.robots.urdf_arm.UrdfArm.from_urdf`).
     """
 
     kind = "pose"
     probe_length = 0.10  # in m, the probe body behind its tip along -z
 
-    def __init__(self, server: viser.ViserServer, meshes: str | None) -> None:
+    def __init__(self, server: viser.ViserServer, meshes: str | None, robot_kwargs: dict | None = None) -> None:
         self.server = server
+        self._robot_kwargs = dict(robot_kwargs or {})
         scene = server.scene
         server.initial_camera.position = (1.6, -1.15, 0.5)
         server.initial_camera.look_at = (0.5, -0.05, -0.05)
@@ -199,7 +201,7 @@ class PoseScene:
                 baxter = build_baxter_model()
                 model, path, index = baxter.full_model, baxter_urdf_path(), baxter.full_index
             else:
-                arm = REGISTRY[name].factory()
+                arm = REGISTRY[name].factory(**self._robot_kwargs)
                 model, path, index = arm.model, arm.urdf_path, slice(None)
             visual = urdf_visual_model(model, path)
             viz = ViserVisualizer(model, pin.GeometryModel(), visual)
@@ -342,15 +344,21 @@ class SceneUpdater:
         ``view() -> SceneView`` (:meth:`Teleop.scene_view`).
     robot : {"auto"} or a name of :data:`ROBOTS`, default="auto"
         ``auto`` picks the scene from the first arm state (Baxter's meshes when it carries 14 joints); a robot's
-        name builds the scene its registry entry draws at once (loading its meshes at start-up; ``urdf``, whose
-        file the console does not know, draws frames and probes only).
+        name builds the scene its registry entry draws at once (loading its meshes at start-up; ``urdf`` from
+        ``urdf_arm``'s file).
     rate_hz : float, default=30.0
+    urdf_arm : dict, optional
+        ``robot="urdf"``: the arm as ``make_robot("urdf", **urdf_arm)`` builds it (``path``, ``tool_frame`` and
+        the optional ``base_frame``, ``locked_joints``, ``home``), the same as arm-simulation's.
     """
 
     def __init__(self, server: viser.ViserServer, view: Callable[[], SceneView], robot: str = "auto",
-                 rate_hz: float = 30.0) -> None:
+                 rate_hz: float = 30.0, urdf_arm: dict | None = None) -> None:
         if robot not in ROBOTS:
             raise ValueError(f"robot must be one of {ROBOTS}, got {robot!r}")
+        if (urdf_arm is not None) != (robot != "auto" and REGISTRY[robot].needs_urdf):
+            raise ValueError(f"urdf_arm (the arm's file and frames) is for robot 'urdf' and needed by it, got robot "
+                             f"{robot!r} and urdf_arm={urdf_arm!r}")
         self.server = server
         self.view = view
         self.robot = robot
@@ -362,7 +370,7 @@ class SceneUpdater:
         if drawing == "planar":
             self._scene = PlanarScene(server)
         elif drawing is not None:
-            self._scene = PoseScene(server, meshes=None if REGISTRY[robot].needs_urdf else robot)
+            self._scene = PoseScene(server, meshes=robot, robot_kwargs=urdf_arm)
 
     def status(self) -> dict:
         with self._lock:

@@ -732,7 +732,8 @@ def run_web(config: Any, stop: threading.Event) -> int:
                     input_timeout_s=config.input_timeout_s, record_rate_hz=config.record_rate_hz, frame=config.frame)
     client = TrainingClient(config.upload_url, config.api_token, config.namespace) if config.upload_url else None
     viser_server = _start_viser()
-    updater = SceneUpdater(viser_server, teleop.scene_view, robot=config.robot, rate_hz=20.0)
+    updater = SceneUpdater(viser_server, teleop.scene_view, robot=config.robot, rate_hz=20.0,
+                           urdf_arm=config.urdf_arm)
     teleop.viewer_status = updater.status
     options = WebOptions(viser_port=viser_server.get_port(), sign_in_token=config.api_token.strip(),
                          allowed_hosts=allowed_hosts_for(config.web_host), frame=config.frame)

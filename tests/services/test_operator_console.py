@@ -256,6 +256,8 @@ def test_no_arm_state_is_exit_code_2(zenoh_hub, run_console, caplog):
     (["--linear-speed", "-1"], "argument --linear-speed: Input should be greater than or equal to 0"),  # magnitude
     (["--input-timeout-s", "0"], "argument --input-timeout-s: Input should be greater than 0"),  # never engages
     (["--script", "dance"], "argument --script: invalid choice: 'dance'"),  # no such script
+    (["--web", "--robot", "urdf"], "--robot urdf needs --urdf PATH and --tool-frame NAME"),  # which file?
+    (["--web", "--robot", "panda", "--urdf", "a.urdf"], "are for --robot urdf, not panda"),  # a file for a built-in
 ])
 def test_command_line_errors(argv, match, capsys):
     with pytest.raises(SystemExit, match="2"):
@@ -635,3 +637,91 @@ def test_web_app_refuses_other_sites_hosts_and_bodies():
         assert teleop.inputs.effective()[1] == hello["client"]
     poll_until(lambda: teleop.inputs.latest(hello["client"]) is None, WAIT_S, "the closed page's input to be dropped")
     assert teleop.inputs.effective() == (None, None)
+
+
+_ARM_URDF = """<?xml version="1.0"?>
+<robot name="three_link">
+  <material name="grey"><color rgba="0.5 0.5 0.5 1"/></material>
+  <link name="base">
+    <inertial><mass value="2"/><inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial>
+    <visual><origin xyz="0 0 0.05"/><geometry><box size="0.2 0.2 0.1"/></geometry><material name="grey"/></visual>
+  </link>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="upper"/><origin xyz="0 0 0.1"/>
+    <axis xyz="0 0 1"/><limit lower="-2" upper="2" effort="50" velocity="2"/></joint>
+  <link name="upper">
+    <inertial><origin xyz="0 0 0.15"/><mass value="1"/>
+      <inertia ixx="0.01" iyy="0.01" izz="0.001" ixy="0" ixz="0" iyz="0"/></inertial>
+    <visual><origin xyz="0 0 0.15"/><geometry><cylinder radius="0.04" length="0.3"/></geometry></visual>
+  </link>
+  <joint name="j2" type="revolute"><parent link="upper"/><child link="fore"/><origin xyz="0 0 0.3"/>
+    <axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="50" velocity="2"/></joint>
+  <link name="fore">
+    <inertial><origin xyz="0 0 0.1"/><mass value="0.5"/>
+      <inertia ixx="0.005" iyy="0.005" izz="0.001" ixy="0" ixz="0" iyz="0"/></inertial>
+    <visual><origin xyz="0 0 0.1"/><geometry><mesh filename="meshes/fore.stl" scale="0.5 0.5 0.5"/></geometry>
+    </visual>
+  </link>
+  <joint name="j3" type="revolute"><parent link="fore"/><child link="hand"/><origin xyz="0 0 0.25"/>
+    <axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="20" velocity="2"/></joint>
+  <link name="hand">
+    <inertial><mass value="0.2"/><inertia ixx="0.001" iyy="0.001" izz="0.001" ixy="0" ixz="0" iyz="0"/></inertial>
+    <visual><geometry><sphere radius="0.03"/></geometry></visual>
+  </link>
+  <joint name="tool_joint" type="fixed"><parent link="hand"/><child link="tool"/><origin xyz="0 0 0.1"/></joint>
+  <link name="tool"/>
+</robot>
+"""
+
+
+def test_the_3d_view_draws_a_urdf_from_its_path_with_the_frames_and_the_tool(tmp_path, free_port):
+    """`--robot urdf --urdf PATH`: the arm's own file, a relative mesh beside it, drawn where its kinematics put it."""
+    pytest.importorskip("pinocchio")
+    import viser
+
+    from services.operator_console.scene import SceneUpdater
+    from services.operator_console.teleop import SceneView
+    from teleassist.robots import make_robot
+    from teleassist.robots.urdf_arm import builtin_urdf_path
+
+    (tmp_path / "meshes").mkdir()
+    panda = Path(builtin_urdf_path("panda")).parents[1]
+    (tmp_path / "meshes" / "fore.stl").write_bytes((panda / "meshes" / "collision" / "link1.stl").read_bytes())
+    (tmp_path / "arm.urdf").write_text(_ARM_URDF)
+    urdf_arm = {"path": str(tmp_path / "arm.urdf"), "tool_frame": "tool"}
+    arm = make_robot("urdf", **urdf_arm)
+    q = np.array([0.3, 0.5, -0.4])
+    arm.set_state(q)
+    surface = np.array([0.3, 0.1, 0.2, 1.0, 0.0, 0.0, 0.0])
+    view = SceneView("pose", arm.tool_pose(), q, {"surface": surface}, None, False, None)
+    server = viser.ViserServer(host="127.0.0.1", port=free_port, verbose=False)
+    updater = SceneUpdater(server, lambda: view, robot="urdf", urdf_arm=urdf_arm)
+    stop = threading.Event()
+    thread = threading.Thread(target=updater.run, args=(stop,))
+    thread.start()
+    try:
+        poll_until(lambda: updater.status()["meshes"] != "loading", 60.0, "the arm's meshes loaded")
+        poll_until(lambda: updater._scene._q_shown is not None, 5.0, "the arm drawn at its joints")
+    finally:
+        stop.set()
+        thread.join(5.0)
+        server.stop()
+    assert updater.status() == {"scene": "urdf", "meshes": "ready", "clients": 0} and updater.errors == 0
+    nodes = updater._scene._viz.frames
+    assert sorted(n.rsplit("/", 1)[-1] for n in nodes if "/visual/" in n) == ["base_0", "fore_0", "hand_0", "upper_0"]
+    # the forearm's mesh, by hand: j2 at (0, 0, 0.4), the visual 0.1 m along the forearm turned by q2 about y, then q1
+    # about z
+    c1, s1 = math.cos(q[0]), math.sin(q[0])
+    expected = np.array([0.1 * math.sin(q[1]) * c1, 0.1 * math.sin(q[1]) * s1, 0.4 + 0.1 * math.cos(q[1])])
+    fore = next(h for n, h in nodes.items() if n.endswith("/visual/fore_0"))
+    np.testing.assert_allclose(fore.position, expected, atol=1e-9)
+    # the tool and the task frame where the messages put them
+    np.testing.assert_allclose(updater._scene.probes["arm"].position, arm.tool_pose()[:3], atol=2e-4)
+    np.testing.assert_allclose(updater._scene.frames["surface"].position, surface[:3], atol=2e-4)
+    assert updater._scene.frames["surface"].visible and updater._scene.probes["arm"].visible
+
+
+def test_the_urdf_flags_reach_the_3d_view():
+    config = parse(["--web", "--robot", "urdf", "--urdf", "arm.urdf", "--tool-frame", "tool", "--locked-joints",
+                    "f1,f2", "--home=-0.1,0.2"])
+    assert config.urdf_arm == {"path": "arm.urdf", "tool_frame": "tool", "base_frame": None,
+                               "locked_joints": ("f1", "f2"), "home": (-0.1, 0.2)}
