@@ -44,7 +44,8 @@ def test_a_urdf_reaches_the_arm_and_the_console_with_its_frames(tmp_path):
     (StackSettings(scenario="baxter-ndt", robot="panda"),  # the old name is Baxter's
      r"scenario 'baxter-ndt' is 'ndt' on Baxter: use --scenario ndt --robot panda"),
     (StackSettings(scenario="ndt", robot="urdf"), r"robot 'urdf' needs the arm's URDF"),  # which file?
-    (StackSettings(scenario="ndt", robot="mars"), r"unknown robot 'mars': expected one of 'planar', 'baxter'"),  # not registered
+    (StackSettings(scenario="ndt", robot="mars"),  # not registered
+     r"unknown robot 'mars': expected one of 'planar', 'baxter'"),
     (StackSettings(scenario="wipe"), r"unknown scenario 'wipe'"),
 ])
 def test_service_commands_refuse_a_robot_that_does_not_run_the_scenario(settings, match):
