@@ -60,6 +60,11 @@ class UrdfSource:
     locked_joints: tuple[str, ...] = ()
     home: tuple[float, ...] | None = None  # in rad
 
+    def kwargs(self) -> dict:
+        """The same as ``make_robot("urdf", **kwargs)`` takes it."""
+        return {"path": self.path, "tool_frame": self.tool_frame, "base_frame": self.base_frame,
+                "locked_joints": self.locked_joints, "home": self.home}
+
     def flags(self) -> list[str]:
         """The services' ``--urdf ... --tool-frame ...`` flags."""
         flags = ["--urdf", self.path, "--tool-frame", self.tool_frame]

@@ -206,9 +206,8 @@ class Demo:
         self.api = f"http://127.0.0.1:{api_port}"
         self.keys = Keys(self.settings.namespace)
         self.training = TrainingClient(self.api, self.token, self.settings.namespace, timeout_s=60.0)
-        kwargs = {} if urdf is None else {"path": urdf.path, "tool_frame": urdf.tool_frame, "base_frame":
-                                          urdf.base_frame, "locked_joints": urdf.locked_joints, "home": urdf.home}
-        self.robot = make_robot(self.robot_name, **kwargs)  # only to draw reachable surface poses
+        # only to draw reachable surface poses
+        self.robot = make_robot(self.robot_name, **(urdf.kwargs() if urdf is not None else {}))
 
     # ---- stages ---------------------------------------------------------------------------------------------
     def run(self) -> int:

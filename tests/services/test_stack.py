@@ -33,7 +33,7 @@ def test_a_urdf_reaches_the_arm_and_the_console_with_its_frames(tmp_path):
     arm, console = parse_arm(commands["arm-simulation"]), parse_console(commands["operator-console"])
     assert (arm.robot, arm.urdf, arm.tool_frame, arm.base_frame, arm.locked_joints, arm.home) == (
         "urdf", urdf.path, "tool0", "base_link", ("finger_1", "finger_2"), (-0.5, 1.0, 0.25))
-    assert console.robot == "urdf" and console.urdf_arm == {
+    assert console.robot == "urdf" and console.urdf_arm == urdf.kwargs() == {
         "path": urdf.path, "tool_frame": "tool0", "base_frame": "base_link", "locked_joints": ("finger_1", "finger_2"),
         "home": (-0.5, 1.0, 0.25)}
 
