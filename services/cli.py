@@ -77,7 +77,8 @@ def _robot(args: argparse.Namespace) -> tuple[str | None, UrdfSource | None]:
     urdf_flags += ["locked_joints"] if args.locked_joints else []
     if args.robot != "urdf":
         if urdf_flags:
-            raise ValueError(f"--{urdf_flags[0].replace('_', '-')} is for --robot urdf, not {args.robot}")
+            raise ValueError(f"--{urdf_flags[0].replace('_', '-')} is for --robot urdf, not "
+                             f"{args.robot or SCENARIOS[args.scenario][0]}")
         return args.robot, None
     if args.urdf is None or args.tool_frame is None:
         raise ValueError("--robot urdf needs --urdf PATH and --tool-frame NAME")

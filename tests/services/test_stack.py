@@ -57,6 +57,7 @@ def test_service_commands_refuse_a_robot_that_does_not_run_the_scenario(settings
     (["--scenario", "plug", "--robot", "ur5"], "robot 'ur5' does not run scenario 'plug'"),  # no socket frame
     (["--scenario", "ndt", "--robot", "urdf"], "--robot urdf needs --urdf PATH and --tool-frame NAME"),  # no file
     (["--scenario", "ndt", "--robot", "panda", "--urdf", "a.urdf"], "--urdf is for --robot urdf, not panda"),
+    (["--scenario", "ndt", "--tool-frame", "t"], "--tool-frame is for --robot urdf, not baxter"),  # the default
     (["--scenario", "ndt", "--robot", "urdf", "--urdf", "a.urdf", "--tool-frame", "t", "--home", "x"],
      "--home must be joint angles Q1,Q2,... in rad, got 'x'"),  # not numbers
 ])
