@@ -87,9 +87,10 @@ def test_the_surface_is_where_the_panda_reaches_and_so_is_the_probe(report: Path
 def test_the_probe_meets_the_surface_at_45_degrees_only_with_assistance(report: Path) -> None:
     metrics = json.loads((report / "metrics.json").read_text())
     unassisted, assisted = metrics["unassisted"]["near"], metrics["assisted"]["near"]
-    # 4 demonstrations recorded on a loaded machine (load average ~15 on 2 cores: the arm's loop falls behind, a
-    # demonstration may miss part of its scan) teach the 45 degrees to within a few degrees; a run alone in its
-    # process reaches 45.0 on these surfaces
+    # The fused orientation is the product of the model's (45 degrees) and the operator's (pointing down): with the
+    # model's authority about the tilt axis near the surface at about 0.87 (4 demonstrations, their near
+    # orientations within +-2 degrees), the probe meets the surface at about 0.87 * 45 = 39 degrees (Baxter's
+    # demonstrations are tighter: over 40)
     assert unassisted["angle_error_rms_deg"] > 30  # the operator keeps the probe pointing straight down
     assert assisted["angle_error_rms_deg"] < min(10.0, 0.3 * unassisted["angle_error_rms_deg"])
     assert 35 < assisted["probe_normal_angle_mean_deg"] < 50
