@@ -107,9 +107,12 @@ def test_the_compiled_task_acceleration_matches_its_numpy_reference(arms, name, 
     K, D = A @ A.T, np.diag(rng.uniform(1.0, 40.0, 6))
     q_delta = pin.difference(model, q, arm.q_home)
     qdd = np.empty(model.nv)
-    condition = _task_acceleration(J, minv, placement.homogeneous, target, J @ v, K, D, q_delta, v, 25.0, 10.0,
-                                   0.01, np.empty((6, 6)), np.empty((6, model.nv)), np.empty((2, 6, 6)),
-                                   np.empty((3, 6)), qdd)
+    gains = np.ones(model.nv)
+    tool_velocity = np.empty(6)
+    condition = _task_acceleration(J, minv, placement.homogeneous, target, v, K, D, arm.q_home, q, False, q_delta,
+                                   25.0 * gains, 10.0 * gains, 0.01, np.empty((6, 6)), np.empty((6, model.nv)),
+                                   np.empty((2, 6, 6)), np.empty((4, 6)), tool_velocity, np.empty(model.nv), qdd)
+    np.testing.assert_allclose(tool_velocity, J @ v, rtol=1e-12, atol=1e-12)
     error = np.r_[target[:3] - placement.translation, pin.log3(target_rotation @ placement.rotation.T)]
     accel = impedance_acceleration(error, J @ v, K, D, out=np.empty(6))
     posture = 25.0 * q_delta - 10.0 * v

@@ -17,10 +17,9 @@ from numba import njit
 
 from teleassist import _rotation_kernels as _rot
 from teleassist.robots import MODES, FrameTargetResult, StepReport
-from teleassist.robots.baxter import _apply_velocity_impulse, _scale_into_limits
 from teleassist.robots.impedance import critically_damped_gains
 
-__all__ = ["ARMS", "ArmSpec", "UrdfArm", "builtin_urdf_path"]
+__all__ = ["ARMS", "ArmSpec", "UrdfArm", "builtin_urdf_path", "load_model"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,9 +114,16 @@ class UrdfArm:
     singular_condition : float, default=40.0
         Tool Jacobian condition number above which a tick reports ``near_singular``.
     ik_damping : float, default=0.02
-        Damping of the inverse kinematics of :meth:`place_tool` (m and rad).
+        Damping of the damped least-squares inverse kinematics (m and rad).
+    ik_max_iter : int, default=300
+        Iteration budget of the inverse kinematics.
+    ik_position_tolerance, ik_orientation_tolerance : float, default=1e-4 and 1e-3
+        Its convergence thresholds, in m and rad.
     urdf_path : str, optional
         The URDF ``model`` was read from (:meth:`from_urdf` sets it; the console draws its meshes).
+    tool_joints : array-like of int, optional
+        Velocity indices of the joints that move the tool (all by default); the others only follow the posture
+        law, and the report's limit flags are the tool joints' (Baxter: the right arm's).
     """
 
     space = "pose"
@@ -136,9 +142,14 @@ class UrdfArm:
         null_damping: float = 10.0,
         singular_condition: float = 40.0,
         ik_damping: float = 0.02,
+        ik_max_iter: int = 300,
+        ik_position_tolerance: float = 1e-4,
+        ik_orientation_tolerance: float = 1e-3,
         urdf_path: str | None = None,
+        tool_joints: np.ndarray | None = None,
     ) -> None:
         self.model = model
+        self._pin_model = model
         self.urdf_path = urdf_path
         self.tool_frame = tool_frame
         self.inertia_damping = inertia_damping
@@ -147,16 +158,21 @@ class UrdfArm:
         self.null_damping = null_damping
         self.singular_condition = singular_condition
         self.ik_damping = ik_damping
-        for name in ("inertia_damping", "hold_frequency", "singular_condition", "ik_damping"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        self.ik_max_iter = ik_max_iter
+        self.ik_position_tolerance = ik_position_tolerance
+        self.ik_orientation_tolerance = ik_orientation_tolerance
+        for name in ("inertia_damping", "hold_frequency", "singular_condition", "ik_damping",
+                     "ik_position_tolerance", "ik_orientation_tolerance"):
+            _check(name, getattr(self, name), 0.0, strict=True)
         for name in ("null_stiffness", "null_damping"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
+            _check(name, getattr(self, name), 0.0, strict=False)
+        if not (isinstance(ik_max_iter, int) and ik_max_iter >= 1):
+            raise ValueError(f"ik_max_iter must be a positive integer, got {ik_max_iter!r}")
         self.tool_frame_id = _frame_id(model, tool_frame, "tool")
         nv = model.nv
+        self._tool_v = np.arange(nv) if tool_joints is None else np.asarray(tool_joints, dtype=int)
+        self._reported = np.zeros(nv, dtype=bool)
+        self._reported[self._tool_v] = True
         # Bounded joints (one coordinate, finite limits): the plant stops them there. Continuous joints (cos, sin)
         # and the unbounded ones turn freely.
         bounded = [(model.joints[j].idx_q, model.joints[j].idx_v) for j in range(1, model.njoints)
@@ -180,15 +196,20 @@ class UrdfArm:
         if np.any(self.q_home[self._bounded_q] < self.lower) or np.any(self.q_home[self._bounded_q] > self.upper):
             raise ValueError(f"home {angles.tolist()} is outside the joint limits {self.lower} .. {self.upper}")
         self._linear = nv == model.nq  # q + dt v is the integration (no continuous joint)
-        self._data = model.createData()  # controller and kinematics
         # The plant's viscous damping is implicit (semi-implicit Euler with damping explicit is unstable once
-        # dt B > 2 M_ii, as on light wrists): (M + dt B) (v' - v) / dt = tau - h - B v, i.e. ABA on a copy of the
-        # model whose armature holds dt B; the controller inverts the same dynamics (docs/design/urdf-arm.md).
+        # dt B > 2 M_ii, as on light wrists): (M + dt B) (v' - v) / dt = tau - h - B v, i.e. the dynamics of a
+        # copy of the model whose armature holds dt B; the controller inverts the same dynamics
+        # (docs/design/urdf-arm.md).
         self._plant_model = model.copy()
         self._plant_dt = 0.0
-        self._plant_data = self._plant_model.createData()  # forward dynamics
-        self._ik_data = model.createData()
+        self._data = self._plant_model.createData()  # controller, plant and kinematics
+        self._ik_data = model.createData()  # inverse kinematics, energies and the rare paths
         self._hold_stiffness, self._hold_damping = critically_damped_gains(hold_frequency, 6)
+        # The posture law a0 = k_p (q_target - q) - k_d v, per joint (a joint-space PD for the non-tool joints).
+        self._posture_target = self.q_home.copy()
+        self._posture_stiffness = np.full(nv, float(null_stiffness))  # in 1/s^2
+        self._posture_damping = np.full(nv, float(null_damping))  # in 1/s
+        self._passive = np.zeros(nv)  # torques the plant adds and the controller knows (Baxter's springs), N m
         # State.
         self._q = self.q_home.copy()
         self._v = np.zeros(nv)
@@ -199,17 +220,19 @@ class UrdfArm:
         self._surface = np.empty(7)
         # Kinematics at the current state, refreshed after every change of q.
         self._jacobian = np.zeros((6, nv))  # tool, LOCAL_WORLD_ALIGNED (the binding's array, replaced each tick)
-        self._placement = np.eye(4)  # tool2world, homogeneous
-        self._tool_velocity = np.empty(6)
+        self._placement = np.eye(4)  # tool2world, homogeneous (likewise)
         # Per-tick buffers.
         self._tau = np.zeros(nv)
         self._tau_plant = np.empty(nv)
         self._jjt = np.empty((6, 6))
         self._jminv = np.empty((6, nv))
         self._square = np.empty((2, 6, 6))
-        self._vectors = np.empty((3, 6))
+        self._vectors = np.empty((4, 6))  # e, a (the task acceleration), a - J a0, f
+        self._tool_velocity = np.empty(6)
         self._q_delta = np.empty(nv)
-        self._qdd = np.empty(nv)
+        self._a0 = np.empty(nv)
+        self._qdd = np.empty(nv)  # the commanded joint acceleration
+        self._ddq = np.empty(nv)  # the plant's
         self._update_kinematics()
         #: Default pose of the ``"surface"`` frame: world-aligned, 0.15 m below the tool at home.
         self.default_surface_pose = np.array([*(self._placement[:3, 3] - [0.0, 0.0, 0.15]), 1.0, 0.0, 0.0, 0.0])
@@ -242,16 +265,7 @@ class UrdfArm:
         **kwargs
             The controller's settings (:class:`UrdfArm`).
         """
-        full = pin.buildModelFromUrdf(path)
-        if locked_joints:
-            unknown = [name for name in locked_joints if not full.existJointName(name)]
-            if unknown:
-                raise ValueError(f"unknown locked joints {unknown}: not in {path}")
-            reference = np.clip(pin.neutral(full), full.lowerPositionLimit, full.upperPositionLimit)
-            full = pin.buildReducedModel(full, [full.getJointId(name) for name in locked_joints], reference)
-        if base_frame is not None:
-            _rebase(full, base_frame)
-        return cls(full, tool_frame, home, urdf_path=path, **kwargs)
+        return cls(load_model(path, locked_joints, base_frame), tool_frame, home, urdf_path=path, **kwargs)
 
     @classmethod
     def from_name(cls, name: str, **kwargs: float) -> UrdfArm:
@@ -274,7 +288,7 @@ class UrdfArm:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.model.nq,) or not np.all(np.isfinite(q)):
             raise ValueError(f"q must be a finite array of shape ({self.model.nq},), got shape {q.shape}")
-        self._q[:] = pin.normalize(self.model, q)
+        self._q[:] = pin.normalize(self._pin_model, q)
         self._q[self._bounded_q] = np.clip(self._q[self._bounded_q], self.lower, self.upper)
         self._v[:] = 0.0 if v is None else v
         self._hold_latched = False
@@ -294,7 +308,7 @@ class UrdfArm:
 
     def tool_velocity(self) -> np.ndarray:
         """Tool velocity, shape (6,): linear velocity of its origin (m/s) then angular velocity (rad/s), world."""
-        return self._tool_velocity.copy()
+        return self._jacobian @ self._v
 
     def tool_jacobian(self) -> np.ndarray:
         """The tool's world-aligned Jacobian at the current state, shape (6, nv)."""
@@ -310,16 +324,16 @@ class UrdfArm:
 
     def gravity_torque(self) -> np.ndarray:
         """Generalised gravity ``g(q)`` at the current configuration, shape (nv,), in N m."""
-        return pin.computeGeneralizedGravity(self.model, self._ik_data, self._q).copy()
+        return pin.computeGeneralizedGravity(self._pin_model, self._ik_data, self._q).copy()
 
     def mass_matrix(self) -> np.ndarray:
         """Joint-space inertia ``M(q)`` at the current configuration, shape (nv, nv)."""
-        return pin.crba(self.model, self._ik_data, self._q).copy()
+        return pin.crba(self._pin_model, self._ik_data, self._q).copy()
 
     def energy(self) -> float:
         """Kinetic plus potential energy at the current state (Pinocchio's own functions), in J."""
-        kinetic = pin.computeKineticEnergy(self.model, self._ik_data, self._q, self._v)
-        return kinetic + pin.computePotentialEnergy(self.model, self._ik_data, self._q)
+        kinetic = pin.computeKineticEnergy(self._pin_model, self._ik_data, self._q, self._v)
+        return kinetic + pin.computePotentialEnergy(self._pin_model, self._ik_data, self._q)
 
     def jacobian_condition(self) -> float:
         """Condition number of the tool's 6 x nv world-aligned Jacobian, ``sqrt(eig_max / eig_min)`` of ``J J^T``."""
@@ -351,8 +365,8 @@ class UrdfArm:
             position = self.default_surface_pose[:3] + rng.uniform(-0.1, 0.1, 3)
             tool = position + rotation[:, 2] * 0.1
             _, _, position_error, orientation_error = self._solve_ik(
-                tool, rotation @ _matrix(home[3:]), self.q_home.copy())
-            if position_error <= 1e-4 and orientation_error <= 1e-3:
+                self.tool_frame_id, tool, rotation @ _matrix(home[3:]), self.q_home.copy())
+            if self._converged(position_error, orientation_error):
                 return _pose(position, rotation)
         raise RuntimeError(f"no reachable surface pose in {max_tries} draws around {self.default_surface_pose}")
 
@@ -370,38 +384,62 @@ class UrdfArm:
             On failure nothing moves.
         """
         pose = _checked_pose(pose)
-        q, n_iter, position_error, orientation_error = self._solve_ik(pose[:3], _matrix(pose[3:]), self._q.copy())
-        if position_error > 1e-4 or orientation_error > 1e-3:
+        q, n_iter, position_error, orientation_error = self._solve_ik(
+            self.tool_frame_id, pose[:3], _matrix(pose[3:]), self._q.copy(), self._tool_v)
+        if not self._converged(position_error, orientation_error):
             message = (f"inverse kinematics did not converge in {n_iter} iterations (remaining error "
                        f"{position_error:.4f} m, {orientation_error:.4f} rad): the pose is probably out of reach")
             return FrameTargetResult(False, position_error, orientation_error, n_iter, message)
-        self.set_state(q)
+        v = self._v.copy()
+        v[self._tool_v] = 0.0
+        self.set_state(q, v)
         return FrameTargetResult(True, position_error, orientation_error, n_iter)
 
+    def _converged(self, position_error: float, orientation_error: float) -> bool:
+        return position_error <= self.ik_position_tolerance and orientation_error <= self.ik_orientation_tolerance
+
     def _solve_ik(
-        self, position: np.ndarray, rotation: np.ndarray, q: np.ndarray, max_iter: int = 300
+        self,
+        frame_id: int,
+        position: np.ndarray,
+        rotation: np.ndarray,
+        q: np.ndarray,
+        joints: np.ndarray | slice | None = None,
+        low: np.ndarray | None = None,
+        high: np.ndarray | None = None,
+        max_iter: int | None = None,
     ) -> tuple[np.ndarray, int, float, float]:
-        """``dq = J^T (J J^T + mu^2 I)^{-1} e`` from ``q``, steps capped at 0.2 rad, bounded joints clipped."""
-        model, data = self.model, self._ik_data
-        error = np.empty(6)
+        """Damped least-squares inverse kinematics of one frame, moving the velocity coordinates ``joints`` only.
+
+        ``dq = J^T (J J^T + mu^2 I)^{-1} e`` from ``q`` (``e`` the world tangent error, ``mu = ik_damping``), steps
+        capped at 0.2 rad, the configuration clipped into ``[low, high]`` (shape (nq,); the joint limits by
+        default). Returns the configuration, the iterations used and the remaining position (m) and orientation
+        (rad) errors. Uses ``self._ik_data`` only.
+        """
+        model, data = self._pin_model, self._ik_data
+        joints = slice(None) if joints is None else joints
+        if low is None:
+            low, high = np.full(model.nq, -np.inf), np.full(model.nq, np.inf)
+            low[self._bounded_q], high[self._bounded_q] = self.lower, self.upper
+        np.clip(q, low, high, out=q)
+        error, dq = np.empty(6), np.zeros(model.nv)
+        max_iter = self.ik_max_iter if max_iter is None else max_iter
         position_error = orientation_error = math.inf
         n_iter = 0
         for n_iter in range(max_iter + 1):
             pin.computeJointJacobians(model, data, q)
-            pin.updateFramePlacements(model, data)
-            placement = data.oMf[self.tool_frame_id]
+            placement = pin.updateFramePlacement(model, data, frame_id)
             error[:3] = position - placement.translation
             error[3:] = pin.log3(rotation @ placement.rotation.T)
             position_error, orientation_error = float(np.linalg.norm(error[:3])), float(np.linalg.norm(error[3:]))
-            if (position_error <= 1e-4 and orientation_error <= 1e-3) or n_iter == max_iter:
+            if self._converged(position_error, orientation_error) or n_iter == max_iter:
                 break
-            J = pin.getFrameJacobian(model, data, self.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)
-            dq = J.T @ np.linalg.solve(J @ J.T + self.ik_damping**2 * np.eye(6), error)
+            J = pin.getFrameJacobian(model, data, frame_id, pin.LOCAL_WORLD_ALIGNED)[:, joints]
+            dq[joints] = J.T @ np.linalg.solve(J @ J.T + self.ik_damping**2 * np.eye(6), error)
             step = float(np.linalg.norm(dq))
-            if step > 0.2:
+            if step > 0.2:  # in rad: keeps the linearisation valid far from the target
                 dq *= 0.2 / step
-            q = pin.integrate(model, q, dq)
-            q[self._bounded_q] = np.clip(q[self._bounded_q], self.lower, self.upper)
+            q = np.clip(pin.integrate(model, q, dq), low, high)
         return q, n_iter, position_error, orientation_error
 
     # -- control ---------------------------------------------------------------------------------------------
@@ -418,7 +456,8 @@ class UrdfArm:
         damping: np.ndarray | None = None,
         mode: str = "track",
     ) -> StepReport:
-        """One tick: the controller at the current state, then ABA and semi-implicit Euler (inputs trusted).
+        """One tick: the controller at the current state, then the forward dynamics and semi-implicit Euler (inputs
+        trusted).
 
         Parameters
         ----------
@@ -436,27 +475,38 @@ class UrdfArm:
         Returns
         -------
         report : StepReport
-            ``undone`` when the step failed numerically or gave a non-finite state: the arm is then back where it
-            was, at rest.
+            Limit flags of the tool joints. ``undone`` when the step failed numerically or gave a non-finite state:
+            the arm is then back where it was, at rest.
         """
         applied = self._applied_mode(mode, reference_pose)
         self._previous_q[:] = self._q
         if dt != self._plant_dt:
             self._set_dt(dt)
+        self._before_tick(dt, True)
         try:
-            report = self._step(dt, applied, reference_pose, stiffness, damping)
+            return self._step(dt, applied, reference_pose, stiffness, damping)
         except (FloatingPointError, np.linalg.LinAlgError, ValueError):
             return self._undo(applied)
-        if not self._finite:
-            return self._undo(applied)
-        return report
 
     def step_torque(self, dt: float, tau: np.ndarray) -> StepReport:
         """Advance the plant alone under joint torques ``tau`` of shape (nv,) (N m; clipped to the effort limits)."""
-        self._tau[:] = tau
+        self._previous_q[:] = self._q
         if dt != self._plant_dt:
             self._set_dt(dt)
-        return self._integrate(dt, "torque", self.jacobian_condition(), False)
+        self._before_tick(dt, False)
+        self._tau[:] = tau
+        self._qdd[:] = 0.0
+        minv = pin.computeMinverse(self._plant_model, self._data, self._q)
+        rnea = pin.rnea(self._plant_model, self._data, self._q, self._v, self._qdd)
+        return self._integrate(dt, "torque", self.jacobian_condition(), minv, rnea, True)
+
+    def _before_tick(self, dt: float, controlled: bool) -> None:
+        """Update the passive torques and the posture targets for this tick (none here; Baxter's springs)."""
+
+    def _bound_acceleration(self, dt: float, minv: np.ndarray) -> tuple[bool, bool]:
+        """Bound the commanded ``self._qdd`` in place (none here; Baxter's saturation in the null space); returns
+        whether a velocity and whether a position bound acted."""
+        return False, False
 
     def _set_dt(self, dt: float) -> None:
         self._plant_model.armature = self.model.armature + dt * self.joint_damping
@@ -477,62 +527,86 @@ class UrdfArm:
         stiffness: np.ndarray | None,
         damping: np.ndarray | None,
     ) -> StepReport:
-        model, data, q, v, tau = self._plant_model, self._data, self._q, self._v, self._tau
-        if applied == "free":
-            tau[:] = pin.computeGeneralizedGravity(model, data, q)
-            return self._integrate(dt, applied, self.jacobian_condition(), False)
+        model, data, q, v, qdd = self._plant_model, self._data, self._q, self._v, self._qdd
+        minv = pin.computeMinverse(model, data, q)
+        if not self._linear:
+            self._q_delta[:] = pin.difference(model, q, self._posture_target)
+        if applied == "free":  # gravity only on the tool joints, the posture law on the others
+            condition = self.jacobian_condition()
+            _posture(self._posture_target, q, v, self._posture_stiffness, self._posture_damping, self._linear,
+                     self._q_delta, qdd)
+            qdd[self._tool_v] = 0.0
+            rnea = pin.rnea(model, data, q, v, qdd)
+            np.add(rnea, self.joint_damping * v - self._passive, out=self._tau)
+            gravity = pin.computeGeneralizedGravity(model, self._ik_data, q)
+            self._tau[self._tool_v] = (gravity - self._passive)[self._tool_v]
+            return self._integrate(dt, applied, condition, minv, rnea, True)
         if applied == "hold":
             target, K, D = self._hold_pose, self._hold_stiffness, self._hold_damping
         else:
             target = reference_pose
             K = self._hold_stiffness if stiffness is None else stiffness
             D = self._hold_damping if damping is None else damping
-        minv = pin.computeMinverse(model, data, q)
-        if self._linear:
-            np.subtract(self.q_home, q, out=self._q_delta)
-        else:
-            self._q_delta[:] = pin.difference(model, q, self.q_home)
-        qdd = self._qdd
-        condition = _task_acceleration(self._jacobian, minv, self._placement, target, self._tool_velocity, K, D,
-                                       self._q_delta, v, self.null_stiffness, self.null_damping,
-                                       self.inertia_damping, self._jjt, self._jminv, self._square, self._vectors,
-                                       qdd)
-        scaled = False
-        if _add_damping(pin.rnea(model, data, q, v, qdd), self.joint_damping, v, self.effort_limit, tau):
-            # Scale the control torque M qddot as a whole (keeping the direction of qddot) into the limits on top
-            # of the compensation C qdot + g + B qdot, instead of the plant's joint-by-joint clipping.
-            compensation = pin.nonLinearEffects(model, data, q, v) + self.joint_damping * v
-            control = tau - compensation
-            scaled = _scale_into_limits(control, compensation, self.effort_limit)
-            np.add(compensation, control, out=tau)
-        return self._integrate(dt, applied, condition, scaled)
+        condition = _task_acceleration(self._jacobian, minv, self._placement, target, v, K, D, self._posture_target,
+                                       q, self._linear, self._q_delta, self._posture_stiffness,
+                                       self._posture_damping, self.inertia_damping, self._jjt, self._jminv,
+                                       self._square, self._vectors, self._tool_velocity, self._a0, qdd)
+        bounds = self._bound_acceleration(dt, minv)
+        rnea = pin.rnea(model, data, q, v, qdd)  # (M + dt B) qdd + C v + g
+        return self._integrate(dt, applied, condition, minv, rnea, False, *bounds)
 
-    def _integrate(self, dt: float, applied: str, condition: float, effort_scaled: bool) -> StepReport:
-        """Effort limits, ABA, semi-implicit Euler, velocity limits, plastic stops at the position limits."""
-        model, q, v = self.model, self._q, self._v
-        effort_limited = _plant_torque(self._tau, self.effort_limit, self.joint_damping, v, self._jacobian,
-                                       self._wrench, self._tau_plant) or effort_scaled
-        ddq = pin.aba(self._plant_model, self._plant_data, q, v, self._tau_plant)
-        velocity_limited, crossing = _advance(v, ddq, dt, self.velocity_limit, q, self._bounded_q, self._bounded_v,
-                                              self.lower, self.upper, self._linear)
-        stopped = None
-        if crossing or not self._linear:  # else _advance has moved q already
-            stopped = self._land_on_joint_limits(dt) if crossing else None
+    def _integrate(
+        self,
+        dt: float,
+        applied: str,
+        condition: float,
+        minv: np.ndarray,
+        rnea: np.ndarray,
+        tau_given: bool,
+        velocity_bound: bool = False,
+        position_bound: bool = False,
+    ) -> StepReport:
+        """Effort limits, the forward dynamics ``qdd + M^{-1} (tau_plant - rnea(q, v, qdd))`` (exact, from the
+        controller's ``M^{-1}`` and inverse dynamics: no ABA), semi-implicit Euler, velocity limits, plastic stops
+        at the position limits. ``tau_given``: ``self._tau`` holds the torque, else it is ``rnea + B v - passive``."""
+        args = (rnea, self._passive, self.joint_damping, self._v, self.effort_limit, self._reported, self._jacobian,
+                self._wrench, minv, self._qdd, dt, self.velocity_limit, self._q, self._bounded_q, self._bounded_v,
+                self.lower, self.upper, self._linear, self._tau_plant, self._ddq)
+        flags = _plant(self._tau, tau_given, *args)
+        scaled = False
+        if flags & _OVER:
+            # Scale the control torque as a whole (keeping the direction of qdd) into the limits on top of the
+            # compensation C v + g + B v - passive, instead of the plant's joint-by-joint clipping.
+            compensation = (pin.nonLinearEffects(self._plant_model, self._ik_data, self._q, self._v)
+                            + self.joint_damping * self._v - self._passive)
+            control = (self._tau - compensation)[self._tool_v]
+            scaled = _scale_into_limits(control, compensation[self._tool_v], self.effort_limit[self._tool_v])
+            self._tau[self._tool_v] = compensation[self._tool_v] + control
+            flags = _plant(self._tau, True, *args)
+        if flags & _CROSSING or not self._linear:  # else _plant has moved q already
+            stopped = self._land_on_joint_limits(dt) if flags & _CROSSING else None
             if self._linear:
-                q += dt * v
+                self._q += dt * self._v
             else:
-                q[:] = pin.integrate(model, q, dt * v)
-            _clip_bounded(q, self._bounded_q, self.lower, self.upper)
-        if stopped is not None:
-            minv, active = stopped
-            _apply_velocity_impulse(v, minv, active, np.zeros(active.size))  # plastic: they stay there
+                self._q[:] = pin.integrate(self._pin_model, self._q, dt * self._v)
+            _clip_bounded(self._q, self._bounded_q, self.lower, self.upper)
+            if stopped is not None:
+                stopped_minv, active = stopped
+                _apply_velocity_impulse(self._v, stopped_minv, active, np.zeros(active.size))  # plastic: they stay
+                position_bound |= bool(self._reported[active].any())
+            if not (np.isfinite(self._q).all() and np.isfinite(self._v).all()):
+                return self._undo(applied)
+        if flags & _NONFINITE:
+            return self._undo(applied)
         self._update_kinematics()
-        return StepReport(applied, effort_limited, stopped is not None, velocity_limited,
-                          condition > self.singular_condition, condition)
+        return StepReport(applied, bool(flags & _EFFORT) or scaled, position_bound,
+                          bool(flags & _VELOCITY) or velocity_bound, condition > self.singular_condition, condition)
 
     def _land_on_joint_limits(self, dt: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Joints whose step would leave their limits get the velocity that lands them there, by the impulse of
-        least kinetic-energy change (Gauss's principle, as Baxter's plant); returns ``M^{-1}`` and their indices."""
+        least kinetic-energy change (Gauss's principle, :func:`_apply_velocity_impulse`), so that the coupled
+        joints feel the reaction of the stop; returns ``M^{-1}`` and their indices. Merely zeroing their velocity
+        is not momentum-consistent and can inject energy. Joints pushed over a limit by the impulse join them."""
         q, v, bv = self._q[self._bounded_q], self._v, self._bounded_v
         predicted = q + dt * v[bv]
         crossing = (predicted < self.lower) | (predicted > self.upper)
@@ -549,14 +623,14 @@ class UrdfArm:
                 break
             limit = np.where(newly, np.where(predicted < self.lower, self.lower, self.upper), limit)
             crossing |= newly
+        np.clip(v, -self.velocity_limit, self.velocity_limit, out=v)
         return minv, bv[np.flatnonzero(crossing)]
 
     def _update_kinematics(self) -> None:
-        model, data = self.model, self._data
-        pin.computeJointJacobians(model, data, self._q)
-        self._placement[:] = pin.updateFramePlacement(model, data, self.tool_frame_id).homogeneous
-        self._jacobian = pin.getFrameJacobian(model, data, self.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)
-        self._finite = _tool_velocity(self._jacobian, self._v, self._tool_velocity, self._q, self._placement)
+        """The tool's Jacobian and placement at ``q`` (one Pinocchio call: the tool's chain only)."""
+        self._jacobian = pin.computeFrameJacobian(self._plant_model, self._data, self._q, self.tool_frame_id,
+                                                  pin.LOCAL_WORLD_ALIGNED)
+        self._placement = self._data.oMf[self.tool_frame_id].homogeneous
 
     def _applied_mode(self, mode: str, reference_pose: np.ndarray | None) -> str:
         if mode not in MODES:
@@ -569,6 +643,66 @@ class UrdfArm:
         else:
             self._hold_latched = False
         return mode
+
+
+def load_model(path: str, locked_joints: tuple[str, ...] | list[str] = (), base_frame: str | None = None) -> pin.Model:
+    """The URDF's kinematic and dynamic model (meshes not read), ``locked_joints`` removed (locked at zero clipped
+    into their limits) and ``base_frame`` made the world (:func:`_rebase`).
+
+    Raises
+    ------
+    ValueError
+        If the file does not parse as a URDF, or a locked joint is not in it.
+    """
+    try:
+        full = pin.buildModelFromUrdf(path)
+    except (RuntimeError, ValueError, OSError) as error:
+        raise ValueError(f"cannot read the URDF {path!r}: {error}") from error
+    if locked_joints:
+        unknown = [name for name in locked_joints if not full.existJointName(name)]
+        if unknown:
+            raise ValueError(f"unknown locked joints {unknown}: not in {path}")
+        reference = np.clip(pin.neutral(full), full.lowerPositionLimit, full.upperPositionLimit)
+        full = pin.buildReducedModel(full, [full.getJointId(name) for name in locked_joints], reference)
+    if base_frame is not None:
+        _rebase(full, base_frame)
+    return full
+
+
+def _check(name: str, value: object, low: float, *, strict: bool) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and (value > low if strict else value >= low)):
+        kind = "a positive" if strict else "a non-negative"
+        raise ValueError(f"{name} must be {kind} finite number, got {value!r}")
+
+
+def _apply_velocity_impulse(v: np.ndarray, minv: np.ndarray, active: np.ndarray, wanted: np.ndarray) -> None:
+    """Set ``v[active] = wanted`` by the impulse of least kinetic-energy change, in place.
+
+    Gauss's principle, ``min (v' - v)^T M (v' - v)`` subject to ``v'_A = v_A^*``, gives
+
+    .. math:: v' = v + M^{-1}_{:,A} (M^{-1}_{AA})^{-1} (v_A^* - v_A).
+    """
+    impulse = np.linalg.solve(minv[np.ix_(active, active)], wanted - v[active])
+    v += minv[:, active] @ impulse
+    v[active] = wanted  # exact, against round-off
+
+
+def _scale_into_limits(control: np.ndarray, compensation: np.ndarray, limit: np.ndarray) -> bool:
+    """Scale ``control`` in place by the largest ``alpha`` in [0, 1] with ``|compensation + alpha control| <= limit``.
+
+    Joints whose compensation alone is beyond the limit are left out (nothing the control can do helps them; the
+    plant clips them). Returns whether ``control`` was scaled down.
+    """
+    total = compensation + control
+    if not np.any(np.abs(total) > limit):
+        return False
+    alpha = 1.0
+    for c, h, bound in zip(control.tolist(), compensation.tolist(), limit.tolist(), strict=True):
+        if abs(h + c) <= bound or abs(h) > bound:
+            continue
+        alpha = min(alpha, ((bound if c > 0.0 else -bound) - h) / c)  # in [0, 1): |h| <= bound < |h + c|
+    control *= alpha
+    return True
 
 
 def _checked_pose(pose: np.ndarray) -> np.ndarray:
@@ -594,6 +728,9 @@ def _matrix(quaternion: np.ndarray, out: np.ndarray | None = None) -> np.ndarray
 
 
 # -- compiled per-tick kernels (numba, ``cache=True``): unchecked, every output preallocated by the caller ------
+_EFFORT, _VELOCITY, _CROSSING, _OVER, _NONFINITE = 1, 2, 4, 8, 16  # the flags of :func:`_plant`
+
+
 @njit(cache=True)
 def _dot(a, b) -> float:
     """``a @ b`` of two 1-D arrays of any strides (numba's ``np.dot`` wants contiguous ones)."""
@@ -616,18 +753,31 @@ def _condition(J: np.ndarray, jjt: np.ndarray) -> float:
 
 
 @njit(cache=True)
-def _task_acceleration(J, minv, placement, target, tool_velocity, K, D, q_delta, v, kp, kd, lam, jjt, jminv, square,
-                       vectors, qdd) -> float:
+def _posture(target, q, v, kp, kd, linear, q_delta, a0) -> None:
+    """``a0 = k_p (q_target - q) - k_d v`` per joint; ``q_delta`` is ``q_target - q`` unless the configuration
+    has continuous joints (then the caller's ``pin.difference``)."""
+    for k in range(v.size):
+        if linear:
+            q_delta[k] = target[k] - q[k]
+        a0[k] = kp[k] * q_delta[k] - kd[k] * v[k]
+
+
+@njit(cache=True)
+def _task_acceleration(J, minv, placement, target, v, K, D, posture_target, q, linear, q_delta, kp, kd, lam, jjt,
+                       jminv, square, vectors, tool_velocity, a0, qdd) -> float:
     """The commanded joint acceleration (docs/design/urdf-arm.md, eqs. 1-4), into ``qdd`` (nv,); returns the tool
     Jacobian's condition number (:func:`_condition`, ``jjt`` its scratch), computed first.
 
-    ``e = (p_ref - p, log(q_ref conj(q)))``, ``a = K e - D J v``, ``a0 = k_p0 (q_home - q) - k_d0 v``,
-    ``f = (A^2 + lambda^2 I)^{-1} A (a - J a0)`` with ``A = J M^{-1} J^T`` (:func:`impedance.damped_task_inertia`),
-    ``qdd = a0 + M^{-1} J^T f``. ``jminv`` (6, nv), ``square`` (2, 6, 6) and ``vectors`` (3, 6) are scratch.
+    ``e = (p_ref - p, log(q_ref conj(q)))``, ``a = K e - D J v`` (``tool_velocity = J v``, ``vectors[1] = a``),
+    ``a0 = k_p (q_target - q) - k_d v`` (:func:`_posture`), ``f = (A^2 + lambda^2 I)^{-1} A (a - J a0)`` with
+    ``A = J M^{-1} J^T`` (:func:`impedance.damped_task_inertia`), ``qdd = a0 + M^{-1} J^T f``. ``jminv`` (6, nv),
+    ``square`` (2, 6, 6) and ``vectors`` (4, 6) are scratch.
     """
     condition = _condition(J, jjt)
     n = J.shape[1]
-    e, r, f = vectors[0], vectors[1], vectors[2]
+    e, a, r, f = vectors[0], vectors[1], vectors[2], vectors[3]
+    for i in range(6):
+        tool_velocity[i] = _dot(J[i], v)
     for i in range(3):
         e[i] = target[i] - placement[i, 3]
     tw, tx, ty, tz = _rot.quaternion_of_matrix(placement)
@@ -643,12 +793,10 @@ def _task_acceleration(J, minv, placement, target, tool_velocity, K, D, q_delta,
     if w < 0.0:
         scale = -scale
     e[3], e[4], e[5] = scale * x, scale * y, scale * z
-    for i in range(6):  # r: the task acceleration a, then a - J a0
-        r[i] = _dot(K[i], e) - _dot(D[i], tool_velocity)
-    for k in range(n):
-        qdd[k] = kp * q_delta[k] - kd * v[k]  # a0
-    for i in range(6):
-        r[i] -= _dot(J[i], qdd)
+    _posture(posture_target, q, v, kp, kd, linear, q_delta, a0)
+    for i in range(6):  # a, then r = a - J a0
+        a[i] = _dot(K[i], e) - _dot(D[i], tool_velocity)
+        r[i] = a[i] - _dot(J[i], a0)
         for k in range(n):
             jminv[i, k] = _dot(J[i], minv[:, k])
     A, A2 = square[0], square[1]
@@ -662,7 +810,7 @@ def _task_acceleration(J, minv, placement, target, tool_velocity, K, D, q_delta,
         f[i] = _dot(A[i], r)
     _cholesky_solve(A2, f)
     for k in range(n):
-        qdd[k] += _dot(jminv[:, k], f)
+        qdd[k] = a0[k] + _dot(jminv[:, k], f)
     return condition
 
 
@@ -686,49 +834,54 @@ def _cholesky_solve(A, b):
         b[i] = acc / A[i, i]
 
 
-
 @njit(cache=True)
-def _add_damping(tau_id, damping, v, limit, tau) -> bool:
-    """``tau = tau_id + B v`` (the plant's damping compensated); whether a joint is over its effort limit."""
-    over = False
-    for k in range(tau.size):
-        tau[k] = tau_id[k] + damping[k] * v[k]
-        if not math.isfinite(tau[k]):
-            raise FloatingPointError("the commanded torque is not finite")
-        over |= abs(tau[k]) > limit[k]
-    return over
+def _plant(tau, tau_given, rnea, passive, damping, v, limit, reported, J, wrench, minv, qdd, dt, velocity_limit, q,
+           bounded_q, bounded_v, lower, upper, linear, tau_plant, ddq) -> int:
+    """The plant's tick after the controller's, as flags (``_EFFORT | _VELOCITY | _CROSSING | _NONFINITE``, the
+    first two for the ``reported`` joints).
 
-
-@njit(cache=True)
-def _plant_torque(tau, limit, damping, v, J, wrench, tau_plant) -> bool:
-    """Clip ``tau`` into the effort limits; ``tau_plant = tau - B v + J^T w``. Whether a torque was clipped."""
-    clipped = False
-    for k in range(tau.size):
+    Unless ``tau_given``, ``tau = rnea + B v - passive`` (the controller's torque; ``rnea = rnea(q, v, qdd)`` of the
+    plant's model), and if a reported joint is then over its effort limit it returns ``_OVER`` at once, the state
+    untouched (the caller scales the torque and comes back with it). Then ``tau`` is clipped into the limits, the
+    forward dynamics is ``ddq = qdd + M^{-1} (tau - B v + passive + J^T w - rnea)`` (the plant's ``M^{-1}``: exactly
+    ABA's result, since ``rnea - M qdd`` is ``C v + g``), ``v += dt ddq`` clipped into the velocity limits, and
+    unless a bounded joint would cross a position limit or the configuration has continuous joints, ``q += dt v``.
+    """
+    flags = 0
+    n = v.size
+    if not tau_given:
+        over = False
+        for k in range(n):
+            tau[k] = rnea[k] + damping[k] * v[k] - passive[k]
+            if not math.isfinite(tau[k]):
+                raise FloatingPointError("the commanded torque is not finite")
+            over |= reported[k] and abs(tau[k]) > limit[k]
+        if over:
+            return _OVER
+    for k in range(n):
         if not abs(tau[k]) <= limit[k]:
-            clipped = True
+            if reported[k]:
+                flags |= _EFFORT
             tau[k] = min(max(tau[k], -limit[k]), limit[k])
-        tau_plant[k] = tau[k] - damping[k] * v[k] + _dot(J[:, k], wrench)
-    return clipped
-
-
-@njit(cache=True)
-def _advance(v, ddq, dt, limit, q, bounded_q, bounded_v, lower, upper, linear):
-    """``v += dt ddq``, clipped into the velocity limits; then, unless a bounded joint would cross a position limit
-    or the configuration has continuous joints, ``q += dt v``. Returns whether clipped, and whether crossing."""
-    clipped = False
-    for k in range(v.size):
+        tau_plant[k] = tau[k] - damping[k] * v[k] + passive[k] + _dot(J[:, k], wrench) - rnea[k]
+    for k in range(n):
+        ddq[k] = qdd[k] + _dot(minv[:, k], tau_plant)  # M^{-1} is symmetric
         v[k] += dt * ddq[k]
-        if not abs(v[k]) <= limit[k]:
-            clipped = True
-            v[k] = min(max(v[k], -limit[k]), limit[k])
-    crossing = False
+        if not abs(v[k]) <= velocity_limit[k]:
+            if reported[k]:
+                flags |= _VELOCITY
+            v[k] = min(max(v[k], -velocity_limit[k]), velocity_limit[k])
     for i in range(bounded_q.size):
         predicted = q[bounded_q[i]] + dt * v[bounded_v[i]]
-        crossing |= predicted < lower[i] or predicted > upper[i]
-    if linear and not crossing:
-        q += dt * v
+        if predicted < lower[i] or predicted > upper[i]:
+            flags |= _CROSSING
+    if linear and not flags & _CROSSING:
+        for k in range(n):
+            q[k] += dt * v[k]
         _clip_bounded(q, bounded_q, lower, upper)
-    return clipped, crossing
+    if not (np.isfinite(q).all() and np.isfinite(v).all()):
+        flags |= _NONFINITE
+    return flags
 
 
 @njit(cache=True)
@@ -737,12 +890,3 @@ def _clip_bounded(q, bounded_q, lower, upper) -> None:
     for i in range(bounded_q.size):
         k = bounded_q[i]
         q[k] = min(max(q[k], lower[i]), upper[i])
-
-
-@njit(cache=True)
-def _tool_velocity(J, v, out, q, placement) -> bool:
-    """``out = J v``; whether the state (``q``, ``v``, the placement and ``J``) is finite."""
-    for i in range(6):
-        out[i] = _dot(J[i], v)
-    finite = np.isfinite(q).all() and np.isfinite(v).all() and np.isfinite(out).all()
-    return bool(finite and np.isfinite(placement).all())
