@@ -1,7 +1,8 @@
 """Per-step cost of UrdfArm.step (panda, ur5) and Baxter.step, against a bare Pinocchio step on the same model.
 
-Claim: a UrdfArm tick (impedance, posture, limits, ABA, kinematics) costs at most 40 us median and at most 3x the
-bare step ``pin.aba`` + ``pin.computeJointJacobians`` + ``pin.updateFramePlacements`` on the same model. Each
+Claim: a UrdfArm tick (impedance, posture, limits, forward dynamics, kinematics) costs at most 40 us median and
+at most 3x the bare step ``pin.aba`` + ``pin.computeJointJacobians`` + ``pin.updateFramePlacements`` on the same
+model. Each
 robot's step is timed in one loop with its bare step (and, for UrdfArm, the Pinocchio calls its tick makes), one
 call of each per iteration, so that machine noise hits them alike; the tool tracks a reference circling 5 cm
 around its home. BLAS is limited to one thread, as in the service.
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 from collections.abc import Callable
 
@@ -54,11 +56,9 @@ def bare(model: pin.Model, q: np.ndarray) -> Callable[[int], None]:
 def floor(arm: UrdfArm) -> Callable[[int], None]:
     """The Pinocchio calls a UrdfArm tick makes, alone: the part of its cost no Python or kernel work can remove."""
     model, data, q, fid = arm._plant_model, arm.model.createData(), arm.q_home, arm.tool_frame_id
-    v, tau = np.zeros(model.nv), np.zeros(model.nv)
-    return lambda i: (pin.computeMinverse(model, data, q), pin.rnea(model, data, q, v, tau),
-                      pin.aba(model, data, q, v, tau), pin.computeJointJacobians(model, data, q),
-                      pin.updateFramePlacement(model, data, fid).homogeneous,
-                      pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED))
+    v, a = np.zeros(model.nv), np.zeros(model.nv)
+    return lambda i: (pin.computeMinverse(model, data, q), pin.rnea(model, data, q, v, a),
+                      pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED))
 
 
 def interleaved(candidates: dict[str, Callable[[int], None]], n: int) -> dict[str, np.ndarray]:
@@ -84,7 +84,8 @@ def main(n: int) -> bool:
     baxter = Baxter()
     stats |= interleaved({"Baxter.step (right arm, 14 DOF)": tracker(baxter),
                           "bare step Baxter": bare(baxter.model.model, baxter.model.q_home)}, n)
-    print(f"one step, dt = {DT} s, one BLAS thread, {n} interleaved calls each; in us")
+    print(f"one step, dt = {DT} s, one BLAS thread, {n} interleaved calls each; in us; load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"{'step':36s} {'median':>8s} {'p99':>8s} {'max':>9s} {'x bare':>7s}")
     passed = True
     for name, (median, p99, worst) in stats.items():

@@ -253,6 +253,7 @@ def test_free_mode_is_gravity_compensated_and_moves_under_a_push(baxter, baxter_
     pin.computeJointJacobians(model, data, baxter_model.q_home)
     J = pin.getFrameJacobian(model, data, baxter_model.probe_frame_id, pin.LOCAL_WORLD_ALIGNED)[:, RIGHT]
     M = pin.crba(model, data, baxter_model.q_home)[RIGHT, RIGHT]
+    M += DT * np.diag(baxter_model.joint_damping[RIGHT])  # the plant's damping is implicit: (M + dt B) dv = dt tau
     baxter.step(DT, None, mode="free")
     np.testing.assert_allclose(baxter.joint_velocities()[RIGHT], DT * np.linalg.solve(M, J.T @ wrench), rtol=1e-9)
     np.testing.assert_allclose(baxter.joint_velocities()[LEFT], 0.0, atol=1e-12)

@@ -136,6 +136,7 @@ def test_unsaturated_control_is_the_operational_space_law(baxter_model):
     placement = data.oMf[baxter_model.probe_frame_id]
     J = pin.getFrameJacobian(model, data, baxter_model.probe_frame_id, pin.LOCAL_WORLD_ALIGNED)[:, RIGHT]
     M = pin.crba(model, data, q)[RIGHT, RIGHT]
+    M += DT * np.diag(baxter_model.joint_damping[RIGHT])  # the plant's implicit damping, which the control inverts
     error = np.concatenate((target[:3] - placement.translation,
                             (_rotation(target[3:]) * Rotation.from_matrix(placement.rotation).inv()).as_rotvec()))
     a = K @ error - D @ (J @ v[RIGHT])

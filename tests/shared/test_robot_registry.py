@@ -98,3 +98,79 @@ def test_a_urdf_arms_default_surface_is_within_reach(robots, name):
         assert arm.place_tool(tool).success
     finally:
         arm.reset()
+
+
+# -- every registered arm: gravity compensation, the closed loop's stiffness, limits ---------------------------
+DT = 1e-3  # in s
+ARM_NAMES = [name for name in ROBOT_NAMES if REGISTRY[name].space == "pose"]  # Baxter's, the URDF arms, "urdf"
+
+
+def _limits(arm):
+    """Position (bounded joints), velocity and effort limits of a URDF arm or Baxter, as (q indices, lo, hi, v, e)."""
+    return arm._bounded_q, arm.lower, arm.upper, arm.velocity_limit, arm.effort_limit
+
+
+@pytest.mark.parametrize("name", ARM_NAMES)
+def test_gravity_compensation_holds_every_arm_still_at_home(robots, name):
+    arm = robots[name]
+    arm.reset()
+    start = arm.tool_pose()
+    for _ in range(2000):  # 2 s
+        report = arm.step(DT, None, mode="free")
+        assert not (report.undone or report.effort_limited or report.joint_limited)
+    assert np.linalg.norm(arm.tool_pose()[:3] - start[:3]) < 1e-4  # in m: 0.1 mm
+
+
+@pytest.mark.parametrize("name", ARM_NAMES)
+def test_the_closed_loop_stiffness_is_the_reference_along_each_axis(robots, name):
+    """A steady wrench w at the tool against a fixed reference: at rest the impedance balances it, K e = -A w with
+    A = J M^-1 J^T computed here from a fresh Pinocchio data at the final configuration (M that of the plant, which
+    adds dt B: its damping is implicit), so the measured stiffness along axis i is -(A w)_i / e_i."""
+    import pinocchio as pin
+
+    arm = robots[name]
+    stiffness = np.array([300.0, 400.0, 500.0, 60.0, 80.0, 100.0])  # in 1/s^2, a different one per axis
+    K, D = np.diag(stiffness), np.diag(2.0 * np.sqrt(stiffness))  # critically damped (unit mass)
+    push = np.array([2.0, 2.0, 2.0, 0.2, 0.2, 0.2])  # in N, N m
+    model = arm._pin_model
+    joints = arm._tool_v
+    for axis in range(6):
+        arm.reset()
+        target = arm.tool_pose()
+        wrench = np.zeros(6)
+        wrench[axis] = push[axis]
+        arm.apply_external_wrench(wrench)
+        for _ in range(3000):  # 3 s
+            arm.step(DT, target, K, D)
+        arm.apply_external_wrench(np.zeros(6))
+        q = arm.joint_positions()
+        data = model.createData()
+        pin.computeJointJacobians(model, data, q)
+        placement = pin.updateFramePlacement(model, data, arm.tool_frame_id)
+        J = pin.getFrameJacobian(model, data, arm.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[:, joints]
+        M = pin.crba(model, data, q)[np.ix_(joints, joints)] + DT * np.diag(arm.joint_damping[joints])
+        rotation = pin.Quaternion(*target[3:]).toRotationMatrix()
+        error = np.concatenate((target[:3] - placement.translation, pin.log3(rotation @ placement.rotation.T)))
+        assert np.linalg.norm(arm.tool_velocity()) < 2e-4, "not at rest"  # m/s (rad/s): the posture still settles
+        measured = -(J @ np.linalg.solve(M, J.T @ wrench))[axis] / error[axis]
+        assert measured == pytest.approx(stiffness[axis], rel=0.1), f"axis {axis}"
+
+
+@pytest.mark.parametrize("name", ARM_NAMES)
+def test_limits_hold_under_a_reference_far_outside_the_workspace(robots, name):
+    arm = robots[name]
+    arm.reset()
+    target = arm.tool_pose()
+    target[:3] += [2.0, -1.5, 1.0]  # about 2.7 m away
+    bounded, lower, upper, velocity_limit, effort_limit = _limits(arm)
+    limited = False
+    for _ in range(2000):  # 2 s
+        report = arm.step(DT, target, 400.0 * np.eye(6), 40.0 * np.eye(6))
+        q, v = arm.joint_positions(), arm.joint_velocities()
+        assert not report.undone and np.all(np.isfinite(q)) and np.all(np.isfinite(v))
+        assert np.all(q[bounded] >= lower) and np.all(q[bounded] <= upper)
+        assert np.all(np.abs(v) <= velocity_limit)
+        assert np.all(np.abs(arm.commanded_effort()) <= effort_limit * (1 + 1e-12))
+        limited |= report.effort_limited or report.joint_limited or report.velocity_limited
+    assert limited  # it ran into a limit, and said so
+    assert np.linalg.norm(target[:3] - arm.tool_pose()[:3]) < 2.7  # and reached toward the target

@@ -106,12 +106,12 @@ def test_the_compiled_task_acceleration_matches_its_numpy_reference(arms, name, 
     A = rng.normal(size=(6, 6))
     K, D = A @ A.T, np.diag(rng.uniform(1.0, 40.0, 6))
     q_delta = pin.difference(model, q, arm.q_home)
-    qdd = np.empty(model.nv)
-    gains = np.ones(model.nv)
-    tool_velocity = np.empty(6)
-    condition = _task_acceleration(J, minv, placement.homogeneous, target, v, K, D, arm.q_home, q, False, q_delta,
-                                   25.0 * gains, 10.0 * gains, 0.01, np.empty((6, 6)), np.empty((6, model.nv)),
-                                   np.empty((2, 6, 6)), np.empty((4, 6)), tool_velocity, np.empty(model.nv), qdd)
+    joint, task, squares = np.zeros((11, model.nv)), np.zeros((6, 6)), np.zeros((3, 6, 6))
+    squares[1] = np.eye(6)  # no previous eigenvectors
+    joint[0], joint[1], joint[2] = q_delta, 25.0, 10.0  # q_home - q, the posture gains
+    condition = _task_acceleration(J, minv, placement.rotation, placement.translation, target, v, K, D, arm.q_home, q,
+                                   False, 0.01, joint, task, squares, np.empty((6, model.nv)))
+    qdd, tool_velocity = joint[4], task[4]
     np.testing.assert_allclose(tool_velocity, J @ v, rtol=1e-12, atol=1e-12)
     error = np.r_[target[:3] - placement.translation, pin.log3(target_rotation @ placement.rotation.T)]
     accel = impedance_acceleration(error, J @ v, K, D, out=np.empty(6))
@@ -120,6 +120,35 @@ def test_the_compiled_task_acceleration_matches_its_numpy_reference(arms, name, 
     # A^2 + lambda^2 I has a condition number up to ~1e8 here: two Cholesky solves agree to ~1e-8 relative.
     np.testing.assert_allclose(qdd, posture + minv @ J.T @ inertia @ (accel - J @ posture), rtol=1e-7, atol=1e-9)
     assert condition == pytest.approx(np.linalg.cond(J), rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ["panda", "kinova"])
+def test_the_forward_dynamics_is_pinocchios_aba(arms, name, rng):
+    """The plant reuses the controller's M^-1 and inverse dynamics; one tick must equal ABA on the plant's model
+    (armature + dt B, the implicit damping) under the torque it applied, the damping and the external wrench."""
+    arm = arms[name]
+    model = arm.model
+    plant = model.copy()
+    plant.armature = model.armature + DT * arm.joint_damping
+    wrench = np.array([2.0, -1.0, 3.0, 0.1, -0.2, 0.1])  # in N, N m
+    for step in ("torque", "track"):
+        arm.reset()
+        q0 = pin.integrate(model, arm.q_home, rng.uniform(-0.1, 0.1, model.nv))
+        v0 = rng.uniform(-0.2, 0.2, model.nv)
+        arm.set_state(q0, v0)
+        arm.apply_external_wrench(wrench)
+        target = arm.tool_pose()
+        target[:3] += [0.01, -0.02, 0.01]
+        if step == "torque":
+            arm.step_torque(DT, arm.gravity_torque() + rng.uniform(-1.0, 1.0, model.nv))
+        else:
+            assert not arm.step(DT, target, K_TRACK, D_TRACK).effort_limited
+        J = pin.computeFrameJacobian(model, model.createData(), q0, arm.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)
+        tau = arm.commanded_effort() - arm.joint_damping * v0 + J.T @ wrench
+        expected = v0 + DT * pin.aba(plant, plant.createData(), q0, v0, tau)
+        np.testing.assert_allclose(arm.joint_velocities(), expected, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(arm.joint_positions(), pin.integrate(model, q0, DT * expected), atol=1e-12)
+    arm.apply_external_wrench(np.zeros(6))
 
 
 def test_torques_never_exceed_the_effort_limits(arms):
@@ -310,6 +339,16 @@ def test_an_unknown_tool_frame_is_refused(tmp_path):
     path.write_text(TWO_LINK.format(m1=M1, m2=M2, l1=L1, l2=L2, c1=C1, c2=C2, i1=I1, i2=I2, yaw=0.0))
     with pytest.raises(ValueError, match="unknown tool frame 'flange'"):
         UrdfArm.from_urdf(str(path), "flange")
+
+
+@pytest.mark.parametrize("text", ["<robot name='broken'><link name='base'>", "not xml at all", ""])
+def test_a_urdf_that_does_not_parse_is_refused(tmp_path, text):
+    path = tmp_path / "broken.urdf"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=r"cannot read the URDF '.*broken.urdf': .* not contain a valid URDF"):
+        UrdfArm.from_urdf(str(path), "tool")
+    with pytest.raises(ValueError, match=r"cannot read the URDF '.*missing.urdf': no such file"):
+        UrdfArm.from_urdf(str(tmp_path / "missing.urdf"), "tool")
 
 
 def test_place_tool_and_the_surface_frame(arms):

@@ -7,7 +7,7 @@ are described in docs/design/robots.md. :func:`make_robot` builds one by name fr
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -23,9 +23,11 @@ __all__ = [
 #: The control modes accepted by :meth:`Robot.step`.
 MODES = ("track", "hold", "free")
 
-@dataclass(frozen=True, slots=True)
-class StepReport:
+class StepReport(NamedTuple):
     """What happened during one simulation tick, for MoveIt-Servo-like status codes.
+
+    Immutable; a named tuple rather than a frozen dataclass because a robot makes one every tick (0.3 us instead
+    of 1.2 us).
 
     Attributes
     ----------

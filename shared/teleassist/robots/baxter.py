@@ -9,21 +9,21 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from os.path import join
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg.lapack import dsyevd
 
 from teleassist import quaternion as quat
 from teleassist.operator_scripts import PLUG_START_HIGH, PLUG_START_LOW, paper_script
-from teleassist.robots import MODES, FrameTargetResult, StepReport
-from teleassist.robots.impedance import critically_damped_gains, damped_task_inertia, impedance_acceleration
+from teleassist.robots import FrameTargetResult, StepReport
+from teleassist.robots.impedance import damped_task_inertia
+from teleassist.robots.urdf_arm import ArmSpec, UrdfArm, _check, _checked_pose, builtin_urdf_path
 from teleassist.spaces import POSE
 from teleassist.synthetic import PLUG_GOAL_ORIENTATION, PLUG_GOAL_POSITION, ndt_probe_orientation
 
 __all__ = [
     "ARM_JOINT_SUFFIXES",
+    "BAXTER",
     "NOMINAL_SURFACE_ORIENTATION",
     "PROBE_ROTATION_IN_GRIPPER",
     "SURFACE_ROTATION_IN_GRIPPER",
@@ -50,9 +50,14 @@ _LOCKED_JOINTS = (
     "r_gripper_r_finger_joint",
 )
 _RIGHT_HOME = (0.7, -1.2, 0.0, 2.0, 0.0, 0.8, 0.0)  # in rad
-_MIRROR = np.array([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0])  # right -> left joint signs
+_MIRROR = (-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0)  # right -> left joint signs
+#: Baxter as an arm: example-robot-data's URDF, the head and fingers locked, the arms' home (left then right, rad,
+#: mirrored), its tool the ``"probe"`` frame that :func:`build_baxter_model` adds to the right gripper.
+BAXTER = ArmSpec("baxter", "probe", _LOCKED_JOINTS,
+                 tuple(s * a for s, a in zip(_MIRROR, _RIGHT_HOME, strict=True)) + _RIGHT_HOME)
 _LEFT = slice(0, 7)
 _RIGHT = slice(7, 14)
+_RIGHT_V = np.arange(7, 14)  # the tool joints
 #: The tasks a :class:`Baxter` is set up for, and the name of the frame the left arm carries in each.
 TASKS = ("ndt", "plug")
 CARRIED_FRAME = {"ndt": "surface", "plug": "socket"}
@@ -257,10 +262,7 @@ def shoulder_spring_torque(model: BaxterModel, q: np.ndarray, out: np.ndarray) -
 
 def baxter_urdf_path() -> str:
     """Path of the Baxter URDF shipped with ``example-robot-data`` (the file ``example_robot_data.load`` reads)."""
-    from example_robot_data.robots_loader import BaxterLoader, getModelPath
-
-    subpath = join(BaxterLoader.path, BaxterLoader.urdf_subpath, BaxterLoader.urdf_filename)
-    return join(getModelPath(subpath), subpath)
+    return builtin_urdf_path(BAXTER.robot)
 
 
 @dataclass(frozen=True, eq=False)
@@ -341,7 +343,7 @@ def build_baxter_model(
     if not (math.isfinite(surface_offset) and 0.0 <= surface_offset <= 0.5):
         raise ValueError(f"surface_offset must be in [0, 0.5] m, got {surface_offset!r}")
     full_model = pin.buildModelFromUrdf(baxter_urdf_path())
-    locked = [full_model.getJointId(name) for name in _LOCKED_JOINTS]
+    locked = [full_model.getJointId(name) for name in BAXTER.locked_joints]
     model = pin.buildReducedModel(full_model, locked, pin.neutral(full_model))
 
     joint_names = tuple(model.names[i] for i in range(1, model.njoints))
@@ -363,8 +365,7 @@ def build_baxter_model(
     surface_frame_id = model.addFrame(
         pin.Frame("surface", model.frames[left_gripper].parentJoint, left_gripper, surface_placement, pin.OP_FRAME)
     )
-    right_home = np.array(_RIGHT_HOME)
-    q_home = np.concatenate([_MIRROR * right_home, right_home])
+    q_home = np.array(BAXTER.home)
     springs = np.zeros((2, 2))
     if shoulder_springs:
         data = model.createData()
@@ -399,39 +400,24 @@ def build_baxter_model(
     )
 
 
-class Baxter:
-    """Two-armed Baxter: impedance-controlled probe on the right arm, surface frame on the left.
+class Baxter(UrdfArm):
+    """Two-armed Baxter: a :class:`~teleassist.robots.urdf_arm.UrdfArm` whose tool is the probe on the right arm,
+    with the left arm carrying the surface (or socket) frame under a joint PD.
 
     Parameters
     ----------
     model : BaxterModel, optional
         Shared robot model; built with :func:`build_baxter_model` if omitted.
-    inertia_damping : float, default=0.01
-        ``lambda`` of the damped least-squares task inertia (units of ``J M^{-1} J^T``: 1/kg for translation,
-        1/(kg m^2) for rotation); see the module notes for the figures behind the default.
-    hold_frequency : float, default=10.0
-        ``omega`` of the critically damped ``"hold"`` gains ``K = omega^2 I`` (1/s^2), ``D = 2 omega I`` (1/s),
-        in rad/s. These also serve in ``"track"`` when no gains are given.
-    null_stiffness : float, default=25.0
-        ``k_p0`` of the null-space posture acceleration toward ``q_home``, in 1/s^2.
-    null_damping : float, default=10.0
-        ``k_d0``, in 1/s.
+    inertia_damping, hold_frequency, null_stiffness, null_damping, singular_condition, ik_damping, ik_max_iter, \
+ik_position_tolerance, ik_orientation_tolerance
+        The right arm's task-space controller and the inverse kinematics, as :class:`UrdfArm`'s (module notes
+        for the figures behind ``inertia_damping``).
     left_stiffness : float, default=100.0
         Joint PD stiffness of the left arm (acceleration gain, scaled by its joint inertia), in 1/s^2.
     left_damping : float, default=20.0
         Joint PD damping of the left arm, in 1/s.
     left_max_speed : float, default=0.5
         Speed at which the left arm's set point moves toward its joint target, in rad/s.
-    singular_condition : float, default=40.0
-        Condition number of the probe Jacobian above which a tick reports ``near_singular``.
-    ik_damping : float, default=0.02
-        Damping of the damped least-squares inverse kinematics (m and rad: the 6x7 Jacobian's units).
-    ik_max_iter : int, default=300
-        Iteration budget of the inverse kinematics.
-    ik_position_tolerance : float, default=1e-4
-        Convergence threshold on the position error, in m.
-    ik_orientation_tolerance : float, default=1e-3
-        Convergence threshold on the orientation error, in rad.
     velocity_margin : float, default=0.95
         Fraction of each right-arm joint's velocity limit that the controller keeps to (module notes).
     velocity_time_constant : float, default=0.02
@@ -458,26 +444,13 @@ class Baxter:
         (:data:`BASE_POSE`) and the reach check is :func:`plug_reach_poses`.
     """
 
-    space = "pose"
-    n_amb = 7
-    n_tan = 6
-
     def __init__(
         self,
         model: BaxterModel | None = None,
         *,
-        inertia_damping: float = 0.01,
-        hold_frequency: float = 10.0,
-        null_stiffness: float = 25.0,
-        null_damping: float = 10.0,
         left_stiffness: float = 100.0,
         left_damping: float = 20.0,
         left_max_speed: float = 0.5,
-        singular_condition: float = 40.0,
-        ik_damping: float = 0.02,
-        ik_max_iter: int = 300,
-        ik_position_tolerance: float = 1e-4,
-        ik_orientation_tolerance: float = 1e-3,
         surface_low: tuple[float, float, float] | np.ndarray = (0.5, -0.15, -0.3),
         surface_high: tuple[float, float, float] | np.ndarray = (0.65, 0.1, -0.1),
         velocity_margin: float = 0.95,
@@ -488,24 +461,15 @@ class Baxter:
         surface_tilt_max_deg: float = 30.0,
         min_arm_clearance: float = 0.12,
         task: str = "ndt",
+        **kwargs: float,
     ) -> None:
         if task not in TASKS:
             raise ValueError(f"task must be one of {', '.join(map(repr, TASKS))}, got {task!r}")
         self.task = task
         self.carried_frame = CARRIED_FRAME[task]
-        self.model = build_baxter_model() if model is None else model
-        self.inertia_damping = inertia_damping
-        self.hold_frequency = hold_frequency
-        self.null_stiffness = null_stiffness
-        self.null_damping = null_damping
         self.left_stiffness = left_stiffness
         self.left_damping = left_damping
         self.left_max_speed = left_max_speed
-        self.singular_condition = singular_condition
-        self.ik_damping = ik_damping
-        self.ik_max_iter = ik_max_iter
-        self.ik_position_tolerance = ik_position_tolerance
-        self.ik_orientation_tolerance = ik_orientation_tolerance
         self.surface_low = surface_low
         self.surface_high = surface_high
         self.velocity_margin = velocity_margin
@@ -515,33 +479,16 @@ class Baxter:
         self.gravity_margin = gravity_margin
         self.surface_tilt_max_deg = surface_tilt_max_deg
         self.min_arm_clearance = min_arm_clearance
-        for name in (
-            "inertia_damping",
-            "hold_frequency",
-            "left_max_speed",
-            "singular_condition",
-            "ik_damping",
-            "ik_position_tolerance",
-            "ik_orientation_tolerance",
-            "min_arm_clearance",
-            "joint_braking",
-            "velocity_time_constant",
-        ):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-        for name in ("null_stiffness", "null_damping", "left_stiffness", "left_damping", "elbow_min"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
+        for name in ("left_max_speed", "min_arm_clearance", "joint_braking", "velocity_time_constant"):
+            _check(name, getattr(self, name), 0.0, strict=True)
+        for name in ("left_stiffness", "left_damping", "elbow_min"):
+            _check(name, getattr(self, name), 0.0, strict=False)
         for name in ("velocity_margin", "gravity_margin"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and 0.0 < value <= 1.0):
                 raise ValueError(f"{name} must be in (0, 1], got {value!r}")
         if not (isinstance(surface_tilt_max_deg, int | float) and 0.0 <= surface_tilt_max_deg <= 90.0):
             raise ValueError(f"surface_tilt_max_deg must be in [0, 90] degrees, got {surface_tilt_max_deg!r}")
-        if not (isinstance(ik_max_iter, int) and ik_max_iter >= 1):
-            raise ValueError(f"ik_max_iter must be a positive integer, got {ik_max_iter!r}")
         self._box_low = np.asarray(surface_low, dtype=float).reshape(-1)
         self._box_high = np.asarray(surface_high, dtype=float).reshape(-1)
         if self._box_low.shape != (3,) or self._box_high.shape != (3,) or not np.all(self._box_low < self._box_high):
@@ -549,80 +496,32 @@ class Baxter:
                 f"surface_low and surface_high must be two (x, y, z) corners with low < high, "
                 f"got {surface_low!r} and {surface_high!r}"
             )
-
-        m = self.model
-        self._pin_model = m.model
-        self._data = m.model.createData()  # simulation and controller
-        self._ik_data = m.model.createData()  # inverse kinematics and sampling, never touches the simulation
-        self._hold_stiffness, self._hold_damping = critically_damped_gains(hold_frequency, 6)
-        # The controller's lower joint bounds of the right arm: the URDF's, except that the elbow stays bent.
-        self._control_lower = m.lower[_RIGHT].copy()
-        self._control_lower[3] = max(self._control_lower[3], elbow_min)
-        # State.
-        self._q = np.empty(14)
-        self._v = np.empty(14)
-        self._left_goal = np.empty(7)  # joint target set by IK
-        self._left_set = np.empty(7)  # set point slewing toward the goal
-        self._hold_pose = np.empty(7)
-        self._hold_rotation = np.empty((3, 3))
-        self._hold_latched = False
-        self._wrench = np.zeros(6)  # external wrench at the probe, world frame: force (N) then torque (N m)
-        # Kinematics at the current state, refreshed after every change of q.
-        self._jacobian = np.zeros((6, 7))  # probe, LOCAL_WORLD_ALIGNED, right-arm columns
-        self._position = np.empty(3)
-        self._rotation = np.empty((3, 3))
-        self._tool_velocity = np.empty(6)
-        # Per-tick buffers.
-        self._tau = np.zeros(14)
-        self._tau_plant = np.empty(14)
-        self._error = np.empty(6)
-        self._accel = np.empty(6)
-        self._force = np.empty(6)
-        self._inertia = np.empty((6, 6))
-        self._jjt = np.empty((6, 6))
-        self._posture = np.empty(7)
-        self._qdd = np.empty(7)
-        self._effort_scaled = False  # the last control torque was scaled into the effort limits
-        self._spring = np.zeros(14)  # shoulder spring torques, non-zero at s1 only
-        self._spring_coefficients = tuple(tuple(float(c) for c in row) for row in m.spring_coefficients)
-        self._reference_rotation = np.empty((3, 3))
-        self._previous_q = np.empty(14)  # the state at the start of a tick, restored if the step is not finite
+        baxter = build_baxter_model() if model is None else model
+        self._left_goal = np.empty(7)  # the left arm's joint target, set by IK; its set point slews toward it
         self._previous_left_set = np.empty(7)
-        self.reset()
+        self._spring_coefficients = tuple(tuple(float(c) for c in row) for row in baxter.spring_coefficients)
+        self._surface_frame_id = baxter.surface_frame_id
+        super().__init__(baxter.model, "probe", baxter.q_home, urdf_path=baxter_urdf_path(), tool_joints=_RIGHT_V,
+                         **kwargs)
+        self.model = baxter
+        self._posture_stiffness[_LEFT] = left_stiffness
+        self._posture_damping[_LEFT] = left_damping
+        # The controller's lower joint bounds of the right arm: the URDF's, except that the elbow stays bent.
+        self._control_lower = baxter.lower[_RIGHT].copy()
+        self._control_lower[3] = max(self._control_lower[3], elbow_min)
 
     # -- state -----------------------------------------------------------------------------------------------
     def reset(self) -> None:
         """Return to ``q_home`` at rest, with no external wrench and the left arm holding its home."""
-        self.set_state(self.model.q_home)
+        self.set_state(self.q_home)
         self._wrench[:] = 0.0
 
     def set_state(self, q: np.ndarray, v: np.ndarray | None = None) -> None:
-        """Place the robot (scripted scenes and tests); the left arm then holds its new configuration.
-
-        Parameters
-        ----------
-        q : array-like of shape (14,)
-            Joint positions (left arm then right arm), in rad; clipped into the position limits.
-        v : array-like of shape (14,), optional
-            Joint velocities, in rad/s; zero if omitted.
-        """
-        q = np.asarray(q, dtype=float)
-        if q.shape != (14,) or not np.all(np.isfinite(q)):
-            raise ValueError(f"q must be a finite array of shape (14,), got shape {q.shape}")
-        np.clip(q, self.model.lower, self.model.upper, out=self._q)
-        self._v[:] = 0.0 if v is None else v
+        """Place the robot, ``q`` and ``v`` of shape (14,) (left arm then right arm; rad, clipped into the limits,
+        and rad/s, zero if omitted); the left arm then holds its new configuration."""
+        super().set_state(q, v)
         self._left_goal[:] = self._q[_LEFT]
-        self._left_set[:] = self._q[_LEFT]
-        self._hold_latched = False
-        self._update_kinematics()
-
-    def joint_positions(self) -> np.ndarray:
-        """Joint positions, shape (14,), in rad: ``left_s0 ... left_w2, right_s0 ... right_w2``."""
-        return self._q.copy()
-
-    def joint_velocities(self) -> np.ndarray:
-        """Joint velocities, shape (14,), in rad/s."""
-        return self._v.copy()
+        self._posture_target[_LEFT] = self._q[_LEFT]
 
     def full_configuration(self) -> np.ndarray:
         """The configuration of the URDF's 19-DOF model (head and fingers at zero), shape (19,), for viewers."""
@@ -630,50 +529,9 @@ class Baxter:
         q_full[self.model.full_index] = self._q
         return q_full
 
-    def tool_pose(self) -> np.ndarray:
-        """Probe pose in the world, shape (7,): position (m) then quaternion (w, x, y, z), ``w >= 0``."""
-        pose = np.empty(7)
-        pose[:3] = self._position
-        quat.quaternion_from_matrix(self._rotation, out=pose[3:])
-        return pose
-
-    def tool_velocity(self) -> np.ndarray:
-        """Probe velocity, shape (6,): linear velocity of its origin (m/s) then angular velocity (rad/s), world."""
-        return self._tool_velocity.copy()
-
-    def apply_external_wrench(self, wrench: np.ndarray) -> None:
-        """Set the external wrench at the probe, kept until changed (a hand pushing the tool).
-
-        Parameters
-        ----------
-        wrench : array-like of shape (6,)
-            Force (N) then torque (N m), world axes, applied at the probe origin; enters as ``J^T w``.
-        """
-        self._wrench[:] = wrench
-
-    def commanded_effort(self) -> np.ndarray:
-        """Joint torques commanded at the last tick, after clipping to the effort limits, shape (14,), in N m."""
-        return self._tau.copy()
-
     def spring_torque(self) -> np.ndarray:
         """Torques of the shoulder springs at the current configuration, shape (14,), in N m (zero but at ``s1``)."""
         return shoulder_spring_torque(self.model, self._q, np.empty(14))
-
-    def gravity_torque(self) -> np.ndarray:
-        """Generalised gravity ``g(q)`` at the current configuration, shape (14,), in N m."""
-        return pin.computeGeneralizedGravity(self._pin_model, self._data, self._q).copy()
-
-    def jacobian_condition(self) -> float:
-        """Condition number of the probe's 6x7 world-aligned Jacobian at the current configuration.
-
-        Computed as ``sqrt(eig_max / eig_min)`` of ``J J^T`` (symmetric eigenvalues through LAPACK, a third of the
-        cost of an SVD from numpy); squaring loses nothing that matters below a condition number of about 1e6.
-        """
-        np.matmul(self._jacobian, self._jacobian.T, out=self._jjt)
-        eigenvalues, _, info = dsyevd(self._jjt, compute_v=0)
-        if info != 0 or eigenvalues[0] <= 0.0:
-            return math.inf
-        return math.sqrt(eigenvalues[-1] / eigenvalues[0])
 
     # -- task frames -----------------------------------------------------------------------------------------
     def frame_poses(self) -> dict[str, np.ndarray]:
@@ -683,7 +541,7 @@ class Baxter:
         side the probe works from (up when the left gripper points down), its origin 0.30 m from the hand. The
         plug task adds the fixed ``"base"`` frame first.
         """
-        placement = self._data.oMf[self.model.surface_frame_id]
+        placement = self._data.oMf[self._surface_frame_id]
         pose = np.empty(7)
         pose[:3] = placement.translation
         quat.quaternion_from_matrix(placement.rotation, out=pose[3:])
@@ -692,18 +550,11 @@ class Baxter:
         return {"surface": pose}
 
     def set_frame_target(self, name: str, pose: np.ndarray) -> FrameTargetResult:
-        """Send the left arm to put the ``surface`` frame at ``pose``, by damped least-squares inverse kinematics.
+        """Send the left arm to put the carried frame at ``pose``, by damped least-squares inverse kinematics
+        (:meth:`UrdfArm._solve_ik`) of the left arm from the current configuration, within its joint limits.
 
-        The iteration starts from the current configuration and only moves the left arm:
-
-        .. math::
-
-            \\Delta q = J^T (J J^T + \\mu^2 I)^{-1} e, \\qquad q \\leftarrow \\operatorname{clip}(q + \\Delta q)
-
-        with ``J`` the surface frame's 6x7 world-aligned Jacobian, ``e`` the world tangent error (position, then
-        the rotation vector of ``R_target R^T``), ``mu = ik_damping``, the step norm capped at 0.2 rad and
-        ``q`` clipped into the joint limits. On success the joint target is replaced and the arm moves there
-        under its PD at ``left_max_speed``; on failure the target is unchanged.
+        On success the joint target is replaced and the arm moves there under its PD at ``left_max_speed``; on
+        failure the target is unchanged.
 
         Parameters
         ----------
@@ -726,12 +577,10 @@ class Baxter:
         if name != self.carried_frame:
             fixed = " ('base' is fixed)" if self.task == "plug" and name == "base" else ""
             raise KeyError(f"unknown task frame {name!r}{fixed}: the left arm carries {self.carried_frame!r}")
-        pose = np.asarray(pose, dtype=float)
-        if pose.shape != (7,) or not np.all(np.isfinite(pose)) or np.linalg.norm(pose[3:]) < 1e-9:
-            raise ValueError(f"pose must be a finite (p, q) of shape (7,) with a non-zero quaternion, got {pose!r}")
-        target_rotation = quat.matrix_from_quaternion(pose[3:], out=np.empty((3, 3)))
-        q, n_iter, position_error, orientation_error = self._solve_left_ik(pose[:3], target_rotation)
-        if position_error <= self.ik_position_tolerance and orientation_error <= self.ik_orientation_tolerance:
+        pose = _checked_pose(pose)
+        q, n_iter, position_error, orientation_error = self._solve_arm_ik(
+            self._surface_frame_id, _LEFT, pose, self._q.copy())
+        if self._converged(position_error, orientation_error):
             self._left_goal[:] = q[_LEFT]
             return FrameTargetResult(True, position_error, orientation_error, n_iter)
         message = (
@@ -743,20 +592,8 @@ class Baxter:
         return FrameTargetResult(False, position_error, orientation_error, n_iter, message)
 
     def place_frame(self, name: str, pose: np.ndarray) -> FrameTargetResult:
-        """Put the left arm at once, at rest, where :meth:`set_frame_target` would send it (scripted scenes, tests).
-
-        Parameters
-        ----------
-        name : str
-            The carried frame, ``"surface"`` (or ``"socket"``).
-        pose : array-like of shape (7,)
-            Target position (m) and quaternion (w, x, y, z) in the world.
-
-        Returns
-        -------
-        result : FrameTargetResult
-            As :meth:`set_frame_target`; on failure nothing moves.
-        """
+        """Put the left arm at once, at rest, where :meth:`set_frame_target` would send it (scripted scenes, tests);
+        on failure nothing moves."""
         result = self.set_frame_target(name, pose)
         if result.success:
             q, v = self._q.copy(), self._v.copy()
@@ -765,29 +602,13 @@ class Baxter:
         return result
 
     def place_probe(self, pose: np.ndarray) -> FrameTargetResult:
-        """Put the right arm at once, at rest, with the probe at ``pose`` (scripted scenes, tests).
-
-        Solves the right arm's damped least-squares inverse kinematics (the solver of :meth:`set_frame_target`)
-        from the current configuration, within the controller's joint bounds; the left arm keeps its state.
-
-        Parameters
-        ----------
-        pose : array-like of shape (7,)
-            Probe position (m) and quaternion (w, x, y, z) in the world.
-
-        Returns
-        -------
-        result : FrameTargetResult
-            On failure nothing moves.
-        """
-        pose = np.asarray(pose, dtype=float)
-        if pose.shape != (7,) or not np.all(np.isfinite(pose)) or np.linalg.norm(pose[3:]) < 1e-9:
-            raise ValueError(f"pose must be a finite (p, q) of shape (7,) with a non-zero quaternion, got {pose!r}")
-        rotation = quat.matrix_from_quaternion(pose[3:], out=np.empty((3, 3)))
-        q, n_iter, position_error, orientation_error = self._solve_ik(
-            self.model.probe_frame_id, _RIGHT, pose[:3], rotation, self._q.copy()
-        )
-        if position_error > self.ik_position_tolerance or orientation_error > self.ik_orientation_tolerance:
+        """Put the right arm at once, at rest, with the probe at ``pose`` (position in m, quaternion (w, x, y, z),
+        world), by its inverse kinematics within the controller's joint bounds; the left arm keeps its state and
+        its target. On failure nothing moves."""
+        pose = _checked_pose(pose)
+        q, n_iter, position_error, orientation_error = self._solve_arm_ik(
+            self.tool_frame_id, _RIGHT, pose, self._q.copy())
+        if not self._converged(position_error, orientation_error):
             message = (
                 f"inverse kinematics did not converge in {n_iter} iterations (remaining error {position_error:.4f} "
                 f"m, {orientation_error:.4f} rad): the pose is probably out of the right arm's reach"
@@ -799,6 +620,8 @@ class Baxter:
         self.set_state(q, v)
         self._left_goal[:] = left_goal  # the left arm keeps going where it was sent
         return FrameTargetResult(True, position_error, orientation_error, n_iter)
+
+    place_tool = place_probe
 
     def random_reachable_surface_pose(self, rng: np.random.Generator, max_tries: int = 200) -> np.ndarray:
         """A random surface pose that both arms can work with: the left arm holds it, the right arm scans it.
@@ -830,28 +653,24 @@ class Baxter:
         RuntimeError
             If no draw is accepted (a box or a tilt out of reach).
         """
-        m = self.model
         model, data = self._pin_model, self._ik_data
         max_tilt = math.radians(self.surface_tilt_max_deg)
-        rotation = np.empty((3, 3))
+        nominal = quat.matrix_from_quaternion(NOMINAL_SURFACE_ORIENTATION, out=np.empty((3, 3)))
         for _ in range(max_tries):
             position = rng.uniform(self._box_low, self._box_high)
             axis = rng.standard_normal(3)
             tilt = rng.uniform(0.0, max_tilt)
-            tilt_rotation = pin.exp3(axis / np.linalg.norm(axis) * tilt)
-            rotation[:] = quat.matrix_from_quaternion(NOMINAL_SURFACE_ORIENTATION, out=np.empty((3, 3))) @ tilt_rotation
-            q, _, position_error, orientation_error = self._solve_ik(
-                m.surface_frame_id, _LEFT, position, rotation, m.q_home.copy(), margin=_REACH_MARGIN
-            )
-            if position_error > self.ik_position_tolerance or orientation_error > self.ik_orientation_tolerance:
-                continue
-            pin.computeJointJacobians(model, data, q)
-            J = pin.getFrameJacobian(model, data, m.surface_frame_id, pin.LOCAL_WORLD_ALIGNED)[:, _LEFT]
-            if np.linalg.cond(J) > 20.0:
-                continue
             pose = np.empty(7)
             pose[:3] = position
-            quat.quaternion_from_matrix(rotation, out=pose[3:])
+            quat.quaternion_from_matrix(nominal @ pin.exp3(axis / np.linalg.norm(axis) * tilt), out=pose[3:])
+            q, _, position_error, orientation_error = self._solve_arm_ik(
+                self._surface_frame_id, _LEFT, pose, self.q_home.copy(), margin=_REACH_MARGIN)
+            if not self._converged(position_error, orientation_error):
+                continue
+            pin.computeJointJacobians(model, data, q)
+            J = pin.getFrameJacobian(model, data, self._surface_frame_id, pin.LOCAL_WORLD_ALIGNED)[:, _LEFT]
+            if np.linalg.cond(J) > 20.0:
+                continue
             if self.probe_reach(pose, q[_LEFT]).success:
                 return pose
         raise RuntimeError(
@@ -885,32 +704,26 @@ class Baxter:
         -------
         report : ReachReport
         """
-        m = self.model
+        m, model, data = self.model, self._pin_model, self._ik_data
         surface_pose = np.asarray(surface_pose, dtype=float)
         q = m.q_home.copy()
         if left_joints is None:
-            rotation = quat.matrix_from_quaternion(surface_pose[3:], out=np.empty((3, 3)))
-            q, _, _, _ = self._solve_ik(m.surface_frame_id, _LEFT, surface_pose[:3], rotation, q, margin=_REACH_MARGIN)
+            q, _, _, _ = self._solve_arm_ik(self._surface_frame_id, _LEFT, surface_pose, q, margin=_REACH_MARGIN)
         else:
             q[_LEFT] = left_joints
         poses, labels = (plug_reach_poses if self.task == "plug" else probe_reach_poses)(surface_pose)
-        rotation = np.empty((3, 3))
         worst_condition, worst_clearance = 0.0, math.inf
         start = q.copy()
         for pose, label in zip(poses, labels, strict=True):
-            quat.matrix_from_quaternion(pose[3:], out=rotation)
             for q_start in (start, q):  # warm start, then from home (q keeps the home right arm)
-                solution, _, position_error, orientation_error = self._solve_ik(
-                    m.probe_frame_id, _RIGHT, pose[:3], rotation, q_start.copy(), margin=_REACH_MARGIN,
-                    max_iter=_REACH_MAX_ITER,
-                )
+                solution, _, position_error, orientation_error = self._solve_arm_ik(
+                    self.tool_frame_id, _RIGHT, pose, q_start.copy(), margin=_REACH_MARGIN, max_iter=_REACH_MAX_ITER)
                 if position_error <= _REACH_POSITION_TOLERANCE and orientation_error <= _REACH_ORIENTATION_TOLERANCE:
                     break
             else:
                 return ReachReport(False, label, worst_condition, worst_clearance, "out of the right arm's reach")
-            model, data = self._pin_model, self._ik_data
             pin.computeJointJacobians(model, data, solution)
-            J = pin.getFrameJacobian(model, data, m.probe_frame_id, pin.LOCAL_WORLD_ALIGNED)[:, _RIGHT]
+            J = pin.getFrameJacobian(model, data, self.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)[:, _RIGHT]
             condition = float(np.linalg.cond(J))
             clearance = arm_clearance(m, data, solution)
             gravity = (pin.computeGeneralizedGravity(model, data, solution)
@@ -926,222 +739,41 @@ class Baxter:
             start = solution
         return ReachReport(True, "", worst_condition, worst_clearance, "")
 
-    def _solve_left_ik(self, position: np.ndarray, rotation: np.ndarray) -> tuple[np.ndarray, int, float, float]:
-        return self._solve_ik(self.model.surface_frame_id, _LEFT, position, rotation, self._q.copy())
-
-    def _solve_ik(
-        self,
-        frame_id: int,
-        arm: slice,
-        position: np.ndarray,
-        rotation: np.ndarray,
-        q: np.ndarray,
-        *,
-        margin: float = 0.0,
+    def _solve_arm_ik(
+        self, frame_id: int, arm: slice, pose: np.ndarray, q: np.ndarray, *, margin: float = 0.0,
         max_iter: int | None = None,
     ) -> tuple[np.ndarray, int, float, float]:
-        """Damped least-squares inverse kinematics of one frame on one arm, from ``q`` (modified and returned).
-
-        Returns the configuration, the iterations used and the remaining position (m) and orientation (rad)
-        errors; the joints of ``arm`` stay ``margin`` (rad) inside their limits. Uses ``self._ik_data`` only.
-        """
-        m = self.model
-        model, data = self._pin_model, self._ik_data
-        lower = self._control_lower if arm == _RIGHT else m.lower[arm]
-        low, high = lower + margin, m.upper[arm] - margin
-        np.clip(q[arm], low, high, out=q[arm])
-        error = np.empty(6)
-        mu2 = self.ik_damping**2
-        max_iter = self.ik_max_iter if max_iter is None else max_iter
-        position_error = orientation_error = math.inf
-        n_iter = 0
-        for n_iter in range(max_iter + 1):
-            pin.computeJointJacobians(model, data, q)
-            pin.updateFramePlacements(model, data)
-            placement = data.oMf[frame_id]
-            error[:3] = position - placement.translation
-            error[3:] = pin.log3(rotation @ placement.rotation.T)
-            position_error = float(np.linalg.norm(error[:3]))
-            orientation_error = float(np.linalg.norm(error[3:]))
-            if position_error <= self.ik_position_tolerance and orientation_error <= self.ik_orientation_tolerance:
-                break
-            if n_iter == max_iter:
-                break
-            J = pin.getFrameJacobian(model, data, frame_id, pin.LOCAL_WORLD_ALIGNED)[:, arm]
-            JJt = J @ J.T
-            JJt.flat[::7] += mu2
-            dq = J.T @ np.linalg.solve(JJt, error)
-            step = float(np.linalg.norm(dq))
-            if step > 0.2:  # in rad: keeps the linearisation valid far from the target
-                dq *= 0.2 / step
-            q[arm] = np.clip(q[arm] + dq, low, high)
-        return q, n_iter, position_error, orientation_error
+        """:meth:`UrdfArm._solve_ik` of one frame on one arm, its joints ``margin`` (rad) inside their limits (the
+        right arm's elbow at ``elbow_min`` or more)."""
+        low, high = self.model.lower.copy(), self.model.upper.copy()
+        if arm == _RIGHT:
+            low[_RIGHT] = self._control_lower
+        low[arm] += margin
+        high[arm] -= margin
+        rotation = quat.matrix_from_quaternion(pose[3:], out=np.empty((3, 3)))
+        return self._solve_ik(frame_id, pose[:3], rotation, q, arm, low, high, max_iter)
 
     # -- control ---------------------------------------------------------------------------------------------
-    def hold(self) -> None:
-        """Latch the current probe pose as the ``"hold"`` target (kept until a tick in another mode)."""
-        self._hold_pose[:3] = self._position
-        self._hold_rotation[:] = self._rotation
-        self._hold_latched = True
-
-    def step(
-        self,
-        dt: float,
-        reference_pose: np.ndarray | None = None,
-        stiffness: np.ndarray | None = None,
-        damping: np.ndarray | None = None,
-        mode: str = "track",
-    ) -> StepReport:
-        """One 1-kHz tick: controllers at the current state, then ABA and semi-implicit Euler.
-
-        Inputs are trusted (validate them where they enter, at message decode).
-
-        Parameters
-        ----------
-        dt : float
-            Tick length, in s.
-        reference_pose : ndarray of shape (7,) or None
-            Probe target, position (m) and quaternion (w, x, y, z); ``None`` in ``"track"`` mode holds instead.
-        stiffness : ndarray of shape (6, 6) or None
-            ``K`` in 1/s^2, world frame, linear then angular; ``None`` uses the hold gains.
-        damping : ndarray of shape (6, 6) or None
-            ``D`` in 1/s, world frame; ``None`` uses the hold gains.
-        mode : {"track", "hold", "free"}
-            See :mod:`teleassist.robots`.
-
-        Returns
-        -------
-        report : StepReport
-            Effort, joint-position and velocity limit flags of the right (tool) arm, whose status the service
-            publishes, and the probe Jacobian's condition at the start of the tick. The left arm's limits are
-            enforced the same way but not reported. ``undone`` when the step failed numerically or gave a
-            non-finite state: the robot is then back where it was, at rest.
-        """
-        applied = self._applied_mode(mode, reference_pose)
-        self._previous_q[:] = self._q
-        self._previous_left_set[:] = self._left_set
-        try:
-            report = self._step(dt, applied, reference_pose, stiffness, damping)
-        except (FloatingPointError, np.linalg.LinAlgError, ValueError):  # e.g. a non-finite inverse inertia
-            return self._undo(applied)
-        if not (np.isfinite(self._q).all() and np.isfinite(self._v).all() and np.isfinite(self._position).all()):
-            return self._undo(applied)
-        return report
+    def _before_tick(self, dt: float, controlled: bool) -> None:
+        """The springs at this tick's configuration; under control, the left set point slews toward its goal."""
+        for (a, b), index in zip(self._spring_coefficients, _SHOULDER_S1, strict=True):
+            angle = float(self._q[index])
+            self._passive[index] = a * math.cos(angle) + b * math.sin(angle)
+        if controlled:
+            left_set = self._posture_target[_LEFT]
+            self._previous_left_set[:] = left_set
+            step = self.left_max_speed * dt
+            left_set += np.clip(self._left_goal - left_set, -step, step)
 
     def _undo(self, applied: str) -> StepReport:
-        """Back to the configuration of the start of the tick, at rest: a non-finite step never lands."""
-        self._q[:] = self._previous_q
-        self._v[:] = 0.0
-        self._left_set[:] = self._previous_left_set
-        self._tau[:] = 0.0
-        self._effort_scaled = False
-        self._update_kinematics()
-        return StepReport(mode=applied, undone=True)
+        self._posture_target[_LEFT] = self._previous_left_set
+        return super()._undo(applied)
 
-    def _step(
-        self,
-        dt: float,
-        applied: str,
-        reference_pose: np.ndarray | None,
-        stiffness: np.ndarray | None,
-        damping: np.ndarray | None,
-    ) -> StepReport:
-        condition = self.jacobian_condition()
-        model, data, tau = self._pin_model, self._data, self._tau
-        q = self._q
-        spring = self._update_spring()
-        tau[:] = pin.nonLinearEffects(model, data, q, self._v)  # C(q, qdot) qdot + g(q), both arms
-        tau -= spring  # the springs carry part of the gravity load
-        if applied == "free":
-            tau[_RIGHT] = pin.computeGeneralizedGravity(model, data, q)[_RIGHT] - spring[_RIGHT]
-        inertia_matrix = pin.crba(model, data, q)  # symmetric (the binding fills both triangles)
-        if applied != "free":
-            if applied == "hold":
-                target_position, target_rotation = self._hold_pose[:3], self._hold_rotation
-                K, D = self._hold_stiffness, self._hold_damping
-            else:
-                target_position = reference_pose[:3]
-                target_rotation = quat.matrix_from_quaternion(reference_pose[3:], out=self._reference_rotation)
-                K = self._hold_stiffness if stiffness is None else stiffness
-                D = self._hold_damping if damping is None else damping
-            bounds = self._right_impedance(dt, target_position, target_rotation, K, D, inertia_matrix[_RIGHT, _RIGHT])
-        else:
-            bounds = (False, False)
-        self._left_pd(dt, inertia_matrix[_LEFT, _LEFT])
-        return self._integrate(dt, applied, condition, *bounds)
-
-    def step_torque(self, dt: float, tau: np.ndarray) -> StepReport:
-        """Advance the plant alone under given joint torques (no controller; for tests and custom controllers).
-
-        Parameters
-        ----------
-        dt : float
-            Tick length, in s.
-        tau : array-like of shape (14,)
-            Joint torques, in N m; clipped to the effort limits.
-
-        Returns
-        -------
-        report : StepReport
-            With ``mode="torque"``.
-        """
-        self._tau[:] = tau
-        self._update_spring()
-        return self._integrate(dt, "torque", self.jacobian_condition())
-
-    def _right_impedance(
-        self,
-        dt: float,
-        target_position: np.ndarray,
-        target_rotation: np.ndarray,
-        K: np.ndarray,
-        D: np.ndarray,
-        inertia_matrix: np.ndarray,
-    ) -> tuple[bool, bool]:
-        """Add ``M qddot + B qdot`` to the right-arm torques, ``qddot`` the module's saturated acceleration.
-
-        Returns whether a velocity bound and whether a position (braking) bound saturated a joint.
-        """
-        model, data = self._pin_model, self._data
-        q, v, J = self._q[_RIGHT], self._v[_RIGHT], self._jacobian
-        error = self._error
-        error[:3] = target_position - self._position
-        error[3:] = pin.log3(target_rotation @ self._rotation.T)  # world rotation vector of q_ref * conj(q)
-        accel = impedance_acceleration(error, self._tool_velocity, K, D, out=self._accel)
-
-        minv = pin.computeMinverse(model, data, self._q)[_RIGHT, _RIGHT]
-        damped_task_inertia(J @ minv @ J.T, self.inertia_damping, out=self._inertia)
-        posture = self._posture  # a0, in rad/s^2
-        np.subtract(self.model.q_home[_RIGHT], q, out=posture)
-        posture *= self.null_stiffness
-        posture -= self.null_damping * v
-
-        # qddot = a0 + M^-1 J^T Lambda (a - J a0): M qddot = J^T Lambda (a - J a0) + M a0, the task wrench plus
-        # the posture torque projected by N^T.
-        np.matmul(self._inertia, accel - J @ posture, out=self._force)
-        qdd = self._qdd
-        np.matmul(minv, J.T @ self._force, out=qdd)
-        qdd += posture
-        velocity_bound, position_bound = self._saturate(dt, qdd, accel, posture, inertia_matrix)
-        # Effort limits: scale the control torque M qddot as a whole, keeping the direction of the joint
-        # acceleration, until no joint exceeds its limit on top of the compensation (C qdot + g - spring + B qdot).
-        # The acceleration bounds contain 0 while the velocities are within theirs, so they still hold. The plant's
-        # joint-by-joint clipping would instead bend the motion through M^-1: a clipped shoulder torque sent the
-        # other joints to their velocity limits.
-        compensation = self._tau[_RIGHT]
-        compensation += self.model.joint_damping[_RIGHT] * v
-        control = inertia_matrix @ qdd
-        self._effort_scaled = _scale_into_limits(control, compensation, self.model.effort_limit[_RIGHT])
-        compensation += control
-        return velocity_bound, position_bound
-
-    def _saturate(
-        self, dt: float, qdd: np.ndarray, accel: np.ndarray, posture: np.ndarray, inertia_matrix: np.ndarray
-    ) -> tuple[bool, bool]:
+    def _bound_acceleration(self, dt: float, minv: np.ndarray) -> tuple[bool, bool]:
         """Saturation in the null space (module notes): keep the right arm's joints within their bounds.
 
-        ``qdd`` (7,) is modified in place. Each joint gets the acceleration interval that keeps its next velocity
-        within ``[v_lo, v_hi]``,
+        ``self._qdd`` is modified in place. Each joint gets the acceleration interval that keeps its next
+        velocity within ``[v_lo, v_hi]``,
 
         .. math::
 
@@ -1161,10 +793,10 @@ class Baxter:
 
         so that a saturated joint is neither pushed through its bound by the task nor by the posture, and the
         remaining joints do what they can for the task (Flacco, De Luca and Khatib's saturation in the null
-        space, at the acceleration level).
+        space, at the acceleration level). Returns whether a velocity and whether a position bound acted.
         """
         m = self.model
-        q, v = self._q[_RIGHT], self._v[_RIGHT]
+        q, v, qdd = self._q[_RIGHT], self._v[_RIGHT], self._qdd[_RIGHT]
         v_max = self.velocity_margin * m.velocity_limit[_RIGHT]
         brake = 2.0 * self.joint_braking
         v_hi = np.minimum(v_max, np.sqrt(brake * np.maximum(m.upper[_RIGHT] - q, 0.0)))
@@ -1175,9 +807,11 @@ class Baxter:
         excess = np.maximum(qdd - a_hi, a_lo - qdd)
         if not np.any(excess > 0.0):
             return False, False
+        accel, posture = self._task[1], self._a0[_RIGHT]
+        inertia_matrix = pin.crba(self._plant_model, self._ik_data, self._q)[_RIGHT, _RIGHT]  # M + dt B
         free = np.ones(7, dtype=bool)
         velocity_bound = position_bound = False
-        J = self._jacobian
+        J = self._jacobian[:, _RIGHT]
         for _ in range(7):
             i = int(np.argmax(np.where(free, excess, -np.inf)))
             if excess[i] <= 0.0:
@@ -1200,150 +834,9 @@ class Baxter:
             excess = np.maximum(qdd - a_hi, a_lo - qdd)
         return velocity_bound, position_bound
 
-    def _update_spring(self) -> np.ndarray:
-        """``self._spring`` at the current configuration (:func:`shoulder_spring_torque`, on Python floats)."""
-        for (a, b), index in zip(self._spring_coefficients, _SHOULDER_S1, strict=True):
-            angle = float(self._q[index])
-            self._spring[index] = a * math.cos(angle) + b * math.sin(angle)
-        return self._spring
-
-    def _left_pd(self, dt: float, inertia_matrix: np.ndarray) -> None:
-        """Add ``M (k_p (q_set - q) - k_d qdot)`` to the left-arm torques, after slewing ``q_set`` to the goal."""
-        step = self.left_max_speed * dt
-        self._left_set += np.clip(self._left_goal - self._left_set, -step, step)
-        q, v = self._q[_LEFT], self._v[_LEFT]
-        accel = self.left_stiffness * (self._left_set - q) - self.left_damping * v
-        self._tau[_LEFT] += inertia_matrix @ accel
-
-    def _integrate(
-        self, dt: float, applied: str, condition: float, velocity_bound: bool = False, position_bound: bool = False
-    ) -> StepReport:
-        """Effort limits on ``self._tau``, ABA and semi-implicit Euler, the velocity and position limits, then the
-        kinematics at the new state. The report's limit flags are the right (tool) arm's, including the
-        controller's own saturations (``velocity_bound``, ``position_bound``)."""
-        m = self.model
-        q, v, tau_plant = self._q, self._v, self._tau_plant
-        effort_limited = _clip_arms(self._tau, m.effort_limit) or self._effort_scaled
-        self._effort_scaled = False
-        np.multiply(m.joint_damping, v, out=tau_plant)
-        np.subtract(self._tau, tau_plant, out=tau_plant)
-        tau_plant += self._spring  # at this tick's configuration (step and step_torque update it)
-        if self._wrench.any():
-            tau_plant[_RIGHT] += self._jacobian.T @ self._wrench
-        ddq = pin.aba(self._pin_model, self._data, q, v, tau_plant)
-        v += dt * ddq
-        velocity_limited = _clip_arms(v, m.velocity_limit)
-        stopped = self._land_on_joint_limits(dt)
-        if stopped is not None:
-            velocity_limited |= _clip_arms(v, m.velocity_limit)
-        q += dt * v  # all joints revolute with bounded range: integrate(q, v dt) is the plain sum
-        np.clip(q, m.lower, m.upper, out=q)  # round-off only: the joints that would cross landed on the limit
-        if stopped is not None:
-            minv, active = stopped
-            _apply_velocity_impulse(v, minv, active, np.zeros(active.size))  # plastic: they stay there
-            velocity_limited |= _clip_arms(v, m.velocity_limit)
-        joint_limited = position_bound or (stopped is not None and bool(np.any(stopped[1] >= _RIGHT.start)))
-        velocity_limited |= velocity_bound
-        self._update_kinematics()
-        return StepReport(
-            mode=applied,
-            effort_limited=effort_limited,
-            joint_limited=joint_limited,
-            velocity_limited=velocity_limited,
-            near_singular=condition > self.singular_condition,
-            condition_number=condition,
-        )
-
-    def _land_on_joint_limits(self, dt: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """Plastic stop at the position limits, momentum-consistent.
-
-        The joints ``A`` whose step ``q + dt v`` would leave the limits get the velocity ``v_A* = (limit_A - q_A)
-        / dt`` that lands them on the limit (and zero after the step, in :meth:`_integrate`), through the impulse
-        of Gauss's principle (:func:`_apply_velocity_impulse`), so that the coupled joints feel the reaction of the
-        stop. Merely zeroing ``v_A`` is not momentum-consistent and can inject energy: it made the arm flail
-        against its limits after an out-of-reach target. Joints pushed over a limit by the impulse join ``A``.
-
-        Returns
-        -------
-        stopped : tuple of (ndarray of shape (14, 14), ndarray of shape (n_active,)) or None
-            ``M^{-1}`` and the indices ``A``, or None when no joint reaches a limit.
-        """
-        m = self.model
-        q, v = self._q, self._v
-        predicted = q + dt * v
-        crossing = (predicted < m.lower) | (predicted > m.upper)
-        if not crossing.any():
-            return None
-        minv = pin.computeMinverse(self._pin_model, self._data, q)
-        limit = np.where(predicted < m.lower, m.lower, m.upper)
-        for _ in range(14):
-            active = np.flatnonzero(crossing)
-            _apply_velocity_impulse(v, minv, active, (limit[active] - q[active]) / dt)
-            predicted = q + dt * v
-            newly = ((predicted < m.lower) | (predicted > m.upper)) & ~crossing
-            if not newly.any():
-                break
-            limit = np.where(newly, np.where(predicted < m.lower, m.lower, m.upper), limit)
-            crossing |= newly
-        return minv, np.flatnonzero(crossing)
-
     def _update_kinematics(self) -> None:
-        model, data, m = self._pin_model, self._data, self.model
+        """Every frame's placement (the surface's, the viewers'), the probe's Jacobian and placement."""
+        model, data, probe = self._plant_model, self._data, self.tool_frame_id
         pin.computeJointJacobians(model, data, self._q)
         pin.updateFramePlacements(model, data)
-        placement = data.oMf[m.probe_frame_id]
-        self._position[:] = placement.translation
-        self._rotation[:] = placement.rotation
-        self._jacobian[:] = pin.getFrameJacobian(model, data, m.probe_frame_id, pin.LOCAL_WORLD_ALIGNED)[:, _RIGHT]
-        np.matmul(self._jacobian, self._v[_RIGHT], out=self._tool_velocity)
-
-    def _applied_mode(self, mode: str, reference_pose: np.ndarray | None) -> str:
-        if mode not in MODES:
-            raise ValueError(f"unknown mode {mode!r}: expected one of {', '.join(map(repr, MODES))}")
-        if mode == "track" and reference_pose is None:
-            mode = "hold"
-        if mode == "hold":
-            if not self._hold_latched:
-                self.hold()
-        else:
-            self._hold_latched = False
-        return mode
-
-
-def _apply_velocity_impulse(v: np.ndarray, minv: np.ndarray, active: np.ndarray, wanted: np.ndarray) -> None:
-    """Set ``v[active] = wanted`` by the impulse of least kinetic-energy change, in place.
-
-    Gauss's principle, ``min (v' - v)^T M (v' - v)`` subject to ``v'_A = v_A^*``, gives
-
-    .. math:: v' = v + M^{-1}_{:,A} (M^{-1}_{AA})^{-1} (v_A^* - v_A).
-    """
-    impulse = np.linalg.solve(minv[np.ix_(active, active)], wanted - v[active])
-    v += minv[:, active] @ impulse
-    v[active] = wanted  # exact, against round-off
-
-
-def _scale_into_limits(control: np.ndarray, compensation: np.ndarray, limit: np.ndarray) -> bool:
-    """Scale ``control`` in place by the largest ``alpha`` in [0, 1] with ``|compensation + alpha control| <= limit``.
-
-    Joints whose compensation alone is beyond the limit are left out (nothing the control can do helps them; the
-    plant clips them). Returns whether ``control`` was scaled down.
-    """
-    total = compensation + control
-    if not np.any(np.abs(total) > limit):
-        return False
-    alpha = 1.0
-    for c, h, bound in zip(control.tolist(), compensation.tolist(), limit.tolist(), strict=True):
-        if abs(h + c) <= bound or abs(h) > bound:
-            continue
-        alpha = min(alpha, ((bound if c > 0.0 else -bound) - h) / c)  # in [0, 1): |h| <= bound < |h + c|
-    control *= alpha
-    return True
-
-
-def _clip_arms(values: np.ndarray, bound: np.ndarray) -> bool:
-    """Clip ``values`` (14,) into ``[-bound, bound]`` in place; return whether a right-arm entry was clipped."""
-    if np.all(np.abs(values) <= bound):  # False for a NaN too (``nan > bound`` would let it through)
-        return False
-    right_clipped = bool(np.any(np.abs(values[_RIGHT]) > bound[_RIGHT]))
-    np.clip(values, -bound, bound, out=values)
-    return right_clipped
+        self._jacobian = pin.getFrameJacobian(model, data, probe, pin.LOCAL_WORLD_ALIGNED)

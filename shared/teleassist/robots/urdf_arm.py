@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from os.path import join
+from os.path import isfile, join
 
 import numpy as np
 import pinocchio as pin
@@ -178,13 +178,17 @@ class UrdfArm:
         bounded = [(model.joints[j].idx_q, model.joints[j].idx_v) for j in range(1, model.njoints)
                    if model.joints[j].nq == 1 and math.isfinite(model.lowerPositionLimit[model.joints[j].idx_q])
                    and math.isfinite(model.upperPositionLimit[model.joints[j].idx_q])]
-        self._bounded_q = np.array([b[0] for b in bounded], dtype=int)
-        self._bounded_v = np.array([b[1] for b in bounded], dtype=int)
-        self.lower = model.lowerPositionLimit[self._bounded_q].copy()  # in rad (m), bounded joints only
-        self.upper = model.upperPositionLimit[self._bounded_q].copy()
-        self.velocity_limit = np.where(model.velocityLimit > 0, model.velocityLimit, np.inf)  # in rad/s; 0: none
-        self.effort_limit = np.where(model.effortLimit > 0, model.effortLimit, np.inf)  # in N m
-        self.joint_damping = model.damping.copy()  # viscous, in N m s/rad, applied by the plant
+        self._bounded = np.array(bounded, dtype=np.int64).reshape(-1, 2).T.copy()  # (2, n_bounded): q, v indices
+        self._bounded_q, self._bounded_v = self._bounded
+        self._limits = np.array([model.lowerPositionLimit[self._bounded_q], model.upperPositionLimit[self._bounded_q]])
+        self.lower, self.upper = self._limits  # in rad (m), bounded joints only
+        # Every per-joint vector the kernels use, one row each (numba's dispatch costs per argument).
+        self._joint = np.zeros((11, nv))
+        (self._q_delta, self._posture_stiffness, self._posture_damping, self._a0, self._qdd, self._ddq,
+         self._tau_plant, self._passive, self.joint_damping, self.effort_limit, self.velocity_limit) = self._joint
+        self.joint_damping[:] = model.damping  # viscous, in N m s/rad, applied by the plant
+        self.effort_limit[:] = np.where(model.effortLimit > 0, model.effortLimit, np.inf)  # in N m; 0: none
+        self.velocity_limit[:] = np.where(model.velocityLimit > 0, model.velocityLimit, np.inf)  # in rad/s
         if home is None:
             angles = np.zeros(nv)
             angles[self._bounded_v] = 0.5 * (self.lower + self.upper)
@@ -203,39 +207,36 @@ class UrdfArm:
         self._plant_model = model.copy()
         self._plant_dt = 0.0
         self._data = self._plant_model.createData()  # controller, plant and kinematics
+        # The tool placement, live views of the data's (updated by each kinematics call).
+        self._tool_placement = self._data.oMf[self.tool_frame_id]
+        self._tool_translation, self._tool_rotation = self._tool_placement.translation, self._tool_placement.rotation
         self._ik_data = model.createData()  # inverse kinematics, energies and the rare paths
         self._hold_stiffness, self._hold_damping = critically_damped_gains(hold_frequency, 6)
         # The posture law a0 = k_p (q_target - q) - k_d v, per joint (a joint-space PD for the non-tool joints).
         self._posture_target = self.q_home.copy()
-        self._posture_stiffness = np.full(nv, float(null_stiffness))  # in 1/s^2
-        self._posture_damping = np.full(nv, float(null_damping))  # in 1/s
-        self._passive = np.zeros(nv)  # torques the plant adds and the controller knows (Baxter's springs), N m
+        self._posture_stiffness[:] = null_stiffness  # in 1/s^2
+        self._posture_damping[:] = null_damping  # in 1/s
+        # self._passive: torques the plant adds and the controller knows (Baxter's springs), in N m; zero here.
         # State.
         self._q = self.q_home.copy()
         self._v = np.zeros(nv)
         self._previous_q = np.empty(model.nq)
         self._hold_pose = np.empty(7)
         self._hold_latched = False
-        self._wrench = np.zeros(6)  # external wrench at the tool, world: force (N) then torque (N m)
+        # Per-tick 6-vectors: the error e, the task acceleration a, a - J a0, the force f, the tool velocity J v
+        # and the external wrench at the tool (world: force (N) then torque (N m)).
+        self._task = np.zeros((6, 6))
+        self._tool_velocity, self._wrench = self._task[4], self._task[5]
         self._surface = np.empty(7)
         # Kinematics at the current state, refreshed after every change of q.
         self._jacobian = np.zeros((6, nv))  # tool, LOCAL_WORLD_ALIGNED (the binding's array, replaced each tick)
-        self._placement = np.eye(4)  # tool2world, homogeneous (likewise)
-        # Per-tick buffers.
-        self._tau = np.zeros(nv)
-        self._tau_plant = np.empty(nv)
-        self._jjt = np.empty((6, 6))
-        self._jminv = np.empty((6, nv))
-        self._square = np.empty((2, 6, 6))
-        self._vectors = np.empty((4, 6))  # e, a (the task acceleration), a - J a0, f
-        self._tool_velocity = np.empty(6)
-        self._q_delta = np.empty(nv)
-        self._a0 = np.empty(nv)
-        self._qdd = np.empty(nv)  # the commanded joint acceleration
-        self._ddq = np.empty(nv)  # the plant's
+        self._tau = np.zeros(nv)  # the commanded torque
+        self._squares = np.zeros((3, 6, 6))  # J J^T's eigenvectors (1, kept between ticks) and scratch (0, 2)
+        self._squares[1] = np.eye(6)
+        self._jminv = np.empty((6, nv))  # scratch: J M^-1
         self._update_kinematics()
         #: Default pose of the ``"surface"`` frame: world-aligned, 0.15 m below the tool at home.
-        self.default_surface_pose = np.array([*(self._placement[:3, 3] - [0.0, 0.0, 0.15]), 1.0, 0.0, 0.0, 0.0])
+        self.default_surface_pose = np.array([*(self._tool_translation - [0.0, 0.0, 0.15]), 1.0, 0.0, 0.0, 0.0])
         self.reset()
 
     @classmethod
@@ -286,8 +287,8 @@ class UrdfArm:
     def set_state(self, q: np.ndarray, v: np.ndarray | None = None) -> None:
         """Place the arm: ``q`` of shape (nq,) (clipped into the limits), ``v`` of shape (nv,) (zero if omitted)."""
         q = np.asarray(q, dtype=float)
-        if q.shape != (self.model.nq,) or not np.all(np.isfinite(q)):
-            raise ValueError(f"q must be a finite array of shape ({self.model.nq},), got shape {q.shape}")
+        if q.shape != (self._pin_model.nq,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"q must be a finite array of shape ({self._pin_model.nq},), got shape {q.shape}")
         self._q[:] = pin.normalize(self._pin_model, q)
         self._q[self._bounded_q] = np.clip(self._q[self._bounded_q], self.lower, self.upper)
         self._v[:] = 0.0 if v is None else v
@@ -304,7 +305,7 @@ class UrdfArm:
 
     def tool_pose(self) -> np.ndarray:
         """Tool pose in the world, shape (7,): position (m) then quaternion (w, x, y, z), ``w >= 0``."""
-        return _pose(self._placement[:3, 3], self._placement[:3, :3])
+        return _pose(self._tool_translation, self._tool_rotation)
 
     def tool_velocity(self) -> np.ndarray:
         """Tool velocity, shape (6,): linear velocity of its origin (m/s) then angular velocity (rad/s), world."""
@@ -337,7 +338,7 @@ class UrdfArm:
 
     def jacobian_condition(self) -> float:
         """Condition number of the tool's 6 x nv world-aligned Jacobian, ``sqrt(eig_max / eig_min)`` of ``J J^T``."""
-        return _condition(self._jacobian, self._jjt)
+        return _condition(self._jacobian, self._squares)
 
     # -- task frames -----------------------------------------------------------------------------------------
     def frame_poses(self) -> dict[str, np.ndarray]:
@@ -509,7 +510,7 @@ class UrdfArm:
         return False, False
 
     def _set_dt(self, dt: float) -> None:
-        self._plant_model.armature = self.model.armature + dt * self.joint_damping
+        self._plant_model.armature = self._pin_model.armature + dt * self.joint_damping
         self._plant_dt = dt
 
     def _undo(self, applied: str) -> StepReport:
@@ -533,8 +534,8 @@ class UrdfArm:
             self._q_delta[:] = pin.difference(model, q, self._posture_target)
         if applied == "free":  # gravity only on the tool joints, the posture law on the others
             condition = self.jacobian_condition()
-            _posture(self._posture_target, q, v, self._posture_stiffness, self._posture_damping, self._linear,
-                     self._q_delta, qdd)
+            _posture(self._posture_target, q, v, self._joint, self._linear)
+            qdd[:] = self._a0
             qdd[self._tool_v] = 0.0
             rnea = pin.rnea(model, data, q, v, qdd)
             np.add(rnea, self.joint_damping * v - self._passive, out=self._tau)
@@ -547,10 +548,9 @@ class UrdfArm:
             target = reference_pose
             K = self._hold_stiffness if stiffness is None else stiffness
             D = self._hold_damping if damping is None else damping
-        condition = _task_acceleration(self._jacobian, minv, self._placement, target, v, K, D, self._posture_target,
-                                       q, self._linear, self._q_delta, self._posture_stiffness,
-                                       self._posture_damping, self.inertia_damping, self._jjt, self._jminv,
-                                       self._square, self._vectors, self._tool_velocity, self._a0, qdd)
+        condition = _task_acceleration(self._jacobian, minv, self._tool_rotation, self._tool_translation, target, v,
+                                       K, D, self._posture_target, q, self._linear, self.inertia_damping,
+                                       self._joint, self._task, self._squares, self._jminv)
         bounds = self._bound_acceleration(dt, minv)
         rnea = pin.rnea(model, data, q, v, qdd)  # (M + dt B) qdd + C v + g
         return self._integrate(dt, applied, condition, minv, rnea, False, *bounds)
@@ -569,9 +569,8 @@ class UrdfArm:
         """Effort limits, the forward dynamics ``qdd + M^{-1} (tau_plant - rnea(q, v, qdd))`` (exact, from the
         controller's ``M^{-1}`` and inverse dynamics: no ABA), semi-implicit Euler, velocity limits, plastic stops
         at the position limits. ``tau_given``: ``self._tau`` holds the torque, else it is ``rnea + B v - passive``."""
-        args = (rnea, self._passive, self.joint_damping, self._v, self.effort_limit, self._reported, self._jacobian,
-                self._wrench, minv, self._qdd, dt, self.velocity_limit, self._q, self._bounded_q, self._bounded_v,
-                self.lower, self.upper, self._linear, self._tau_plant, self._ddq)
+        args = (rnea, self._v, self._jacobian, minv, dt, self._q, self._bounded, self._limits, self._linear,
+                self._joint, self._task, self._reported)
         flags = _plant(self._tau, tau_given, *args)
         scaled = False
         if flags & _OVER:
@@ -630,7 +629,6 @@ class UrdfArm:
         """The tool's Jacobian and placement at ``q`` (one Pinocchio call: the tool's chain only)."""
         self._jacobian = pin.computeFrameJacobian(self._plant_model, self._data, self._q, self.tool_frame_id,
                                                   pin.LOCAL_WORLD_ALIGNED)
-        self._placement = self._data.oMf[self.tool_frame_id].homogeneous
 
     def _applied_mode(self, mode: str, reference_pose: np.ndarray | None) -> str:
         if mode not in MODES:
@@ -654,6 +652,8 @@ def load_model(path: str, locked_joints: tuple[str, ...] | list[str] = (), base_
     ValueError
         If the file does not parse as a URDF, or a locked joint is not in it.
     """
+    if not isfile(path):
+        raise ValueError(f"cannot read the URDF {path!r}: no such file")
     try:
         full = pin.buildModelFromUrdf(path)
     except (RuntimeError, ValueError, OSError) as error:
@@ -741,21 +741,67 @@ def _dot(a, b) -> float:
 
 
 @njit(cache=True)
-def _condition(J: np.ndarray, jjt: np.ndarray) -> float:
-    """``sqrt(eig_max / eig_min)`` of ``J J^T`` (``jjt`` is scratch, (6, 6)); inf when ``J`` loses rank."""
+def _condition(J: np.ndarray, squares: np.ndarray) -> float:
+    """``sqrt(eig_max / eig_min)`` of ``S = J J^T``; inf when ``J`` loses rank.
+
+    The eigenvalues come from cyclic Jacobi rotations on ``V^T S V``, ``V`` (``squares[1]``, orthogonal) the
+    eigenvectors found at the previous call: between two ticks they barely turn, ``V^T S V`` is then nearly
+    diagonal and Jacobi, quadratically convergent there, needs one or two sweeps (a 6x6 LAPACK ``syevd`` costs
+    more than the rest of the controller). A sweep ends the loop once every off-diagonal ``|B_pq|`` is below
+    ``1e-15 sqrt(B_pp B_qq)``, which gives each eigenvalue to about that relative accuracy (Demmel and Veselic,
+    SIAM J. Matrix Anal. Appl. 13(4), 1992, doi:10.1137/0613074). ``squares[0]`` and ``squares[2]`` are scratch.
+    """
+    S, V, B = squares[0], squares[1], squares[2]
     for i in range(6):
         for j in range(6):
-            jjt[i, j] = _dot(J[i], J[j])
-    eigenvalues = np.linalg.eigvalsh(jjt)
-    if not eigenvalues[0] > 0.0:
+            S[i, j] = _dot(J[i], J[j])
+    for i in range(6):  # B = S V, then V^T B into S's upper triangle, then B = V^T S V (symmetric)
+        for j in range(6):
+            B[i, j] = _dot(S[i], V[:, j])
+    for i in range(6):
+        for j in range(i, 6):
+            S[i, j] = _dot(V[:, i], B[:, j])
+    for i in range(6):
+        for j in range(i, 6):
+            B[i, j] = B[j, i] = S[i, j]
+    for _ in range(30):
+        rotated = False
+        for p in range(5):
+            for q in range(p + 1, 6):
+                bpq = B[p, q]
+                if abs(bpq) <= 1e-15 * math.sqrt(abs(B[p, p] * B[q, q])) or bpq == 0.0:
+                    continue
+                rotated = True
+                theta = (B[q, q] - B[p, p]) / (2.0 * bpq)
+                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                sn = t * c
+                for k in range(6):  # columns p, q of B, then rows
+                    bkp, bkq = B[k, p], B[k, q]
+                    B[k, p], B[k, q] = c * bkp - sn * bkq, sn * bkp + c * bkq
+                for k in range(6):
+                    bpk, bqk = B[p, k], B[q, k]
+                    B[p, k], B[q, k] = c * bpk - sn * bqk, sn * bpk + c * bqk
+                B[p, q] = B[q, p] = 0.0
+                for k in range(6):
+                    vkp, vkq = V[k, p], V[k, q]
+                    V[k, p], V[k, q] = c * vkp - sn * vkq, sn * vkp + c * vkq
+        if not rotated:
+            break
+    low, high = B[0, 0], B[0, 0]
+    for i in range(1, 6):
+        low, high = min(low, B[i, i]), max(high, B[i, i])
+    if not low > 0.0:
         return math.inf
-    return math.sqrt(eigenvalues[-1] / eigenvalues[0])
+    return math.sqrt(high / low)
 
 
 @njit(cache=True)
-def _posture(target, q, v, kp, kd, linear, q_delta, a0) -> None:
-    """``a0 = k_p (q_target - q) - k_d v`` per joint; ``q_delta`` is ``q_target - q`` unless the configuration
-    has continuous joints (then the caller's ``pin.difference``)."""
+def _posture(target, q, v, joint, linear) -> None:
+    """``a0 = k_p (q_target - q) - k_d v`` per joint, into ``joint[3]`` (``joint`` the rows of
+    :attr:`UrdfArm._joint`); ``joint[0]`` is ``q_target - q`` unless the configuration has continuous joints (then
+    the caller's ``pin.difference``)."""
+    q_delta, kp, kd, a0 = joint[0], joint[1], joint[2], joint[3]
     for k in range(v.size):
         if linear:
             q_delta[k] = target[k] - q[k]
@@ -763,24 +809,25 @@ def _posture(target, q, v, kp, kd, linear, q_delta, a0) -> None:
 
 
 @njit(cache=True)
-def _task_acceleration(J, minv, placement, target, v, K, D, posture_target, q, linear, q_delta, kp, kd, lam, jjt,
-                       jminv, square, vectors, tool_velocity, a0, qdd) -> float:
-    """The commanded joint acceleration (docs/design/urdf-arm.md, eqs. 1-4), into ``qdd`` (nv,); returns the tool
-    Jacobian's condition number (:func:`_condition`, ``jjt`` its scratch), computed first.
+def _task_acceleration(J, minv, R, p, target, v, K, D, posture_target, q, linear, lam, joint, task, squares,
+                       jminv) -> float:
+    """The commanded joint acceleration (docs/design/urdf-arm.md, eqs. 1-4), into ``qdd = joint[4]``; returns the
+    tool Jacobian's condition number (:func:`_condition`), computed first. ``(R, p)`` is the tool placement.
 
-    ``e = (p_ref - p, log(q_ref conj(q)))``, ``a = K e - D J v`` (``tool_velocity = J v``, ``vectors[1] = a``),
-    ``a0 = k_p (q_target - q) - k_d v`` (:func:`_posture`), ``f = (A^2 + lambda^2 I)^{-1} A (a - J a0)`` with
-    ``A = J M^{-1} J^T`` (:func:`impedance.damped_task_inertia`), ``qdd = a0 + M^{-1} J^T f``. ``jminv`` (6, nv),
-    ``square`` (2, 6, 6) and ``vectors`` (4, 6) are scratch.
+    ``e = (p_ref - p, log(q_ref conj(q)))``, ``a = K e - D J v`` (``task[4] = J v``, ``task[1] = a``),
+    ``a0 = k_p (q_target - q) - k_d v`` (:func:`_posture`, ``joint[3]``),
+    ``f = (A^2 + lambda^2 I)^{-1} A (a - J a0)`` with ``A = J M^{-1} J^T`` (:func:`impedance.damped_task_inertia`),
+    ``qdd = a0 + M^{-1} J^T f``. ``squares`` (3, 6, 6) and ``jminv`` (6, nv) are scratch.
     """
-    condition = _condition(J, jjt)
+    condition = _condition(J, squares)
     n = J.shape[1]
-    e, a, r, f = vectors[0], vectors[1], vectors[2], vectors[3]
+    e, a, r, f, tool_velocity = task[0], task[1], task[2], task[3], task[4]
+    a0, qdd = joint[3], joint[4]
     for i in range(6):
         tool_velocity[i] = _dot(J[i], v)
     for i in range(3):
-        e[i] = target[i] - placement[i, 3]
-    tw, tx, ty, tz = _rot.quaternion_of_matrix(placement)
+        e[i] = target[i] - p[i]
+    tw, tx, ty, tz = _rot.quaternion_of_matrix(R)
     norm = math.sqrt(target[3] ** 2 + target[4] ** 2 + target[5] ** 2 + target[6] ** 2)
     rw, rx, ry, rz = target[3] / norm, target[4] / norm, target[5] / norm, target[6] / norm
     # q_ref * conj(q_tool), Hamilton, (w, x, y, z); its rotation vector the short way round.
@@ -793,13 +840,13 @@ def _task_acceleration(J, minv, placement, target, v, K, D, posture_target, q, l
     if w < 0.0:
         scale = -scale
     e[3], e[4], e[5] = scale * x, scale * y, scale * z
-    _posture(posture_target, q, v, kp, kd, linear, q_delta, a0)
+    _posture(posture_target, q, v, joint, linear)
     for i in range(6):  # a, then r = a - J a0
         a[i] = _dot(K[i], e) - _dot(D[i], tool_velocity)
         r[i] = a[i] - _dot(J[i], a0)
         for k in range(n):
             jminv[i, k] = _dot(J[i], minv[:, k])
-    A, A2 = square[0], square[1]
+    A, A2 = squares[0], squares[2]
     for i in range(6):
         for j in range(6):
             A[i, j] = _dot(jminv[i], J[j])
@@ -835,8 +882,7 @@ def _cholesky_solve(A, b):
 
 
 @njit(cache=True)
-def _plant(tau, tau_given, rnea, passive, damping, v, limit, reported, J, wrench, minv, qdd, dt, velocity_limit, q,
-           bounded_q, bounded_v, lower, upper, linear, tau_plant, ddq) -> int:
+def _plant(tau, tau_given, rnea, v, J, minv, dt, q, bounded, limits, linear, joint, task, reported) -> int:
     """The plant's tick after the controller's, as flags (``_EFFORT | _VELOCITY | _CROSSING | _NONFINITE``, the
     first two for the ``reported`` joints).
 
@@ -846,7 +892,11 @@ def _plant(tau, tau_given, rnea, passive, damping, v, limit, reported, J, wrench
     forward dynamics is ``ddq = qdd + M^{-1} (tau - B v + passive + J^T w - rnea)`` (the plant's ``M^{-1}``: exactly
     ABA's result, since ``rnea - M qdd`` is ``C v + g``), ``v += dt ddq`` clipped into the velocity limits, and
     unless a bounded joint would cross a position limit or the configuration has continuous joints, ``q += dt v``.
+    ``joint`` and ``task`` are the rows of :attr:`UrdfArm._joint` and :attr:`UrdfArm._task`.
     """
+    qdd, ddq, tau_plant, passive, damping, limit, velocity_limit = (joint[4], joint[5], joint[6], joint[7], joint[8],
+                                                                     joint[9], joint[10])
+    wrench, bounded_q, bounded_v, lower, upper = task[5], bounded[0], bounded[1], limits[0], limits[1]
     flags = 0
     n = v.size
     if not tau_given:
