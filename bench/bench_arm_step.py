@@ -32,17 +32,17 @@ MAX_RATIO = 3.0
 
 
 def tracker(robot: UrdfArm | Baxter) -> Callable[[int], None]:
-    """One tick of ``robot`` tracking a reference on a 5 cm circle (period 2 s) around its home pose."""
+    """One tick of ``robot`` tracking a reference on a 5 cm circle (period 2 s) around its home pose (the references
+    computed beforehand: only the step is timed)."""
     home = robot.tool_pose()
-    reference = home.copy()
-
-    def tick(i: int) -> None:
+    references = []
+    for i in range(2000):
         angle = 2.0 * math.pi * i * DT / 2.0
-        reference[0] = home[0] + 0.05 * math.cos(angle) - 0.05
-        reference[1] = home[1] + 0.05 * math.sin(angle)
-        robot.step(DT, reference, K, D, "track")
-
-    return tick
+        reference = home.copy()
+        reference[0] += 0.05 * math.cos(angle) - 0.05
+        reference[1] += 0.05 * math.sin(angle)
+        references.append(reference)
+    return lambda i: robot.step(DT, references[i % 2000], K, D, "track")
 
 
 def bare(model: pin.Model, q: np.ndarray) -> Callable[[int], None]:

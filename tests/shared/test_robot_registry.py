@@ -131,16 +131,23 @@ def test_the_closed_loop_stiffness_is_the_reference_along_each_axis(robots, name
     arm = robots[name]
     stiffness = np.array([300.0, 400.0, 500.0, 60.0, 80.0, 100.0])  # in 1/s^2, a different one per axis
     K, D = np.diag(stiffness), np.diag(2.0 * np.sqrt(stiffness))  # critically damped (unit mass)
-    push = np.array([2.0, 2.0, 2.0, 0.2, 0.2, 0.2])  # in N, N m
     model = arm._pin_model
     joints = arm._tool_v
+    arm.reset()
+    data = model.createData()
+    J = pin.computeFrameJacobian(model, data, arm.joint_positions(), arm.tool_frame_id, pin.LOCAL_WORLD_ALIGNED)
+    J = J[:, joints]
+    mobility = J @ np.linalg.solve(pin.crba(model, data, arm.joint_positions())[np.ix_(joints, joints)], J.T)
+    # Pushes sized for a small displacement along their axis at home (1 mm, 0.01 rad: the linear regime), whatever
+    # the arm's inertia: K_ii e_i = -(A w)_i. (Baxter's probe under a 5 mm one along z, 12.7 N, never settles.)
+    push = stiffness * np.array([1e-3, 1e-3, 1e-3, 0.01, 0.01, 0.01]) / np.diag(mobility)  # in N, N m
     for axis in range(6):
         arm.reset()
         target = arm.tool_pose()
         wrench = np.zeros(6)
         wrench[axis] = push[axis]
         arm.apply_external_wrench(wrench)
-        for _ in range(3000):  # 3 s
+        for _ in range(4000):  # 4 s
             arm.step(DT, target, K, D)
         arm.apply_external_wrench(np.zeros(6))
         q = arm.joint_positions()
@@ -151,7 +158,7 @@ def test_the_closed_loop_stiffness_is_the_reference_along_each_axis(robots, name
         M = pin.crba(model, data, q)[np.ix_(joints, joints)] + DT * np.diag(arm.joint_damping[joints])
         rotation = pin.Quaternion(*target[3:]).toRotationMatrix()
         error = np.concatenate((target[:3] - placement.translation, pin.log3(rotation @ placement.rotation.T)))
-        assert np.linalg.norm(arm.tool_velocity()) < 2e-4, "not at rest"  # m/s (rad/s): the posture still settles
+        assert np.linalg.norm(arm.tool_velocity()) < 1e-4, "not at rest"  # in m/s and rad/s
         measured = -(J @ np.linalg.solve(M, J.T @ wrench))[axis] / error[axis]
         assert measured == pytest.approx(stiffness[axis], rel=0.1), f"axis {axis}"
 

@@ -479,15 +479,40 @@ class UrdfArm:
             Limit flags of the tool joints. ``undone`` when the step failed numerically or gave a non-finite state:
             the arm is then back where it was, at rest.
         """
-        applied = self._applied_mode(mode, reference_pose)
-        self._previous_q[:] = self._q
+        if mode == "track" and reference_pose is not None:  # the common case, without a call
+            self._hold_latched = False
+            applied, target = "track", reference_pose
+            K = self._hold_stiffness if stiffness is None else stiffness
+            D = self._hold_damping if damping is None else damping
+        else:
+            applied = self._applied_mode(mode, reference_pose)
+            target, K, D = self._hold_pose, self._hold_stiffness, self._hold_damping
+        model, data, q, v = self._plant_model, self._data, self._q, self._v
+        self._previous_q[:] = q
         if dt != self._plant_dt:
             self._set_dt(dt)
         self._before_tick(dt, True)
         try:
-            return self._step(dt, applied, reference_pose, stiffness, damping)
+            minv = pin.computeMinverse(model, data, q)
+            if not self._linear:
+                self._q_delta[:] = pin.difference(model, q, self._posture_target)
+            if applied == "free":
+                return self._free(dt, minv)
+            condition = _task_acceleration(self._jacobian, minv, self._tool_rotation, self._tool_translation, target,
+                                           v, K, D, self._posture_target, q, self._linear, self.inertia_damping,
+                                           self._joint, self._task, self._squares, self._jminv)
+            velocity_bound, position_bound = self._bound_acceleration(dt, minv)
+            rnea = pin.rnea(model, data, q, v, self._qdd)  # (M + dt B) qdd + C v + g
+            flags = _plant(self._tau, False, rnea, v, self._jacobian, minv, dt, q, self._bounded, self._limits,
+                           self._linear, self._joint, self._task, self._reported)
+            if flags & (_OVER | _CROSSING | _NONFINITE) or not self._linear:
+                return self._integrate(dt, applied, condition, minv, rnea, False, velocity_bound, position_bound,
+                                       flags)
         except (FloatingPointError, np.linalg.LinAlgError, ValueError):
             return self._undo(applied)
+        self._update_kinematics()
+        return StepReport(applied, flags & _EFFORT != 0, position_bound, flags & _VELOCITY != 0 or velocity_bound,
+                          condition > self.singular_condition, condition)
 
     def step_torque(self, dt: float, tau: np.ndarray) -> StepReport:
         """Advance the plant alone under joint torques ``tau`` of shape (nv,) (N m; clipped to the effort limits)."""
@@ -520,40 +545,18 @@ class UrdfArm:
         self._update_kinematics()
         return StepReport(mode=applied, undone=True)
 
-    def _step(
-        self,
-        dt: float,
-        applied: str,
-        reference_pose: np.ndarray | None,
-        stiffness: np.ndarray | None,
-        damping: np.ndarray | None,
-    ) -> StepReport:
-        model, data, q, v, qdd = self._plant_model, self._data, self._q, self._v, self._qdd
-        minv = pin.computeMinverse(model, data, q)
-        if not self._linear:
-            self._q_delta[:] = pin.difference(model, q, self._posture_target)
-        if applied == "free":  # gravity only on the tool joints, the posture law on the others
-            condition = self.jacobian_condition()
-            _posture(self._posture_target, q, v, self._joint, self._linear)
-            qdd[:] = self._a0
-            qdd[self._tool_v] = 0.0
-            rnea = pin.rnea(model, data, q, v, qdd)
-            np.add(rnea, self.joint_damping * v - self._passive, out=self._tau)
-            gravity = pin.computeGeneralizedGravity(model, self._ik_data, q)
-            self._tau[self._tool_v] = (gravity - self._passive)[self._tool_v]
-            return self._integrate(dt, applied, condition, minv, rnea, True)
-        if applied == "hold":
-            target, K, D = self._hold_pose, self._hold_stiffness, self._hold_damping
-        else:
-            target = reference_pose
-            K = self._hold_stiffness if stiffness is None else stiffness
-            D = self._hold_damping if damping is None else damping
-        condition = _task_acceleration(self._jacobian, minv, self._tool_rotation, self._tool_translation, target, v,
-                                       K, D, self._posture_target, q, self._linear, self.inertia_damping,
-                                       self._joint, self._task, self._squares, self._jminv)
-        bounds = self._bound_acceleration(dt, minv)
-        rnea = pin.rnea(model, data, q, v, qdd)  # (M + dt B) qdd + C v + g
-        return self._integrate(dt, applied, condition, minv, rnea, False, *bounds)
+    def _free(self, dt: float, minv: np.ndarray) -> StepReport:
+        """``"free"``: gravity only on the tool joints, the posture law on the others."""
+        model, q, v, qdd = self._plant_model, self._q, self._v, self._qdd
+        condition = self.jacobian_condition()
+        _posture(self._posture_target, q, v, self._joint, self._linear)
+        qdd[:] = self._a0
+        qdd[self._tool_v] = 0.0
+        rnea = pin.rnea(model, self._data, q, v, qdd)
+        np.add(rnea, self.joint_damping * v - self._passive, out=self._tau)
+        gravity = pin.computeGeneralizedGravity(model, self._ik_data, q)
+        self._tau[self._tool_v] = (gravity - self._passive)[self._tool_v]
+        return self._integrate(dt, "free", condition, minv, rnea, True)
 
     def _integrate(
         self,
@@ -565,13 +568,16 @@ class UrdfArm:
         tau_given: bool,
         velocity_bound: bool = False,
         position_bound: bool = False,
+        flags: int | None = None,
     ) -> StepReport:
         """Effort limits, the forward dynamics ``qdd + M^{-1} (tau_plant - rnea(q, v, qdd))`` (exact, from the
         controller's ``M^{-1}`` and inverse dynamics: no ABA), semi-implicit Euler, velocity limits, plastic stops
-        at the position limits. ``tau_given``: ``self._tau`` holds the torque, else it is ``rnea + B v - passive``."""
+        at the position limits. ``tau_given``: ``self._tau`` holds the torque, else it is ``rnea + B v - passive``;
+        ``flags``: :func:`_plant` ran already (:meth:`step`), these are its flags."""
         args = (rnea, self._v, self._jacobian, minv, dt, self._q, self._bounded, self._limits, self._linear,
                 self._joint, self._task, self._reported)
-        flags = _plant(self._tau, tau_given, *args)
+        if flags is None:
+            flags = _plant(self._tau, tau_given, *args)
         scaled = False
         if flags & _OVER:
             # Scale the control torque as a whole (keeping the direction of qdd) into the limits on top of the
@@ -593,6 +599,10 @@ class UrdfArm:
                 stopped_minv, active = stopped
                 _apply_velocity_impulse(self._v, stopped_minv, active, np.zeros(active.size))  # plastic: they stay
                 position_bound |= bool(self._reported[active].any())
+                over = np.abs(self._v) > self.velocity_limit  # the reaction of the stop on the other joints
+                if over.any():
+                    np.clip(self._v, -self.velocity_limit, self.velocity_limit, out=self._v)
+                    velocity_bound |= bool(self._reported[over].any())
             if not (np.isfinite(self._q).all() and np.isfinite(self._v).all()):
                 return self._undo(applied)
         if flags & _NONFINITE:
