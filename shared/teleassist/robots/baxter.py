@@ -1,7 +1,8 @@
 """The paper's two-armed Baxter mock-up (SSRR 2016, Sec. V), simulated with Pinocchio: :class:`Baxter` and its model.
 
-The right arm holds the probe under a task-space impedance, the left arm holds the ``surface`` (or ``socket``) task
-frame. The model, frames, home, shoulder springs, controllers and plant are described in docs/design/baxter.md.
+Baxter is a :class:`~teleassist.robots.urdf_arm.UrdfArm` whose tool is the probe on the right arm; the left arm
+carries the ``surface`` (or ``socket``) task frame. What it adds (the frames, the shoulder springs, the left arm, the
+saturation, the reach checks): docs/design/baxter.md and docs/design/urdf-arm.md.
 """
 
 from __future__ import annotations
