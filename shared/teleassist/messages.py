@@ -10,6 +10,7 @@ import hashlib
 import inspect
 import math
 import sys
+import threading
 import time
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field, fields
@@ -20,7 +21,6 @@ import msgpack
 import msgspec
 import numpy as np
 from msgspec import Meta
-from numba import njit
 
 from teleassist.spaces import MAX_EUCLIDEAN_DIM, UNIT_TOLERANCE, space_from_name
 
@@ -46,6 +46,7 @@ __all__ = [
     "SequenceGate",
     "StatusCode",
     "TaskFrames",
+    "load_checks",
     "space_dims",
     "status_text",
 ]
@@ -248,8 +249,7 @@ def _space_info_of(space: Any) -> tuple[int, int, int]:
 _OK, _NON_FINITE, _NOT_UNIT, _ASYMMETRIC, _INDEFINITE, _OUTSIDE_01 = range(6)
 
 
-@njit(cache=True)
-def _check_values(x: np.ndarray, args: np.ndarray) -> int:
+def _check_values_kernel(x: np.ndarray, args: np.ndarray) -> int:
     """Check (and repair in place) the values of a message's arrays; the first failed check's code, or 0.
 
     ``args`` is ``(q_start, n_rows, row_len, c_start, n, u_start, u_stop)``, one array (a call with fewer
@@ -535,7 +535,35 @@ def _kernel_args(args: dict[str, int]) -> np.ndarray:
     return np.array(list((_NO_CHECKS | args).values()), dtype=np.int64)
 
 
-_check_values(np.zeros(1), _kernel_args({}))  # compiled, or loaded from numba's cache, at import: not on a message
+_codec_namespaces: list[dict[str, Any]] = []  # the generated codecs' globals, each holding its _check_values
+_load_lock = threading.Lock()
+
+
+def load_checks() -> Callable[[np.ndarray, np.ndarray], int]:
+    """Compile :func:`_check_values_kernel` with numba (or load it from numba's cache), once; return it.
+
+    Decoding calls it on its first message; a service that decodes calls it at start-up (:class:`LatestSlot
+    <teleassist.transport.LatestSlot>` does), so that no message waits for it. Importing numba and loading the
+    kernel takes about a second: a process that only encodes never pays it.
+    """
+    with _load_lock:
+        kernel = globals()["_check_values"]
+        if kernel is _check_values_first:
+            from numba import njit
+
+            kernel = njit(cache=True)(_check_values_kernel)
+            kernel(np.zeros(1), _kernel_args({}))
+            for ns in (globals(), *_codec_namespaces):
+                ns["_check_values"] = kernel
+        return kernel
+
+
+def _check_values_first(x: np.ndarray, args: np.ndarray) -> int:
+    """:func:`_check_values_kernel` compiled by :func:`load_checks`, which then takes this function's place."""
+    return load_checks()(x, args)
+
+
+_check_values = _check_values_first
 
 # The kinds the messages are declared with.
 Space = Annotated[str, _Space()]
@@ -810,6 +838,7 @@ def _generate_codec(cls: type[Message]) -> None:
         lines.append("    cls._validate(values)")
     lines += ["    message = object.__new__(cls)", "    message.__dict__ = values", "    return message"]
     exec(encode + "\n".join(lines) + "\n", ns)
+    _codec_namespaces.append(ns)
     ns["encode"].__doc__, ns["decode"].__doc__ = Message.encode.__doc__, Message.decode.__doc__
     cls.encode, cls.decode = ns["encode"], classmethod(ns["decode"])
     cls._source = encode + "\n".join(lines)  # for reading: print(Reference._source)

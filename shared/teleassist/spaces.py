@@ -31,7 +31,6 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from teleassist import _tick_kernels as _k
 from teleassist import quaternion as quat
 
 Array = NDArray[np.float64]
@@ -173,7 +172,9 @@ class StateSpace:
                 flat_out = out.reshape(-1, M, self.n_tangent, N)
                 b = np.ascontiguousarray(np.broadcast_to(bases[..., sa], (*lead, M, 4)).reshape(-1, M, 4))
                 x = np.ascontiguousarray(np.broadcast_to(X[..., sa], (*lead, N, 4)).reshape(-1, N, 4))
-                _k.s3_log_many_kernel(b, x, flat_out, st.start)
+                from teleassist._tick_kernels import s3_log_many_kernel  # numba: off the import path
+
+                s3_log_many_kernel(b, x, flat_out, st.start)
             else:
                 diff = XT[..., sa, :] - bases[..., sa, None]
                 out[..., st, :] = wrap_angle(diff) if part.kind == "S1" else diff

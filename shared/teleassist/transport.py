@@ -23,7 +23,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from teleassist.keys import Keys
-from teleassist.messages import Health, Message, MessageError, SequenceGate
+from teleassist.messages import Health, Message, MessageError, SequenceGate, load_checks
 
 __all__ = [
     "ENV_CONFIG",
@@ -421,6 +421,7 @@ class LatestSlot(Generic[M]):
         self._owner: dict[str, str] = {}  # the sender whose messages each key expression keeps
         self._last_kept: dict[str, float] = {}  # receive time of the last message kept, per key expression
         self._item: tuple[M, float] | None = None
+        load_checks()  # the compiled array check, loaded now: not on the first message
 
     def offer(self, payload: bytes, stream: str = "", sender: str = "") -> bool:
         """Decode ``payload`` and keep it if valid and new; what the subscriber callback does.
