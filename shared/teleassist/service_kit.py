@@ -16,17 +16,27 @@ import threading
 import types
 import typing
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextvars import ContextVar
-from typing import Any, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 import zenoh
-from pydantic import AliasChoices, Field, PrivateAttr, SecretStr, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    SecretStr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 from pydantic.fields import FieldInfo
-from pydantic_settings import BaseSettings, EnvSettingsSource, NoDecode, PydanticBaseSettingsSource, SettingsConfigDict
 
-from teleassist.keys import Keys
-from teleassist.messages import Health
+from teleassist.timing import poll_until
 from teleassist.transport import MODES, HealthHandle, ZenohOptions, declare_health, read_credentials, zenoh_config
+
+if TYPE_CHECKING:
+    from teleassist.keys import Keys
+    from teleassist.messages import Health
 
 __all__ = ["LOG_FORMAT", "ServiceRuntime", "ServiceSettings", "ZenohSettings", "add_arguments", "configure_logging",
            "parse_settings", "run_cli", "setting", "settings_from_namespace", "stop_on_signals"]
@@ -35,8 +45,6 @@ logger = logging.getLogger(__name__)
 
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
 S = TypeVar("S", bound="ServiceSettings")
-
-_ENVIRON: ContextVar[Mapping[str, str] | None] = ContextVar("teleassist_settings_environ", default=None)
 
 
 def setting(default: Any = ..., help: str = "", *, flag: str | Sequence[str] | bool | None = None,
@@ -57,9 +65,8 @@ def setting(default: Any = ..., help: str = "", *, flag: str | Sequence[str] | b
     **constraints
         Passed to :func:`pydantic.Field` (``gt``, ``ge``, ``le``, ``allow_inf_nan``, ...).
     """
-    alias = AliasChoices(*([env] if isinstance(env, str) else env)) if env and env is not True else None
     extra = {"flag": flag, "env": env, "metavar": metavar, "default_text": default_text}
-    return Field(default, description=help, validation_alias=alias, json_schema_extra=extra, **constraints)
+    return Field(default, description=help, json_schema_extra=extra, **constraints)
 
 
 def _extra(field: FieldInfo, key: str) -> Any:
@@ -67,27 +74,8 @@ def _extra(field: FieldInfo, key: str) -> Any:
     return extra.get(key) if isinstance(extra, dict) else None
 
 
-class _MappingEnvSource(EnvSettingsSource):
-    """pydantic-settings' environment source on the mapping :func:`parse_settings` was given; no env otherwise."""
-
-    def _load_env_vars(self) -> Mapping[str, str | None]:
-        environ = _ENVIRON.get()
-        if environ is None:
-            return {}
-        hidden = {f"teleassist_{name}" for name, field in self.settings_cls.model_fields.items()
-                  if _extra(field, "env") is False or not isinstance(field.json_schema_extra, dict)}
-        return {k.lower(): v for k, v in environ.items() if v != "" and k.lower() not in hidden}
-
-
-class _Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="TELEASSIST_", extra="forbid", frozen=True, validate_by_name=True,
-                                      arbitrary_types_allowed=True, env_ignore_empty=True,
-                                      hide_input_in_errors=True)
-
-    @classmethod
-    def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
-                                   *_: Any, **__: Any) -> tuple[PydanticBaseSettingsSource, ...]:
-        return init_settings, _MappingEnvSource(settings_cls)
+class _Settings(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True, hide_input_in_errors=True)
 
 
 class ServiceSettings(_Settings):
@@ -113,10 +101,10 @@ class ZenohSettings(_Settings):
     """
 
     zenoh_mode: Literal[MODES] | None = setting(None, "Zenoh mode", flag="--mode", default_text="peer")
-    zenoh_connect: typing.Annotated[tuple[str, ...], NoDecode] = setting(
+    zenoh_connect: tuple[str, ...] = setting(
         (), "endpoint to connect to, e.g. tcp/127.0.0.1:7447; repeatable, comma-separated in the environment",
         flag="--connect", metavar="ENDPOINT")
-    zenoh_listen: typing.Annotated[tuple[str, ...], NoDecode] = setting(
+    zenoh_listen: tuple[str, ...] = setting(
         (), "endpoint to listen on; repeatable, comma-separated in the environment", flag="--listen",
         metavar="ENDPOINT")
     zenoh_config: str | None = setting(None, "Zenoh json5 configuration file, applied before the flags above",
@@ -168,12 +156,12 @@ class ZenohSettings(_Settings):
 
 
 def env_names(cls: type[ServiceSettings], name: str) -> list[str]:
-    """The environment variables of field ``name`` (first set wins); [] if it has none."""
+    """The environment variables of field ``name`` (first set wins, upper case); [] if it has none."""
     field = cls.model_fields[name]
     env = _extra(field, "env")
     if env is False or not isinstance(field.json_schema_extra, dict):
         return []
-    return [env] if isinstance(env, str) else list(env) if env else [f"TELEASSIST_{name.upper()}"]
+    return [e.upper() for e in ([env] if isinstance(env, str) else env)] if env else [f"TELEASSIST_{name.upper()}"]
 
 
 def _flags(name: str, field: FieldInfo) -> list[str]:
@@ -199,9 +187,9 @@ def add_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls
             continue
         envs = env_names(cls, name)
         is_bool = field.annotation in (bool, bool | None)
-        default = _extra(field, "default_text") or ("" if is_bool or field.default in (None, ()) else
-                                                     f"{field.default:g}" if isinstance(field.default, float) else
-                                                     field.default)
+        value = field.get_default(call_default_factory=True)
+        default = _extra(field, "default_text") or ("" if is_bool or value in (None, ()) else
+                                                     f"{value:g}" if isinstance(value, float) else value)
         where = "; ".join(part for part in (f"env {', else '.join(envs)}" if envs else "", str(default)) if part)
         text = f"{field.description} ({where})" if where else field.description
         kwargs: dict[str, Any] = {"dest": name, "default": None, "help": text.replace("%", "%%")}
@@ -225,14 +213,15 @@ def settings_from_namespace(cls: type[S], namespace: argparse.Namespace, environ
     pydantic.ValidationError
         A ``ValueError`` naming the setting, what it expects and what it got.
     """
+    environ = {k.upper(): v for k, v in (os.environ if environ is None else environ).items() if v != ""}
     given = {name: getattr(namespace, name) for name in cls.model_fields if getattr(namespace, name, None) is not None}
     if "zenoh" in cls.model_fields and "zenoh" not in values:
         values["zenoh"] = settings_from_namespace(ZenohSettings, namespace, environ).options
-    token = _ENVIRON.set(os.environ if environ is None else environ)
-    try:
-        return cls(**given, **values)
-    finally:
-        _ENVIRON.reset(token)
+    for name in cls.model_fields.keys() - given.keys() - values.keys():
+        value = next((environ[env] for env in env_names(cls, name) if env in environ), None)
+        if value is not None:
+            values[name] = value
+    return cls(**given, **values)
 
 
 def _describe(cls: type[ServiceSettings], error: Mapping[str, Any], given: Mapping[str, Any]) -> str:
@@ -344,6 +333,7 @@ class ServiceRuntime:
         self.close_timed_out = False
         self.session: zenoh.Session | None = None
         self._stack = contextlib.ExitStack()
+        self._servers: list[tuple[Any, threading.Thread, float]] = []
 
     def __enter__(self) -> ServiceRuntime:
         with self._stack as stack:
@@ -369,6 +359,30 @@ class ServiceRuntime:
         if self.session is None:
             raise RuntimeError("ServiceRuntime has no Zenoh session: give it the zenoh options")
         return self._stack.enter_context(declare_health(self.session, keys, service, health_fn))
+
+    def serve_http(self, server: Any, name: str, start_timeout_s: float = 10.0,
+                   stop_timeout_s: float = 10.0) -> threading.Thread | None:
+        """Run ``server`` (a ``uvicorn.Server``) on a thread of its own, stopped by :meth:`stop_http` or on exit.
+
+        On its own thread uvicorn installs no signal handlers: SIGINT and SIGTERM stay the runtime's. Returns the
+        thread once the server listens, or None if it did not within ``start_timeout_s`` (e.g. the port is taken).
+        """
+        thread = threading.Thread(target=server.run, name=name, daemon=True)
+        thread.start()
+        if not self._servers:
+            self._stack.callback(self.stop_http)
+        self._servers.append((server, thread, stop_timeout_s))
+        with contextlib.suppress(TimeoutError):
+            poll_until(lambda: server.started or not thread.is_alive(), start_timeout_s, name)
+        return thread if server.started else None
+
+    def stop_http(self) -> None:
+        """Ask the servers of :meth:`serve_http` to exit and wait for them, each up to its ``stop_timeout_s``."""
+        servers, self._servers = self._servers, []
+        for server, _, _ in servers:
+            server.should_exit = True
+        for _, thread, timeout_s in servers:
+            thread.join(timeout_s)
 
     def wait(self, step_s: float = 0.2) -> None:
         """Wait until :attr:`stop` is set, in ``step_s`` steps (so that a signal's handler gets to run)."""

@@ -8,11 +8,18 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
 from typing import Literal
 
+import httpx
 import pytest
+import uvicorn
+from conftest import poll_until
+from fastapi import FastAPI
 from pydantic import Field, SecretStr
 
 from teleassist.keys import Keys
@@ -148,23 +155,15 @@ def test_duration_sets_the_stop_event():
         assert runtime.stop.wait(WAIT_S)
 
 
-def _until(predicate, what: str):
-    deadline = time.monotonic() + WAIT_S
-    while not (value := predicate()):
-        assert time.monotonic() < deadline, what
-        time.sleep(0.01)
-    return value
-
-
 def test_the_session_and_health_live_as_long_as_the_runtime(zenoh_config_factory, zenoh_session_factory, free_port):
     keys = Keys("kit-test")
     observer = zenoh_session_factory(listen=[free_port])
     key = keys.health("arm-simulation")
     with ServiceRuntime(zenoh_config_factory(connect=[free_port])) as runtime:
         session = runtime.session
-        _until(lambda: observer.info.peers_zid(), "the runtime's session connected")
+        poll_until(lambda: observer.info.peers_zid(), WAIT_S, "the runtime's session connected")
         runtime.declare_health(keys, "arm-simulation", lambda: Health(service="arm-simulation", status="degraded"))
-        reply = _until(lambda: query_latest(observer, key, Health, timeout_s=0.5), "a health reply")
+        reply = poll_until(lambda: query_latest(observer, key, Health, timeout_s=0.5), WAIT_S, "a health reply")
         assert (reply.service, reply.status, reply.seq) == ("arm-simulation", "degraded", 0)
     assert runtime.session is None and session.is_closed()
     assert query_latest(observer, key, Health, timeout_s=0.2) is None
@@ -173,3 +172,35 @@ def test_the_session_and_health_live_as_long_as_the_runtime(zenoh_config_factory
 def test_a_runtime_without_zenoh_options_has_no_session():
     with ServiceRuntime() as runtime, pytest.raises(RuntimeError, match="has no Zenoh session"):
         runtime.declare_health(Keys(), "arm-simulation", lambda: Health(service="arm-simulation"))
+
+
+def _server(port: int) -> uvicorn.Server:
+    app = FastAPI()
+    app.get("/ping")(lambda: "pong")
+    return uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None, lifespan="off"))
+
+
+def test_the_http_server_runs_until_the_runtime_stops_it(free_port_factory):
+    port = free_port_factory()
+    with ServiceRuntime() as runtime:
+        thread = runtime.serve_http(_server(port), "kit-http", WAIT_S, WAIT_S)
+        assert thread is not None and httpx.get(f"http://127.0.0.1:{port}/ping", timeout=WAIT_S).json() == "pong"
+    assert not thread.is_alive()
+    with pytest.raises(httpx.ConnectError):
+        httpx.get(f"http://127.0.0.1:{port}/ping", timeout=WAIT_S)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # uvicorn's SystemExit(3)
+def test_an_http_server_that_cannot_listen_is_reported(free_port_factory):
+    with socket.socket() as taken, ServiceRuntime() as runtime:
+        taken.bind(("127.0.0.1", free_port_factory()))
+        taken.listen()
+        assert runtime.serve_http(_server(taken.getsockname()[1]), "kit-http", WAIT_S, WAIT_S) is None
+
+
+def test_a_service_that_only_encodes_never_loads_numba():
+    # numba's import and the compiled message check cost about a second of start-up: the router and the kit take
+    # them only when something decodes (a LatestSlot loads the check when it is made).
+    code = ("import sys, services.zenoh_router.__main__, teleassist.service_kit; "
+            "assert not {'numba', 'pydantic_settings'} & set(sys.modules), sorted(sys.modules)")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
