@@ -1,44 +1,28 @@
-"""Settings of the model-training service: one pydantic-settings class, validated at start-up.
+"""Settings of the model-training service: one :class:`~teleassist.service_kit.ServiceSettings`, validated at start-up.
 
-Every setting falls back to ``TELEASSIST_<NAME>``; the API token comes from the environment or a file, never the
-command line, and a weak or well-known one is refused (docs/rest.md).
+Every setting has its flag and its ``TELEASSIST_<NAME>`` variable; the API tokens come from the environment or a
+file, never the command line, and a weak or well-known one is refused (docs/rest.md).
 """
 
 from __future__ import annotations
 
-import logging
 import re
 import secrets
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
 
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from teleassist.http_server import HttpLimits
 from teleassist.keys import DEFAULT_NAMESPACE, DEFAULT_PREFIX, Keys
 from teleassist.model_file import MODEL_ID_PATTERN
-from teleassist.paths import default_demonstrations_dir, default_models_dir
+from teleassist.paths import DATA_DIR_ENV, default_demonstrations_dir, default_models_dir
+from teleassist.service_kit import ServiceSettings, setting
 from teleassist.transport import ZenohOptions
 
-__all__ = [
-    "DEFAULT_MAX_BODY_SIZE",
-    "KNOWN_DEFAULT_TOKENS",
-    "LOG_LEVELS",
-    "MIN_TOKEN_LENGTH",
-    "SERVICE",
-    "Config",
-    "Settings",
-    "check_api_token",
-]
+__all__ = ["KNOWN_DEFAULT_TOKENS", "MIN_TOKEN_LENGTH", "SERVICE", "Config", "Settings", "check_api_token"]
 
 #: Service name, as in its liveliness and health keys.
 SERVICE = "model-training"
-
-#: Largest accepted HTTP request body, in bytes (32 MiB: a demonstration of ~100 000 pose samples as JSON).
-DEFAULT_MAX_BODY_SIZE = 32 * 2**20
 
 MIN_TOKEN_LENGTH = 16
 
@@ -53,11 +37,8 @@ KNOWN_DEFAULT_TOKENS: frozenset[str] = frozenset(
     }
 )
 
-LOG_LEVELS: tuple[str, ...] = ("DEBUG", "INFO", "WARNING", "ERROR")
-
-logger = logging.getLogger(__name__)
-
 _TOKEN_CHARS = re.compile(r"[\x21-\x7e]+")  # visible ASCII: what an HTTP header carries unchanged
+_SECONDS = {"gt": 0.0, "lt": 3600.0, "metavar": "S"}
 
 
 def check_api_token(token: str) -> str:
@@ -88,88 +69,43 @@ def check_api_token(token: str) -> str:
     return token
 
 
-class Settings(BaseSettings):
-    """Validated settings of the model-training service (environment prefix ``TELEASSIST_``).
+class Settings(ServiceSettings):
+    """Settings of the model-training service: ``python -m services.model_training --help`` lists them.
 
-    Attributes
-    ----------
-    namespace : str
-        Robot namespace of this service's health keys and of ``default_active_model``.
-    prefix : str
-        Root of every key expression.
-    host : str
-        Address the HTTP server binds (127.0.0.1: this machine only).
-    port : int
-        HTTP port (0: any free port).
-    models_dir : Path
-        Task models, ``<models_dir>/<model_id>/v<version>.json``, and the active mapping ``active.json``; by
-        default ``teleassist.paths.default_models_dir()``, where the shipped models are installed when it is new.
-    data_dir : Path
-        Uploaded demonstrations, ``<data_dir>/<id>.json``, and the training-job records,
-        ``<data_dir>/training-jobs/<job id>.json``; by default ``teleassist.paths.default_demonstrations_dir()``
-        (``$TELEASSIST_DATA_DIR`` is the root of both defaults, not this setting).
-    default_active_model : str or None
-        Model made active in ``namespace`` at start-up (latest version) when none is recorded there.
-    api_token : SecretStr
-        Bearer token of the mutating endpoints (from ``TELEASSIST_API_TOKEN`` or ``api_token_file``).
-    api_token_file : Path or None
-        File holding the token (surrounding whitespace is ignored).
-    api_read_token : SecretStr or None
-        Bearer token that reads but changes nothing (``TELEASSIST_API_READ_TOKEN`` or ``api_read_token_file``);
-        None: reads take the API token.
-    api_read_token_file : Path or None
-        File holding the read-only token.
-    max_body_size : int
-        Largest accepted request body, in bytes; larger ones get 413.
-    header_timeout_s : float
-        A request's line and headers must arrive within this time, in s, else the connection is closed.
-    keep_alive_timeout_s : float
-        An idle kept-alive connection is closed after this time, in s.
-    max_queued_jobs : int
-        Training jobs waiting at most; more get 503.
-    max_training_samples : int
-        Largest total number of samples of the demonstrations of one training job.
-    log_level : str
-    duration_s : float or None
-        Run for this long, in s, then exit; None: until SIGINT or SIGTERM.
+    ``models_dir`` holds ``<model_id>/v<version>.json`` and ``active.json`` (the shipped models are installed into a
+    new one); ``data_dir`` the demonstrations, ``<id>.json``, and the job records, ``training-jobs/<job id>.json``.
+    ``$TELEASSIST_DATA_DIR`` is the root of both defaults (:mod:`teleassist.paths`), not ``data_dir`` itself. The
+    tokens are never shown by ``repr`` nor in errors.
     """
 
-    # hide_input_in_errors: a validation error must never print the token.
-    model_config = SettingsConfigDict(
-        env_prefix="TELEASSIST_", extra="forbid", frozen=True, hide_input_in_errors=True
-    )
-
-    namespace: str = DEFAULT_NAMESPACE
-    prefix: str = DEFAULT_PREFIX
-    host: str = "127.0.0.1"
-    port: Annotated[int, Field(ge=0, le=65535)] = 8000
-    models_dir: Path = Field(default_factory=default_models_dir)
-    data_dir: Path = Field(default_factory=default_demonstrations_dir)
-    default_active_model: str | None = None
-    api_token: SecretStr | None = None
-    api_token_file: Path | None = None
-    api_read_token: SecretStr | None = None
-    api_read_token_file: Path | None = None
-    max_body_size: Annotated[int, Field(ge=1024, le=2**31)] = DEFAULT_MAX_BODY_SIZE
-    header_timeout_s: Annotated[float, Field(gt=0.0, lt=3600.0)] = HttpLimits.header_timeout_s
-    keep_alive_timeout_s: Annotated[float, Field(gt=0.0, lt=3600.0)] = HttpLimits.keep_alive_timeout_s
-    max_queued_jobs: Annotated[int, Field(ge=1, le=1024)] = 16
-    max_training_samples: Annotated[int, Field(ge=2, le=10_000_000)] = 1_000_000
-    log_level: str = "INFO"
-    duration_s: Annotated[float, Field(gt=0.0, allow_inf_nan=False)] | None = None
-
-    @classmethod
-    def settings_customise_sources(
-        cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
-        env_settings: PydanticBaseSettingsSource, dotenv_settings: PydanticBaseSettingsSource,
-        file_secret_settings: PydanticBaseSettingsSource,
-    ) -> tuple[Callable[[], dict[str, Any]], ...]:
-        """The environment without ``TELEASSIST_DATA_DIR``: in teleassist.paths it names the root of the stores."""
-
-        def environment() -> dict[str, Any]:
-            return {name: value for name, value in env_settings().items() if name != "data_dir"}
-
-        return init_settings, environment, dotenv_settings, file_secret_settings
+    namespace: str = setting(DEFAULT_NAMESPACE, "robot namespace of the health keys and of --default-active-model")
+    prefix: str = setting(DEFAULT_PREFIX, "root of every key expression")
+    zenoh: ZenohOptions = Field(default_factory=ZenohOptions)
+    host: str = setting("127.0.0.1", "HTTP bind address")
+    port: int = setting(8000, "HTTP port (0: any free port)", ge=0, le=65535)
+    models_dir: Path = setting(help="task models and active.json; the shipped models are installed into a new one",
+                               default_factory=default_models_dir, metavar="DIR")
+    data_dir: Path = setting(help=f"uploaded demonstrations and training-job records (env {DATA_DIR_ENV} moves "
+                             "both defaults)", default_factory=default_demonstrations_dir, env=False, metavar="DIR")
+    default_active_model: str | None = setting(
+        None, "make this model (latest version) active in --namespace at start-up if none is recorded",
+        metavar="MODEL_ID")
+    api_token: SecretStr | None = setting(None, flag=False)
+    api_token_file: Path | None = setting(None, "file holding the API token (or set TELEASSIST_API_TOKEN)",
+                                          metavar="FILE")
+    api_read_token: SecretStr | None = setting(None, flag=False)
+    api_read_token_file: Path | None = setting(None, flag=False)
+    max_body_size: int = setting(32 * 2**20, "largest request body, in bytes; larger ones get 413", ge=1024,
+                                 le=2**31, metavar="BYTES")
+    header_timeout_s: float = setting(HttpLimits.header_timeout_s, "a request's headers must arrive within this "
+                                      "time, in s, else the connection is closed", **_SECONDS)
+    keep_alive_timeout_s: float = setting(HttpLimits.keep_alive_timeout_s, "idle kept-alive connections are closed "
+                                          "after this time, in s", **_SECONDS)
+    max_queued_jobs: int = setting(16, "training jobs waiting at most; more get 503", ge=1, le=1024)
+    max_training_samples: int = setting(1_000_000, "largest total number of samples of one training job's "
+                                        "demonstrations", ge=2, le=10_000_000)
+    duration_s: float | None = setting(None, "run this long, in s, then exit 0", default_text="until SIGINT/SIGTERM",
+                                       gt=0.0, allow_inf_nan=False)
 
     @field_validator("namespace")
     @classmethod
@@ -193,14 +129,6 @@ class Settings(BaseSettings):
                 f"{value!r} is not a model id: use 1 to 64 letters, digits, '_', '.' or '-', not starting with '.'"
             )
         return value
-
-    @field_validator("log_level")
-    @classmethod
-    def _log_level(cls, value: str) -> str:
-        level = value.upper()
-        if level not in LOG_LEVELS:
-            raise ValueError(f"expected one of {', '.join(LOG_LEVELS)}, got {value!r}")
-        return level
 
     @model_validator(mode="after")
     def _token(self) -> Settings:
@@ -264,17 +192,6 @@ def _resolve_token(value: SecretStr | None, file: Path | None, name: str, env: s
     return token
 
 
-@dataclass(frozen=True)
-class Config:
-    """Everything :func:`services.model_training.service.main` needs.
-
-    Attributes
-    ----------
-    settings : Settings
-        REST, storage and auth settings.
-    zenoh : ZenohOptions
-        How to join the Zenoh network.
-    """
-
-    settings: Settings
-    zenoh: ZenohOptions
+def Config(settings: Settings, zenoh: ZenohOptions) -> Settings:  # noqa: N802 (the former two-part config's name)
+    """``settings`` joining the Zenoh network by ``zenoh``: what :func:`~services.model_training.service.main` takes."""
+    return settings.model_copy(update={"zenoh": zenoh})

@@ -6,13 +6,10 @@ models), the health queryable, the training worker and uvicorn, in this order (d
 
 from __future__ import annotations
 
+import contextlib
 import logging
-import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from pathlib import Path
 
 import uvicorn
 import zenoh
@@ -21,10 +18,11 @@ from teleassist.http_server import uvicorn_options
 from teleassist.keys import Keys, active_model_any, namespace_from_active_model_key
 from teleassist.messages import ActiveModel, Health
 from teleassist.paths import shipped_models_dir
-from teleassist.transport import Counters, declare_health, publisher_reliable, zenoh_config
+from teleassist.service_kit import ServiceRuntime
+from teleassist.transport import Counters, publisher_reliable
 
 from .api.app import create_app
-from .config import SERVICE, Config, Settings
+from .config import SERVICE, Settings
 from .job_records import JobRecords
 from .runner import JobRunner
 from .store import JOB_RECORDS_DIR, ModelRecord, NotFoundError, Store, install_shipped_models
@@ -36,11 +34,6 @@ logger = logging.getLogger(__name__)
 SERVER_START_TIMEOUT_S = 10.0
 SHUTDOWN_TIMEOUT_S = 10.0
 COUNTERS_PERIOD_S = 10.0  # period of the DEBUG counter lines
-
-
-# ---- key expressions ----------------------------------------------------------------------------------------------
-# Keys has no wildcard over namespaces for the active-model key; both helpers below derive everything from
-# Keys(...).active_model, so the key layout stays defined in teleassist.keys alone.
 
 
 # ---- the active models on Zenoh -----------------------------------------------------------------------------------
@@ -208,31 +201,12 @@ def _apply_default_model(store: Store, settings: Settings) -> None:
     store.set_active(settings.namespace, default)
 
 
-@contextmanager
-def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """SIGINT and SIGTERM set ``stop`` (only possible in the main thread; elsewhere nothing is installed)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: object) -> None:
-        logger.info("received %s, stopping", signal.Signals(signum).name)
-        stop.set()
-
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
-
-
-def main(config: Config, *, stop: threading.Event | None = None) -> int:
-    """Run the service until SIGINT/SIGTERM, ``settings.duration_s`` or ``stop`` is set.
+def main(config: Settings, *, stop: threading.Event | None = None) -> int:
+    """Run the service until SIGINT/SIGTERM, ``config.duration_s`` or ``stop`` is set.
 
     Parameters
     ----------
-    config : Config
+    config : Settings
     stop : threading.Event, optional
         Set it to stop the service (for embedding, e.g. in a thread).
 
@@ -242,101 +216,64 @@ def main(config: Config, *, stop: threading.Event | None = None) -> int:
         0 after a clean stop; 1 if the Zenoh session could not be opened or the HTTP server failed (e.g. the
         port is taken).
     """
-    stop = stop if stop is not None else threading.Event()
-    with _stop_on_signals(stop):
-        return _run(config, stop)
-
-
-def _run(config: Config, stop: threading.Event) -> int:
-    settings = config.settings
-    keys = settings.keys
     started = time.monotonic()
-    store = open_store(settings)
-    jobs = JobRunner(store, max_queued=settings.max_queued_jobs,
-                     records=JobRecords(Path(settings.data_dir) / JOB_RECORDS_DIR))
-    counters = Counters(("announced", "queries", "replies", "query_errors"))
-    try:
-        session = zenoh.open(zenoh_config(config.zenoh))
-    except (ValueError, zenoh.ZError) as exc:
-        logger.error("cannot open the Zenoh session (%s): %s", _endpoints(config), exc)
-        return 1
-    exit_code = 0
-    with session:
-        channel = ActiveModelChannel(session, settings.prefix, counters)
-        store.add_active_listener(channel.on_change)
-        channel.start(store.active_all())
-
-        def health() -> Health:
-            counts = {**store.counts(), **{f"jobs_{k}": v for k, v in jobs.counts().items()}, **counters.snapshot()}
-            worker_ok = jobs.alive
-            return Health(
-                SERVICE,
-                status="ok" if worker_ok else "degraded",
-                detail=f"REST on http://{settings.host}:{settings.port}"
-                + ("" if worker_ok else "; the training worker is not running"),
-                uptime_s=time.monotonic() - started,
-                counters=counts,
-            )
-
-        with declare_health(session, keys, SERVICE, health):
-            jobs.start()
-            server = uvicorn.Server(
-                uvicorn.Config(
-                    create_app(settings, store, jobs),
-                    host=settings.host,
-                    port=settings.port,
-                    log_config=None,  # keep the process's logging configuration
-                    access_log=settings.log_level == "DEBUG",
-                    timeout_graceful_shutdown=5,
-                    lifespan="off",
-                    **uvicorn_options(settings.http_limits),
-                )
-            )
-            # uvicorn in its own thread: it installs no signal handlers there, the main thread keeps them.
-            thread = threading.Thread(target=server.run, name="model-training-http", daemon=True)
-            thread.start()
-            deadline = time.monotonic() + SERVER_START_TIMEOUT_S
-            while not server.started and thread.is_alive() and time.monotonic() < deadline:
-                time.sleep(0.01)
-            if not server.started:
-                logger.error("the HTTP server did not start on %s:%d", settings.host, settings.port)
-                exit_code = 1
-            else:
-                logger.info(
-                    "model-training up: REST http://%s:%d/api/v1 (docs /docs); Zenoh %s; announcing %s; serving "
-                    "queries on %s; health %s", settings.host, settings.port, _endpoints(config),
-                    keys.active_model, channel.wildcard, keys.health(SERVICE),
-                )
-                exit_code = _wait(stop, thread, settings.duration_s, health)
-            server.should_exit = True
-            thread.join(SHUTDOWN_TIMEOUT_S)
-            jobs.stop(SHUTDOWN_TIMEOUT_S)
-            channel.close()
+    store = open_store(config)
+    jobs = JobRunner(store, max_queued=config.max_queued_jobs, records=JobRecords(config.data_dir / JOB_RECORDS_DIR))
+    with contextlib.ExitStack() as stack:
+        try:
+            runtime = stack.enter_context(ServiceRuntime(config.zenoh, stop, duration_s=config.duration_s))
+        except (ValueError, zenoh.ZError) as exc:
+            logger.error("cannot open the Zenoh session (%s): %s", _endpoints(config), exc)
+            return 1
+        exit_code = _serve(runtime, config, store, jobs, started)
     logger.info("model-training stopped")
     return exit_code
 
 
-def _wait(stop: threading.Event, server_thread: threading.Thread, duration_s: float | None,
-          health: Callable[[], Health]) -> int:
-    """Block until ``stop``, the end of ``duration_s`` or the server's death; return the exit code."""
-    end = None if duration_s is None else time.monotonic() + duration_s
-    next_report = time.monotonic() + COUNTERS_PERIOD_S
-    while not stop.is_set():
-        now = time.monotonic()
-        if end is not None and now >= end:
-            logger.info("--duration-s %.3g s elapsed, stopping", duration_s)
-            return 0
-        if not server_thread.is_alive():
-            logger.error("the HTTP server stopped unexpectedly")
+def _serve(runtime: ServiceRuntime, config: Settings, store: Store, jobs: JobRunner, started: float) -> int:
+    keys, counters = config.keys, Counters(("announced", "queries", "replies", "query_errors"))
+    channel = ActiveModelChannel(runtime.session, config.prefix, counters)
+    store.add_active_listener(channel.on_change)
+    channel.start(store.active_all())
+
+    def health() -> Health:
+        counts = {**store.counts(), **{f"jobs_{k}": v for k, v in jobs.counts().items()}, **counters.snapshot()}
+        return Health(SERVICE, status="ok" if jobs.alive else "degraded",
+                      detail=f"REST on http://{config.host}:{config.port}"
+                      + ("" if jobs.alive else "; the training worker is not running"),
+                      uptime_s=time.monotonic() - started, counters=counts)
+
+    try:
+        runtime.declare_health(keys, SERVICE, health)
+        jobs.start()
+        server = uvicorn.Server(uvicorn.Config(
+            create_app(config, store, jobs), host=config.host, port=config.port,
+            log_config=None,  # keep the process's logging configuration
+            access_log=config.log_level == "DEBUG", timeout_graceful_shutdown=5, lifespan="off",
+            **uvicorn_options(config.http_limits)))
+        http = runtime.serve_http(server, "model-training-http", SERVER_START_TIMEOUT_S, SHUTDOWN_TIMEOUT_S)
+        if http is None:
+            logger.error("the HTTP server did not start on %s:%d", config.host, config.port)
             return 1
-        if now >= next_report:
-            logger.debug("counters: %s", health().counters)
-            next_report += COUNTERS_PERIOD_S
-        stop.wait(0.2 if end is None else max(0.0, min(end - now, 0.2)))
-    return 0
+        logger.info("model-training up: REST http://%s:%d/api/v1 (docs /docs); Zenoh %s; announcing %s; serving "
+                    "queries on %s; health %s", config.host, config.port, _endpoints(config), keys.active_model,
+                    channel.wildcard, keys.health(SERVICE))
+        next_report = time.monotonic() + COUNTERS_PERIOD_S
+        while not runtime.stop.wait(0.2):
+            if not http.is_alive():
+                logger.error("the HTTP server stopped unexpectedly")
+                return 1
+            if time.monotonic() >= next_report:
+                logger.debug("counters: %s", health().counters)
+                next_report += COUNTERS_PERIOD_S
+        return 0
+    finally:
+        runtime.stop_http()
+        jobs.stop(SHUTDOWN_TIMEOUT_S)
+        channel.close()
 
 
-def _endpoints(config: Config) -> str:
+def _endpoints(config: Settings) -> str:
     options = config.zenoh
     return (f"mode {options.mode or '(from file)'}, listen {list(options.listen) or 'default'}, "
             f"connect {list(options.connect) or 'none'}, multicast scouting {options.multicast_scouting}")

@@ -46,7 +46,6 @@ from .schemas import ActiveModelRecord
 
 __all__ = [
     "ACTIVE_FILE",
-    "ActiveEntry",
     "ConflictError",
     "DemonstrationRecord",
     "LoadReport",
@@ -116,14 +115,6 @@ class ModelRecord:
     def created_at(self) -> str | None:
         value = self.model.training.get("created_at")
         return value if isinstance(value, str) else None
-
-
-@dataclass(frozen=True)
-class ActiveEntry:
-    """The active model of one robot namespace."""
-
-    namespace: str
-    record: ModelRecord
 
 
 @dataclass

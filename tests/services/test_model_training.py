@@ -43,7 +43,7 @@ from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 from scipy.stats import multivariate_normal
 
-from services.model_training.__main__ import run
+from services.model_training.__main__ import parse_args, run
 from services.model_training.api.app import create_app
 from services.model_training.config import Settings
 from services.model_training.job_records import (
@@ -81,7 +81,7 @@ JSON = {"content-type": "application/json"}
 MSGPACK = {"content-type": "application/msgpack"}
 CSV = {"content-type": "text/csv"}
 MAX_BODY = 1 << 20  # the in-process app's limit, small enough to exceed cheaply
-WAIT_S = 20.0  # bound on every wait; a healthy run needs a fraction of it
+WAIT_S = 60.0  # bound on every wait; a healthy run needs a fraction of it (training is slow on a loaded machine)
 
 
 @pytest.fixture(autouse=True)
@@ -156,15 +156,20 @@ def test_settings_token_from_file_and_environment(tmp_path: Path, monkeypatch: p
     assert Settings(api_token_file=path).token_bytes == TOKEN.encode()
     monkeypatch.setenv("TELEASSIST_API_TOKEN", TOKEN)
     monkeypatch.setenv("TELEASSIST_PORT", "8123")
-    settings = Settings()
+    monkeypatch.setenv("TELEASSIST_DATA_DIR", str(tmp_path / "root"))  # the root of both stores, not --data-dir
+    settings = parse_args([])
     assert (settings.token_bytes, settings.port) == (TOKEN.encode(), 8123)
+    root = tmp_path / "root"
+    assert (settings.models_dir, settings.data_dir) == (root / "models", root / "demonstrations")
     assert TOKEN not in repr(settings)
+    settings = parse_args(["--port", "8124", "--data-dir", str(tmp_path / "data"), "--connect", "tcp/127.0.0.1:1"])
+    assert (settings.port, settings.data_dir, settings.zenoh.connect) == (8124, tmp_path / "data", ("tcp/127.0.0.1:1",))
 
 
-def test_run_refuses_to_start_without_a_token(caplog: pytest.LogCaptureFixture) -> None:
-    with caplog.at_level(logging.ERROR):
-        assert run(["--port", "0", "--duration-s", "0.1"]) == 2
-    assert "invalid settings, not starting: api_token: no API token" in caplog.text
+def test_run_refuses_to_start_without_a_token(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit, match="2"):
+        run(["--port", "0", "--duration-s", "0.1"])
+    assert "model-training: error: api_token: no API token" in capsys.readouterr().err
 
 
 def test_active_model_keys_come_from_keys() -> None:

@@ -11,6 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
+from services.model_training.__main__ import parse_args
 from services.model_training.api.app import create_app
 from services.model_training.config import Settings
 from services.model_training.runner import JobRunner
@@ -111,5 +112,5 @@ def test_read_token_from_the_environment_or_a_file(tmp_path: Path, monkeypatch: 
     assert Settings(api_token=TOKEN, api_read_token_file=path).read_token_bytes == READ_TOKEN.encode()
     monkeypatch.setenv("TELEASSIST_API_TOKEN", TOKEN)
     monkeypatch.setenv("TELEASSIST_API_READ_TOKEN", READ_TOKEN)
-    settings = Settings()
+    settings = parse_args([])
     assert settings.read_token_bytes == READ_TOKEN.encode() and READ_TOKEN not in repr(settings)
