@@ -6,7 +6,6 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Response, status
 
-from ...plot import model_png
 from ...schemas import MAX_VERSION, MODEL_ID_REGEX, ModelPublic, ModelsPublic, TaskModelDocument
 from ...store import ConflictError, ModelRecord, NotFoundError, StoreError
 from ..deps import AUTH_RESPONSES, Authorized, StoreDep, error_responses
@@ -101,6 +100,8 @@ def delete_model(model_id: ModelIdPath, store: StoreDep) -> Response:
     "along the data",
 )
 def get_model_plot(model_id: ModelIdPath, version: VersionPath, store: StoreDep) -> Response:
+    from ...plot import model_png  # matplotlib: imported on the first figure, not at start-up
+
     try:
         model = store.model(model_id, version).model
     except NotFoundError as exc:
