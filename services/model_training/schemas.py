@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from teleassist import training
 from teleassist.model_file import MAX_COMPONENTS, MAX_FRAMES
@@ -63,13 +63,6 @@ class Schema(BaseModel):
     """Base of every schema: strict types, no unknown fields."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
-
-
-def _unique(values: list, what: str) -> list:
-    duplicates = sorted({v for v in values if values.count(v) > 1})
-    if duplicates:
-        raise ValueError(f"{what} must be unique; {duplicates[0]!r} appears more than once")
-    return values
 
 
 # ---- accepted -------------------------------------------------------------------------------------------------------
@@ -130,25 +123,15 @@ class TrainingJobCreate(Schema):
         "wider), so that assistance fades far from the demonstrations; 0: none",
     )
 
-    @field_validator("demonstrations")
+    @field_validator("demonstrations", "frames", "input_parts", "output_parts", "n_components_candidates")
     @classmethod
-    def _unique_demonstrations(cls, value: list[str]) -> list[str]:
-        return _unique(value, "demonstration ids")
-
-    @field_validator("frames")
-    @classmethod
-    def _unique_frames(cls, value: list[str]) -> list[str]:
-        return _unique(value, "frame names")
-
-    @field_validator("input_parts", "output_parts")
-    @classmethod
-    def _unique_parts(cls, value: list[str]) -> list[str]:
-        return _unique(value, "part names")
-
-    @field_validator("n_components_candidates")
-    @classmethod
-    def _unique_candidates(cls, value: list[int]) -> list[int]:
-        return _unique(value, "candidates")
+    def _unique(cls, value: list, info: ValidationInfo) -> list:
+        what = {"demonstrations": "demonstration ids", "frames": "frame names", "n_components_candidates":
+                "candidates"}.get(info.field_name, "part names")
+        duplicates = sorted({v for v in value if value.count(v) > 1})
+        if duplicates:
+            raise ValueError(f"{what} must be unique; {duplicates[0]!r} appears more than once")
+        return value
 
 
 class DemonstrationFileForm(BaseModel):

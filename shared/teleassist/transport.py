@@ -26,16 +26,6 @@ from teleassist.keys import Keys
 from teleassist.messages import Health, Message, MessageError, SequenceGate, load_checks
 
 __all__ = [
-    "ENV_CONFIG",
-    "ENV_CONNECT",
-    "ENV_CREDENTIALS",
-    "ENV_LISTEN",
-    "ENV_MODE",
-    "ENV_PASSWORD",
-    "ENV_TLS_CERT",
-    "ENV_TLS_KEY",
-    "ENV_TLS_ROOT_CA",
-    "ENV_USER",
     "MODES",
     "Counters",
     "HealthHandle",
@@ -61,18 +51,6 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 MODES: tuple[str, ...] = ("peer", "client", "router")
-
-#: Environment variables read by :func:`zenoh_options_from_args` when the flag is not given.
-ENV_CONNECT = "TELEASSIST_ZENOH_CONNECT"  # comma-separated endpoints
-ENV_LISTEN = "TELEASSIST_ZENOH_LISTEN"  # comma-separated endpoints
-ENV_MODE = "TELEASSIST_ZENOH_MODE"  # peer | client | router
-ENV_CONFIG = "ZENOH_CONFIG"  # a Zenoh json5 configuration file
-ENV_CREDENTIALS = "TELEASSIST_ZENOH_CREDENTIALS"  # a file holding one "user:password" line
-ENV_USER = "TELEASSIST_ZENOH_USER"  # with ENV_PASSWORD, instead of a credentials file
-ENV_PASSWORD = "TELEASSIST_ZENOH_PASSWORD"
-ENV_TLS_ROOT_CA = "TELEASSIST_ZENOH_TLS_ROOT_CA"  # the CA certificate that signed the router's certificate
-ENV_TLS_CERT = "TELEASSIST_ZENOH_TLS_CERT"  # this service's certificate, for mutual TLS
-ENV_TLS_KEY = "TELEASSIST_ZENOH_TLS_KEY"  # its private key
 
 M = TypeVar("M", bound=Message)
 

@@ -18,14 +18,6 @@ from conftest import poll_until
 from teleassist.keys import Keys
 from teleassist.messages import ArmModeCommand, Health, OperatorCommand, Reference, StatusCode
 from teleassist.transport import (
-    ENV_CONFIG,
-    ENV_CONNECT,
-    ENV_CREDENTIALS,
-    ENV_LISTEN,
-    ENV_MODE,
-    ENV_PASSWORD,
-    ENV_TLS_ROOT_CA,
-    ENV_USER,
     Counters,
     LatestSlot,
     ZenohOptions,
@@ -96,9 +88,9 @@ def test_defaults_without_flags_or_environment():
 
 def test_environment_fallback_and_flags_win():
     environ = {
-        ENV_MODE: "router",
-        ENV_CONNECT: "tcp/router:7447, tcp/other:7447",
-        ENV_LISTEN: "tcp/0.0.0.0:7448",
+        "TELEASSIST_ZENOH_MODE": "router",
+        "TELEASSIST_ZENOH_CONNECT": "tcp/router:7447, tcp/other:7447",
+        "TELEASSIST_ZENOH_LISTEN": "tcp/0.0.0.0:7448",
     }
     options = parse([], environ)
     assert options.mode == "router"
@@ -111,7 +103,7 @@ def test_environment_fallback_and_flags_win():
 def test_config_file_leaves_unset_settings_to_the_file(tmp_path):
     path = tmp_path / "zenoh.json5"
     path.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] } }')
-    options = parse([], {ENV_CONFIG: str(path)})
+    options = parse([], {"ZENOH_CONFIG": str(path)})
     assert options == ZenohOptions(mode=None, multicast_scouting=None, config_file=str(path))
     config = zenoh_config(options)
     assert json.loads(config.get_json("mode")) == "client"
@@ -160,7 +152,7 @@ def test_a_client_listens_on_nothing(tmp_path):
     with pytest.raises(ValueError, match=r"a Zenoh client only connects and listens on nothing, got listen="):
         ZenohOptions(mode="client", connect=["tcp/127.0.0.1:7447"], listen=["tcp/127.0.0.1:7448"])
     with pytest.raises(ValueError, match=r"a Zenoh client only connects"):  # the environment is no way around
-        parse(["--mode", "client"], {ENV_LISTEN: "tcp/0.0.0.0:7448"})
+        parse(["--mode", "client"], {"TELEASSIST_ZENOH_LISTEN": "tcp/0.0.0.0:7448"})
     path = tmp_path / "zenoh.json5"
     path.write_text('{ mode: "client", listen: { endpoints: ["tcp/127.0.0.1:7448"] } }')
     with pytest.raises(ValueError, match=r"makes a Zenoh client listen on \['tcp/127.0.0.1:7448'\]"):
@@ -235,8 +227,9 @@ def test_credentials_from_a_file_or_the_environment_and_tls_files(tmp_path):
     config = zenoh_config(options)  # Zenoh knows every key
     assert json.loads(config.get_json("transport/auth/usrpwd/user")) == "arm-simulation"
     assert json.loads(config.get_json("transport/link/tls/enable_mtls")) is True
-    assert parse([], {ENV_CREDENTIALS: str(cred)}).user == "arm-simulation"
-    env = parse([], {ENV_USER: "launcher", ENV_PASSWORD: "pw-from-env", ENV_TLS_ROOT_CA: "/ca.pem"})
+    assert parse([], {"TELEASSIST_ZENOH_CREDENTIALS": str(cred)}).user == "arm-simulation"
+    env = parse([], {"TELEASSIST_ZENOH_USER": "launcher", "TELEASSIST_ZENOH_PASSWORD": "pw-from-env",
+                     "TELEASSIST_ZENOH_TLS_ROOT_CA": "/ca.pem"})
     assert (env.user, env.password, env.tls_root_ca) == ("launcher", "pw-from-env", "/ca.pem")
 
 

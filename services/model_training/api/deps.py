@@ -92,10 +92,20 @@ def _given_token(credentials: HTTPAuthorizationCredentials | None) -> bytes:
     return credentials.credentials.encode("latin-1", errors="replace")
 
 
-def _is_read_token(settings: Settings, given: bytes) -> bool:
+def _authorize(settings: Settings, credentials: HTTPAuthorizationCredentials | None, change: bool) -> None:
+    given = _given_token(credentials)
     read = settings.read_token_bytes
+    is_write = secrets.compare_digest(given, settings.token_bytes)
     # Compared even when unset (against the write token again), so that the time taken does not say whether one is.
-    return secrets.compare_digest(given, read if read is not None else settings.token_bytes) and read is not None
+    is_read = secrets.compare_digest(given, read if read is not None else settings.token_bytes) and read is not None
+    if is_write or (is_read and not change):
+        return
+    if is_read:
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            "the read-only token (TELEASSIST_API_READ_TOKEN) cannot change anything; use the API token",
+        )
+    raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong API token")
 
 
 def require_token(
@@ -109,17 +119,7 @@ def require_token(
         401 when the header is missing or malformed, 403 when the token is wrong or is the read-only token. The
         comparisons take the same time whatever the token (:func:`secrets.compare_digest`).
     """
-    given = _given_token(credentials)
-    is_write = secrets.compare_digest(given, settings.token_bytes)
-    is_read = _is_read_token(settings, given)
-    if is_write:
-        return
-    if is_read:
-        raise HTTPException(
-            status.HTTP_403_FORBIDDEN,
-            "the read-only token (TELEASSIST_API_READ_TOKEN) cannot change anything; use the API token",
-        )
-    raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong API token")
+    _authorize(settings, credentials, change=True)
 
 
 def require_read_token(
@@ -132,11 +132,7 @@ def require_read_token(
     HTTPException
         401 when the header is missing or malformed, 403 when the token is neither.
     """
-    given = _given_token(credentials)
-    is_write = secrets.compare_digest(given, settings.token_bytes)
-    is_read = _is_read_token(settings, given)
-    if not (is_write or is_read):
-        raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong API token")
+    _authorize(settings, credentials, change=False)
 
 
 Authorized = Depends(require_token)
