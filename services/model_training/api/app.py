@@ -4,6 +4,8 @@ and ReDoc at ``/redoc``, their assets served locally (``fastapi-offline``), so t
 
 from __future__ import annotations
 
+from collections.abc import Awaitable, Callable
+
 from fastapi import APIRouter, FastAPI, Request, status
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
@@ -13,7 +15,7 @@ from fastapi_offline import FastAPIOffline
 from ..config import Settings
 from ..jobs import library_version
 from ..runner import JobRunner
-from ..store import Store
+from ..store import ConflictError, NotFoundError, Store
 from .deps import READ_AUTH_RESPONSES, ReadAuthorized, ServiceState
 from .routes import demonstrations, health, jobs, models, robots
 
@@ -44,6 +46,15 @@ async def _validation_error(request: Request, exc: RequestValidationError) -> JS
     return JSONResponse(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, content={"detail": jsonable_encoder(errors)})
 
 
+def _store_error(status_code: int) -> Callable[[Request, Exception], Awaitable[JSONResponse]]:
+    """A handler answering ``status_code`` with the store's message: 404 for NotFoundError, 409 for ConflictError."""
+
+    async def handler(request: Request, exc: Exception) -> JSONResponse:
+        return JSONResponse(status_code=status_code, content={"detail": str(exc)})
+
+    return handler
+
+
 def create_app(settings: Settings, store: Store, jobs_runner: JobRunner) -> FastAPI:
     """Build the application around a loaded store and a (started) job runner.
 
@@ -66,6 +77,8 @@ def create_app(settings: Settings, store: Store, jobs_runner: JobRunner) -> Fast
         max_body_size=settings.max_body_size,
     )
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(NotFoundError, _store_error(status.HTTP_404_NOT_FOUND))
+    app.add_exception_handler(ConflictError, _store_error(status.HTTP_409_CONFLICT))
     app.state.service = ServiceState(settings=settings, store=store, jobs=jobs_runner)
     api = APIRouter(prefix=API_PREFIX)
     for module in (demonstrations, jobs, models, robots):

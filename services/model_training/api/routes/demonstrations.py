@@ -309,8 +309,5 @@ def get_demonstration(demonstration_id: DemonstrationIdPath, store: StoreDep) ->
     summary="Delete a demonstration",
 )
 def delete_demonstration(demonstration_id: DemonstrationIdPath, store: StoreDep) -> Response:
-    try:
-        store.delete_demonstration(demonstration_id)
-    except NotFoundError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+    store.delete_demonstration(demonstration_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -15,7 +15,6 @@ from ...schemas import (
     TrainingJobPublic,
     TrainingResultPublic,
 )
-from ...store import NotFoundError
 from ..deps import AUTH_RESPONSES, Authorized, JobsDep, SettingsDep, StoreDep, error_responses, unprocessable
 
 router = APIRouter(prefix="/training-jobs", tags=["training"])
@@ -66,7 +65,4 @@ def create_training_job(
 
 @router.get("/{job_id}", responses=error_responses(404), summary="Status of a training job")
 def get_training_job(job_id: JobIdPath, jobs: JobsDep) -> TrainingJobPublic:
-    try:
-        return _public(jobs.get(job_id))
-    except NotFoundError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+    return _public(jobs.get(job_id))

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Response, status
+from fastapi import APIRouter, Path, Response, status
 
 from ...schemas import MAX_VERSION, MODEL_ID_REGEX, ModelPublic, ModelsPublic, TaskModelDocument
-from ...store import ConflictError, ModelRecord, NotFoundError, StoreError
+from ...store import ModelRecord, NotFoundError, StoreError
 from ..deps import AUTH_RESPONSES, Authorized, StoreDep, error_responses
 
 router = APIRouter(prefix="/models", tags=["models"])
@@ -56,10 +56,7 @@ def list_models(store: StoreDep) -> ModelsPublic:
     summary="The latest version of a model, as its file",
 )
 def get_model(model_id: ModelIdPath, store: StoreDep) -> Response:
-    try:
-        return _document(store.model(model_id))
-    except NotFoundError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+    return _document(store.model(model_id))
 
 
 @router.get(
@@ -69,10 +66,7 @@ def get_model(model_id: ModelIdPath, store: StoreDep) -> Response:
     summary="One version of a model, as its file",
 )
 def get_model_version(model_id: ModelIdPath, version: VersionPath, store: StoreDep) -> Response:
-    try:
-        return _document(store.model(model_id, version))
-    except NotFoundError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+    return _document(store.model(model_id, version))
 
 
 @router.delete(
@@ -83,12 +77,7 @@ def get_model_version(model_id: ModelIdPath, version: VersionPath, store: StoreD
     summary="Delete every version of a model (refused while it is active)",
 )
 def delete_model(model_id: ModelIdPath, store: StoreDep) -> Response:
-    try:
-        store.delete_model(model_id)
-    except NotFoundError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
-    except ConflictError as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+    store.delete_model(model_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
@@ -102,10 +91,7 @@ def delete_model(model_id: ModelIdPath, store: StoreDep) -> Response:
 def get_model_plot(model_id: ModelIdPath, version: VersionPath, store: StoreDep) -> Response:
     from ...plot import model_png  # matplotlib: imported on the first figure, not at start-up
 
-    try:
-        model = store.model(model_id, version).model
-    except NotFoundError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+    model = store.model(model_id, version).model
     ids = [d.get("id") for d in model.training.get("demonstrations", []) if isinstance(d, dict)]
     demos = []
     for demo_id in ids:
