@@ -30,6 +30,7 @@ from teleassist.timing import poll_until
 from teleassist.training_client import TrainingClient
 from teleassist.transport import ZenohOptions, zenoh_config
 
+READY_REPORT_S = 5.0  # wait_ready logs which services are still starting this often, in s
 logger = logging.getLogger("teleassist.launcher")
 
 SERVICE_ENV = {
@@ -387,15 +388,21 @@ def keep_stopping() -> None:
 
 def wait_ready(
     group: ProcessGroup, router_endpoint: str, keys: Keys, services: list[str], api_url: str | None,
-    timeout_s: float = 60.0, zenoh_options: ZenohOptions | None = None,
+    timeout_s: float = 60.0, zenoh_options: ZenohOptions | None = None, report_every_s: float = READY_REPORT_S,
 ) -> None:
     """Wait until every service's liveliness token is up (and /healthz answers); raise with the reason if not.
 
-    ``zenoh_options`` (e.g. with the launcher's login) default to a plain client of ``router_endpoint``.
+    Every ``report_every_s`` (s) it logs which services are not up yet, how long since each started and the last
+    line of each one's log (e.g. the fusion's "loading the compiled kernels"), and the same goes into the error
+    of a timeout. ``zenoh_options`` (e.g. with the launcher's login) default to a plain client of
+    ``router_endpoint``.
     """
     options = zenoh_options or ZenohOptions(mode="client", connect=(router_endpoint,), multicast_scouting=False)
-    deadline = time.monotonic() + timeout_s
+    t0 = time.monotonic()
+    deadline = t0 + timeout_s
     missing = set(services)
+    next_report = t0 + report_every_s
+    ready_at: dict[str, float] = {}
 
     def running() -> bool:  # what answers when a service died would not be ours
         dead = group.dead()
@@ -404,26 +411,55 @@ def wait_ready(
                                f"{group.tail(dead[0])}")
         return True
 
+    def waiting_for(names: set[str]) -> str:
+        return "; ".join(starting_text(group, name) for name in sorted(names))
+
+    def report(names: set[str]) -> None:
+        nonlocal next_report
+        now = time.monotonic()
+        if names and now >= next_report:
+            logger.info("after %.0f s, still starting: %s", now - t0, waiting_for(names))
+            next_report = now + report_every_s
+
     def alive(session: zenoh.Session) -> bool:
         running()
         replies = session.liveliness().get(keys.alive_any, timeout=1.0)
         missing.clear()
         missing.update(set(services) - {keys.service_from_key(str(r.ok.key_expr)) for r in replies if r.ok is not None})
+        for name in set(services) - missing - set(ready_at):
+            ready_at[name] = time.monotonic() - t0
+        report(missing)
         return not missing
 
     with open_when_up(options, deadline) as session:
         try:
             poll_until(lambda: alive(session), deadline - time.monotonic(), "every service", interval_s=0.2)
         except TimeoutError:
-            raise RuntimeError(f"services not up after {timeout_s:.0f} s: {sorted(missing)}") from None
+            raise RuntimeError(f"services not up after {timeout_s:.0f} s: {waiting_for(missing)}") from None
     if api_url is not None:
         with TrainingClient(api_url, None, timeout_s=2.0) as client:
+            def healthy() -> bool:
+                up = running() and client.healthy()
+                report(set() if up else {"model-training"})
+                return up
+
             try:
-                poll_until(lambda: running() and client.healthy(), deadline - time.monotonic(), "/healthz",
-                           interval_s=0.2)
+                poll_until(healthy, deadline - time.monotonic(), "/healthz", interval_s=0.2)
             except TimeoutError:
-                raise RuntimeError(f"model-training's REST endpoint {api_url} is not up after {timeout_s:.0f} s") \
-                    from None
+                raise RuntimeError(f"model-training's REST endpoint {api_url} is not up after {timeout_s:.0f} s: "
+                                   f"{starting_text(group, 'model-training')}") from None
+    logger.info("every service up after %.1f s (%s)", time.monotonic() - t0,
+                ", ".join(f"{name} {ready_at[name]:.1f} s" for name in sorted(ready_at, key=ready_at.__getitem__)))
+
+
+def starting_text(group: ProcessGroup, name: str) -> str:
+    """``name`` with the time since it started and the last line of its log, for a wait's progress report."""
+    process = next((p for p in group.processes if p.name == name), None)
+    if process is None:
+        return f"{name} (not started here)"
+    last = group.tail(process, 1).strip()
+    return (f"{name} ({time.monotonic() - process.started_at:.0f} s since its start; "
+            f"{'its log: ' + last[:200] if last else 'nothing logged yet: importing'})")
 
 
 def _run_watched(argv: list[str]) -> int:

@@ -573,10 +573,12 @@ class FusionLoop:
         after a library change): done here, it delays the start-up instead of a tick or the first model switch.
         """
         t0 = time.perf_counter()
+        logger.info("loading the compiled kernels for %s (numba compiles them if its cache is cold: a minute or "
+                    "more; scripts/warm_numba_cache.py fills it at install)", list(spaces))
         for name in spaces:
             self._passthrough_pair(name)
             warm_kernels(space_from_name(name), self._assist_config)
-        logger.debug("kernels warmed for %s in %.2f s", list(spaces), time.perf_counter() - t0)
+        logger.info("kernels ready for %s in %.2f s", list(spaces), time.perf_counter() - t0)
 
     def _passthrough_pair(self, space: str) -> PassthroughPair:
         pair = self._passthrough.get(space)
