@@ -412,6 +412,66 @@ def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n
 
 
 @njit(cache=True)
+def planar_frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, out_means, out_covs) -> None:
+    """:func:`teleassist.gmr.global_mixture` in the planar space (R^2 x S^1): every component's local Gaussians
+    mapped by the frames (``(R_j p + b_j, wrap(theta + phi_j))``, precision ``T_j Lambda T_j^T`` with ``T_j =
+    blkdiag(R_j, 1)``: rotated, not re-inverted) and multiplied.
+
+    The S^1 transport is the identity, so the product's precision does not depend on the base point: it is
+    summed and inverted once, and the Gauss-Newton steps from the first frame's mean (at most ``n_iter``, until a
+    step's squared norm is below ``tol``) only move the mean, as in :func:`teleassist.gaussian.product`. One frame:
+    the mapped Gaussian itself (its covariance rotated).
+
+    ``means`` (P, K, 3), ``covs``, ``precs`` (P, K, 3, 3) local, ``frames`` (P, 3); ``out_means`` (K, 3),
+    ``out_covs`` (K, 3, 3).
+    """
+    P, K = means.shape[0], means.shape[1]
+    R = np.zeros((P, 3, 3))
+    for j in range(P):
+        c, s = math.cos(frames[j, 2]), math.sin(frames[j, 2])
+        R[j, 0, 0], R[j, 0, 1], R[j, 1, 0], R[j, 1, 1], R[j, 2, 2] = c, -s, s, c, 1.0
+    world = np.empty((P, 3))
+    lams = np.empty((P, 3, 3))
+    lam = np.empty((3, 3))
+    cov = np.empty((3, 3))
+    for k in range(K):
+        for j in range(P):
+            x, y = means[j, k, 0], means[j, k, 1]
+            world[j, 0] = R[j, 0, 0] * x + R[j, 0, 1] * y + frames[j, 0]
+            world[j, 1] = R[j, 1, 0] * x + R[j, 1, 1] * y + frames[j, 1]
+            world[j, 2] = _r.wrap(means[j, k, 2] + frames[j, 2])
+            if P == 1:
+                _sandwich3(R[j], covs[j, k], out_covs[k])
+                out_means[k] = world[0]
+            else:
+                _sandwich3(R[j], precs[j, k], lams[j])
+        if P == 1:
+            continue
+        lam[:] = 0.0
+        for j in range(P):
+            lam += lams[j]
+        _inv3(lam, cov)
+        b0, b1, b2 = world[0, 0], world[0, 1], world[0, 2]
+        for _ in range(n_iter):
+            e0 = e1 = e2 = 0.0
+            for j in range(P):
+                d0, d1, d2 = world[j, 0] - b0, world[j, 1] - b1, _r.wrap(world[j, 2] - b2)
+                e0 += lams[j, 0, 0] * d0 + lams[j, 0, 1] * d1 + lams[j, 0, 2] * d2
+                e1 += lams[j, 1, 0] * d0 + lams[j, 1, 1] * d1 + lams[j, 1, 2] * d2
+                e2 += lams[j, 2, 0] * d0 + lams[j, 2, 1] * d1 + lams[j, 2, 2] * d2
+            s0 = cov[0, 0] * e0 + cov[0, 1] * e1 + cov[0, 2] * e2
+            s1 = cov[1, 0] * e0 + cov[1, 1] * e1 + cov[1, 2] * e2
+            s2 = cov[2, 0] * e0 + cov[2, 1] * e1 + cov[2, 2] * e2
+            b0, b1, b2 = b0 + s0, b1 + s1, _r.wrap(b2 + s2)
+            if s0 * s0 + s1 * s1 + s2 * s2 < tol:
+                break
+        out_means[k, 0], out_means[k, 1], out_means[k, 2] = b0, b1, b2
+        for a in range(3):
+            for b in range(3):
+                out_covs[k, a, b] = 0.5 * (cov[a, b] + cov[b, a])
+
+
+@njit(cache=True)
 def regression_kernel(log_weights, means, covs, ai, ti, ao, to, mean_in, mean_out, prec_chol_in, log_norm, coef,
                       cov_out) -> None:
     """:func:`teleassist.gmr.regression` (eqs. (4)-(6)'s fixed factors) for Euclidean inputs, and the

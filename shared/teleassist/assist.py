@@ -23,6 +23,7 @@ from teleassist.spaces import StateSpace
 Array = NDArray[np.float64]
 WARM_ITER = 8  # most Newton steps of a warm-started frames' product before it falls back to the full iteration
 WARM_TOL = 1e-22  # squared bound (m^2, rad^2) on the error left by a warm-started frames' product (1e-11)
+PRODUCT_TOL = 1e-24  # squared norm of a Gauss-Newton step of the planar frames' product (gaussian.product's tol)
 FUSE_TOL = 1e-24  # squared norm (rad^2) of the Gauss-Newton step at which the S^3 fusion has converged
 _KIND_OF = {"R": _k.KIND_R, "S1": _k.KIND_S1, "S3": _k.KIND_S3}  # of a single output part
 
@@ -72,8 +73,8 @@ class AssistModel:
     The three steps that differ between model kinds are chosen once, by :meth:`build`:
 
     - ``world_mixture(model, data, frame_poses) -> (means, covariances)``: the frames' product, compiled and
-      warm-started from ``data``'s previous product in the pose space, :func:`teleassist.gmr.global_mixture`
-      otherwise;
+      warm-started from ``data``'s previous product in the pose space, compiled in the planar space,
+      :func:`teleassist.gmr.global_mixture` otherwise;
     - ``prepare(model, data, means, covariances)``: when a frame moved, the world mixture's factors (GMR's
       regression, or a virtual fixture's output marginals);
     - ``fuse(model, data, state, command, command_covariance)``: every tick, GMR and the product with the
@@ -136,7 +137,7 @@ class AssistModel:
             rotation_slices=tuple(
                 (space.ambient_slice(p.name), space.tangent_slice(p.name)) for p in space.parts if p.kind == "S3"
             ),
-            world_mixture=_world_mixture_compiled if space.name == "pose" else _world_mixture,
+            world_mixture=_WORLD_MIXTURE.get(space.name, _world_mixture),
             prepare=prepare,
             fuse=fuse_step,
             local_means=np.ascontiguousarray(task.means, dtype=float),
@@ -228,6 +229,17 @@ def _world_mixture_compiled(model: AssistModel, data: AssistData, frame_poses: A
         model.local_means, model.local_covariances, model.local_precisions, np.ascontiguousarray(frame_poses),
         FRAMES_PRODUCT_ITER, MEAN_TOL, WARM_ITER, WARM_TOL, warm, data.bases, data.newton, means, covs)
     return means, covs
+
+
+def _world_mixture_planar(model: AssistModel, data: AssistData, frame_poses: Array) -> tuple[Array, Array]:
+    """The planar frames' product (:func:`teleassist._tick_kernels.planar_frames_product_kernel`)."""
+    means, covs = np.empty(model.local_means.shape[1:]), np.empty(model.local_covariances.shape[1:])
+    _k.planar_frames_product_kernel(model.local_means, model.local_covariances, model.local_precisions,
+                                    np.ascontiguousarray(frame_poses), FRAMES_PRODUCT_ITER, PRODUCT_TOL, means, covs)
+    return means, covs
+
+
+_WORLD_MIXTURE = {"pose": _world_mixture_compiled, "planar": _world_mixture_planar}  # the compiled frames' products
 
 
 def _prepare_regression(model: AssistModel, data: AssistData, means: Array, covs: Array) -> None:

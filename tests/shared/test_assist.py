@@ -43,12 +43,13 @@ def random_task(space: StateSpace, n_components: int, n_frames: int, rng: np.ran
 FIXTURE = ("position", "orientation")  # the plug task's virtual fixture: the operator and the whole mixture
 CASES = [
     (PLANAR, 2, 1, None),  # the paper's planar task
+    (PLANAR, 3, 2, None),  # a two-frame planar task
     (POSE, 2, 1, None),  # the paper's Baxter task
     (POSE, 5, 2, None),  # a two-frame pose task
     (POSE, 2, 2, FIXTURE),  # the plug task
     (POSE, 4, 1, FIXTURE),
 ]
-CASE_IDS = ["planar", "pose", "pose-2-frames", "plug-fixture", "fixture-4"]
+CASE_IDS = ["planar", "planar-2-frames", "pose", "pose-2-frames", "plug-fixture", "fixture-4"]
 
 
 @pytest.mark.parametrize(("space", "n_components", "n_frames", "outputs"), CASES, ids=CASE_IDS)
@@ -61,7 +62,7 @@ def test_compiled_tick_equals_the_numpy_twin(space, n_components, n_frames, outp
     numpy_prepare = assist._prepare_fixture if outputs else assist._prepare_regression
     slow = dataclasses.replace(fast, world_mixture=assist._world_mixture, prepare=numpy_prepare, fuse=numpy_fuse)
     assert fast.fuse.func in (assist._fuse_gmr_compiled, assist._fuse_fixture_compiled)
-    assert fast.world_mixture is (assist._world_mixture_compiled if space is POSE else assist._world_mixture)
+    assert fast.world_mixture is (assist._world_mixture_compiled if space is POSE else assist._world_mixture_planar)
     d_fast, d_slow = AssistData.for_model(fast), AssistData.for_model(slow)
     frames = random_pose(space, rng, n_frames)
     for _ in range(5):
@@ -135,6 +136,23 @@ def test_the_compiled_frames_product_is_global_mixture(n_frames, rng) -> None:
     for k in range(4):
         assert quat.angle_between(means[k, 3:], ref_means[k, 3:]) < 1e-9
     np.testing.assert_allclose(covs, ref_covs, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("n_frames", [1, 2, 3])
+def test_the_compiled_planar_frames_product_is_global_mixture(n_frames, rng) -> None:
+    """Frames anywhere on the circle (angles near +-pi too), every tick moving: the planar kernel against
+    gmr.global_mixture."""
+    task = random_task(PLANAR, 4, n_frames, rng)
+    model = AssistModel.build(task)
+    data = AssistData.for_model(model)
+    frames = random_pose(PLANAR, rng, n_frames)
+    frames[0, 2] = np.pi - 1e-3  # the world angles wrap at +-pi
+    for _ in range(20):
+        frames = PLANAR.exp(frames, rng.normal(size=(n_frames, 3)) * 1e-3)
+        means, covs = model.world_mixture(model, data, frames)
+        ref_means, ref_covs = global_mixture(PLANAR, task.means, task.covariances, frames)
+        np.testing.assert_allclose(PLANAR.log(ref_means, means), 0.0, atol=1e-9)
+        np.testing.assert_allclose(covs, ref_covs, rtol=1e-9, atol=1e-9 * np.abs(ref_covs).max())
 
 
 def test_passthrough_follows_the_operator_with_its_own_gains(rng) -> None:
