@@ -1,6 +1,7 @@
 """Per-tick assistance cost (frames' product + GMR + fusion + LQR gains), frames static and moving every tick.
 
-Run: python bench/bench_assist_tick.py
+Run: python bench/bench_assist_tick.py                 (every row, 1000 ticks each)
+     python bench/bench_assist_tick.py --n 300 --rows pose plug       (the rows whose name starts so)
 
 Each row times ``assist_tick`` and, interleaved in the same loop, ``gmr.GMM.predict`` (the ``gmr`` package) for one
 sample on the same world mixture (positions and rotation vectors), with one BLAS thread. Moving frames turn and
@@ -10,6 +11,7 @@ learned TP-GMM does; ``plug`` is the shipped plug model (``models/plug``). Goals
 
 from __future__ import annotations
 
+import argparse
 import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -28,7 +30,6 @@ from teleassist.assist import AssistData, AssistModel, assist_tick
 from teleassist.model_file import load_task_model
 from teleassist.spaces import PLANAR, POSE, StateSpace
 
-N_TICKS = 1000
 PLUG = Path(__file__).resolve().parents[1] / "models" / "plug" / "v1.json"
 GOALS = {  # (row, frames): (most median tick in us, least speed-up over gmr's predict)
     ("pose K=5 P=2", "moving"): (50.0, 10.0),
@@ -88,7 +89,7 @@ def reference_gmm(model: AssistModel, frames: np.ndarray) -> GMM:
     return GMM(len(task.weights), priors=task.weights, means=means, covariances=covs)
 
 
-def run(name: str, task, frames: np.ndarray, mode: str, rng: np.random.Generator) -> None:
+def run(name: str, task, frames: np.ndarray, mode: str, rng: np.random.Generator, n_ticks: int) -> bool:
     space = task.space
     model = AssistModel.build(task)
     data = AssistData.for_model(model)
@@ -97,9 +98,9 @@ def run(name: str, task, frames: np.ndarray, mode: str, rng: np.random.Generator
     state[:n_in] += 0.01  # 1 cm from the last component
     command = state.copy()
     cov = np.eye(space.n_tangent) * 1e-2
-    poses = trajectory(space, frames, N_TICKS + 50, rng) if mode == "moving" else [frames] * (N_TICKS + 51)
+    poses = trajectory(space, frames, n_ticks + 50, rng) if mode == "moving" else [frames] * (n_ticks + 51)
     gmm, inputs, x = reference_gmm(model, frames), np.arange(n_in), state[None, :n_in]
-    ticks, refs = np.empty(N_TICKS + 50), np.empty(N_TICKS + 50)
+    ticks, refs = np.empty(n_ticks + 50), np.empty(n_ticks + 50)
     for i, f in enumerate(poses[1:]):
         t0 = time.perf_counter()
         assist_tick(model, data, f, state, command, cov)
@@ -110,6 +111,7 @@ def run(name: str, task, frames: np.ndarray, mode: str, rng: np.random.Generator
     ticks, refs = ticks[50:] * 1e6, refs[50:] * 1e6
     med, ref = np.median(ticks), np.median(refs)
     goal = GOALS.get((name, mode))
+    ok = True
     if goal is None:
         verdict = "-"
     else:
@@ -119,18 +121,29 @@ def run(name: str, task, frames: np.ndarray, mode: str, rng: np.random.Generator
     print(f"{name:14s} {mode:6s} | tick median {med:7.1f} p99 {np.percentile(ticks, 99):7.1f} "
           f"max {ticks.max():8.1f} us | gmr.predict median {ref:7.1f} us | {ref / med:6.1f}x | "
           f"cold products {data.n_cold_products:3d} | {verdict}")
+    return ok
 
 
-def main() -> None:
+def main(n_ticks: int, prefixes: list[str] | None) -> int:
     rows = [(f"planar K={k} P=1", *random_task(PLANAR, k, 1, np.random.default_rng(k))) for k in range(2, 6)]
     rows += [("pose K=5 P=2", *random_task(POSE, 5, 2, np.random.default_rng(5))),
              ("pose K=20 P=3", *random_task(POSE, 20, 3, np.random.default_rng(20))),
              ("plug K=3 P=2", *plug_task())]
+    rows = [row for row in rows if not prefixes or any(row[0].startswith(p) for p in prefixes)]
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs, {n_ticks} ticks per row")
+    ok = True
     with threadpool_limits(1):
         for name, task, frames in rows:
             for mode in ("static", "moving"):
-                run(name, task, frames, mode, np.random.default_rng(0))
+                ok &= run(name, task, frames, mode, np.random.default_rng(0), n_ticks)
+    print(f"bench_assist_tick: {'PASS' if ok else 'FAIL'}; load average {os.getloadavg()[0]:.1f} at the end")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=1000, help="timed ticks per row (after 50 warm-up ticks)")
+    parser.add_argument("--rows", nargs="*", help="only the rows whose name starts with one of these (planar, pose "
+                        "K=5, plug, ...)")
+    args = parser.parse_args()
+    raise SystemExit(main(args.n, args.rows))
