@@ -1,13 +1,19 @@
 """Cross-process latency of the control path against raw Zenoh, on loopback through a Python Zenoh router.
 
-Run: python bench/bench_latency.py          (about a minute; ``--help`` for the knobs)
+Run: python bench/bench_latency.py          (two 60 s runs at 1 kHz, about 4 minutes; ``--help`` for the knobs)
+     python bench/bench_latency.py --duration-s 10 --no-planar        (the pose run alone, shorter)
+
+Goals (PASS/FAIL printed per run): command -> reference p50 at most the raw round trip over the same two hops
++ 100 us, p99 at most 1 ms, 0 overruns (fusion and arm); state -> torque applied p50 at most one arm tick + 100 us
+and p99 at most one arm tick + 1 ms. Every command sent counts: one answered only by the reference of a later
+command (the fusion coalesced it) counts until that reference, one never answered as infinitely late.
 
 Every process is ``python -m ...`` with ``OPENBLAS_NUM_THREADS=1`` (``services.launcher.ProcessGroup``; each one
 stopped in ``finally``), and every session, this one included, is configured like the local stack
 (``services.stack``): peer mode, multicast scouting off, connected to a Python Zenoh router
-(``python -m services.zenoh_router``) on a free loopback port. Peers learn about each other from the router and
-then link directly, as in the local stack (the table says how many links this process had); ``--mode client``
-sends everything through the router instead.
+(``python -m services.zenoh_router``) on a loopback port (``--router-port``, ``--api-port``: free ones by
+default). Peers learn about each other from the router and then link directly, as in the local stack (the table
+says how many links this process had); ``--mode client`` sends everything through the router instead.
 
 Measured, in one run:
 
@@ -20,13 +26,16 @@ Measured, in one run:
    round trip "command-sized out, reference-sized back" crosses the same two hops as command -> reference. This
    process stamps every arrival on Zenoh's network thread (:class:`Recorder`), for the raw rows as for the others;
 2. the services (assistance-fusion at 1 kHz, woken by each command, and arm-simulation) with a TP-GMM (K = 2)
-   trained here from ``teleassist.synthetic``: the planar model on ``--robot planar``, the pose model on
-   ``--robot baxter`` (or, if Baxter cannot keep 1 kHz here, still arm states and task frames from a feeder
-   process, this file with ``--child feeder``).
-   Commands at 1 kHz: command -> the first ``Reference`` naming it (``command_seq``), split with the time
-   stamps into command -> fusion publish and fusion publish -> here; reference -> the first ``ArmState``
-   naming it (``reference_seq``), as seen here and by the stamps (fusion publish -> arm state built). That includes
-   the wait for the arm's next 1 ms tick; the arm's own counters give its mean, and the mean without it;
+   trained here from ``teleassist.synthetic``: the planar model on ``--robot planar`` (``--no-planar`` skips
+   it), the pose model on ``--robot baxter`` (or, if Baxter cannot keep 1 kHz here, still arm states from a
+   feeder process, this file with ``--child feeder``), with the task frame moving every millisecond (published
+   by the feeder: a 2 mm circle and a 0.05 rad turn at 0.5 Hz).
+   Commands at 1 kHz: command -> the first ``Reference`` naming it or a later command (``command_seq``), split
+   with the time stamps into command -> fusion publish and fusion publish -> here; reference -> the first
+   ``ArmState`` naming it (``reference_seq``), as seen here and by the stamps (fusion publish -> arm state built),
+   which includes the wait for the arm's next 1 ms tick (the arm's own counters give its mean, and the mean
+   without it); state -> torque applied: an ``ArmState``'s stamp -> the stamp of the first ``ArmState`` whose
+   tick applied a reference computed from it or a later state (``state_seq``), both on the arm's clock;
 3. commands fused (distinct ``command_seq`` among the references) against commands sent and accepted, references
    received against those the fusion numbered, and the fusion's health counters over the run: ticks per second
    (input-driven and at the deadline), overruns, wakes delayed by the rate bound, time in ticks; the arm's ticks
@@ -99,6 +108,8 @@ DRAIN_S = 0.2  # after the last message, time for the replies still in flight
 PING = struct.Struct("<qqI")  # seq, sender's time.time_ns(), size of the echo's reply
 PONG = struct.Struct("<qqqq")  # seq, sender's time.time_ns(), echo's time.time_ns() at arrival, and before put
 MIN_ARM_RATE = 0.95  # Baxter keeps up if it steps at least this share of 1 kHz, without an overrun
+ADDED_P50_US = 100.0  # goal: the services add at most this to the raw round trip at p50 ...
+P99_US = 1000.0  # ... and command -> reference stays under this at p99 (over the arm's tick for state -> torque)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -242,11 +253,11 @@ def cpu_text(before: dict[str, dict[str, float]], after: dict[str, dict[str, flo
 
 
 def percentiles_us(values_ns: Sequence[float] | np.ndarray) -> tuple[float, float, int]:
-    """p50 and p99 in us, and the number of values."""
+    """p50 and p99 in us (a value at or above it: ``inf`` counts as the latest), and the number of values."""
     values = np.asarray(values_ns, dtype=float)
     if values.size == 0:
         return math.nan, math.nan, 0
-    p50, p99 = np.percentile(values, [50, 99])
+    p50, p99 = np.percentile(values, [50, 99], method="higher")
     return float(p50) * 1e-3, float(p99) * 1e-3, int(values.size)
 
 
@@ -263,18 +274,19 @@ class Table:
 
     def row(self, what: str, values_ns: Sequence[float] | np.ndarray) -> tuple[float, float, int]:
         p50, p99, n = percentiles_us(values_ns)
-        self.lines.append(f"  {what:66s} {p50:9.1f} {p99:9.1f} {n:7d}")
+        top = float(np.max(values_ns)) * 1e-3 if n else math.nan
+        self.lines.append(f"  {what:80s} {p50:9.1f} {p99:9.1f} {top:9.1f} {n:7d}")
         return p50, p99, n
 
     def text(self, line: str) -> None:
         self.lines.append(f"  {line}")
 
     def print(self) -> None:
-        print(f"{'':68s} {'p50 us':>9s} {'p99 us':>9s} {'n':>7s}")
+        print(f"{'':82s} {'p50 us':>9s} {'p99 us':>9s} {'max us':>9s} {'n':>7s}")
         for line in self.lines:
             print(line)
         print()
-        print("HEADLINE: services minus raw Zenoh over the same two hops, at p50")
+        print("HEADLINE: services minus raw Zenoh over the same two hops, at p50; p99 (goal: +100 us, 1 ms)")
         for line in self.headlines:
             print(f"  {line}")
 
@@ -349,7 +361,7 @@ def raw_round_trips(
             PING.pack_into(buffer, 0, i, time.time_ns(), pong_size)
             return bytes(buffer)
 
-        poll_until(lambda: publisher.matching_status.matching, WAIT_S, "the echo's subscriber")
+        poll_until(lambda: publisher.matching_status.matching, START_TIMEOUT_S, "the echo's subscriber")
         n_warm = 300
         for _ in range(50):  # until the echo's replies come through
             paced_put(publisher, ping, n_warm)
@@ -364,37 +376,58 @@ def raw_round_trips(
     finally:
         subscriber.undeclare()
         publisher.undeclare()
-    round_trip, forward, back = [], [], []
+    round_trip, forward, back = np.full(n, np.inf), np.full(n, np.inf), np.full(n, np.inf)  # inf: lost
     for arrived_perf, arrived_ns, payload in pongs:
         seq, sent_ns, echo_received_ns, echo_sent_ns = PONG.unpack_from(payload)
-        if len(payload) != pong_size or not 0 <= seq < n:
+        if len(payload) != pong_size or not 0 <= seq < n or math.isfinite(round_trip[seq]):
             continue  # a warm-up ping's late reply
-        round_trip.append(arrived_perf - sent_perf[seq])
-        forward.append(echo_received_ns - sent_ns)
-        back.append(arrived_ns - echo_sent_ns)
-    return {"round_trip": np.array(round_trip), "forward": np.array(forward), "back": np.array(back),
-            "n_sent": np.array(n)}
+        round_trip[seq] = arrived_perf - sent_perf[seq]
+        forward[seq] = echo_received_ns - sent_ns
+        back[seq] = arrived_ns - echo_sent_ns
+    return {"round_trip": round_trip, "forward": forward, "back": back}
 
 
 FEED_TOOL = np.array([0.75, 0.0, 0.15, 1.0, 0.0, 0.0, 0.0])  # pose of the fed arm state: x y z (m), w x y z
 FEED_SURFACE = np.array([0.75, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0])  # pose of the fed "surface" task frame
+FRAME_RADIUS_M = 0.002  # the fed surface frame runs a circle of this radius (m) ...
+FRAME_ANGLE_RAD = 0.05  # ... and turns about its z axis by up to this angle (rad), at FRAME_HZ
+FRAME_HZ = 0.5
 
 
-def feeder_main(endpoint: str, namespace: str, mode: str) -> int:
-    """Publish a still pose-space ``ArmState`` at 1 kHz and the ``surface`` frame at 100 Hz, paced by deadlines."""
+def moving_frame(surface: np.ndarray, t_s: float) -> np.ndarray:
+    """The pose of ``surface`` (x y z, w x y z) moved at time ``t_s``: a new pose every millisecond."""
+    phase = 2 * math.pi * FRAME_HZ * t_s
+    pose = np.array(surface, dtype=float)
+    pose[0] += FRAME_RADIUS_M * math.sin(phase)
+    pose[1] += FRAME_RADIUS_M * (1 - math.cos(phase))
+    half = 0.5 * FRAME_ANGLE_RAD * math.sin(phase)
+    turn = np.array([math.cos(half), 0.0, 0.0, math.sin(half)])
+    w, x, y, z = pose[3:]
+    tw, _, _, tz = turn
+    pose[3:] = [w * tw - z * tz, x * tw + y * tz, y * tw - x * tz, w * tz + z * tw]  # q (x) turn (Hamilton)
+    return pose
+
+
+def feeder_main(endpoint: str, namespace: str, mode: str, surface: np.ndarray | None, states: bool) -> int:
+    """Publish the ``surface`` frame moving (:func:`moving_frame`) and, with ``states``, a still pose-space
+    ``ArmState``, both at 1 kHz, paced by deadlines."""
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
     keys = Keys(namespace)
+    surface = FEED_SURFACE if surface is None else surface
     state = ArmState("pose", FEED_TOOL, np.zeros(6))
-    frames = TaskFrames("pose", ["surface"], FEED_SURFACE[None, :])
     with zenoh.open(zenoh_config(zenoh_options(endpoint, mode))) as session:
-        states, frame_publisher = publisher_latest(session, keys.arm_state), publisher_latest(session, keys.task_frames)
-        period, next_t, i = 1.0 / RATE_HZ, time.monotonic(), 0
+        states_pub = publisher_latest(session, keys.arm_state) if states else None
+        frame_publisher = publisher_latest(session, keys.task_frames)
+        period, t0, i = 1.0 / RATE_HZ, time.monotonic(), 0
+        next_t = t0
         while not stop.is_set():
-            states.put(dataclasses.replace(state, seq=i, stamp_ns=time.time_ns()).encode())
-            if i % 10 == 0:
-                frame_publisher.put(dataclasses.replace(frames, seq=i // 10, stamp_ns=time.time_ns()).encode())
+            if states_pub is not None:
+                states_pub.put(dataclasses.replace(state, seq=i, stamp_ns=time.time_ns()).encode())
+            frames = TaskFrames("pose", ["surface"], moving_frame(surface, i * period)[None, :], seq=i,
+                                stamp_ns=time.time_ns())
+            frame_publisher.put(frames.encode())
             i += 1
             next_t += period
             delay = next_t - time.monotonic()
@@ -402,7 +435,8 @@ def feeder_main(endpoint: str, namespace: str, mode: str) -> int:
                 time.sleep(delay)
             elif delay < -5 * period:
                 next_t = time.monotonic()
-        states.undeclare()
+        if states_pub is not None:
+            states_pub.undeclare()
         frame_publisher.undeclare()
     return 0
 
@@ -450,16 +484,21 @@ def activate(api_url: str, token: str, keys: Keys, task: TaskModel, statuses: li
 
 @dataclasses.dataclass
 class ServicesRun:
-    """What one services run measured (latencies in ns)."""
+    """What one services run measured (latencies in ns; ``inf`` for what was never answered)."""
 
     label: str
     n_sent: int
-    command_to_reference: np.ndarray
-    command_to_publish: np.ndarray
+    command_to_reference: np.ndarray  # every command sent: -> the first reference naming it or a later command
+    command_to_publish: np.ndarray  # the same, to the fusion's Reference stamp (time_ns)
     publish_to_here: np.ndarray
+    n_named: int  # commands named by a reference (the others were answered by a later command's, or not at all)
+    n_unanswered: int  # commands no reference answered
     reference_to_state: np.ndarray
     reference_to_state_stamps: np.ndarray
-    n_fused: int
+    state_to_torque: np.ndarray  # every arm state: its stamp -> the stamp of the state built by the tick that
+    # applied a reference computed from it or a later state (ArmState stamps: the arm's clock)
+    state_to_reference: np.ndarray  # arm state stamp -> the fusion's stamp of the first Reference computed from it
+    n_states_unanswered: int
     fusion_counts: dict[str, int]
     arm_counts: dict[str, int] | None
     duration_s: float
@@ -467,6 +506,36 @@ class ServicesRun:
     cpu: str  # each process's share of a core while the commands were sent (cpu_text)
     n_references: int  # distinct references received here
     n_references_numbered: int  # references the fusion numbered from the first to the last of those
+
+
+@dataclasses.dataclass
+class RunResult:
+    """A services run's headline figures, in us, and whether the fusion kept 1 kHz."""
+
+    label: str
+    p50_us: float
+    p99_us: float
+    n_unanswered: int
+    overruns: int
+    state_p50_us: float
+    state_p99_us: float
+
+
+def first_answers(asked: np.ndarray, answers: list[tuple[int, int, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """For every question ``asked[i]`` (increasing numbers), the first answer naming it or a later one.
+
+    ``answers`` are ``(number named, arrival, stamp)`` in arrival order. Returns the arrival and the stamp of each
+    question's answer, ``inf`` where none came.
+    """
+    arrival = np.full(asked.size, np.inf)
+    stamp = np.full(asked.size, np.inf)
+    done = 0  # questions before this index are answered
+    for named, arrived, stamped in answers:
+        end = int(np.searchsorted(asked, named, side="right"))
+        if end > done:
+            arrival[done:end], stamp[done:end] = arrived, stamped
+            done = end
+    return arrival, stamp
 
 
 def command_payloads(space: str, start_pose: np.ndarray, n: int, first_seq: int) -> list[bytes]:
@@ -528,36 +597,64 @@ def services_run(
             subscriber.undeclare()
 
     first_seq_measured = first_seq + n_warm
-    by_command: dict[int, tuple[int, int, int]] = {}  # command index -> (arrival perf, arrival wall, stamp)
+    asked = np.arange(first_seq_measured, first_seq_measured + n)
+    references: dict[int, Reference] = {}  # seq -> reference
     reference_arrival: dict[int, tuple[int, int]] = {}  # reference seq -> (arrival perf, stamp)
+    by_command: list[tuple[int, int, int]] = []  # (command_seq, arrival perf, stamp), in arrival order
+    named: set[int] = set()
+    hop = []  # the fusion's Reference stamp -> arrival here, time_ns
     for arrived_perf, arrived_ns, payload in got_references:
         reference = Reference.decode(payload)
-        reference_arrival.setdefault(reference.seq, (arrived_perf, reference.stamp_ns))
-        index = reference.command_seq - first_seq_measured
-        if 0 <= index < n:
-            by_command.setdefault(index, (arrived_perf, arrived_ns, reference.stamp_ns))
+        if reference.seq in references:
+            continue
+        references[reference.seq] = reference
+        reference_arrival[reference.seq] = (arrived_perf, reference.stamp_ns)
+        hop.append(arrived_ns - reference.stamp_ns)
+        if reference.command_seq >= 0:
+            by_command.append((reference.command_seq, arrived_perf, reference.stamp_ns))
+            named.add(reference.command_seq)
+    answer_perf, answer_stamp = first_answers(asked, by_command)
     reference_seqs = sorted(reference_arrival)
-    indices = np.array(sorted(by_command), dtype=np.int64)
-    arrivals = np.array([by_command[i] for i in indices], dtype=np.int64).reshape(-1, 3)
     to_state, to_state_stamps, seen = [], [], set()
-    for arrived_perf, _, payload in got_states:
-        state = ArmState.decode(payload)
+    decoded = [(arrived_perf, ArmState.decode(payload)) for arrived_perf, _, payload in got_states]
+    state_stamps: dict[int, int] = {}
+    applied: list[tuple[int, int, int]] = []  # (state seq the applied reference was computed from, -, stamp)
+    to_reference: list[tuple[int, int, int]] = []  # (state_seq, -, the reference's stamp), in stamp order
+    for reference in sorted(references.values(), key=lambda r: r.stamp_ns):
+        to_reference.append((reference.state_seq, 0, reference.stamp_ns))
+    for arrived_perf, state in decoded:
+        state_stamps.setdefault(state.seq, state.stamp_ns)
         r = state.reference_seq
+        if r in references:
+            applied.append((references[r].state_seq, 0, state.stamp_ns))
         if r in seen or r not in reference_arrival:
             continue
         seen.add(r)
         reference_perf, reference_stamp = reference_arrival[r]
         to_state.append(arrived_perf - reference_perf)
         to_state_stamps.append(state.stamp_ns - reference_stamp)
+    state_to_torque, state_to_reference, n_states_unanswered = np.array([]), np.array([]), 0
+    if arm and state_stamps:
+        state_seqs = np.array(sorted(state_stamps))
+        last_asked = state_seqs[state_seqs < state_seqs[-1] - round(DRAIN_S * RATE_HZ)]  # not those sent at the end
+        stamps = np.array([state_stamps[q] for q in last_asked], dtype=float)
+        _, torque_stamp = first_answers(last_asked, applied)
+        _, reference_stamp = first_answers(last_asked, to_reference)
+        state_to_torque, state_to_reference = torque_stamp - stamps, reference_stamp - stamps
+        n_states_unanswered = int(np.count_nonzero(np.isinf(torque_stamp)))
     return ServicesRun(
         label=label,
         n_sent=n,
-        command_to_reference=arrivals[:, 0] - sent_perf[indices],
-        command_to_publish=arrivals[:, 2] - sent_wall[indices],
-        publish_to_here=arrivals[:, 1] - arrivals[:, 2],
+        command_to_reference=answer_perf - sent_perf,
+        command_to_publish=answer_stamp - sent_wall,
+        publish_to_here=np.array(hop),
+        n_named=len(named & set(asked.tolist())),
+        n_unanswered=int(np.count_nonzero(np.isinf(answer_perf))),
         reference_to_state=np.array(to_state),
         reference_to_state_stamps=np.array(to_state_stamps),
-        n_fused=len(indices),
+        state_to_torque=state_to_torque,
+        state_to_reference=state_to_reference,
+        n_states_unanswered=n_states_unanswered,
         fusion_counts=counter_deltas(fusion_before, fusion_after),
         arm_counts=counter_deltas(arm_before, arm_after) if arm else None,
         duration_s=duration_s,
@@ -568,24 +665,35 @@ def services_run(
     )
 
 
-def report_run(table: Table, run: ServicesRun) -> float:
-    """Add ``run``'s rows to ``table``; the p50 of command -> reference, in us."""
-    table.section(f"{run.label}: {run.n_sent} commands at 1 kHz")
-    p50, _, _ = table.row("command -> reference (command_seq), here -> here", run.command_to_reference)
+def report_run(table: Table, run: ServicesRun, raw_p50_us: float) -> RunResult:
+    """Add ``run``'s rows and its PASS/FAIL lines to ``table``; its headline figures."""
+    table.section(f"{run.label}: {run.n_sent} commands at 1 kHz ({run.duration_s:.0f} s)")
+    p50, p99, _ = table.row("command -> reference naming it or a later command, here -> here",
+                            run.command_to_reference)
     table.row("  command put -> fusion's Reference stamp (time_ns)", run.command_to_publish)
     table.row("  fusion's Reference stamp -> arrival here (time_ns)", run.publish_to_here)
     if run.arm_counts is not None:
         table.row("reference -> arm state (reference_seq), arrivals here", run.reference_to_state)
         table.row("  fusion's Reference stamp -> arm's ArmState stamp (time_ns)", run.reference_to_state_stamps)
+        state_p50, state_p99, _ = table.row(
+            "arm state -> state of the arm tick that applied a reference from it (torque applied)",
+            run.state_to_torque)
+        table.row("  arm state stamp -> fusion's stamp of the first Reference from it (time_ns)",
+                  run.state_to_reference)
+        table.text(f"arm states: {run.state_to_torque.size} measured, {run.n_states_unanswered} never answered "
+                   "(in the rows, as infinitely late)")
     else:
-        table.text("reference -> arm state: n/a (the fed arm states name no reference)")
+        state_p50 = state_p99 = math.nan
+        table.text("state -> torque: n/a (the fed arm states name no reference)")
     f = run.fusion_counts
     dt = run.duration_s
     accepted = f.get("commands_accepted", 0)
     table.text(
         f"commands: {run.n_sent} sent ({run.n_late} sender catch-ups), {accepted} accepted by the fusion, "
-        f"{f.get('commands_used', 0)} taken by a tick, {run.n_fused} named by a reference here: "
-        f"{run.n_sent - run.n_fused} lost ({100.0 * (run.n_sent - run.n_fused) / run.n_sent:.2f} %)"
+        f"{f.get('commands_used', 0)} taken by a tick, {run.n_named} named by a reference here, "
+        f"{run.n_sent - run.n_named - run.n_unanswered} answered by a later command's reference (coalesced), "
+        f"{run.n_unanswered} never answered ({100.0 * run.n_unanswered / run.n_sent:.2f} %, in the rows above as "
+        "infinitely late)"
     )
     table.text(f"references: {run.n_references} received here of the {run.n_references_numbered} the fusion numbered "
                f"meanwhile ({run.n_references_numbered - run.n_references} lost on the way)")
@@ -621,10 +729,35 @@ def report_run(table: Table, run: ServicesRun) -> float:
             )
     table.text(f"CPU while the commands were sent, % of one core (busiest threads): {run.cpu}")
     ticks_per_s = f.get("ticks", 0) / dt
-    keeps_up = ticks_per_s >= MIN_ARM_RATE * RATE_HZ and f.get("overruns", 0) == 0
-    table.text(f"fusion sustains 1 kHz: {'yes' if keeps_up else 'no'} ({ticks_per_s:.0f} ticks/s, "
-               f"{f.get('overruns', 0)} overruns)")
-    return p50
+    overruns = f.get("overruns", 0) + (run.arm_counts or {}).get("overruns", 0)
+    table.text(f"fusion sustains 1 kHz: {'yes' if ticks_per_s >= MIN_ARM_RATE * RATE_HZ and not overruns else 'no'} "
+               f"({ticks_per_s:.0f} ticks/s, {overruns} overruns in the fusion and the arm)")
+    verdict(table, f"command -> reference p50 {p50:.0f} us <= raw round trip {raw_p50_us:.0f} + {ADDED_P50_US:.0f} us",
+            p50 <= raw_p50_us + ADDED_P50_US)
+    verdict(table, f"command -> reference p99 {p99:.0f} us <= {P99_US:.0f} us", p99 <= P99_US)
+    verdict(table, f"overruns {overruns} == 0", overruns == 0)
+    if run.arm_counts is not None:
+        period_us = 1e6 / RATE_HZ
+        verdict(table, f"state -> torque applied p50 {state_p50:.0f} us <= one arm tick {period_us:.0f} + "
+                f"{ADDED_P50_US:.0f} us", state_p50 <= period_us + ADDED_P50_US)
+        verdict(table, f"state -> torque applied p99 {state_p99:.0f} us <= one arm tick + {P99_US:.0f} us",
+                state_p99 <= period_us + P99_US)
+    return RunResult(run.label, p50, p99, run.n_unanswered, overruns, state_p50, state_p99)
+
+
+def verdict(table: Table, what: str, ok: bool) -> None:
+    table.text(f"{'PASS' if ok else 'FAIL'}: {what}")
+
+
+def first_arm_pose(session: zenoh.Session, keys: Keys) -> np.ndarray:
+    """The pose of the next ``ArmState``."""
+    recorder = Recorder()
+    subscriber = recorder.subscribe(session, keys.arm_state)
+    try:
+        first = poll_until(lambda: recorder.items, WAIT_S, "an arm state")[0]  # type: ignore[index]
+    finally:
+        subscriber.undeclare()
+    return ArmState.decode(first[2]).pose
 
 
 def arm_keeps_up(session: zenoh.Session, keys: Keys, window_s: float = 1.0) -> tuple[bool, str]:
@@ -648,13 +781,13 @@ def arm_keeps_up(session: zenoh.Session, keys: Keys, window_s: float = 1.0) -> t
 
 def main(args: argparse.Namespace) -> int:
     table = Table()
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{args.router_port or free_port()}"
     namespace = f"bench-{os.getpid()}"
     keys, raw_keys = Keys(namespace), Keys(f"{namespace}-raw")
     log_dir = Path(tempfile.mkdtemp(prefix="bench-latency-"))
     # The children run this tree's services and library (also when the installed teleassist is another tree's).
     token = secrets.token_urlsafe(24)
-    api_url = f"http://127.0.0.1:{free_port()}"
+    api_url = f"http://127.0.0.1:{args.api_port or free_port()}"
     group = ProcessGroup(log_dir, env={"PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "shared")]),
                                        "TELEASSIST_API_TOKEN": token})
     load = os.getloadavg()
@@ -695,9 +828,11 @@ def main(args: argparse.Namespace) -> int:
             table.row("one-way Reference size: half the round trip", raw["round_trip"] / 2)
             table.row("one-way Reference size: time_ns stamps, echo -> here", raw["back"])
             raw = raw_round_trips(session, raw_keys, command_size, reference_size, args.n_raw)
-            raw_p50_us, _, n_raw = table.row("round trip, command size out, reference size back (raw twin)",
-                                             raw["round_trip"])
-            table.text(f"{args.n_raw - n_raw} of {args.n_raw} pings lost; Zenoh mode {args.mode}: this session has "
+            raw_p50_us, _, _ = table.row("round trip, command size out, reference size back (raw twin)",
+                                         raw["round_trip"])
+            n_lost = int(np.count_nonzero(np.isinf(raw["round_trip"])))
+            table.text(f"{n_lost} of {args.n_raw} pings lost (in the rows as infinitely late); Zenoh mode {args.mode}: "
+                       "this session has "
                        f"{len(session.info.peers_zid())} direct peer link(s) and {len(session.info.routers_zid())} "
                        "router(s)")
             stop_child(group, "echo")
@@ -710,41 +845,42 @@ def main(args: argparse.Namespace) -> int:
             stop_child(group, "echo-work")
 
             # ---- 2. services ----------------------------------------------------------------------------------
-            results: list[tuple[str, float]] = []  # label, p50 of command -> reference in us
+            results: list[RunResult] = []
+            n = round(args.duration_s * RATE_HZ)
             statuses: list[FusionStatus] = []
             status_sub = session.declare_subscriber(
                 keys.fusion_status, lambda s: statuses.append(FusionStatus.decode(s.payload.to_bytes())))
             flags = child_flags(namespace, endpoint, args.mode)
             fusion_flags = [*flags, "--api-url", api_url]
             group.start("assistance-fusion", "services.assistance_fusion", fusion_flags)
-            group.start("arm-simulation", "services.arm_simulation", [*flags, "--robot", "planar"])
             wait_healthy(session, keys, "assistance-fusion", group)
-            wait_healthy(session, keys, "arm-simulation", group)
-            activate(api_url, token, keys, models["planar"], statuses)
             seq = 0
-            run = services_run("planar model, arm-simulation --robot planar", session, keys, "planar", args.n,
-                               seq, arm=True, group=group)
-            results.append((run.label, report_run(table, run)))
-            seq += args.n + 1000
-
-            if args.fixed_tick:
+            if args.planar:
+                group.start("arm-simulation", "services.arm_simulation", [*flags, "--robot", "planar"])
+                wait_healthy(session, keys, "arm-simulation", group)
+                activate(api_url, token, keys, models["planar"], statuses)
+                run = services_run("planar model, arm-simulation --robot planar", session, keys, "planar", n,
+                                   seq, arm=True, group=group)
+                results.append(report_run(table, run, raw_p50_us))
+                seq += n + 1000
+            if args.planar and args.fixed_tick:
                 stop_child(group, "assistance-fusion")
                 group.start("assistance-fusion-fixed", "services.assistance_fusion",
                             [*fusion_flags, "--no-wake-on-input"])
                 wait_healthy(session, keys, "assistance-fusion", group)
                 activate(api_url, token, keys, models["planar"], statuses)
                 run = services_run("planar model, fusion on its fixed tick (--no-wake-on-input)", session, keys,
-                                   "planar", args.n, seq, arm=True, group=group)
-                results.append((run.label, report_run(table, run)))
-                seq += args.n + 1000
+                                   "planar", n, seq, arm=True, group=group)
+                results.append(report_run(table, run, raw_p50_us))
+                seq += n + 1000
                 stop_child(group, "assistance-fusion-fixed")
                 group.start("assistance-fusion", "services.assistance_fusion", fusion_flags)
                 wait_healthy(session, keys, "assistance-fusion", group)
-
             stop_child(group, "arm-simulation")
             arm_mode = args.pose_arm
-            if arm_mode in ("auto", "baxter"):
-                group.start("arm-simulation-baxter", "services.arm_simulation", [*flags, "--robot", "baxter"])
+            if arm_mode in ("auto", "baxter"):  # its own frames once (the feeder's move, every millisecond)
+                group.start("arm-simulation-baxter", "services.arm_simulation",
+                            [*flags, "--robot", "baxter", "--frames-rate-hz", "0.001"])
                 wait_healthy(session, keys, "arm-simulation", group)
                 ok, text = arm_keeps_up(session, keys)
                 table.section(f"Baxter in arm-simulation: {text}")
@@ -754,14 +890,17 @@ def main(args: argparse.Namespace) -> int:
                     arm_mode = "feeder"
                 else:
                     arm_mode = "baxter"
-            if arm_mode == "feeder":
-                group.start("feeder", "bench.bench_latency",
-                            ["--child", "feeder", *flags])
+            feeder = ["--child", "feeder", *flags]
+            if arm_mode == "baxter":  # the surface 5 cm below the tool, as in the synthetic demonstrations
+                tool = first_arm_pose(session, keys)
+                surface = np.concatenate([tool[:3] - [0.0, 0.0, 0.05], tool[3:]])
+                feeder += ["--surface", ",".join(f"{v:.6f}" for v in surface), "--no-states"]
+            group.start("feeder", "bench.bench_latency", feeder)
             activate(api_url, token, keys, models["pose"], statuses)
-            label = "pose model, " + ("arm-simulation --robot baxter" if arm_mode == "baxter"
-                                      else "still arm states from a feeder process")
-            run = services_run(label, session, keys, "pose", args.n, seq, arm=arm_mode == "baxter", group=group)
-            results.append((run.label, report_run(table, run)))
+            label = "pose model, frames moving every 1 ms, " + (
+                "arm-simulation --robot baxter" if arm_mode == "baxter" else "still arm states from a feeder process")
+            run = services_run(label, session, keys, "pose", n, seq, arm=arm_mode == "baxter", group=group)
+            results.append(report_run(table, run, raw_p50_us))
             status_sub.undeclare()
 
             # ---- 3. raw Zenoh again, the services stopped: how much the machine drifted meanwhile ------------------
@@ -773,11 +912,16 @@ def main(args: argparse.Namespace) -> int:
             raw = raw_round_trips(session, raw_keys, command_size, reference_size, args.n_raw)
             raw_after_p50_us, _, _ = table.row("round trip, command size out, reference size back (raw twin)",
                                                raw["round_trip"])
-            for label, p50 in results:
+            for result in results:
+                ok = (result.p50_us <= raw_p50_us + ADDED_P50_US and result.p99_us <= P99_US
+                      and result.overruns == 0)
+                state = "" if math.isnan(result.state_p50_us) else (
+                    f"; state -> torque applied p50 {result.state_p50_us:.0f} / p99 {result.state_p99_us:.0f} us")
                 table.headlines.append(
-                    f"{label}: command -> reference p50 {p50:.0f} us against the raw round trip's "
-                    f"{raw_p50_us:.0f} us before / {raw_after_p50_us:.0f} us after: the services add "
-                    f"{p50 - raw_p50_us:+.0f} / {p50 - raw_after_p50_us:+.0f} us (target <= +100 us)"
+                    f"{'PASS' if ok else 'FAIL'} {result.label}: command -> reference p50 {result.p50_us:.0f} us "
+                    f"against the raw round trip's {raw_p50_us:.0f} us before / {raw_after_p50_us:.0f} us after: "
+                    f"{result.p50_us - raw_p50_us:+.0f} / {result.p50_us - raw_after_p50_us:+.0f} us; p99 "
+                    f"{result.p99_us:.0f} us; {result.n_unanswered} unanswered, {result.overruns} overruns{state}"
                 )
             table.headlines.append(
                 "floor: the fusion's work alone, inline in the raw echo's callback, adds "
@@ -794,9 +938,14 @@ def main(args: argparse.Namespace) -> int:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=5000, help="measured commands per services run (at 1 kHz)")
+    parser.add_argument("--duration-s", type=float, default=60.0, help="length of each services run, in s "
+                        "(commands at 1 kHz)")
+    parser.add_argument("--router-port", type=int, default=0, help="the Zenoh router's port (0: a free one)")
+    parser.add_argument("--api-port", type=int, default=0, help="model-training's REST port (0: a free one)")
+    parser.add_argument("--planar", action=argparse.BooleanOptionalAction, default=True,
+                        help="also run the planar model (before the pose model)")
     parser.add_argument("--n-raw", type=int, default=2000, help="pings per raw Zenoh row (at 1 kHz)")
-    parser.add_argument("--fixed-tick", action=argparse.BooleanOptionalAction, default=True,
+    parser.add_argument("--fixed-tick", action=argparse.BooleanOptionalAction, default=False,
                         help="also run the planar case with the fusion on its fixed tick")
     parser.add_argument("--pose-arm", choices=("auto", "baxter", "feeder"), default="auto",
                         help="who publishes the arm states of the pose run (auto: Baxter if it keeps 1 kHz)")
@@ -809,6 +958,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--namespace", help=argparse.SUPPRESS)
     parser.add_argument("--no-multicast-scouting", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--log-level", default="WARNING", help=argparse.SUPPRESS)
+    parser.add_argument("--surface", help=argparse.SUPPRESS)  # the feeder's: x,y,z,qw,qx,qy,qz
+    parser.add_argument("--states", action=argparse.BooleanOptionalAction, default=True, help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
 
@@ -816,7 +967,8 @@ if __name__ == "__main__":
     arguments = parse_args()
     if arguments.child is not None:
         if arguments.child == "feeder":
-            sys.exit(feeder_main(arguments.connect, arguments.namespace, arguments.mode))
+            surface = None if arguments.surface is None else np.array([float(v) for v in arguments.surface.split(",")])
+            sys.exit(feeder_main(arguments.connect, arguments.namespace, arguments.mode, surface, arguments.states))
         sys.exit(echo_main(arguments.connect, arguments.namespace, arguments.mode, arguments.child == "echo-work"))
     logging.basicConfig(level=logging.WARNING)
     sys.exit(main(arguments))
