@@ -103,7 +103,7 @@ REPO = Path(__file__).resolve().parents[1]  # on the children's PYTHONPATH: the 
 
 RATE_HZ = 1000.0  # command rate, and the services' rate
 START_TIMEOUT_S = 120.0  # services load numba's compiled kernels at start-up: slow on a busy machine
-WAIT_S = 20.0  # bound of the other waits
+WAIT_S = 60.0  # bound of the other waits (the machine may be busy)
 DRAIN_S = 0.2  # after the last message, time for the replies still in flight
 PING = struct.Struct("<qqI")  # seq, sender's time.time_ns(), size of the echo's reply
 PONG = struct.Struct("<qqqq")  # seq, sender's time.time_ns(), echo's time.time_ns() at arrival, and before put
