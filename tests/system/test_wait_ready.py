@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 
 import pytest
+from conftest import poll_until
 
 from services.launcher import ProcessGroup, wait_ready
 from teleassist.keys import Keys
@@ -20,11 +21,11 @@ KEYS = Keys("wait-ready")
 
 STUB = '''
 import sys, time
+name, endpoint, up = sys.argv[1], sys.argv[2], sys.argv[3] == "up"
+print(f"{name}: loading the compiled kernels", flush=True)
 import zenoh
 from teleassist.keys import Keys
 from teleassist.transport import ZenohOptions, zenoh_config
-name, endpoint, up = sys.argv[1], sys.argv[2], sys.argv[3] == "up"
-print(f"{name}: loading the compiled kernels", flush=True)
 with zenoh.open(zenoh_config(ZenohOptions(mode="client", connect=(endpoint,), multicast_scouting=False))) as s:
     token = s.liveliness().declare_token(Keys("wait-ready").alive(name)) if up else None
     while True:
@@ -43,14 +44,16 @@ def test_the_wait_names_the_service_still_starting_with_its_last_log_line(
         group.start("zenoh-router", "services.zenoh_router", ["--listen", endpoint, "--log-level", "WARNING"])
         group.start("arm-simulation", "stub_service", ["arm-simulation", endpoint, "up"])
         group.start("assistance-fusion", "stub_service", ["assistance-fusion", endpoint, "never"])
+        wait_ready(group, endpoint, KEYS, ["arm-simulation"], None, timeout_s=60.0)  # the machine may be busy
+        poll_until(lambda: "loading" in group.tail(group.processes[-1]), 60.0, "the stub's first line")
         with caplog.at_level(logging.INFO, logger="teleassist.launcher"), \
-                pytest.raises(RuntimeError, match=r"not up after 20 s: assistance-fusion \(\d+ s since its start; "
+                pytest.raises(RuntimeError, match=r"not up after 10 s: assistance-fusion \(\d+ s since its start; "
                               r"its log: assistance-fusion: loading the compiled kernels\)"):
-            wait_ready(group, endpoint, KEYS, ["arm-simulation", "assistance-fusion"], None, timeout_s=20.0,
-                       report_every_s=2.0)
+            wait_ready(group, endpoint, KEYS, ["arm-simulation", "assistance-fusion"], None, timeout_s=10.0,
+                       report_every_s=1.0)
     progress = [r.getMessage() for r in caplog.records if "still starting" in r.getMessage()]
     assert progress, caplog.text
-    assert all("assistance-fusion" in line and "arm-simulation" not in line for line in progress[-2:]), progress
+    assert all("assistance-fusion" in line and "arm-simulation" not in line for line in progress), progress
 
 
 @pytest.mark.slow
