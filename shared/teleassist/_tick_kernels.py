@@ -122,11 +122,11 @@ def _pose_collapse(h, means, covs, n_mean_iter: int, out_mean, out_cov) -> None:
 
 
 @njit(cache=True)
-def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) -> None:
-    """Product of ``P`` pose Gaussians (means (P, 7), precisions (P, 6, 6)) by Gauss-Newton from the first mean
-    (:func:`teleassist.gaussian.product`): the mean and the precision at it."""
+def _pose_product_many(means, lams, start, n_iter: int, tol: float, out_mean, out_lam) -> None:
+    """Product of ``P`` pose Gaussians (means (P, 7), precisions (P, 6, 6)) by Gauss-Newton from ``start`` (the
+    first mean in :func:`teleassist.gaussian.product`): the mean and the precision at it."""
     P = means.shape[0]
-    base = means[0].copy()
+    base = start.copy()
     d = np.empty(6)
     J = np.empty((3, 3))
     lj = np.empty((6, 6))
@@ -159,12 +159,12 @@ def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) 
 
 
 @njit(cache=True)
-def _pose_product(mean, lam_m, op_mean, op_prec, n_iter: int, tol: float, out_mean, out_lam) -> None:
-    """Product of two pose Gaussians (:func:`_pose_product_many`)."""
+def _pose_product(mean, lam_m, op_mean, op_prec, start, n_iter: int, tol: float, out_mean, out_lam) -> None:
+    """Product of two pose Gaussians from ``start`` (:func:`_pose_product_many`)."""
     means = np.empty((2, 7))
     lams = np.empty((2, 6, 6))
     means[0], means[1], lams[0], lams[1] = mean, op_mean, lam_m, op_prec
-    _pose_product_many(means, lams, n_iter, tol, out_mean, out_lam)
+    _pose_product_many(means, lams, start, n_iter, tol, out_mean, out_lam)
 
 
 @njit(cache=True)
@@ -522,11 +522,17 @@ def regression_kernel(log_weights, means, covs, ai, ti, ao, to, mean_in, mean_ou
 @njit(cache=True)
 def fixture_kernel(
     gate, log_weights, means, covs, precs, op_mean, op_cov, op_prec, n_mean_iter: int, n_fuse_iter: int, tol: float,
-    out_mean, out_prec, out_authority, out_model_mean, out_model_cov,
-) -> None:
+    warm_step: float, last, out_mean, out_prec, out_authority, out_model_mean, out_model_cov,
+) -> int:
     """:func:`teleassist.fusion.fuse_mixture` for a pose mixture: the evidence of each component on the gating
     tangent coordinates ``gate``, each component's product with the operator's Gaussian, the collapse (7).
-    ``precs`` are the inverses of ``covs``, computed when the mixture changes."""
+    ``precs`` are the inverses of ``covs``, computed when the mixture changes.
+
+    ``last`` (K + 1, 2, 7) holds, per component, its mean and its product at the previous tick, and the operator's
+    mean then (row K, first half; inf before the first tick). A product starts from the previous one when neither
+    the component's mean nor the operator's moved by more than ``warm_step`` (largest coordinate) since: the
+    same root as the reference's start from the component's mean, in fewer steps; otherwise from the component's
+    mean. Returns how many products started from the component's mean."""
     K = means.shape[0]
     g = gate.shape[0]
     lw = np.empty(K)
@@ -556,8 +562,14 @@ def fixture_kernel(
     fused_means = np.empty((K, 7))
     fused_covs = np.empty((K, 6, 6))
     lam = np.empty((6, 6))
+    op_still = max_abs_difference(last[K, 0], op_mean) <= warm_step
+    n_cold = 0
     for k in range(K):
-        _pose_product(means[k], precs[k], op_mean, op_prec, n_fuse_iter, tol, fused_means[k], lam)
+        warm = op_still and max_abs_difference(last[k, 0], means[k]) <= warm_step
+        n_cold += 0 if warm else 1
+        _pose_product(means[k], precs[k], op_mean, op_prec, last[k, 1] if warm else means[k], n_fuse_iter, tol,
+                      fused_means[k], lam)
+        last[k, 0], last[k, 1] = means[k], fused_means[k]
         _spd_inverse(lam, fused_covs[k])
     cov = np.empty((6, 6))
     _pose_collapse(w, fused_means, fused_covs, n_mean_iter, out_mean, cov)
@@ -572,6 +584,8 @@ def fixture_kernel(
         out_authority[i] = min(1.0, max(0.0, 1.0 - share[i, i]))
         for j in range(6):
             out_prec[i, j] = 0.5 * (prec[i, j] + prec[j, i])
+    last[K, 0] = op_mean
+    return n_cold
 
 
 @njit(cache=True)
@@ -740,7 +754,7 @@ def fuse_kernel(
         out_mean[:] = base
     elif kind == KIND_POSE:
         lam = np.empty_like(lam_m)
-        _pose_product(mean, lam_m, op_mean, op_prec, n_iter, tol, out_mean, lam)
+        _pose_product(mean, lam_m, op_mean, op_prec, mean, n_iter, tol, out_mean, lam)
         base_log = np.empty(6)
         _pose_log(out_mean, mean, base_log)
         J_m = np.empty((6, 6))

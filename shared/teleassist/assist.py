@@ -24,6 +24,8 @@ Array = NDArray[np.float64]
 WARM_ITER = 8  # most Newton steps of a warm-started frames' product before it falls back to the full iteration
 WARM_TOL = 1e-22  # squared bound (m^2, rad^2) on the error left by a warm-started frames' product (1e-11)
 PRODUCT_TOL = 1e-24  # squared norm of a Gauss-Newton step of the planar frames' product (gaussian.product's tol)
+FIXTURE_WARM_STEP = 0.05  # a fixture's product with the operator starts from the last tick's when neither the
+# component's mean nor the operator's moved more than this since (largest coordinate: m, quaternion units)
 FUSE_TOL = 1e-24  # squared norm (rad^2) of the Gauss-Newton step at which the S^3 fusion has converged
 _KIND_OF = {"R": _k.KIND_R, "S1": _k.KIND_S1, "S3": _k.KIND_S3}  # of a single output part
 
@@ -182,8 +184,11 @@ class AssistData:
     coef: Array | None = None
     bases: Array | None = None  # the pose frames' product: the last means, (n_components, 7), and the Newton
     newton: Array | None = None  # matrices of their warm start, (n_components, 6, 6)
+    fixture_last: Array | None = None  # a fixture's component means and products, and the operator's mean, at the
+    # last tick (n_components + 1, 2, 7): the warm start of its products with the operator
     n_mixture_updates: int = 0
     n_cold_products: int = 0  # components whose frames' product ran the full Gauss-Newton (no warm start)
+    n_cold_fixture_products: int = 0  # a fixture's products with the operator that started from the component
 
     @classmethod
     def for_model(cls, model: AssistModel) -> AssistData:
@@ -338,10 +343,13 @@ def _fuse_fixture_compiled(gate: Array, model: AssistModel, data: AssistData, st
     """The operator's Gaussian fused with a whole pose mixture, its components weighed on the tangent coordinates
     ``gate`` (the compiled twin of :func:`_fuse_fixture`)."""
     log_weights, means, covs, precs = data.mixture
-    _k.fixture_kernel(
+    if data.fixture_last is None:
+        data.fixture_last = np.full((len(means) + 1, 2, 7), np.inf)
+    data.n_cold_fixture_products += _k.fixture_kernel(
         gate, log_weights, means, covs, precs, command[model.out_ambient], command_covariance[model.out_block],
-        data.operator_out_precision, model.n_mean_iter, model.n_fuse_iter, FUSE_TOL, data.fused_mean,
-        data.fused_precision, data.fused_authority, data.model_mean, data.model_covariance,
+        data.operator_out_precision, model.n_mean_iter, model.n_fuse_iter, FUSE_TOL, FIXTURE_WARM_STEP,
+        data.fixture_last, data.fused_mean, data.fused_precision, data.fused_authority, data.model_mean,
+        data.model_covariance,
     )
 
 

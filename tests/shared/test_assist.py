@@ -259,6 +259,28 @@ def test_the_tick_with_moving_frames_equals_the_numpy_twin(n_components, n_frame
         np.testing.assert_allclose(d_fast.authority, d_slow.authority, atol=1e-8)
     assert d_fast.n_mixture_updates == 61
     assert d_fast.n_cold_products == n_components  # the first tick only: every later one is warm-started
+    assert d_fast.n_cold_fixture_products == (n_components if outputs else 0)  # a fixture's: likewise
+
+
+def test_the_warm_started_fixture_follows_a_moving_operator_as_the_numpy_twin(rng) -> None:
+    """A fixture's products with the operator start from the last tick's: the operator moving 1 mm / 1 mrad per
+    tick, and jumping at tick 30, gives the NumPy twin's tick every time; only the first and the jump start cold."""
+    task, frames = consistent_task(3, 2, rng, FIXTURE)
+    fast = AssistModel.build(task)
+    slow = dataclasses.replace(fast, world_mixture=assist._world_mixture, prepare=assist._prepare_fixture,
+                               fuse=functools.partial(assist._fuse_fixture, ("position",)))
+    d_fast, d_slow = AssistData.for_model(fast), AssistData.for_model(slow)
+    command, cov = fast.world_mixture(fast, AssistData.for_model(fast), frames)[0][-1], np.eye(6) * 1e-3
+    velocity = rng.normal(size=6)
+    velocity *= 1e-3 / np.linalg.norm(velocity)
+    for i in range(40):
+        command = POSE.exp(command, velocity if i != 30 else rng.normal(size=6) * 0.5)
+        assist_tick(fast, d_fast, frames, command, command, cov)
+        assist_tick(slow, d_slow, frames, command, command, cov)
+        np.testing.assert_allclose(d_fast.reference, d_slow.reference, atol=1e-9)
+        np.testing.assert_allclose(d_fast.stiffness, d_slow.stiffness, rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(d_fast.authority, d_slow.authority, atol=1e-8)
+    assert d_fast.n_cold_fixture_products == 3 + 3  # the first tick's and the jump's
 
 
 def test_a_large_jump_of_the_frames_falls_back_to_the_full_iteration(rng) -> None:
