@@ -122,11 +122,11 @@ def _pose_collapse(h, means, covs, n_mean_iter: int, out_mean, out_cov) -> None:
 
 
 @njit(cache=True)
-def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) -> None:
-    """Product of ``P`` pose Gaussians (means (P, 7), precisions (P, 6, 6)) by Gauss-Newton from the first mean
-    (:func:`teleassist.gaussian.product`): the mean and the precision at it."""
+def _pose_product_many(means, lams, start, n_iter: int, tol: float, out_mean, out_lam) -> None:
+    """Product of ``P`` pose Gaussians (means (P, 7), precisions (P, 6, 6)) by Gauss-Newton from ``start`` (the
+    first mean in :func:`teleassist.gaussian.product`): the mean and the precision at it."""
     P = means.shape[0]
-    base = means[0].copy()
+    base = start.copy()
     d = np.empty(6)
     J = np.empty((3, 3))
     lj = np.empty((6, 6))
@@ -159,12 +159,12 @@ def _pose_product_many(means, lams, n_iter: int, tol: float, out_mean, out_lam) 
 
 
 @njit(cache=True)
-def _pose_product(mean, lam_m, op_mean, op_prec, n_iter: int, tol: float, out_mean, out_lam) -> None:
-    """Product of two pose Gaussians (:func:`_pose_product_many`)."""
+def _pose_product(mean, lam_m, op_mean, op_prec, start, n_iter: int, tol: float, out_mean, out_lam) -> None:
+    """Product of two pose Gaussians from ``start`` (:func:`_pose_product_many`)."""
     means = np.empty((2, 7))
     lams = np.empty((2, 6, 6))
     means[0], means[1], lams[0], lams[1] = mean, op_mean, lam_m, op_prec
-    _pose_product_many(means, lams, n_iter, tol, out_mean, out_lam)
+    _pose_product_many(means, lams, start, n_iter, tol, out_mean, out_lam)
 
 
 @njit(cache=True)
@@ -412,6 +412,66 @@ def frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, n
 
 
 @njit(cache=True)
+def planar_frames_product_kernel(means, covs, precs, frames, n_iter: int, tol: float, out_means, out_covs) -> None:
+    """:func:`teleassist.gmr.global_mixture` in the planar space (R^2 x S^1): every component's local Gaussians
+    mapped by the frames (``(R_j p + b_j, wrap(theta + phi_j))``, precision ``T_j Lambda T_j^T`` with ``T_j =
+    blkdiag(R_j, 1)``: rotated, not re-inverted) and multiplied.
+
+    The S^1 transport is the identity, so the product's precision does not depend on the base point: it is
+    summed and inverted once, and the Gauss-Newton steps from the first frame's mean (at most ``n_iter``, until a
+    step's squared norm is below ``tol``) only move the mean, as in :func:`teleassist.gaussian.product`. One frame:
+    the mapped Gaussian itself (its covariance rotated).
+
+    ``means`` (P, K, 3), ``covs``, ``precs`` (P, K, 3, 3) local, ``frames`` (P, 3); ``out_means`` (K, 3),
+    ``out_covs`` (K, 3, 3).
+    """
+    P, K = means.shape[0], means.shape[1]
+    R = np.zeros((P, 3, 3))
+    for j in range(P):
+        c, s = math.cos(frames[j, 2]), math.sin(frames[j, 2])
+        R[j, 0, 0], R[j, 0, 1], R[j, 1, 0], R[j, 1, 1], R[j, 2, 2] = c, -s, s, c, 1.0
+    world = np.empty((P, 3))
+    lams = np.empty((P, 3, 3))
+    lam = np.empty((3, 3))
+    cov = np.empty((3, 3))
+    for k in range(K):
+        for j in range(P):
+            x, y = means[j, k, 0], means[j, k, 1]
+            world[j, 0] = R[j, 0, 0] * x + R[j, 0, 1] * y + frames[j, 0]
+            world[j, 1] = R[j, 1, 0] * x + R[j, 1, 1] * y + frames[j, 1]
+            world[j, 2] = _r.wrap(means[j, k, 2] + frames[j, 2])
+            if P == 1:
+                _sandwich3(R[j], covs[j, k], out_covs[k])
+                out_means[k] = world[0]
+            else:
+                _sandwich3(R[j], precs[j, k], lams[j])
+        if P == 1:
+            continue
+        lam[:] = 0.0
+        for j in range(P):
+            lam += lams[j]
+        _inv3(lam, cov)
+        b0, b1, b2 = world[0, 0], world[0, 1], world[0, 2]
+        for _ in range(n_iter):
+            e0 = e1 = e2 = 0.0
+            for j in range(P):
+                d0, d1, d2 = world[j, 0] - b0, world[j, 1] - b1, _r.wrap(world[j, 2] - b2)
+                e0 += lams[j, 0, 0] * d0 + lams[j, 0, 1] * d1 + lams[j, 0, 2] * d2
+                e1 += lams[j, 1, 0] * d0 + lams[j, 1, 1] * d1 + lams[j, 1, 2] * d2
+                e2 += lams[j, 2, 0] * d0 + lams[j, 2, 1] * d1 + lams[j, 2, 2] * d2
+            s0 = cov[0, 0] * e0 + cov[0, 1] * e1 + cov[0, 2] * e2
+            s1 = cov[1, 0] * e0 + cov[1, 1] * e1 + cov[1, 2] * e2
+            s2 = cov[2, 0] * e0 + cov[2, 1] * e1 + cov[2, 2] * e2
+            b0, b1, b2 = b0 + s0, b1 + s1, _r.wrap(b2 + s2)
+            if s0 * s0 + s1 * s1 + s2 * s2 < tol:
+                break
+        out_means[k, 0], out_means[k, 1], out_means[k, 2] = b0, b1, b2
+        for a in range(3):
+            for b in range(3):
+                out_covs[k, a, b] = 0.5 * (cov[a, b] + cov[b, a])
+
+
+@njit(cache=True)
 def regression_kernel(log_weights, means, covs, ai, ti, ao, to, mean_in, mean_out, prec_chol_in, log_norm, coef,
                       cov_out) -> None:
     """:func:`teleassist.gmr.regression` (eqs. (4)-(6)'s fixed factors) for Euclidean inputs, and the
@@ -462,11 +522,17 @@ def regression_kernel(log_weights, means, covs, ai, ti, ao, to, mean_in, mean_ou
 @njit(cache=True)
 def fixture_kernel(
     gate, log_weights, means, covs, precs, op_mean, op_cov, op_prec, n_mean_iter: int, n_fuse_iter: int, tol: float,
-    out_mean, out_prec, out_authority, out_model_mean, out_model_cov,
-) -> None:
+    warm_step: float, last, out_mean, out_prec, out_authority, out_model_mean, out_model_cov,
+) -> int:
     """:func:`teleassist.fusion.fuse_mixture` for a pose mixture: the evidence of each component on the gating
     tangent coordinates ``gate``, each component's product with the operator's Gaussian, the collapse (7).
-    ``precs`` are the inverses of ``covs``, computed when the mixture changes."""
+    ``precs`` are the inverses of ``covs``, computed when the mixture changes.
+
+    ``last`` (K + 1, 2, 7) holds, per component, its mean and its product at the previous tick, and the operator's
+    mean then (row K, first half; inf before the first tick). A product starts from the previous one when neither
+    the component's mean nor the operator's moved by more than ``warm_step`` (largest coordinate) since: the
+    same root as the reference's start from the component's mean, in fewer steps; otherwise from the component's
+    mean. Returns how many products started from the component's mean."""
     K = means.shape[0]
     g = gate.shape[0]
     lw = np.empty(K)
@@ -496,8 +562,14 @@ def fixture_kernel(
     fused_means = np.empty((K, 7))
     fused_covs = np.empty((K, 6, 6))
     lam = np.empty((6, 6))
+    op_still = max_abs_difference(last[K, 0], op_mean) <= warm_step
+    n_cold = 0
     for k in range(K):
-        _pose_product(means[k], precs[k], op_mean, op_prec, n_fuse_iter, tol, fused_means[k], lam)
+        warm = op_still and max_abs_difference(last[k, 0], means[k]) <= warm_step
+        n_cold += 0 if warm else 1
+        _pose_product(means[k], precs[k], op_mean, op_prec, last[k, 1] if warm else means[k], n_fuse_iter, tol,
+                      fused_means[k], lam)
+        last[k, 0], last[k, 1] = means[k], fused_means[k]
         _spd_inverse(lam, fused_covs[k])
     cov = np.empty((6, 6))
     _pose_collapse(w, fused_means, fused_covs, n_mean_iter, out_mean, cov)
@@ -512,6 +584,8 @@ def fixture_kernel(
         out_authority[i] = min(1.0, max(0.0, 1.0 - share[i, i]))
         for j in range(6):
             out_prec[i, j] = 0.5 * (prec[i, j] + prec[j, i])
+    last[K, 0] = op_mean
+    return n_cold
 
 
 @njit(cache=True)
@@ -680,7 +754,7 @@ def fuse_kernel(
         out_mean[:] = base
     elif kind == KIND_POSE:
         lam = np.empty_like(lam_m)
-        _pose_product(mean, lam_m, op_mean, op_prec, n_iter, tol, out_mean, lam)
+        _pose_product(mean, lam_m, op_mean, op_prec, mean, n_iter, tol, out_mean, lam)
         base_log = np.empty(6)
         _pose_log(out_mean, mean, base_log)
         J_m = np.empty((6, 6))

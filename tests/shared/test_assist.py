@@ -43,12 +43,13 @@ def random_task(space: StateSpace, n_components: int, n_frames: int, rng: np.ran
 FIXTURE = ("position", "orientation")  # the plug task's virtual fixture: the operator and the whole mixture
 CASES = [
     (PLANAR, 2, 1, None),  # the paper's planar task
+    (PLANAR, 3, 2, None),  # a two-frame planar task
     (POSE, 2, 1, None),  # the paper's Baxter task
     (POSE, 5, 2, None),  # a two-frame pose task
     (POSE, 2, 2, FIXTURE),  # the plug task
     (POSE, 4, 1, FIXTURE),
 ]
-CASE_IDS = ["planar", "pose", "pose-2-frames", "plug-fixture", "fixture-4"]
+CASE_IDS = ["planar", "planar-2-frames", "pose", "pose-2-frames", "plug-fixture", "fixture-4"]
 
 
 @pytest.mark.parametrize(("space", "n_components", "n_frames", "outputs"), CASES, ids=CASE_IDS)
@@ -61,7 +62,7 @@ def test_compiled_tick_equals_the_numpy_twin(space, n_components, n_frames, outp
     numpy_prepare = assist._prepare_fixture if outputs else assist._prepare_regression
     slow = dataclasses.replace(fast, world_mixture=assist._world_mixture, prepare=numpy_prepare, fuse=numpy_fuse)
     assert fast.fuse.func in (assist._fuse_gmr_compiled, assist._fuse_fixture_compiled)
-    assert fast.world_mixture is (assist._world_mixture_compiled if space is POSE else assist._world_mixture)
+    assert fast.world_mixture is (assist._world_mixture_compiled if space is POSE else assist._world_mixture_planar)
     d_fast, d_slow = AssistData.for_model(fast), AssistData.for_model(slow)
     frames = random_pose(space, rng, n_frames)
     for _ in range(5):
@@ -135,6 +136,23 @@ def test_the_compiled_frames_product_is_global_mixture(n_frames, rng) -> None:
     for k in range(4):
         assert quat.angle_between(means[k, 3:], ref_means[k, 3:]) < 1e-9
     np.testing.assert_allclose(covs, ref_covs, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("n_frames", [1, 2, 3])
+def test_the_compiled_planar_frames_product_is_global_mixture(n_frames, rng) -> None:
+    """Frames anywhere on the circle (angles near +-pi too), every tick moving: the planar kernel against
+    gmr.global_mixture."""
+    task = random_task(PLANAR, 4, n_frames, rng)
+    model = AssistModel.build(task)
+    data = AssistData.for_model(model)
+    frames = random_pose(PLANAR, rng, n_frames)
+    frames[0, 2] = np.pi - 1e-3  # the world angles wrap at +-pi
+    for _ in range(20):
+        frames = PLANAR.exp(frames, rng.normal(size=(n_frames, 3)) * 1e-3)
+        means, covs = model.world_mixture(model, data, frames)
+        ref_means, ref_covs = global_mixture(PLANAR, task.means, task.covariances, frames)
+        np.testing.assert_allclose(PLANAR.log(ref_means, means), 0.0, atol=1e-9)
+        np.testing.assert_allclose(covs, ref_covs, rtol=1e-9, atol=1e-9 * np.abs(ref_covs).max())
 
 
 def test_passthrough_follows_the_operator_with_its_own_gains(rng) -> None:
@@ -241,6 +259,28 @@ def test_the_tick_with_moving_frames_equals_the_numpy_twin(n_components, n_frame
         np.testing.assert_allclose(d_fast.authority, d_slow.authority, atol=1e-8)
     assert d_fast.n_mixture_updates == 61
     assert d_fast.n_cold_products == n_components  # the first tick only: every later one is warm-started
+    assert d_fast.n_cold_fixture_products == (n_components if outputs else 0)  # a fixture's: likewise
+
+
+def test_the_warm_started_fixture_follows_a_moving_operator_as_the_numpy_twin(rng) -> None:
+    """A fixture's products with the operator start from the last tick's: the operator moving 1 mm / 1 mrad per
+    tick, and jumping at tick 30, gives the NumPy twin's tick every time; only the first and the jump start cold."""
+    task, frames = consistent_task(3, 2, rng, FIXTURE)
+    fast = AssistModel.build(task)
+    slow = dataclasses.replace(fast, world_mixture=assist._world_mixture, prepare=assist._prepare_fixture,
+                               fuse=functools.partial(assist._fuse_fixture, ("position",)))
+    d_fast, d_slow = AssistData.for_model(fast), AssistData.for_model(slow)
+    command, cov = fast.world_mixture(fast, AssistData.for_model(fast), frames)[0][-1], np.eye(6) * 1e-3
+    velocity = rng.normal(size=6)
+    velocity *= 1e-3 / np.linalg.norm(velocity)
+    for i in range(40):
+        command = POSE.exp(command, velocity if i != 30 else rng.normal(size=6) * 0.5)
+        assist_tick(fast, d_fast, frames, command, command, cov)
+        assist_tick(slow, d_slow, frames, command, command, cov)
+        np.testing.assert_allclose(d_fast.reference, d_slow.reference, atol=1e-9)
+        np.testing.assert_allclose(d_fast.stiffness, d_slow.stiffness, rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(d_fast.authority, d_slow.authority, atol=1e-8)
+    assert d_fast.n_cold_fixture_products == 3 + 3  # the first tick's and the jump's
 
 
 def test_a_large_jump_of_the_frames_falls_back_to_the_full_iteration(rng) -> None:
