@@ -106,12 +106,13 @@ class TrainingJobCreate(Schema):
         default=training.DEFAULT_REG_COVAR, description="variance added to every covariance diagonal, in m^2 and rad^2 "
         "(rotation vector: 4x a variance on quaternion components)"
     )
-    init_params: Literal["kmeans++", "time"] | Annotated[
-        list[Literal["kmeans++", "time"]], Field(min_length=1, max_length=2)
+    init_params: Literal["kmeans++", "time", "time-end"] | Annotated[
+        list[Literal["kmeans++", "time", "time-end"]], Field(min_length=1, max_length=3)
     ] = Field(
         default=list(training.DEFAULT_INIT_PARAMS),
         description="EM initialisations tried for every K: 'time' (an equal split of each demonstration's phase, "
-        "one start) and 'kmeans++' (n_init seeds on the frame-stacked data)",
+        "one start), 'time-end' (a time split whose last part is half as long, for a goal or hold at the end; one "
+        "start) and 'kmeans++' (n_init seeds on the frame-stacked data)",
     )
     n_init: Annotated[int, Field(ge=1, le=16)] = Field(
         default=training.DEFAULT_N_INIT, description="k-means++ starts per K (seeds random_state, random_state+1, ...)"
@@ -123,11 +124,14 @@ class TrainingJobCreate(Schema):
         "wider), so that assistance fades far from the demonstrations; 0: none",
     )
 
-    @field_validator("demonstrations", "frames", "input_parts", "output_parts", "n_components_candidates")
+    @field_validator("demonstrations", "frames", "input_parts", "output_parts", "n_components_candidates",
+                     "init_params")
     @classmethod
-    def _unique(cls, value: list, info: ValidationInfo) -> list:
+    def _unique(cls, value: list | str, info: ValidationInfo) -> list | str:
+        if isinstance(value, str):  # one initialisation named alone
+            return value
         what = {"demonstrations": "demonstration ids", "frames": "frame names", "n_components_candidates":
-                "candidates"}.get(info.field_name, "part names")
+                "candidates", "init_params": "initialisations"}.get(info.field_name, "part names")
         duplicates = sorted({v for v in value if value.count(v) > 1})
         if duplicates:
             raise ValueError(f"{what} must be unique; {duplicates[0]!r} appears more than once")
