@@ -106,7 +106,7 @@ def test_the_compiled_task_acceleration_matches_its_numpy_reference(arms, name, 
     A = rng.normal(size=(6, 6))
     K, D = A @ A.T, np.diag(rng.uniform(1.0, 40.0, 6))
     q_delta = pin.difference(model, q, arm.q_home)
-    joint, task, squares = np.zeros((11, model.nv)), np.zeros((6, 6)), np.zeros((3, 6, 6))
+    joint, task, squares = np.zeros((11, model.nv)), np.zeros((7, 6)), np.zeros((3, 6, 6))  # countdown 0
     squares[1] = np.eye(6)  # no previous eigenvectors
     joint[0], joint[1], joint[2] = q_delta, 25.0, 10.0  # q_home - q, the posture gains
     condition = _task_acceleration(J, minv, placement.rotation, placement.translation, target, v, K, D, arm.q_home, q,
@@ -363,3 +363,19 @@ def test_place_tool_and_the_surface_frame(arms):
     np.testing.assert_allclose(arm.frame_poses()["surface"], surface)
     with pytest.raises(KeyError, match="unknown task frame 'socket'"):
         arm.set_frame_target("socket", surface)
+
+
+def test_the_condition_number_is_reported_every_tenth_tick_and_after_a_placement():
+    from teleassist.robots.urdf_arm import CONDITION_EVERY
+
+    arm = UrdfArm.from_name("ur5")
+    K, D = 400.0 * np.eye(6), 40.0 * np.eye(6)
+    target = arm.tool_pose()
+    target[:3] += [0.0, 0.0, 0.3]  # the arm moves: its condition number changes
+    reports = [arm.step(1e-3, target, K, D, "track") for _ in range(3 * CONDITION_EVERY)]
+    values = [r.condition_number for r in reports]
+    for start in range(0, len(values), CONDITION_EVERY):  # constant within each window, new at its start
+        assert len(set(values[start:start + CONDITION_EVERY])) == 1, values
+    assert values[0] != values[CONDITION_EVERY] != values[2 * CONDITION_EVERY]
+    arm.set_state(arm.q_home)
+    assert arm.step(1e-3, None, mode="hold").condition_number == pytest.approx(arm.jacobian_condition(), rel=1e-9)

@@ -44,6 +44,10 @@ class ArmSpec:
     home: tuple[float, ...]
 
 
+#: The tool Jacobian's condition number (the ``near_singular`` status) is computed every this many ticks (10 ms at
+#: 1 kHz) and after every :meth:`UrdfArm.set_state`; the controller's damping does not depend on it.
+CONDITION_EVERY = 10
+
 #: The built-in arms; homes are well inside the limits and conditioned (docs/design/urdf-arm.md, the figures).
 ARMS: dict[str, ArmSpec] = {
     "panda": ArmSpec("panda", "panda_hand_tcp", ("panda_finger_joint1", "panda_finger_joint2"),
@@ -225,7 +229,7 @@ class UrdfArm:
         self._hold_latched = False
         # Per-tick 6-vectors: the error e, the task acceleration a, a - J a0, the force f, the tool velocity J v
         # and the external wrench at the tool (world: force (N) then torque (N m)).
-        self._task = np.zeros((6, 6))
+        self._task = np.zeros((7, 6))  # row 6: the condition number's countdown and last value (_task_acceleration)
         self._tool_velocity, self._wrench = self._task[4], self._task[5]
         self._surface = np.empty(7)
         # Kinematics at the current state, refreshed after every change of q.
@@ -293,6 +297,7 @@ class UrdfArm:
         self._q[self._bounded_q] = np.clip(self._q[self._bounded_q], self.lower, self.upper)
         self._v[:] = 0.0 if v is None else v
         self._hold_latched = False
+        self._task[6, 0] = 0.0  # the next tick computes the condition number
         self._update_kinematics()
 
     def joint_positions(self) -> np.ndarray:
@@ -822,14 +827,21 @@ def _posture(target, q, v, joint, linear) -> None:
 def _task_acceleration(J, minv, R, p, target, v, K, D, posture_target, q, linear, lam, joint, task, squares,
                        jminv) -> float:
     """The commanded joint acceleration (docs/design/urdf-arm.md, eqs. 1-4), into ``qdd = joint[4]``; returns the
-    tool Jacobian's condition number (:func:`_condition`), computed first. ``(R, p)`` is the tool placement.
+    tool Jacobian's condition number (:func:`_condition`), computed first on every :data:`CONDITION_EVERY`-th tick
+    (``task[6] = (countdown, last value)``; it is only reported, nothing here depends on it). ``(R, p)`` is the tool
+    placement.
 
     ``e = (p_ref - p, log(q_ref conj(q)))``, ``a = K e - D J v`` (``task[4] = J v``, ``task[1] = a``),
     ``a0 = k_p (q_target - q) - k_d v`` (:func:`_posture`, ``joint[3]``),
     ``f = (A^2 + lambda^2 I)^{-1} A (a - J a0)`` with ``A = J M^{-1} J^T`` (:func:`impedance.damped_task_inertia`),
     ``qdd = a0 + M^{-1} J^T f``. ``squares`` (3, 6, 6) and ``jminv`` (6, nv) are scratch.
     """
-    condition = _condition(J, squares)
+    countdown = task[6]
+    countdown[0] -= 1.0
+    if countdown[0] <= 0.0:
+        countdown[1] = _condition(J, squares)
+        countdown[0] = CONDITION_EVERY
+    condition = countdown[1]
     n = J.shape[1]
     e, a, r, f, tool_velocity = task[0], task[1], task[2], task[3], task[4]
     a0, qdd = joint[3], joint[4]
