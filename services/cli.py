@@ -217,6 +217,12 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--n-demos", type=int, default=None,
                       help="demonstrations to record (default 6; 8 for the plug task, whose sockets vary more)")
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--link-latency", type=float, nargs="+", default=None, metavar="S",
+                      help="run the operator at its own site, across a link of this one-way delay (several: one "
+                           "set of runs each; docs/sites.md)")
+    demo.add_argument("--link-jitter", type=float, default=0.0, metavar="S", help="the link's jitter, in s")
+    demo.add_argument("--link-rate", type=float, default=None, metavar="HZ",
+                      help="the operator's command rate across the link (default the console's, 100 Hz)")
     certs = sub.add_parser("certs", help="make a CA, per-service certificates and logins, the router's config")
     certs.add_argument("--out", required=True, help="output folder (one sub-folder per service, router, CA)")
     certs.add_argument("--namespace", default="default", help="robot namespace the access-control list grants")
@@ -244,6 +250,11 @@ def main(argv: list[str] | None = None) -> int:
 
     interrupt_on_sigterm()  # a stopped demo stops its services too
     out = Path(args.out) if args.out else user_data_dir() / "reports" / args.scenario
+    if args.link_latency is not None:
+        from services.demo.link_run import run_link_demo
+
+        return run_link_demo(args.scenario, out, args.link_latency, jitter_s=args.link_jitter,
+                             rate_hz=args.link_rate, n_demos=args.n_demos, seed=args.seed)
     return run_demo(args.scenario, out, n_demos=args.n_demos, seed=args.seed)
 
 

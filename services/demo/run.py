@@ -294,9 +294,11 @@ class Demo:
         poll_until(there, timeout_s, f"the {name} frame to rest at {np.round(pose, 3).tolist()}", interval_s=0.1)
         return seen["pose"]
 
-    def _console(self, name: str, argv: list[str], timeout_s: float = 120.0) -> None:
+    def _console(self, name: str, argv: list[str], timeout_s: float = 120.0, endpoint: str | None = None) -> None:
+        """A scripted console connected to ``endpoint`` (default the stack's router; the link demo: the operator
+        site's router, ``services/demo/link_run.py``)."""
         common = ["--namespace", self.settings.namespace, "--mode", "client", "--connect",
-                  self.settings.router_endpoint, "--no-multicast-scouting", "--credentials",
+                  endpoint or self.settings.router_endpoint, "--no-multicast-scouting", "--credentials",
                   str(self.security / "operator-console" / "credentials"), *self.task.console_args]
         rc = self.group.run(name, MODULES["operator-console"], [*common, *argv], timeout_s)
         if rc != 0:
