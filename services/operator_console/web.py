@@ -48,6 +48,7 @@ from services.operator_console.teleop import ConsoleError, OperatorSettings, Tel
 from services.operator_console.training_client import training_request
 from teleassist.http_server import HttpLimits, uvicorn_options
 from teleassist.keys import Keys
+from teleassist.messages import FusionStatus, MessageError
 from teleassist.model_file import MODEL_ID_PATTERN
 from teleassist.paths import user_data_dir
 from teleassist.security import grants
@@ -56,7 +57,8 @@ from teleassist.timing import poll_until
 from teleassist.training_client import TrainingApiError, TrainingClient
 from teleassist.transport import zenoh_config
 
-__all__ = ["SESSION_MAX_AGE_S", "STATIC_DIR", "Sessions", "WebOptions", "allowed_hosts_for", "create_app", "run_web"]
+__all__ = ["SESSION_MAX_AGE_S", "STATIC_DIR", "LinkMonitor", "Sessions", "WebOptions", "allowed_hosts_for",
+           "create_app", "run_web"]
 
 logger = logging.getLogger("teleassist.operator_console.web")
 
@@ -70,6 +72,54 @@ SIGN_IN_FAILURE_DELAY_S = 0.5  # a wrong token is answered this late, in s (slow
 CLOSE_SIGNED_OUT = 4401  # websocket close code of a page whose session ended
 MAX_UPLOAD_BYTES = 32 * 2**20  # largest file upload passed on to model-training, in bytes (its default body limit)
 SESSION_FILE = re.compile(r"session-\d{8}T\d{6}Z(-\d+)?\.mcap")  # the names of the console's session recordings
+
+
+class LinkMonitor:
+    """The link to the robot site as the console sees it, from assistance-fusion's status messages.
+
+    They come at the fusion's status rate (10 Hz) and are never thinned on the way, so their sequence numbers show
+    what the link lost: ``loss`` is the share of the numbers missing among the last ``window_s`` of arrivals.
+    ``latency_s`` is the newest one's age on arrival from its stamp (one way; the two sites' clocks in sync, as on
+    one machine or with NTP/PTP). ``state``: ``up``, ``down`` (nothing for ``down_after_s``) or ``unknown`` (nothing
+    yet). The page shows the robot's real state, as late as the link makes it.
+    """
+
+    def __init__(self, window_s: float = 10.0, down_after_s: float = 1.0,
+                 clock: Any = time.monotonic, wall_ns: Any = time.time_ns) -> None:
+        self.window_s = window_s
+        self.down_after_s = down_after_s
+        self._clock = clock
+        self._wall_ns = wall_ns
+        self._lock = threading.Lock()
+        self._arrivals: list[tuple[float, int, float]] = []  # (monotonic s, seq, latency s), oldest first
+
+    def on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            message = FusionStatus.decode(sample.payload.to_bytes())
+        except MessageError:
+            return
+        self.add(message.seq, message.stamp_ns)
+
+    def add(self, seq: int, stamp_ns: int) -> None:
+        now = self._clock()
+        with self._lock:
+            self._arrivals.append((now, seq, (self._wall_ns() - stamp_ns) * 1e-9))
+            while self._arrivals and self._arrivals[0][0] < now - self.window_s:
+                self._arrivals.pop(0)
+
+    def view(self) -> dict:
+        """``state``, ``latency_s``, ``loss`` (0-1, None with fewer than two messages), ``age_s`` (since the last)."""
+        now = self._clock()
+        with self._lock:
+            arrivals = list(self._arrivals)
+        if not arrivals:
+            return {"state": "unknown", "latency_s": None, "loss": None, "age_s": None, "showing": "robot"}
+        seqs = [seq for _, seq, _ in arrivals if seq >= arrivals[0][1]]  # a restarted fusion starts again at 0
+        expected = max(seqs) - min(seqs) + 1
+        age_s = now - arrivals[-1][0]
+        return {"state": "down" if age_s > self.down_after_s else "up", "latency_s": arrivals[-1][2],
+                "loss": 1.0 - len(set(seqs)) / expected if expected > 1 else None, "age_s": age_s,
+                "showing": "robot"}
 
 
 @dataclass(frozen=True)
@@ -332,6 +382,9 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
     """
     instance = secrets.token_hex(8)
     recordings = SessionRecordings(session, teleop.keys, options.recordings_dir or user_data_dir() / "recordings")
+    link = LinkMonitor()
+    link_subscriber = None if session is None else session.declare_subscriber(teleop.keys.fusion_status,
+                                                                              link.on_status)
     # The 3D view's iframe may come from another origin than the page (the other loopback name, so that the
     # browser gives it a process of its own: see console.js); its websocket proves it was opened by this page with
     # a token that only the page's own (same-origin) /ws hands out.
@@ -537,7 +590,8 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
         client_id = secrets.token_hex(6)
         await ws.send_text(json.dumps({"type": "hello", "client": client_id, "instance": instance,
                                        "viewer_token": viewer_token}))
-        sender = asyncio.create_task(_send_states(ws, teleop, client_id, options.ui_rate_hz, still_signed_in))
+        sender = asyncio.create_task(_send_states(ws, teleop, client_id, options.ui_rate_hz, still_signed_in,
+                                                  link.view))
         try:
             while True:
                 text = await ws.receive_text()
@@ -586,6 +640,7 @@ def create_app(teleop: Teleop, client: TrainingClient | None, options: WebOption
     middleware = [Middleware(TrustedHostMiddleware, allowed_hosts=list(options.allowed_hosts))]
     app = Starlette(routes=routes, middleware=middleware)
     app.state.recordings = recordings
+    app.state.link, app.state.link_subscriber = link, link_subscriber
     return app
 
 
@@ -618,9 +673,9 @@ def _handle_page_message(teleop: Teleop, client_id: str, text: str) -> dict | No
 
 
 async def _send_states(ws: WebSocket, teleop: Teleop, client_id: str, rate_hz: float,
-                       signed_in: Any = lambda: True) -> None:
+                       signed_in: Any = lambda: True, link: Any = None) -> None:
     """Send the page its state at ``rate_hz``, paced by deadlines, until the socket closes or ``signed_in()`` is
-    false (then the socket is closed with :data:`CLOSE_SIGNED_OUT`)."""
+    false (then the socket is closed with :data:`CLOSE_SIGNED_OUT`); ``link()`` gives its ``link`` part."""
     loop = asyncio.get_running_loop()
     period = 1.0 / rate_hz
     next_t = loop.time()
@@ -632,6 +687,7 @@ async def _send_states(ws: WebSocket, teleop: Teleop, client_id: str, rate_hz: f
             return
         snapshot = teleop.snapshot(client_id)
         snapshot["type"] = "state"
+        snapshot["link"] = None if link is None else link()
         await ws.send_text(json.dumps(snapshot))
         next_t += period
         if next_t < loop.time() - 5 * period:

@@ -380,6 +380,10 @@ def test_planar_teleoperation_models_recording_and_restarts(browser, stack, tmp_
                   START_S)
 
         phase("3D view and model shown")
+        # The link panel: the fusion's status arrives (one machine: a few ms late), nothing lost.
+        page.wait("document.getElementById('link-state').textContent === 'up'", "the link panel to say up")
+        assert page.text("#link-latency").endswith(" ms") and int(page.text("#link-latency")[:-3]) < 1000
+        assert page.text("#link-loss") in ("0.0 %", "—") and "real state" in page.text("#link-showing")
         # Released: commands flow, disabled, at the arm's pose.
         start = len(commands)
         poll_until(lambda: len(commands) >= start + 20, WAIT_S, "20 commands from the console")
@@ -676,3 +680,24 @@ def test_upload_a_ros_recording_and_record_the_session_to_mcap(browser, stack, t
         page.check_local_only()
     finally:
         page.close()
+
+
+def test_the_link_monitor_measures_latency_loss_and_outage():
+    """The link panel's numbers, on a clock the test moves: 10 status messages a second, each 0.3 s late."""
+    from services.operator_console.web import LinkMonitor
+
+    now = [100.0]
+    link = LinkMonitor(window_s=10.0, down_after_s=1.0, clock=lambda: now[0], wall_ns=lambda: int(now[0] * 1e9))
+    assert link.view()["state"] == "unknown"
+    for seq in range(50):
+        now[0] += 0.1
+        if seq % 5 != 4:  # every fifth message is lost: 20 %
+            link.add(seq, int((now[0] - 0.3) * 1e9))
+    view = link.view()
+    assert view["state"] == "up" and view["latency_s"] == pytest.approx(0.3, abs=1e-6)
+    assert view["loss"] == pytest.approx(1 - 40 / 49)  # seqs 0..48 expected, 40 arrived (the last, 49, lost)
+    now[0] += 1.5  # the link goes quiet (the last message, 48, came 0.1 s before the lost 49)
+    assert link.view()["state"] == "down" and link.view()["age_s"] == pytest.approx(1.6)
+    now[0] += 10.0
+    link.add(50, int(now[0] * 1e9))  # the window forgot the old ones: one message, no loss measurable
+    assert link.view() == {"state": "up", "latency_s": 0.0, "loss": None, "age_s": 0.0, "showing": "robot"}

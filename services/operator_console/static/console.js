@@ -374,6 +374,21 @@ function setPill(id, text, level) {
   el.className = "pill" + (el.classList.contains("big") || id === "engaged-pill" ? " big" : "") + (level ? " " + level : "");
 }
 
+// The link to the robot site, from assistance-fusion's status (web.py's LinkMonitor).
+function showLink(s) {
+  const l = s.link;
+  if (!l || l.state === "unknown") {
+    $("link-state").textContent = "unknown (no fusion status yet)";
+    for (const id of ["link-latency", "link-loss", "link-showing"]) $(id).textContent = "—";
+    return;
+  }
+  $("link-state").textContent = l.state === "up" ? "up" : `down (nothing for ${l.age_s.toFixed(1)} s)`;
+  $("link-state").className = l.state === "up" ? "" : "error";
+  $("link-latency").textContent = `${(1000 * l.latency_s).toFixed(0)} ms`;
+  $("link-loss").textContent = l.loss === null ? "—" : `${(100 * l.loss).toFixed(1)} %`;
+  $("link-showing").textContent = `the robot's real state, ${(1000 * l.latency_s).toFixed(0)} ms late`;
+}
+
 function showState(s) {
   ui.last = s;
   if (s.space !== ui.space) {
@@ -418,6 +433,8 @@ function showState(s) {
   else if (armState === "stale") { overlay.textContent = `no arm state for ${s.arm.age_s.toFixed(1)} s: arm-simulation down?`; overlay.classList.remove("hidden"); }
   else if (v.meshes === "loading") { overlay.textContent = "loading the robot's meshes…"; overlay.classList.remove("hidden"); }
   else overlay.classList.add("hidden");
+
+  showLink(s);
 
   // Assistance.
   const f = s.fusion;
