@@ -1,9 +1,10 @@
 """``teleassist demo --link-latency S``: the paper's experiment with the operator across a slow link.
 
 Two sites (docs/sites.md): the robot's router with arm-simulation, assistance-fusion and model-training; the
-operator's router, joined to it through the link emulator; the scripted operator at the operator site. The
-demonstrations are recorded at the robot site, the runs (unassisted, assisted, assisted with a cut) across the
-link, once per latency; each latency gets the usual report plus ``link.json`` and ``fig_link_cut.png``.
+operator's router, joined to it through the link emulator (``python -m services.demo.link_run``: the relay as a
+process of its own); the scripted operator at the operator site. The demonstrations are recorded at the robot site,
+the runs (unassisted, assisted, assisted with a cut) across the link, once per latency; each latency gets the usual
+report plus ``link.json`` and ``fig_link_cut.png``.
 """
 
 from __future__ import annotations
