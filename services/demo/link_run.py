@@ -457,10 +457,11 @@ def run_link_demo(scenario: str, out: Path, latencies: list[float], *, jitter_s:
         return 2
     try:
         profiles = [LinkProfile(delay_s=latency, jitter_s=jitter_s, seed=seed) for latency in latencies]
-        if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise ValueError(f"--link-rate {rate_hz}: expected a command rate > 0, in Hz")
-    except ValueError as exc:
-        logger.error("%s", exc)
+    except ValueError as exc:  # named as the profile's fields: delay_s is --link-latency, jitter_s --link-jitter
+        logger.error("--link-latency / --link-jitter: %s", exc)
+        return 2
+    if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
+        logger.error("--link-rate %s: expected a command rate > 0, in Hz", rate_hz)
         return 2
     n_demos = TASK[scenario].n_demos if n_demos is None else n_demos
     try:
