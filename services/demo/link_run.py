@@ -251,7 +251,7 @@ class LinkDemo(Demo):
             self._set_active_model(model)
             pose = self._move_surface(surface)
             self.recorder.start()
-            self._console(f"operator-console-{name}-{profile.delay_s:g}", self._operator_argv(), timeout_s=180.0,
+            self._console(f"operator-console-{name}-{profile.delay_s:g}", self._operator_argv(profile), timeout_s=180.0,
                           endpoint=self.operator_endpoint)
             self._in_flight(profile)
             self.recorder.save(folder / "runs" / f"{name}.npz", self.space, pose, self.task.transition_s)
@@ -282,9 +282,12 @@ class LinkDemo(Demo):
                     cut["drift_m"] * 1e3, cut["max_speed_after_m_s"])
         return doc
 
-    def _operator_argv(self, *extra: str) -> list[str]:
+    def _operator_argv(self, profile: LinkProfile, *extra: str) -> list[str]:
+        # The console's first arm state comes once its routes are declared across the link (about six one-way
+        # delays after it connected: docs/link.md).
         rate = ["--rate-hz", f"{self.rate_hz:g}"] if self.rate_hz else []
-        return ["--script", self.task.operator, "--transition-s", str(self.task.transition_s), *rate, *extra]
+        return ["--script", self.task.operator, "--transition-s", str(self.task.transition_s),
+                "--wait-s", f"{10.0 + 8.0 * (profile.delay_s + profile.jitter_s):g}", *rate, *extra]
 
     def _in_flight(self, profile: LinkProfile) -> None:
         """Wait until the operator's last commands crossed the link (the console exits when it put them)."""
@@ -321,7 +324,7 @@ class LinkDemo(Demo):
         # one-way delays) and AFTER_RESUME_S more.
         duration_s = 10.0 + CUT_AFTER_S + CUT_S + 4.0 + 8.0 * profile.delay_s + AFTER_RESUME_S
         self._console(f"operator-console-cut-{profile.delay_s:g}", self._operator_argv(
-            "--repeat", "--duration-s", f"{duration_s:.1f}"), timeout_s=duration_s + 60.0,
+            profile, "--repeat", "--duration-s", f"{duration_s:.1f}"), timeout_s=duration_s + 60.0,
             endpoint=self.operator_endpoint)
         thread.join(CUT_S + 70.0)
         if "error" in cut or "end_s" not in cut:
