@@ -37,7 +37,7 @@ services:
 
   arm-simulation:
     <<: *service
-    command: ["python", "-m", "services.arm_simulation", "--namespace", "default", "--mode", "client", "--connect",
+    command: ["python", "-m", "teleassist_services.arm_simulation", "--namespace", "default", "--mode", "client", "--connect",
               "tls/zenoh:7447", "--no-multicast-scouting", "--credentials", "/secrets/arm-simulation/credentials",
               "--tls-root-ca", "/secrets/arm-simulation/ca.pem", "--robot", "planar", "--seed", "0"]
     volumes:
@@ -45,7 +45,7 @@ services:
 
   assistance-fusion:
     <<: *service
-    command: ["python", "-m", "services.assistance_fusion", "--namespace", "default", "--mode", "client",
+    command: ["python", "-m", "teleassist_services.assistance_fusion", "--namespace", "default", "--mode", "client",
               "--connect", "tls/zenoh:7447", "--no-multicast-scouting", "--credentials",
               "/secrets/assistance-fusion/credentials", "--tls-root-ca", "/secrets/assistance-fusion/ca.pem",
               "--api-url", "http://model-training:8000"]
@@ -57,7 +57,7 @@ services:
 
   model-training:
     <<: *service
-    command: ["python", "-m", "services.model_training", "--namespace", "default", "--mode", "client", "--connect",
+    command: ["python", "-m", "teleassist_services.model_training", "--namespace", "default", "--mode", "client", "--connect",
               "tls/zenoh:7447", "--no-multicast-scouting", "--credentials", "/secrets/model-training/credentials",
               "--tls-root-ca", "/secrets/model-training/ca.pem", "--host", "0.0.0.0", "--port", "8000",
               "--models-dir", "/data/models", "--data-dir", "/data/demonstrations", "--default-active-model",
@@ -74,7 +74,7 @@ services:
   operator-console:
     <<: *service
     profiles: [all]
-    command: ["python", "-m", "services.operator_console", "--namespace", "default", "--mode", "client",
+    command: ["python", "-m", "teleassist_services.operator_console", "--namespace", "default", "--mode", "client",
               "--connect", "tls/zenoh:7447", "--no-multicast-scouting", "--credentials",
               "/secrets/operator-console/credentials", "--tls-root-ca", "/secrets/operator-console/ca.pem", "--web",
               "--web-host", "0.0.0.0", "--web-port", "8080", "--api-url", "http://model-training:8000"]
@@ -103,7 +103,7 @@ services:
     profiles: [operator]
     depends_on:
       - zenoh-operator
-    command: ["python", "-m", "services.operator_console", "--namespace", "default", "--mode", "client",
+    command: ["python", "-m", "teleassist_services.operator_console", "--namespace", "default", "--mode", "client",
               "--connect", "tls/zenoh-operator:7447", "--no-multicast-scouting", "--credentials",
               "/secrets/operator-console/credentials", "--tls-root-ca", "/secrets/operator-console/ca.pem", "--web",
               "--web-host", "0.0.0.0", "--web-port", "8080", "--api-url",

@@ -8,10 +8,11 @@ Goals (PASS/FAIL printed per run): command -> reference p50 at most the raw roun
 and p99 at most one arm tick + 1 ms. Every command sent counts: one answered only by the reference of a later
 command (the fusion coalesced it) counts until that reference, one never answered as infinitely late.
 
-Every process is ``python -m ...`` with ``OPENBLAS_NUM_THREADS=1`` (``services.launcher.ProcessGroup``; each one
+Every process is ``python -m ...`` with ``OPENBLAS_NUM_THREADS=1`` (``teleassist_services.launcher.ProcessGroup``; each
+one
 stopped in ``finally``), and every session, this one included, is configured like the local stack
-(``services.stack``): peer mode, multicast scouting off, connected to a Python Zenoh router
-(``python -m services.zenoh_router``) on a loopback port (``--router-port``, ``--api-port``: free ones by
+(``teleassist_services.stack``): peer mode, multicast scouting off, connected to a Python Zenoh router
+(``python -m teleassist_services.zenoh_router``) on a loopback port (``--router-port``, ``--api-port``: free ones by
 default). Peers learn about each other from the router and then link directly, as in the local stack (the table
 says how many links this process had); ``--mode client`` sends everything through the router instead.
 
@@ -73,7 +74,6 @@ import httpx
 import numpy as np
 import zenoh
 
-from services.launcher import ProcessGroup
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick
 from teleassist.demonstrations import local_data
 from teleassist.keys import Keys
@@ -96,6 +96,7 @@ from teleassist.transport import (
     query_latest,
     zenoh_config,
 )
+from teleassist_services.launcher import ProcessGroup
 
 logger = logging.getLogger("bench_latency")
 
@@ -797,14 +798,15 @@ def main(args: argparse.Namespace) -> int:
                                    state_seq=10**6, seq=10**6).encode())
     t_start = time.perf_counter()
     try:
-        group.start("zenoh-router", "services.zenoh_router", ["--listen", endpoint, "--log-level", "WARNING"])
+        group.start("zenoh-router", "teleassist_services.zenoh_router", ["--listen", endpoint, "--log-level",
+                                                                         "WARNING"])
         group.start("echo", "bench.bench_latency",
                     ["--child", "echo", *child_flags(raw_keys.namespace, endpoint, args.mode)])
         models = {"planar": train_model(PLANAR), "pose": train_model(POSE)}  # while the children start
         for task in models.values():  # model-training serves them; the fusion fetches them from there
             (log_dir / "models" / task.model_id).mkdir(parents=True)
             (log_dir / "models" / task.model_id / f"v{task.version}.json").write_bytes(task_model_to_json(task))
-        group.start("model-training", "services.model_training",
+        group.start("model-training", "teleassist_services.model_training",
                     [*child_flags(namespace, endpoint, args.mode), "--port", api_url.rsplit(":", 1)[1],
                      "--models-dir", str(log_dir / "models"), "--data-dir", str(log_dir / "data")])
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -853,11 +855,11 @@ def main(args: argparse.Namespace) -> int:
             flags = child_flags(namespace, endpoint, args.mode)
             # The commands are encoded before the run (stamp_ns: the encode time): judge them by arrival only.
             fusion_flags = [*flags, "--api-url", api_url, "--max-command-age-s", "3600"]
-            group.start("assistance-fusion", "services.assistance_fusion", fusion_flags)
+            group.start("assistance-fusion", "teleassist_services.assistance_fusion", fusion_flags)
             wait_healthy(session, keys, "assistance-fusion", group)
             seq = 0
             if args.planar:
-                group.start("arm-simulation", "services.arm_simulation", [*flags, "--robot", "planar"])
+                group.start("arm-simulation", "teleassist_services.arm_simulation", [*flags, "--robot", "planar"])
                 wait_healthy(session, keys, "arm-simulation", group)
                 activate(api_url, token, keys, models["planar"], statuses)
                 run = services_run("planar model, arm-simulation --robot planar", session, keys, "planar", n,
@@ -866,7 +868,7 @@ def main(args: argparse.Namespace) -> int:
                 seq += n + 1000
             if args.planar and args.fixed_tick:
                 stop_child(group, "assistance-fusion")
-                group.start("assistance-fusion-fixed", "services.assistance_fusion",
+                group.start("assistance-fusion-fixed", "teleassist_services.assistance_fusion",
                             [*fusion_flags, "--no-wake-on-input"])
                 wait_healthy(session, keys, "assistance-fusion", group)
                 activate(api_url, token, keys, models["planar"], statuses)
@@ -875,12 +877,12 @@ def main(args: argparse.Namespace) -> int:
                 results.append(report_run(table, run, raw_p50_us))
                 seq += n + 1000
                 stop_child(group, "assistance-fusion-fixed")
-                group.start("assistance-fusion", "services.assistance_fusion", fusion_flags)
+                group.start("assistance-fusion", "teleassist_services.assistance_fusion", fusion_flags)
                 wait_healthy(session, keys, "assistance-fusion", group)
             stop_child(group, "arm-simulation")
             arm_mode = args.pose_arm
             if arm_mode in ("auto", "baxter"):  # its own frames once (the feeder's move, every millisecond)
-                group.start("arm-simulation-baxter", "services.arm_simulation",
+                group.start("arm-simulation-baxter", "teleassist_services.arm_simulation",
                             [*flags, "--robot", "baxter", "--frames-rate-hz", "0.001"])
                 wait_healthy(session, keys, "arm-simulation", group)
                 ok, text = arm_keeps_up(session, keys)

@@ -6,8 +6,10 @@ Run: python bench/bench_startup.py              (about 3 min on a loaded machine
 The reference is the tree of commit ``--before`` (``git archive`` into a temporary folder), timed interleaved with
 this checkout in the same loop, after one untimed round each (numba's caches filled). Per service and round: the
 CPU time (user + system, of the child process) of ``python -c "import services.<name>.__main__"``; then the wall
-time from the start of ``python -m services.zenoh_router`` until its port accepts a connection, and of ``python -m
-services.model_training`` until ``/healthz`` answers. CPU time is what a loaded machine hides least. Goal: the
+time from the start of ``python -m teleassist_services.zenoh_router`` until its port accepts a connection, and of
+``python -m
+teleassist_services.model_training`` until ``/healthz`` answers. CPU time is what a loaded machine hides least. Goal:
+the
 router's import CPU at least 25 % below the reference (median); printed with p99 and max, the load average, and
 PASS or FAIL.
 """
@@ -80,11 +82,12 @@ def one_round(tree: Path, scratch: str) -> dict[str, float]:
     out = {f"import {name}": child_cpu_s([sys.executable, "-c", f"import services.{name}.__main__"], env)
            for name in SERVICES}
     port = free_port()
-    out["ready zenoh_router"] = time_to_ready([sys.executable, "-m", "services.zenoh_router", "--listen",
+    out["ready zenoh_router"] = time_to_ready([sys.executable, "-m", "teleassist_services.zenoh_router", "--listen",
                                                f"tcp/127.0.0.1:{port}"], env, lambda: connects(port), scratch)
     port, zport = free_port(), free_port()
     out["ready model_training"] = time_to_ready(
-        [sys.executable, "-m", "services.model_training", "--port", str(port), "--listen", f"tcp/127.0.0.1:{zport}",
+        [sys.executable, "-m", "teleassist_services.model_training", "--port", str(port), "--listen",
+         f"tcp/127.0.0.1:{zport}",
          "--no-multicast-scouting"], env, lambda: answers(f"http://127.0.0.1:{port}/healthz"), scratch)
     return out
 

@@ -3,7 +3,8 @@
 Run: python bench/bench_train_activate.py             (7 rounds, about a minute)
      python bench/bench_train_activate.py --rounds 3
 
-A real model-training service (``python -m services.model_training``, its own Zenoh peer on a free loopback port,
+A real model-training service (``python -m teleassist_services.model_training``, its own Zenoh peer on a free loopback
+port,
 multicast scouting off, BLAS on one thread) in a temporary directory. Each round, over its REST API with the API
 token:
 
@@ -54,7 +55,8 @@ def _start(root: Path) -> tuple[subprocess.Popen, str]:
     api_port, zenoh_port = _free_port(), _free_port()
     env = {**os.environ, "TELEASSIST_API_TOKEN": TOKEN, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
            "PYTHONPATH": os.pathsep.join([str(REPO / "shared"), str(REPO), os.environ.get("PYTHONPATH", "")])}
-    cmd = [sys.executable, "-m", "services.model_training", "--namespace", NAMESPACE, "--port", str(api_port),
+    cmd = [sys.executable, "-m", "teleassist_services.model_training", "--namespace", NAMESPACE, "--port",
+           str(api_port),
            "--models-dir", str(root / "models"), "--data-dir", str(root / "data"), "--log-level", "WARNING",
            "--mode", "peer", "--listen", f"tcp/127.0.0.1:{zenoh_port}", "--no-multicast-scouting"]
     process = subprocess.Popen(cmd, env=env, cwd=root)

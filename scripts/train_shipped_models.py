@@ -1,7 +1,8 @@
 """Train the task models shipped in ``models/`` from seeded synthetic demonstrations.
 
 The same library call as the model-training service (``teleassist.fit`` through
-``services.model_training.jobs.fit_task_model``: local data, eq. 1; EM; the model file), on the demonstrations
+``teleassist_services.model_training.jobs.fit_task_model``: local data, eq. 1; EM; the model file), on the
+demonstrations
 of ``teleassist.synthetic``:
 
 - ``planar-ndt``: the planar NDT task (paper Section IV): planar space, frame ``surface``, GMR from
@@ -29,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from services.model_training.jobs import TrainingParams, fit_task_model
 from teleassist.demonstrations import Demonstration
 from teleassist.model_file import TaskModel, model_sha256, save_task_model
 from teleassist.operator_scripts import PLUG_EXPERT
 from teleassist.synthetic import planar_ndt_demonstrations, plug_demonstrations, pose_ndt_demonstrations
+from teleassist_services.model_training.jobs import TrainingParams, fit_task_model
 
 logger = logging.getLogger("train_shipped_models")
 SCRIPT = "train_shipped_models.py"

@@ -14,13 +14,13 @@ import warnings
 
 import numpy as np
 
-from services.assistance_fusion.service import PREWARMED_SPACES
-from services.assistance_fusion.state import warm_kernels
 from teleassist.assist import AssistConfig
 from teleassist.demonstrations import local_data
 from teleassist.spaces import space_from_name
 from teleassist.synthetic import pose_ndt_demonstrations
 from teleassist.tpgmm import TPGMM
+from teleassist_services.assistance_fusion.service import PREWARMED_SPACES
+from teleassist_services.assistance_fusion.state import warm_kernels
 
 
 def warm_em() -> None:

@@ -20,7 +20,8 @@ import sys
 import time
 from pathlib import Path
 
-from services.stack import (
+from teleassist.paths import user_data_dir
+from teleassist_services.stack import (
     MODULES,
     SCENARIOS,
     SITES,
@@ -30,7 +31,6 @@ from services.stack import (
     scenario_robots,
     service_commands,
 )
-from teleassist.paths import user_data_dir
 
 logger = logging.getLogger("teleassist")
 
@@ -91,7 +91,9 @@ def _robot(args: argparse.Namespace) -> tuple[str | None, UrdfSource | None]:
 
 
 def _up(args: argparse.Namespace) -> int:
-    from services.launcher import (
+    from teleassist.keys import Keys
+    from teleassist.security import LAUNCHER
+    from teleassist_services.launcher import (
         ProcessGroup,
         Supervisor,
         check_ports_free,
@@ -99,9 +101,7 @@ def _up(args: argparse.Namespace) -> int:
         keep_stopping,
         wait_ready,
     )
-    from services.zenoh_router.credentials import client_options, ensure_credentials
-    from teleassist.keys import Keys
-    from teleassist.security import LAUNCHER
+    from teleassist_services.zenoh_router.credentials import client_options, ensure_credentials
 
     try:
         robot, urdf = _robot(args)
@@ -191,8 +191,8 @@ def _active_model(api_url: str, namespace: str, token: str) -> tuple[bool, str]:
 
 
 def _certs(args: argparse.Namespace) -> int:
-    from services.zenoh_router.credentials import write_security
     from teleassist.keys import Keys
+    from teleassist_services.zenoh_router.credentials import write_security
 
     try:
         paths = [write_security(args.out, Keys(args.namespace), args.listen or ["tls/0.0.0.0:7447"], hosts=args.host,
@@ -230,11 +230,11 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return _serve(argv[1], argv[2:])
     if argv[:1] == ["import"]:
-        return importlib.import_module("services.recording_import").run(argv[1:])
+        return importlib.import_module("teleassist_services.recording_import").run(argv[1:])
     if argv[:1] == ["record"]:
-        return importlib.import_module("services.session_recorder").run(argv[1:])
+        return importlib.import_module("teleassist_services.session_recorder").run(argv[1:])
     if argv[:1] == ["link"]:
-        return importlib.import_module("services.link_emulator").run(argv[1:])
+        return importlib.import_module("teleassist_services.link_emulator").run(argv[1:])
     parser = argparse.ArgumentParser(prog="teleassist", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -296,8 +296,8 @@ def main(argv: list[str] | None = None) -> int:
         return _certs(args)
     if args.command == "robots":
         return _robots()
-    from services.demo.run import run_demo
-    from services.launcher import interrupt_on_sigterm
+    from teleassist_services.demo.run import run_demo
+    from teleassist_services.launcher import interrupt_on_sigterm
 
     try:
         robot, urdf = _robot(args)
@@ -308,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     name = args.scenario if robot is None else f"{args.scenario}-{robot}"
     out = Path(args.out) if args.out else user_data_dir() / "reports" / name
     if args.link_latency is not None:
-        from services.demo.link_run import run_link_demo
+        from teleassist_services.demo.link_run import run_link_demo
 
         if robot is not None:
             logger.error("--link-latency runs a scenario on its own robot; --robot is not taken with it")

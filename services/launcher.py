@@ -126,7 +126,8 @@ class ProcessGroup:
         if self._parent_death_mode() == "signal":
             preexec = _die_with_parent(os.getpid())
         else:
-            command = [sys.executable, "-m", "services.launcher", "--watch-parent", str(os.getpid()), module, *argv]
+            command = [sys.executable, "-m", "teleassist_services.launcher", "--watch-parent", str(os.getpid()),
+                       module, *argv]
         try:
             popen = subprocess.Popen(
                 command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
@@ -463,11 +464,12 @@ def starting_text(group: ProcessGroup, name: str) -> str:
 
 
 def _run_watched(argv: list[str]) -> int:
-    """``python -m services.launcher --watch-parent PID MODULE ARGS...``: run ``MODULE`` as ``python -m`` would,
+    """``python -m teleassist_services.launcher --watch-parent PID MODULE ARGS...``: run ``MODULE`` as ``python -m``
+    would,
     with a thread that stops this process (SIGTERM, then SIGKILL of its process group) once PID is no longer its
     parent: the launcher's fallback where the kernel cannot signal a parent's death."""
     if len(argv) < 3 or argv[0] != "--watch-parent" or not argv[1].isdigit():
-        sys.stderr.write("usage: python -m services.launcher --watch-parent PID MODULE [ARGS...]\n")
+        sys.stderr.write("usage: python -m teleassist_services.launcher --watch-parent PID MODULE [ARGS...]\n")
         return 2
     parent_pid, module = int(argv[1]), argv[2]
 

@@ -1,7 +1,8 @@
 """The one definition of how the services are started together, locally and in docker-compose.
 
 :func:`service_commands` gives each service's command line (module and flags). The local launcher
-(:mod:`services.launcher`) runs exactly these as processes; ``docker-compose.yml`` runs the same modules with the
+(:mod:`teleassist_services.launcher`) runs exactly these as processes; ``docker-compose.yml`` runs the same modules
+with the
 same flags in containers, and a test holds the two together. :data:`SITES` splits them between the operator's
 site and the robot's, each with its own router (docs/sites.md).
 """
@@ -74,12 +75,12 @@ class UrdfSource:
         return flags
 
 MODULES = {
-    "zenoh-router": "services.zenoh_router",
-    "arm-simulation": "services.arm_simulation",
-    "assistance-fusion": "services.assistance_fusion",
-    "model-training": "services.model_training",
-    "operator-console": "services.operator_console",
-    "ros2-bridge": "services.ros2_bridge",
+    "zenoh-router": "teleassist_services.zenoh_router",
+    "arm-simulation": "teleassist_services.arm_simulation",
+    "assistance-fusion": "teleassist_services.assistance_fusion",
+    "model-training": "teleassist_services.model_training",
+    "operator-console": "teleassist_services.operator_console",
+    "ros2-bridge": "teleassist_services.ros2_bridge",
 }
 
 #: Site -> its services (each site also runs a router; "all" is the single stack, one router). The optional

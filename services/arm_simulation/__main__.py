@@ -1,4 +1,5 @@
-"""``python -m services.arm_simulation``: simulate the arm at a fixed rate and publish its state and task frames.
+"""``python -m teleassist_services.arm_simulation``: simulate the arm at a fixed rate and publish its state and task
+frames.
 
 Every option falls back to ``TELEASSIST_<OPTION>`` (``TELEASSIST_RATE_HZ``, ``TELEASSIST_ROBOT``, ...), the Zenoh
 flags to those of :class:`teleassist.service_kit.ZenohSettings`; all are declared once, in :class:`Config`.
@@ -9,8 +10,8 @@ from __future__ import annotations
 import sys
 from collections.abc import Mapping, Sequence
 
-from services.arm_simulation.service import Config, main
 from teleassist.service_kit import parse_settings, run_cli
+from teleassist_services.arm_simulation.service import Config, main
 
 __all__ = ["parse_args", "run"]
 

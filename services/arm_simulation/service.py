@@ -129,7 +129,8 @@ def _bound(default: float, text: str) -> Any:
 
 
 class Config(ServiceSettings):
-    """Settings of the arm simulation: ``python -m services.arm_simulation --help`` lists them with their help.
+    """Settings of the arm simulation: ``python -m teleassist_services.arm_simulation --help`` lists them with their
+    help.
 
     ``surface`` is ``(x, y, angle)`` for a planar robot, ``(x, y, z, qw, qx, qy, qz)`` for a pose robot (None:
     the robot's default); ``--surface random`` sets ``random_surface`` instead. ``state_rate_hz`` and

@@ -1,4 +1,4 @@
-"""Command line of the assistance-fusion service: ``python -m services.assistance_fusion [options]``.
+"""Command line of the assistance-fusion service: ``python -m teleassist_services.assistance_fusion [options]``.
 
 Every option falls back to ``TELEASSIST_<OPTION>`` (``--rate-hz`` -> ``TELEASSIST_RATE_HZ``), all declared once in
 :class:`Config`. The bearer token of the requests to model-training is read from ``TELEASSIST_API_READ_TOKEN``,
@@ -10,12 +10,13 @@ from __future__ import annotations
 import sys
 from collections.abc import Mapping, Sequence
 
-from services.assistance_fusion.service import SERVICE, Config, main
 from teleassist.service_kit import parse_settings, run_cli
+from teleassist_services.assistance_fusion.service import SERVICE, Config, main
 
 __all__ = ["main", "parse_args", "run"]
 
-PARSER = {"prog": "python -m services.assistance_fusion", "description": f"{SERVICE}: fuses the operator's command "
+PARSER = {"prog": "python -m teleassist_services.assistance_fusion",
+          "description": f"{SERVICE}: fuses the operator's command "
           "with the active task model (TP-GMM + GMR) into a reference with LQR gains for the arm."}
 
 

@@ -21,27 +21,6 @@ import numpy as np
 import zenoh
 from pydantic import Field, field_validator, model_validator
 
-from services.assistance_fusion.model_source import (
-    ActiveRecord,
-    ModelFetchError,
-    ModelSource,
-    check_announcement,
-    check_document,
-)
-from services.assistance_fusion.state import (
-    LoadedModel,
-    ModelHandover,
-    ModelUpdate,
-    PassthroughPair,
-    RateBound,
-    RejectLog,
-    Wakeup,
-    WakingSlot,
-    load_model,
-    passthrough_pair,
-    state_jump,
-    warm_kernels,
-)
 from teleassist.assist import AssistConfig, AssistData, assist_tick, passthrough_tick
 from teleassist.freshness import CommandInterpolator, Freshness, LatencyEstimate, command_age_s, judge, transit_s
 from teleassist.keys import Keys
@@ -67,6 +46,27 @@ from teleassist.transport import (
     ZenohOptions,
     publisher_latest,
     subscribe_latest,
+)
+from teleassist_services.assistance_fusion.model_source import (
+    ActiveRecord,
+    ModelFetchError,
+    ModelSource,
+    check_announcement,
+    check_document,
+)
+from teleassist_services.assistance_fusion.state import (
+    LoadedModel,
+    ModelHandover,
+    ModelUpdate,
+    PassthroughPair,
+    RateBound,
+    RejectLog,
+    Wakeup,
+    WakingSlot,
+    load_model,
+    passthrough_pair,
+    state_jump,
+    warm_kernels,
 )
 
 __all__ = ["SERVICE", "Config", "FusionLoop", "ModelLoader", "main"]
@@ -141,7 +141,7 @@ _POSITIVE = {"gt": 0.0, "allow_inf_nan": False}
 
 
 class Config(ServiceSettings):
-    """Settings of the assistance-fusion service: ``python -m services.assistance_fusion --help`` lists them.
+    """Settings of the assistance-fusion service: ``python -m teleassist_services.assistance_fusion --help`` lists them.
 
     ``state_jump_m``: a larger step between consecutive arm states (position in m, orientation in rad) than the
     arm's reported speed covers, or a new ``ArmState.boot_id``, is a restarted arm: the fusion holds

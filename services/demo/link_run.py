@@ -1,7 +1,8 @@
 """``teleassist demo --link-latency S``: the paper's experiment with the operator across a slow link.
 
 Two sites (docs/sites.md): the robot's router with arm-simulation, assistance-fusion and model-training; the
-operator's router, joined to it through the link emulator (``python -m services.demo.link_run``: the relay as a
+operator's router, joined to it through the link emulator (``python -m teleassist_services.demo.link_run``: the relay
+as a
 process of its own); the scripted operator at the operator site. The demonstrations are recorded at the robot site,
 the runs (unassisted, assisted, assisted with a cut) across the link, once per latency; each latency gets the usual
 report plus ``link.json`` and ``fig_link_cut.png``.
@@ -27,15 +28,15 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from services.demo.run import RECORD_RATE_HZ, TASK, TASK_OF_SCENARIO, Demo, DemoError, free_port
-from services.launcher import ProcessGroup
-from services.link_emulator import LinkEmulator
-from services.stack import MODULES, SITES, service_commands
-from services.zenoh_router.credentials import client_options, ensure_credentials
 from teleassist.link import LinkProfile
 from teleassist.messages import ArmState, MessageError, StatusCode
 from teleassist.security import RECORDER
 from teleassist.timing import poll_until
+from teleassist_services.demo.run import RECORD_RATE_HZ, TASK, TASK_OF_SCENARIO, Demo, DemoError, free_port
+from teleassist_services.launcher import ProcessGroup
+from teleassist_services.link_emulator import LinkEmulator
+from teleassist_services.stack import MODULES, SITES, service_commands
+from teleassist_services.zenoh_router.credentials import client_options, ensure_credentials
 
 logger = logging.getLogger("teleassist.demo")
 
@@ -108,7 +109,7 @@ class LinkProcess:
 
     def start(self, profile: LinkProfile) -> None:
         self.status.unlink(missing_ok=True)
-        self.process = self.group.start(f"link-{profile.delay_s:g}", "services.demo.link_run", [
+        self.process = self.group.start(f"link-{profile.delay_s:g}", "teleassist_services.demo.link_run", [
             "--upstream", str(self.upstream_port), "--port", str(self.port), "--delay-s", str(profile.delay_s),
             "--jitter-s", str(profile.jitter_s), "--seed", str(profile.seed), "--status", str(self.status)])
         poll_until(lambda: self.status.exists() or self.process.popen.poll() is not None, 60.0,
@@ -258,7 +259,7 @@ class LinkDemo(Demo):
         bytes1, t1 = self.link.bytes_out(), time.monotonic()
         ages = np.array(self.probe.take_ages())
         cut = self._cut_run(profile, folder, pose)
-        from services.demo.report import build_report
+        from teleassist_services.demo.report import build_report
 
         metrics, summary = build_report(folder, self.scenario)
         (folder / "summary.txt").write_text(summary + "\n")
@@ -332,7 +333,7 @@ class LinkDemo(Demo):
         self._in_flight(profile)
         path = folder / "runs" / "cut.npz"
         self.recorder.save(path, self.space, surface, self.task.transition_s)
-        from services.demo.report import load_run
+        from teleassist_services.demo.report import load_run
 
         run = load_run(path)
         metrics = cut_metrics(run.t_state, run.state[:, :3], run.t_reference, run.reference_status, run.t_command,
@@ -475,8 +476,9 @@ def run_link_demo(scenario: str, out: Path, latencies: list[float], *, jitter_s:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m services.demo.link_run --upstream PORT --port PORT ...``: the relay process of the link demo."""
-    parser = argparse.ArgumentParser(prog="python -m services.demo.link_run", description=relay_main.__doc__)
+    """``python -m teleassist_services.demo.link_run --upstream PORT --port PORT ...``: the relay process of the link
+    demo."""
+    parser = argparse.ArgumentParser(prog="python -m teleassist_services.demo.link_run", description=relay_main.__doc__)
     parser.add_argument("--upstream", type=int, required=True, help="the robot router's port on 127.0.0.1")
     parser.add_argument("--port", type=int, required=True, help="where the operator's router connects")
     parser.add_argument("--delay-s", type=float, default=0.0)

@@ -1,7 +1,7 @@
 """The plug demo's report: final errors at unseen sockets and the approach, from a ``teleassist demo --scenario plug``
 output folder.
 
-:func:`build_plug_report` reads what the demo writes (as :mod:`services.demo.report` does for the NDT tasks):
+:func:`build_plug_report` reads what the demo writes (as :mod:`teleassist_services.demo.report` does for the NDT tasks):
 ``demonstrations/*.json`` (frames ``base`` and ``socket``), ``model.json`` (the virtual fixture, ``position ->
 position, orientation``) and, per socket pose not seen in training, ``runs/unassisted-<i>.npz`` and
 ``runs/assisted-<i>.npz`` (the field ``surface`` holds the socket pose). It writes ``metrics.json`` and
@@ -19,7 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from services.demo.report import (
+from teleassist import quaternion as quat
+from teleassist.demonstration_io import demonstration_from_json
+from teleassist.demonstrations import local_data
+from teleassist.metrics import plug_comparison, plug_metrics, tracking_error
+from teleassist.model_file import TaskModel, load_task_model, model_sha256
+from teleassist.spaces import POSE
+from teleassist.synthetic import plug_goal_pose
+from teleassist_services.demo.report import (
     ASSISTED,
     OPERATOR,
     UNASSISTED,
@@ -37,13 +44,6 @@ from services.demo.report import (
     _write_json,
     load_run,
 )
-from teleassist import quaternion as quat
-from teleassist.demonstration_io import demonstration_from_json
-from teleassist.demonstrations import local_data
-from teleassist.metrics import plug_comparison, plug_metrics, tracking_error
-from teleassist.model_file import TaskModel, load_task_model, model_sha256
-from teleassist.spaces import POSE
-from teleassist.synthetic import plug_goal_pose
 
 __all__ = ["FIGURES", "build_plug_report"]
 

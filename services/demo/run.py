@@ -20,16 +20,6 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from services.launcher import ProcessGroup, wait_ready
-from services.stack import (
-    MODULES,
-    TASK_OF_SCENARIO,
-    StackSettings,
-    UrdfSource,
-    scenario_robot,
-    service_commands,
-)
-from services.zenoh_router.credentials import client_options, ensure_credentials
 from teleassist.keys import Keys
 from teleassist.messages import (
     ArmState,
@@ -51,6 +41,16 @@ from teleassist.transport import (
     wait_for_subscribers,
     zenoh_config,
 )
+from teleassist_services.launcher import ProcessGroup, wait_ready
+from teleassist_services.stack import (
+    MODULES,
+    TASK_OF_SCENARIO,
+    StackSettings,
+    UrdfSource,
+    scenario_robot,
+    service_commands,
+)
+from teleassist_services.zenoh_router.credentials import client_options, ensure_credentials
 
 logger = logging.getLogger("teleassist.demo")
 
@@ -82,7 +82,7 @@ class Task:
 #: Arm states and references recorded per second during a run (both come at 1 kHz).
 RECORD_RATE_HZ = 250.0
 
-#: The task of each scenario (:data:`services.stack.TASK_OF_SCENARIO`), the same on every robot that runs it.
+#: The task of each scenario (:data:`teleassist_services.stack.TASK_OF_SCENARIO`), the same on every robot that runs it.
 TASK = {
     "planar-ndt": Task("planar", ("surface",), ("position",), ("angle",), "expert", "paper"),
     "ndt": Task("pose", ("surface",), ("position",), ("orientation",), "expert", "paper"),
@@ -238,8 +238,8 @@ class Demo:
                                 lambda p=test_pose, s=suffix: self._reproduce(f"unassisted{s}", p, None))
                     self._stage(f"run the operator with assistance{suffix}",
                                 lambda p=test_pose, s=suffix: self._reproduce(f"assisted{s}", p, model_id))
-        from services.demo.plug_report import build_plug_report
-        from services.demo.report import build_report
+        from teleassist_services.demo.plug_report import build_plug_report
+        from teleassist_services.demo.report import build_report
 
         metrics, summary = self._stage("write the report", lambda: build_plug_report(self.out) if self.task_name
                                        == "plug" else build_report(self.out, self.scenario, self.robot_name))

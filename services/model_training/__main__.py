@@ -1,4 +1,4 @@
-"""Command line of the model-training service: ``python -m services.model_training`` or
+"""Command line of the model-training service: ``python -m teleassist_services.model_training`` or
 ``teleassist serve model-training``.
 
 Every flag falls back to ``TELEASSIST_<FLAG>``, then to its default, all declared once in :class:`.config.Settings`;

@@ -70,7 +70,7 @@ def check_api_token(token: str) -> str:
 
 
 class Settings(ServiceSettings):
-    """Settings of the model-training service: ``python -m services.model_training --help`` lists them.
+    """Settings of the model-training service: ``python -m teleassist_services.model_training --help`` lists them.
 
     ``models_dir`` holds ``<model_id>/v<version>.json`` and ``active.json`` (the shipped models are installed into a
     new one); ``data_dir`` the demonstrations, ``<id>.json``, and the job records, ``training-jobs/<job id>.json``.
@@ -193,5 +193,6 @@ def _resolve_token(value: SecretStr | None, file: Path | None, name: str, env: s
 
 
 def Config(settings: Settings, zenoh: ZenohOptions) -> Settings:  # noqa: N802 (the former two-part config's name)
-    """``settings`` joining the Zenoh network by ``zenoh``: what :func:`~services.model_training.service.main` takes."""
+    """``settings`` joining the Zenoh network by ``zenoh``: what
+    :func:`~teleassist_services.model_training.service.main` takes."""
     return settings.model_copy(update={"zenoh": zenoh})

@@ -58,7 +58,7 @@ def library_version() -> str:
 @dataclass(frozen=True)
 class TrainingParams:
     """Hyper-parameters of one training, as :func:`teleassist.fit` takes them (see
-    :class:`~services.model_training.schemas.TrainingJobCreate` for their meaning)."""
+    :class:`~teleassist_services.model_training.schemas.TrainingJobCreate` for their meaning)."""
 
     frames: tuple[str, ...]
     input_parts: tuple[str, ...]

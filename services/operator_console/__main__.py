@@ -1,8 +1,9 @@
-"""``python -m services.operator_console``: play a scripted operator (optionally recording and uploading it), or
+"""``python -m teleassist_services.operator_console``: play a scripted operator (optionally recording and uploading
+it), or
 serve the operator's web page with ``--web``. Flags and their environment variables are declared in :class:`Config`.
 
-Examples: ``python -m services.operator_console --script expert --record demo-1 --upload-url http://127.0.0.1:8000``,
-``python -m services.operator_console --web --web-port 8080 --api-url http://127.0.0.1:8000``.
+Examples: ``python -m teleassist_services.operator_console --script expert --record demo-1 --upload-url http://127.0.0.1:8000``,
+``python -m teleassist_services.operator_console --web --web-port 8080 --api-url http://127.0.0.1:8000``.
 """
 
 from __future__ import annotations
@@ -10,8 +11,8 @@ from __future__ import annotations
 import sys
 from collections.abc import Mapping, Sequence
 
-from services.operator_console.service import Config, main
 from teleassist.service_kit import configure_logging, parse_settings
+from teleassist_services.operator_console.service import Config, main
 
 PARSER = {"prog": "teleassist serve operator-console", "description": __doc__}
 

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from services.operator_console.teleop import SceneView
 from teleassist.robots import ROBOT_NAMES
 from teleassist.robots.registry import REGISTRY
+from teleassist_services.operator_console.teleop import SceneView
 
 __all__ = ["ROBOTS", "PlanarScene", "PoseScene", "SceneUpdater", "urdf_visual_model"]
 

@@ -2,7 +2,7 @@
 
 Scripted (the default): a scripted operator or a trajectory file drives the arm, optionally recorded as a
 demonstration and uploaded over REST. Web (``web=True``): a person teleoperates from a web page
-(:mod:`services.operator_console.web`). The two modes in detail: docs/design/services.md.
+(:mod:`teleassist_services.operator_console.web`). The two modes in detail: docs/design/services.md.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import numpy as np
 import zenoh
 from pydantic import Field, field_validator, model_validator
 
-from services.operator_console.ingress import watching
 from teleassist import operator_scripts
 from teleassist.demonstration_io import demonstration_from_json, demonstration_to_json
 from teleassist.keys import Keys
@@ -36,6 +35,7 @@ from teleassist.transport import (
     publisher_latest,
     subscribe_latest,
 )
+from teleassist_services.operator_console.ingress import watching
 
 logger = logging.getLogger("teleassist.operator_console")
 SERVICE = "operator-console"
@@ -51,7 +51,7 @@ def _flag(default: Any, help: str = "", **kwargs: Any) -> Any:
 
 
 class Config(ServiceSettings):
-    """Settings of the operator console: ``python -m services.operator_console --help`` lists them."""
+    """Settings of the operator console: ``python -m teleassist_services.operator_console --help`` lists them."""
 
     zenoh: ZenohOptions = Field(default_factory=ZenohOptions)
     namespace: str = setting("default", "robot namespace of the keys")
@@ -329,7 +329,7 @@ def main(config: Config, *, stop: threading.Event | None = None) -> int:
     """
     if config.web:
         with ServiceRuntime(stop=stop) as runtime:
-            from services.operator_console.web import run_web  # viser, uvicorn: only for the web mode
+            from teleassist_services.operator_console.web import run_web  # viser, uvicorn: only for the web mode
 
             return run_web(config, runtime.stop)
     options = watching(config.zenoh, Keys(config.namespace), config.record_rate_hz)

@@ -18,8 +18,6 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from services.operator_console.display import ContinuousOrientation, dof_labels
-from services.operator_console.jog import ROTATION_FRAMES, JogIntegrator, JogSettings
 from teleassist.demonstration_io import demonstration_to_json
 from teleassist.demonstrations import Demonstration
 from teleassist.keys import SERVICES, Keys
@@ -36,6 +34,8 @@ from teleassist.messages import (
 from teleassist.recorder import DemonstrationRecorder
 from teleassist.spaces import StateSpace, space_from_name
 from teleassist.transport import Counters, LatestSlot, declare_health, publisher_latest, subscribe_latest
+from teleassist_services.operator_console.display import ContinuousOrientation, dof_labels
+from teleassist_services.operator_console.jog import ROTATION_FRAMES, JogIntegrator, JogSettings
 
 __all__ = [
     "ConsoleError",

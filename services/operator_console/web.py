@@ -41,11 +41,6 @@ from starlette.routing import Mount, Route, WebSocketRoute
 from starlette.staticfiles import StaticFiles
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
-from services.operator_console.ingress import watching
-from services.operator_console.jog import JogSettings
-from services.operator_console.scene import SceneUpdater
-from services.operator_console.teleop import ConsoleError, OperatorSettings, Teleop
-from services.operator_console.training_client import training_request
 from teleassist.http_server import HttpLimits, uvicorn_options
 from teleassist.keys import Keys
 from teleassist.messages import FusionStatus, MessageError
@@ -56,6 +51,11 @@ from teleassist.session_recording import SessionRecorder, streams
 from teleassist.timing import poll_until
 from teleassist.training_client import TrainingApiError, TrainingClient
 from teleassist.transport import zenoh_config
+from teleassist_services.operator_console.ingress import watching
+from teleassist_services.operator_console.jog import JogSettings
+from teleassist_services.operator_console.scene import SceneUpdater
+from teleassist_services.operator_console.teleop import ConsoleError, OperatorSettings, Teleop
+from teleassist_services.operator_console.training_client import training_request
 
 __all__ = ["SESSION_MAX_AGE_S", "STATIC_DIR", "LinkMonitor", "Sessions", "WebOptions", "allowed_hosts_for",
            "create_app", "run_web"]
@@ -760,7 +760,7 @@ def run_web(config: Any, stop: threading.Event) -> int:
 
     Parameters
     ----------
-    config : services.operator_console.service.Config
+    config : teleassist_services.operator_console.service.Config
     stop : threading.Event
 
     Returns

@@ -1,4 +1,4 @@
-"""``python -m services.ros2_bridge``: bridge teleassist's commands and references to ROS 2 over rmw_zenoh.
+"""``python -m teleassist_services.ros2_bridge``: bridge teleassist's commands and references to ROS 2 over rmw_zenoh.
 
 Every option falls back to ``TELEASSIST_<OPTION>`` (the domain to ``ROS_DOMAIN_ID``), the Zenoh flags to those of
 :class:`teleassist.service_kit.ZenohSettings`; all are declared once, in :class:`Config`.
@@ -9,8 +9,8 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from services.ros2_bridge.service import Config, main
 from teleassist.service_kit import run_cli
+from teleassist_services.ros2_bridge.service import Config, main
 
 __all__ = ["run"]
 

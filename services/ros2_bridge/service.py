@@ -44,7 +44,7 @@ def _topic(default: str, text: str) -> Any:
 
 
 class Config(ServiceSettings):
-    """Settings of the bridge: ``python -m services.ros2_bridge --help`` lists them with their help.
+    """Settings of the bridge: ``python -m teleassist_services.ros2_bridge --help`` lists them with their help.
 
     A source (``--tool-source``, ``--frame NAME=SOURCE``) starting with ``/`` is a PoseStamped topic, any other a tf
     child frame whose parent is ``--world-frame`` on ``--tf-topic``.

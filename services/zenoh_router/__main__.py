@@ -1,4 +1,5 @@
-"""``python -m services.zenoh_router``: a Zenoh router in a plain Python process (eclipse-zenoh's own router).
+"""``python -m teleassist_services.zenoh_router``: a Zenoh router in a plain Python process (eclipse-zenoh's own
+router).
 
 No ``zenohd`` binary installs on every machine, so local runs and tests use this; deployments use the
 ``eclipse/zenoh`` image (docker-compose.yml). ``--config FILE`` takes the JSON5 file of ``zenohd -c``

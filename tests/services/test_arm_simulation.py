@@ -23,16 +23,6 @@ import pytest
 import zenoh
 from conftest import poll_until
 
-from services.arm_simulation.__main__ import parse_args
-from services.arm_simulation.service import (
-    OVERRUN_PERIODS,
-    SERVICE,
-    ArmSimulation,
-    Config,
-    arm_status,
-    build_robot,
-    main,
-)
 from teleassist.keys import Keys
 from teleassist.messages import (
     ArmModeCommand,
@@ -51,6 +41,16 @@ from teleassist.transport import (
     publisher_reliable,
     query_latest,
     wait_for_subscribers,
+)
+from teleassist_services.arm_simulation.__main__ import parse_args
+from teleassist_services.arm_simulation.service import (
+    OVERRUN_PERIODS,
+    SERVICE,
+    ArmSimulation,
+    Config,
+    arm_status,
+    build_robot,
+    main,
 )
 
 WAIT_S = 5.0  # bound of every wait on the network or the loop; reached only when something is broken
@@ -737,7 +737,7 @@ def test_python_dash_m_serves_until_sigterm(zenoh_session_factory, free_port):
     command = [
         sys.executable,
         "-m",
-        "services.arm_simulation",
+        "teleassist_services.arm_simulation",
         "--namespace",
         keys.namespace,
         "--rate-hz",

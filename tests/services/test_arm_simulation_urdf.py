@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from test_arm_simulation import ReferenceStream, start_arm  # noqa: F401  (start_arm: the fixture)
 
-from services.arm_simulation.__main__ import parse_args
 from teleassist.messages import ArmState, StatusCode, TaskFrames
 from teleassist.robots.urdf_arm import ARMS, builtin_urdf_path
+from teleassist_services.arm_simulation.__main__ import parse_args
 
 K_TRACK = 100.0 * np.eye(6)  # 1/s^2, critically damped with D_TRACK (omega = 10 rad/s)
 D_TRACK = 20.0 * np.eye(6)  # 1/s

@@ -30,23 +30,6 @@ import scipy.linalg
 import zenoh
 from conftest import poll_until
 
-from services.assistance_fusion import SERVICE, Config, main
-from services.assistance_fusion.__main__ import parse_args
-from services.assistance_fusion.model_source import ActiveRecord, check_announcement, check_document
-from services.assistance_fusion.service import LOOP_COUNTERS, MAX_LAG_PERIODS, WAKE_BURST, FusionLoop
-from services.assistance_fusion.state import (
-    ModelHandover,
-    ModelUpdate,
-    RateBound,
-    RejectLog,
-    Wakeup,
-    WakingSlot,
-    load_model,
-    state_jump,
-)
-from services.model_training.config import Config as TrainingConfig
-from services.model_training.config import Settings as TrainingSettings
-from services.model_training.service import main as training_main
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick
 from teleassist.keys import Keys
 from teleassist.messages import (
@@ -73,6 +56,23 @@ from teleassist.transport import (
     query_latest,
     wait_for_subscribers,
 )
+from teleassist_services.assistance_fusion import SERVICE, Config, main
+from teleassist_services.assistance_fusion.__main__ import parse_args
+from teleassist_services.assistance_fusion.model_source import ActiveRecord, check_announcement, check_document
+from teleassist_services.assistance_fusion.service import LOOP_COUNTERS, MAX_LAG_PERIODS, WAKE_BURST, FusionLoop
+from teleassist_services.assistance_fusion.state import (
+    ModelHandover,
+    ModelUpdate,
+    RateBound,
+    RejectLog,
+    Wakeup,
+    WakingSlot,
+    load_model,
+    state_jump,
+)
+from teleassist_services.model_training.config import Config as TrainingConfig
+from teleassist_services.model_training.config import Settings as TrainingSettings
+from teleassist_services.model_training.service import main as training_main
 
 WAIT_S = 30.0  # bound of every wait; a healthy run needs a fraction of it
 # Bound of the wait for the service's start-up, which loads the compiled kernels from numba's disk cache; after a
@@ -1179,7 +1179,8 @@ def test_runs_as_a_module_and_stops_cleanly_on_sigterm(zenoh_session_factory, fr
     statuses = Collector(session, keys.fusion_status, FusionStatus)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=os.pathsep.join((str(REPO / "shared"), str(REPO))))
     process = subprocess.Popen(
-        [sys.executable, "-m", "services.assistance_fusion", "--namespace", keys.namespace, "--rate-hz", "200",
+        [sys.executable, "-m", "teleassist_services.assistance_fusion", "--namespace", keys.namespace, "--rate-hz",
+         "200",
          "--no-multicast-scouting", "--connect", f"tcp/127.0.0.1:{free_port}", "--log-level", "WARNING"],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )

@@ -1,4 +1,4 @@
-"""Tests of services.demo.report: a demo output folder built from real parts, the figures and metrics.json.
+"""Tests of teleassist_services.demo.report: a demo output folder built from real parts, the figures and metrics.json.
 
 The folder is what ``teleassist demo`` leaves behind, made here without the services: demonstrations from
 ``teleassist.synthetic`` (written as teleassist-demonstration JSON), a TP-GMM fitted on them (written with
@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from services.demo.report import DPI, FIGURES, ReportInputError, build_report, load_run
 from teleassist import quaternion as quat
 from teleassist.demonstration_io import demonstration_to_json
 from teleassist.demonstrations import local_data
@@ -27,6 +26,7 @@ from teleassist.operator_scripts import PAPER_PLANAR_ANGLE_OFFSET, paper_script
 from teleassist.spaces import PLANAR, POSE, wrap_angle
 from teleassist.synthetic import ndt_probe_orientation, planar_ndt_demonstrations, pose_ndt_demonstrations
 from teleassist.tpgmm import TPGMM
+from teleassist_services.demo.report import DPI, FIGURES, ReportInputError, build_report, load_run
 
 PLANAR_SURFACE = np.array([0.1, -0.2, 0.3])  # m, m, rad
 POSE_SURFACE = np.concatenate(([0.75, -0.1, 0.15], quat.from_rotvec(np.array([0.25, 0.1, -0.3]))))

@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from services.link_emulator import LinkEmulator, run
 from teleassist.link import LinkProfile
+from teleassist_services.link_emulator import LinkEmulator, run
 
 REPO = Path(__file__).resolve().parents[2]
 LINE_LIMIT = 1 << 22  # the longest line the test's streams read, in bytes
@@ -256,7 +256,7 @@ def test_cli_relays_with_delay_and_stops_on_sigterm(free_port: int):
 
         threading.Thread(target=echo_once, daemon=True).start()
         link = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "link", "--listen", f"127.0.0.1:{free_port}",
+            [sys.executable, "-m", "teleassist_services.cli", "link", "--listen", f"127.0.0.1:{free_port}",
              "--upstream", f"127.0.0.1:{upstream_port}", "--delay-s", "0.1"],
             cwd=REPO, stderr=subprocess.PIPE, text=True, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
         try:
@@ -320,11 +320,12 @@ class LinkThread:
 
 @pytest.fixture
 def router_factory() -> Iterator[Callable[..., subprocess.Popen[str]]]:
-    """``router_factory(*argv)``: ``python -m services.zenoh_router *argv``, stopped (SIGTERM) at teardown."""
+    """``router_factory(*argv)``: ``python -m teleassist_services.zenoh_router *argv``, stopped (SIGTERM) at
+    teardown."""
     routers: list[subprocess.Popen[str]] = []
 
     def start(*argv: str) -> subprocess.Popen[str]:
-        routers.append(subprocess.Popen([sys.executable, "-m", "services.zenoh_router", *argv], cwd=REPO,
+        routers.append(subprocess.Popen([sys.executable, "-m", "teleassist_services.zenoh_router", *argv], cwd=REPO,
                                         text=True, stderr=subprocess.PIPE,
                                         env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}))
         return routers[-1]

@@ -43,20 +43,6 @@ from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 from scipy.stats import multivariate_normal
 
-from services.model_training.__main__ import parse_args, run
-from services.model_training.api.app import create_app
-from services.model_training.config import Settings
-from services.model_training.job_records import (
-    RESTARTED,
-    JobRecords,
-    RecordError,
-    job_document,
-    job_from_document,
-)
-from services.model_training.jobs import TrainingParams, TrainingPlan
-from services.model_training.runner import JobRunner
-from services.model_training.service import open_store
-from services.model_training.store import JOB_RECORDS_DIR, Store, install_shipped_models
 from teleassist.demonstration_io import (
     demonstration_from_dict,
     demonstration_to_csv,
@@ -72,6 +58,20 @@ from teleassist.model_file import TaskModel, load_task_model, model_sha256, save
 from teleassist.spaces import PLANAR
 from teleassist.synthetic import planar_ndt_demonstrations, pose_ndt_demonstrations
 from teleassist.transport import query_all, query_latest
+from teleassist_services.model_training.__main__ import parse_args, run
+from teleassist_services.model_training.api.app import create_app
+from teleassist_services.model_training.config import Settings
+from teleassist_services.model_training.job_records import (
+    RESTARTED,
+    JobRecords,
+    RecordError,
+    job_document,
+    job_from_document,
+)
+from teleassist_services.model_training.jobs import TrainingParams, TrainingPlan
+from teleassist_services.model_training.runner import JobRunner
+from teleassist_services.model_training.service import open_store
+from teleassist_services.model_training.store import JOB_RECORDS_DIR, Store, install_shipped_models
 
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED_DIR = REPO / "models"
@@ -379,7 +379,7 @@ def test_training_jobs_outlive_a_restart_and_unfinished_ones_come_back_failed(
     renamed = dataclasses.replace(api.jobs.get(done["id"]), id="2" * 32)
     (folder / ("1" * 32 + ".json")).write_bytes(job_document(renamed))
     (folder / ("3" * 32 + ".json")).write_text('{"format": "teleassist-training-job", "format_version": 9}')
-    with caplog.at_level(logging.WARNING, logger="services.model_training.job_records"):
+    with caplog.at_level(logging.WARNING, logger="teleassist_services.model_training.job_records"):
         restarted = JobRunner(api.store, records=JobRecords(folder)).start()
     try:
         skipped = [r.getMessage() for r in caplog.records if "skipping training-job record" in r.getMessage()]
@@ -762,7 +762,7 @@ def test_store_reports_and_skips_damaged_files(tmp_path: Path, caplog: pytest.Lo
     (data / ("a" * 32 + ".json")).write_bytes(demonstration_to_json(demo))
     (data / ("b" * 32 + ".json")).write_bytes(demonstration_to_json(demo)[:-10])  # truncated
     (data / "c.json").write_text("{}")
-    with caplog.at_level(logging.ERROR, logger="services.model_training.store"):
+    with caplog.at_level(logging.ERROR, logger="teleassist_services.model_training.store"):
         store = Store(models, data)
         report = store.load()
     assert (report.n_models, report.n_demonstrations, report.n_active) == (2, 1, 1)
@@ -943,14 +943,14 @@ def test_shipped_pose_model_meets_the_surface_at_45_degrees() -> None:
 
 # ---- the real service: uvicorn over HTTP, Zenoh ------------------------------------------------------------------
 class ServiceProcess:
-    """``python -m services.model_training`` with its log in a file; stopped with SIGTERM."""
+    """``python -m teleassist_services.model_training`` with its log in a file; stopped with SIGTERM."""
 
     def __init__(self, tmp_path: Path, http_port: int, zenoh_port: int, *args: str, name: str = "service") -> None:
         self.base_url = f"http://127.0.0.1:{http_port}"
         self.log_path = tmp_path / f"{name}.log"
         env = {**os.environ, "TELEASSIST_API_TOKEN": TOKEN, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
         command = [
-            sys.executable, "-m", "services.model_training", "--port", str(http_port),
+            sys.executable, "-m", "teleassist_services.model_training", "--port", str(http_port),
             "--models-dir", str(tmp_path / "models"), "--data-dir", str(tmp_path / "data"),
             "--listen", f"tcp/127.0.0.1:{zenoh_port}", "--no-multicast-scouting", *args,
         ]

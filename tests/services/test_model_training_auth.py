@@ -11,11 +11,11 @@ import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
-from services.model_training.__main__ import parse_args
-from services.model_training.api.app import create_app
-from services.model_training.config import Settings
-from services.model_training.runner import JobRunner
-from services.model_training.store import Store
+from teleassist_services.model_training.__main__ import parse_args
+from teleassist_services.model_training.api.app import create_app
+from teleassist_services.model_training.config import Settings
+from teleassist_services.model_training.runner import JobRunner
+from teleassist_services.model_training.store import Store
 
 TOKEN = "auth-write-token-0123456789"
 READ_TOKEN = "auth-read-token-9876543210"

@@ -26,13 +26,13 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from services.model_training.api.app import create_app
-from services.model_training.config import Settings
-from services.model_training.runner import JobRunner
-from services.model_training.service import open_store
-from services.model_training.store import JOB_RECORDS_DIR, Store
 from teleassist.demonstration_io import demonstration_to_csv, demonstration_to_dict
 from teleassist.synthetic import planar_ndt_demonstrations, pose_ndt_demonstrations
+from teleassist_services.model_training.api.app import create_app
+from teleassist_services.model_training.config import Settings
+from teleassist_services.model_training.runner import JobRunner
+from teleassist_services.model_training.service import open_store
+from teleassist_services.model_training.store import JOB_RECORDS_DIR, Store
 
 REPO = Path(__file__).resolve().parents[2]
 TOKEN = "hardening-token-0123456789"
@@ -253,7 +253,7 @@ def test_the_service_closes_half_sent_requests_and_goes_on_answering(tmp_path: P
     env = {**os.environ, "TELEASSIST_API_TOKEN": TOKEN, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1",
            "TELEASSIST_KEEP_ALIVE_TIMEOUT_S": "1"}
     command = [
-        sys.executable, "-m", "services.model_training", "--port", str(http_port), "--header-timeout-s", "1",
+        sys.executable, "-m", "teleassist_services.model_training", "--port", str(http_port), "--header-timeout-s", "1",
         "--models-dir", str(tmp_path / "models"), "--data-dir", str(tmp_path / "data"),
         "--listen", f"tcp/127.0.0.1:{zenoh_port}", "--no-multicast-scouting",
     ]

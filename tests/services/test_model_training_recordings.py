@@ -28,10 +28,6 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Bag2Writer
 from rosbags.typesys import Stores, get_typestore
 
-from services.model_training.api.app import create_app
-from services.model_training.config import Settings
-from services.model_training.runner import JobRunner
-from services.model_training.store import Store
 from teleassist import ros2
 from teleassist.demonstration_io import (
     demonstration_from_dict,
@@ -41,6 +37,10 @@ from teleassist.demonstration_io import (
 )
 from teleassist.demonstrations import Demonstration
 from teleassist.synthetic import planar_ndt_demonstrations, pose_ndt_demonstrations
+from teleassist_services.model_training.api.app import create_app
+from teleassist_services.model_training.config import Settings
+from teleassist_services.model_training.runner import JobRunner
+from teleassist_services.model_training.store import Store
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -12,13 +12,13 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from services.model_training.api.app import create_app
-from services.model_training.config import Settings
-from services.model_training.runner import JobRunner
-from services.model_training.store import Store
 from teleassist.demonstration_io import demonstration_to_json
 from teleassist.model_file import load_task_model
 from teleassist.synthetic import planar_ndt_demonstrations, plug_demonstrations
+from teleassist_services.model_training.api.app import create_app
+from teleassist_services.model_training.config import Settings
+from teleassist_services.model_training.runner import JobRunner
+from teleassist_services.model_training.store import Store
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -19,13 +19,13 @@ from schemathesis.checks import not_a_server_error
 from schemathesis.generation.modes import GenerationMode
 from schemathesis.specs.openapi.checks import response_schema_conformance
 
-from services.model_training.api.app import create_app
-from services.model_training.config import Settings
-from services.model_training.runner import JobRunner
-from services.model_training.store import Store
 from teleassist.demonstration_io import demonstration_to_json
 from teleassist.model_file import load_task_model, save_task_model
 from teleassist.synthetic import planar_ndt_demonstrations
+from teleassist_services.model_training.api.app import create_app
+from teleassist_services.model_training.config import Settings
+from teleassist_services.model_training.runner import JobRunner
+from teleassist_services.model_training.store import Store
 
 TOKEN = "schemathesis-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -96,7 +96,7 @@ def test_api_conforms_to_its_schema(
 
 def test_demonstration_json_is_what_the_schema_describes() -> None:
     """The upload schema accepts a document the library writes (the generated cases are mostly invalid)."""
-    from services.model_training.schemas import DemonstrationDocument
+    from teleassist_services.model_training.schemas import DemonstrationDocument
 
     demo = planar_ndt_demonstrations(np.random.default_rng(1), 1)[0]
     doc = DemonstrationDocument.model_validate_json(demonstration_to_json(demo))

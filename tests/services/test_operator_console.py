@@ -27,12 +27,6 @@ import zenoh
 from conftest import poll_until
 from scipy.spatial.transform import Rotation
 
-from services.operator_console.__main__ import parse
-from services.operator_console.display import ContinuousOrientation, continuous_rotvec, dof_labels, unwrap_angle
-from services.operator_console.jog import JogIntegrator, JogSettings, jog_step, leash, velocity_from_twist
-from services.operator_console.service import Config, main
-from services.operator_console.teleop import ConsoleError, InputBoard, OperatorSettings, Teleop
-from services.operator_console.training_client import training_parts
 from teleassist import operator_scripts
 from teleassist import quaternion as quat
 from teleassist.demonstration_io import demonstration_from_json
@@ -40,6 +34,17 @@ from teleassist.keys import Keys
 from teleassist.messages import ArmState, MessageError, OperatorCommand, TaskFrames
 from teleassist.spaces import PLANAR, POSE, euclidean, wrap_angle
 from teleassist.transport import ZenohOptions, publisher_latest
+from teleassist_services.operator_console.__main__ import parse
+from teleassist_services.operator_console.display import (
+    ContinuousOrientation,
+    continuous_rotvec,
+    dof_labels,
+    unwrap_angle,
+)
+from teleassist_services.operator_console.jog import JogIntegrator, JogSettings, jog_step, leash, velocity_from_twist
+from teleassist_services.operator_console.service import Config, main
+from teleassist_services.operator_console.teleop import ConsoleError, InputBoard, OperatorSettings, Teleop
+from teleassist_services.operator_console.training_client import training_parts
 
 WAIT_S = 20.0  # bound of every wait; reached only when something is broken
 REPO = Path(__file__).resolve().parents[2]
@@ -193,7 +198,8 @@ def test_expert_recording_is_uploaded_to_model_training(zenoh_hub, run_console, 
     api_port = free_port_factory()
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "TELEASSIST_API_TOKEN": TOKEN}
     training = subprocess.Popen(
-        [sys.executable, "-m", "services.model_training", "--namespace", keys.namespace, "--port", str(api_port),
+        [sys.executable, "-m", "teleassist_services.model_training", "--namespace", keys.namespace, "--port",
+         str(api_port),
          "--models-dir", str(tmp_path / "models"), "--data-dir", str(tmp_path / "data"),
          "--connect", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "--log-level", "WARNING"],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
@@ -515,7 +521,8 @@ def test_training_parts_follow_the_scenario():
 
 
 def test_cli_help_runs_without_the_web_dependencies_loaded():
-    code = ("import sys; from services.operator_console.__main__ import parse; parse(['--script', 'paper']); "
+    code = ("import sys; from teleassist_services.operator_console.__main__ import parse; "
+            "parse(['--script', 'paper']); "
             "print(json.dumps(['viser' in sys.modules, 'uvicorn' in sys.modules]))")
     out = subprocess.run([sys.executable, "-c", "import json; " + code], cwd=REPO, capture_output=True, text=True,
                          check=True, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
@@ -525,9 +532,9 @@ def test_cli_help_runs_without_the_web_dependencies_loaded():
 @pytest.mark.parametrize("name", ["baxter", "panda"])  # Baxter's full model; a UrdfArm's, fingers locked
 def test_urdf_visual_model_matches_pinocchios_urdf_parser(name):
     pin = pytest.importorskip("pinocchio")
-    from services.operator_console.scene import urdf_visual_model
     from teleassist.robots import make_robot
     from teleassist.robots.baxter import baxter_urdf_path, build_baxter_model
+    from teleassist_services.operator_console.scene import urdf_visual_model
 
     if name == "baxter":
         model, path = build_baxter_model().full_model, baxter_urdf_path()
@@ -555,9 +562,9 @@ def test_the_3d_view_draws_a_urdf_arm_by_its_registry_name(free_port):
     pytest.importorskip("pinocchio")
     import viser
 
-    from services.operator_console.scene import SceneUpdater
-    from services.operator_console.teleop import SceneView
     from teleassist.robots import make_robot
+    from teleassist_services.operator_console.scene import SceneUpdater
+    from teleassist_services.operator_console.teleop import SceneView
 
     arm = make_robot("panda")
     server = viser.ViserServer(host="127.0.0.1", port=free_port, verbose=False)
@@ -585,7 +592,7 @@ def test_web_app_refuses_other_sites_hosts_and_bodies():
     from starlette.testclient import TestClient
     from starlette.websockets import WebSocketDisconnect
 
-    from services.operator_console.web import WebOptions, allowed_hosts_for, create_app
+    from teleassist_services.operator_console.web import WebOptions, allowed_hosts_for, create_app
 
     assert allowed_hosts_for("127.0.0.1") == allowed_hosts_for("localhost")
     assert allowed_hosts_for("0.0.0.0") == ("*",)
@@ -678,10 +685,10 @@ def test_the_3d_view_draws_a_urdf_from_its_path_with_the_frames_and_the_tool(tmp
     pytest.importorskip("pinocchio")
     import viser
 
-    from services.operator_console.scene import SceneUpdater
-    from services.operator_console.teleop import SceneView
     from teleassist.robots import make_robot
     from teleassist.robots.urdf_arm import builtin_urdf_path
+    from teleassist_services.operator_console.scene import SceneUpdater
+    from teleassist_services.operator_console.teleop import SceneView
 
     (tmp_path / "meshes").mkdir()
     panda = Path(builtin_urdf_path("panda")).parents[1]

@@ -11,8 +11,10 @@ import pytest
 from starlette.routing import Route
 from starlette.websockets import WebSocketDisconnect
 
-from services.operator_console.teleop import Teleop
-from services.operator_console.web import (
+from teleassist.keys import Keys
+from teleassist.training_client import TrainingClient
+from teleassist_services.operator_console.teleop import Teleop
+from teleassist_services.operator_console.web import (
     CLOSE_SIGNED_OUT,
     Sessions,
     WebOptions,
@@ -20,8 +22,6 @@ from services.operator_console.web import (
     create_app,
     session_cookie_name,
 )
-from teleassist.keys import Keys
-from teleassist.training_client import TrainingClient
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", DeprecationWarning)  # starlette's note on httpx2 (not installed here)

@@ -267,13 +267,13 @@ def stack(zenoh_session_factory, free_port_factory, tmp_path) -> Iterator[tuple[
 def start_common(services: Services, robot: str, model: str, web_port: int, api_port: int, tmp_path: Path,
                  surface: str | None = None, console_args: tuple[str, ...] = ()) -> None:
     shutil.copytree(REPO / "models", tmp_path / "models")
-    services.start("arm-simulation", "services.arm_simulation", "--robot", robot, *ARM_ARGS,
+    services.start("arm-simulation", "teleassist_services.arm_simulation", "--robot", robot, *ARM_ARGS,
                    *([f"--surface={surface}"] if surface else []))
-    services.start("assistance-fusion", "services.assistance_fusion", *FUSION_ARGS, "--api-url",
+    services.start("assistance-fusion", "teleassist_services.assistance_fusion", *FUSION_ARGS, "--api-url",
                    f"http://127.0.0.1:{api_port}")
-    services.start("model-training", "services.model_training", "--port", str(api_port), "--models-dir",
+    services.start("model-training", "teleassist_services.model_training", "--port", str(api_port), "--models-dir",
                    str(tmp_path / "models"), "--data-dir", str(tmp_path / "data"), "--default-active-model", model)
-    services.start("operator-console", "services.operator_console", "--web", "--web-port", str(web_port),
+    services.start("operator-console", "teleassist_services.operator_console", "--web", "--web-port", str(web_port),
                    "--api-url", f"http://127.0.0.1:{api_port}", "--input-timeout-s", "1.0", *console_args)
 
 
@@ -611,11 +611,11 @@ def test_upload_a_ros_recording_and_record_the_session_to_mcap(browser, stack, t
     web_port, api_port = free_port_factory(), free_port_factory()
     services.env["TELEASSIST_DATA_DIR"] = str(tmp_path / "home")  # the console's data folder
     shutil.copytree(REPO / "models", tmp_path / "models")
-    services.start("arm-simulation", "services.arm_simulation", "--robot", "planar", *ARM_ARGS)
-    services.start("model-training", "services.model_training", "--port", str(api_port), "--models-dir",
+    services.start("arm-simulation", "teleassist_services.arm_simulation", "--robot", "planar", *ARM_ARGS)
+    services.start("model-training", "teleassist_services.model_training", "--port", str(api_port), "--models-dir",
                    str(tmp_path / "models"), "--data-dir", str(tmp_path / "data"), "--default-active-model",
                    "planar-ndt")
-    services.start("operator-console", "services.operator_console", "--web", "--web-port", str(web_port),
+    services.start("operator-console", "teleassist_services.operator_console", "--web", "--web-port", str(web_port),
                    "--api-url", f"http://127.0.0.1:{api_port}")
     console_url = f"http://127.0.0.1:{web_port}/"
     wait_http(console_url + "healthz", services, "the console's page")
@@ -684,7 +684,7 @@ def test_upload_a_ros_recording_and_record_the_session_to_mcap(browser, stack, t
 
 def test_the_link_monitor_measures_latency_loss_and_outage():
     """The link panel's numbers, on a clock the test moves: 10 status messages a second, each 0.3 s late."""
-    from services.operator_console.web import LinkMonitor
+    from teleassist_services.operator_console.web import LinkMonitor
 
     now = [100.0]
     link = LinkMonitor(window_s=10.0, down_after_s=1.0, clock=lambda: now[0], wall_ns=lambda: int(now[0] * 1e9))

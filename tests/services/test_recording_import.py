@@ -16,9 +16,9 @@ import pytest
 from rosbags.rosbag2 import Writer
 
 import teleassist
-from services.cli import main
 from teleassist import ros2
 from teleassist.recordings import demonstrations_from_recording
+from teleassist_services.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "import-test-token-0123456789"
@@ -46,7 +46,8 @@ def bag(tmp_path: Path) -> Path:
 
 
 def _import(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", "import", *args], cwd=ROOT, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "teleassist_services.cli", "import", *args], cwd=ROOT,
+                          capture_output=True,
                           text=True, timeout=120, env={**os.environ, **(env or {})})
 
 
@@ -94,7 +95,7 @@ def test_upload_to_model_training(tmp_path: Path, bag: Path, free_port_factory) 
     log_path = tmp_path / "model-training.log"
     with open(log_path, "wb") as log:
         service = subprocess.Popen(
-            [sys.executable, "-m", "services.model_training", "--port", str(http_port), "--models-dir",
+            [sys.executable, "-m", "teleassist_services.model_training", "--port", str(http_port), "--models-dir",
              str(tmp_path / "models"), "--data-dir", str(tmp_path / "data"), "--listen",
              f"tcp/127.0.0.1:{zenoh_port}", "--no-multicast-scouting"],
             cwd=ROOT, env={**os.environ, "TELEASSIST_API_TOKEN": TOKEN, "OPENBLAS_NUM_THREADS": "1"},

@@ -19,13 +19,13 @@ from conftest import poll_until
 from mcap_ros2._dynamic import generate_dynamic
 from scipy.spatial.transform import Rotation
 
-from services.ros2_bridge.service import QOS, SERVICE, Config, main
-from services.zenoh_router.credentials import client_options, write_security
 from teleassist import ros2
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, Health, OperatorCommand, Reference, TaskFrames
 from teleassist.service_kit import parse_settings
 from teleassist.transport import LatestSlot, ZenohOptions, query_latest, subscribe_latest, zenoh_config
+from teleassist_services.ros2_bridge.service import QOS, SERVICE, Config, main
+from teleassist_services.zenoh_router.credentials import client_options, write_security
 
 KEYS = Keys()
 POSE_STAMPED = """std_msgs/Header header

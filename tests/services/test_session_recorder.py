@@ -17,14 +17,14 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from services import cli
-from services.session_recorder import record
-from services.zenoh_router.credentials import client_options, write_security
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, FusionStatus, Message, OperatorCommand, Reference, StatusCode, TaskFrames
 from teleassist.security import RECORDER, grants
 from teleassist.session_recording import SessionRecorder, streams
 from teleassist.transport import Counters, wait_for_subscribers, zenoh_config
+from teleassist_services import cli
+from teleassist_services.session_recorder import record
+from teleassist_services.zenoh_router.credentials import client_options, write_security
 
 N_EACH = 3  # messages per stream
 WAIT_S = 10.0

@@ -1,14 +1,15 @@
-"""services.stack and the launcher's flags: which robot runs which scenario, and the robot's flags reaching the arm
+"""teleassist_services.stack and the launcher's flags: which robot runs which scenario, and the robot's flags reaching
+the arm
 simulation and the console (parsed by their own command lines)."""
 
 from __future__ import annotations
 
 import pytest
 
-from services.arm_simulation.__main__ import parse_args as parse_arm
-from services.cli import main as cli
-from services.operator_console.__main__ import parse as parse_console
-from services.stack import StackSettings, UrdfSource, scenario_robots, service_commands
+from teleassist_services.arm_simulation.__main__ import parse_args as parse_arm
+from teleassist_services.cli import main as cli
+from teleassist_services.operator_console.__main__ import parse as parse_console
+from teleassist_services.stack import StackSettings, UrdfSource, scenario_robots, service_commands
 
 
 def test_a_robot_runs_the_scenarios_of_its_space_and_frames():

@@ -74,7 +74,7 @@ def test_the_surface_check_comes_from_the_space(name, values, match):
 
 
 def test_teleassist_robots_lists_every_robot_with_its_condition_at_home(robots, capsys):
-    from services.cli import main
+    from teleassist_services.cli import main
 
     assert main(["robots"]) == 0
     lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}

@@ -20,9 +20,6 @@ import pytest
 import zenoh
 from conftest import poll_until
 
-from services.cli import main as cli_main
-from services.zenoh_router import __main__ as router_main
-from services.zenoh_router.credentials import client_options, write_security
 from teleassist.keys import SERVICES, Keys
 from teleassist.messages import ActiveModel, ArmModeCommand, FrameCommand, Message, Reference
 from teleassist.security import (
@@ -41,6 +38,9 @@ from teleassist.security import (
     union,
 )
 from teleassist.transport import ZenohOptions, read_credentials, zenoh_config
+from teleassist_services.cli import main as cli_main
+from teleassist_services.zenoh_router import __main__ as router_main
+from teleassist_services.zenoh_router.credentials import client_options, write_security
 
 ROOT = Path(__file__).resolve().parents[2]
 WAIT_S = 5.0  # bound of every wait for the network; reached only when something is broken
@@ -405,7 +405,7 @@ def test_the_router_process_takes_the_configuration_file(tmp_path, free_port, ke
     assert codes == [0]
     bad = tmp_path / "bad.json5"
     bad.write_text('{ access_control: { enabled: "maybe" } }')
-    result = subprocess.run([sys.executable, "-m", "services.zenoh_router", "--config", str(bad)], cwd=ROOT,
+    result = subprocess.run([sys.executable, "-m", "teleassist_services.zenoh_router", "--config", str(bad)], cwd=ROOT,
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert "cannot load the Zenoh configuration file" in result.stderr

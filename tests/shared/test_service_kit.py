@@ -201,6 +201,6 @@ def test_an_http_server_that_cannot_listen_is_reported(free_port_factory):
 def test_a_service_that_only_encodes_never_loads_numba():
     # numba's import and the compiled message check cost about a second of start-up: the router and the kit take
     # them only when something decodes (a LatestSlot loads the check when it is made).
-    code = ("import sys, services.zenoh_router.__main__, teleassist.service_kit; "
+    code = ("import sys, teleassist_services.zenoh_router.__main__, teleassist.service_kit; "
             "assert not {'numba', 'pydantic_settings'} & set(sys.modules), sorted(sys.modules)")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -169,7 +169,8 @@ def test_a_client_listens_on_nothing(tmp_path):
 def test_a_client_session_opens_no_port(free_port, listening_ports):
     """A service process in client mode, connected to a router in another process, listens on no TCP port."""
     endpoint = f"tcp/127.0.0.1:{free_port}"
-    router = subprocess.Popen([sys.executable, "-m", "services.zenoh_router", "--listen", endpoint], cwd=ROOT,
+    router = subprocess.Popen([sys.executable, "-m", "teleassist_services.zenoh_router", "--listen", endpoint],
+                              cwd=ROOT,
                               env=_child_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     client = None
     try:

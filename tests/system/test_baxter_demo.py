@@ -21,7 +21,7 @@ pytestmark = pytest.mark.slow
 def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("baxter-demo")
     result = subprocess.run(
-        [sys.executable, "-m", "services.cli", "demo", "--scenario", "baxter-ndt", "--out", str(out),
+        [sys.executable, "-m", "teleassist_services.cli", "demo", "--scenario", "baxter-ndt", "--out", str(out),
          "--n-demos", "4", "--seed", "0"],
         capture_output=True, text=True, timeout=900,
     )

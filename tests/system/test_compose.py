@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from services.stack import MODULES, SITES, StackSettings, service_commands
+from teleassist_services.stack import MODULES, SITES, StackSettings, service_commands
 
 ROOT = Path(__file__).resolve().parents[2]
 #: Profile -> (its router's compose service, compose service name of each of the site's services, if not its own)
@@ -113,7 +113,7 @@ def test_the_documented_certs_command_makes_the_router_configuration_compose_mou
 
     import zenoh
 
-    from services.cli import main
+    from teleassist_services.cli import main
 
     assert main(["certs", "--out", str(tmp_path / "secrets"), "--mount-dir", "/config"]) == 0
     for folder, connect in (("router", None), ("operator-router", ["tls/zenoh:7447"])):

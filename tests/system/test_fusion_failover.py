@@ -19,11 +19,11 @@ import pytest
 import zenoh
 from conftest import poll_until
 
-from services.launcher import ProcessGroup, wait_ready
-from services.stack import MODULES, StackSettings, service_commands
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, OperatorCommand, Reference, StatusCode
 from teleassist.transport import LatestSlot, ZenohOptions, publisher_latest, subscribe_latest, zenoh_config
+from teleassist_services.launcher import ProcessGroup, wait_ready
+from teleassist_services.stack import MODULES, StackSettings, service_commands
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]

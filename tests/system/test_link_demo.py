@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.arm_simulation.service import Config as ArmConfig
-from services.assistance_fusion.service import Config as FusionConfig
-from services.demo.link_run import cut_metrics, tool_speed
 from teleassist.messages import StatusCode
+from teleassist_services.arm_simulation.service import Config as ArmConfig
+from teleassist_services.assistance_fusion.service import Config as FusionConfig
+from teleassist_services.demo.link_run import cut_metrics, tool_speed
 
 LATENCY_S = 2.0
 
@@ -28,7 +28,7 @@ LATENCY_S = 2.0
 def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("link-demo")
     result = subprocess.run(
-        [sys.executable, "-m", "services.cli", "demo", "--scenario", "baxter-ndt", "--out", str(out),
+        [sys.executable, "-m", "teleassist_services.cli", "demo", "--scenario", "baxter-ndt", "--out", str(out),
          "--n-demos", "4", "--seed", "0", "--link-latency", str(LATENCY_S)],
         capture_output=True, text=True, timeout=1200,
     )

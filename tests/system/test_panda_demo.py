@@ -27,7 +27,8 @@ NEAR_M, FAR_M = 0.05, 0.25  # heights above the surface of the report's near and
 def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("panda-demo")
     result = subprocess.run(
-        [sys.executable, "-m", "services.cli", "demo", "--scenario", "ndt", "--robot", "panda", "--out", str(out),
+        [sys.executable, "-m", "teleassist_services.cli", "demo", "--scenario", "ndt", "--robot", "panda", "--out",
+         str(out),
          "--n-demos", "4", "--seed", "0"],
         capture_output=True, text=True, timeout=900,
     )

@@ -27,7 +27,7 @@ pytestmark = pytest.mark.slow
 def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("planar-demo")
     result = subprocess.run(
-        [sys.executable, "-m", "services.cli", "demo", "--scenario", "planar-ndt", "--out", str(out),
+        [sys.executable, "-m", "teleassist_services.cli", "demo", "--scenario", "planar-ndt", "--out", str(out),
          "--n-demos", "4", "--seed", "3"],
         capture_output=True, text=True, timeout=600,
     )

@@ -23,7 +23,8 @@ pytestmark = pytest.mark.slow
 def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("plug-demo")
     result = subprocess.run(
-        [sys.executable, "-m", "services.cli", "demo", "--scenario", "plug", "--out", str(out), "--seed", "0"],
+        [sys.executable, "-m", "teleassist_services.cli", "demo", "--scenario", "plug", "--out", str(out), "--seed",
+         "0"],
         capture_output=True, text=True, timeout=1200,
     )
     assert result.returncode == 0, f"demo failed:\n{result.stdout[-3000:]}\n{result.stderr[-5000:]}"

@@ -22,11 +22,11 @@ import zenoh
 from conftest import poll_until
 from rosbags.typesys import Stores, get_typestore
 
-from services.launcher import ProcessGroup, wait_ready
-from services.stack import MODULES, StackSettings, service_commands
 from teleassist.keys import Keys
 from teleassist.messages import FusionStatus
 from teleassist.transport import LatestSlot, ZenohOptions, subscribe_latest, zenoh_config
+from teleassist_services.launcher import ProcessGroup, wait_ready
+from teleassist_services.stack import MODULES, StackSettings, service_commands
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]

@@ -26,13 +26,13 @@ import pytest
 import zenoh
 from conftest import poll_until
 
-from services.link_emulator import LinkEmulator
-from services.zenoh_router.credentials import client_options
 from teleassist.keys import Keys
 from teleassist.link import LinkProfile
 from teleassist.messages import ArmState, FusionStatus, OperatorCommand, Reference, StatusCode
 from teleassist.security import RECORDER
 from teleassist.transport import zenoh_config
+from teleassist_services.link_emulator import LinkEmulator
+from teleassist_services.zenoh_router.credentials import client_options
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[2]
@@ -45,7 +45,8 @@ CUT_AT_S, CUT_S = 30.0, 2.0  # link time (from the operator site's start), in s
 @contextmanager
 def up(site: str, *flags: str) -> Iterator[subprocess.Popen]:
     """``teleassist up --site SITE FLAGS`` until it says it is up; SIGTERM on exit."""
-    process = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--site", site, *flags], cwd=REPO,
+    process = subprocess.Popen([sys.executable, "-m", "teleassist_services.cli", "up", "--site", site, *flags],
+                               cwd=REPO,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
     try:

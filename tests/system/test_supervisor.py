@@ -3,7 +3,8 @@ every signal (the second one kills), children that die with the launcher, and po
 starts.
 
 The launcher parts run stub services (a module written to ``tmp_path``); the end-to-end tests run the real stack
-as a user does (``python -m services.cli up``, free ports everywhere) and watch it over Zenoh, logged in with the
+as a user does (``python -m teleassist_services.cli up``, free ports everywhere) and watch it over Zenoh, logged in
+with the
 passwords it made (the router admits no session without one).
 """
 
@@ -29,14 +30,14 @@ import pytest
 import zenoh
 from conftest import poll_until
 
-from services.arm_simulation.service import Config as ArmConfig
-from services.launcher import ProcessGroup, RestartPolicy, Supervisor, check_ports_free, describe_exit
-from services.zenoh_router.credentials import client_options
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, OperatorCommand, StatusCode
 from teleassist.robots import make_robot
 from teleassist.security import RECORDER
 from teleassist.transport import publisher_latest, zenoh_config
+from teleassist_services.arm_simulation.service import Config as ArmConfig
+from teleassist_services.launcher import ProcessGroup, RestartPolicy, Supervisor, check_ports_free, describe_exit
+from teleassist_services.zenoh_router.credentials import client_options
 
 REPO = Path(__file__).resolve().parents[2]
 KEYS = Keys("default")
@@ -290,7 +291,7 @@ def test_a_second_signal_while_stopping_kills_what_ignores_the_first(
 LAUNCHER = '''
 import json, sys, time
 from pathlib import Path
-from services.launcher import ProcessGroup
+from teleassist_services.launcher import ProcessGroup
 group = ProcessGroup(Path(sys.argv[1]), parent_death=sys.argv[2])
 pids = [group.start(f"stub-{i}", "stub_service", ["sleep"]).popen.pid for i in range(2)]
 print(json.dumps(pids), flush=True)
@@ -322,14 +323,14 @@ def test_the_children_stop_when_the_launcher_is_killed(tmp_path: Path, stub_env:
 
 # ---- teleassist up, end to end ---------------------------------------------------------------------------------
 class Up:
-    """``python -m services.cli up`` on free ports, its merged output collected by a thread."""
+    """``python -m teleassist_services.cli up`` on free ports, its merged output collected by a thread."""
 
     def __init__(self, tmp_path: Path, ports: Callable[[], int], *extra: str) -> None:
         self.router_port, self.api_port, self.web_port = ports(), ports(), ports()
         self.workdir = tmp_path / "up"
         self.lines: list[str] = []
         self.popen = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "up", "--router-port", str(self.router_port),
+            [sys.executable, "-m", "teleassist_services.cli", "up", "--router-port", str(self.router_port),
              "--api-port", str(self.api_port), "--web-port", str(self.web_port), "--workdir", str(self.workdir),
              "--models-dir", str(tmp_path / "models"), "--data-dir", str(tmp_path / "demonstrations"), *extra],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -441,7 +442,7 @@ def test_up_restarts_every_killed_service_within_seconds_and_the_arm_holds_meanw
     up.wait_up()
     # A second stack on the same ports is refused at once, and does not disturb this one.
     second = subprocess.run(
-        [sys.executable, "-m", "services.cli", "up", "--router-port", str(up.router_port), "--api-port",
+        [sys.executable, "-m", "teleassist_services.cli", "up", "--router-port", str(up.router_port), "--api-port",
          str(up.api_port), "--web-port", str(up.web_port), "--workdir", str(up.workdir.parent / "second")],
         cwd=REPO, capture_output=True, text=True, timeout=60,
     )

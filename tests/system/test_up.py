@@ -18,11 +18,11 @@ import httpx
 import pytest
 import zenoh
 
-from services.zenoh_router.credentials import client_options
 from teleassist.keys import Keys
 from teleassist.messages import ArmState, FusionStatus
 from teleassist.security import LAUNCHER, RECORDER, SUBJECTS
 from teleassist.transport import ZenohOptions, read_credentials, zenoh_config
+from teleassist_services.zenoh_router.credentials import client_options
 
 pytestmark = pytest.mark.slow
 
@@ -88,8 +88,8 @@ def _check_security(workdir: Path, router_port: int, api_port: int, listening_po
             time.sleep(0.05)
         del subscribers
     ports = {_module_of(pid): listening_ports(pid) for pid in _services_of(router_port)}
-    assert ports == {"services.zenoh_router": {router_port}, "services.arm_simulation": set(),
-                     "services.assistance_fusion": set(), "services.model_training": {api_port}}
+    assert ports == {"teleassist_services.zenoh_router": {router_port}, "teleassist_services.arm_simulation": set(),
+                     "teleassist_services.assistance_fusion": set(), "teleassist_services.model_training": {api_port}}
     passwords = [read_credentials(security / s / "credentials")[1] for s in SUBJECTS]
     logs = [p.read_text(errors="replace") for p in (workdir / "logs").rglob("*") if p.is_file()]
     assert logs and not any(pw in log for pw in passwords for log in logs)
@@ -103,7 +103,8 @@ def test_up_starts_the_plug_scenario_with_its_model_and_sigterm_stops_everything
     (models / "active.json").write_text('{"lab": {"model_id": "planar-ndt", "version": 1}}')  # another setup
     router_port, api_port = _free_port(), _free_port()
     up = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "up", "--scenario", "plug", "--no-console", "--namespace", "lab",
+        [sys.executable, "-m", "teleassist_services.cli", "up", "--scenario", "plug", "--no-console", "--namespace",
+         "lab",
          "--router-port", str(router_port), "--api-port", str(api_port), "--workdir", str(tmp_path / "up"),
          "--models-dir", str(models), "--data-dir", str(tmp_path / "demonstrations")],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,

@@ -1,6 +1,7 @@
-"""``services.launcher.wait_ready``: it says which service is still starting, and what that service last logged.
+"""``teleassist_services.launcher.wait_ready``: it says which service is still starting, and what that service last
+logged.
 
-A real Zenoh router (``python -m services.zenoh_router``) and two stub services: one that declares its
+A real Zenoh router (``python -m teleassist_services.zenoh_router``) and two stub services: one that declares its
 liveliness token at once, one that logs a line and then never does (a service still compiling its kernels).
 """
 
@@ -13,8 +14,8 @@ from pathlib import Path
 import pytest
 from conftest import poll_until
 
-from services.launcher import ProcessGroup, wait_ready
 from teleassist.keys import Keys
+from teleassist_services.launcher import ProcessGroup, wait_ready
 
 REPO = Path(__file__).resolve().parents[2]
 KEYS = Keys("wait-ready")
@@ -41,7 +42,8 @@ def test_the_wait_names_the_service_still_starting_with_its_last_log_line(
     endpoint = f"tcp/127.0.0.1:{free_port}"
     env = {"PYTHONPATH": os.pathsep.join([str(tmp_path), str(REPO / "shared"), str(REPO)])}
     with ProcessGroup(tmp_path / "logs", env=env) as group:
-        group.start("zenoh-router", "services.zenoh_router", ["--listen", endpoint, "--log-level", "WARNING"])
+        group.start("zenoh-router", "teleassist_services.zenoh_router", ["--listen", endpoint, "--log-level",
+                                                                         "WARNING"])
         group.start("arm-simulation", "stub_service", ["arm-simulation", endpoint, "up"])
         group.start("assistance-fusion", "stub_service", ["assistance-fusion", endpoint, "never"])
         wait_ready(group, endpoint, KEYS, ["arm-simulation"], None, timeout_s=60.0)  # the machine may be busy
@@ -64,7 +66,8 @@ def test_the_wait_reports_when_each_service_came_up(
     endpoint = f"tcp/127.0.0.1:{free_port}"
     env = {"PYTHONPATH": os.pathsep.join([str(tmp_path), str(REPO / "shared"), str(REPO)])}
     with ProcessGroup(tmp_path / "logs", env=env) as group:
-        group.start("zenoh-router", "services.zenoh_router", ["--listen", endpoint, "--log-level", "WARNING"])
+        group.start("zenoh-router", "teleassist_services.zenoh_router", ["--listen", endpoint, "--log-level",
+                                                                         "WARNING"])
         group.start("arm-simulation", "stub_service", ["arm-simulation", endpoint, "up"])
         with caplog.at_level(logging.INFO, logger="teleassist.launcher"):
             wait_ready(group, endpoint, KEYS, ["arm-simulation"], None, timeout_s=60.0)

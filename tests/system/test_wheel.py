@@ -36,7 +36,7 @@ def _free_port() -> int:
 
 def _packages() -> list[str]:
     """Every package of the checkout, as its dotted import name."""
-    roots = {"teleassist": REPO / "shared" / "teleassist", "services": REPO / "services"}
+    roots = {"teleassist": REPO / "shared" / "teleassist", "teleassist_services": REPO / "services"}
     return sorted(".".join((name, *init.parent.relative_to(root).parts))
                   for name, root in roots.items() for init in root.rglob("__init__.py"))
 
@@ -44,7 +44,8 @@ def _packages() -> list[str]:
 def _shipped() -> list[str]:
     """The shipped files, as wheel paths: the models (without a checkout's active.json) and the console's page."""
     models = [f"teleassist/{p.relative_to(REPO).as_posix()}" for p in (REPO / "models").glob("*/v*.json")]
-    static = [p.relative_to(REPO).as_posix() for p in (REPO / "services/operator_console/static").iterdir()]
+    static = [f"teleassist_services/{p.relative_to(REPO / 'services').as_posix()}"
+              for p in (REPO / "services/operator_console/static").iterdir()]
     return sorted(models + static)
 
 
@@ -117,6 +118,7 @@ def test_the_wheel_holds_every_package_and_the_shipped_files(venv: tuple[Path, l
     assert not missing, f"packages missing from the wheel: {missing} (add them to pyproject.toml)"
     assert not sorted(set(_shipped()) - set(names))
     assert not any(n.endswith("active.json") for n in names)
+    assert not [n for n in names if n.startswith("services/")], "no top-level services package"
 
 
 def test_teleassist_up_from_the_wheel_serves_the_shipped_model_and_stops_on_sigint(
