@@ -541,8 +541,11 @@ class ArmSimulation:
         if reference is not None:
             target = reference.pose
             if not self._ramping and reference is not self._applied_reference and self._jumps(target):
-                self._ramping = True  # the new reference jumped: approach it from the tracked pose
+                # The new reference jumped: approach it from where the tool is, which a soft hold may have let
+                # sag away from the tracked pose (from there the new, stiffer gains would snap it back).
+                self._ramping = True
                 self._ramp_target_set = False
+                self._tracked[:] = robot.tool_pose()
                 counters.increment("reference_jumps")
             if self._ramping:
                 if self._ramp_target_set:  # the reference's own motion passes through; the offset shrinks

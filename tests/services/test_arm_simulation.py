@@ -936,6 +936,32 @@ def test_a_reference_stream_that_jumps_is_approached_at_the_resume_speed_and_sma
     arm.stop()
 
 
+def test_a_jump_is_approached_from_where_the_tool_is_not_from_a_target_it_lags(start_arm):
+    # A soft reference 4 cm away: the start-up ramp brings the tracked pose there in 0.8 s, the tool stays far behind
+    # (K = 0.05 1/s^2). Then the reference jumps 2 cm further with stiff gains (a fusion leaving a soft hold): the
+    # tool is approached at the resume speed from where it is, not snapped to the lagged target.
+    resume_speed = 0.05  # m/s, the default
+    arm = start_arm(state_rate_hz=500.0)
+    start = arm.first_state.pose.copy()
+    stream = ReferenceStream(arm, start + np.array([0.04, 0.0, 0.0]), 0.05 * np.eye(3), 0.5 * np.eye(3))
+    try:
+        arm.states.wait_for(lambda s: s.status == StatusCode.NO_WARNING and "resuming" not in s.status_text,
+                            "tracking, off the start-up ramp", 10.0)
+        lag = planar_error(arm.states.latest(), stream.reference.pose)[0]
+        assert lag > 0.02, f"the soft reference should leave the tool behind, lag {lag:.4f} m"
+        first_index = len(arm.states)
+        target = start + np.array([0.06, 0.0, 0.0])
+        stream.reference.stiffness[:], stream.reference.damping[:] = K_TRACK, D_TRACK
+        stream.reference.pose[:] = target
+        arm.states.wait_for(lambda s: planar_error(s, target)[0] < 1e-3, "the probe at the new reference", 10.0)
+        reported = max(float(np.linalg.norm(s.velocity[:2])) for s in arm.states.since(first_index))
+        assert reported <= 1.2 * resume_speed, f"the arm reported {reported:.4f} m/s after the jump"
+        assert arm.health().counters["reference_jumps"] >= 1
+    finally:
+        stream.stop()
+    arm.stop()
+
+
 def test_the_resume_ramp_ends_on_a_reference_that_moves_faster_than_the_resume_speed(start_arm):
     # After a freeze the stream comes back 0.03 m away and moving at 0.1 m/s, twice the resume speed: the ramp
     # carries its pose along with the reference and closes only the offset, so it ends (a ramp that chased the
