@@ -34,7 +34,7 @@ from teleassist.messages import (
 from teleassist.robots import ROBOT_NAMES, Robot, StepReport, make_robot
 from teleassist.robots.impedance import GainBounds, approach_pose, carry_pose, gain_problem, n_linear
 from teleassist.robots.registry import robot_entry
-from teleassist.service_kit import ServiceRuntime, ServiceSettings, setting
+from teleassist.service_kit import ServiceRuntime, UrdfArmSettings, setting
 from teleassist.spaces import pose_distances, space_from_name
 from teleassist.transport import (
     Counters,
@@ -128,7 +128,7 @@ def _bound(default: float, text: str) -> Any:
     return setting(default, text, **_POSITIVE)
 
 
-class Config(ServiceSettings):
+class Config(UrdfArmSettings):
     """Settings of the arm simulation: ``python -m teleassist_services.arm_simulation --help`` lists them with their
     help.
 
@@ -153,14 +153,6 @@ class Config(ServiceSettings):
         "--seed); write --surface=-0.1,0,0 for a leading minus", metavar="POSE")
     random_surface: bool = setting(False, flag=False, env=False)
     seed: int = setting(0, "seed of --surface random")
-    urdf: str | None = setting(None, "--robot urdf: the arm's URDF file (meshes are not read)", metavar="PATH")
-    tool_frame: str | None = setting(None, "--robot urdf: the link or joint the impedance acts on", metavar="NAME")
-    base_frame: str | None = setting(None, "--robot urdf: a link fixed to the root that becomes the world",
-                                     default_text="the URDF's root", metavar="NAME")
-    locked_joints: tuple[str, ...] = setting((), "--robot urdf: joints locked at zero (fingers); repeatable or "
-                                             "comma-separated", metavar="NAME")
-    home: tuple[float, ...] | None = setting(None, "--robot urdf: home joint angles Q1,Q2,... in rad",
-                                             default_text="the middle of the limits", metavar="Q")
     initial_mode: Literal[ARM_MODES] = setting("track", "mode before the first ArmModeCommand")
     halt_condition: float = setting(1000.0, "tool-Jacobian condition number reported as HALT_FOR_SINGULARITY",
                                     **_POSITIVE)
@@ -178,15 +170,6 @@ class Config(ServiceSettings):
     @classmethod
     def _namespace(cls, value: str) -> str:
         Keys(value)  # raises ValueError naming the problem
-        return value
-
-    @field_validator("locked_joints", "home", mode="before")
-    @classmethod
-    def _split(cls, value: Any) -> Any:
-        if isinstance(value, str):
-            value = [value]
-        if isinstance(value, list | tuple) and all(isinstance(v, str) for v in value):
-            return tuple(p.strip() for v in value for p in v.split(",") if p.strip())
         return value
 
     @model_validator(mode="before")
@@ -212,12 +195,9 @@ class Config(ServiceSettings):
                     f"{name} must not exceed rate_hz = {self.rate_hz:g} (one message per tick at most), got {value:g}"
                 )
         entry = robot_entry(self.robot)
-        if entry.needs_urdf and (self.urdf is None or self.tool_frame is None):
-            raise ValueError(f"--robot {self.robot} needs --urdf PATH and --tool-frame NAME")
-        if not entry.needs_urdf and self.model_fields_set & {"urdf", "tool_frame", "base_frame", "locked_joints",
-                                                             "home"}:
-            raise ValueError(f"--urdf, --tool-frame, --base-frame, --locked-joints and --home are for --robot urdf, "
-                             f"not {self.robot}")
+        problem = self.urdf_problem(self.robot, entry.needs_urdf)
+        if problem is not None:
+            raise ValueError(problem)
         if self.surface is not None:
             if self.random_surface:
                 raise ValueError("give either surface or random_surface, not both")
@@ -264,10 +244,7 @@ def build_robot(config: Config) -> Robot:
         If the robot refuses the initial surface pose (e.g. out of the left arm's reach).
     """
     entry = robot_entry(config.robot)
-    kwargs: dict[str, Any] = {}
-    if entry.needs_urdf:
-        kwargs = {"path": config.urdf, "tool_frame": config.tool_frame, "base_frame": config.base_frame,
-                  "locked_joints": config.locked_joints, "home": config.home}
+    kwargs: dict[str, Any] = dict(config.urdf_arm or {}) if entry.needs_urdf else {}
     target = None if config.surface is None else np.array(config.surface)
     if entry.surface_kwarg is not None:  # the robot's default: reset() keeps it
         kwargs[entry.surface_kwarg] = entry.default_surface if target is None else target

@@ -24,7 +24,7 @@ from teleassist.keys import Keys
 from teleassist.messages import ArmState, FusionStatus, Health, OperatorCommand, Reference, TaskFrames
 from teleassist.recorder import DemonstrationRecorder
 from teleassist.robots import ROBOT_NAMES
-from teleassist.service_kit import ServiceRuntime, ServiceSettings, setting
+from teleassist.service_kit import ServiceRuntime, UrdfArmSettings, setting
 from teleassist.spaces import StateSpace, space_from_name
 from teleassist.training_client import TrainingApiError, TrainingClient
 from teleassist.transport import (
@@ -50,7 +50,7 @@ def _flag(default: Any, help: str = "", **kwargs: Any) -> Any:
     return setting(default, help, env=False, **kwargs)
 
 
-class Config(ServiceSettings):
+class Config(UrdfArmSettings):
     """Settings of the operator console: ``python -m teleassist_services.operator_console --help`` lists them."""
 
     zenoh: ZenohOptions = Field(default_factory=ZenohOptions)
@@ -85,15 +85,6 @@ class Config(ServiceSettings):
     web_host: str = setting("127.0.0.1", "address the page is served on")
     web_port: int = setting(8080, "port of the page", ge=0, le=65535)
     robot: Literal[("auto", *ROBOT_NAMES)] = setting("auto", "3D view: auto picks it from the arm's state")
-    # --robot urdf: the arm's file and frames, arm-simulation's flags of the same names (the view draws its meshes)
-    urdf: str | None = setting(None, "--robot urdf: the arm's URDF file (the 3D view draws its meshes)",
-                               metavar="PATH")
-    tool_frame: str | None = setting(None, "--robot urdf: the tool's link or joint", metavar="NAME")
-    base_frame: str | None = setting(None, "--robot urdf: a link fixed to the root that becomes the world",
-                                     default_text="the URDF's root", metavar="NAME")
-    locked_joints: tuple[str, ...] = setting((), "--robot urdf: joints locked at zero; repeatable or comma-separated",
-                                             metavar="NAME")
-    home: tuple[float, ...] | None = setting(None, "--robot urdf: home joint angles Q1,Q2,... in rad", metavar="Q")
     linear_speed: float = _flag(0.1, "jog speed at full deflection, in m/s", **_MAGNITUDE)
     angular_speed: float = _flag(0.5, "jog speed at full deflection, in rad/s", **_MAGNITUDE)
     max_lead: float | None = _flag(0.25, "largest distance of the command's position from the arm's, in m (0: no "
@@ -101,15 +92,6 @@ class Config(ServiceSettings):
     state_timeout_s: float = _flag(0.5, "an older arm state is stale: the dead-man is ignored, in s", **_POSITIVE)
     input_timeout_s: float = _flag(0.5, "a page's input older than this counts as a released dead-man, in s",
                                    **_POSITIVE)
-
-    @field_validator("locked_joints", "home", mode="before")
-    @classmethod
-    def _split(cls, value: Any) -> Any:
-        if isinstance(value, str):
-            value = [value]
-        if isinstance(value, list | tuple) and all(isinstance(v, str) for v in value):
-            return tuple(p.strip() for v in value for p in v.split(",") if p.strip())
-        return value
 
     @field_validator("max_lead")
     @classmethod
@@ -123,21 +105,10 @@ class Config(ServiceSettings):
             raise ValueError("--web and --script exclude each other: the page's operator is a person")
         if self.web and self.record:
             raise ValueError("--record is for scripted runs; on the page, record with its Record button")
-        if self.robot == "urdf" and (self.urdf is None or self.tool_frame is None):
-            raise ValueError("--robot urdf needs --urdf PATH and --tool-frame NAME (the arm's file, drawn in the view)")
-        if self.robot != "urdf" and self.model_fields_set & {"urdf", "tool_frame", "base_frame", "locked_joints",
-                                                             "home"}:
-            raise ValueError(f"--urdf, --tool-frame, --base-frame, --locked-joints and --home are for --robot urdf, "
-                             f"not {self.robot}")
+        problem = self.urdf_problem(self.robot, self.robot == "urdf")
+        if problem is not None:
+            raise ValueError(problem)
         return self
-
-    @property
-    def urdf_arm(self) -> dict[str, Any] | None:
-        """``--robot urdf``'s arm as ``make_robot("urdf", **urdf_arm)`` takes it (None for other robots)."""
-        if self.urdf is None or self.tool_frame is None:
-            return None
-        return {"path": self.urdf, "tool_frame": self.tool_frame, "base_frame": self.base_frame,
-                "locked_joints": self.locked_joints, "home": self.home}
 
 
 def operator_covariance(space: StateSpace, config: Config) -> np.ndarray:

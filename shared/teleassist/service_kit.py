@@ -93,6 +93,44 @@ class ServiceSettings(_Settings):
         return value.upper() if isinstance(value, str) else value
 
 
+class UrdfArmSettings(ServiceSettings):
+    """The flags of an arm given by its URDF (``--robot urdf``), declared once for the services that take one."""
+
+    urdf: str | None = setting(None, "--robot urdf: the arm's URDF file", metavar="PATH")
+    tool_frame: str | None = setting(None, "--robot urdf: the link or joint the impedance acts on", metavar="NAME")
+    base_frame: str | None = setting(None, "--robot urdf: a link fixed to the root that becomes the world",
+                                     default_text="the URDF's root", metavar="NAME")
+    locked_joints: tuple[str, ...] = setting((), "--robot urdf: joints locked at zero (fingers); repeatable or "
+                                             "comma-separated", metavar="NAME")
+    home: tuple[float, ...] | None = setting(None, "--robot urdf: home joint angles Q1,Q2,... in rad",
+                                             default_text="the middle of the limits", metavar="Q")
+
+    @field_validator("locked_joints", "home", mode="before")
+    @classmethod
+    def _split(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            value = [value]
+        if isinstance(value, list | tuple) and all(isinstance(v, str) for v in value):
+            return tuple(p.strip() for v in value for p in v.split(",") if p.strip())
+        return value
+
+    def urdf_problem(self, robot: str, needs_urdf: bool) -> str | None:
+        """Why the URDF flags do not fit ``robot`` (which needs them or takes none), or None."""
+        if needs_urdf and (self.urdf is None or self.tool_frame is None):
+            return f"--robot {robot} needs --urdf PATH and --tool-frame NAME"
+        if not needs_urdf and self.model_fields_set & {"urdf", "tool_frame", "base_frame", "locked_joints", "home"}:
+            return f"--urdf, --tool-frame, --base-frame, --locked-joints and --home are for --robot urdf, not {robot}"
+        return None
+
+    @property
+    def urdf_arm(self) -> dict[str, Any] | None:
+        """The arm as ``make_robot("urdf", **urdf_arm)`` takes it (None without ``--urdf`` and ``--tool-frame``)."""
+        if self.urdf is None or self.tool_frame is None:
+            return None
+        return {"path": self.urdf, "tool_frame": self.tool_frame, "base_frame": self.base_frame,
+                "locked_joints": self.locked_joints, "home": self.home}
+
+
 class ZenohSettings(_Settings):
     """The Zenoh flags shared by every service; :attr:`options` is their :class:`~teleassist.transport.ZenohOptions`.
 
