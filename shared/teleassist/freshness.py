@@ -12,8 +12,10 @@ import enum
 import math
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
+from teleassist import _rotation_kernels as _rot
 from teleassist.spaces import StateSpace
 
 __all__ = [
@@ -162,6 +164,7 @@ class CommandInterpolator:
         self._target: Array | None = None  # the command of the segment
         self._stamp_ns: int | None = None
         self._s = 1.0
+        self._layout = np.zeros((0, 4), dtype=np.int64)  # the space's parts, for _exp_into
 
     def reset(self) -> None:
         """Forget the stream: the next command is taken as it is."""
@@ -175,6 +178,8 @@ class CommandInterpolator:
         interval = 1e-9 * (stamp_ns - previous_ns) if previous_ns is not None else math.inf
         if (self.pose_ is None or self.space_ is None or self.space_.name != space.name
                 or not 0.0 < interval <= self.max_interval_s):
+            if self.space_ is None or self.space_.name != space.name:
+                self._layout = _layout(space)
             self.space_ = space
             self.pose_ = np.array(pose, dtype=float)
             self._start, self._tangent = self.pose_.copy(), np.zeros(space.n_tangent)
@@ -202,8 +207,44 @@ class CommandInterpolator:
         self._s = s
         if s == 1.0 and self._target is not None:
             self.pose_ = self._target.copy()  # exactly the command at its knot
-        elif s > 0.0:
-            self.pose_ = self.space_.exp(self._start, s * self._tangent)
+        elif s > 0.0:  # a new array (a consumer may keep the last), filled by a compiled exp: no numpy per tick
+            pose = np.empty(self._start.shape[0])
+            _exp_into(self._layout, self._start, self._tangent, s, pose)
+            self.pose_ = pose
         else:
             self.pose_ = self._start.copy()
         return True
+
+
+_KINDS = {"R": 0, "S1": 1, "S3": 2}
+
+
+def _layout(space: StateSpace) -> NDArray[np.int64]:
+    """Each part of ``space`` as ``(kind, ambient start, tangent start, n_tangent)`` for :func:`_exp_into`."""
+    rows, a, t = [], 0, 0
+    for part in space.parts:
+        rows.append((_KINDS[part.kind], a, t, part.n_tangent))
+        a, t = a + part.n_ambient, t + part.n_tangent
+    return np.array(rows, dtype=np.int64).reshape(-1, 4)
+
+
+@njit(cache=True)
+def _exp_into(layout, base, tangent, s, out) -> None:
+    """``out = space.exp(base, s * tangent)`` (:meth:`teleassist.spaces.StateSpace.exp`, canonical quaternions)."""
+    v = np.empty(3)
+    q = np.empty(4)
+    for row in range(layout.shape[0]):
+        kind, a, t, n = layout[row, 0], layout[row, 1], layout[row, 2], layout[row, 3]
+        if kind == 0:
+            for k in range(n):
+                out[a + k] = base[a + k] + s * tangent[t + k]
+        elif kind == 1:
+            out[a] = _rot.wrap(base[a] + s * tangent[t])
+        else:
+            for k in range(3):
+                v[k] = s * tangent[t + k]
+            _rot.exp_into(v, q)
+            _rot.multiply(base[a:a + 4], q, out[a:a + 4])
+            if out[a] < 0.0:
+                for k in range(4):
+                    out[a + k] = -out[a + k]

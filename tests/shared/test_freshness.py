@@ -177,3 +177,18 @@ def test_reset_and_disabled() -> None:
     np.testing.assert_array_equal(interp.pose_, np.ones(3))
     with pytest.raises(ValueError, match="extrapolation_s must be a non-negative number of seconds, got -1"):
         CommandInterpolator(0.1, -1.0)
+
+
+@pytest.mark.parametrize("name", ["planar", "pose", "euclidean-3", "pose[orientation,position]"])
+def test_the_compiled_step_is_the_space_exp(name: str, rng: np.random.Generator) -> None:
+    from teleassist.freshness import _exp_into, _layout
+    from teleassist.spaces import space_from_name
+
+    space = POSE.subspace(("orientation", "position")) if name.startswith("pose[") else space_from_name(name)
+    for _ in range(50):
+        base = space.canonicalize(space.exp(space.canonicalize(np.zeros(space.n_ambient) + 1.0),
+                                            rng.normal(size=space.n_tangent)))
+        tangent, s = rng.normal(size=space.n_tangent) * 2.0, rng.uniform(-0.5, 1.5)
+        out = np.empty(space.n_ambient)
+        _exp_into(_layout(space), base, tangent, s, out)
+        np.testing.assert_allclose(out, space.exp(base, s * tangent), rtol=1e-13, atol=1e-13)
