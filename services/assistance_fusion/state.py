@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
+from teleassist.freshness import CommandInterpolator
 from teleassist.messages import ActiveModel, Message
 from teleassist.model_file import ModelFormatError, TaskModel, task_model_from_json
 from teleassist.spaces import StateSpace, pose_distances
@@ -152,7 +153,7 @@ class _WarmUpTask:
 
 def warm_kernels(space: StateSpace, config: AssistConfig) -> None:
     """Run one assistance tick on a one-component model of ``space`` (two parts or more), and on a fixture model
-    too in the pose space.
+    too in the pose space, and one interpolated command.
 
     The compiled kernels are compiled (or loaded from numba's disk cache) on their first call in a process, holding
     the interpreter lock meanwhile (seconds when the cache is cold); doing it at start-up keeps that out of the
@@ -163,6 +164,10 @@ def warm_kernels(space: StateSpace, config: AssistConfig) -> None:
         model = AssistModel.build(_WarmUpTask(space, fixture), config)
         assist_tick(model, AssistData.for_model(model), x[None, :], x, x,
                     np.eye(space.n_tangent) * WARM_UP_VARIANCE)
+    interpolator = CommandInterpolator(1.0)  # and the commands' interpolation (one kernel for every space)
+    interpolator.command(space, x, 0, 0.0)
+    interpolator.command(space, x, 10**8, 0.0)
+    interpolator.step(0.05)
 
 
 @dataclass(frozen=True)
