@@ -42,8 +42,10 @@ logger = logging.getLogger("teleassist.demo")
 
 SCENARIOS = ("planar-ndt", "baxter-ndt")  # the paper's operator (the plug task has its own runs)
 CUT_S = 2.0  # the cut in the third run, in s
+COMMAND_AGE_MARGIN_S = 0.5  # commands this much older than the link's delay still count as fresh, in s
 CUT_AFTER_S = 3.0  # it begins this long after the operator's first command reached the robot, in s
 AFTER_RESUME_S = 6.0  # the cut run goes on this long after the commands reach the robot again, in s
+RESUME_WINDOW_S = 1.0  # the resume's speed is the tool's largest in this long after the commands return, in s
 SPEED_WINDOW_S = 0.1  # tool speeds are differences over this window (states are timed on arrival), in s
 STATUS_PERIOD_S = 0.2  # the relay process rewrites its status file this often, in s
 PROBE_RATE_HZ = 20.0  # arm states a second the operator site's probe takes
@@ -182,7 +184,11 @@ class LinkDemo(Demo):
     def run(self) -> int:
         if self.work.exists():
             shutil.rmtree(self.work)
-        env = {"TELEASSIST_API_TOKEN": self.token, "TELEASSIST_API_URL": self.api}
+        # The paper's operator is late but steady: the fusion executes commands as old as the slowest link's
+        # delay (plus its jitter and COMMAND_AGE_MARGIN_S), and holds on older ones (docs/freshness.md).
+        max_age_s = max(p.delay_s + p.jitter_s for p in self.profiles) + COMMAND_AGE_MARGIN_S
+        env = {"TELEASSIST_API_TOKEN": self.token, "TELEASSIST_API_URL": self.api,
+               "TELEASSIST_MAX_COMMAND_AGE_S": f"{max_age_s:g}"}
         self.security = Path(self.settings.security_dir)
         ensure_credentials(self.security, self.keys, [self.settings.router_endpoint],
                            operator_site=SITES["operator"], peer_router=None)
@@ -280,7 +286,7 @@ class LinkDemo(Demo):
         logger.info("   latency %g s: near angle error %s deg (unassisted %s deg), far deviation %s deg; cut: "
                     "hold after %.3f s, drift %.1f mm, largest speed after %.3f m/s", profile.delay_s,
                     _fmt(near["assisted"]), _fmt(near["unassisted"]), _fmt(far["assisted"]), cut["hold_after_s"],
-                    cut["drift_m"] * 1e3, cut["max_speed_after_m_s"])
+                    cut["drift_m"] * 1e3, cut["max_speed_resume_m_s"])
         return doc
 
     def _operator_argv(self, profile: LinkProfile, *extra: str) -> list[str]:
@@ -391,7 +397,9 @@ def cut_metrics(t_state: np.ndarray, p: np.ndarray, t_reference: np.ndarray, sta
     ``hold_after_s``: from the cut's start to the first reference that holds (``STALE_COMMAND``);
     ``resumed_after_s``: from the cut's end to the first operator command at the robot; ``drift_m``: the largest
     distance of the tool from where it was at the cut's start, until then; ``max_speed_{before,after}_m_s``: the
-    tool's largest speed before the cut and after the commands resumed.
+    tool's largest speed before the cut and after the commands resumed; ``max_speed_resume_m_s``: its largest in the
+    :data:`RESUME_WINDOW_S` after they resumed (the resume itself: later speeds are the task's own, the assisted
+    probe turning to the surface, as in the run without a cut).
     """
     holds = t_reference[(t_reference >= at_s) & (status == int(StatusCode.STALE_COMMAND))]
     resumed = t_command[t_command > end_s]
@@ -402,6 +410,7 @@ def cut_metrics(t_state: np.ndarray, p: np.ndarray, t_reference: np.ndarray, sta
     during = (t_state >= at_s) & (t_state <= resume_s)
     t_mid, speed = tool_speed(t_state, p)
     before, after = speed[t_mid < at_s], speed[t_mid > resume_s]
+    resuming = speed[(t_mid > resume_s) & (t_mid < resume_s + RESUME_WINDOW_S)]
     return {
         "at_s": at_s, "end_s": end_s,
         "hold_after_s": float(holds[0] - at_s),
@@ -409,6 +418,7 @@ def cut_metrics(t_state: np.ndarray, p: np.ndarray, t_reference: np.ndarray, sta
         "drift_m": float(np.linalg.norm(p[during] - p_cut, axis=1).max()) if during.any() else 0.0,
         "max_speed_before_m_s": float(before.max()) if len(before) else 0.0,
         "max_speed_after_m_s": float(after.max()) if len(after) else 0.0,
+        "max_speed_resume_m_s": float(resuming.max()) if len(resuming) else 0.0,
     }
 
 
@@ -432,7 +442,8 @@ def _fig_cut(t: np.ndarray, p: np.ndarray, at_s: float, end_s: float, metrics: d
         ax.axvline(resume, color="tab:green", lw=0.8, label="commands at the robot again")
     ax0.legend(loc="upper right", fontsize=8)
     ax0.set_title(f"cut: hold after {metrics['hold_after_s'] * 1e3:.0f} ms, drift {metrics['drift_m'] * 1e3:.1f} mm, "
-                  f"largest speed after {metrics['max_speed_after_m_s']:.3f} m/s", fontsize=9)
+                  f"largest speed in the {RESUME_WINDOW_S:g} s after {metrics['max_speed_resume_m_s']:.3f} m/s",
+                  fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -442,13 +453,13 @@ def link_table(results: list[dict]) -> str:
     """The Markdown table of docs/sites.md: one row per link latency."""
     rows = ["| one-way latency | near: angle error RMS, assisted / unassisted | far: deviation from the operator "
             "RMS, assisted / unassisted | cut of 2 s: hold after | drift | resumed after the cut | largest speed "
-            "after (before) |", "|---|---|---|---|---|---|---|"]
+            "in the 1 s after (before the cut) |", "|---|---|---|---|---|---|---|"]
     for r in results:
         near, far, cut = r["near_angle_error_rms_deg"], r["far_deviation_from_operator_rms_deg"], r["cut"]
         rows.append(f"| {r['profile']['delay_s']:g} s | {_fmt(near['assisted'])} / {_fmt(near['unassisted'])} deg | "
                     f"{_fmt(far['assisted'])} / {_fmt(far['unassisted'])} deg | {cut['hold_after_s'] * 1e3:.0f} ms | "
                     f"{cut['drift_m'] * 1e3:.1f} mm | {cut['resumed_after_s']:.2f} s | "
-                    f"{cut['max_speed_after_m_s']:.3f} ({cut['max_speed_before_m_s']:.3f}) m/s |")
+                    f"{cut['max_speed_resume_m_s']:.3f} ({cut['max_speed_before_m_s']:.3f}) m/s |")
     return "\n".join(rows)
 
 

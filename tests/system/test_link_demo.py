@@ -71,14 +71,12 @@ def test_a_cut_holds_the_arm_within_the_watchdog(report: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="leaving a hold is not ramped yet: the arm goes to the operator's first command after the "
-                   "cut at up to 0.8 m/s (docs/sites.md)", strict=False)
 def test_after_a_cut_the_arm_resumes_at_bounded_speed(report: Path) -> None:
     cut = json.loads((report / "link.json").read_text())["cut"]
     # Back from the hold the arm approaches the operator's command on its ramp, then follows the operator's
     # own pace: nothing faster than both, with the finite differences' noise.
     resume_m_s = ArmConfig.model_fields["resume_speed_m_s"].default
-    assert cut["max_speed_after_m_s"] < 1.5 * max(resume_m_s, cut["max_speed_before_m_s"])
+    assert cut["max_speed_resume_m_s"] < 1.5 * max(resume_m_s, cut["max_speed_before_m_s"])
 
 
 def test_cut_metrics_of_an_arm_that_moves_holds_and_resumes():
@@ -102,3 +100,4 @@ def test_cut_metrics_of_an_arm_that_moves_holds_and_resumes():
     assert got["drift_m"] == pytest.approx(0.05 * 0.1, abs=1e-4)  # what it moved before the hold
     assert got["max_speed_before_m_s"] == pytest.approx(0.05, rel=1e-6)
     assert got["max_speed_after_m_s"] == pytest.approx(0.1, rel=1e-6)
+    assert got["max_speed_resume_m_s"] == pytest.approx(0.1, rel=1e-6)
