@@ -416,7 +416,10 @@ class ArmSimulation:
 
     def _jumps(self, target: np.ndarray) -> bool:
         """Whether ``target`` lies further from the tracked pose than the resume speeds cover in REFERENCE_JUMP_S."""
-        linear, angular = pose_distances(self.robot.space, self._tracked, target)
+        return self._jumps_from(self._tracked, target)
+
+    def _jumps_from(self, pose: np.ndarray, target: np.ndarray) -> bool:
+        linear, angular = pose_distances(self.robot.space, pose, target)
         return linear > self._jump_linear or angular > self._jump_angular
 
     # -- validation hooks, run by the slots on Zenoh's threads (raise ValueError to reject and count) ---------
@@ -525,7 +528,8 @@ class ArmSimulation:
                 self._tracked[:] = robot.tool_pose()
                 counters.increment("reference_jumps")
             if self._ramping:
-                if self._ramp_target_set:  # the reference's own motion passes through; the offset shrinks
+                if self._ramp_target_set and not self._jumps_from(self._ramp_target, target):
+                    # the reference's own motion passes through; the offset shrinks (a jump is approached instead)
                     carry_pose(robot.space, self._tracked, self._ramp_target, target, out=self._tracked)
                 self._ramping = not approach_pose(
                     robot.space, self._tracked, target, self._ramp_linear, self._ramp_angular, out=self._tracked

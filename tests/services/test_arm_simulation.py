@@ -992,6 +992,30 @@ def test_the_resume_ramp_ends_on_a_reference_that_moves_faster_than_the_resume_s
     arm.stop()
 
 
+def test_a_jump_of_the_reference_during_the_resume_ramp_is_approached_not_carried(start_arm):
+    # After a freeze the stream comes back 3 cm away (the ramp begins), then jumps 5 cm further mid-ramp, as a fusion
+    # that holds again and resumes would: the ramp carries the reference's own motion, not a jump.
+    resume_speed = 0.05  # m/s, the default
+    arm = start_arm(state_rate_hz=500.0)
+    start = arm.first_state.pose.copy()
+    stream = ReferenceStream(arm, start, K_TRACK, D_TRACK)
+    arm.states.wait_for(lambda s: s.status == StatusCode.NO_WARNING, "tracking")
+    stream.stop()
+    arm.states.wait_for(lambda s: s.status == StatusCode.STALE_REFERENCE, "holding after the freeze")
+    stream = ReferenceStream(arm, start + np.array([0.03, 0.0, 0.0]), K_TRACK, D_TRACK)
+    try:
+        arm.states.wait_for(lambda s: "resuming" in s.status_text, "the resume ramp")
+        first_index = len(arm.states)
+        target = start + np.array([0.08, 0.0, 0.0])
+        stream.reference.pose[:] = target
+        arm.states.wait_for(lambda s: planar_error(s, target)[0] < 1e-3, "the probe at the new reference", 10.0)
+        reported = max(float(np.linalg.norm(s.velocity[:2])) for s in arm.states.since(first_index))
+        assert reported <= 1.2 * resume_speed, f"the arm reported {reported:.4f} m/s after the jump"
+    finally:
+        stream.stop()
+    arm.stop()
+
+
 def test_resume_after_a_freeze_of_the_reference_stream_is_speed_bounded(start_arm):
     # The stream freezes (the arm holds), then comes back 0.1 m further, as when the operator moved meanwhile.
     # Without the ramp the stiff gains would race there (K e = 100 * 0.1 m/s^2: about 0.5 m/s within 0.1 s).
