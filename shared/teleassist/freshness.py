@@ -188,8 +188,9 @@ class CommandInterpolator:
             self._t0 = received_t
             return
         self._start = self.pose_.copy()
-        self._tangent = space.log(self._start, pose)
         self._target = np.array(pose, dtype=float)
+        self._tangent = np.empty(space.n_tangent)
+        _log_into(self._layout, self._start, self._target, self._tangent)
         self._t0 = received_t
         self._interval = interval
         self._s_max = 1.0 + self.extrapolation_s / interval
@@ -226,6 +227,20 @@ def _layout(space: StateSpace) -> NDArray[np.int64]:
         rows.append((_KINDS[part.kind], a, t, part.n_tangent))
         a, t = a + part.n_ambient, t + part.n_tangent
     return np.array(rows, dtype=np.int64).reshape(-1, 4)
+
+
+@njit(cache=True)
+def _log_into(layout, base, x, out) -> None:
+    """``out = space.log(base, x)`` (:meth:`teleassist.spaces.StateSpace.log`)."""
+    for row in range(layout.shape[0]):
+        kind, a, t, n = layout[row, 0], layout[row, 1], layout[row, 2], layout[row, 3]
+        if kind == 0:
+            for k in range(n):
+                out[t + k] = x[a + k] - base[a + k]
+        elif kind == 1:
+            out[t] = _rot.wrap(x[a] - base[a])
+        else:
+            _rot.log_into(base[a:a + 4], x[a:a + 4], out[t:t + 3])
 
 
 @njit(cache=True)

@@ -192,3 +192,21 @@ def test_the_compiled_step_is_the_space_exp(name: str, rng: np.random.Generator)
         out = np.empty(space.n_ambient)
         _exp_into(_layout(space), base, tangent, s, out)
         np.testing.assert_allclose(out, space.exp(base, s * tangent), rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("name", ["planar", "pose", "euclidean-3", "pose[orientation,position]"])
+def test_the_compiled_segment_is_the_space_log(name: str, rng: np.random.Generator) -> None:
+    from teleassist.freshness import _layout, _log_into
+    from teleassist.spaces import space_from_name
+
+    space = POSE.subspace(("orientation", "position")) if name.startswith("pose[") else space_from_name(name)
+    for scale in (1e-9, 1e-3, 1.0, 3.0):  # tiny rotations take the small-angle branch
+        for _ in range(30):
+            base = space.canonicalize(space.exp(space.canonicalize(np.zeros(space.n_ambient) + 1.0),
+                                                rng.normal(size=space.n_tangent)))
+            x = space.exp(base, rng.normal(size=space.n_tangent) * scale)
+            if "orientation" in space.part_names and rng.uniform() < 0.5:
+                x[space.ambient_slice("orientation")] *= -1.0  # the other sign of the same rotation
+            out = np.empty(space.n_tangent)
+            _log_into(_layout(space), base, x, out)
+            np.testing.assert_allclose(out, space.log(base, x), rtol=1e-12, atol=1e-15)
