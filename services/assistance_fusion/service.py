@@ -61,7 +61,6 @@ from teleassist_services.assistance_fusion.state import (
     PassthroughPair,
     RateBound,
     RejectLog,
-    Wakeup,
     WakingSlot,
     load_model,
     passthrough_pair,
@@ -102,7 +101,7 @@ LOOP_COUNTERS = (
     "ticks",
     "input_ticks",  # ticks started by an arriving operator command
     "deadline_ticks",  # ticks at the period: no command started one within it (or the loop was late)
-    "rate_limited_wakes",  # input-driven ticks delayed by the rate bound (the inputs meanwhile are coalesced)
+    "rate_limited_wakes",  # commands the rate bound left to the next deadline tick (coalesced meanwhile)
     "commands_used",  # distinct operator commands taken by a tick
     "commands_fused",  # distinct operator commands named by a published reference
     "references",
@@ -244,9 +243,9 @@ def _model_name(loaded: LoadedModel) -> str:
     return f"task model {loaded.model_id} v{loaded.version}"
 
 
-def _all_finite(array: np.ndarray) -> bool:
-    """Whether every value is finite (a count of the finite values: quicker than ``isfinite().all()``)."""
-    return np.count_nonzero(np.isfinite(array)) == array.size
+def _all_finite(*arrays: np.ndarray) -> bool:
+    """Whether every value of ``arrays`` is finite (counts of the finite values: quicker than ``isfinite().all()``)."""
+    return all(np.count_nonzero(np.isfinite(array)) == array.size for array in arrays)
 
 
 @dataclass
@@ -525,9 +524,8 @@ class FusionLoop:
         ``put(payload: bytes)`` of the reference and status publishers.
     clock : callable, default=time.monotonic
         The receiver's clock of the slots' receive times, in s.
-    wakeup : Wakeup, optional
-        Raised by the input that starts a tick at once, the operator command (:class:`~.state.WakingSlot`); None
-        ticks only every ``1 / config.rate_hz`` s.
+    Commands start a tick of their own through :meth:`tick_on_input` (the :class:`~.state.WakingSlot` of
+    ``commands`` calls it); without it the loop ticks only every ``1 / config.rate_hz`` s.
     wall_clock : callable, default=time.time_ns
         This site's wall clock, in ns since the Unix epoch: the commands' ``stamp_ns`` are compared with it.
     """
@@ -544,7 +542,6 @@ class FusionLoop:
         put_reference: Callable[[bytes], Any],
         put_status: Callable[[bytes], Any],
         clock: Callable[[], float] = time.monotonic,
-        wakeup: Wakeup | None = None,
         wall_clock: Callable[[], int] = time.time_ns,
     ) -> None:
         self.config = config
@@ -557,7 +554,12 @@ class FusionLoop:
         self.put_reference = put_reference
         self.put_status = put_status
         self.clock = clock
-        self.wakeup = wakeup
+        self._lock = threading.Lock()  # one tick at a time: the loop's deadline ticks, the commands' own ticks
+        self._running = False  # commands start ticks only while run() paces the loop
+        self._period = 1.0 / config.rate_hz
+        self._bound = RateBound(config.max_rate_factor * config.rate_hz, WAKE_BURST, now=clock())
+        self._next_t = clock()  # the next deadline tick
+        self._next_status = self._next_t
         self.wall_clock = wall_clock
         self._interpolator = CommandInterpolator(config.command_interval_max_s, config.command_extrapolation_s)
         self._latency = LatencyEstimate(LATENCY_TIME_CONSTANT_S)
@@ -751,7 +753,7 @@ class FusionLoop:
             self.counters.increment("unchanged_ticks")
         else:
             assist_tick(loaded.model, data, loaded.frame_poses, state.pose, pose, command.covariance)
-            if not (_all_finite(data.reference) and _all_finite(data.stiffness) and _all_finite(data.damping)):
+            if not _all_finite(data.reference, data.stiffness, data.damping):
                 raise FloatingPointError(f"task model {loaded.model_id!r} gave a non-finite reference or gains")
         self.counters.increment("assist_ticks")
         model_id, version, text = self._model_ident
@@ -777,6 +779,9 @@ class FusionLoop:
 
     @staticmethod
     def _reorder_frames(frames: TaskFrames, loaded: LoadedModel) -> str | None:
+        if frames.space == loaded.space_name and tuple(frames.names) == loaded.task.frame_names:
+            loaded.frame_poses[...] = frames.poses  # the model's order already (the usual case): no look-up
+            return None
         name = _model_name(loaded)
         if frames.space != loaded.space_name:
             return f"TaskFrames are in state space {frames.space!r}, {name} in {loaded.space_name!r}"
@@ -951,75 +956,75 @@ class FusionLoop:
 
     # ---- pacing ---------------------------------------------------------------------------------------------
     def run(self, stop: threading.Event, deadline: float | None = None) -> None:
-        """Tick when an input arrives or a period passes, until ``stop`` is set or ``deadline`` (monotonic, s).
+        """Tick every period, and when a command arrives, until ``stop`` is set or ``deadline`` (monotonic, s).
 
-        Without a :attr:`wakeup`, or while nothing arrives, the ticks are paced by deadlines
-        (``next_t += period``). A raised :attr:`wakeup` starts a tick at once if the rate bound
-        (:class:`~.state.RateBound`) has a token, else as soon as it has one; the next deadline is then
-        :data:`INPUT_DEADLINE_PERIODS` periods after that tick. A loop more than :data:`MAX_LAG_PERIODS` periods
-        late skips ahead and counts an overrun.
+        The deadline ticks run on this thread, paced by ``next_t += period``; a command starts a tick at once on
+        its own thread (:meth:`tick_on_input`), which moves the next deadline :data:`INPUT_DEADLINE_PERIODS`
+        periods after it. A loop more than :data:`MAX_LAG_PERIODS` periods late skips ahead and counts an
+        overrun.
         """
-        cfg = self.config
-        period = 1.0 / cfg.rate_hz
-        input_period = INPUT_DEADLINE_PERIODS * period
-        status_period = 1.0 / cfg.status_rate_hz
         debug_period = 10.0
-        next_t = self.clock()
-        bound = RateBound(cfg.max_rate_factor * cfg.rate_hz, WAKE_BURST, now=next_t)
-        next_status = next_t
-        next_debug = next_t + debug_period
-        while not stop.is_set():
-            now = self.clock()
-            if deadline is not None and now >= deadline:
-                break
-            by_input = False
-            if now < next_t:
-                now, by_input = self._wait(next_t, now, bound, stop)
-                if not by_input and now < next_t:
-                    continue  # a MAX_WAIT_S slice ended: look at stop and the deadline again
-            if self.wakeup is not None:
-                self.wakeup.clear()  # before the tick takes the inputs: a later one raises it again
-            self.tick(now)
-            bound.consume(now)
-            self.counters.increment("input_ticks" if by_input else "deadline_ticks")
-            if now >= next_status:
-                try:
-                    self.publish_status(now)
-                except Exception:  # e.g. a Zenoh error while the session closes: the loop goes on
-                    logger.warning("could not publish the FusionStatus", exc_info=True)
-                next_status += status_period
-                if next_status < now:
-                    next_status = now + status_period
-            if now >= next_debug:
-                logger.debug("counters: %s", self.counter_snapshot())
-                next_debug = now + debug_period
-            next_t = now + input_period if by_input else next_t + period
-            if self.clock() - next_t > MAX_LAG_PERIODS * period:
-                self.counters.increment("overruns")
-                next_t = self.clock()
-
-    def _wait(self, next_t: float, now: float, bound: RateBound, stop: threading.Event) -> tuple[float, bool]:
-        """Wait for an input, at most until ``next_t`` or a :data:`MAX_WAIT_S` slice; ``(now, by_input)``.
-
-        ``by_input`` is True when an input arrived before ``next_t`` and the rate bound lets it tick now (after
-        waiting for a token if need be).
-        """
-        wakeup = self.wakeup
-        if wakeup is None:
-            time.sleep(min(next_t - now, MAX_WAIT_S))
-            return self.clock(), False
-        woken = wakeup.wait(min(next_t - now, MAX_WAIT_S))
-        now = self.clock()
-        if not woken or now >= next_t:
-            return now, False
-        delay = bound.delay_s(now)
-        if delay > 0.0:  # too many input-driven ticks lately: coalesce what arrives until a token is there
-            self.counters.increment("rate_limited_wakes")
-            end = min(now + delay, next_t)
-            while now < end and not stop.is_set():
-                time.sleep(min(end - now, MAX_WAIT_S))
+        with self._lock:
+            self._next_t = self._next_status = self.clock()
+            next_debug = self._next_t + debug_period
+            self._running = True
+        try:
+            while not stop.is_set():
                 now = self.clock()
-        return now, now < next_t
+                if deadline is not None and now >= deadline:
+                    break
+                wait_s = self._next_t - now
+                if wait_s > 0.0:
+                    time.sleep(min(wait_s, MAX_WAIT_S))
+                    continue  # look at stop, the deadline and a deadline a command's tick moved
+                with self._lock:
+                    now = self.clock()
+                    if now < self._next_t:
+                        continue  # a command's tick moved the deadline meanwhile
+                    self._paced_tick(now, by_input=False)
+                if now >= next_debug:
+                    logger.debug("counters: %s", self.counter_snapshot())
+                    next_debug = now + debug_period
+        finally:
+            with self._lock:
+                self._running = False
+
+    def tick_on_input(self) -> None:
+        """Tick at once on the calling thread (the command's subscriber callback), if the rate bound lets it.
+
+        Fusing on the thread the command arrived on spares it the hand-over to the loop's thread. Commands that
+        come faster than the bound (:class:`~.state.RateBound`, ``max_rate_factor * rate_hz`` on average, bursts
+        of :data:`WAKE_BURST`) are left to the next deadline tick, which takes the newest of them. Waits while
+        another tick runs; does nothing unless :meth:`run` is pacing the loop.
+        """
+        with self._lock:
+            if not self._running:
+                return
+            now = self.clock()
+            if self._bound.delay_s(now) > 0.0:
+                self.counters.increment("rate_limited_wakes")
+                return
+            self._paced_tick(now, by_input=True)
+
+    def _paced_tick(self, now: float, by_input: bool) -> None:
+        """A tick of :meth:`run` or :meth:`tick_on_input` (lock held): tick, status, the next deadline."""
+        period = self._period
+        self.tick(now)
+        self._bound.consume(now)
+        self.counters.increment("input_ticks" if by_input else "deadline_ticks")
+        if now >= self._next_status:
+            try:
+                self.publish_status(now)
+            except Exception:  # e.g. a Zenoh error while the session closes: the loop goes on
+                logger.warning("could not publish the FusionStatus", exc_info=True)
+            status_period = 1.0 / self.config.status_rate_hz
+            self._next_status += status_period
+            if self._next_status < now:
+                self._next_status = now + status_period
+        self._next_t = now + INPUT_DEADLINE_PERIODS * period if by_input else self._next_t + period
+        if self.clock() - self._next_t > MAX_LAG_PERIODS * period:
+            self.counters.increment("overruns")
+            self._next_t = self.clock()
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -1041,9 +1046,8 @@ def main(config: Config, stop: threading.Event | None = None) -> int:
 def _serve(runtime: ServiceRuntime, keys: Keys, config: Config) -> None:
     session, stop = runtime.session, runtime.stop
     counters = Counters(LOOP_COUNTERS)
-    wakeup = Wakeup() if config.wake_on_input else None
-    if wakeup is not None:
-        commands = WakingSlot(OperatorCommand, wakeup, validate=_check_space_size)
+    if config.wake_on_input:
+        commands: LatestSlot[OperatorCommand] = WakingSlot(OperatorCommand, validate=_check_space_size)
     else:
         commands = LatestSlot(OperatorCommand, validate=_check_space_size)
     states = LatestSlot(ArmState, validate=_check_space_size)  # never wakes the loop: the next tick takes it
@@ -1053,7 +1057,9 @@ def _serve(runtime: ServiceRuntime, keys: Keys, config: Config) -> None:
     reference_pub = publisher_latest(session, keys.reference)
     status_pub = publisher_latest(session, keys.fusion_status, priority=zenoh.Priority.INTERACTIVE_HIGH)
     loop = FusionLoop(config, commands, states, frames, handover, rejects, counters, reference_pub.put,
-                      status_pub.put, wakeup=wakeup)
+                      status_pub.put)
+    if isinstance(commands, WakingSlot):
+        commands.on_kept = loop.tick_on_input
     loop.prewarm()
     loader = ModelLoader(session, keys, config, handover, rejects, counters)
     subscribers = [

@@ -9,17 +9,17 @@
   :func:`~teleassist.assist.passthrough_tick` (no learned model: the operator's command with the LQR gains of its
   own covariance, paper eq. (10) with the operator's Gaussian alone) has its gain table and buffers.
 - :class:`RejectLog`: the last rejected model, shown as ``MODEL_ERROR`` for a while.
-- :class:`Wakeup` / :class:`WakingSlot`: a one-slot input hand-over that also wakes the loop, so that a new
-  operator command is fused as soon as it arrives instead of at the next tick boundary.
+- :class:`WakingSlot`: a one-slot input hand-over that also starts a tick, so that a new operator command is fused
+  as soon as it arrives instead of at the next tick boundary.
 - :class:`RateBound`: the token bucket that caps how often arriving inputs may wake the loop.
 """
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -42,7 +42,6 @@ __all__ = [
     "PassthroughTask",
     "RateBound",
     "RejectLog",
-    "Wakeup",
     "WakingSlot",
     "identity_state",
     "load_model",
@@ -318,60 +317,29 @@ class RejectLog:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-class Wakeup:
-    """A flag the input callbacks raise and the loop waits on, with its next deadline as the timeout.
-
-    A binary semaphore: a lock held while the flag is down, released to raise it. Handing a thread over through
-    one lock is about twice as quick in CPython as through a ``threading.Event`` (whose ``wait`` builds a
-    ``Condition`` waiter each time), and this hand-over is on the path of every command.
-
-    :meth:`wait` lowers the flag, and the loop lowers it again just before it takes its inputs, so no input is
-    missed: one handed over after the take raises the flag after that, and the next wait returns at once. One
-    handed over between the lowering and the take is used by that tick and leaves the flag raised: the next
-    wait returns at once for nothing new, a harmless extra tick.
-    """
-
-    def __init__(self) -> None:
-        self._flag = threading.Lock()
-        self._flag.acquire()  # held: the flag is down
-
-    def notify(self) -> None:
-        """Raise the flag (any thread; never blocks)."""
-        with contextlib.suppress(RuntimeError):  # RuntimeError: it is raised already
-            self._flag.release()
-
-    def wait(self, timeout_s: float) -> bool:
-        """Wait up to ``timeout_s`` (s) for the flag; whether it was raised. Lowers it."""
-        return self._flag.acquire(timeout=max(0.0, timeout_s))
-
-    def clear(self) -> None:
-        """Lower the flag if it is raised (the loop, just before it takes its inputs)."""
-        self._flag.acquire(blocking=False)
-
-
 class WakingSlot(LatestSlot[M]):
-    """A :class:`~teleassist.transport.LatestSlot` that raises ``wakeup`` whenever it keeps a message.
+    """A :class:`~teleassist.transport.LatestSlot` that calls :attr:`on_kept` whenever it keeps a message.
 
-    The callback still only decodes, validates and hands over; rejected, duplicate and out-of-order messages do
-    not wake the loop.
+    The fusion sets :attr:`on_kept` to its loop's ``tick_on_input``: a kept command is fused at once on the thread
+    it arrived on. Rejected, duplicate and out-of-order messages call nothing.
 
     Parameters
     ----------
     message_cls : type of Message
-    wakeup : Wakeup
     **kwargs
         Passed to :class:`~teleassist.transport.LatestSlot` (``validate``, ``ordered``, ``counters``, ``clock``).
     """
 
-    def __init__(self, message_cls: type[M], wakeup: Wakeup, **kwargs: object) -> None:
+    def __init__(self, message_cls: type[M], **kwargs: object) -> None:
         super().__init__(message_cls, **kwargs)  # type: ignore[arg-type]
-        self.wakeup = wakeup
+        self.on_kept: Callable[[], object] | None = None
 
     def offer(self, payload: bytes, stream: str = "", sender: str = "") -> bool:
-        """:meth:`LatestSlot.offer <teleassist.transport.LatestSlot.offer>`, then wake the loop if kept."""
+        """:meth:`LatestSlot.offer <teleassist.transport.LatestSlot.offer>`, then :attr:`on_kept` if kept."""
         kept = super().offer(payload, stream, sender)
-        if kept:
-            self.wakeup.notify()
+        on_kept = self.on_kept
+        if kept and on_kept is not None:
+            on_kept()
         return kept
 
 

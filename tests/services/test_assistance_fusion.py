@@ -65,7 +65,6 @@ from teleassist_services.assistance_fusion.state import (
     ModelUpdate,
     RateBound,
     RejectLog,
-    Wakeup,
     WakingSlot,
     load_model,
     state_jump,
@@ -1022,38 +1021,20 @@ def test_a_tick_with_nothing_new_recomputes_nothing_and_sends_it_again_at_the_ne
     np.testing.assert_allclose(references[-1].damping, data.damping, rtol=1e-12, atol=0)
 
 
-def test_waking_slot_wakes_the_loop_only_for_kept_messages():
-    wakeup = Wakeup()
-    slot = WakingSlot(OperatorCommand, wakeup)
-    assert not wakeup.wait(0.0)
+def test_waking_slot_starts_a_tick_only_for_kept_messages():
+    slot = WakingSlot(OperatorCommand)
+    calls: list[int] = []
+    assert slot.offer(dataclasses.replace(command([0, 0, 0]), seq=3).encode())  # nothing to call yet: kept
+    slot.on_kept = lambda: calls.append(len(calls))
     assert not slot.offer(b"\xc1")  # not msgpack: rejected
-    assert not wakeup.wait(0.0)
+    assert calls == []
     assert slot.offer(dataclasses.replace(command([0, 0, 0]), seq=5).encode())
-    assert wakeup.wait(0.0)
-    wakeup.clear()
+    assert calls == [0]
     assert not slot.offer(dataclasses.replace(command([0, 0, 0]), seq=5).encode())  # a duplicate
     assert not slot.offer(dataclasses.replace(command([0, 0, 0]), seq=4).encode())  # out of order
-    assert not wakeup.wait(0.0)
-    assert slot.counters["accepted"] == 1 and slot.counters["rejected"] == 1
+    assert calls == [0]
+    assert slot.counters["accepted"] == 2 and slot.counters["rejected"] == 1
     assert slot.take()[0].seq == 5
-
-
-def test_wakeup_is_a_flag_not_a_count():
-    wakeup = Wakeup()
-    wakeup.notify()
-    wakeup.notify()  # raising a raised flag changes nothing
-    assert wakeup.wait(0.0)  # and a wait lowers it
-    assert not wakeup.wait(0.0)
-    wakeup.notify()
-    wakeup.clear()
-    assert not wakeup.wait(0.001)
-    wakeup.clear()  # lowering a lowered flag changes nothing
-    woken = []
-    waiter = threading.Thread(target=lambda: woken.append(wakeup.wait(WAIT_S)))
-    waiter.start()
-    wakeup.notify()  # from another thread, as a Zenoh callback does
-    waiter.join(WAIT_S)
-    assert woken == [True]
 
 
 def ticks_of_a_flood(bound: RateBound, request_times: np.ndarray) -> np.ndarray:
