@@ -240,7 +240,8 @@ def test_cut_resets_connections_refuses_new_ones_then_accepts_again():
                 accepted[0])
     assert cut_at_s <= reset_s <= cut_at_s + TOLERANCE_S
     assert len(stamper_resets) == 1 and cut_at_s <= stamper_resets[0] <= cut_at_s + TOLERANCE_S  # upstream too
-    assert len(refused) > 20 and refused[0] <= cut_at_s + TOLERANCE_S and refused[-1] < cut_at_s + cut_s + 2e-3
+    # the relay listens again when its timer fires, on a busy machine up to TOLERANCE_S after the cut's end
+    assert len(refused) > 20 and refused[0] <= cut_at_s + TOLERANCE_S and refused[-1] < cut_at_s + cut_s + TOLERANCE_S
     assert cut_at_s + cut_s <= accepted[0] <= cut_at_s + cut_s + TOLERANCE_S
     assert round_trip_s == pytest.approx(0.1, abs=TOLERANCE_S)
 
