@@ -4,10 +4,9 @@
   :class:`~teleassist.assist.AssistData` pair, built and warmed off the tick thread by :func:`load_model`.
 - :class:`ModelHandover`: the one-slot channel that carries a :class:`ModelUpdate` from the loader thread to the
   loop, which swaps it in between two ticks (a tick sees the old model or the new one, never a part).
-- :class:`PassthroughTask` / :func:`passthrough_pair`: the smallest task description
-  :meth:`AssistModel.build <teleassist.assist.AssistModel.build>` accepts for a state space, so that
-  :func:`~teleassist.assist.passthrough_tick` (no learned model: the operator's command with the LQR gains of its
-  own covariance, paper eq. (10) with the operator's Gaussian alone) has its gain table and buffers.
+- :func:`passthrough_pair`: the model/data pair of :func:`~teleassist.assist.passthrough_tick` (no learned
+  model: the operator's command with the LQR gains of its own covariance, paper eq. (10) with the operator's
+  Gaussian alone) for a state space.
 - :class:`RejectLog`: the last rejected model, shown as ``MODEL_ERROR`` for a while.
 - :class:`WakingSlot`: a one-slot input hand-over that also starts a tick, so that a new operator command is fused
   as soon as it arrives instead of at the next tick boundary.
@@ -20,13 +19,13 @@ import hashlib
 import math
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-from teleassist.assist import AssistConfig, AssistData, AssistModel, assist_tick, passthrough_tick
+from teleassist.assist import AssistConfig, AssistData, AssistModel, PassthroughTask, assist_tick, passthrough_tick
 from teleassist.freshness import CommandInterpolator
 from teleassist.messages import ActiveModel, Message
 from teleassist.model_file import ModelFormatError, TaskModel, task_model_from_json
@@ -39,7 +38,6 @@ __all__ = [
     "ModelHandover",
     "ModelUpdate",
     "PassthroughPair",
-    "PassthroughTask",
     "RateBound",
     "RejectLog",
     "WakingSlot",
@@ -74,32 +72,6 @@ def state_jump(space: str, a: Array, b: Array) -> float:
     """How far apart two tool states of ``space`` are: the larger of the position distance (m) and the rotation
     angle (rad) between them (:func:`teleassist.spaces.pose_distances`)."""
     return max(pose_distances(space, a, b))
-
-
-@dataclass(frozen=True)
-class PassthroughTask:
-    """A task description without components, for :func:`~teleassist.assist.passthrough_tick` only.
-
-    :meth:`AssistModel.build <teleassist.assist.AssistModel.build>` needs an input/output split to lay out its
-    buffers; passthrough uses none of it (only the gain table and the rotation of the orientation blocks), so the
-    first part stands for both. Never given to :func:`~teleassist.assist.assist_tick`.
-    """
-
-    space: StateSpace
-    model_id: str = ""
-    version: int = 0
-    frame_names: tuple[str, ...] = ()
-    weights: Array = field(default_factory=lambda: np.zeros(0))
-    means: Array = field(default_factory=lambda: np.zeros((0, 0, 0)))
-    covariances: Array = field(default_factory=lambda: np.zeros((0, 0, 0, 0)))
-
-    @property
-    def input_parts(self) -> tuple[str, ...]:
-        return self.space.part_names[:1]
-
-    @property
-    def output_parts(self) -> tuple[str, ...]:
-        return self.space.part_names[:1]
 
 
 @dataclass(frozen=True)

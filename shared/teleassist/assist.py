@@ -8,7 +8,7 @@ step at run time, and its NumPy reference, is in ``docs/design/tick.md``. Inputs
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from typing import Protocol
 
@@ -382,6 +382,32 @@ def _gains(model: AssistModel, data: AssistData) -> None:
     _k.gains_kernel(data.precision, c.control_cost, c.dt_s, 1.0 / c.min_variance, data.stiffness, data.damping)
     for sa, st in model.rotation_slices:
         _k.rotate_block_kernel(data.reference[sa], st.start, data.stiffness, data.damping)
+
+
+@dataclass(frozen=True)
+class PassthroughTask:
+    """A task description without components, for :func:`passthrough_tick` only.
+
+    :meth:`AssistModel.build <teleassist.assist.AssistModel.build>` needs an input/output split to lay out its
+    buffers; passthrough uses none of it (only the gain table and the rotation of the orientation blocks), so the
+    first part stands for both. Never given to :func:`~teleassist.assist.assist_tick`.
+    """
+
+    space: StateSpace
+    model_id: str = ""
+    version: int = 0
+    frame_names: tuple[str, ...] = ()
+    weights: Array = field(default_factory=lambda: np.zeros(0))
+    means: Array = field(default_factory=lambda: np.zeros((0, 0, 0)))
+    covariances: Array = field(default_factory=lambda: np.zeros((0, 0, 0, 0)))
+
+    @property
+    def input_parts(self) -> tuple[str, ...]:
+        return self.space.part_names[:1]
+
+    @property
+    def output_parts(self) -> tuple[str, ...]:
+        return self.space.part_names[:1]
 
 
 def passthrough_tick(model: AssistModel, data: AssistData, command: Array, command_covariance: Array) -> None:

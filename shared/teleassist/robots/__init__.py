@@ -136,6 +136,10 @@ class Robot(Protocol):
         """Move a carried task frame towards ``pose`` (shape (n_amb,))."""
         ...
 
+    def place_tool(self, pose: np.ndarray) -> FrameTargetResult:
+        """Put the arm at once, at rest, with the tool at ``pose`` (shape (n_amb,)); on failure nothing moves."""
+        ...
+
     def random_reachable_surface_pose(self, rng: np.random.Generator) -> np.ndarray:
         """A random reachable pose of the ``surface`` frame, shape (n_amb,)."""
         ...

@@ -181,6 +181,11 @@ class PlanarProbe:
         """The carried task frame, ``{"surface": (x, y, angle)}``, each of shape (3,)."""
         return {"surface": self._surface.copy()}
 
+    def place_tool(self, pose: np.ndarray) -> FrameTargetResult:
+        """Put the body, at rest, at ``pose`` (:meth:`set_state`: the probe is its own tool)."""
+        self.set_state(pose)
+        return FrameTargetResult(success=True)
+
     def set_frame_target(self, name: str, pose: np.ndarray) -> FrameTargetResult:
         """Set a carried frame directly (the line has no dynamics).
 
