@@ -98,7 +98,7 @@ services:
     volumes:
       - ./secrets/operator-router:/config:ro
 
-  operator-site-console:  # the console at the operator's site: model-training's REST over the link
+  operator-site-console:  # the console at the operator's site: model-training's REST over the link, a twin of the arm
     <<: *service
     profiles: [operator]
     depends_on:
@@ -107,7 +107,7 @@ services:
               "--connect", "tls/zenoh-operator:7447", "--no-multicast-scouting", "--credentials",
               "/secrets/operator-console/credentials", "--tls-root-ca", "/secrets/operator-console/ca.pem", "--web",
               "--web-host", "0.0.0.0", "--web-port", "8080", "--api-url",
-              "${TELEASSIST_API_URL:-http://model-training:8000}"]
+              "${TELEASSIST_API_URL:-http://model-training:8000}", "--twin", "--robot", "planar"]
     environment:
       <<: *environment
       TELEASSIST_API_TOKEN: ${TELEASSIST_API_TOKEN:?set TELEASSIST_API_TOKEN to a secret of 16 characters or more}

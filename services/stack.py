@@ -159,6 +159,11 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
         commands["operator-console"] += robot_flags if settings.robot is not None else []
     elif settings.console is not None:
         commands["operator-console"] = [*console, "--script", settings.console, "--repeat"]
+    if settings.site == "operator" and "operator-console" in commands:
+        # across the link: the console runs a twin of the arm (the robot site's robot) under the same model
+        argv = commands["operator-console"]
+        argv += ["--twin", *(robot_flags if "--robot" not in argv else [])]
+        argv += ["--api-url", api_url] if "--api-url" not in argv else []
     if settings.ros2:
         commands["ros2-bridge"] = commons["ros2-bridge"]
     here = {"zenoh-router", *SITES[settings.site], *(("ros2-bridge",) if settings.site != "operator" else ())}

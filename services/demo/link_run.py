@@ -17,6 +17,7 @@ import json
 import logging
 import math
 import os
+import re
 import shutil
 import signal
 import sys
@@ -49,6 +50,9 @@ RESUME_WINDOW_S = 1.0  # the resume's speed is the tool's largest in this long a
 SPEED_WINDOW_S = 0.1  # tool speeds are differences over this window (states are timed on arrival), in s
 STATUS_PERIOD_S = 0.2  # the relay process rewrites its status file this often, in s
 PROBE_RATE_HZ = 20.0  # arm states a second the operator site's probe takes
+#: The console's last line of a script with ``--twin`` (teleassist_services.operator_console.service).
+TWIN_LINE = re.compile(r"twin: position error RMS ([0-9.]+) mm against the arm's \(the delayed arm state shown: "
+                       r"([0-9.]+) mm\), over ([0-9]+) arm states")
 MODEL_SWITCH_S = 90.0  # the longest wait for the fusion to load a model, in s
 
 
@@ -254,14 +258,17 @@ class LinkDemo(Demo):
         folder = self._folder(profile)
         self.probe.take_ages()
         bytes0, t0 = self.link.bytes_out(), time.monotonic()
+        twin: dict[str, dict | None] = {}
         for name, model in (("unassisted", None), ("assisted", model_id)):
             self._set_active_model(model)
             pose = self._move_surface(surface)
             self.recorder.start()
-            self._console(f"operator-console-{name}-{profile.delay_s:g}", self._operator_argv(profile), timeout_s=180.0,
+            console = f"operator-console-{name}-{profile.delay_s:g}"
+            self._console(console, self._operator_argv(profile, *self._twin_flags()), timeout_s=180.0,
                           endpoint=self.operator_endpoint)
             self._in_flight(profile)
             self.recorder.save(folder / "runs" / f"{name}.npz", self.space, pose, self.task.transition_s)
+            twin[name] = self._twin_errors(console)
         bytes1, t1 = self.link.bytes_out(), time.monotonic()
         ages = np.array(self.probe.take_ages())
         cut = self._cut_run(profile, folder, pose)
@@ -280,6 +287,7 @@ class LinkDemo(Demo):
             "far_deviation_from_operator_rms_deg": {k: metrics[k]["far"]["deviation_from_operator_rms_deg"]
                                                     for k in ("unassisted", "assisted")},
             "comparison": metrics["comparison"],
+            "twin_position_error_rms_m": twin,
         }
         (folder / "link.json").write_text(json.dumps(doc, indent=2) + "\n")
         near, far = doc["near_angle_error_rms_deg"], doc["far_deviation_from_operator_rms_deg"]
@@ -287,7 +295,26 @@ class LinkDemo(Demo):
                     "hold after %.3f s, drift %.1f mm, largest speed after %.3f m/s", profile.delay_s,
                     _fmt(near["assisted"]), _fmt(near["unassisted"]), _fmt(far["assisted"]), cut["hold_after_s"],
                     cut["drift_m"] * 1e3, cut["max_speed_resume_m_s"])
+        for name, errors in twin.items():
+            if errors is not None:
+                logger.info("   latency %g s, %s: the twin at the operator site predicted the arm within %.1f mm RMS "
+                            "(the late arm state: %.1f mm)", profile.delay_s, name, 1e3 * errors["twin"],
+                            1e3 * errors["delayed"])
         return doc
+
+    def _twin_flags(self) -> list[str]:
+        """The console's twin of the arm (docs/sites.md, "The twin"), its models from model-training."""
+        urdf = self.settings.urdf.flags() if self.settings.urdf is not None else []
+        return ["--twin", "--robot", self.robot_name, *urdf, "--api-url", self.api]
+
+    def _twin_errors(self, console: str) -> dict | None:
+        """The twin's errors the console logged at the end of its script (None if it logged none)."""
+        log = (self.work / "logs" / f"{console}.log").read_text(errors="replace")
+        found = TWIN_LINE.findall(log)
+        if not found:
+            return None
+        twin, delayed, n = found[-1]
+        return {"twin": float(twin) * 1e-3, "delayed": float(delayed) * 1e-3, "n_states": int(n)}
 
     def _operator_argv(self, profile: LinkProfile, *extra: str) -> list[str]:
         # The console's first arm state comes once its routes are declared across the link (about six one-way

@@ -31,6 +31,7 @@ ROBOTS = ("auto", *ROBOT_NAMES)
 ARM_COLOR = (255, 140, 0)
 COMMAND_COLOR = (40, 110, 255)
 REFERENCE_COLOR = (30, 170, 70)
+TWIN_COLOR = (170, 70, 210)  # the twin of the arm (--twin): where the assistance takes the tool now
 SURFACE_COLOR = (90, 90, 110)
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 _Y_QUARTER = (math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0)  # rotates z onto x
@@ -94,6 +95,7 @@ class PlanarScene:
             "command": self._probe("command", COMMAND_COLOR, 0.7, 0.45 * self.probe_radius, 2.2 * self.probe_radius),
             "reference": self._probe("reference", REFERENCE_COLOR, 0.7, 0.3 * self.probe_radius,
                                      3.2 * self.probe_radius),
+            "twin": self._probe("twin", TWIN_COLOR, 0.5, 0.8 * self.probe_radius, 0.0),
         }
 
     def _probe(self, name: str, color: tuple[int, int, int], opacity: float | None, radius: float,
@@ -114,7 +116,7 @@ class PlanarScene:
         if surface is not None:
             _place(self.surface, np.array([surface[0], surface[1], 0.0]), _about_z(float(surface[2])))
         for name, pose in (("arm", view.arm_pose), ("command", view.command_pose),
-                           ("reference", view.reference_pose)):
+                           ("reference", view.reference_pose), ("twin", view.twin_pose)):
             handle = self.probes[name]
             handle.visible = pose is not None and pose.shape == (3,)
             if handle.visible:
@@ -154,6 +156,7 @@ class PoseScene:
             "arm": self._probe("arm", ARM_COLOR, None, 0.08),
             "command": self._probe("command", COMMAND_COLOR, 0.45, 0.06),
             "reference": self._probe("reference", REFERENCE_COLOR, 0.35, 0.06),
+            "twin": self._probe("twin", TWIN_COLOR, 0.5, 0.07),
         }
         self._meshes_state = "none"
         self._q_shown: np.ndarray | None = None
@@ -230,7 +233,7 @@ class PoseScene:
         for name, handle in self.frames.items():
             handle.visible = name in view.frames
         for name, pose in (("arm", view.arm_pose), ("command", view.command_pose),
-                           ("reference", view.reference_pose)):
+                           ("reference", view.reference_pose), ("twin", view.twin_pose)):
             handle = self.probes[name]
             handle.visible = pose is not None and pose.shape == (7,)
             if handle.visible:

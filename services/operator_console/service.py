@@ -36,6 +36,8 @@ from teleassist.transport import (
     subscribe_latest,
 )
 from teleassist_services.operator_console.ingress import watching
+from teleassist_services.operator_console.twin import HISTORY_S as TWIN_HISTORY_S
+from teleassist_services.operator_console.twin import TWIN_COUNTERS, twin_runner
 
 logger = logging.getLogger("teleassist.operator_console")
 SERVICE = "operator-console"
@@ -85,6 +87,8 @@ class Config(UrdfArmSettings):
     web_host: str = setting("127.0.0.1", "address the page is served on")
     web_port: int = setting(8080, "port of the page", ge=0, le=65535)
     robot: Literal[("auto", *ROBOT_NAMES)] = setting("auto", "3D view: auto picks it from the arm's state")
+    twin: bool = setting(False, "run a twin of the arm beside the real one, under the same assistance, to show at "
+                         "once where it takes the tool (the operator's site across a slow link; needs --robot)")
     linear_speed: float = _flag(0.1, "jog speed at full deflection, in m/s", **_MAGNITUDE)
     angular_speed: float = _flag(0.5, "jog speed at full deflection, in rad/s", **_MAGNITUDE)
     max_lead: float | None = _flag(0.25, "largest distance of the command's position from the arm's, in m (0: no "
@@ -105,6 +109,8 @@ class Config(UrdfArmSettings):
             raise ValueError("--web and --script exclude each other: the page's operator is a person")
         if self.web and self.record:
             raise ValueError("--record is for scripted runs; on the page, record with its Record button")
+        if self.twin and self.robot == "auto":
+            raise ValueError("--twin needs the arm: give --robot (the robot site's arm-simulation's)")
         problem = self.urdf_problem(self.robot, self.robot == "urdf")
         if problem is not None:
             raise ValueError(problem)
@@ -127,19 +133,21 @@ class Console:
         self.config = config
         self.stop = stop
         self.keys = Keys(config.namespace)
-        self.counters = Counters(["commands", "states_rejected", "frames_rejected"])
+        self.counters = Counters(["commands", "states_rejected", "frames_rejected", *TWIN_COUNTERS])
         self.states: LatestSlot[ArmState] = LatestSlot(ArmState)
         self.frames: LatestSlot[TaskFrames] = LatestSlot(TaskFrames)
         self.fusion: LatestSlot[FusionStatus] = LatestSlot(FusionStatus)
         self.references: LatestSlot[Reference] = LatestSlot(Reference)
         self.started = time.monotonic()
         self.phase = "waiting"
+        self.twin = twin_runner(config, self.counters)
 
     def health(self) -> Health:
-        return Health(
-            service=SERVICE, status="ok", detail=self.phase, uptime_s=time.monotonic() - self.started,
-            counters=self.counters.snapshot(),
-        )
+        counters = self.counters.snapshot()
+        if self.twin is not None:
+            counters |= self.twin.health_counters()
+        return Health(service=SERVICE, status="ok", detail=self.phase, uptime_s=time.monotonic() - self.started,
+                      counters=counters)
 
     def run(self, session: zenoh.Session) -> int:
         subs = [
@@ -163,12 +171,19 @@ class Console:
 
     def _wait_inputs(self) -> tuple[ArmState, TaskFrames] | None:
         deadline = time.monotonic() + self.config.wait_s
+        got = None
         while time.monotonic() < deadline and not self.stop.is_set():
             state, frames = self.states.peek(), self.frames.peek()
             if state is not None and frames is not None:
-                return state[0], frames[0]
+                got = state[0], frames[0]
+                fusion = self.fusion.peek()
+                if self.twin is None or self.twin.ready(fusion and fusion[0]):
+                    return got
             time.sleep(0.01)
-        return None
+        if got is not None:
+            logger.warning("the twin has not got the fusion's task model within %.1f s: it starts without it",
+                           self.config.wait_s)
+        return got
 
     def _play(self, publisher: zenoh.Publisher) -> int:
         cfg = self.config
@@ -221,6 +236,7 @@ class Console:
             ).encode())
             seq += 1
             self.counters.increment("commands")
+            self._twin_tick(now, True, command, covariance)
             if now >= next_status:
                 self._log_status(elapsed, command)
                 next_status += cfg.status_period_s
@@ -234,14 +250,27 @@ class Console:
                 seq=seq, space=space.name, pose=command, covariance=covariance, enabled=False, source=cfg.script,
             ).encode())
             seq += 1
+            self._twin_tick(time.monotonic(), False, command, covariance)
             time.sleep(dt)
         self.phase = "done"
+        errors = None if self.twin is None else self.twin.errors()
+        if errors is not None:
+            logger.info("twin: position error RMS %.1f mm against the arm's (the delayed arm state shown: %.1f mm), "
+                        "over %d arm states of the last %.0f s", 1e3 * errors[0], 1e3 * errors[1], errors[2],
+                        TWIN_HISTORY_S)
         if self.stop.is_set():
             logger.info("stopped")
             return 0
         if recorder is not None:
             return self._finish_recording(recorder, space)
         return 0
+
+    def _twin_tick(self, now: float, engaged: bool, command: np.ndarray, covariance: np.ndarray) -> None:
+        if self.twin is None:
+            return
+        state, frames, fusion = self.states.peek(), self.frames.peek(), self.fusion.peek()
+        self.twin.on_tick(now, state and state[0], frames and frames[0], fusion and fusion[0], engaged, command,
+                          covariance)
 
     def _script(self, space: StateSpace, surface: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config

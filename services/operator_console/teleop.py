@@ -36,6 +36,7 @@ from teleassist.spaces import StateSpace, space_from_name
 from teleassist.transport import Counters, LatestSlot, declare_health, publisher_latest, subscribe_latest
 from teleassist_services.operator_console.display import ContinuousOrientation, dof_labels
 from teleassist_services.operator_console.jog import ROTATION_FRAMES, JogIntegrator, JogSettings
+from teleassist_services.operator_console.twin import TWIN_COUNTERS, TwinRunner
 
 __all__ = [
     "ConsoleError",
@@ -63,7 +64,7 @@ FRAMES_TIMEOUT_S = 1.0
 #: Bounds of the operator's variance settings, in m^2 and rad^2.
 VARIANCE_RANGE = (1e-6, 10.0)
 
-COUNTER_NAMES = ("ticks", "overruns", "commands", "engagements", "input_rejected", "recorded_samples")
+COUNTER_NAMES = ("ticks", "overruns", "commands", "engagements", "input_rejected", "recorded_samples", *TWIN_COUNTERS)
 
 
 class ConsoleError(ValueError):
@@ -253,6 +254,7 @@ class SceneView:
     command_pose: np.ndarray | None
     engaged: bool
     reference_pose: np.ndarray | None
+    twin_pose: np.ndarray | None = None
 
 
 class Teleop:
@@ -316,6 +318,7 @@ class Teleop:
         self._plot: ContinuousOrientation | None = None
         self._plot_lock = threading.Lock()
         self.viewer_status: Callable[[], dict] = lambda: {"scene": "none", "meshes": "none", "clients": 0}
+        self.twin: TwinRunner | None = None  # the arm's twin (--twin), run by the loop
 
     # -- operator requests (any thread) ---------------------------------------------------------------------------
     @property
@@ -422,8 +425,11 @@ class Teleop:
     def health(self) -> Health:
         with self._lock:
             detail = self._reason
+        counters = self.counters.snapshot()
+        if self.twin is not None:
+            counters |= self.twin.health_counters()
         return Health(service=SERVICE_NAME, status="ok", detail=detail, uptime_s=time.monotonic() - self.started,
-                      counters=self.counters.snapshot())
+                      counters=counters)
 
     def run(self, session: zenoh.Session, stop: threading.Event) -> None:
         """Declare the subscriptions and the publisher, and run the loop until ``stop`` is set."""
@@ -475,6 +481,10 @@ class Teleop:
                 ).encode())
                 self.counters.increment("commands")
                 seq += 1
+                if self.twin is not None:
+                    frames, fusion = self.task_frames.peek(), self.fusion.peek()
+                    self.twin.on_tick(now, state, frames and frames[0], fusion and fusion[0], engaged, jog.pose_,
+                                      settings.covariance(jog.space))
             if state is None:
                 reason = "no arm state: the dead-man is ignored (is arm-simulation running?)"
             elif given is None:
@@ -524,6 +534,7 @@ class Teleop:
             command_pose=command,
             engaged=engaged,
             reference_pose=ref_pose,
+            twin_pose=None if self.twin is None else self.twin.pose(),
         )
 
     def snapshot(self, client: str | None = None) -> dict:
@@ -583,6 +594,7 @@ class Teleop:
             "services": alive,
             "notices": _notices(arm, fusion, reference, engaged, reason, alive),
             "viewer": self.viewer_status(),
+            "twin": None if self.twin is None else self.twin.view(),
         }
 
 

@@ -56,6 +56,7 @@ from teleassist_services.operator_console.jog import JogSettings
 from teleassist_services.operator_console.scene import SceneUpdater
 from teleassist_services.operator_console.teleop import ConsoleError, OperatorSettings, Teleop
 from teleassist_services.operator_console.training_client import training_request
+from teleassist_services.operator_console.twin import twin_runner
 
 __all__ = ["SESSION_MAX_AGE_S", "STATIC_DIR", "LinkMonitor", "Sessions", "WebOptions", "allowed_hosts_for",
            "create_app", "run_web"]
@@ -787,6 +788,7 @@ def run_web(config: Any, stop: threading.Event) -> int:
     teleop = Teleop(keys, rate_hz=config.rate_hz, settings=settings, state_timeout_s=config.state_timeout_s,
                     input_timeout_s=config.input_timeout_s, record_rate_hz=config.record_rate_hz, frame=config.frame)
     client = TrainingClient(config.upload_url, config.api_token, config.namespace) if config.upload_url else None
+    teleop.twin = twin_runner(config, teleop.counters)
     viser_server = _start_viser()
     updater = SceneUpdater(viser_server, teleop.scene_view, robot=config.robot, rate_hz=20.0,
                            urdf_arm=config.urdf_arm)

@@ -531,7 +531,8 @@ def test_baxter_in_the_browser_jogs_down_and_shows_the_robot(browser, stack, tmp
     web_port, api_port = free_port_factory(), free_port_factory()
     states = Stream(session, keys.arm_state, ArmState)
     commands = Stream(session, keys.operator_command, OperatorCommand)
-    start_common(services, "baxter", "baxter-ndt", web_port, api_port, tmp_path, console_args=("--robot", "baxter"))
+    start_common(services, "baxter", "baxter-ndt", web_port, api_port, tmp_path,
+                 console_args=("--robot", "baxter", "--twin"))
     console_url = f"http://127.0.0.1:{web_port}/"
     wait_http(console_url + "healthz", services, "the console's page")
     phase("services up")
@@ -557,6 +558,18 @@ def test_baxter_in_the_browser_jogs_down_and_shows_the_robot(browser, stack, tmp
         page.page.keyboard.up("KeyF")
         poll_until(lambda: states.latest().pose[2] < z0 - 0.03, WAIT_S, "the arm to follow down by 3 cm")
         phase("jogged")
+
+        # The twin (--twin): the same model, fetched from model-training, took its tool down with the arm's; it
+        # predicted the arm (on one machine the late state is a few ms late: both errors are small).
+        with signed_in_client(web_port) as client:
+            twin = poll_until(lambda: (t := client.get("/api/status").json()["twin"])["error_m"] and t, WAIT_S,
+                              "the twin's errors")
+        assert twin["status"] == "assisted by baxter-ndt v1" and twin["model"]["model_id"] == "baxter-ndt"
+        assert twin["pose"][2] < z0 - 0.03 and twin["error_m"]["n"] > 0
+        assert twin["error_m"]["twin"] < 0.02, twin
+        page.wait("document.getElementById('link-twin').textContent.startsWith('assisted by baxter-ndt v1')",
+                  "the link panel to show the twin")
+        assert "and its twin now" in page.text("#link-showing")
 
         # Baxter is on the canvas, the dead-man still held: its red shells, among other colours (not blank).
         screenshot_to = os.environ.get("TELEASSIST_CONSOLE_SCREENSHOT")  # e.g. docs/console.png, for the README

@@ -58,6 +58,18 @@ def test_the_assistance_holds_the_constraint_across_a_2_s_link(report: Path) -> 
 
 
 @pytest.mark.slow
+def test_the_twin_at_the_operator_site_predicts_the_arm(report: Path) -> None:
+    # The arm does 2 s later what the operator asks now, and the operator sees it 2 s after that: the late state
+    # shown when a command is made is a round trip (4 s of the motion) behind what the command will make the arm do.
+    # The console's twin, fed the command at once, shows that much sooner (its own simulated arm, the same model).
+    twin = json.loads((report / "link.json").read_text())["twin_position_error_rms_m"]
+    for run in ("unassisted", "assisted"):
+        assert twin[run]["n_states"] > 100, twin
+        assert twin[run]["twin"] < 0.2 * twin[run]["delayed"], twin
+        assert twin[run]["twin"] < 0.02, twin
+
+
+@pytest.mark.slow
 def test_a_cut_holds_the_arm_within_the_watchdog(report: Path) -> None:
     cut = json.loads((report / "link.json").read_text())["cut"]
     timeout_s = FusionConfig.model_fields["command_timeout_s"].default

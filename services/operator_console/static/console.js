@@ -386,7 +386,22 @@ function showLink(s) {
   $("link-state").className = l.state === "up" ? "" : "error";
   $("link-latency").textContent = `${(1000 * l.latency_s).toFixed(0)} ms`;
   $("link-loss").textContent = l.loss === null ? "—" : `${(100 * l.loss).toFixed(1)} %`;
-  $("link-showing").textContent = `the robot's real state, ${(1000 * l.latency_s).toFixed(0)} ms late`;
+  $("link-showing").textContent = `the robot's real state, ${(1000 * l.latency_s).toFixed(0)} ms late` +
+    (s.twin ? ", and its twin now" : "");
+}
+
+// The twin of the arm (--twin): where the assistance takes the tool now, and how well it predicted the arm.
+function showTwin(s) {
+  const t = s.twin;
+  for (const id of ["twin-swatch", "twin-legend"]) $(id).classList.toggle("hidden", !t);
+  if (!t) {
+    $("link-twin").textContent = "none (the console runs without --twin)";
+    return;
+  }
+  const e = t.error_m;
+  const fit = e ? `; predicts the arm within ${(1000 * e.twin).toFixed(1)} mm RMS (the late state: ` +
+    `${(1000 * e.delayed).toFixed(1)} mm)` : "";
+  $("link-twin").textContent = t.status + fit;
 }
 
 function showState(s) {
@@ -435,6 +450,7 @@ function showState(s) {
   else overlay.classList.add("hidden");
 
   showLink(s);
+  showTwin(s);
 
   // Assistance.
   const f = s.fusion;
