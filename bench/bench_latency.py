@@ -929,7 +929,8 @@ def main(args: argparse.Namespace) -> int:
             table.headlines.append(
                 "floor: the fusion's work alone, inline in the raw echo's callback, adds "
                 f"{work_p50_us - raw_p50_us:+.0f} us at p50 ({work_p50_us:.0f} us round trip); the services' excess "
-                "over it is the fusion process's own cost (thread hand-over, its other inputs, the loop)"
+                "over it is the fusion process's own cost (its other inputs' callbacks, the loop's lock and the "
+                "interpreter lock, the scheduler)"
             )
     finally:
         group.stop_all()
