@@ -236,7 +236,7 @@ class Console:
             ).encode())
             seq += 1
             self.counters.increment("commands")
-            self._twin_tick(now, True, command, covariance)
+            self._twin_tick(now, True, command, covariance, seq - 1)
             if now >= next_status:
                 self._log_status(elapsed, command)
                 next_status += cfg.status_period_s
@@ -250,7 +250,7 @@ class Console:
                 seq=seq, space=space.name, pose=command, covariance=covariance, enabled=False, source=cfg.script,
             ).encode())
             seq += 1
-            self._twin_tick(time.monotonic(), False, command, covariance)
+            self._twin_tick(time.monotonic(), False, command, covariance, seq - 1)
             time.sleep(dt)
         self.phase = "done"
         errors = None if self.twin is None else self.twin.errors()
@@ -265,12 +265,13 @@ class Console:
             return self._finish_recording(recorder, space)
         return 0
 
-    def _twin_tick(self, now: float, engaged: bool, command: np.ndarray, covariance: np.ndarray) -> None:
+    def _twin_tick(self, now: float, engaged: bool, command: np.ndarray, covariance: np.ndarray, seq: int) -> None:
         if self.twin is None:
             return
-        state, frames, fusion = self.states.peek(), self.frames.peek(), self.fusion.peek()
+        state, frames, fusion, reference = (slot.peek() for slot in (self.states, self.frames, self.fusion,
+                                                                      self.references))
         self.twin.on_tick(now, state and state[0], frames and frames[0], fusion and fusion[0], engaged, command,
-                          covariance)
+                          covariance, seq, reference and reference[0])
 
     def _script(self, space: StateSpace, surface: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config

@@ -482,9 +482,9 @@ class Teleop:
                 self.counters.increment("commands")
                 seq += 1
                 if self.twin is not None:
-                    frames, fusion = self.task_frames.peek(), self.fusion.peek()
+                    frames, fusion, ref = self.task_frames.peek(), self.fusion.peek(), self.references.peek()
                     self.twin.on_tick(now, state, frames and frames[0], fusion and fusion[0], engaged, jog.pose_,
-                                      settings.covariance(jog.space))
+                                      settings.covariance(jog.space), seq - 1, ref and ref[0])
             if state is None:
                 reason = "no arm state: the dead-man is ignored (is arm-simulation running?)"
             elif given is None:

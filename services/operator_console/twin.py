@@ -2,8 +2,8 @@
 
 The twin assists with the model the robot site's fusion reports active (``FusionStatus``), fetched from
 model-training, and with the last task frames received. It also measures itself: the arm state stamped ``s`` did what
-the commands of time ``s - L`` asked for (``L`` the commands' transit, the fusion's estimate), so it is compared with
-where the twin was at ``s - L`` and with what the console showed of the arm at ``s - L``.
+the commands of time ``s - L`` asked for (``L`` the commands' transit: a reference's stamp less the time its command
+was put), so it is compared with where the twin was at ``s - L`` and with what the console showed of the arm then.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from teleassist.messages import ArmState, FusionStatus, TaskFrames
+from teleassist.messages import ArmState, FusionStatus, Reference, TaskFrames
 from teleassist.model_file import ModelFormatError, task_model_from_json
 from teleassist.robots.registry import make_robot
 from teleassist.spaces import pose_distances
@@ -32,6 +32,7 @@ logger = logging.getLogger("teleassist.operator_console.twin")
 FOLLOW_PERIOD_S = 0.1  # released: the twin is put where the arm is at most this often (inverse kinematics)
 RETRY_S = 5.0  # a model that could not be fetched is asked for again after this long
 HISTORY_S = 10.0  # how far back the twin's poses are kept, to meet the arm states that come back
+SENT_KEPT = 2000  # put times of the last commands kept, to time the references that name them
 TWIN_COUNTERS = ("twin_steps", "twin_models", "twin_fetch_errors", "twin_compared")
 
 
@@ -65,15 +66,20 @@ class TwinRunner:
         self._history: collections.deque[tuple[int, np.ndarray]] = collections.deque()  # (wall ns, twin pose)
         self._shown: collections.deque[tuple[int, np.ndarray]] = collections.deque()  # (wall ns, arm pose shown)
         self._last_state: ArmState | None = None
-        self._lead_ns = 0  # the commands' transit to the robot, the fusion's estimate
+        self._lead_ns = 0  # the commands' transit to the robot: the newest reference's stamp less its command's put
+        self._sent: collections.OrderedDict[int, int] = collections.OrderedDict()  # command seq -> wall ns put
+        self._last_reference: Reference | None = None
         self._errors: collections.deque[tuple[int, float, float]] = collections.deque()  # (ns, twin, delayed)
 
     # -- the loop's side -----------------------------------------------------------------------------------------
     def on_tick(self, now: float, state: ArmState | None, frames: TaskFrames | None, fusion: FusionStatus | None,
-                engaged: bool, command: np.ndarray | None, covariance: np.ndarray) -> None:
-        """One tick of the console's loop at ``now`` (monotonic, s): follow or run, then compare."""
+                engaged: bool, command: np.ndarray | None, covariance: np.ndarray, command_seq: int = -1,
+                reference: Reference | None = None) -> None:
+        """One tick of the console's loop at ``now`` (monotonic, s), just after it put command ``command_seq``:
+        follow or run, then compare (``reference``: the newest one from the fusion)."""
         self._model_from(fusion)
         with self._lock:
+            self._transit(command_seq, reference)
             twin = self.twin
             if frames is not None and frames is not self._frames and frames.space == twin.space.name:
                 self._frames = frames
@@ -91,6 +97,19 @@ class TwinRunner:
                     self.counters.increment("twin_steps", twin.advance(dt, command, covariance))
             self._engaged = engaged
             self._compare(state)
+
+    def _transit(self, command_seq: int, reference: Reference | None) -> None:
+        """Note when command ``command_seq`` was put; a new reference naming a noted command gives the transit."""
+        if command_seq >= 0:
+            self._sent[command_seq] = time.time_ns()
+            while len(self._sent) > SENT_KEPT:
+                self._sent.popitem(last=False)
+        if reference is None or reference is self._last_reference:
+            return
+        self._last_reference = reference
+        sent = self._sent.get(reference.command_seq)
+        if sent is not None and 0 <= reference.stamp_ns - sent < HISTORY_S * 1e9:
+            self._lead_ns = reference.stamp_ns - sent
 
     def _compare(self, state: ArmState | None) -> None:
         """Record the twin's pose now, and meet the arm state that came back with the twin's pose at its stamp."""
@@ -129,7 +148,6 @@ class TwinRunner:
             return
         wanted = (fusion.model_id, int(fusion.model_version))
         with self._lock:
-            self._lead_ns = 1000 * max(0, int(fusion.counters.get("command_latency_us", 0)))
             if wanted == self._loaded or self._fetching:
                 return
             if wanted[0] == "":
