@@ -25,7 +25,7 @@ from teleassist.link import LinkProfile, Schedule, parse_window, schedules
 logger = logging.getLogger("teleassist.link")
 
 CHUNK_BYTES = 16384  # the most one read takes from a socket, in bytes
-QUEUE_CHUNKS = 256  # chunks in flight per direction and connection before reading pauses (a TCP window, 4 MiB)
+QUEUE_BYTES = 4 * 1024 * 1024  # bytes in flight per direction and connection before reading pauses (a TCP window)
 LOG_PERIOD_S = 1.0
 T = TypeVar("T")
 
@@ -200,10 +200,18 @@ class LinkEmulator:
 
     async def _relay(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, schedule: Schedule,
                      counters: DirectionCounters) -> None:
-        """Read chunks and stamp them with their delivery time; a second task writes each on time, in order."""
-        queue: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue(QUEUE_CHUNKS)
+        """Read chunks and stamp them with their delivery time; a second task writes each on time, in order.
+
+        Reading pauses while more than :data:`QUEUE_BYTES` wait (however small the chunks: a 1 kHz stream of small
+        messages is many chunks, few bytes).
+        """
+        queue: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue()
+        in_flight = 0
+        room = asyncio.Event()
+        room.set()
 
         async def deliver() -> None:
+            nonlocal in_flight
             while True:
                 t_s, data = await queue.get()
                 await self._sleep_until(t_s)
@@ -213,6 +221,9 @@ class LinkEmulator:
                     return
                 writer.write(data)
                 counters.bytes_out += len(data)
+                in_flight -= len(data)
+                if in_flight <= QUEUE_BYTES:
+                    room.set()
                 await writer.drain()
 
         async with asyncio.TaskGroup() as group:
@@ -220,8 +231,12 @@ class LinkEmulator:
             while data := await reader.read(CHUNK_BYTES):
                 counters.bytes_in += len(data)
                 counters.chunks += 1
-                await queue.put((schedule.deliver_at(self.now_s(), len(data)), data))
-            await queue.put((schedule.last_delivery_s, b""))
+                queue.put_nowait((schedule.deliver_at(self.now_s(), len(data)), data))
+                in_flight += len(data)
+                if in_flight > QUEUE_BYTES:
+                    room.clear()
+                    await room.wait()
+            queue.put_nowait((schedule.last_delivery_s, b""))
 
 
 def main(profile: LinkProfile, upstream: tuple[str, int], listen: tuple[str, int]) -> int:

@@ -43,9 +43,7 @@ def test_the_report_has_the_papers_figures_and_the_link_figures(report: Path) ->
     link = json.loads((report / "link.json").read_text())
     assert link["profile"]["delay_s"] == LATENCY_S
     delay = link["one_way_delay_of_arm_state_s"]  # measured at the operator site, from the arm's stamp
-    # At most 256 chunks wait in the relay per direction (docs/link.md): over 2 s that throttles the unthinned 1 kHz
-    # streams to 128 reads a second, and the arm state queues behind them (2.08-2.40 s mean in two runs).
-    assert LATENCY_S - 0.02 < delay["mean"] < LATENCY_S + 1.0
+    assert LATENCY_S - 0.02 < delay["mean"] < LATENCY_S + 0.3
     assert link["link_bytes_per_s"]["robot_to_operator"] > 0
 
 
