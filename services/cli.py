@@ -128,7 +128,15 @@ def _up(args: argparse.Namespace) -> int:
     security = workdir / "security"  # one folder for both sites when they share a machine (and a --workdir)
     sites = {} if args.site == "all" else {"operator_site": SITES["operator"],
                                            "peer_router": args.peer_router if args.site == "operator" else None}
-    ensure_credentials(security, Keys(args.namespace), [router_endpoint], **sites)
+    if args.site != "robot" and (args.link_listen or args.link_interface):
+        logger.error("--link-listen and --link-interface are the robot site's (--site robot)")
+        return 2
+    listen = [router_endpoint, *([args.link_listen] if args.link_listen else [])]
+    try:
+        ensure_credentials(security, Keys(args.namespace), listen, **sites)
+    except ValueError as exc:  # e.g. a link endpoint off loopback without TLS
+        logger.error("%s", exc)
+        return 2
     api_url = args.api_url or f"http://127.0.0.1:{args.api_port}"
     settings = StackSettings(
         scenario=args.scenario, robot=robot, urdf=urdf, namespace=args.namespace,
@@ -136,7 +144,8 @@ def _up(args: argparse.Namespace) -> int:
         models_dir=args.models_dir, data_dir=args.data_dir, api_url=api_url,
         console=None if args.no_console else "web", web_port=args.web_port, security_dir=str(security.resolve()),
         ros2=args.ros2,
-        site=args.site,
+        site=args.site, link_listen=args.link_listen, link_interface=args.link_interface,
+        link_state_hz=args.link_state_hz,
     )
     token = api_token(workdir, reuse=args.site == "operator")  # the robot site's model-training checks it
     commands = service_commands(settings)
@@ -261,6 +270,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="--site operator: the robot site's router, e.g. tcp/127.0.0.1:7448 (a link to it)")
     up.add_argument("--api-url", default=None,
                     help="model-training's REST as the operator site reaches it (default http://127.0.0.1:API_PORT)")
+    up.add_argument("--link-listen", default=None, metavar="ENDPOINT",
+                    help="--site robot: where the operator's router connects, e.g. tls/10.0.0.2:7447 (off loopback: "
+                         "TLS, after teleassist certs --out WORKDIR/security)")
+    up.add_argument("--link-interface", default=None, metavar="NAME",
+                    help="--site robot: the link's network interface (the one holding --link-listen's address): the "
+                         "arm state and the references cross it at --link-state-hz")
+    up.add_argument("--link-state-hz", type=float, default=50.0, metavar="HZ",
+                    help="their rate across the link (default 50)")
     demo = sub.add_parser("demo", help="the end-to-end demonstration: record, train, assist, report")
     demo.add_argument("--scenario", choices=sorted(SCENARIOS), default="planar-ndt")
     _add_robot_flags(demo)

@@ -117,6 +117,11 @@ class StackSettings:
     security_dir: str | None = None
     router_config: str | None = None  # the router's JSON5 file (default <security_dir>/<router>/router.json5)
     site: str = "all"  # which services (SITES); the operator's router reads <security_dir>/operator-router/
+    # The robot site's router: also listens on link_listen, for the operator's router, and the arm state and the
+    # references leave through link_interface (the interface holding link_listen's address) at link_state_hz
+    link_listen: str | None = None
+    link_interface: str | None = None
+    link_state_hz: float = 50.0
 
 
 def service_commands(settings: StackSettings) -> dict[str, list[str]]:
@@ -145,6 +150,10 @@ def service_commands(settings: StackSettings) -> dict[str, list[str]]:
         f"{settings.security_dir}/{folder}/router.json5" if settings.security_dir is not None else None)
     if router_config is not None:
         router += ["--config", router_config]
+    if settings.site == "robot":
+        router += ["--listen", settings.link_listen] if settings.link_listen is not None else []
+        router += (["--link-interface", settings.link_interface, "--link-state-hz", f"{settings.link_state_hz:g}"]
+                   if settings.link_interface is not None else [])
     commands = {
         "zenoh-router": router,
         "arm-simulation": [*common, *robot_flags, "--seed", str(settings.seed)],

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 
 import zenoh
 
+from teleassist.keys import link_thinned_any
 from teleassist.service_kit import ServiceRuntime, ServiceSettings, run_cli, setting
 from teleassist.transport import ZenohOptions, zenoh_config
 
@@ -34,16 +35,25 @@ class Settings(ServiceSettings):
                                       default_text=f"the file's, else {DEFAULT_LISTEN}")
     config_file: str | None = setting(None, "JSON5 router configuration (as `teleassist certs` writes: logins, TLS, "
                                       "ACL)", flag="--config", env=False, metavar="FILE")
+    link_interface: tuple[str, ...] = setting((), "network interface of the link to the operator's site: the arm "
+                                              "state and the references leave through it at --link-state-hz "
+                                              "(repeatable; docs/sites.md)", env=False, metavar="NAME")
+    link_state_hz: float = setting(50.0, "rate of the arm state and of the references across --link-interface, in "
+                                   "Hz", env=False, gt=0.0, allow_inf_nan=False)
 
 
-def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_file: str | None = None) -> int:
-    """Run a router listening on ``listen`` (else the file's endpoints) until ``stop`` is set (or SIGINT/SIGTERM).
+def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_file: str | None = None,
+         link_interface: tuple[str, ...] = (), link_state_hz: float = 50.0) -> int:
+    """Run a router listening on ``listen`` (else the file's endpoints) until ``stop`` is set (or SIGINT/SIGTERM);
+    the 1 kHz streams leave through each of ``link_interface`` at ``link_state_hz`` at most.
 
     Returns 2, with the reason logged, if the configuration file cannot be used.
     """
     if config_file is None and not listen:
         listen = (DEFAULT_LISTEN,)
-    options = ZenohOptions(mode="router", listen=listen, multicast_scouting=False, config_file=config_file)
+    limits = tuple((interface, key, link_state_hz) for interface in link_interface for key in link_thinned_any())
+    options = ZenohOptions(mode="router", listen=listen, multicast_scouting=False, config_file=config_file,
+                           egress_limits=limits)
     try:
         config = zenoh_config(options)
     except ValueError as exc:
@@ -70,6 +80,9 @@ def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_fi
         logger.info("zenoh router %s listening on %s (access control %s, %d rules; login %s)",
                     runtime.session.info.zid(), ", ".join(endpoints), "on" if acl.get("enabled") else "OFF",
                     len(acl.get("rules") or []), logins)
+        if link_interface:
+            logger.info("toward interface %s: %s at %g Hz at most", ", ".join(link_interface),
+                        ", ".join(link_thinned_any()), link_state_hz)
         runtime.wait()
     if runtime.close_timed_out:
         logger.warning("the router's session did not close within %.0f s: exiting without it", CLOSE_TIMEOUT_S)
@@ -80,7 +93,8 @@ def main(listen: tuple[str, ...], stop: threading.Event | None = None, config_fi
 
 
 def run(argv: Sequence[str] | None = None) -> int:
-    return run_cli(Settings, lambda s: main(s.listen, config_file=s.config_file), argv,
+    return run_cli(Settings, lambda s: main(s.listen, config_file=s.config_file, link_interface=s.link_interface,
+                                            link_state_hz=s.link_state_hz), argv,
                    prog="teleassist serve zenoh-router", description=__doc__)
 
 

@@ -197,6 +197,13 @@ def active_model_any(prefix: str = DEFAULT_PREFIX) -> str:
     return Keys(DEFAULT_NAMESPACE, prefix).active_model.replace(f"/{DEFAULT_NAMESPACE}/", "/*/", 1)
 
 
+def link_thinned_any(prefix: str = DEFAULT_PREFIX) -> tuple[str, str]:
+    """Wildcards of the 1 kHz streams of every namespace, the arm state and the references: what a robot site's
+    router thins toward the link to the operator's site (docs/sites.md)."""
+    keys, base = Keys(DEFAULT_NAMESPACE, prefix), f"/{DEFAULT_NAMESPACE}/"
+    return keys.arm_state.replace(base, "/*/", 1), keys.reference.replace(base, "/*/", 1)
+
+
 def namespace_from_active_model_key(key: str, prefix: str = DEFAULT_PREFIX) -> str | None:
     """The namespace of a concrete active-model key, or None if ``key`` is not one (e.g. a wildcard)."""
     head, tail = f"{prefix}/", "/model/active"

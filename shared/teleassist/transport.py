@@ -82,6 +82,11 @@ class ZenohOptions:
         after the last one let through passes; a dropped one is never delivered later, so the last of a burst may
         be lost): for a process that only watches a continuous stream. Added to the downsampling of the file, if
         any.
+    egress_limits : sequence of (str, str, float), default=()
+        ``(interface, key_expr, hz)``: puts on ``key_expr`` leave through the network interface ``interface`` at
+        most ``hz`` times a second (Zenoh's downsampling on the way out, e.g. a router thinning what crosses a slow
+        link: docs/sites.md); links on other interfaces get them all. A link's interface is the one holding its
+        local address.
     user : str or None, default=None
         User name to log in to the router with (its ``transport/auth/usrpwd``); needs ``password``.
     password : str or None, default=None
@@ -99,6 +104,7 @@ class ZenohOptions:
     multicast_scouting: bool | None = True
     config_file: str | None = None
     ingress_limits: Sequence[tuple[str, float]] = ()
+    egress_limits: Sequence[tuple[str, str, float]] = ()
     user: str | None = None
     password: str | None = field(default=None, repr=False)
     tls_root_ca: str | None = None
@@ -125,6 +131,12 @@ class ZenohOptions:
             if not key or not math.isfinite(hz) or hz <= 0.0:
                 raise ValueError(f"ingress_limits: each limit must be (key_expr, positive Hz), got ({key!r}, {hz!r})")
         object.__setattr__(self, "ingress_limits", limits)
+        egress = tuple((str(interface), str(key), float(hz)) for interface, key, hz in self.egress_limits)
+        for interface, key, hz in egress:
+            if not interface or not key or not math.isfinite(hz) or hz <= 0.0:
+                raise ValueError(f"egress_limits: each limit must be (interface, key_expr, positive Hz), got "
+                                 f"({interface!r}, {key!r}, {hz!r})")
+        object.__setattr__(self, "egress_limits", egress)
         if (self.user is None) != (self.password is None):
             raise ValueError("user and password go together: give both (a credentials file holds 'user:password')")
         if self.user is not None and (not self.user or ":" in self.user or not self.password):
@@ -208,12 +220,22 @@ def zenoh_settings(options: ZenohOptions) -> dict[str, Any]:
         settings["listen/endpoints"] = list(options.listen)
     if options.multicast_scouting is not None:
         settings["scouting/multicast/enabled"] = bool(options.multicast_scouting)
+    downsampling = []
     if options.ingress_limits:
-        settings["downsampling"] = [{
+        downsampling.append({
             "flows": ["ingress"],
             "messages": ["put"],
             "rules": [{"key_expr": key, "freq": hz} for key, hz in options.ingress_limits],
-        }]
+        })
+    for interface in dict.fromkeys(interface for interface, _, _ in options.egress_limits):
+        downsampling.append({
+            "interfaces": [interface],
+            "flows": ["egress"],
+            "messages": ["put"],
+            "rules": [{"key_expr": key, "freq": hz} for i, key, hz in options.egress_limits if i == interface],
+        })
+    if downsampling:
+        settings["downsampling"] = downsampling
     if options.user is not None:
         settings["transport/auth/usrpwd/user"] = options.user
         settings["transport/auth/usrpwd/password"] = options.password

@@ -28,6 +28,22 @@ def test_the_scenario_runs_on_the_robot_asked_for_and_the_console_draws_it():
     assert "--robot" not in default["operator-console"]  # the view picks it from the arm's state, as compose's
 
 
+def test_across_the_link_the_console_runs_a_twin_and_the_robot_router_thins_the_link():
+    operator = service_commands(StackSettings(scenario="ndt", site="operator", api_url="http://robot:8001"))
+    console = parse_console(operator["operator-console"])
+    assert console.twin and console.robot == "baxter" and console.upload_url == "http://robot:8001"
+    scripted = service_commands(StackSettings(scenario="ndt", robot="panda", site="operator", console="paper"))
+    assert (parse_console(scripted["operator-console"]).robot, parse_console(scripted["operator-console"]).twin) \
+        == ("panda", True)
+    assert "--twin" not in service_commands(StackSettings(scenario="ndt"))["operator-console"]  # one site: no link
+    robot = service_commands(StackSettings(site="robot", link_listen="tls/10.0.0.2:7447", link_interface="eth1",
+                                           link_state_hz=20.0))
+    router = robot["zenoh-router"]
+    assert router[router.index("--link-interface") + 1] == "eth1" and "tls/10.0.0.2:7447" in router
+    assert router[router.index("--link-state-hz") + 1] == "20"
+    assert "--link-interface" not in service_commands(StackSettings(site="robot"))["zenoh-router"]
+
+
 def test_a_urdf_reaches_the_arm_and_the_console_with_its_frames(tmp_path):
     urdf = UrdfSource(str(tmp_path / "arm.urdf"), "tool0", "base_link", ("finger_1", "finger_2"), (-0.5, 1.0, 0.25))
     commands = service_commands(StackSettings(scenario="ndt", robot="urdf", urdf=urdf))
