@@ -25,7 +25,17 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from teleassist.assist import AssistConfig, AssistData, AssistModel, PassthroughTask, assist_tick, passthrough_tick
+from teleassist.assist import (
+    WARM_UP_VARIANCE,
+    AssistConfig,
+    AssistData,
+    AssistModel,
+    PassthroughTask,
+    assist_tick,
+    identity_state,
+    passthrough_tick,
+    warm_up,
+)
 from teleassist.freshness import CommandInterpolator
 from teleassist.messages import ActiveModel, Message
 from teleassist.model_file import ModelFormatError, TaskModel, task_model_from_json
@@ -33,7 +43,6 @@ from teleassist.spaces import StateSpace, pose_distances
 from teleassist.transport import LatestSlot
 
 __all__ = [
-    "WARM_UP_VARIANCE",
     "LoadedModel",
     "ModelHandover",
     "ModelUpdate",
@@ -51,21 +60,6 @@ __all__ = [
 Array = NDArray[np.float64]
 M = TypeVar("M", bound=Message)
 
-WARM_UP_VARIANCE = 1e-2  # operator variance of the warm-up tick, in m^2 / rad^2 (its result is discarded)
-
-
-def identity_state(space: StateSpace) -> Array:
-    """The identity element of ``space``: zeros, with ``(1, 0, 0, 0)`` for every quaternion part.
-
-    Returns
-    -------
-    x : ndarray of shape (n_ambient,)
-    """
-    x = np.zeros(space.n_ambient)
-    for part in space.parts:
-        if part.kind == "S3":
-            x[space.ambient_slice(part.name).start] = 1.0
-    return x
 
 
 def state_jump(space: str, a: Array, b: Array) -> float:
@@ -90,51 +84,15 @@ def passthrough_pair(space: StateSpace, config: AssistConfig) -> PassthroughPair
     return PassthroughPair(model, data)
 
 
-@dataclass(frozen=True)
-class _WarmUpTask:
-    """One component at the identity, one frame: a task model that exercises every compiled kernel of a tick
-    (``fixture``: the whole state as output, a virtual fixture's kernels)."""
-
-    space: StateSpace
-    fixture: bool = False
-    model_id: str = "warm-up"
-    version: int = 1
-    frame_names: tuple[str, ...] = ("warm-up",)
-
-    @property
-    def input_parts(self) -> tuple[str, ...]:
-        return self.space.part_names[:1]
-
-    @property
-    def output_parts(self) -> tuple[str, ...]:
-        return self.space.part_names if self.fixture else self.space.part_names[1:2]
-
-    @property
-    def weights(self) -> Array:
-        return np.ones(1)
-
-    @property
-    def means(self) -> Array:
-        return identity_state(self.space)[None, None, :]
-
-    @property
-    def covariances(self) -> Array:
-        return np.eye(self.space.n_tangent)[None, None, :, :] * WARM_UP_VARIANCE
-
-
 def warm_kernels(space: StateSpace, config: AssistConfig) -> None:
-    """Run one assistance tick on a one-component model of ``space`` (two parts or more), and on a fixture model
-    too in the pose space, and one interpolated command.
+    """:func:`teleassist.assist.warm_up` and one interpolated command: every compiled kernel of a fusion tick.
 
     The compiled kernels are compiled (or loaded from numba's disk cache) on their first call in a process, holding
     the interpreter lock meanwhile (seconds when the cache is cold); doing it at start-up keeps that out of the
     loop.
     """
+    warm_up(space, config)
     x = identity_state(space)
-    for fixture in (False, True) if space.name == "pose" else (False,):
-        model = AssistModel.build(_WarmUpTask(space, fixture), config)
-        assist_tick(model, AssistData.for_model(model), x[None, :], x, x,
-                    np.eye(space.n_tangent) * WARM_UP_VARIANCE)
     interpolator = CommandInterpolator(1.0)  # and the commands' interpolation (one kernel for every space)
     interpolator.command(space, x, 0, 0.0)
     interpolator.command(space, x, 10**8, 0.0)

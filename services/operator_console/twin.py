@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from teleassist.assist import warm_up
 from teleassist.messages import ArmState, FusionStatus, Reference, TaskFrames
 from teleassist.model_file import ModelFormatError, task_model_from_json
 from teleassist.robots.registry import make_robot
@@ -52,6 +53,11 @@ class TwinRunner:
     def __init__(self, robot: str, client: TrainingClient | None, counters: Counters,
                  robot_kwargs: dict[str, Any] | None = None) -> None:
         self.twin = Twin(make_robot(robot, **(robot_kwargs or {})))
+        # The compiled kernels load (or compile) here, before the loop: their first call would stall it
+        warm_up(self.twin.space, self.twin.config)
+        pose = self.twin.pose
+        self.twin.advance(self.twin.dt_s, pose, np.eye(self.twin.space.n_tangent))
+        self.twin.robot.reset()
         self.client = client
         self.counters = counters
         self._lock = threading.Lock()
@@ -161,21 +167,21 @@ class TwinRunner:
 
     def _fetch(self, wanted: tuple[str, int]) -> None:
         error = ""
-        task = None
+        task = prepared = None
         try:
             task = task_model_from_json(self.client.model_document(*wanted))
+            prepared = self.twin.prepare(task)  # off the loop and its lock: the first tick's set-up
         except (TrainingApiError, ModelFormatError, OSError) as exc:
             error = f"could not fetch {wanted[0]} v{wanted[1]} for the twin: {exc}"
+        except ValueError as exc:
+            error = f"the twin cannot use {wanted[0]} v{wanted[1]}: {exc}"
         with self._lock:
             self._fetching = False
-            if task is not None:
-                try:
-                    self.twin.set_model(task)
-                    self._loaded = wanted
-                    self.counters.increment("twin_models")
-                    logger.info("twin: assisting with %s v%d", *wanted)
-                except ValueError as exc:
-                    error = f"the twin cannot use {wanted[0]} v{wanted[1]}: {exc}"
+            if prepared is not None:
+                self.twin.set_model(task, prepared)
+                self._loaded = wanted
+                self.counters.increment("twin_models")
+                logger.info("twin: assisting with %s v%d", *wanted)
             if error:
                 self._failed_at = time.monotonic()
                 self.counters.increment("twin_fetch_errors")

@@ -384,6 +384,67 @@ def _gains(model: AssistModel, data: AssistData) -> None:
         _k.rotate_block_kernel(data.reference[sa], st.start, data.stiffness, data.damping)
 
 
+WARM_UP_VARIANCE = 1e-2  # operator variance of the warm-up tick, in m^2 / rad^2 (its result is discarded)
+
+
+def identity_state(space: StateSpace) -> Array:
+    """The identity element of ``space``: zeros, with ``(1, 0, 0, 0)`` for every quaternion part.
+
+    Returns
+    -------
+    x : ndarray of shape (n_ambient,)
+    """
+    x = np.zeros(space.n_ambient)
+    for part in space.parts:
+        if part.kind == "S3":
+            x[space.ambient_slice(part.name).start] = 1.0
+    return x
+
+
+
+@dataclass(frozen=True)
+class _WarmUpTask:
+    """One component at the identity, one frame: a task model that exercises every compiled kernel of a tick
+    (``fixture``: the whole state as output, a virtual fixture's kernels)."""
+
+    space: StateSpace
+    fixture: bool = False
+    model_id: str = "warm-up"
+    version: int = 1
+    frame_names: tuple[str, ...] = ("warm-up",)
+
+    @property
+    def input_parts(self) -> tuple[str, ...]:
+        return self.space.part_names[:1]
+
+    @property
+    def output_parts(self) -> tuple[str, ...]:
+        return self.space.part_names if self.fixture else self.space.part_names[1:2]
+
+    @property
+    def weights(self) -> Array:
+        return np.ones(1)
+
+    @property
+    def means(self) -> Array:
+        return identity_state(self.space)[None, None, :]
+
+    @property
+    def covariances(self) -> Array:
+        return np.eye(self.space.n_tangent)[None, None, :, :] * WARM_UP_VARIANCE
+
+
+def warm_up(space: StateSpace, config: AssistConfig | None = None) -> None:
+    """Run one assistance tick on a one-component model of ``space`` (two parts or more), and on a fixture model
+    too in the pose space: every compiled kernel of :func:`assist_tick` is then loaded (or compiled), off the
+    caller's control loop."""
+    x = identity_state(space)
+    for fixture in (False, True) if space.name == "pose" else (False,):
+        model = AssistModel.build(_WarmUpTask(space, fixture), config or AssistConfig())
+        assist_tick(model, AssistData.for_model(model), x[None, :], x, x,
+                    np.eye(space.n_tangent) * WARM_UP_VARIANCE)
+
+
 @dataclass(frozen=True)
 class PassthroughTask:
     """A task description without components, for :func:`passthrough_tick` only.

@@ -12,7 +12,16 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from teleassist.assist import AssistConfig, AssistData, AssistModel, PassthroughTask, assist_tick, passthrough_tick
+from teleassist.assist import (
+    WARM_UP_VARIANCE,
+    AssistConfig,
+    AssistData,
+    AssistModel,
+    PassthroughTask,
+    assist_tick,
+    identity_state,
+    passthrough_tick,
+)
 from teleassist.model_file import TaskModel
 from teleassist.robots import Robot
 from teleassist.spaces import pose_distances, space_from_name
@@ -74,16 +83,22 @@ class Twin:
         """The task model the twin assists with (None: the operator's command passes through)."""
         return self._task
 
-    def set_model(self, task: TaskModel | None) -> None:
-        """Assist with ``task`` from now on (None: no model). Raises ValueError for a model of another space."""
-        if task is not None and task.space.name != self.space.name:
+    def prepare(self, task: TaskModel) -> tuple[AssistModel, AssistData]:
+        """Build the tick of ``task`` and run it once (its first tick's set-up, off the caller's loop); changes
+        nothing of the twin, so another thread may call it. Raises ValueError for a model of another space."""
+        if task.space.name != self.space.name:
             raise ValueError(f"task model {task.model_id!r} is for state space {task.space.name!r}, the twin's arm "
                              f"moves in {self.space.name!r}")
-        if task is None:
-            self._assist = None
-        else:
-            model = AssistModel.build(task, self.config)
-            self._assist = (model, AssistData.for_model(model))
+        model = AssistModel.build(task, self.config)
+        data = AssistData.for_model(model)
+        x = np.array(task.means[0, 0], dtype=float)  # with the frames at the identity, the first component
+        frames = np.tile(identity_state(self.space), (task.n_frames, 1))
+        assist_tick(model, data, frames, x, x, np.eye(self.space.n_tangent) * WARM_UP_VARIANCE)
+        return model, data
+
+    def set_model(self, task: TaskModel | None, prepared: tuple[AssistModel, AssistData] | None = None) -> None:
+        """Assist with ``task`` from now on (None: no model), with its :meth:`prepare` if done already."""
+        self._assist = None if task is None else prepared or self.prepare(task)
         self._task = task
         self._reorder()
 
