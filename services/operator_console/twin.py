@@ -72,7 +72,7 @@ class TwinRunner:
         self._history: collections.deque[tuple[int, np.ndarray]] = collections.deque()  # (wall ns, twin pose)
         self._shown: collections.deque[tuple[int, np.ndarray]] = collections.deque()  # (wall ns, arm pose shown)
         self._last_state: ArmState | None = None
-        self._lead_ns = 0  # the commands' transit to the robot: the newest reference's stamp less its command's put
+        self._lead_ns: int | None = None  # the commands' transit: the newest reference's stamp less its command's put
         self._sent: collections.OrderedDict[int, int] = collections.OrderedDict()  # command seq -> wall ns put
         self._last_reference: Reference | None = None
         self._errors: collections.deque[tuple[int, float, float]] = collections.deque()  # (ns, twin, delayed)
@@ -127,6 +127,8 @@ class TwinRunner:
             return
         self._last_state = state
         self._shown.append((wall, np.array(state.pose)))  # what the console shows of the arm from now on
+        if self._lead_ns is None:  # no reference named a command of this console yet
+            return
         commanded_ns = state.stamp_ns - self._lead_ns  # when the commands this state answers were made
         while len(self._shown) > 1 and self._shown[1][0] <= commanded_ns:
             self._shown.popleft()
