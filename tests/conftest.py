@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import socket
+import subprocess
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
@@ -131,3 +132,19 @@ def _listening_ports(pid: int) -> set[int]:
 @pytest.fixture
 def listening_ports() -> Callable[[int], set[int]]:
     return _listening_ports
+
+
+def non_loopback_ipv4() -> tuple[str, str] | None:
+    """(interface, address) of an IPv4 address not on loopback, from ``ip -j -4 addr``; None if there is none."""
+    try:
+        interfaces = json.loads(subprocess.run(["ip", "-j", "-4", "addr", "show"], capture_output=True, text=True,
+                                               check=True, timeout=10).stdout)
+    except (OSError, subprocess.SubprocessError, json.JSONDecodeError):
+        return None
+    for interface in interfaces:
+        if "LOOPBACK" in interface.get("flags", []):
+            continue
+        for address in interface.get("addr_info", []):
+            if address.get("family") == "inet":
+                return interface["ifname"], address["local"]
+    return None

@@ -561,9 +561,12 @@ def test_baxter_in_the_browser_jogs_down_and_shows_the_robot(browser, stack, tmp
 
         # The twin (--twin): the same model, fetched from model-training, took its tool down with the arm's; it
         # predicted the arm (on one machine the late state is a few ms late: both errors are small).
-        with signed_in_client(web_port) as client:
+        client = signed_in_client(web_port)
+        try:
             twin = poll_until(lambda: (t := client.get("/api/status").json()["twin"])["error_m"] and t, WAIT_S,
                               "the twin's errors")
+        finally:
+            client.close()
         assert twin["status"] == "assisted by baxter-ndt v1" and twin["model"]["model_id"] == "baxter-ndt"
         assert twin["pose"][2] < z0 - 0.03 and twin["error_m"]["n"] > 0
         assert twin["error_m"]["twin"] < 0.02, twin

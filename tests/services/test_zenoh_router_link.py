@@ -4,7 +4,6 @@ the other keys cross unthinned. The real router process, real Zenoh sessions."""
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 import threading
@@ -12,7 +11,7 @@ import time
 
 import pytest
 import zenoh
-from conftest import poll_until
+from conftest import non_loopback_ipv4, poll_until
 
 from teleassist.keys import Keys
 from teleassist.transport import ZenohOptions, zenoh_config
@@ -20,22 +19,6 @@ from teleassist.transport import ZenohOptions, zenoh_config
 RATE_HZ = 1000.0
 THIN_HZ = 20.0
 PUT_S = 3.0
-
-
-def non_loopback_ipv4() -> tuple[str, str] | None:
-    """(interface, address) of an IPv4 address not on loopback, from ``ip -j -4 addr``; None if there is none."""
-    try:
-        interfaces = json.loads(subprocess.run(["ip", "-j", "-4", "addr", "show"], capture_output=True, text=True,
-                                               check=True, timeout=10).stdout)
-    except (OSError, subprocess.SubprocessError, json.JSONDecodeError):
-        return None
-    for interface in interfaces:
-        if "LOOPBACK" in interface.get("flags", []):
-            continue
-        for address in interface.get("addr_info", []):
-            if address.get("family") == "inet":
-                return interface["ifname"], address["local"]
-    return None
 
 
 def client(endpoint: str) -> zenoh.Session:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from conftest import poll_until
+from conftest import non_loopback_ipv4, poll_until
 
 from teleassist.keys import Keys
 from teleassist.link import LinkProfile
@@ -68,14 +68,14 @@ def up(site: str, *flags: str) -> Iterator[subprocess.Popen]:
 
 
 @contextmanager
-def link(profile: LinkProfile, upstream_port: int) -> Iterator[LinkEmulator]:
-    """A :class:`LinkEmulator` to ``127.0.0.1:upstream_port`` on its own event loop, in a thread."""
+def link(profile: LinkProfile, upstream_port: int, host: str = "127.0.0.1") -> Iterator[LinkEmulator]:
+    """A :class:`LinkEmulator` to ``host:upstream_port`` on its own event loop, in a thread."""
     started, ready, stop = threading.Event(), [], None
 
     async def serve() -> None:
         nonlocal stop
         stop = asyncio.Event()
-        async with LinkEmulator(profile, upstream=("127.0.0.1", upstream_port)) as emulator:
+        async with LinkEmulator(profile, upstream=(host, upstream_port)) as emulator:
             ready.append(emulator)
             started.set()
             await stop.wait()
@@ -121,6 +121,47 @@ def test_two_sites_over_a_slow_link(tmp_path: Path, free_port_factory) -> None:
                     session(client_options(workdir / "security", "operator-console",
                                            f"tcp/127.0.0.1:{operator_port}")) as console:
                 _web_console(console, recorder, keys)
+
+
+def test_the_robot_router_thins_the_fast_streams_across_a_tls_link(tmp_path: Path, free_port_factory) -> None:
+    """``up --site robot --link-listen tls/<eth0's address> --link-interface eth0``: the operator site gets the arm
+    state and the references at --link-state-hz, the robot site all of them; the frames cross unthinned."""
+    found = non_loopback_ipv4()
+    if found is None:
+        pytest.skip("this machine has no IPv4 address off loopback to put the link on")
+    interface, address = found
+    workdir = tmp_path / "up"
+    shutil.copytree(REPO / "models", tmp_path / "models", ignore=shutil.ignore_patterns("active.json"))
+    subprocess.run([sys.executable, "-m", "teleassist_services.cli", "certs", "--out", str(workdir / "security"),
+                    "--host", "127.0.0.1"], check=True, capture_output=True, timeout=120)
+    robot_port, link_port, api_port, operator_port = (free_port_factory() for _ in range(4))
+    common, keys = ["--namespace", "default", "--workdir", str(workdir)], Keys("default")
+    with up("robot", *common, "--router-port", str(robot_port), "--api-port", str(api_port), "--models-dir",
+            str(tmp_path / "models"), "--data-dir", str(tmp_path / "demonstrations"), "--link-listen",
+            f"tls/{address}:{link_port}", "--link-interface", interface, "--link-state-hz", "20"), \
+            link(LinkProfile(delay_s=0.05), link_port, address) as zenoh_link, \
+            up("operator", *common, "--router-port", str(operator_port), "--no-console", "--peer-router",
+               f"tls/127.0.0.1:{zenoh_link.port}", "--api-url", f"http://127.0.0.1:{api_port}"):
+        counts, back = {}, 0.0
+        for where, port, subject in (("operator", operator_port, "operator-console"), ("robot", robot_port, RECORDER)):
+            with session(client_options(workdir / "security", subject, f"tcp/127.0.0.1:{port}")) as watcher:
+                n = dict.fromkeys((keys.arm_state, keys.reference, keys.task_frames), 0)
+                subscribers = [watcher.declare_subscriber(key, lambda _, key=key, n=n: n.__setitem__(key, n[key] + 1))
+                               for key in n]
+                poll_until(lambda n=n: n[keys.arm_state] > 0 and n[keys.reference] > 0, 60.0,
+                           f"the arm state and the references at the {where} site")
+                time.sleep(0.5)
+                start = dict(n)
+                time.sleep(3.0)
+                counts[where] = {key: (n[key] - start[key]) / 3.0 for key in n}
+                back = zenoh_link.counters().back.bytes_per_s if where == "operator" else back
+                del subscribers
+    print(f"\nper second: {counts}; the link carried {back:.0f} B/s to the operator site")
+    for key in (keys.arm_state, keys.reference):
+        assert 10.0 <= counts["operator"][key] <= 25.0, counts  # 20 Hz asked, what the link carried
+        assert counts["robot"][key] > 200.0, counts  # 1 kHz on loopback (a busy machine runs the arm slower)
+    assert counts["operator"][keys.task_frames] > 0.7 * counts["robot"][keys.task_frames], counts  # unthinned
+    assert 0 < back < 100_000  # unthinned, the planar arm state and references alone are about 0.8 MB/s
 
 
 def _web_console(console: zenoh.Session, recorder: zenoh.Session, keys: Keys) -> None:
