@@ -13,7 +13,8 @@ For every task:
 
 - **defaults**: ``teleassist.fit(demos, frames=..., inputs=..., outputs=..., random_state=s)`` for each state
   ``s``: the median error, the worst state and the spread (worst / best) between states;
-- **oracle**: every fixed candidate, K in 1..8 x {the two time-based splits, k-means++ from seeds 0..n-1}, fitted with
+- **oracle**: every fixed candidate, K in 1..8 x {the three time-based splits (``time``, ``time-end``, ``motion``),
+  k-means++ from seeds 0..n-1}, fitted with
   ``teleassist.fit(..., n_components=K, init_params=init, n_init=1, random_state=seed)``, and the best of them by
   the ground truth (per metric);
 - how the held-out log-likelihood criterion ranks the candidates the defaults scored, against the ground truth:
@@ -74,7 +75,8 @@ def _fit(task: ht.HeldoutTask, **params) -> TaskModel:
 def run_task(task: ht.HeldoutTask, states: int, kmeans_seeds: int) -> TaskResult:
     result = TaskResult(task.name, task.goal is not None)
     for k in ORACLE_K:
-        starts = [("time", None), ("time-end", None)] + [("kmeans++", s) for s in range(kmeans_seeds)]
+        starts = [("time", None), ("time-end", None), ("motion", None)]
+        starts += [("kmeans++", s) for s in range(kmeans_seeds)]
         for init, seed in starts:
             model = _fit(task, n_components=k, init_params=init, n_init=1, random_state=seed or 0)
             result.oracle[(k, init, seed)] = _score(task, model)
@@ -181,7 +183,7 @@ def main() -> None:
         raise SystemExit("--states must be >= 1 and --kmeans-seeds >= 0")
     print(f"goal: defaults' worst state <= {RATIO_GOAL}x the oracle's orientation error, spread (worst/best) < "
           f"{SPREAD_GOAL}x; goal tasks: worst goal error <= max({RATIO_GOAL}x oracle, {GOAL_FLOOR_MM} mm)")
-    print(f"{states} random states, oracle K in {ORACLE_K.start}..{ORACLE_K.stop - 1} x (time, time-end + "
+    print(f"{states} random states, oracle K in {ORACLE_K.start}..{ORACLE_K.stop - 1} x (time, time-end, motion + "
           f"{kmeans_seeds} k-means++ seeds); load average {os.getloadavg()[0]:.2f}")
     _fit(ht.make_task(ht.quick_suite()[0]), n_components=2, init_params="time", n_init=1)  # compile the kernels
     rows, times = [], []

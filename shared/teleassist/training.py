@@ -32,11 +32,18 @@ EXTEND_BY = 2
 DEFAULT_MAX_COMPONENTS = 12
 #: Starts per K: the time-based split plus this many k-means++ seeds.
 DEFAULT_N_INIT = 2
-INIT_PARAMS = ("time", "time-end", "kmeans++")
+INIT_PARAMS = ("time", "time-end", "motion", "kmeans++")
 DEFAULT_INIT_PARAMS = ("time", "kmeans++")
 #: ``time-end`` moves the time split's boundaries this many parts towards the end: the first part is 1.5 parts
 #: long, the last one half a part (a component for how the demonstrations end: a goal, a hold).
 TIME_END_SHIFT = 0.5
+#: ``motion`` (:func:`motion_segments`): the speed is the displacement over this window (s) centred on each sample,
+#: in the frame where it is lowest; each demonstration is cut on at most MOTION_POINTS points; the weights of the
+#: log-speed's spread within a part and of the log-speed at a cut, against the phase's spread.
+MOTION_WINDOW_S = 0.3
+MOTION_POINTS = 200
+MOTION_SPEED_WEIGHT = 0.15
+MOTION_CUT_WEIGHT = 0.6
 DEFAULT_REG_COVAR = 1e-6  # m^2, rad^2
 #: Prior of the non-assistive background component appended by default (:mod:`teleassist.background`).
 DEFAULT_BACKGROUND_WEIGHT = 1e-3
@@ -63,7 +70,7 @@ ProgressFn = Callable[[float, str], None]
 
 @dataclass(frozen=True)
 class Start:
-    """One EM initialisation: a time-based split (``time``, ``time-end``), or k-means++ from ``seed``."""
+    """One EM initialisation: a time-based split (``time``, ``time-end``, ``motion``), or k-means++ from ``seed``."""
 
     init: str
     seed: int | None = None
@@ -76,12 +83,12 @@ class Start:
 def _starts(init_params: str | Sequence[str], n_init: int, random_state: int) -> list[Start]:
     inits = (init_params,) if isinstance(init_params, str) else tuple(init_params)
     if not inits or any(i not in INIT_PARAMS for i in inits):
-        raise ValueError(f"init_params must be 'time', 'time-end', 'kmeans++' or a sequence of them, got "
+        raise ValueError(f"init_params must be 'time', 'time-end', 'motion', 'kmeans++' or a sequence of them, got "
                          f"{init_params!r}")
     if not isinstance(n_init, int | np.integer) or n_init < 1:
         raise ValueError(f"n_init must be a positive integer, got {n_init!r}")
     starts: list[Start] = []
-    starts.extend(Start(i) for i in ("time", "time-end") if i in inits)
+    starts.extend(Start(i) for i in ("time", "time-end", "motion") if i in inits)
     if "kmeans++" in inits:
         starts.extend(Start("kmeans++", int(random_state) + i) for i in range(n_init))
     return starts
@@ -122,18 +129,133 @@ def _fold_phase(phase: Array, folds: NDArray[np.int64], single: bool) -> Array:
     return out
 
 
-def _start_phase(start: Start, K: int, phase: Array) -> Array:
-    """The phase the time split of ``start`` cuts into K equal parts: ``time-end`` shifts it back by half a part
-    (clipped at 0), so that the first part is 1.5 parts long and the last one half a part."""
-    return np.clip(phase - TIME_END_SHIFT / K, 0.0, 1.0) if start.init == "time-end" else phase
+def motion_log_speed(X: Array, t: Array, groups: NDArray[np.int64], indices: Array) -> Array:
+    """Log-speed of every sample, in the frame where it is lowest, less its mean over all samples.
+
+    The speed of sample ``n`` in frame ``j`` is the displacement of the coordinates ``indices`` of ``X[j]`` over
+    :data:`MOTION_WINDOW_S` centred on it (within its demonstration ``groups[n]``), divided by the time between.
+    The log of the smallest over the frames, plus 1 % of the 95th percentile so that a dwell's noise does not
+    dominate (the natural log: a change by a factor e is one unit, whatever the task's scale).
+
+    Parameters
+    ----------
+    X : array of shape (n_frames, n_samples, n_ambient)
+        Local data (:func:`teleassist.demonstrations.local_data`).
+    t : array of shape (n_samples,)
+        Time of each sample (s).
+    """
+    speed = np.zeros(X.shape[1])
+    for g in np.unique(groups):
+        sel = np.flatnonzero(groups == g)
+        tg = t[sel]
+        lo = np.searchsorted(tg, tg - 0.5 * MOTION_WINDOW_S)
+        hi = np.maximum(np.searchsorted(tg, tg + 0.5 * MOTION_WINDOW_S, side="right") - 1, lo)
+        dt = tg[hi] - tg[lo]
+        x = X[:, sel][:, :, indices]
+        step = np.linalg.norm(x[:, hi] - x[:, lo], axis=-1).min(axis=0)
+        speed[sel] = np.where(dt > 0, step / np.where(dt > 0, dt, 1.0), 0.0)
+    z = np.log(speed + 0.01 * float(np.percentile(speed, 95)) + np.finfo(float).tiny)
+    return z - z.mean()
+
+
+def motion_segments(phase: Array, log_speed: Array, n_segments: int) -> NDArray[np.int64]:
+    """Cut one demonstration into ``n_segments`` consecutive parts, at the changes of its motion.
+
+    The cuts minimise, by an exact dynamic programme over at most :data:`MOTION_POINTS` evenly spaced samples,
+
+    .. math:: \\sum_{\\text{parts}} \\sum_{n \\in \\text{part}} \\lVert f_n - \\bar f_{\\text{part}} \\rVert^2
+              + \\frac{c\\, N}{12 K^2} \\sum_{\\text{cuts}} z_{\\text{cut}},
+       \\qquad f_n = (\\text{phase}_n,\\ w\\, z_n),
+
+    with ``z`` the log-speed (:func:`motion_log_speed`), ``w`` = :data:`MOTION_SPEED_WEIGHT`, ``c`` =
+    :data:`MOTION_CUT_WEIGHT` and ``N`` samples: the parts are balanced in phase (``1 / (12 K^2)`` is the phase's
+    variance within one of K equal parts) and uniform in speed, and a cut costs less where the motion is slow.
+    With a uniform speed they are the equal time split; otherwise the cuts move to the speed minima between
+    strokes (the end of an approach, the start of an insertion) and to the start of a dwell, which gets a part of
+    its own.
+
+    Parameters
+    ----------
+    phase, log_speed : arrays of shape (n,)
+        Of one demonstration, in time order.
+
+    Returns
+    -------
+    labels : array of shape (n,)
+        Part of each sample, 0..n_segments - 1, non-decreasing.
+    """
+    n = len(phase)
+    stride = max(1, math.ceil(n / MOTION_POINTS))
+    feats = np.column_stack((phase, MOTION_SPEED_WEIGHT * log_speed))
+    m = math.ceil(n / stride)
+    if n_segments >= m:
+        return np.minimum((np.clip(phase, 0.0, 1.0) * n_segments).astype(int), n_segments - 1)
+    blocks = np.repeat(np.arange(m), stride)[:n]
+    count = np.bincount(blocks, minlength=m).astype(float)
+    s1 = np.zeros((m + 1, 2))
+    s1[1:] = np.cumsum(np.stack([np.bincount(blocks, feats[:, c], minlength=m) for c in range(2)], axis=1), axis=0)
+    s2 = np.zeros(m + 1)
+    s2[1:] = np.cumsum(np.bincount(blocks, np.sum(feats**2, axis=1), minlength=m))
+    c0 = np.concatenate(([0.0], np.cumsum(count)))
+    width = c0[None, :] - c0[:, None]  # samples in blocks i..j-1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        diff = s1[None, :, :] - s1[:, None, :]
+        cost = (s2[None, :] - s2[:, None]) - np.sum(diff**2, axis=-1) / width
+    cost[~(width > 0)] = np.inf  # (i, j) with j <= i
+    zb = np.bincount(blocks, log_speed, minlength=m) / count
+    cost[1:m, :] += MOTION_CUT_WEIGHT / (12.0 * n_segments**2) * n * zb[1:, None]  # a part from block i >= 1: a cut
+    best = cost[0].copy()  # one part over blocks 0..j-1
+    back = np.zeros((n_segments, m + 1), dtype=int)
+    for k in range(1, n_segments):
+        total = best[:, None] + cost
+        back[k] = np.argmin(total, axis=0)
+        best = total[back[k], np.arange(m + 1)]
+    cuts = [m]
+    for k in range(n_segments - 1, 0, -1):
+        cuts.append(int(back[k, cuts[-1]]))
+    edges = np.array(cuts[::-1])  # start block of parts 1..K-1, then m
+    return np.searchsorted(edges[:-1], blocks, side="right").astype(np.int64)
+
+
+class _Phases:
+    """The phase each start's time split cuts into K equal parts, for every sample of the local data.
+
+    ``time``: the phase itself. ``time-end``: shifted back by half a part (clipped at 0), so that the first part
+    is 1.5 parts long and the last one half a part. ``motion``: ``(part + position within the part) / K`` of
+    :func:`motion_segments` on each unit (a demonstration, or a time block standing in for one).
+    """
+
+    def __init__(self, phase: Array, units: NDArray[np.int64], log_speed: Array | None) -> None:
+        self.phase, self.units, self.log_speed = phase, units, log_speed
+        self._motion: dict[int, Array] = {}
+
+    def __call__(self, start: Start, K: int) -> Array:
+        if start.init == "time-end":
+            return np.clip(self.phase - TIME_END_SHIFT / K, 0.0, 1.0)
+        if start.init != "motion" or self.log_speed is None:
+            return self.phase
+        if K not in self._motion:
+            out = np.empty_like(self.phase)
+            for u in np.unique(self.units):
+                sel = np.flatnonzero(self.units == u)
+                sel = sel[np.argsort(self.phase[sel], kind="stable")]
+                labels = motion_segments(self.phase[sel], self.log_speed[sel], K)
+                pos = np.zeros(len(sel))
+                for part in range(K):
+                    idx = np.flatnonzero(labels == part)
+                    pos[idx] = np.arange(len(idx)) / max(len(idx), 1)
+                out[sel] = (labels + pos) / K
+            self._motion[K] = out
+        return self._motion[K]
 
 
 def _em(space: Any, K: int, start: Start, X: Array, phase: Array, reg_covar: float, tol: float = 1e-5) -> TPGMM:
+    """EM from ``start``; ``phase`` is the start's own (:class:`_Phases`)."""
     init = "kmeans++" if start.init == "kmeans++" else "time"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         return TPGMM(space, K, reg_covar=reg_covar, init_params=init, random_state=start.seed,
-                     tol=tol).fit(X, _start_phase(start, K, phase))
+                     tol=tol).fit(X, phase)
 
 
 def component_support(resp: Array, groups: NDArray[np.int64], n_demos: int) -> Array:
@@ -191,8 +313,9 @@ def _single_demonstration_components(model: TPGMM, X: Array, groups: NDArray[np.
 
 
 def _score_heldout(
-    space: Any, K: int, start: Start, X: Array, phase: Array, folds: NDArray[np.int64], reg_covar: float
+    space: Any, K: int, start: Start, X: Array, phases: _Phases, folds: NDArray[np.int64], reg_covar: float
 ) -> list[float]:
+    phase = phases(start, K)
     scores = []
     for f in np.unique(folds):
         train, test = folds != f, folds == f
@@ -243,10 +366,11 @@ def fit(
         ``"heldout"``: mean log-likelihood per sample of left-out demonstrations (leave-one-out up to 10
         demonstrations, 10 folds beyond; three time blocks of a single demonstration), the best candidate chosen.
         ``"bic"``: lowest BIC of the fit on all samples.
-    init_params : "time", "time-end", "kmeans++" or a sequence of them
+    init_params : "time", "time-end", "motion", "kmeans++" or a sequence of them
         The initialisations tried for every K: the equal time-based split (one start), the time split whose last
-        part is half as long (``time-end``, one start; not a default, docs/training.md), k-means++ (``n_init``
-        seeds).
+        part is half as long (``time-end``, one start), the split of each demonstration where its speed changes
+        regime (``motion``, one start, :func:`motion_segments`; the time split in a space without a Euclidean
+        part), k-means++ (``n_init`` seeds). ``time-end`` and ``motion`` are not defaults (docs/training.md).
     n_init : int
         k-means++ seeds per K.
     reg_covar : float
@@ -284,6 +408,12 @@ def fit(
     X, phase, groups = local_data(demos, frames)
     n_demos, n_samples = len(demos), X.shape[1]
     starts = _starts(init_params, n_init, random_state)
+    euclidean = [p.name for p in space.parts if p.kind == "R"]
+    moving = [p for p in inputs if p in euclidean] or euclidean  # motion: the speed of these parts
+    log_speed = None
+    if moving and any(s.init == "motion" for s in starts):
+        t = np.concatenate([d.t for d in demos])
+        log_speed = motion_log_speed(X, t, groups, space.ambient_indices(moving))
     if n_components is not None:
         if not isinstance(n_components, int | np.integer) or not 1 <= n_components <= MAX_COMPONENTS:
             raise ValueError(f"n_components must be an integer in [1, {MAX_COMPONENTS}], got {n_components!r}")
@@ -298,24 +428,27 @@ def fit(
     Xs, phase_s, groups_s = X[:, keep], phase[keep], groups[keep]
     fold_kind, folds = _folds(groups_s, phase_s, n_demos)
     phase_f = _fold_phase(phase_s, folds, n_demos == 1)
+    speed_s = None if log_speed is None else log_speed[keep]
+    phases_f = _Phases(phase_f, folds if n_demos == 1 else groups_s, speed_s)
+    phases_s, phases_all = _Phases(phase_s, groups_s, speed_s), _Phases(phase, groups, log_speed)
     selection = (criterion == "heldout" and len(ks) * len(starts) > 1) or (criterion == "bic" and len(ks) > 1)
     scored: list[_Candidate] = []
     tried: set[int] = set()
     cap_hit = False
     while selection:
         todo = [k for k in ks if k not in tried and k <= Xs.shape[1]]
-        pairs = [(k, s) for k in todo for s in starts if not (k == 1 and s.init == "time-end")]  # K=1: as time
+        pairs = [(k, s) for k in todo for s in starts if not (k == 1 and s.init in ("time-end", "motion"))]  # = time
         total = len(pairs)
         for i, (k, start) in enumerate(pairs):
             report_progress(0.05 + 0.8 * i / max(total, 1), f"candidate {i + 1} of {total}: K={k}, {start.label}")
             if criterion == "heldout":
-                fold_scores = _score_heldout(space, k, start, Xs, phase_f, folds, reg_covar)
+                fold_scores = _score_heldout(space, k, start, Xs, phases_f, folds, reg_covar)
             else:
-                model = _em(space, k, start, X, phase, reg_covar)
+                model = _em(space, k, start, X, phases_all(start, k), reg_covar)
                 fold_scores = [-model.bic(X)]  # higher is better, like the held-out score
             candidate = _Candidate(k, start, fold_scores)
             if criterion == "heldout" and math.isfinite(candidate.score):
-                model = _em(space, k, start, Xs, phase_s, reg_covar)
+                model = _em(space, k, start, Xs, phases_s(start, k), reg_covar)
                 candidate.single_demonstration_components = _single_demonstration_components(
                     model, Xs, groups_s, n_demos)
             scored.append(candidate)
@@ -353,7 +486,7 @@ def fit(
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConvergenceWarning)
         if scored:  # the chosen procedure on the selection's samples, then EM on every sample from its result
-            coarse = _em(space, k_final, start_final, Xs, phase_s, reg_covar)
+            coarse = _em(space, k_final, start_final, Xs, phases_s(start_final, k_final), reg_covar)
             estimator = TPGMM(
                 space, k_final, reg_covar=reg_covar, weights_init=coarse.weights_, means_init=coarse.means_,
                 covariances_init=coarse.covariances_,
@@ -361,7 +494,7 @@ def fit(
         else:
             estimator = TPGMM(space, k_final, reg_covar=reg_covar,
                               init_params="kmeans++" if start_final.init == "kmeans++" else "time",
-                              random_state=start_final.seed).fit(X, _start_phase(start_final, k_final, phase))
+                              random_state=start_final.seed).fit(X, phases_all(start_final, k_final))
     numbers = [estimator.lower_bound_, estimator.bic(X)]
     if not all(math.isfinite(v) for v in numbers):
         raise ValueError(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import re
 from pathlib import Path
 
@@ -217,11 +218,77 @@ def test_the_time_end_split_starts_em_from_a_short_last_part():
     np.testing.assert_allclose(model.means[0, 2], CENTRES_3[2], atol=0.01)
 
 
+def test_the_motion_split_is_the_cheapest_cut_found_by_exhaustive_search():
+    rng = np.random.default_rng(13)
+    n = 24  # below MOTION_POINTS: every sample is a point of the programme
+    phase = np.linspace(0.0, 1.0, n)
+    log_speed = np.concatenate([rng.normal(1.0, 0.3, 10), rng.normal(-1.5, 0.3, 6), rng.normal(0.5, 0.3, 8)])
+    feats = np.column_stack((phase, training.MOTION_SPEED_WEIGHT * log_speed))
+
+    def cost(cuts: tuple[int, ...], k: int) -> float:
+        spread = sum(float(((part - part.mean(axis=0)) ** 2).sum()) for part in np.split(feats, cuts))
+        return spread + training.MOTION_CUT_WEIGHT / (12 * k**2) * n * float(np.sum(log_speed[list(cuts)]))
+
+    for k in (1, 2, 3, 4):
+        best = min(itertools.combinations(range(1, n), k - 1), key=lambda cuts: cost(cuts, k))
+        expected = np.repeat(np.arange(k), np.diff([0, *best, n]))
+        np.testing.assert_array_equal(training.motion_segments(phase, log_speed, k), expected)
+
+
+def transit_then_dwell(rng: np.random.Generator, n_demos: int, move_s: float, dwell_s: float) -> list:
+    """A straight move at constant speed (1 m over ``move_s``), then a dwell at its end, 1 mm noise, 100 Hz."""
+    demos = []
+    for i in range(n_demos):
+        n_move, n_dwell = int(move_s * 100), int(dwell_s * 100)
+        path = np.concatenate([np.linspace([0.0, 0.0], [1.0, 0.2], n_move), np.repeat([[1.0, 0.2]], n_dwell, 0)])
+        offset = rng.uniform(-0.3, 0.3, size=2)
+        X = path + 0.001 * rng.standard_normal(path.shape) + offset
+        demos.append(make_demonstration(E2, np.arange(len(X)) / 100.0, X,
+                                        {"task": np.repeat(offset[None], len(X), axis=0)}, name=f"dwell-{i}"))
+    return demos
+
+
+def motion_labels(demo, k: int) -> np.ndarray:
+    X = (demo.X - demo.frames["task"])[None]
+    groups = np.zeros(demo.n_samples, dtype=np.int64)
+    log_speed = training.motion_log_speed(X, demo.t, groups, np.arange(2))
+    return training.motion_segments((demo.t - demo.t[0]) / (demo.t[-1] - demo.t[0]), log_speed, k)
+
+
+def test_the_motion_split_gives_a_dwell_a_part_of_its_own():
+    rng = np.random.default_rng(14)
+    for demo in transit_then_dwell(rng, 3, 2.0, 0.6):
+        # K=2: the cut sits where the dwell begins (2.0 s; the speed window blurs it by half its 0.3 s)
+        cut = demo.t[np.argmax(motion_labels(demo, 2) == 1)]
+        assert abs(cut - 2.0) <= 0.5 * training.MOTION_WINDOW_S + 0.01, cut
+    # with no change of speed, the equal time split (give or take the noise's speed minima: 3 % of the samples)
+    for demo in transit_then_dwell(rng, 2, 3.0, 0.0):
+        phase = (demo.t - demo.t[0]) / (demo.t[-1] - demo.t[0])
+        equal = np.minimum((phase * 3).astype(int), 2)
+        assert np.mean(motion_labels(demo, 3) != equal) <= 0.03
+
+
+def test_the_motion_start_is_em_from_its_parts():
+    demos = transit_then_dwell(np.random.default_rng(15), 4, 2.0, 0.6)
+    model = fit_e2(demos, n_components=2, init_params="motion", n_init=1, background_weight=0.0)
+    # independently: EM started from the weights, means and covariances of the parts of motion_segments
+    X = np.concatenate([d.X - d.frames["task"] for d in demos])
+    labels = np.concatenate([motion_labels(d, 2) for d in demos])
+    weights = np.bincount(labels) / len(labels)
+    means = np.stack([X[labels == i].mean(axis=0) for i in range(2)])
+    covs = np.stack([np.cov(X[labels == i].T, bias=True) + 1e-6 * np.eye(2) for i in range(2)])
+    ref = TPGMM(E2, 2, weights_init=weights, means_init=means[None], covariances_init=covs[None]).fit(X[None])
+    np.testing.assert_allclose(model.weights, ref.weights_, atol=1e-6)
+    np.testing.assert_allclose(model.means, ref.means_, atol=1e-6)
+    np.testing.assert_allclose(model.covariances, ref.covariances_, atol=1e-6)
+    np.testing.assert_allclose(model.means[0, 1], [1.0, 0.2], atol=0.005)  # the dwell's component
+
+
 def test_bad_arguments_get_a_clear_error():
     demos = dwell_demonstrations(np.random.default_rng(9), CENTRES_3, 2)
     for kwargs, match in (
         ({"criterion": "aic"}, "criterion must be 'heldout' or 'bic'"),
-        ({"init_params": "random"}, "init_params must be 'time', 'time-end', 'kmeans\\+\\+'"),
+        ({"init_params": "random"}, "init_params must be 'time', 'time-end', 'motion', 'kmeans\\+\\+'"),
         ({"n_init": 0}, "n_init must be a positive integer"),
         ({"background_weight": 1.0}, r"background_weight must be in \[0, 1\)"),
         ({"candidates": [0, 1]}, r"candidates must be integers in \[1, 12\]"),
