@@ -1,7 +1,8 @@
 """Training a task model from demonstrations: :func:`fit` and :func:`load_demonstrations`.
 
 Every candidate (K, initialisation, start) is scored by the log-likelihood of demonstrations left out of its fit,
-seen from their own frames; the best one is refitted on all demonstrations. The policy and the measurements
+seen from their own frames; the best one is refitted on all demonstrations. With several frames, every fit's
+components are widened in each frame by their spread between demonstrations. The policy and the measurements
 behind the defaults are in docs/training.md.
 """
 
@@ -20,6 +21,7 @@ from numpy.typing import NDArray
 
 from teleassist.background import BACKGROUND_SPREAD, with_background
 from teleassist.demonstrations import Demonstration, local_data
+from teleassist.gaussian import precision_cholesky
 from teleassist.model_file import MAX_COMPONENTS, TaskModel
 from teleassist.tpgmm import TPGMM, ConvergenceWarning
 
@@ -33,7 +35,7 @@ DEFAULT_MAX_COMPONENTS = 12
 #: Starts per K: the time-based split plus this many k-means++ seeds.
 DEFAULT_N_INIT = 2
 INIT_PARAMS = ("time", "time-end", "motion", "kmeans++")
-DEFAULT_INIT_PARAMS = ("time", "kmeans++")
+DEFAULT_INIT_PARAMS = ("time", "time-end", "kmeans++")
 #: ``time-end`` moves the time split's boundaries this many parts towards the end: the first part is 1.5 parts
 #: long, the last one half a part (a component for how the demonstrations end: a goal, a hold).
 TIME_END_SHIFT = 0.5
@@ -258,6 +260,48 @@ def _em(space: Any, K: int, start: Start, X: Array, phase: Array, reg_covar: flo
                      tol=tol).fit(X, phase)
 
 
+def new_demonstration_covariances(space: Any, model: TPGMM, X: Array, groups: NDArray[np.int64]) -> None:
+    """Widen every component, frame by frame, by its spread between demonstrations, for a demonstration not yet seen.
+
+    In frame j, component i's covariance is the scatter within the demonstrations W plus the scatter B of the
+    demonstrations' own (responsibility-weighted) mean residuals. B rests on n_eff demonstrations (Kish's
+    effective number of their shares of the component), so its inverse over-states the precision by about
+    n_eff / (n_eff - d - 1): B is scaled by n_eff / max(n_eff - d - 1, 1), in place (``covariances_`` and
+    ``precisions_cholesky_``). The reasoning and what it measured are in docs/training.md.
+
+    Parameters
+    ----------
+    model : TPGMM
+        Fitted on ``X``.
+    X : array of shape (n_frames, n_samples, n_ambient)
+    groups : array of shape (n_samples,)
+        Demonstration index of each sample.
+    """
+    resp = model.predict_proba(X)  # (N, K)
+    ids, inv = np.unique(groups, return_inverse=True)
+    G = len(ids)
+    d = space.n_tangent
+    cov = model.covariances_.copy()
+    for j in range(X.shape[0]):
+        R = space.log_many(model.means_[j], X[j])  # (K, d, N)
+        for i in range(model.n_components):
+            w = resp[:, i]
+            Wg = np.bincount(inv, w, minlength=G)
+            if Wg.sum() <= 0:
+                continue
+            sums = np.stack([np.bincount(inv, w * R[i, c], minlength=G) for c in range(d)], axis=1)  # (G, d)
+            ok = Wg > 1e-12 * Wg.sum()
+            mg = sums[ok] / Wg[ok, None]
+            pg = Wg[ok] / Wg.sum()
+            mbar = pg @ mg
+            B = ((mg - mbar) * pg[:, None]).T @ (mg - mbar)
+            n_eff = 1.0 / np.sum(pg**2)
+            kappa = n_eff / max(n_eff - d - 1.0, 1.0)
+            cov[j, i] += (kappa - 1.0) * B
+    model.covariances_ = cov
+    model.precisions_cholesky_ = precision_cholesky(cov)
+
+
 def component_support(resp: Array, groups: NDArray[np.int64], n_demos: int) -> Array:
     """Share of each component's responsibility that comes from each demonstration.
 
@@ -313,7 +357,8 @@ def _single_demonstration_components(model: TPGMM, X: Array, groups: NDArray[np.
 
 
 def _score_heldout(
-    space: Any, K: int, start: Start, X: Array, phases: _Phases, folds: NDArray[np.int64], reg_covar: float
+    space: Any, K: int, start: Start, X: Array, phases: _Phases, folds: NDArray[np.int64], reg_covar: float,
+    groups: NDArray[np.int64] | None = None,
 ) -> list[float]:
     phase = phases(start, K)
     scores = []
@@ -323,6 +368,8 @@ def _score_heldout(
             return [-math.inf]
         try:
             model = _em(space, K, start, X[:, train], phase[train], reg_covar, SELECTION_TOL)
+            if groups is not None and X.shape[0] > 1:  # as the final fit (below)
+                new_demonstration_covariances(space, model, X[:, train], groups[train])
             scores.append(float(np.mean(model.score_samples(X[:, test]))))
         except (ValueError, np.linalg.LinAlgError):
             return [-math.inf]
@@ -370,7 +417,7 @@ def fit(
         The initialisations tried for every K: the equal time-based split (one start), the time split whose last
         part is half as long (``time-end``, one start), the split of each demonstration where its speed changes
         regime (``motion``, one start, :func:`motion_segments`; the time split in a space without a Euclidean
-        part), k-means++ (``n_init`` seeds). ``time-end`` and ``motion`` are not defaults (docs/training.md).
+        part), k-means++ (``n_init`` seeds). ``motion`` is not a default (docs/training.md).
     n_init : int
         k-means++ seeds per K.
     reg_covar : float
@@ -442,7 +489,8 @@ def fit(
         for i, (k, start) in enumerate(pairs):
             report_progress(0.05 + 0.8 * i / max(total, 1), f"candidate {i + 1} of {total}: K={k}, {start.label}")
             if criterion == "heldout":
-                fold_scores = _score_heldout(space, k, start, Xs, phases_f, folds, reg_covar)
+                fold_scores = _score_heldout(space, k, start, Xs, phases_f, folds, reg_covar,
+                                             None if n_demos == 1 else groups_s)
             else:
                 model = _em(space, k, start, X, phases_all(start, k), reg_covar)
                 fold_scores = [-model.bic(X)]  # higher is better, like the held-out score
@@ -495,6 +543,8 @@ def fit(
             estimator = TPGMM(space, k_final, reg_covar=reg_covar,
                               init_params="kmeans++" if start_final.init == "kmeans++" else "time",
                               random_state=start_final.seed).fit(X, phases_all(start_final, k_final))
+    if X.shape[0] > 1 and n_demos > 1:  # several frames: weigh each by its spread over the demonstrations
+        new_demonstration_covariances(space, estimator, X, groups)
     numbers = [estimator.lower_bound_, estimator.bic(X)]
     if not all(math.isfinite(v) for v in numbers):
         raise ValueError(

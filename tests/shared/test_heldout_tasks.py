@@ -274,8 +274,6 @@ def test_kmeans_groups_a_two_frame_task_by_frame_pose(valve: ht.HeldoutTask) -> 
 
 
 @pytest.mark.skipif(not hasattr(teleassist, "fit"), reason="teleassist.fit is not available yet")
-@pytest.mark.xfail(strict=True, reason="open: the held-out likelihood prefers K=2 on the ten-demonstration valve, "
-                   "where no component sits at the handle (docs/training.md, 'What the benchmark says')")
 def test_defaults_generalise_on_the_two_frame_task(valve: ht.HeldoutTask) -> None:
     X, phase, _ = local_data(valve.demos, valve.frame_names)
     with warnings.catch_warnings():

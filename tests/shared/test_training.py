@@ -145,8 +145,9 @@ def test_a_fixed_k_still_chooses_among_its_starts_on_held_out_demonstrations():
     model = fit_e2(demos, n_components=3, n_init=3, background_weight=0.0)
     report = model.training["report"]
     assert report["criterion"] == "fixed" and model.training["n_components_selection"] == {"criterion": "fixed"}
-    assert [(c["init"], c["seed"]) for c in report["candidates"]] == [("time", None), ("kmeans++", 0),
-                                                                      ("kmeans++", 1), ("kmeans++", 2)]
+    assert [(c["init"], c["seed"]) for c in report["candidates"]] == [("time", None), ("time-end", None),
+                                                                      ("kmeans++", 0), ("kmeans++", 1),
+                                                                      ("kmeans++", 2)]
     best = max(report["candidates"], key=lambda c: c["score"])
     assert (report["chosen"]["init"], report["chosen"]["seed"]) == (best["init"], best["seed"])
 
@@ -284,6 +285,36 @@ def test_the_motion_start_is_em_from_its_parts():
     np.testing.assert_allclose(model.means[0, 1], [1.0, 0.2], atol=0.005)  # the dwell's component
 
 
+def test_a_new_demonstration_widens_each_frame_by_the_spread_between_demonstrations():
+    # two frames: "task" fixed to the data, "other" somewhere else in every demonstration; one component
+    rng = np.random.default_rng(16)
+    demos = []
+    for i in range(6):
+        n = 80 + 10 * i
+        offset, other = rng.uniform(-0.3, 0.3, size=2), rng.uniform(-1.0, 1.0, size=2)
+        X = offset + 0.02 * rng.standard_normal((n, 2))
+        demos.append(make_demonstration(E2, np.arange(n) / 100.0, X, {"task": np.repeat(offset[None], n, 0),
+                                                                       "other": np.repeat(other[None], n, 0)}))
+    model = teleassist.fit(demos, frames=["task", "other"], inputs=["x0"], outputs=["x1"], n_components=1,
+                           init_params="time", background_weight=0.0)
+    # independently: in each frame, the scatter of all samples plus (kappa - 1) times that of the demonstrations'
+    # means weighted by their sample counts, kappa = n_eff / (n_eff - d - 1) with Kish's n_eff
+    counts = np.array([d.n_samples for d in demos], dtype=float)
+    p = counts / counts.sum()
+    n_eff = 1.0 / np.sum(p**2)
+    kappa = n_eff / (n_eff - 2 - 1)
+    for j, frame in enumerate(["task", "other"]):
+        local = [d.X - d.frames[frame] for d in demos]
+        allx = np.concatenate(local)
+        scatter = np.cov(allx.T, bias=True) + 1e-6 * np.eye(2)
+        means = np.stack([x.mean(axis=0) for x in local])
+        between = (means - p @ means).T @ np.diag(p) @ (means - p @ means)
+        np.testing.assert_allclose(model.means[j, 0], allx.mean(axis=0), atol=1e-9)
+        np.testing.assert_allclose(model.covariances[j, 0], scatter + (kappa - 1) * between, rtol=1e-6, atol=1e-12)
+    # the frame the data does not follow widens the most: a new demonstration's "other" frame may be anywhere
+    assert np.linalg.det(model.covariances[1, 0]) > 10 * np.linalg.det(model.covariances[0, 0])
+
+
 def test_bad_arguments_get_a_clear_error():
     demos = dwell_demonstrations(np.random.default_rng(9), CENTRES_3, 2)
     for kwargs, match in (
@@ -339,7 +370,7 @@ def test_the_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 
 def test_defaults_are_the_documented_ones():
     # docs/training.md states these; a change must be measured again (bench/bench_training_heldout.py).
-    assert training.DEFAULT_INIT_PARAMS == ("time", "kmeans++")
+    assert training.DEFAULT_INIT_PARAMS == ("time", "time-end", "kmeans++")
     assert training.DEFAULT_CANDIDATES == (1, 2, 3, 4, 5)
     doc = (REPO / "docs" / "training.md").read_text()
     assert f"n_init = {training.DEFAULT_N_INIT}" in doc
