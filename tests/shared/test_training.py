@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import re
 from pathlib import Path
 
@@ -144,8 +145,9 @@ def test_a_fixed_k_still_chooses_among_its_starts_on_held_out_demonstrations():
     model = fit_e2(demos, n_components=3, n_init=3, background_weight=0.0)
     report = model.training["report"]
     assert report["criterion"] == "fixed" and model.training["n_components_selection"] == {"criterion": "fixed"}
-    assert [(c["init"], c["seed"]) for c in report["candidates"]] == [("time", None), ("kmeans++", 0),
-                                                                      ("kmeans++", 1), ("kmeans++", 2)]
+    assert [(c["init"], c["seed"]) for c in report["candidates"]] == [("time", None), ("time-end", None),
+                                                                      ("kmeans++", 0), ("kmeans++", 1),
+                                                                      ("kmeans++", 2)]
     best = max(report["candidates"], key=lambda c: c["score"])
     assert (report["chosen"]["init"], report["chosen"]["seed"]) == (best["init"], best["seed"])
 
@@ -217,11 +219,107 @@ def test_the_time_end_split_starts_em_from_a_short_last_part():
     np.testing.assert_allclose(model.means[0, 2], CENTRES_3[2], atol=0.01)
 
 
+def test_the_motion_split_is_the_cheapest_cut_found_by_exhaustive_search():
+    rng = np.random.default_rng(13)
+    n = 24  # below MOTION_POINTS: every sample is a point of the programme
+    phase = np.linspace(0.0, 1.0, n)
+    log_speed = np.concatenate([rng.normal(1.0, 0.3, 10), rng.normal(-1.5, 0.3, 6), rng.normal(0.5, 0.3, 8)])
+    feats = np.column_stack((phase, training.MOTION_SPEED_WEIGHT * log_speed))
+
+    def cost(cuts: tuple[int, ...], k: int) -> float:
+        spread = sum(float(((part - part.mean(axis=0)) ** 2).sum()) for part in np.split(feats, cuts))
+        return spread + training.MOTION_CUT_WEIGHT / (12 * k**2) * n * float(np.sum(log_speed[list(cuts)]))
+
+    for k in (1, 2, 3, 4):
+        best = min(itertools.combinations(range(1, n), k - 1), key=lambda cuts: cost(cuts, k))
+        expected = np.repeat(np.arange(k), np.diff([0, *best, n]))
+        np.testing.assert_array_equal(training.motion_segments(phase, log_speed, k), expected)
+
+
+def transit_then_dwell(rng: np.random.Generator, n_demos: int, move_s: float, dwell_s: float) -> list:
+    """A straight move at constant speed (1 m over ``move_s``), then a dwell at its end, 1 mm noise, 100 Hz."""
+    demos = []
+    for i in range(n_demos):
+        n_move, n_dwell = int(move_s * 100), int(dwell_s * 100)
+        path = np.concatenate([np.linspace([0.0, 0.0], [1.0, 0.2], n_move), np.repeat([[1.0, 0.2]], n_dwell, 0)])
+        offset = rng.uniform(-0.3, 0.3, size=2)
+        X = path + 0.001 * rng.standard_normal(path.shape) + offset
+        demos.append(make_demonstration(E2, np.arange(len(X)) / 100.0, X,
+                                        {"task": np.repeat(offset[None], len(X), axis=0)}, name=f"dwell-{i}"))
+    return demos
+
+
+def motion_labels(demo, k: int) -> np.ndarray:
+    X = (demo.X - demo.frames["task"])[None]
+    groups = np.zeros(demo.n_samples, dtype=np.int64)
+    log_speed = training.motion_log_speed(X, demo.t, groups, np.arange(2))
+    return training.motion_segments((demo.t - demo.t[0]) / (demo.t[-1] - demo.t[0]), log_speed, k)
+
+
+def test_the_motion_split_gives_a_dwell_a_part_of_its_own():
+    rng = np.random.default_rng(14)
+    for demo in transit_then_dwell(rng, 3, 2.0, 0.6):
+        # K=2: the cut sits where the dwell begins (2.0 s; the speed window blurs it by half its 0.3 s)
+        cut = demo.t[np.argmax(motion_labels(demo, 2) == 1)]
+        assert abs(cut - 2.0) <= 0.5 * training.MOTION_WINDOW_S + 0.01, cut
+    # with no change of speed, the equal time split (give or take the noise's speed minima: 3 % of the samples)
+    for demo in transit_then_dwell(rng, 2, 3.0, 0.0):
+        phase = (demo.t - demo.t[0]) / (demo.t[-1] - demo.t[0])
+        equal = np.minimum((phase * 3).astype(int), 2)
+        assert np.mean(motion_labels(demo, 3) != equal) <= 0.03
+
+
+def test_the_motion_start_is_em_from_its_parts():
+    demos = transit_then_dwell(np.random.default_rng(15), 4, 2.0, 0.6)
+    model = fit_e2(demos, n_components=2, init_params="motion", n_init=1, background_weight=0.0)
+    # independently: EM started from the weights, means and covariances of the parts of motion_segments
+    X = np.concatenate([d.X - d.frames["task"] for d in demos])
+    labels = np.concatenate([motion_labels(d, 2) for d in demos])
+    weights = np.bincount(labels) / len(labels)
+    means = np.stack([X[labels == i].mean(axis=0) for i in range(2)])
+    covs = np.stack([np.cov(X[labels == i].T, bias=True) + 1e-6 * np.eye(2) for i in range(2)])
+    ref = TPGMM(E2, 2, weights_init=weights, means_init=means[None], covariances_init=covs[None]).fit(X[None])
+    np.testing.assert_allclose(model.weights, ref.weights_, atol=1e-6)
+    np.testing.assert_allclose(model.means, ref.means_, atol=1e-6)
+    np.testing.assert_allclose(model.covariances, ref.covariances_, atol=1e-6)
+    np.testing.assert_allclose(model.means[0, 1], [1.0, 0.2], atol=0.005)  # the dwell's component
+
+
+def test_a_new_demonstration_widens_each_frame_by_the_spread_between_demonstrations():
+    # two frames: "task" fixed to the data, "other" somewhere else in every demonstration; one component
+    rng = np.random.default_rng(16)
+    demos = []
+    for i in range(6):
+        n = 80 + 10 * i
+        offset, other = rng.uniform(-0.3, 0.3, size=2), rng.uniform(-1.0, 1.0, size=2)
+        X = offset + 0.02 * rng.standard_normal((n, 2))
+        demos.append(make_demonstration(E2, np.arange(n) / 100.0, X, {"task": np.repeat(offset[None], n, 0),
+                                                                       "other": np.repeat(other[None], n, 0)}))
+    model = teleassist.fit(demos, frames=["task", "other"], inputs=["x0"], outputs=["x1"], n_components=1,
+                           init_params="time", background_weight=0.0)
+    # independently: in each frame, the scatter of all samples plus (kappa - 1) times that of the demonstrations'
+    # means weighted by their sample counts, kappa = n_eff / (n_eff - d - 1) with Kish's n_eff
+    counts = np.array([d.n_samples for d in demos], dtype=float)
+    p = counts / counts.sum()
+    n_eff = 1.0 / np.sum(p**2)
+    kappa = n_eff / (n_eff - 2 - 1)
+    for j, frame in enumerate(["task", "other"]):
+        local = [d.X - d.frames[frame] for d in demos]
+        allx = np.concatenate(local)
+        scatter = np.cov(allx.T, bias=True) + 1e-6 * np.eye(2)
+        means = np.stack([x.mean(axis=0) for x in local])
+        between = (means - p @ means).T @ np.diag(p) @ (means - p @ means)
+        np.testing.assert_allclose(model.means[j, 0], allx.mean(axis=0), atol=1e-9)
+        np.testing.assert_allclose(model.covariances[j, 0], scatter + (kappa - 1) * between, rtol=1e-6, atol=1e-12)
+    # the frame the data does not follow widens the most: a new demonstration's "other" frame may be anywhere
+    assert np.linalg.det(model.covariances[1, 0]) > 10 * np.linalg.det(model.covariances[0, 0])
+
+
 def test_bad_arguments_get_a_clear_error():
     demos = dwell_demonstrations(np.random.default_rng(9), CENTRES_3, 2)
     for kwargs, match in (
         ({"criterion": "aic"}, "criterion must be 'heldout' or 'bic'"),
-        ({"init_params": "random"}, "init_params must be 'time', 'time-end', 'kmeans\\+\\+'"),
+        ({"init_params": "random"}, "init_params must be 'time', 'time-end', 'motion', 'kmeans\\+\\+'"),
         ({"n_init": 0}, "n_init must be a positive integer"),
         ({"background_weight": 1.0}, r"background_weight must be in \[0, 1\)"),
         ({"candidates": [0, 1]}, r"candidates must be integers in \[1, 12\]"),
@@ -272,7 +370,7 @@ def test_the_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 
 def test_defaults_are_the_documented_ones():
     # docs/training.md states these; a change must be measured again (bench/bench_training_heldout.py).
-    assert training.DEFAULT_INIT_PARAMS == ("time", "kmeans++")
+    assert training.DEFAULT_INIT_PARAMS == ("time", "time-end", "kmeans++")
     assert training.DEFAULT_CANDIDATES == (1, 2, 3, 4, 5)
     doc = (REPO / "docs" / "training.md").read_text()
     assert f"n_init = {training.DEFAULT_N_INIT}" in doc
