@@ -106,13 +106,14 @@ class TrainingJobCreate(Schema):
         default=training.DEFAULT_REG_COVAR, description="variance added to every covariance diagonal, in m^2 and rad^2 "
         "(rotation vector: 4x a variance on quaternion components)"
     )
-    init_params: Literal["kmeans++", "time", "time-end"] | Annotated[
-        list[Literal["kmeans++", "time", "time-end"]], Field(min_length=1, max_length=3)
+    init_params: Literal["kmeans++", "time", "time-end", "motion"] | Annotated[
+        list[Literal["kmeans++", "time", "time-end", "motion"]], Field(min_length=1, max_length=4)
     ] = Field(
         default=list(training.DEFAULT_INIT_PARAMS),
         description="EM initialisations tried for every K: 'time' (an equal split of each demonstration's phase, "
         "one start), 'time-end' (a time split whose last part is half as long, for a goal or hold at the end; one "
-        "start) and 'kmeans++' (n_init seeds on the frame-stacked data)",
+        "start), 'motion' (each demonstration cut where its speed changes regime; one start) and 'kmeans++' "
+        "(n_init seeds on the frame-stacked data)",
     )
     n_init: Annotated[int, Field(ge=1, le=16)] = Field(
         default=training.DEFAULT_N_INIT, description="k-means++ starts per K (seeds random_state, random_state+1, ...)"

@@ -1114,10 +1114,11 @@ def test_a_request_can_add_the_time_end_start(api: Api, planar_demos: list[Demon
     ids = [api.upload(demo)["id"] for demo in planar_demos[:3]]
     body = {"model_id": "planar-ndt", "demonstrations": ids, "frames": ["surface"], "input_parts": ["position"],
             "output_parts": ["angle"], "n_components": 2}
-    for bad in (["time", "time"], ["time", "time-end", "kmeans++", "time"], "time-begin"):
+    for bad in (["time", "time"], ["time", "time-end", "kmeans++", "time"], "time-begin",
+                ["time", "time-end", "motion", "kmeans++", "time"]):
         response = api.client.post("/api/v1/training-jobs", json={**body, "init_params": bad}, headers=AUTH)
         assert response.status_code == 422, (bad, response.text)
-    job = api.train(**body, init_params=["time", "time-end", "kmeans++"])
+    job = api.train(**body, init_params=["time", "time-end", "motion", "kmeans++"])
     assert job["status"] == "succeeded", job
     inits = {c["init"] for c in job["result"]["report"]["candidates"]}
-    assert "time-end" in inits and "time" in inits, inits
+    assert {"time-end", "time", "motion", "kmeans++"} <= inits, inits
