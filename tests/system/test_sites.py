@@ -79,6 +79,10 @@ def link(profile: LinkProfile, upstream_port: int, host: str = "127.0.0.1") -> I
             ready.append(emulator)
             started.set()
             await stop.wait()
+        others = asyncio.all_tasks() - {asyncio.current_task()}  # connections still open: ended before the loop
+        for task in others:
+            task.cancel()
+        await asyncio.gather(*others, return_exceptions=True)
 
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_until_complete, args=(serve(),), daemon=True)
