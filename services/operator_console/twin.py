@@ -118,11 +118,13 @@ class TwinRunner:
             self._lead_ns = reference.stamp_ns - sent
 
     def _compare(self, state: ArmState | None) -> None:
-        """Record the twin's pose now, and meet the arm state that came back with the twin's pose at its stamp."""
+        """Record the twin's pose now, and meet the arm state that came back with the twin's pose, and the arm state
+        shown, when the commands it answers were made."""
         wall = time.time_ns()
         self._history.append((wall, self.twin.pose.copy()))
-        while self._history and self._history[0][0] < wall - HISTORY_S * 1e9:
-            self._history.popleft()
+        for kept in (self._history, self._shown):
+            while len(kept) > 1 and kept[0][0] < wall - HISTORY_S * 1e9:
+                kept.popleft()
         if state is None or state is self._last_state or state.space != self.twin.space.name:
             return
         self._last_state = state
